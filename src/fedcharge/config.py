@@ -1,0 +1,343 @@
+"""The one validated configuration of fedcharge (SPEC.md §1–§8).
+
+Every number of the model is a field here, with SPEC's default. A YAML file
+(``configs/paper.yaml`` is the paper's set-up) overrides any subset::
+
+    cfg = load_config("configs/paper.yaml")
+    cfg.battery.efficiency        # 0.98
+    cfg.reward.sigma_p            # 8.0
+
+Unknown keys and out-of-range values raise :class:`ConfigError`, whose message
+names the field, the offending value and the allowed range.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown or out of range."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+# --------------------------------------------------------------------------- battery
+class BatteryConfig(_Model):
+    """EV battery and charger (SPEC §2). SoC and actions are fractions of capacity."""
+
+    capacity_kwh: float = Field(60.0, gt=0, description="battery capacity, kWh (reporting only)")
+    a_min: float = Field(-0.2, lt=0, ge=-1, description="largest discharge per hour, fraction of capacity (< 0)")
+    a_max: float = Field(0.2, gt=0, le=1, description="largest charge per hour, fraction of capacity (> 0)")
+    efficiency: float = Field(0.98, gt=0, le=1, description="eta in SoC' = SoC + eta * a, in (0, 1]")
+    driving_consumption_per_h: float = Field(
+        0.05, ge=0, le=1, description="SoC consumed per hour of driving (fraction of capacity)"
+    )
+
+
+# --------------------------------------------------------------------------- users
+class PlaceTimes(_Model):
+    """Normal arrival/departure time distributions at one place, hours of the day.
+
+    A departure mean below the arrival mean (home: arrive 18.8, leave 9.1) means
+    the next day.
+    """
+
+    arrival_mean_h: float = Field(ge=0, lt=48)
+    arrival_std_h: float = Field(ge=0, le=12)
+    departure_mean_h: float = Field(ge=0, lt=48)
+    departure_std_h: float = Field(ge=0, le=12)
+
+
+def _range_validator(lo_bound: float, hi_bound: float):
+    def check(v: tuple[float, float]) -> tuple[float, float]:
+        lo, hi = v
+        if not (lo_bound <= lo <= hi <= hi_bound):
+            raise ValueError(
+                f"range {list(v)} must satisfy {lo_bound} <= low <= high <= {hi_bound}"
+            )
+        return v
+
+    return check
+
+
+class UserTypeConfig(_Model):
+    """One EV user type (SPEC §3 table)."""
+
+    name: str = Field(min_length=1)
+    home: PlaceTimes
+    office: PlaceTimes
+    public: PlaceTimes
+    soc_departure: tuple[float, float] = Field(description="SoC_d = d_1 ~ U[low, high], in [0, 1]")
+    anxious_duration_h: tuple[float, float] = Field(description="anxious duration ~ U[low, high], hours")
+
+    _soc = field_validator("soc_departure")(_range_validator(0.0, 1.0))
+    _anx = field_validator("anxious_duration_h")(_range_validator(0.0, 48.0))
+
+    def place(self, name: str) -> PlaceTimes:
+        return getattr(self, name)
+
+
+def _pt(am: float, asd: float, dm: float, dsd: float) -> PlaceTimes:
+    return PlaceTimes(arrival_mean_h=am, arrival_std_h=asd, departure_mean_h=dm, departure_std_h=dsd)
+
+
+def default_user_types() -> list[UserTypeConfig]:
+    """The three user types of SPEC §3 (home / office / public)."""
+    return [
+        UserTypeConfig(
+            name="standard",
+            home=_pt(18.8, 1.6, 9.1, 1.3),
+            office=_pt(9.8, 1.9, 18.4, 1.1),
+            public=_pt(11.6, 1.6, 15.6, 1.7),
+            soc_departure=(0.85, 0.95),
+            anxious_duration_h=(1.0, 4.0),
+        ),
+        UserTypeConfig(
+            name="early",
+            home=_pt(16.8, 1.6, 7.2, 1.2),
+            office=_pt(9.0, 1.9, 15.4, 1.1),
+            public=_pt(11.6, 1.6, 15.6, 1.7),
+            soc_departure=(0.85, 0.90),
+            anxious_duration_h=(1.0, 2.0),
+        ),
+        UserTypeConfig(
+            name="overtime",
+            home=_pt(22.5, 1.6, 10.8, 1.2),
+            office=_pt(11.6, 1.5, 21.4, 1.8),
+            public=_pt(11.6, 1.6, 15.6, 1.7),
+            soc_departure=(0.90, 0.95),
+            anxious_duration_h=(2.0, 4.0),
+        ),
+    ]
+
+
+class UsersConfig(_Model):
+    """User types and the session distribution shared by all of them (SPEC §3)."""
+
+    types: list[UserTypeConfig] = Field(default_factory=default_user_types, min_length=1)
+    d2_mean: float = 9.0
+    d2_std: float = Field(1.0, ge=0)
+    d2_bounds: tuple[float, float] = (6.0, 12.0)
+    initial_soc: tuple[float, float] = (0.0, 0.95)
+    min_session_h: int = Field(2, ge=1, le=47)
+
+    _init = field_validator("initial_soc")(_range_validator(0.0, 1.0))
+
+    @field_validator("d2_bounds")
+    @classmethod
+    def _d2(cls, v: tuple[float, float]) -> tuple[float, float]:
+        lo, hi = v
+        if lo > hi:
+            raise ValueError(f"d2_bounds {list(v)} reversed: need low <= high")
+        if lo <= 0:
+            raise ValueError(f"d2_bounds {list(v)} must be > 0 (the anxiety curve needs d_2 != 0)")
+        return v
+
+    @model_validator(mode="after")
+    def _unique_names(self) -> "UsersConfig":
+        names = [t.name for t in self.types]
+        if len(set(names)) != len(names):
+            raise ValueError(f"user type names must be unique, got {names}")
+        return self
+
+    def type_named(self, name: str) -> UserTypeConfig:
+        for t in self.types:
+            if t.name == name:
+                return t
+        raise ConfigError(f"unknown user type {name!r}; known: {[t.name for t in self.types]}")
+
+
+# --------------------------------------------------------------------------- reward
+class RewardConfig(_Model):
+    """Reward sensitivities (SPEC §4). Price in the reward is in ¢/kWh = $/MWh * price_scale."""
+
+    sigma_p: float = Field(8.0, ge=0, description="price sensitivity")
+    sigma_x: float = Field(15.0, ge=0, description="anxiety sensitivity")
+    sigma_d: float = Field(35.0, ge=0, description="departure-target sensitivity")
+    price_scale: float = Field(0.1, gt=0, description="$/MWh -> reward price units (0.1: ¢/kWh)")
+
+
+# --------------------------------------------------------------------------- prices
+class PricesConfig(_Model):
+    """Where prices come from and how they are split (SPEC §1).
+
+    ``source: model`` (offline default) generates hourly prices from the fitted
+    price model (parameters shipped with the package, or ``model_params``);
+    ``source: caiso`` reads a CAISO Load Settlement Price Report workbook or an
+    OASIS LMP CSV at ``path``.
+    """
+
+    source: Literal["model", "caiso"] = "model"
+    path: Path | None = None
+    region: str = "DLAP_PGAE-APND"
+    model_params: Path | None = Field(None, description="JSON of fitted price-model parameters")
+    model_start: str = Field("2017-01-01", description="first day generated by the price model")
+    model_days: int = Field(170, ge=2, le=3660, description="days generated by the price model")
+    model_seed: int = 2017
+    history_h: int = Field(23, ge=0, le=167, description="n: past hours of prices in the state")
+    train_last_day_of_month: int = Field(20, ge=1, le=30, description="days 1..this of each month train")
+    timezone: str = "America/Los_Angeles"
+
+    @model_validator(mode="after")
+    def _path_needed(self) -> "PricesConfig":
+        if self.source == "caiso" and self.path is None:
+            raise ValueError("prices.source is 'caiso' but prices.path is not set")
+        return self
+
+
+# --------------------------------------------------------------------------- SAC
+class SACConfig(_Model):
+    """Soft Actor-Critic hyper-parameters (SPEC §5)."""
+
+    actor_hidden: list[int] = Field(default_factory=lambda: [128, 128, 128, 128], min_length=1)
+    critic_hidden: list[int] = Field(default_factory=lambda: [128, 128, 128], min_length=1)
+    lr_actor: float = Field(1e-3, gt=0, lt=1)
+    lr_critic: float = Field(1e-2, gt=0, lt=1)
+    lr_alpha: float = Field(1e-2, gt=0, lt=1)
+    batch_size: int = Field(128, ge=1)
+    buffer_size: int = Field(100_000, ge=1)
+    gamma: float = Field(0.99, ge=0, le=1)
+    tau: float = Field(0.005, gt=0, le=1, description="Polyak factor zeta")
+    initial_alpha: float = Field(1.0, gt=0)
+    target_entropy: float | None = Field(None, description="None: -dim(A)")
+    learning_starts: int = Field(128, ge=0, description="transitions in the buffer before updates start")
+    updates_per_step: float = Field(1.0, gt=0, description="gradient steps per environment step collected")
+    log_std_bounds: tuple[float, float] = (-20.0, 2.0)
+    device: str = "cpu"
+
+
+# --------------------------------------------------------------------------- federation
+class FederationConfig(_Model):
+    """Horizontal FRL on Flower (SPEC §6, paper Algorithm 1)."""
+
+    mode: Literal["federated", "local", "centralized"] = "federated"
+    agents: list[str] = Field(
+        default_factory=lambda: ["standard", "early", "overtime"],
+        min_length=1,
+        description="user type of each agent (one agent per entry)",
+    )
+    num_rounds: int = Field(250, ge=1)
+    episodes_per_round: int = Field(1, ge=1)
+    weighting: Literal["equal", "samples"] = "equal"
+    eval_every: int = Field(10, ge=0, description="evaluate the global model every K rounds (0: never)")
+    eval_sessions: int = Field(20, ge=1, description="sessions per agent in the in-training evaluation")
+    seed: int = 0
+    client_num_cpus: float = Field(0.6, gt=0)
+
+
+# --------------------------------------------------------------------------- evaluation
+class EvaluationConfig(_Model):
+    """Evaluation sessions and reference controllers (SPEC §8)."""
+
+    sessions_per_type: int = Field(200, ge=1)
+    seed: int = 12345
+    threshold_low_quantile: float = Field(0.3, ge=0, le=1)
+    threshold_high_quantile: float = Field(0.7, ge=0, le=1)
+    week_seed: int = 7
+
+    @model_validator(mode="after")
+    def _quantiles(self) -> "EvaluationConfig":
+        if self.threshold_low_quantile > self.threshold_high_quantile:
+            raise ValueError(
+                f"threshold_low_quantile {self.threshold_low_quantile} > "
+                f"threshold_high_quantile {self.threshold_high_quantile}"
+            )
+        return self
+
+
+# --------------------------------------------------------------------------- root
+class Config(_Model):
+    """The whole fedcharge configuration."""
+
+    battery: BatteryConfig = Field(default_factory=BatteryConfig)
+    users: UsersConfig = Field(default_factory=UsersConfig)
+    reward: RewardConfig = Field(default_factory=RewardConfig)
+    prices: PricesConfig = Field(default_factory=PricesConfig)
+    sac: SACConfig = Field(default_factory=SACConfig)
+    federation: FederationConfig = Field(default_factory=FederationConfig)
+    evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
+
+    @model_validator(mode="after")
+    def _agents_known(self) -> "Config":
+        known = [t.name for t in self.users.types]
+        for a in self.federation.agents:
+            if a not in known:
+                raise ValueError(f"federation.agents: unknown user type {a!r}; known: {known}")
+        return self
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+def _format_errors(err: ValidationError, source: str) -> str:
+    lines = [f"invalid configuration ({source}):"]
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "<root>"
+        val = e.get("input")
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key"
+        ctx = e.get("ctx") or {}
+        bound = ", ".join(f"{k} {v}" for k, v in ctx.items() if k in ("gt", "ge", "lt", "le"))
+        allowed = f" (allowed: {bound})" if bound else ""
+        shown = repr(val) if not isinstance(val, dict) else "{...}"
+        lines.append(f"  {loc} = {shown}: {msg}{allowed}")
+    return "\n".join(lines)
+
+
+def config_from_dict(data: dict[str, Any] | None, source: str = "<dict>") -> Config:
+    """Validate a (possibly partial) nested dict into a :class:`Config`."""
+    try:
+        return Config.model_validate(data or {})
+    except ValidationError as err:
+        raise ConfigError(_format_errors(err, source)) from None
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """Load a YAML config (``None``: all defaults), apply nested ``overrides``, validate.
+
+    Relative paths inside the file (``prices.path``, ``prices.model_params``) are
+    resolved against the YAML file's folder.
+    """
+    data: dict[str, Any] = {}
+    source = "<defaults>"
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p}")
+        source = str(p)
+        try:
+            loaded = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{p}: not valid YAML: {exc}") from None
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"{p}: top level must be a mapping, got {type(loaded).__name__}")
+        data = loaded
+        prices = data.get("prices")
+        if isinstance(prices, dict):
+            for key in ("path", "model_params"):
+                v = prices.get(key)
+                if isinstance(v, str) and v and not Path(v).is_absolute():
+                    prices[key] = str((p.parent / v).resolve())
+    if overrides:
+        data = _deep_merge(data, overrides)
+    return config_from_dict(data, source)
+
+
+def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out

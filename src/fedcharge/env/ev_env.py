@@ -1,0 +1,205 @@
+"""EVChargingEnv: one EV plug-in session as a Gymnasium environment (SPEC §2, §4).
+
+An episode is one session, from arrival t_a to departure t_d, one step per hour.
+At hour t the agent chooses a_t in [a_min, a_max] (fraction of capacity) and
+
+    a_t      <- projection of a_t onto what the battery can take (SoC stays in [0, 1])
+    r_price   = -sigma_p * psi_t * a_t                       (psi_t in ¢/kWh = $/MWh * price_scale)
+    r_anxiety = -sigma_x * max(SoC_x(t) - SoC_t, 0)          if t >= t_x, else 0
+    SoC_{t+1} = SoC_t + eta * a_t
+    r_depart  = -sigma_d * max(SoC_d - SoC_{t_d}, 0)         on the last step (t + 1 = t_d), else 0
+    r_t       = r_price + r_anxiety + r_depart
+
+Observation (float32, dimension n + 6):
+    [0 .. n]  prices psi_{t-n} .. psi_t, normalised (p - mean) / std with training statistics
+    [n + 1]   hours until departure / 24
+    [n + 2]   hours until the anxious time / 24 (0 once inside it)
+    [n + 3]   SoC_t
+    [n + 4]   SoC_x(t) (0 before t_x)
+    [n + 5]   SoC_d
+The terminal observation (at t_d, where no action is taken) repeats the last price
+window, since the price of hour t_d is not part of the session.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from fedcharge.config import Config
+from fedcharge.env.session import Session
+
+
+class SessionSource(Protocol):
+    """Anything that draws sessions: ``sample(rng) -> Session``."""
+
+    def sample(self, rng: np.random.Generator) -> Session: ...
+
+
+OBS_TIME_SCALE_H = 24.0
+
+
+class EVChargingEnv(gym.Env):
+    """Gymnasium environment of one EV's charging session.
+
+    Args:
+        config: the fedcharge config (battery, reward, prices.history_h); defaults if None.
+        sampler: draws a session at each ``reset`` (e.g. :class:`fedcharge.users.SessionSampler`).
+            If None, the default sampler of the config (all user types pooled, training days).
+        price_mean_usd_per_mwh, price_std_usd_per_mwh: observation scaling of prices;
+            default: the training-set statistics of ``sampler.prices`` when it has them.
+
+    ``reset(options={"session": Session})`` plays a given session instead of sampling one;
+    the current session is ``env.unwrapped.session``.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        config: Config | None = None,
+        sampler: SessionSource | None = None,
+        price_mean_usd_per_mwh: float | None = None,
+        price_std_usd_per_mwh: float | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        self.config = cfg = config if config is not None else Config()
+        if sampler is None:
+            from fedcharge.env.factory import default_sampler
+
+            sampler = default_sampler(cfg)
+        self.sampler = sampler
+        prices = getattr(sampler, "prices", None)
+        if price_mean_usd_per_mwh is None:
+            price_mean_usd_per_mwh = prices.train_mean_usd_per_mwh if prices is not None else 0.0
+        if price_std_usd_per_mwh is None:
+            price_std_usd_per_mwh = prices.train_std_usd_per_mwh if prices is not None else 1.0
+        if not (math.isfinite(price_std_usd_per_mwh) and price_std_usd_per_mwh > 0):
+            raise ValueError(f"price_std_usd_per_mwh must be > 0, got {price_std_usd_per_mwh}")
+        self.price_mean_usd_per_mwh = float(price_mean_usd_per_mwh)
+        self.price_std_usd_per_mwh = float(price_std_usd_per_mwh)
+        self.history_h = n = cfg.prices.history_h
+        b = cfg.battery
+        self.a_min, self.a_max, self.eta = float(b.a_min), float(b.a_max), float(b.efficiency)
+        self.capacity_kwh = float(b.capacity_kwh)
+        r = cfg.reward
+        self.sigma_p, self.sigma_x, self.sigma_d = float(r.sigma_p), float(r.sigma_x), float(r.sigma_d)
+        self.price_scale = float(r.price_scale)
+
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n + 6,), dtype=np.float32)
+        self.action_space = spaces.Box(
+            np.float32(self.a_min), np.float32(self.a_max), shape=(1,), dtype=np.float32
+        )
+        self.render_mode = render_mode
+        self.session: Session | None = None
+        self._k = 0  # steps taken in this session: t = t_a + k
+        self._soc = 0.0
+        self._obs = np.zeros(n + 6, dtype=np.float32)
+
+    # ------------------------------------------------------------------ helpers
+    def _anxiety_soc(self, k: int) -> float:
+        """SoC_x at t = t_a + k (paper eq. 3), 0 before the anxious time."""
+        s = self.session
+        if s.arrival_h + k < s.anxious_h:
+            return 0.0
+        return s.soc_departure * math.expm1(-s.d2 * k / s.duration_h) / math.expm1(-s.d2)
+
+    def _write_time_features(self) -> None:
+        s, n, k = self.session, self.history_h, self._k
+        t = s.arrival_h + k
+        self._obs[n + 1] = (s.departure_h - t) / OBS_TIME_SCALE_H
+        self._obs[n + 2] = max(s.anxious_h - t, 0) / OBS_TIME_SCALE_H
+        self._obs[n + 3] = self._soc
+        self._obs[n + 4] = self._anxiety_soc(k)
+        self._obs[n + 5] = s.soc_departure
+
+    def _price_window(self, k: int) -> np.ndarray:
+        """Normalised prices psi_{t-n} .. psi_t of step k, shape (n + 1,), float32."""
+        s, n = self.session, self.history_h
+        raw = s.prices_usd_per_mwh[k : k + n + 1]
+        return ((raw - self.price_mean_usd_per_mwh) / self.price_std_usd_per_mwh).astype(np.float32)
+
+    def _validate_action(self, action: Any) -> float:
+        arr = np.asarray(action, dtype=np.float64) if not isinstance(action, np.ndarray) else action
+        if arr.shape not in ((1,), ()):
+            raise ValueError(f"action must have shape (1,), got shape {arr.shape}")
+        a = float(arr.reshape(()))
+        if not math.isfinite(a):
+            raise ValueError(f"action must be finite, got {a}")
+        return a
+
+    # ------------------------------------------------------------------ gym API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        session = (options or {}).get("session")
+        if session is None:
+            session = self.sampler.sample(self.np_random)
+        elif not isinstance(session, Session):
+            raise TypeError(f"options['session'] must be a fedcharge Session, got {type(session).__name__}")
+        if session.history_h < self.history_h:
+            raise ValueError(
+                f"session carries {session.history_h} hours of price history; the state needs n={self.history_h}"
+            )
+        if session.history_h > self.history_h:  # trim extra history so index n is t_a
+            extra = session.history_h - self.history_h
+            import dataclasses
+
+            session = dataclasses.replace(session, prices_usd_per_mwh=session.prices_usd_per_mwh[extra:])
+        self.session = session
+        self._k = 0
+        self._soc = float(session.soc_arrival)
+        self._obs[: self.history_h + 1] = self._price_window(0)
+        self._write_time_features()
+        return self._obs.copy(), {"soc": self._soc, "session": session}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self.session is None:
+            raise RuntimeError("call reset() before step()")
+        s, n, k = self.session, self.history_h, self._k
+        if k >= s.duration_h:
+            raise RuntimeError("episode is over (departure reached): call reset()")
+        requested = self._validate_action(action)
+        soc = self._soc
+
+        # projection: action box, then what the battery can take (SoC stays in [0, 1])
+        a = min(max(requested, self.a_min), self.a_max)
+        a = min(max(a, -soc / self.eta), (1.0 - soc) / self.eta)
+
+        price_usd_per_mwh = float(s.prices_usd_per_mwh[n + k])
+        reward_price = -self.sigma_p * (price_usd_per_mwh * self.price_scale) * a
+        soc_x = self._anxiety_soc(k)
+        inside_anxious = s.arrival_h + k >= s.anxious_h
+        reward_anxiety = -self.sigma_x * max(soc_x - soc, 0.0) if inside_anxious else 0.0
+
+        soc_next = min(max(soc + self.eta * a, 0.0), 1.0)
+        self._k = k = k + 1
+        self._soc = soc_next
+        terminated = k == s.duration_h
+        reward_departure = -self.sigma_d * max(s.soc_departure - soc_next, 0.0) if terminated else 0.0
+        reward = reward_price + reward_anxiety + reward_departure
+
+        if not terminated:
+            self._obs[: n + 1] = self._price_window(k)
+        self._write_time_features()
+        energy_kwh = a * self.capacity_kwh
+        info = {
+            "reward_price": reward_price,
+            "reward_anxiety": reward_anxiety,
+            "reward_departure": reward_departure,
+            "soc": soc_next,
+            "soc_before": soc,
+            "action_requested": requested,
+            "action_applied": a,
+            "action_projected": a != requested,
+            "price_usd_per_mwh": price_usd_per_mwh,
+            "energy_kwh": energy_kwh,
+            "cost_usd": price_usd_per_mwh * energy_kwh / 1000.0,
+            "hour": s.arrival_h + k - 1,
+        }
+        return self._obs.copy(), reward, terminated, False, info

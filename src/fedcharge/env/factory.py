@@ -1,0 +1,41 @@
+"""Build environments and session samplers from the config."""
+
+from __future__ import annotations
+
+from fedcharge.config import Config
+from fedcharge.env.ev_env import EVChargingEnv
+
+
+def make_sampler(cfg: Config, user_type: str | None = None, split: str = "train"):
+    """Session sampler of one user type (``None``: all types of the config pooled)."""
+    from fedcharge.prices import load_prices
+    from fedcharge.users import MixtureSampler, SessionSampler
+
+    prices = load_prices(cfg.prices)
+    n = cfg.prices.history_h
+    if user_type is not None:
+        return SessionSampler(cfg.users.type_named(user_type), cfg.users, prices, split=split, history_h=n)
+    return MixtureSampler(
+        [SessionSampler(t, cfg.users, prices, split=split, history_h=n) for t in cfg.users.types]
+    )
+
+
+def default_sampler(cfg: Config):
+    """All user types pooled, on training days: what ``gymnasium.make`` gets with no sampler."""
+    return make_sampler(cfg, None, "train")
+
+
+def make_env(cfg: Config | None = None, user_type: str | None = None, split: str = "train") -> EVChargingEnv:
+    """An EVChargingEnv whose sessions come from ``user_type`` (None: pooled) on ``split`` days.
+
+    Observation scaling always uses training-set price statistics.
+    """
+    cfg = cfg if cfg is not None else Config()
+    sampler = make_sampler(cfg, user_type, split)
+    prices = sampler.prices
+    return EVChargingEnv(
+        cfg,
+        sampler,
+        price_mean_usd_per_mwh=prices.train_mean_usd_per_mwh,
+        price_std_usd_per_mwh=prices.train_std_usd_per_mwh,
+    )

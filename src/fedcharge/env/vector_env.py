@@ -1,0 +1,239 @@
+"""VecEVChargingEnv: many EVs stepped at once with numpy, same semantics as EVChargingEnv.
+
+State is held as arrays of shape (num_envs,) and the observation buffer as
+(num_envs, n + 6) float32; one ``step`` costs a fixed handful of vectorised numpy
+operations whatever the number of EVs. Sessions come from a :class:`SessionBank`
+(padded arrays of many sessions); a finished EV is reset at once to the next
+session of the bank (same-step autoreset: its terminal observation is in
+``info["final_obs"]``, rows flagged by ``info["_final_obs"]``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from fedcharge.config import Config
+from fedcharge.env.ev_env import OBS_TIME_SCALE_H
+from fedcharge.env.session import Session
+
+
+class SessionBank:
+    """Many sessions as padded arrays (arrival-relative times).
+
+    Attributes (M sessions, n history hours, L = n + max T):
+        duration_h (M,) int64: T = t_d - t_a
+        anxious_rel_h (M,) int64: t_x - t_a
+        soc_arrival, soc_departure, d2 (M,) float64
+        prices_usd_per_mwh (M, L) float64, zero-padded after n + T
+    """
+
+    def __init__(self, sessions: Sequence[Session], history_h: int) -> None:
+        if len(sessions) == 0:
+            raise ValueError("SessionBank needs at least one session")
+        n = history_h
+        self.history_h = n
+        self.sessions = list(sessions)
+        m = len(sessions)
+        self.duration_h = np.array([s.duration_h for s in sessions], dtype=np.int64)
+        self.anxious_rel_h = np.array([s.anxious_h - s.arrival_h for s in sessions], dtype=np.int64)
+        self.soc_arrival = np.array([s.soc_arrival for s in sessions], dtype=np.float64)
+        self.soc_departure = np.array([s.soc_departure for s in sessions], dtype=np.float64)
+        self.d2 = np.array([s.d2 for s in sessions], dtype=np.float64)
+        width = n + int(self.duration_h.max()) + 1
+        self.prices_usd_per_mwh = np.zeros((m, width), dtype=np.float64)
+        for i, s in enumerate(sessions):
+            if s.history_h < n:
+                raise ValueError(f"session {i} carries {s.history_h} h of price history, need {n}")
+            p = s.prices_usd_per_mwh[s.history_h - n :]
+            self.prices_usd_per_mwh[i, : p.size] = p
+
+    def __len__(self) -> int:
+        return len(self.sessions)
+
+
+class VecEVChargingEnv(VectorEnv):
+    """``num_envs`` EVs, each in its own session, stepped together.
+
+    Args:
+        num_envs: number of EVs.
+        bank: sessions to play; EV i starts on session ``i % len(bank)`` at reset
+            (or on ``options["sessions"]``) and, when done, takes the next unplayed
+            session of the bank (cycling).
+        config, price_mean_usd_per_mwh, price_std_usd_per_mwh: as in EVChargingEnv.
+        copy_obs: return a copy of the observation buffer (default) or the buffer itself.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(
+        self,
+        num_envs: int,
+        bank: SessionBank | Sequence[Session],
+        config: Config | None = None,
+        price_mean_usd_per_mwh: float = 0.0,
+        price_std_usd_per_mwh: float = 1.0,
+        copy_obs: bool = True,
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if price_std_usd_per_mwh <= 0:
+            raise ValueError(f"price_std_usd_per_mwh must be > 0, got {price_std_usd_per_mwh}")
+        cfg = config if config is not None else Config()
+        self.config = cfg
+        n = self.history_h = cfg.prices.history_h
+        self.bank = bank if isinstance(bank, SessionBank) else SessionBank(bank, n)
+        if self.bank.history_h != n:
+            raise ValueError(f"bank has history_h={self.bank.history_h}, config needs {n}")
+        self.num_envs = num_envs
+        b, r = cfg.battery, cfg.reward
+        self.a_min, self.a_max, self.eta = float(b.a_min), float(b.a_max), float(b.efficiency)
+        self.capacity_kwh = float(b.capacity_kwh)
+        self.sigma_p, self.sigma_x, self.sigma_d = float(r.sigma_p), float(r.sigma_x), float(r.sigma_d)
+        self.price_scale = float(r.price_scale)
+        self.price_mean_usd_per_mwh = float(price_mean_usd_per_mwh)
+        self.price_std_usd_per_mwh = float(price_std_usd_per_mwh)
+        self.copy_obs = copy_obs
+
+        self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=(n + 6,), dtype=np.float32)
+        self.single_action_space = spaces.Box(
+            np.float32(self.a_min), np.float32(self.a_max), shape=(1,), dtype=np.float32
+        )
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(num_envs, n + 6), dtype=np.float32)
+        self.action_space = spaces.Box(
+            np.float32(self.a_min), np.float32(self.a_max), shape=(num_envs, 1), dtype=np.float32
+        )
+        # normalised prices of the whole bank, float32 as in the single env
+        self._norm_prices = (
+            (self.bank.prices_usd_per_mwh - self.price_mean_usd_per_mwh) / self.price_std_usd_per_mwh
+        ).astype(np.float32)
+        self._obs = np.zeros((num_envs, n + 6), dtype=np.float32)
+        self._rows = np.arange(num_envs)
+        self.session_index = np.zeros(num_envs, dtype=np.int64)
+        self._next_session = 0
+        self._k = np.zeros(num_envs, dtype=np.int64)
+        self._soc = np.zeros(num_envs, dtype=np.float64)
+        # per-EV copies of the current session's constants (gathered at reset only)
+        self._T = np.ones(num_envs, dtype=np.int64)
+        self._tx = np.zeros(num_envs, dtype=np.int64)
+        self._socd = np.zeros(num_envs, dtype=np.float64)
+        self._d1 = np.zeros(num_envs, dtype=np.float64)
+        self._d2 = np.ones(num_envs, dtype=np.float64)
+        self._em1_d2 = np.ones(num_envs, dtype=np.float64)
+
+    # ------------------------------------------------------------------ internals
+    def _start(self, rows: np.ndarray, sessions: np.ndarray) -> None:
+        """Put EVs ``rows`` at the arrival of bank sessions ``sessions``."""
+        bk, n = self.bank, self.history_h
+        self.session_index[rows] = sessions
+        self._k[rows] = 0
+        self._soc[rows] = bk.soc_arrival[sessions]
+        self._T[rows] = bk.duration_h[sessions]
+        self._tx[rows] = bk.anxious_rel_h[sessions]
+        self._socd[rows] = bk.soc_departure[sessions]
+        self._d1[rows] = bk.soc_departure[sessions]
+        self._d2[rows] = bk.d2[sessions]
+        self._em1_d2[rows] = np.expm1(-bk.d2[sessions])
+        self._obs[rows, : n + 1] = self._norm_prices[sessions, : n + 1]
+        self._write_time_features(rows)
+
+    def _anxiety_soc(self, rows: np.ndarray | slice) -> np.ndarray:
+        k = self._k[rows]
+        socx = self._d1[rows] * np.expm1(-self._d2[rows] * k / self._T[rows]) / self._em1_d2[rows]
+        return np.where(k >= self._tx[rows], socx, 0.0)
+
+    def _write_time_features(self, rows: np.ndarray | slice) -> None:
+        n, k = self.history_h, self._k[rows]
+        obs = self._obs
+        obs[rows, n + 1] = (self._T[rows] - k) / OBS_TIME_SCALE_H
+        obs[rows, n + 2] = np.maximum(self._tx[rows] - k, 0) / OBS_TIME_SCALE_H
+        obs[rows, n + 3] = self._soc[rows]
+        obs[rows, n + 4] = self._anxiety_soc(rows)
+        obs[rows, n + 5] = self._socd[rows]
+
+    def _take_sessions(self, count: int) -> np.ndarray:
+        idx = (self._next_session + np.arange(count)) % len(self.bank)
+        self._next_session = int((self._next_session + count) % len(self.bank))
+        return idx
+
+    # ------------------------------------------------------------------ gym API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start every EV on a session: ``options["session_index"]`` (bank indices, shape
+        (num_envs,)) or the first ``num_envs`` sessions of the bank, cycling."""
+        super().reset(seed=seed)
+        opts = options or {}
+        if "session_index" in opts:
+            idx = np.asarray(opts["session_index"], dtype=np.int64)
+            if idx.shape != (self.num_envs,):
+                raise ValueError(f"session_index must have shape ({self.num_envs},), got {idx.shape}")
+            if idx.min() < 0 or idx.max() >= len(self.bank):
+                raise ValueError("session_index out of the bank's range")
+            self._next_session = int((idx.max() + 1) % len(self.bank))
+        else:
+            self._next_session = 0
+            idx = self._take_sessions(self.num_envs)
+        self._start(self._rows, idx)
+        return (self._obs.copy() if self.copy_obs else self._obs), {}
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Step every EV one hour. ``actions``: shape (num_envs, 1) or (num_envs,)."""
+        a_req = np.asarray(actions, dtype=np.float64)
+        if a_req.shape == (self.num_envs, 1):
+            a_req = a_req[:, 0]
+        if a_req.shape != (self.num_envs,):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 1), got {np.shape(actions)}")
+        if not np.all(np.isfinite(a_req)):
+            bad = int(np.flatnonzero(~np.isfinite(a_req))[0])
+            raise ValueError(f"actions must be finite; EV {bad} got {a_req[bad]}")
+        n, soc, k = self.history_h, self._soc, self._k
+
+        a = np.minimum(np.maximum(a_req, self.a_min), self.a_max)
+        a = np.minimum(np.maximum(a, -soc / self.eta), (1.0 - soc) / self.eta)
+
+        price = self.bank.prices_usd_per_mwh[self.session_index, n + k]
+        reward_price = -self.sigma_p * (price * self.price_scale) * a
+        soc_x = self._anxiety_soc(slice(None))
+        reward_anxiety = np.where(k >= self._tx, -self.sigma_x * np.maximum(soc_x - soc, 0.0), 0.0)
+
+        soc_next = np.minimum(np.maximum(soc + self.eta * a, 0.0), 1.0)
+        self._soc[:] = soc_next  # in place: soc_next is handed out in info, autoreset must not touch it
+        k += 1
+        terminated = k == self._T
+        reward_departure = np.where(
+            terminated, -self.sigma_d * np.maximum(self._socd - soc_next, 0.0), 0.0
+        )
+        reward = reward_price + reward_anxiety + reward_departure
+
+        obs = self._obs
+        done_rows = np.flatnonzero(terminated)
+        kept_window = obs[done_rows, : n + 1]  # terminal obs repeats the last window (fancy index: a copy)
+        obs[:, :n] = obs[:, 1 : n + 1]
+        live_k = np.minimum(k, self._T - 1)
+        obs[:, n] = self._norm_prices[self.session_index, n + live_k]
+        obs[done_rows, : n + 1] = kept_window
+        self._write_time_features(slice(None))
+
+        energy_kwh = a * self.capacity_kwh
+        info: dict[str, Any] = {
+            "reward_price": reward_price,
+            "reward_anxiety": reward_anxiety,
+            "reward_departure": reward_departure,
+            "soc": soc_next,
+            "action_applied": a,
+            "action_projected": a != a_req,
+            "price_usd_per_mwh": price,
+            "energy_kwh": energy_kwh,
+            "cost_usd": price * energy_kwh / 1000.0,
+            "session_index": self.session_index.copy(),
+        }
+        if done_rows.size:
+            info["final_obs"] = obs[done_rows].copy()
+            info["_final_obs"] = terminated.copy()
+            self._start(done_rows, self._take_sessions(done_rows.size))
+        out = obs.copy() if self.copy_obs else obs
+        return out, reward, terminated, np.zeros(self.num_envs, dtype=bool), info

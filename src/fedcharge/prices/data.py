@@ -1,0 +1,71 @@
+"""The hourly price series the environment and samplers draw from, with its split."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from fedcharge.prices.split import train_mask
+
+
+@dataclass(frozen=True)
+class PriceData:
+    """An hourly price series in $/MWh on continuous real hours, with the train/eval split.
+
+    Attributes:
+        series: float64 Series on a timezone-aware hourly DatetimeIndex (start of
+            hour, local time). Consecutive entries are consecutive real hours
+            (the DST spring-forward day has 23 entries). Never NaN.
+        region: the CAISO node/LAP name, or a label for a generated series.
+        train_last_day_of_month: days 1..this of each month are training days.
+    """
+
+    series: pd.Series
+    region: str = ""
+    train_last_day_of_month: int = 20
+    is_train: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        s = self.series
+        if not isinstance(s.index, pd.DatetimeIndex) or s.index.tz is None:
+            raise ValueError("PriceData.series needs a timezone-aware DatetimeIndex")
+        if s.isna().any():
+            raise ValueError("PriceData.series contains NaN")
+        if len(s) > 1:
+            steps = np.diff(s.index.as_unit("ns").asi8)
+            if not np.all(steps == 3_600_000_000_000):
+                bad = int(np.flatnonzero(steps != 3_600_000_000_000)[0])
+                raise ValueError(
+                    f"PriceData.series is not on consecutive real hours: {s.index[bad]} -> {s.index[bad + 1]}"
+                )
+        object.__setattr__(self, "is_train", train_mask(s.index, self.train_last_day_of_month))
+
+    @property
+    def prices_usd_per_mwh(self) -> np.ndarray:
+        """shape (H,) float64."""
+        return self.series.to_numpy(dtype=np.float64)
+
+    @property
+    def train_mean_usd_per_mwh(self) -> float:
+        return float(self.prices_usd_per_mwh[self.is_train].mean())
+
+    @property
+    def train_std_usd_per_mwh(self) -> float:
+        return float(self.prices_usd_per_mwh[self.is_train].std())
+
+    def split_mask(self, split: str) -> np.ndarray:
+        """Boolean per hour for ``"train"``, ``"eval"`` or ``"all"``."""
+        if split == "train":
+            return self.is_train
+        if split == "eval":
+            return ~self.is_train
+        if split == "all":
+            return np.ones(len(self.series), dtype=bool)
+        raise ValueError(f"split must be 'train', 'eval' or 'all', got {split!r}")
+
+    def days(self, split: str = "all") -> list[pd.Timestamp]:
+        """Local calendar days (midnight, tz-aware) whose hours fall in ``split``."""
+        idx = self.series.index[self.split_mask(split)]
+        return sorted(set(idx.normalize()))

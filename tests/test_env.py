@@ -1,0 +1,270 @@
+"""EVChargingEnv and VecEVChargingEnv: the MDP worked out by hand, projection, checks, equivalence."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fedcharge.config import Config
+from fedcharge.env import ENV_ID, EVChargingEnv, Session, SessionBank, VecEVChargingEnv, anxiety_soc
+
+ETA = 0.98
+
+
+def small_cfg(history_h: int = 2) -> Config:
+    cfg = Config()
+    cfg.prices.history_h = history_h
+    return cfg
+
+
+class ListSampler:
+    """Session source for tests: draws one of the given sessions with the env's rng."""
+
+    prices = None
+
+    def __init__(self, sessions):
+        self.sessions = list(sessions)
+
+    def sample(self, rng):
+        return self.sessions[int(rng.integers(len(self.sessions)))]
+
+
+def random_session(rng: np.random.Generator, n: int) -> Session:
+    T = int(rng.integers(2, 16))
+    return Session(
+        arrival_h=0,
+        departure_h=T,
+        anxious_h=int(rng.integers(0, T + 1)),
+        soc_arrival=float(rng.uniform(0, 0.95)),
+        soc_departure=float(rng.uniform(0.85, 0.95)),
+        d2=float(np.clip(rng.normal(9, 1), 6, 12)),
+        prices_usd_per_mwh=rng.normal(25, 40, n + T),
+    )
+
+
+HAND = Session(
+    arrival_h=100,
+    departure_h=104,
+    anxious_h=102,
+    soc_arrival=0.5,
+    soc_departure=0.9,
+    d2=9.0,
+    prices_usd_per_mwh=np.array([10.0, 20.0, 30.0, 40.0, 50.0, 60.0]),
+)
+
+
+def make_hand_env() -> EVChargingEnv:
+    return EVChargingEnv(small_cfg(2), ListSampler([HAND]), price_mean_usd_per_mwh=25.0, price_std_usd_per_mwh=10.0)
+
+
+def test_session_worked_by_hand():
+    env = make_hand_env()
+    obs, _ = env.reset(seed=0, options={"session": HAND})
+    # prices psi_{t-2..t} = 10, 20, 30 normalised with mean 25, std 10
+    np.testing.assert_allclose(obs[:3], [-1.5, -0.5, 0.5], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(obs[3:], [4 / 24, 2 / 24, 0.5, 0.0, 0.9], rtol=0, atol=1e-7)
+
+    actions = [0.2, -0.1, 0.2, 0.2]
+    socx2 = 0.9 * (math.exp(-9 * 2 / 4) - 1) / (math.exp(-9) - 1)  # 0.890112...
+    socx3 = 0.9 * (math.exp(-9 * 3 / 4) - 1) / (math.exp(-9) - 1)  # 0.899056...
+    expected_soc = [0.5 + 0.98 * 0.2, 0.696 - 0.098, 0.598 + 0.196, 0.794 + 0.196]
+    expected_price = [-8 * 3.0 * 0.2, -8 * 4.0 * -0.1, -8 * 5.0 * 0.2, -8 * 6.0 * 0.2]
+    expected_anx = [0.0, 0.0, -15 * (socx2 - 0.598), -15 * (socx3 - 0.794)]
+    assert socx2 == pytest.approx(0.8901118, abs=1e-6)
+    total = 0.0
+    for i, a in enumerate(actions):
+        obs, r, term, trunc, info = env.step(np.array([a], dtype=np.float64))
+        assert info["soc"] == pytest.approx(expected_soc[i], abs=1e-12)
+        assert info["reward_price"] == pytest.approx(expected_price[i], abs=1e-12)
+        assert info["reward_anxiety"] == pytest.approx(expected_anx[i], abs=1e-12)
+        assert info["reward_departure"] == 0.0  # final SoC 0.99 > SoC_d 0.9
+        assert r == info["reward_price"] + info["reward_anxiety"] + info["reward_departure"]
+        assert info["price_usd_per_mwh"] == [30.0, 40.0, 50.0, 60.0][i]
+        assert info["energy_kwh"] == pytest.approx(a * 60.0)
+        assert info["cost_usd"] == pytest.approx([30.0, 40.0, 50.0, 60.0][i] * a * 60.0 / 1000)
+        assert term == (i == 3) and not trunc
+        total += r
+    assert total == pytest.approx(sum(expected_price) + sum(expected_anx), abs=1e-12)
+    # terminal observation: no time left, SoC_x(t_d) = d_1, last price window repeated
+    np.testing.assert_allclose(obs[:3], [1.5, 2.5, 3.5], atol=1e-6)
+    np.testing.assert_allclose(obs[3:], [0.0, 0.0, 0.99, 0.9, 0.9], atol=1e-6)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.array([0.0]))
+
+
+def test_departure_penalty_on_last_step():
+    env = make_hand_env()
+    env.reset(options={"session": HAND})
+    parts = [env.step(np.array([0.0]))[4] for _ in range(4)]
+    # SoC stays 0.5: departure penalty 35 * (0.9 - 0.5) on the last step only
+    assert [p["reward_departure"] for p in parts[:3]] == [0.0, 0.0, 0.0]
+    assert parts[3]["reward_departure"] == pytest.approx(-35 * 0.4, abs=1e-12)
+    assert parts[2]["reward_anxiety"] == pytest.approx(-15 * (anxiety_soc(2, 0, 4, 0.9, 9.0) - 0.5))
+
+
+def test_anxiety_curve_endpoints_and_monotone():
+    t = np.linspace(3, 11, 401)
+    for d2 in (6.0, 9.0, 12.0):
+        curve = anxiety_soc(t, 3, 11, 0.9, d2)
+        assert curve[0] == pytest.approx(0.0, abs=1e-15)
+        assert curve[-1] == pytest.approx(0.9, abs=1e-12)
+        assert np.all(np.diff(curve) > 0)
+    # larger d2 -> higher expected SoC mid-session (paper)
+    assert anxiety_soc(7, 3, 11, 0.9, 12.0) > anxiety_soc(7, 3, 11, 0.9, 6.0)
+
+
+@pytest.mark.parametrize(
+    "soc0, action, applied, soc1",
+    [
+        (0.95, 0.2, 0.05 / ETA, 1.0),  # full: only what fits
+        (1.0, 0.2, 0.0, 1.0),
+        (0.05, -0.2, -0.05 / ETA, 0.0),  # empty: only what is there
+        (0.0, -0.2, 0.0, 0.0),
+        (0.5, 0.7, 0.2, 0.5 + ETA * 0.2),  # action box
+        (0.5, -3.0, -0.2, 0.5 - ETA * 0.2),
+    ],
+)
+def test_projection(soc0, action, applied, soc1):
+    s = Session(0, 3, 3, soc0, 0.9, 9.0, np.full(5, 20.0))
+    env = EVChargingEnv(small_cfg(2), ListSampler([s]), 20.0, 5.0)
+    env.reset(options={"session": s})
+    _, r, _, _, info = env.step(np.array([action]))
+    assert info["action_applied"] == pytest.approx(applied, abs=1e-15)
+    assert info["soc"] == pytest.approx(soc1, abs=1e-15)
+    assert info["action_projected"] == (not math.isclose(action, applied, abs_tol=0))
+    assert info["reward_price"] == pytest.approx(-8 * 2.0 * applied, abs=1e-12)
+    assert 0.0 <= info["soc"] <= 1.0
+
+
+@pytest.mark.parametrize("bad", [np.array([np.nan]), np.array([np.inf]), np.array([0.1, 0.1]), np.zeros((1, 1))])
+def test_bad_actions_raise(bad):
+    env = make_hand_env()
+    env.reset(options={"session": HAND})
+    with pytest.raises(ValueError, match="action"):
+        env.step(bad)
+
+
+def test_session_validation():
+    p = np.zeros(10)
+    with pytest.raises(ValueError, match="departure_h"):
+        Session(5, 5, 5, 0.5, 0.9, 9.0, p)
+    with pytest.raises(ValueError, match="anxious_h"):
+        Session(0, 4, 5, 0.5, 0.9, 9.0, p)
+    with pytest.raises(ValueError, match="soc_arrival"):
+        Session(0, 4, 2, 1.5, 0.9, 9.0, p)
+    with pytest.raises(ValueError, match="NaN"):
+        Session(0, 4, 2, 0.5, 0.9, 9.0, np.array([np.nan] * 10))
+    env = EVChargingEnv(small_cfg(5), ListSampler([HAND]), 0.0, 1.0)
+    with pytest.raises(ValueError, match="history"):
+        env.reset(options={"session": HAND})  # HAND carries 2 h, the state needs 5
+
+
+def test_session_roundtrip_dict():
+    assert Session.from_dict(HAND.to_dict()).to_dict() == HAND.to_dict()
+
+
+def test_env_checkers():
+    from gymnasium.utils.env_checker import check_env as gym_check
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    rng = np.random.default_rng(1)
+    sessions = [random_session(rng, 23) for _ in range(20)]
+    env = EVChargingEnv(Config(), ListSampler(sessions), 25.0, 40.0)
+    gym_check(env, skip_render_check=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # SB3 advises a symmetric [-1, 1] box; ours is the paper's
+        sb3_check(EVChargingEnv(Config(), ListSampler(sessions), 25.0, 40.0), warn=True)
+
+
+def test_registered_id():
+    assert ENV_ID in gym.registry
+    assert gym.spec(ENV_ID).entry_point == "fedcharge.env.ev_env:EVChargingEnv"
+
+
+def test_observation_and_action_spaces():
+    env = EVChargingEnv(Config(), ListSampler([random_session(np.random.default_rng(0), 23)]), 0.0, 1.0)
+    assert env.observation_space.shape == (29,)  # n + 6 with n = 23
+    assert env.action_space.low[0] == np.float32(-0.2) and env.action_space.high[0] == np.float32(0.2)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    actions=st.lists(st.floats(-5, 5, allow_nan=False, allow_infinity=False), min_size=20, max_size=20),
+)
+def test_property_soc_bounded_and_parts_sum(seed, actions):
+    rng = np.random.default_rng(seed)
+    s = random_session(rng, 2)
+    env = EVChargingEnv(small_cfg(2), ListSampler([s]), 25.0, 40.0)
+    env.reset(options={"session": s})
+    for a in actions:
+        _, r, term, _, info = env.step(np.array([a]))
+        assert 0.0 <= info["soc"] <= 1.0
+        assert -0.2 <= info["action_applied"] <= 0.2
+        assert r == info["reward_price"] + info["reward_anxiety"] + info["reward_departure"]
+        assert info["reward_anxiety"] <= 0 and info["reward_departure"] <= 0
+        if term:
+            break
+
+
+def test_vector_env_matches_single_env():
+    rng = np.random.default_rng(42)
+    n, N = 23, 64
+    sessions = [random_session(rng, n) for _ in range(N + 10)]
+    cfg = Config()
+    venv = VecEVChargingEnv(N, SessionBank(sessions, n), cfg, 25.0, 40.0)
+    obs_v, _ = venv.reset()
+    T_max = max(s.duration_h for s in sessions[:N])
+    actions = rng.uniform(-0.35, 0.35, size=(T_max, N, 1))
+    traj_obs, traj_r, traj_term, traj_soc, traj_parts = [obs_v.copy()], [], [], [], []
+    for t in range(T_max):
+        o, r, term, trunc, info = venv.step(actions[t])
+        final = o.copy()
+        if "final_obs" in info:
+            final[np.flatnonzero(info["_final_obs"])] = info["final_obs"]
+        traj_obs.append(final)
+        traj_r.append(r)
+        traj_term.append(term)
+        traj_soc.append(info["soc"])
+        traj_parts.append(np.stack([info["reward_price"], info["reward_anxiety"], info["reward_departure"]]))
+
+    for i in range(N):
+        s = sessions[i]
+        env = EVChargingEnv(cfg, ListSampler([s]), 25.0, 40.0)
+        o, _ = env.reset(options={"session": s})
+        np.testing.assert_allclose(o, traj_obs[0][i], rtol=0, atol=1e-6)
+        for t in range(s.duration_h):
+            o, r, term, _, info = env.step(actions[t, i])
+            np.testing.assert_allclose(o, traj_obs[t + 1][i], rtol=0, atol=1e-6)
+            assert r == pytest.approx(traj_r[t][i], abs=1e-12, rel=0)
+            assert info["soc"] == pytest.approx(traj_soc[t][i], abs=1e-12, rel=0)
+            parts = [info["reward_price"], info["reward_anxiety"], info["reward_departure"]]
+            np.testing.assert_allclose(parts, traj_parts[t][:, i], rtol=0, atol=1e-12)
+            assert term == bool(traj_term[t][i])
+
+
+def test_vector_env_autoreset_and_bad_actions():
+    rng = np.random.default_rng(3)
+    sessions = [random_session(rng, 23) for _ in range(5)]
+    for i, T in enumerate([3, 5, 6]):
+        sessions[i] = Session(0, T, 1, 0.2, 0.9, 9.0, np.full(23 + T, 30.0))
+    venv = VecEVChargingEnv(3, sessions, Config(), 25.0, 40.0)
+    venv.reset()
+    assert list(venv.session_index) == [0, 1, 2]
+    for step in range(3):
+        obs, _, term, _, info = venv.step(np.full((3, 1), 0.1))
+    assert list(term) == [True, False, False]
+    assert list(venv.session_index) == [3, 1, 2]  # EV 0 took the next unplayed session of the bank
+    assert list(np.flatnonzero(info["_final_obs"])) == [0]
+    np.testing.assert_allclose(info["final_obs"][0, 23 + 3], 0.2 + 3 * 0.98 * 0.1, atol=1e-6)  # terminal SoC
+    np.testing.assert_allclose(obs[0, 23 + 3], sessions[3].soc_arrival, atol=1e-6)  # the new session
+    with pytest.raises(ValueError, match="finite"):
+        venv.step(np.array([[0.0], [np.nan], [0.0]]))
+    with pytest.raises(ValueError, match="shape"):
+        venv.step(np.zeros((2, 1)))
