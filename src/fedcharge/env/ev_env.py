@@ -85,6 +85,7 @@ class EVChargingEnv(gym.Env):
         self.history_h = n = cfg.prices.history_h
         b = cfg.battery
         self.a_min, self.a_max, self.eta = float(b.a_min), float(b.a_max), float(b.efficiency)
+        self._inv_eta = 1.0 / self.eta
         self.capacity_kwh = float(b.capacity_kwh)
         r = cfg.reward
         self.sigma_p, self.sigma_x, self.sigma_d = float(r.sigma_p), float(r.sigma_x), float(r.sigma_d)
@@ -106,7 +107,8 @@ class EVChargingEnv(gym.Env):
         s = self.session
         if s.arrival_h + k < s.anxious_h:
             return 0.0
-        return s.soc_departure * math.expm1(-s.d2 * k / s.duration_h) / math.expm1(-s.d2)
+        # = d_1 (exp(-d_2 k / T) - 1) / (exp(-d_2) - 1), factored as the vectorised env does it
+        return self._anx_scale * math.expm1(self._anx_rate * k)
 
     def _write_time_features(self) -> None:
         s, n, k = self.session, self.history_h, self._k
@@ -152,6 +154,8 @@ class EVChargingEnv(gym.Env):
 
             session = dataclasses.replace(session, prices_usd_per_mwh=session.prices_usd_per_mwh[extra:])
         self.session = session
+        self._anx_rate = -session.d2 / session.duration_h
+        self._anx_scale = session.soc_departure / math.expm1(-session.d2)
         self._k = 0
         self._soc = float(session.soc_arrival)
         self._obs[: self.history_h + 1] = self._price_window(0)
@@ -169,7 +173,7 @@ class EVChargingEnv(gym.Env):
 
         # projection: action box, then what the battery can take (SoC stays in [0, 1])
         a = min(max(requested, self.a_min), self.a_max)
-        a = min(max(a, -soc / self.eta), (1.0 - soc) / self.eta)
+        a = min(max(a, -soc * self._inv_eta), (1.0 - soc) * self._inv_eta)
 
         price_usd_per_mwh = float(s.prices_usd_per_mwh[n + k])
         reward_price = -self.sigma_p * (price_usd_per_mwh * self.price_scale) * a
@@ -177,7 +181,7 @@ class EVChargingEnv(gym.Env):
         inside_anxious = s.arrival_h + k >= s.anxious_h
         reward_anxiety = -self.sigma_x * max(soc_x - soc, 0.0) if inside_anxious else 0.0
 
-        soc_next = min(max(soc + self.eta * a, 0.0), 1.0)
+        soc_next = min(max(a * self.eta + soc, 0.0), 1.0)
         self._k = k = k + 1
         self._soc = soc_next
         terminated = k == s.duration_h

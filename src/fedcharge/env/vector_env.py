@@ -91,6 +91,7 @@ class VecEVChargingEnv(VectorEnv):
         self.num_envs = num_envs
         b, r = cfg.battery, cfg.reward
         self.a_min, self.a_max, self.eta = float(b.a_min), float(b.a_max), float(b.efficiency)
+        self._inv_eta = 1.0 / self.eta
         self.capacity_kwh = float(b.capacity_kwh)
         self.sigma_p, self.sigma_x, self.sigma_d = float(r.sigma_p), float(r.sigma_x), float(r.sigma_d)
         self.price_scale = float(r.price_scale)
@@ -111,18 +112,26 @@ class VecEVChargingEnv(VectorEnv):
             (self.bank.prices_usd_per_mwh - self.price_mean_usd_per_mwh) / self.price_std_usd_per_mwh
         ).astype(np.float32)
         self._obs = np.zeros((num_envs, n + 6), dtype=np.float32)
+        self._obs_flat = self._obs.reshape(-1)
         self._rows = np.arange(num_envs)
         self.session_index = np.zeros(num_envs, dtype=np.int64)
         self._next_session = 0
+        self._width = self.bank.prices_usd_per_mwh.shape[1]
+        self._prices_flat = self.bank.prices_usd_per_mwh.reshape(-1)
+        self._norm_flat = self._norm_prices.reshape(-1)
+        # per-EV state and copies of the current session's constants (gathered at reset only)
         self._k = np.zeros(num_envs, dtype=np.int64)
+        self._ptr = np.zeros(num_envs, dtype=np.int64)  # flat index of psi_t in the bank
         self._soc = np.zeros(num_envs, dtype=np.float64)
-        # per-EV copies of the current session's constants (gathered at reset only)
         self._T = np.ones(num_envs, dtype=np.int64)
         self._tx = np.zeros(num_envs, dtype=np.int64)
         self._socd = np.zeros(num_envs, dtype=np.float64)
-        self._d1 = np.zeros(num_envs, dtype=np.float64)
-        self._d2 = np.ones(num_envs, dtype=np.float64)
-        self._em1_d2 = np.ones(num_envs, dtype=np.float64)
+        self._rate = np.zeros(num_envs, dtype=np.float64)  # -d2 / T
+        self._scale = np.zeros(num_envs, dtype=np.float64)  # d1 / expm1(-d2)
+        # work buffers
+        self._tail = np.zeros((6, num_envs), dtype=np.float32)  # obs columns n .. n+5
+        self._w = np.zeros(num_envs, dtype=np.float64)
+        self._wi = np.zeros(num_envs, dtype=np.int64)
 
     # ------------------------------------------------------------------ internals
     def _start(self, rows: np.ndarray, sessions: np.ndarray) -> None:
@@ -130,29 +139,31 @@ class VecEVChargingEnv(VectorEnv):
         bk, n = self.bank, self.history_h
         self.session_index[rows] = sessions
         self._k[rows] = 0
+        self._ptr[rows] = sessions * self._width + n
         self._soc[rows] = bk.soc_arrival[sessions]
-        self._T[rows] = bk.duration_h[sessions]
+        T = bk.duration_h[sessions]
+        self._T[rows] = T
         self._tx[rows] = bk.anxious_rel_h[sessions]
         self._socd[rows] = bk.soc_departure[sessions]
-        self._d1[rows] = bk.soc_departure[sessions]
-        self._d2[rows] = bk.d2[sessions]
-        self._em1_d2[rows] = np.expm1(-bk.d2[sessions])
-        self._obs[rows, : n + 1] = self._norm_prices[sessions, : n + 1]
-        self._write_time_features(rows)
-
-    def _anxiety_soc(self, rows: np.ndarray | slice) -> np.ndarray:
-        k = self._k[rows]
-        socx = self._d1[rows] * np.expm1(-self._d2[rows] * k / self._T[rows]) / self._em1_d2[rows]
-        return np.where(k >= self._tx[rows], socx, 0.0)
-
-    def _write_time_features(self, rows: np.ndarray | slice) -> None:
-        n, k = self.history_h, self._k[rows]
+        d2 = bk.d2[sessions]
+        self._rate[rows] = -d2 / T
+        self._scale[rows] = bk.soc_departure[sessions] / np.expm1(-d2)
         obs = self._obs
-        obs[rows, n + 1] = (self._T[rows] - k) / OBS_TIME_SCALE_H
-        obs[rows, n + 2] = np.maximum(self._tx[rows] - k, 0) / OBS_TIME_SCALE_H
+        obs[rows, : n + 1] = self._norm_prices[sessions, : n + 1]
+        k = np.zeros(rows.size, dtype=np.int64)
+        obs[rows, n + 1] = T / OBS_TIME_SCALE_H
+        obs[rows, n + 2] = self._tx[rows] / OBS_TIME_SCALE_H
         obs[rows, n + 3] = self._soc[rows]
-        obs[rows, n + 4] = self._anxiety_soc(rows)
+        socx = self._scale[rows] * np.expm1(self._rate[rows] * k)
+        obs[rows, n + 4] = np.where(k >= self._tx[rows], socx, 0.0)
         obs[rows, n + 5] = self._socd[rows]
+
+    def _anxiety_soc_into(self, out: np.ndarray) -> np.ndarray:
+        """SoC_x(t) of every EV at its current step into ``out`` (float64), before t_x included."""
+        np.multiply(self._rate, self._k, out=out)
+        np.expm1(out, out=out)
+        out *= self._scale
+        return out
 
     def _take_sessions(self, count: int) -> np.ndarray:
         idx = (self._next_session + np.arange(count)) % len(self.bank)
@@ -181,42 +192,71 @@ class VecEVChargingEnv(VectorEnv):
         return (self._obs.copy() if self.copy_obs else self._obs), {}
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        """Step every EV one hour. ``actions``: shape (num_envs, 1) or (num_envs,)."""
+        """Step every EV one hour. ``actions``: shape (num_envs, 1) or (num_envs,).
+
+        Same equations, in the same floating-point order, as ``EVChargingEnv.step``.
+        """
         a_req = np.asarray(actions, dtype=np.float64)
         if a_req.shape == (self.num_envs, 1):
             a_req = a_req[:, 0]
         if a_req.shape != (self.num_envs,):
             raise ValueError(f"actions must have shape ({self.num_envs}, 1), got {np.shape(actions)}")
-        if not np.all(np.isfinite(a_req)):
+        if not np.isfinite(np.add.reduce(a_req)) and not np.all(np.isfinite(a_req)):
             bad = int(np.flatnonzero(~np.isfinite(a_req))[0])
             raise ValueError(f"actions must be finite; EV {bad} got {a_req[bad]}")
-        n, soc, k = self.history_h, self._soc, self._k
+        n, soc, k, w = self.history_h, self._soc, self._k, self._w
 
-        a = np.minimum(np.maximum(a_req, self.a_min), self.a_max)
-        a = np.minimum(np.maximum(a, -soc / self.eta), (1.0 - soc) / self.eta)
+        # projection: action box, then what the battery can take
+        a = np.clip(a_req, self.a_min, self.a_max)
+        np.maximum(a, np.multiply(soc, -self._inv_eta, out=w), out=a)
+        np.subtract(1.0, soc, out=w)
+        w *= self._inv_eta
+        np.minimum(a, w, out=a)
 
-        price = self.bank.prices_usd_per_mwh[self.session_index, n + k]
-        reward_price = -self.sigma_p * (price * self.price_scale) * a
-        soc_x = self._anxiety_soc(slice(None))
-        reward_anxiety = np.where(k >= self._tx, -self.sigma_x * np.maximum(soc_x - soc, 0.0), 0.0)
+        price = self._prices_flat.take(self._ptr)
+        reward_price = price * self.price_scale
+        reward_price *= -self.sigma_p
+        reward_price *= a
+        inside = k >= self._tx
+        gap = self._anxiety_soc_into(w)
+        gap -= soc
+        np.maximum(gap, 0.0, out=gap)
+        gap *= -self.sigma_x
+        reward_anxiety = np.where(inside, gap, 0.0)
 
-        soc_next = np.minimum(np.maximum(soc + self.eta * a, 0.0), 1.0)
-        self._soc[:] = soc_next  # in place: soc_next is handed out in info, autoreset must not touch it
+        soc_next = a * self.eta
+        soc_next += soc
+        np.clip(soc_next, 0.0, 1.0, out=soc_next)
+        soc[:] = soc_next  # in place: soc_next is handed out in info, autoreset must not touch it
         k += 1
+        self._ptr += 1
         terminated = k == self._T
-        reward_departure = np.where(
-            terminated, -self.sigma_d * np.maximum(self._socd - soc_next, 0.0), 0.0
-        )
-        reward = reward_price + reward_anxiety + reward_departure
-
-        obs = self._obs
         done_rows = np.flatnonzero(terminated)
-        kept_window = obs[done_rows, : n + 1]  # terminal obs repeats the last window (fancy index: a copy)
-        obs[:, :n] = obs[:, 1 : n + 1]
-        live_k = np.minimum(k, self._T - 1)
-        obs[:, n] = self._norm_prices[self.session_index, n + live_k]
+        reward_departure = np.zeros(self.num_envs)
+        if done_rows.size:
+            gap_d = np.maximum(self._socd[done_rows] - soc_next[done_rows], 0.0)
+            reward_departure[done_rows] = -self.sigma_d * gap_d
+        reward = reward_price + reward_anxiety
+        reward += reward_departure
+
+        # observation: shift the price window by one hour (one flat memmove), then the tail
+        obs = self._obs
+        kept_window = obs[done_rows, : n + 1]  # terminal obs repeats the last window (a copy)
+        self._obs_flat[:-1] = self._obs_flat[1:]
+        tail, wi = self._tail, self._wi
+        self._norm_flat.take(self._ptr, out=tail[0], mode="clip")
+        np.subtract(self._T, k, out=wi)
+        np.divide(wi, OBS_TIME_SCALE_H, out=tail[1])
+        np.subtract(self._tx, k, out=wi)
+        np.maximum(wi, 0, out=wi)
+        np.divide(wi, OBS_TIME_SCALE_H, out=tail[2])
+        tail[3] = soc
+        socx = self._anxiety_soc_into(w)
+        socx[k < self._tx] = 0.0
+        tail[4] = socx
+        tail[5] = self._socd
+        obs[:, n:] = tail.T
         obs[done_rows, : n + 1] = kept_window
-        self._write_time_features(slice(None))
 
         energy_kwh = a * self.capacity_kwh
         info: dict[str, Any] = {
