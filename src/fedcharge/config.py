@@ -183,6 +183,9 @@ class PricesConfig(_Model):
     model_seed: int = 2017
     history_h: int = Field(23, ge=0, le=167, description="n: past hours of prices in the state")
     train_last_day_of_month: int = Field(20, ge=1, le=30, description="days 1..this of each month train")
+    fill_gaps_max_h: int = Field(
+        0, ge=0, le=24, description="interpolate gaps of at most this many hours (reported); 0: a gap is an error"
+    )
     timezone: str = "America/Los_Angeles"
 
     @model_validator(mode="after")

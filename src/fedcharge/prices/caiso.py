@@ -30,6 +30,7 @@ import hashlib
 import io
 import os
 import pickle
+import re
 import warnings
 import zipfile
 from functools import lru_cache
@@ -45,7 +46,7 @@ WORKBOOK_COLUMNS = ["TRADE_DATE", "TRADE_HOUR", "LOAD_AGGREGATE_POINT", "PRICE",
 WORKBOOK_REQUIRED = ["TRADE_DATE", "TRADE_HOUR", "LOAD_AGGREGATE_POINT", "PRICE"]
 #: pd.read_excel(header=10) puts Excel row 12 at index 0
 _EXCEL_ROW_OFFSET = 12
-_CACHE_VERSION = 1
+_CACHE_VERSION = 3
 OASIS_PRICE_COLUMNS = ("MW", "VALUE", "PRC")
 
 
@@ -80,7 +81,9 @@ def _raw_workbook_cached(path_str: str, sha: str, cache_dir_str: str) -> pd.Data
         except Exception:  # a corrupt cache is re-read from the source
             pass
     try:
-        raw = pd.read_excel(path_str, header=10, usecols="B:H")
+        raw = pd.read_excel(path_str, header=10, keep_default_na=False, na_values=[""])
+        # the report's columns are B..H under a header on Excel row 11; column A is empty
+        raw = raw.loc[:, [c for c in raw.columns if not (str(c).startswith("Unnamed") and raw[c].isna().all())]]
     except Exception as exc:  # openpyxl raises many kinds
         raise PriceDataError(f"{path_str}: cannot read as an Excel workbook: {exc}") from exc
     if cache_file is not None:
@@ -93,14 +96,6 @@ def _raw_workbook_cached(path_str: str, sha: str, cache_dir_str: str) -> pd.Data
         except OSError as exc:
             warnings.warn(f"could not write the price cache {cache_file}: {exc}", stacklevel=2)
     return raw
-
-
-def _raw_workbook(path: Path, cache_dir: Path | None | bool) -> pd.DataFrame:
-    if cache_dir is False:
-        cdir = ""
-    else:
-        cdir = str(cache_dir if isinstance(cache_dir, (str, Path)) else cache_dir_default())
-    return _raw_workbook_cached(str(path), _sha256(path), cdir).copy()
 
 
 def parse_workbook_frame(raw: pd.DataFrame, *, source: str = "<frame>", tz: str = DEFAULT_TZ,
@@ -138,7 +133,7 @@ def parse_workbook_frame(raw: pd.DataFrame, *, source: str = "<frame>", tz: str 
     if len(bad):
         i = int(bad[0])
         raise PriceDataError(
-            f"{source}: row {rows[i]}: TRADE_HOUR {raw['TRADE_HOUR'].iloc[i]!r} is not an hour-ending 1..25"
+            f"{source}: row {rows[i]}: TRADE_HOUR {raw['TRADE_HOUR'].iloc[i]} is not an hour-ending 1..25"
         )
     hours = hours.astype(np.int64)
 
@@ -148,6 +143,9 @@ def parse_workbook_frame(raw: pd.DataFrame, *, source: str = "<frame>", tz: str 
             out[col.lower()] = np.nan
             continue
         s = raw[col]
+        if pd.api.types.is_numeric_dtype(s.dtype):
+            out[col.lower()] = s.to_numpy(dtype=np.float64)
+            continue
         num = pd.to_numeric(s, errors="coerce")
         blank = s.isna() | s.astype(str).str.strip().eq("")
         text = num.isna() & ~blank
@@ -202,7 +200,19 @@ def read_caiso_workbook(path: str | Path, *, tz: str = DEFAULT_TZ, cache_dir: Pa
         except Exception as exc:
             raise PriceDataError(f"{path}: cannot read as CSV: {exc}") from exc
         return parse_workbook_frame(raw, source=str(path), tz=tz, row_offset=2)
-    return parse_workbook_frame(_raw_workbook(path, cache_dir), source=str(path), tz=tz)
+    return _parsed_workbook(str(path), _sha256(path), tz, _cache_key(cache_dir)).copy()
+
+
+def _cache_key(cache_dir: Path | None | bool) -> str:
+    if cache_dir is False:
+        return ""
+    return str(cache_dir if isinstance(cache_dir, (str, Path)) else cache_dir_default())
+
+
+@lru_cache(maxsize=8)
+def _parsed_workbook(path_str: str, sha: str, tz: str, cache_dir_str: str) -> pd.DataFrame:
+    raw = _raw_workbook_cached(path_str, sha, cache_dir_str).copy()
+    return parse_workbook_frame(raw, source=path_str, tz=tz)
 
 
 def list_regions(path: str | Path, **kw) -> list[str]:
@@ -216,14 +226,14 @@ def list_regions(path: str | Path, **kw) -> list[str]:
 
 
 def _unknown_region(path: Path, region: str, available: list[str]) -> PriceDataError:
-    return PriceDataError(f"{path}: region {region!r} not in the file; available: {', '.join(available)}")
+    return PriceDataError(f"{path}: prices.region = {region!r} is not in the file; available: {', '.join(available)}")
 
 
 def series_from_frame(df: pd.DataFrame, region: str, *, source: str, fill_gaps_max_h: int = 0) -> pd.Series:
     """One region of a tidy frame (:func:`parse_workbook_frame`) as a checked hourly series."""
     available = sorted(df["region"].unique().tolist())
     if region not in available:
-        raise PriceDataError(f"{source}: region {region!r} not in the file; available: {', '.join(available)}")
+        raise PriceDataError(f"{source}: prices.region = {region!r} is not in the file; available: {', '.join(available)}")
     d = df[df["region"] == region]
     if fill_gaps_max_h > 0:  # a blank price is a missing hour, which the gap repair may fill
         d = d[np.isfinite(d["price"].to_numpy())]
@@ -275,11 +285,9 @@ def read_oasis_zip_bytes(data: bytes, *, source: str) -> pd.DataFrame:
         detail = ""
         if xml:
             text = zf.read(xml[0]).decode("utf-8", errors="replace")
-            import re
-
             m = re.search(r"<(?:\w+:)?ERR_DESC>(.*?)</", text, re.S)
             code = re.search(r"<(?:\w+:)?ERR_CODE>(.*?)</", text, re.S)
-            detail = f": OASIS error {code.group(1).strip() if code else ''} {m.group(1).strip() if m else text[:300]!r}"
+            detail = f": OASIS error {code.group(1).strip() if code else '?'}: {m.group(1).strip() if m else text[:300]}"
         raise PriceDataError(f"{source}: zip holds no CSV (files: {names}){detail}")
     frames = [pd.read_csv(zf.open(n), dtype=str, keep_default_na=False, na_values=[""]) for n in sorted(csvs)]
     return pd.concat(frames, ignore_index=True)
@@ -372,7 +380,8 @@ def read_oasis_lmp_csv(path: str | Path, *, node: str | None = None, tz: str = D
 def load_caiso_series(path: str | Path, region: str = "DLAP_PGAE-APND", *, tz: str = DEFAULT_TZ,
                       fill_gaps_max_h: int = 0, cache_dir: Path | None | bool = None) -> pd.Series:
     """One region of any CAISO price file, by suffix/content: workbook ``.xlsx`` (or its ``.csv``),
-    OASIS LMP ``.csv`` / ``.zip``. An unknown region raises :class:`PriceDataError` listing those available.
+    OASIS LMP ``.csv`` / ``.zip``, or a plain series CSV (``time,price_usd_per_mwh``, as written by
+    ``fedcharge prices fetch --out``; ``region`` is then only a label). An unknown region raises :class:`PriceDataError` listing those available.
     """
     path = _check_file(Path(path))
     if _is_oasis(path):
@@ -388,5 +397,42 @@ def load_caiso_series(path: str | Path, region: str = "DLAP_PGAE-APND", *, tz: s
         return parse_oasis_frame(df, source=str(path), node=node, tz=tz, fill_gaps_max_h=fill_gaps_max_h)
     if path.suffix.lower() not in (".xlsx", ".xlsm", ".xls", ".csv"):
         raise PriceDataError(f"{path}: unknown price file type {path.suffix!r} (expected .xlsx, .csv or .zip)")
+    if path.suffix.lower() == ".csv" and _is_series_csv(path):
+        return read_series_csv(path, tz=tz, fill_gaps_max_h=fill_gaps_max_h, name=region)
     df = read_caiso_workbook(path, tz=tz, cache_dir=cache_dir)
     return series_from_frame(df, region, source=str(path), fill_gaps_max_h=fill_gaps_max_h)
+
+
+# ----------------------------------------------------------------------------- plain series CSV
+SERIES_PRICE_COLUMNS = ("price_usd_per_mwh", "price")
+
+
+def _is_series_csv(path: Path) -> bool:
+    with open(path, encoding="utf-8-sig", errors="replace") as f:
+        head = [c.strip() for c in f.readline().strip().split(",")]
+    return "time" in head and any(c in head for c in SERIES_PRICE_COLUMNS)
+
+
+def read_series_csv(path: str | Path, *, tz: str = DEFAULT_TZ, fill_gaps_max_h: int = 0, name: str = "") -> pd.Series:
+    """A plain hourly CSV: ``time`` (ISO-8601 with UTC offset) and ``price_usd_per_mwh`` (or ``price``)."""
+    path = _check_file(Path(path))
+    df = pd.read_csv(path, dtype=str, keep_default_na=False, na_values=[""])
+    col = next((c for c in SERIES_PRICE_COLUMNS if c in df.columns), None)
+    if "time" not in df.columns or col is None:
+        raise PriceDataError(f"{path}: missing column(s); need 'time' and 'price_usd_per_mwh', found {list(df.columns)}")
+    lines = np.arange(len(df)) + 2
+    t = pd.to_datetime(df["time"], utc=True, errors="coerce", format="ISO8601")
+    bad = np.flatnonzero(t.isna().to_numpy())
+    if len(bad):
+        i = int(bad[0])
+        raise PriceDataError(f"{path}: line {lines[i]}: time {df['time'].iloc[i]!r} is not a time with offset")
+    p = pd.to_numeric(df[col], errors="coerce")
+    bad = np.flatnonzero(p.isna().to_numpy() & df[col].notna().to_numpy())
+    if len(bad):
+        i = int(bad[0])
+        raise PriceDataError(f"{path}: line {lines[i]}: {col} {df[col].iloc[i]!r} is not a number")
+    keep = p.notna().to_numpy() if fill_gaps_max_h > 0 else np.ones(len(p), bool)
+    return finalize_hourly(p.to_numpy(dtype=np.float64)[keep], pd.DatetimeIndex(t).tz_convert(tz)[keep],
+                           source=str(path), labels=[f"line {n}" for n in lines[keep]],
+                           fill_gaps_max_h=fill_gaps_max_h,
+                           name=name or path.stem)

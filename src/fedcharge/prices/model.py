@@ -1,0 +1,498 @@
+"""The offline price model: a small generative model of hourly prices, fitted from any series.
+
+    price_t = clip( m[w_t, h_t] + e_t + J_t ,  floor, cap )
+
+* ``m[w, h]``: mean profile by day type ``w`` (0 weekday, 1 weekend) and local
+  hour of day ``h`` (start of hour, 0..23), fitted on the spike-free base series.
+* ``e_t``: residual, an autoregression on the lags ``ar_lags`` (default 1, 2 and
+  24: hourly persistence and day-to-day persistence),
+  ``e_t = sum_k a_k e_{t-k} + sigma[h_t] * z_t`` with an hour-of-day innovation
+  scale and ``z_t`` Student-t of ``innovation_df`` degrees of freedom scaled to
+  unit variance (Gaussian when ``innovation_df`` is None). Negative prices come
+  out of this part naturally (the midday solar trough is low and volatile).
+* ``J_t``: upward price spikes. A spike starts in hour ``h`` with probability
+  ``spike_start_prob[h]`` and continues into the next hour with probability
+  ``spike_continue_prob`` (spikes cluster); each spike hour adds an independent
+  lognormal jump ``exp(N(spike_log_mu, spike_log_sigma^2))`` $/MWh.
+* ``floor``/``cap``: the CAISO 2017 bid floor and cap (-150 / 1000 $/MWh).
+
+Fitting: spikes are hours whose price exceeds the hour's median (by day type)
+by more than ``spike_k`` robust standard deviations (1.4826 * MAD of the
+residual); the base series is the price with spike hours linearly interpolated
+from their neighbours, and the jump is the price minus that base. The profile
+is the mean of the base by cell, the AR coefficients are least squares on the
+hours where neither target nor lags is a spike, the innovation scale per hour
+is the std of the AR residuals, the Student-t degrees of freedom follow from
+their excess kurtosis (method of moments), the spike probabilities are counts
+shrunk towards the all-hours rate, and the jump distribution is the lognormal
+maximum-likelihood fit of the jumps.
+
+Time convention: like every series in fedcharge, tz-aware continuous real
+hours stamped at the start of the hour; :meth:`PriceModel.generate` produces 23
+hours on the spring DST day and 25 on the fall-back day.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+from scipy.signal import lfilter
+
+from fedcharge.prices.errors import PriceDataError
+
+DEFAULT_PARAMS_RESOURCE = "price_model_dlap_pgae_2017.json"
+_HOUR = pd.Timedelta(hours=1)
+
+
+def _hour_features(index: pd.DatetimeIndex, tz: str) -> tuple[np.ndarray, np.ndarray]:
+    idx = index.tz_convert(tz) if index.tz is not None else index.tz_localize(tz)
+    return np.asarray(idx.hour, dtype=np.int64), np.asarray(idx.day_of_week >= 5, dtype=np.int64)
+
+
+class PriceModel(BaseModel):
+    """Fitted parameters of the price model (see the module docstring). All prices in $/MWh."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    format_version: int = 1
+    label: str = ""
+    timezone: str = "America/Los_Angeles"
+    fitted_on: dict = Field(default_factory=dict, description="what the parameters were fitted on")
+    profile: list[list[float]] = Field(description="[2][24] mean base price, [weekday|weekend][hour of day]")
+    ar_lags: list[int] = Field(default_factory=lambda: [1, 2, 24])
+    ar_coefs: list[float]
+    innovation_std: list[float] = Field(description="[24] innovation scale by hour of day")
+    innovation_df: Optional[float] = Field(None, description="Student-t degrees of freedom (None: Gaussian)")
+    factor_loading: list[float] = Field(default_factory=lambda: [0.0] * 24,
+                                        description="[24] loading of the daily factor by hour of day, $/MWh")
+    factor_ar: float = Field(0.0, ge=-0.999, le=0.999, description="day-to-day AR(1) of the daily factor")
+    spike_k: float = 5.0
+    spike_threshold: float = Field(description="$/MWh above the hour's median that marks a spike in fitting")
+    spike_start_prob: list[float] = Field(description="[24] probability a spike starts, by hour of day")
+    spike_continue_prob: float = 0.0
+    spike_log_mu: float = 4.0
+    spike_log_sigma: float = 1.0
+    spike_log_corr: float = Field(0.0, ge=-0.99, le=0.99,
+                                  description="correlation of log jump sizes of consecutive spike hours")
+    floor: float = -150.0
+    cap: float = 1000.0
+
+    @field_validator("profile")
+    @classmethod
+    def _profile_shape(cls, v):
+        if len(v) != 2 or any(len(r) != 24 for r in v):
+            raise ValueError("profile must be 2 x 24 (weekday/weekend x hour of day)")
+        return v
+
+    @field_validator("innovation_std", "spike_start_prob", "factor_loading")
+    @classmethod
+    def _len24(cls, v):
+        if len(v) != 24:
+            raise ValueError("needs 24 values (one per hour of day)")
+        return v
+
+    # ------------------------------------------------------------------ io
+    def to_json(self, path: str | Path | None = None) -> str:
+        """JSON text of the parameters; also written to ``path`` when given."""
+        text = self.model_dump_json(indent=1)
+        if path is not None:
+            Path(path).write_text(text + "\n")
+        return text
+
+    @classmethod
+    def from_json(cls, source: str | Path) -> "PriceModel":
+        """From JSON text or a path to a JSON file."""
+        if isinstance(source, Path) or (isinstance(source, str) and not source.lstrip().startswith("{")):
+            p = Path(source)
+            try:
+                text = p.read_text()
+            except OSError as exc:
+                raise PriceDataError(f"{p}: cannot read price-model parameters: {exc}") from exc
+        else:
+            text = source
+        try:
+            return cls.model_validate(json.loads(text))
+        except (ValueError, TypeError) as exc:
+            raise PriceDataError(f"invalid price-model parameters ({str(source)[:80]}): {exc}") from exc
+
+    # ------------------------------------------------------------------ fit
+    @classmethod
+    def fit(cls, series: pd.Series, *, label: str | None = None, spike_k: float = 5.0,
+            ar_lags: tuple[int, ...] = (1, 2, 24), student_t: bool = True, daily_factor: bool = True,
+            floor: float = -150.0, cap: float = 1000.0) -> "PriceModel":
+        """Fit to an hourly series on continuous real hours (tz-aware index; >= 2 days)."""
+        if not isinstance(series.index, pd.DatetimeIndex) or series.index.tz is None:
+            raise PriceDataError("PriceModel.fit needs a series on a timezone-aware DatetimeIndex")
+        x = series.to_numpy(dtype=np.float64)
+        if len(x) < 48:
+            raise PriceDataError(f"PriceModel.fit needs at least 48 hours, got {len(x)}")
+        if not np.all(np.isfinite(x)):
+            raise PriceDataError("PriceModel.fit: the series holds NaN or inf")
+        steps = np.diff(series.index.as_unit("ns").asi8)
+        if np.any(steps != 3_600_000_000_000):
+            i = int(np.flatnonzero(steps != 3_600_000_000_000)[0])
+            raise PriceDataError(f"PriceModel.fit: not consecutive real hours at {series.index[i]}")
+        tz = str(series.index.tz)
+        h, w = _hour_features(series.index, tz)
+        cell = w * 24 + h
+
+        def cell_stat(v: np.ndarray, fn, mask: np.ndarray | None = None) -> np.ndarray:
+            out = np.full(48, np.nan)
+            m_all = np.ones(len(v), bool) if mask is None else mask
+            for c in range(48):
+                sel = m_all & (cell == c)
+                if sel.any():
+                    out[c] = fn(v[sel])
+            for c in range(48):  # empty cell: same hour of the other day type, then overall
+                if np.isnan(out[c]):
+                    other = out[(c + 24) % 48]
+                    out[c] = other if np.isfinite(other) else fn(v[m_all])
+            return out
+
+        med = cell_stat(x, np.median)
+        r = x - med[cell]
+        mad = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        mad = max(mad, 1e-6)
+        threshold = spike_k * mad
+        spike = r > threshold
+        # base: spike hours interpolated from their neighbours
+        b = pd.Series(np.where(spike, np.nan, x)).interpolate(limit_direction="both").to_numpy()
+        jumps = (x - b)[spike]
+        jumps = jumps[jumps > 0]
+        prof = cell_stat(b, np.mean, ~spike)
+        e = b - prof[cell]
+
+        # daily factor: first principal component of the day x hour residual matrix
+        loading = np.zeros(24)
+        phi_f = 0.0
+        day_code = _day_codes(series.index, tz)
+        if daily_factor:
+            ndays = int(day_code.max()) + 1
+            D = np.zeros((ndays, 24))
+            cnt = np.zeros((ndays, 24))
+            np.add.at(D, (day_code, h), e)
+            np.add.at(cnt, (day_code, h), 1.0)
+            full_days = cnt.sum(axis=1) >= 23
+            D = np.where(cnt > 0, D / np.maximum(cnt, 1), 0.0)
+            if full_days.sum() >= 7:
+                _, _, vt = np.linalg.svd(D[full_days], full_matrices=False)
+                v = vt[0] * (1.0 if vt[0].sum() >= 0 else -1.0)
+                f = D @ v
+                sd = float(f[full_days].std())
+                if sd > 0:
+                    f = f / sd
+                    loading = v * sd
+                    fc = np.flatnonzero(full_days[1:] & full_days[:-1])
+                    phi_f = float(np.clip(np.corrcoef(f[fc], f[fc + 1])[0, 1], -0.99, 0.99)) if len(fc) > 2 else 0.0
+                    e = e - loading[h] * f[day_code]
+
+        # AR on the residual, on rows where target and all lags are observed (no spike)
+        lags = sorted(int(k) for k in ar_lags)
+        L = max(lags)
+        ok = ~spike
+        rows = np.arange(L, len(e))
+        valid = ok[rows].copy()
+        for k in lags:
+            valid &= ok[rows - k]
+        rows = rows[valid]
+        if len(rows) < 4 * len(lags):
+            raise PriceDataError(f"PriceModel.fit: too few clean hours ({len(rows)}) for AR lags {lags}")
+        X = np.stack([e[rows - k] for k in lags], axis=1)
+        y = e[rows]
+        coefs, *_ = np.linalg.lstsq(X, y, rcond=None)
+        coefs = _make_stationary(lags, coefs)
+        u = y - X @ coefs
+        hu = h[rows]
+        glob = float(np.std(u))
+        sig = np.empty(24)
+        for hh in range(24):
+            uh = u[hu == hh]
+            n = len(uh)
+            # shrink towards the global scale when an hour has few samples
+            var = (np.sum(uh**2) + 10 * glob**2) / (n + 10)
+            sig[hh] = np.sqrt(var)
+        df = None
+        if student_t:
+            z = u / sig[hu]
+            kurt = float(np.mean(z**4) / np.mean(z**2) ** 2 - 3.0)
+            df = float(np.clip(4.0 + 6.0 / kurt, 4.5, 200.0)) if kurt > 0.03 else None
+
+        # spikes: start probability by hour (shrunk), continuation, lognormal jumps
+        prev = np.concatenate([[False], spike[:-1]])
+        start = spike & ~prev
+        n_free = ~prev
+        p_all = start.sum() / max(n_free.sum(), 1)
+        p_h = np.empty(24)
+        for hh in range(24):
+            sel = n_free & (h == hh)
+            p_h[hh] = (start[sel].sum() + 24 * p_all) / (sel.sum() + 24)
+        cont = float(spike[1:][spike[:-1]].mean()) if spike[:-1].any() else 0.0
+        jall = x - b
+        pair = spike[1:] & spike[:-1] & (jall[1:] > 0) & (jall[:-1] > 0)
+        rho_j = 0.0
+        if pair.sum() >= 3:
+            rho_j = float(np.clip(np.corrcoef(np.log(jall[1:][pair]), np.log(jall[:-1][pair]))[0, 1], -0.9, 0.9))
+        if len(jumps) >= 2:
+            lj = np.log(jumps)
+            lmu, lsig = float(lj.mean()), float(max(lj.std(ddof=1), 1e-3))
+        else:
+            lmu, lsig = float(np.log(max(threshold, 1.0))), 0.5
+
+        idx = series.index
+        return cls(
+            label=label if label is not None else str(series.name or ""),
+            timezone=tz,
+            fitted_on={
+                "start": str(idx[0]), "end": str(idx[-1]), "hours": int(len(x)),
+                "mean": float(x.mean()), "std": float(x.std()), "negative_share": float((x < 0).mean()),
+                "spike_hours": int(spike.sum()), "robust_std": mad,
+            },
+            profile=[prof[:24].round(6).tolist(), prof[24:].round(6).tolist()],
+            ar_lags=lags,
+            ar_coefs=[float(c) for c in coefs],
+            innovation_std=sig.round(6).tolist(),
+            innovation_df=df,
+            factor_loading=loading.round(6).tolist(),
+            factor_ar=phi_f,
+            spike_log_corr=rho_j,
+            spike_k=spike_k,
+            spike_threshold=float(threshold),
+            spike_start_prob=p_h.round(8).tolist(),
+            spike_continue_prob=cont,
+            spike_log_mu=lmu,
+            spike_log_sigma=lsig,
+            floor=floor,
+            cap=cap,
+        )
+
+    # ------------------------------------------------------------------ pieces
+    def _profile_at(self, index: pd.DatetimeIndex) -> np.ndarray:
+        h, w = _hour_features(index, self.timezone)
+        return np.asarray(self.profile, dtype=np.float64)[w, h]
+
+    @property
+    def spike_mean(self) -> float:
+        """Mean jump size of one spike hour, $/MWh (lognormal mean)."""
+        return float(np.exp(self.spike_log_mu + 0.5 * self.spike_log_sigma**2))
+
+    def spike_share(self) -> np.ndarray:
+        """[24] long-run probability that an hour of each hour-of-day is a spike hour (approximate)."""
+        p = np.asarray(self.spike_start_prob)
+        q = self.spike_continue_prob
+        return p / (1.0 - q + p)
+
+    # ------------------------------------------------------------------ generate
+    def generate(self, start: str | pd.Timestamp = "2017-01-01", days: int = 170, seed: int = 0,
+                 tz: str | None = None, *, burn_in_h: int = 24 * 28) -> pd.Series:
+        """Generate ``days`` local calendar days of hourly prices from local midnight of ``start``.
+
+        Returns a float64 series on tz-aware continuous real hours (start of hour), in ``tz``
+        (default: the model's zone); DST days have 23/25 hours. Same seed, same series.
+        """
+        tz = tz or self.timezone
+        if days < 1:
+            raise ValueError(f"days must be >= 1, got {days}")
+        t0 = pd.Timestamp(start)
+        t0 = (t0.tz_convert(tz) if t0.tz is not None else t0.tz_localize(tz)).normalize()
+        end = (t0.tz_localize(None) + pd.Timedelta(days=days)).tz_localize(tz, nonexistent="shift_forward",
+                                                                             ambiguous=False)
+        index = pd.date_range(t0, end, freq="h", inclusive="left").as_unit("ns")
+        n = len(index)
+        rng = np.random.default_rng(seed)
+        # residual AR with burn-in; hours of the burn-in follow on in real hours
+        full = pd.date_range(t0 - burn_in_h * _HOUR, periods=burn_in_h + n, freq="h")
+        hfull, _ = _hour_features(full, self.timezone)
+        sig = np.asarray(self.innovation_std)[hfull]
+        if self.innovation_df is None:
+            z = rng.standard_normal(len(full))
+        else:
+            nu = self.innovation_df
+            z = rng.standard_t(nu, len(full)) * np.sqrt((nu - 2.0) / nu)
+        a = np.zeros(max(self.ar_lags) + 1)
+        a[0] = 1.0
+        for k, c in zip(self.ar_lags, self.ar_coefs):
+            a[k] = -c
+        e = lfilter([1.0], a, sig * z)[burn_in_h:]
+        # daily factor: AR(1) over local days, 60 days of burn-in
+        dcode = _day_codes(index, tz)
+        nd = int(dcode.max()) + 1
+        phi = self.factor_ar
+        fz = rng.standard_normal(nd + 60) * np.sqrt(1.0 - phi**2)
+        fz[0] = rng.standard_normal()
+        f = lfilter([1.0], [1.0, -phi], fz)[60:]
+        hloc, _ = _hour_features(index, self.timezone)
+        e = e + np.asarray(self.factor_loading)[hloc] * f[dcode]
+        # spikes: two-state chain, lognormal jumps
+        h = hfull[burn_in_h:]
+        u = rng.random(n)
+        zj = rng.standard_normal(n)
+        p_start = np.asarray(self.spike_start_prob)[h]
+        q = self.spike_continue_prob
+        rho = self.spike_log_corr
+        on = np.zeros(n, dtype=bool)
+        lz = np.zeros(n)
+        state = False
+        prev_z = 0.0
+        for t in range(n):
+            if state:
+                state = u[t] < q
+                cur = rho * prev_z + np.sqrt(1.0 - rho**2) * zj[t]
+            else:
+                state = u[t] < p_start[t]
+                cur = zj[t]
+            on[t] = state
+            lz[t] = cur
+            prev_z = cur
+        jump = np.exp(self.spike_log_mu + self.spike_log_sigma * lz)
+        x = self._profile_at(index) + e + np.where(on, jump, 0.0)
+        x = np.clip(x, self.floor, self.cap)
+        return pd.Series(x, index=pd.DatetimeIndex(index, name="time"), name=self.label or "model",
+                         dtype=np.float64)
+
+    # ------------------------------------------------------------------ forecast
+    def conditional_mean(self, history_prices, history_index: pd.DatetimeIndex | None,
+                         horizon_index: pd.DatetimeIndex) -> np.ndarray:
+        """Expected price at each hour of ``horizon_index`` given only the past prices.
+
+        ``history_prices`` are on consecutive real hours ``history_index`` (tz-aware;
+        None: the hours just before ``horizon_index[0]``); every horizon hour must be
+        after the last history hour. The forecast is the profile plus the AR
+        recursion of the history residuals with zero future innovations, plus the
+        expected spike contribution (long-run spike share of the hour times the
+        mean jump). History hours above the spike threshold are treated as
+        spikes: their residual is carried over from the previous hour, so a spike
+        does not propagate through the AR part. Empty history: the unconditional mean.
+        """
+        horizon_index = pd.DatetimeIndex(horizon_index)
+        if horizon_index.tz is None:
+            raise ValueError("horizon_index must be timezone-aware")
+        hist = np.asarray(history_prices, dtype=np.float64).ravel()
+        if history_index is None:
+            history_index = pd.date_range(end=horizon_index[0] - _HOUR, periods=len(hist), freq="h")
+        history_index = pd.DatetimeIndex(history_index)
+        if len(history_index) != len(hist):
+            raise ValueError(f"history_prices ({len(hist)}) and history_index ({len(history_index)}) differ in length")
+        if not np.all(np.isfinite(hist)):
+            raise ValueError("history_prices holds NaN or inf")
+        base = self._profile_at(horizon_index) + self.spike_share()[_hour_features(horizon_index, self.timezone)[0]] * self.spike_mean
+        if len(hist) == 0:
+            return base
+        hns = history_index.as_unit("ns").asi8
+        if len(hns) > 1 and np.any(np.diff(hns) != 3_600_000_000_000):
+            raise ValueError("history_index must be consecutive real hours")
+        last = history_index[-1]
+        ahead = np.asarray((horizon_index - last) / _HOUR)
+        if np.any(ahead < 1) or np.any(ahead != np.round(ahead)):
+            raise ValueError("every horizon hour must be a whole number of hours after the last history hour")
+        ahead = ahead.astype(np.int64)
+        r = hist - self._profile_at(history_index)
+        spike = r > self.spike_threshold
+        if spike.any():
+            r = pd.Series(np.where(spike, np.nan, r)).ffill().fillna(0.0).to_numpy()
+        # daily factor: filtered day by day (Gaussian prior from the previous day's AR(1))
+        lam = np.asarray(self.factor_loading)
+        phi = self.factor_ar
+        hh, _ = _hour_features(history_index, self.timezone)
+        both = history_index.append(horizon_index)
+        codes = _day_codes(both, self.timezone)
+        dh, dz = codes[: len(hist)], codes[len(hist):]
+        s2 = self._ar_marginal_var()
+        f_hat, P = 0.0, 1.0
+        f_day = np.zeros(len(hist))
+        for d in np.unique(dh):
+            sel = dh == d
+            m0, P0 = phi * f_hat, phi**2 * P + (1.0 - phi**2)
+            if d == dh[0]:
+                m0, P0 = 0.0, 1.0
+            lh = lam[hh[sel]]
+            P = 1.0 / (1.0 / P0 + np.sum(lh**2) / s2)
+            f_hat = P * (m0 / P0 + np.sum(lh * r[sel]) / s2)
+            f_day[sel] = f_hat
+        eps = r - lam[hh] * f_day
+        L = max(self.ar_lags)
+        K = int(ahead.max())
+        buf = np.zeros(L + K)
+        m = min(L, len(eps))
+        buf[L - m:L] = eps[len(eps) - m:]
+        for j in range(K):
+            t = L + j
+            buf[t] = sum(c * buf[t - k] for k, c in zip(self.ar_lags, self.ar_coefs))
+        hz, _ = _hour_features(horizon_index, self.timezone)
+        f_fut = f_hat * phi ** (dz - dh[-1]).astype(np.float64)
+        return base + lam[hz] * f_fut + buf[L - 1 + ahead]
+
+    def _ar_marginal_var(self) -> float:
+        """Marginal variance of the hourly AR residual (mean innovation variance x impulse energy)."""
+        a = np.zeros(max(self.ar_lags) + 1)
+        a[0] = 1.0
+        for k, c in zip(self.ar_lags, self.ar_coefs):
+            a[k] = -c
+        imp = np.zeros(24 * 60)
+        imp[0] = 1.0
+        g = lfilter([1.0], a, imp)
+        return float(np.mean(np.square(self.innovation_std)) * np.sum(g**2))
+
+
+def _day_codes(index: pd.DatetimeIndex, tz: str) -> np.ndarray:
+    """0-based local calendar day number of each hour (relative to the first hour's day)."""
+    idx = index.tz_convert(tz)
+    d = np.asarray(idx.tz_localize(None).normalize().as_unit("ns").asi8 // 86_400_000_000_000)
+    return (d - d[0]).astype(np.int64)
+
+
+def _make_stationary(lags: list[int], coefs: np.ndarray) -> np.ndarray:
+    """Shrink AR coefficients until the companion matrix has spectral radius < 0.999."""
+    L = max(lags)
+    c = np.asarray(coefs, dtype=np.float64).copy()
+    for _ in range(60):
+        comp = np.zeros((L, L))
+        for k, a in zip(lags, c):
+            comp[0, k - 1] = a
+        comp[1:, :-1] = np.eye(L - 1) if L > 1 else comp[1:, :-1]
+        if np.max(np.abs(np.linalg.eigvals(comp))) < 0.999:
+            return c
+        c *= 0.98
+    return c
+
+
+def fit(series: pd.Series, **kw) -> PriceModel:
+    """:meth:`PriceModel.fit`."""
+    return PriceModel.fit(series, **kw)
+
+
+def default_price_model() -> PriceModel:
+    """The shipped model, fitted on CAISO 2017 DLAP_PGAE-APND (Jan 1 .. Jun 19, all hours)."""
+    text = resources.files("fedcharge").joinpath("data", DEFAULT_PARAMS_RESOURCE).read_text()
+    return PriceModel.from_json(text)
+
+
+def price_stats(series: pd.Series) -> dict:
+    """Summary statistics used to hold a model against data (all in $/MWh except shares/correlations).
+
+    ``profile``: mean by local hour of day (24 values); ``median_profile`` likewise.
+    """
+    x = series.to_numpy(dtype=np.float64)
+    h = np.asarray(series.index.hour)
+    s = pd.Series(x)
+    prof = pd.Series(x).groupby(h).mean().reindex(range(24)).to_numpy()
+    mprof = pd.Series(x).groupby(h).median().reindex(range(24)).to_numpy()
+    return {
+        "hours": int(len(x)),
+        "mean": float(x.mean()),
+        "std": float(x.std()),
+        "median": float(np.median(x)),
+        "p99": float(np.percentile(x, 99)),
+        "max": float(x.max()),
+        "min": float(x.min()),
+        "negative_share": float((x < 0).mean()),
+        "lag1_autocorr": float(s.autocorr(1)),
+        "lag24_autocorr": float(s.autocorr(24)),
+        "profile": prof,
+        "median_profile": mprof,
+    }
