@@ -72,6 +72,170 @@ def plot_trips(
     console.print(f"wrote {path}")
 
 
+@app.command()
+def train(
+    config: Optional[Path] = ConfigOpt,
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="run directory (metrics, checkpoints, TensorBoard)"),
+    rounds: Optional[int] = typer.Option(None, "--rounds", "-r", help="federated rounds (default: the config's)"),
+    mode: Optional[str] = typer.Option(None, "--mode", "-m", help="federated | local | centralized"),
+    resume: Optional[Path] = typer.Option(
+        None, "--resume", help="run directory to continue from its last completed round (its config.yaml is used)"
+    ),
+    runtime: str = typer.Option("simulation", help="simulation (in-process) | superlink (flwr run, local SuperLink)"),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="show Flower's log"),
+) -> None:
+    """Train the EV agents with federated SAC on Flower's simulation runtime (paper Algorithm 1)."""
+    import logging
+
+    from fedcharge.federation.runtime import train as run_training
+    from fedcharge.federation.task import FederationError
+
+    if resume is not None:
+        if out is not None and out.resolve() != resume.resolve():
+            _fail("--resume DIR continues DIR: leave out --out or give the same directory")
+        out = resume
+        run_cfg = out / "config.yaml"
+        if not run_cfg.is_file():
+            _fail(f"--resume: {run_cfg} not found (no earlier run in {out})")
+        cfg = _load(run_cfg)
+        if mode is not None and mode != cfg.federation.mode:
+            _fail(f"--resume: the run in {out} is mode {cfg.federation.mode!r}; --mode cannot change it")
+    elif out is None:
+        _fail("give --out DIR (a new run) or --resume DIR (continue one)")
+    else:
+        cfg = _load(config)
+    try:
+        if rounds is not None:
+            cfg.federation.num_rounds = rounds
+        if mode is not None:
+            cfg.federation.mode = mode
+    except ValueError as exc:
+        _fail(f"invalid --rounds/--mode: {exc}")
+    if not verbose:
+        logging.getLogger("flwr").setLevel(logging.WARNING)
+    console.print(
+        f"fedcharge train: mode [bold]{cfg.federation.mode}[/], agents {cfg.federation.agents}, "
+        f"{cfg.federation.num_rounds} rounds -> {out}"
+    )
+    try:
+        info = run_training(cfg, out, resume=resume is not None, runtime=runtime, progress=True, console=console)
+    except (FederationError, ConfigError, ValueError) as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        console.print(f"[yellow]interrupted[/]; continue with: fedcharge train --out {out} --resume")
+        raise typer.Exit(code=130)
+    fails = info.get("failures_count", 0)
+    console.print(
+        f"done: {info['rounds_completed']} rounds in {info['runtime_wall_s']:.1f} s"
+        + (f", [yellow]{fails} client failures[/]" if fails else "")
+        + (f", last eval mean reward {info['last_eval']['mean_reward']:.2f}" if info.get("last_eval") else "")
+    )
+
+
+@plot_app.command("training")
+def plot_training(
+    run_dir: Path = typer.Argument(..., help="run directory of `fedcharge train`"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="PNG to write (default: RUN_DIR/training.png)"),
+) -> None:
+    """Paper Fig. 5: training reward of each agent and the global average, with price and anxiety parts."""
+    from fedcharge.plots.training import plot_training_curves
+
+    try:
+        path = plot_training_curves(run_dir, out)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    console.print(f"wrote {path}")
+
+
+# --------------------------------------------------------------------------- evaluation (issue 4)
+ControllersOpt = typer.Option(
+    None,
+    "--controllers",
+    help="comma-separated: uncontrolled,threshold,mpc,optimal,policy "
+    "(default: the four reference controllers, plus policy when DIR holds checkpoints)",
+)
+
+
+def _run_config(run_dir: Path, config: Optional[Path]):
+    """--config if given, else RUN_DIR/config.yaml, else the built-in defaults."""
+    if config is not None:
+        return _load(config)
+    run_cfg = run_dir / "config.yaml"
+    if run_cfg.is_file():
+        return _load(run_cfg)
+    console.print(f"[dim]{run_cfg} not found: using the built-in defaults (give --config to choose)[/]")
+    return _load(None)
+
+
+@app.command()
+def evaluate(
+    run_dir: Path = typer.Argument(..., help="run directory of `fedcharge train`, or any folder (reference controllers)"),
+    controllers: Optional[str] = ControllersOpt,
+    config: Optional[Path] = ConfigOpt,
+) -> None:
+    """Score controllers on the run's fixed evaluation sessions: table + DIR/evaluation.csv/.json."""
+    from fedcharge.evaluation.evaluate import evaluate_run, print_table
+    from fedcharge.evaluation.sessions import EvaluationSessionsError
+    from fedcharge.prices.errors import PriceDataError
+
+    cfg = _run_config(run_dir, config)
+    names = [n.strip() for n in controllers.split(",") if n.strip()] if controllers else None
+    try:
+        result = evaluate_run(run_dir, cfg, names)
+    except (EvaluationSessionsError, FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:
+        _fail(str(exc))
+    print_table(result, console, title=f"Evaluation of {run_dir} (evaluation days)")
+    console.print(f"wrote {run_dir / 'evaluation.csv'}, {run_dir / 'evaluation.json'}")
+
+
+@app.command("simulate-week")
+def simulate_week_cmd(
+    run_dir: Path = typer.Argument(..., help="run directory of `fedcharge train`, or any folder"),
+    controller: Optional[str] = typer.Option(
+        None, "--controller", help="controller in control (default: policy if DIR holds checkpoints, else mpc)"
+    ),
+    config: Optional[Path] = ConfigOpt,
+) -> None:
+    """Paper Fig. 6: one week of trips of each EV on evaluation prices -> DIR/week/ (trace, costs, PNGs)."""
+    from fedcharge.evaluation.evaluate import build_controllers, has_trained_policy, load_run_prices
+    from fedcharge.evaluation.week import print_week, simulate_week, write_week
+    from fedcharge.prices.errors import PriceDataError
+
+    cfg = _run_config(run_dir, config)
+    main = controller or ("policy" if has_trained_policy(run_dir) else "mpc")
+    names = list(dict.fromkeys([main, "uncontrolled", "optimal"]))
+    try:
+        prices = load_run_prices(cfg)
+        result = simulate_week(cfg, prices, build_controllers(names, cfg, prices, run_dir))
+        paths = write_week(result, run_dir / "week", cfg.battery.capacity_kwh, main_controller=main)
+    except (FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:
+        _fail(str(exc))
+    print_week(result, console)
+    console.print(f"wrote {', '.join(str(p) for p in paths)}")
+
+
+@app.command()
+def report(
+    run_dir: Path = typer.Argument(..., help="run directory of `fedcharge train`, or any folder"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="HTML to write (default: RUN_DIR/report.html)"),
+    compute: bool = typer.Option(
+        True, "--compute/--no-compute", help="evaluate / simulate the week first where DIR lacks them"
+    ),
+    config: Optional[Path] = ConfigOpt,
+) -> None:
+    """One self-contained HTML page: config, training curves, trips, evaluation table, the week."""
+    from fedcharge.evaluation.sessions import EvaluationSessionsError
+    from fedcharge.prices.errors import PriceDataError
+    from fedcharge.report import build_report
+
+    cfg = _run_config(run_dir, config)
+    try:
+        path = build_report(run_dir, cfg, out, compute=compute, console=console)
+    except (EvaluationSessionsError, FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:
+        _fail(str(exc))
+    console.print(f"wrote {path}")
+
+
 def main() -> None:
     app()
 

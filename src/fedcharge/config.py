@@ -214,6 +214,9 @@ class SACConfig(_Model):
     updates_per_step: float = Field(1.0, gt=0, description="gradient steps per environment step collected")
     log_std_bounds: tuple[float, float] = (-20.0, 2.0)
     device: str = "cpu"
+    num_threads: int | None = Field(
+        1, ge=1, description="torch intra-op threads per agent (None: torch's default); 1 is fastest on small CPUs"
+    )
 
 
 # --------------------------------------------------------------------------- federation

@@ -140,23 +140,21 @@ class ReplayBuffer:
         return self.split(self.sample_rows(1, batch_size)[0])
 
     # ------------------------------------------------------------------ persistence
-    def _filled(self) -> np.ndarray:
-        """The stored transitions, oldest first: (len, W)."""
-        if self._size < self.capacity:
-            return self._data[: self._size]
-        return np.concatenate([self._data[self._pos :], self._data[: self._pos]], axis=0)
-
     def state_dict(self) -> dict[str, Any]:
-        """The filled part only (oldest first), so persisting it costs what was collected.
+        """The filled part only, so persisting it costs what was collected, not the capacity.
 
+        Rows are in storage order (``rows[:len]``) together with ``pos``, the next row written,
+        so a restored buffer samples exactly the same transitions for the same generator state;
+        oldest first is ``np.roll(rows, -pos, axis=0)`` (and ``pos == len`` until the ring is full).
         Keys: ``obs`` (n, D), ``action`` (n, 1), ``reward`` (n,), ``next_obs`` (n, D),
-        ``terminated`` (n,) float32 numpy copies; ``obs_dim``, ``capacity``; ``generator``
-        (the sampling RNG state, a uint8 torch tensor).
+        ``terminated`` (n,) float32 numpy copies; ``obs_dim``, ``capacity``, ``pos``;
+        ``generator`` (the sampling RNG state, a uint8 torch tensor).
         """
-        rows = self._filled()
+        rows = self._data[: self._size]
         return {
             "obs_dim": self.obs_dim,
             "capacity": self.capacity,
+            "pos": self._pos,
             "obs": rows[:, self._o].copy(),
             "action": rows[:, self._a].copy(),
             "reward": rows[:, self._r].copy(),
@@ -175,10 +173,10 @@ class ReplayBuffer:
         n = int(np.asarray(d["obs"]).shape[0])
         if n > self.capacity:
             raise ValueError(f"buffer state holds {n} transitions > capacity {self.capacity}")
-        self._data[:] = 0.0
         self._pos = 0
         self._size = 0
         if n:
             self.add_batch(d["obs"], d["action"], d["reward"], d["next_obs"], d["terminated"])
+        self._pos = int(d.get("pos", n)) % self.capacity
         if "generator" in d:
             self.generator.set_state(d["generator"])

@@ -1,9 +1,15 @@
 """Networks of the SAC learner (SPEC §5).
 
 * :class:`Actor`: obs (B, D) -> 4 x 128 ReLU -> two heads, mu (B, 1) and log sigma (B, 1);
-  a reparameterised Gaussian sample u = mu + sigma * eps is squashed by tanh and mapped
-  affinely onto [action_low, action_high]; the log-probability carries the change-of-variables
-  correction of both maps.
+  a reparameterised Gaussian sample u = mu + sigma * eps is squashed, y = tanh(u) in (-1, 1),
+  and mapped affinely onto the action a = scale * y + bias in [action_low, action_high].
+  The log-probability SAC uses is that of the *normalised* action y (Gaussian log-density minus
+  the tanh correction log(1 - tanh(u)^2)), as in Stable-Baselines3 and Haarnoja et al.: the
+  target entropy -dim(A) is calibrated for actions in [-1, 1]. The density of the action a the
+  environment receives is ``log_prob - dim(A) * log(scale)`` (:meth:`Actor.action_log_prob`);
+  the constant only shifts SAC's entropy scale. With the paper's a in [-0.2, 0.2] the a-space
+  maximum entropy is log(0.4) = -0.92, just above -dim(A) = -1: measured in a-space, the default
+  target would demand a nearly uniform policy and alpha ran away (1 -> ~10 in 60 short rounds).
 * :class:`QNetwork`: (s || a) (B, D + 1) -> 128 -> 128 -> 128 -> 1, ReLU. The reference form of
   one critic, and the layout in which critic weights are exchanged ("critic1.net.0.weight", ...).
 * :class:`TwinQNetwork`: the two critics of SAC held as stacked weights, layer l a
@@ -42,6 +48,8 @@ def squashed_gaussian_log_prob(
     u: Tensor, mu: Tensor, log_std: Tensor, action_scale: float
 ) -> Tensor:
     """log pi(a) of a = scale * tanh(u) + bias with u ~ N(mu, exp(log_std)^2), summed over the action dim.
+
+    ``action_scale=1`` gives the density of the normalised action tanh(u) in (-1, 1).
 
     ``u``, ``mu``, ``log_std``: (B, A). Returns (B, 1). Uses the exact, stable identity
     ``log(1 - tanh(u)^2) = 2 * (log 2 - u - softplus(-2u))`` (no epsilon).
@@ -93,13 +101,19 @@ class Actor(nn.Module):
     def forward(self, obs: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
         """Reparameterised sample. obs (B, D), noise eps ~ N(0, 1) (B, A).
 
-        Returns ``action`` (B, A) in [low, high] and ``log_prob`` (B, 1), differentiable
-        with respect to the actor's parameters.
+        Returns ``action`` (B, A) in [low, high] and ``log_prob`` (B, 1), the log-density of the
+        normalised action tanh(u) in (-1, 1)^A (what SAC's losses use), differentiable with
+        respect to the actor's parameters.
         """
         mu, log_std = self.dist_params(obs)
         u = mu + log_std.exp() * noise
         action = torch.tanh(u) * self.action_scale + self.action_bias
-        return action, squashed_gaussian_log_prob(u, mu, log_std, self.action_scale)
+        return action, squashed_gaussian_log_prob(u, mu, log_std, 1.0)
+
+    def action_log_prob(self, obs: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
+        """As :meth:`forward`, but ``log_prob`` (B, 1) is the log-density of the action a itself on [low, high]."""
+        action, log_prob = self(obs, noise)
+        return action, log_prob - self.action_dim * math.log(self.action_scale)
 
     def mean_action(self, obs: Tensor) -> Tensor:
         """Deterministic action: the squashed mean, ``scale * tanh(mu) + bias``. (B, D) -> (B, A)."""

@@ -1,0 +1,145 @@
+"""Quality benchmark (issue 4 §6): train on the real CAISO 2017 file, federated and local-only,
+evaluate both on the fixed evaluation sessions, print the share of optimal savings per user type.
+
+    /work/venv/bin/python benchmarks/quality.py                       # paper config, 250 rounds
+    /work/venv/bin/python benchmarks/quality.py --rounds 20           # a dry run
+    /work/venv/bin/python benchmarks/quality.py --set sac.updates_per_step=4 --set federation.episodes_per_round=2
+    /work/venv/bin/python benchmarks/quality.py --skip-train --out DIR   # re-evaluate existing runs
+
+Targets (issue 4): share >= 0.80 for every user type (goal 0.90), and federated >= local-only on
+the user-type average. Training uses ``fedcharge.federation.runtime.train`` (what
+``fedcharge train`` runs); evaluation uses ``fedcharge.evaluation.evaluate_run``. Both runs
+get the same evaluation sessions (same config seed; each run directory saves its copy).
+Results: OUT/quality.json and the rich tables on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+CAISO = REPO.parent / "shared" / "data" / "CAISO_LoadSettlementPriceReport_2017_Jan01-Jun19.xlsx"
+TARGET, GOAL = 0.80, 0.90
+
+
+def _set(overrides: dict, dotted: str) -> None:
+    key, _, raw = dotted.partition("=")
+    if not key or not _:
+        raise SystemExit(f"--set needs key=value, got {dotted!r}")
+    parts = key.split(".")
+    d = overrides
+    for p in parts[:-1]:
+        d = d.setdefault(p, {})
+    d[parts[-1]] = yaml.safe_load(raw)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", type=Path, default=REPO / "configs" / "paper.yaml")
+    ap.add_argument("--caiso", type=Path, default=CAISO, help="the CAISO 2017 workbook")
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "quality")
+    ap.add_argument("--rounds", type=int, default=None, help="federated rounds (default: the config's)")
+    ap.add_argument("--modes", default="federated,local", help="comma-separated: federated,local,centralized")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override, e.g. sac.updates_per_step=4 (repeatable)")
+    ap.add_argument("--controllers", default="uncontrolled,threshold,optimal,policy",
+                    help="controllers to evaluate (mpc adds ~30 s per run)")
+    ap.add_argument("--skip-train", action="store_true", help="evaluate the runs already in --out")
+    args = ap.parse_args(argv)
+
+    from rich.console import Console
+
+    from fedcharge.config import load_config
+    from fedcharge.evaluation.evaluate import evaluate_run, print_table
+
+    import logging
+
+    logging.getLogger("flwr").setLevel(logging.WARNING)
+    console = Console()
+    if not args.caiso.is_file():
+        console.print(f"[red]CAISO file not found: {args.caiso}[/]")
+        return 2
+    overrides: dict = {"prices": {"source": "caiso", "path": str(args.caiso)}}
+    for s in args.set:
+        _set(overrides, s)
+    if args.rounds is not None:
+        overrides.setdefault("federation", {})["num_rounds"] = args.rounds
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    results: dict[str, dict] = {}
+    for mode in modes:
+        over = json.loads(json.dumps(overrides))
+        over.setdefault("federation", {})["mode"] = mode
+        cfg = load_config(args.config, over)
+        run_dir = args.out / mode
+        t_train = None
+        if not args.skip_train:
+            from fedcharge.federation.runtime import train
+
+            console.rule(f"train {mode}: {cfg.federation.num_rounds} rounds, agents {cfg.federation.agents}")
+            t0 = time.perf_counter()
+            train(cfg, run_dir, progress=True, console=console)
+            t_train = time.perf_counter() - t0
+        else:
+            cfg = load_config(run_dir / "config.yaml")
+        t0 = time.perf_counter()
+        res = evaluate_run(run_dir, cfg, controllers)
+        t_eval = time.perf_counter() - t0
+        print_table(res, console, title=f"{mode}: evaluation on CAISO 2017 evaluation days")
+        types = [t.name for t in cfg.users.types]
+        shares = {ut: res.share("policy", ut) for ut in types}
+        results[mode] = {
+            "run_dir": str(run_dir),
+            "rounds": cfg.federation.num_rounds,
+            "train_wall_s": t_train,
+            "eval_wall_s": t_eval,
+            "share_policy": shares,
+            "share_policy_mean_over_types": res.mean_share_over_types("policy"),
+            "share_policy_pooled": res.share("policy", "all"),
+            "share_threshold": {ut: res.share("threshold", ut) for ut in types} if "threshold" in controllers else None,
+            "overrides": over,
+        }
+
+    # ---------------------------------------------------------------- verdict
+    from rich.table import Table
+
+    types = list(next(iter(results.values()))["share_policy"])
+    t = Table(title="share of optimal savings captured (policy)")
+    t.add_column("user type")
+    for m in results:
+        t.add_column(m, justify="right")
+    for ut in types + ["mean"]:
+        row = [ut]
+        for m, r in results.items():
+            v = r["share_policy_mean_over_types"] if ut == "mean" else r["share_policy"][ut]
+            row.append("n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}")
+        t.add_row(*row)
+    console.print(t)
+    verdict = {}
+    for m, r in results.items():
+        vals = list(r["share_policy"].values())
+        verdict[f"{m}_all_types_ge_{TARGET}"] = all(v >= TARGET for v in vals)
+        verdict[f"{m}_all_types_ge_{GOAL}"] = all(v >= GOAL for v in vals)
+    if "federated" in results and "local" in results:
+        verdict["federated_ge_local_mean"] = (
+            results["federated"]["share_policy_mean_over_types"] >= results["local"]["share_policy_mean_over_types"]
+        )
+    for k, v in verdict.items():
+        console.print(f"{k}: {'[green]yes[/]' if v else '[red]no[/]'}")
+    out = {"results": results, "verdict": verdict, "config": str(args.config), "caiso": str(args.caiso)}
+    (args.out / "quality.json").write_text(json.dumps(out, indent=2, default=str))
+    console.print(f"wrote {args.out / 'quality.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,219 @@
+"""Training throughput figures of fedcharge (issue 3, section 4). Prints figures; not a test.
+
+    python benchmarks/train_throughput.py                   # everything
+    python benchmarks/train_throughput.py --only learner    # agent-updates/s: SACAgent vs SB3 SAC
+    python benchmarks/train_throughput.py --only flower     # Flower overhead per round   (TODO, federation)
+    python benchmarks/train_throughput.py --only paper      # paper run wall time          (TODO, federation)
+
+Learner part: agent-updates/s (one update = one SAC gradient step on a batch of 128) of
+``fedcharge.learner.SACAgent`` and of ``stable_baselines3.SAC`` with the same networks
+(actor 4x128, critics 3x128, ReLU), batch, learning rates, gamma, tau and automatic entropy, timed
+on gradient steps only over a replay buffer pre-filled with random transitions (SB3:
+``model.train(gradient_steps=N, batch_size=128)``). Every measurement runs in its own
+subprocess (thread count and the flush-denormal CPU flag are per process), after a warm-up;
+the median of the repeats is reported.
+
+fedcharge's agent turns on flush-to-zero for denormal floats (``torch.set_flush_denormal``);
+without it, Adam moments of dead ReLU units decay into denormals after ~1k steps and the
+update gets several times slower. SB3 does not do this, so SB3 is shown both as shipped and with
+the flag set by hand (the fair like-for-like row).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+OBS_DIM = 29  # n + 6 with n = 23 hours of price history (SPEC §4)
+A_LOW, A_HIGH = -0.2, 0.2
+
+
+# =============================================================================== learner part
+def _fill(n: int, seed: int = 0) -> dict[str, Any]:
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    return {
+        "obs": rng.normal(size=(n, OBS_DIM)).astype(np.float32),
+        "action": rng.uniform(A_LOW, A_HIGH, size=(n, 1)).astype(np.float32),
+        "reward": rng.normal(size=n).astype(np.float32),
+        "next_obs": rng.normal(size=(n, OBS_DIM)).astype(np.float32),
+        "terminated": (rng.random(n) < 1 / 15).astype(np.float32),
+    }
+
+
+def _worker_fedcharge(threads: int, updates: int, repeats: int, warmup: int, fill: int) -> list[float]:
+    import torch
+
+    from fedcharge.config import SACConfig
+    from fedcharge.learner import SACAgent
+
+    torch.set_num_threads(threads)
+    agent = SACAgent(OBS_DIM, A_LOW, A_HIGH, SACConfig(), seed=0)
+    d = _fill(fill)
+    agent.buffer.add_batch(d["obs"], d["action"], d["reward"], d["next_obs"], d["terminated"])
+    agent.update(warmup)
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        agent.update(updates)
+        rates.append(updates / (time.perf_counter() - t0))
+    return rates
+
+
+def _worker_sb3(threads: int, updates: int, repeats: int, warmup: int, fill: int, ftz: bool) -> list[float]:
+    logdir = tempfile.mkdtemp(prefix="fedcharge-bench-sb3-")
+    os.environ["SB3_LOGDIR"] = logdir  # SB3 otherwise leaves /tmp/SB3-<date> folders behind
+    try:
+        import gymnasium as gym
+        import numpy as np
+        import torch
+        from stable_baselines3 import SAC
+        from stable_baselines3.common.logger import Logger
+
+        from fedcharge.config import SACConfig
+
+        torch.set_num_threads(threads)
+        if ftz:
+            torch.set_flush_denormal(True)
+        cfg = SACConfig()
+
+        class _Dummy(gym.Env):
+            observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+            action_space = gym.spaces.Box(A_LOW, A_HIGH, (1,), np.float32)
+
+            def reset(self, *, seed=None, options=None):
+                return np.zeros(OBS_DIM, np.float32), {}
+
+            def step(self, action):
+                return np.zeros(OBS_DIM, np.float32), 0.0, False, False, {}
+
+        model = SAC(
+            "MlpPolicy",
+            _Dummy(),
+            learning_rate=cfg.lr_actor,
+            buffer_size=int(cfg.buffer_size),
+            batch_size=cfg.batch_size,
+            tau=cfg.tau,
+            gamma=cfg.gamma,
+            ent_coef=f"auto_{cfg.initial_alpha}",
+            target_entropy="auto",
+            policy_kwargs={"net_arch": {"pi": list(cfg.actor_hidden), "qf": list(cfg.critic_hidden)}},
+            device="cpu",
+            seed=0,
+            verbose=0,
+        )
+        # SB3 has one learning rate for all optimisers; give each its own (SPEC §5) and keep them.
+        for opt, lr in ((model.actor.optimizer, cfg.lr_actor), (model.critic.optimizer, cfg.lr_critic),
+                        (model.ent_coef_optimizer, cfg.lr_alpha)):
+            for g in opt.param_groups:
+                g["lr"] = lr
+        model._update_learning_rate = lambda optimizers: None  # type: ignore[method-assign]
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        d = _fill(fill)
+        rb = model.replay_buffer
+        rb.observations[:fill, 0] = d["obs"]
+        rb.next_observations[:fill, 0] = d["next_obs"]
+        rb.actions[:fill, 0] = d["action"]
+        rb.rewards[:fill, 0] = d["reward"]
+        rb.dones[:fill, 0] = d["terminated"]
+        rb.pos = fill
+        model.train(gradient_steps=warmup, batch_size=cfg.batch_size)
+        rates = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            model.train(gradient_steps=updates, batch_size=cfg.batch_size)
+            rates.append(updates / (time.perf_counter() - t0))
+        return rates
+    finally:
+        shutil.rmtree(logdir, ignore_errors=True)
+
+
+def _run_worker(kind: str, threads: int, args: argparse.Namespace) -> list[float]:
+    cmd = [
+        sys.executable, os.path.abspath(__file__), "--_worker", kind, "--threads", str(threads),
+        "--updates", str(args.updates), "--repeats", str(args.repeats), "--warmup", str(args.warmup),
+        "--fill", str(args.fill),
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        raise RuntimeError(f"worker {kind} failed:\n{res.stderr[-3000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def bench_learner(args: argparse.Namespace) -> dict[str, Any]:
+    """agent-updates/s of SACAgent and SB3 SAC, 1 and 2 threads; prints a table and the ratios."""
+    print(f"== learner: agent-updates/s (batch 128, obs {OBS_DIM}, actor 4x128, critics 3x128; "
+          f"{args.warmup} warm-up, median of {args.repeats} x {args.updates} updates) ==")
+    results: dict[str, Any] = {}
+    for threads in args.threads:
+        row = {}
+        for kind in ("fedcharge", "sb3", "sb3-ftz"):
+            rates = _run_worker(kind, threads, args)
+            row[kind] = statistics.median(rates)
+            print(f"  threads={threads}  {kind:<10} {row[kind]:8.1f} updates/s   "
+                  f"(repeats: {', '.join(f'{r:.0f}' for r in rates)})")
+        print(f"  threads={threads}  ratio fedcharge / SB3 = {row['fedcharge'] / row['sb3']:.2f}x   "
+              f"(vs SB3 with flush-denormal: {row['fedcharge'] / row['sb3-ftz']:.2f}x)")
+        results[f"threads={threads}"] = row
+    return results
+
+
+# =============================================================================== federation part
+# TODO(federation engineer): "Flower overhead per round" — e.g. time R rounds of the federated
+# run with a tiny local budget minus the same local work without Flower; print seconds/round.
+def bench_flower(args: argparse.Namespace) -> dict[str, Any]:
+    print("== flower: overhead per round == (TODO: federation engineer)")
+    return {}
+
+
+# TODO(federation engineer): "end-to-end paper run wall time" — 3 agents x 250 rounds
+# (configs/paper.yaml) through `fedcharge train`; print wall seconds.
+def bench_paper(args: argparse.Namespace) -> dict[str, Any]:
+    print("== paper: end-to-end wall time, 3 agents x 250 rounds == (TODO: federation engineer)")
+    return {}
+
+
+# =============================================================================== main
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--only", choices=["learner", "flower", "paper"], default=None)
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts (learner)")
+    p.add_argument("--updates", type=int, default=500, help="updates per timed repeat (learner)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--warmup", type=int, default=1500,
+                   help="updates before timing (long enough for denormals to appear in Adam's moments)")
+    p.add_argument("--fill", type=int, default=10_000, help="random transitions in the replay buffer")
+    p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    p.add_argument("--_worker", choices=["fedcharge", "sb3", "sb3-ftz"], help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args._worker:
+        t = args.threads[0]
+        if args._worker == "fedcharge":
+            rates = _worker_fedcharge(t, args.updates, args.repeats, args.warmup, args.fill)
+        else:
+            rates = _worker_sb3(t, args.updates, args.repeats, args.warmup, args.fill, ftz=args._worker == "sb3-ftz")
+        print(json.dumps(rates))
+        return
+    out: dict[str, Any] = {}
+    if args.only in (None, "learner"):
+        out["learner"] = bench_learner(args)
+    if args.only in (None, "flower"):
+        out["flower"] = bench_flower(args)
+    if args.only in (None, "paper"):
+        out["paper"] = bench_paper(args)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,334 @@
+"""Controllers that play an evaluation session, one interface for all of them (SPEC §8).
+
+A controller plays one session at a time::
+
+    ctrl.begin(session)                   # once, at arrival
+    a = ctrl.act(obs, ctx)                # each hour k = 0 .. T-1, ctx = StepContext(session, k, soc)
+
+``obs`` is the environment's observation (what a trained policy sees); ``ctx`` holds the
+session, the step index and the SoC at the start of the step. A *causal* controller may
+use only what is known at hour t = t_a + k: the session's fixed data (arrival and
+departure times, t_x, SoC_d, d_2, arrival SoC — the state carries them), the SoC, and
+prices up to and including psi_t (``ctx.known_prices``). Only :class:`OptimalController`
+(``causal = False``) looks at the session's future prices.
+
+Controllers:
+
+* :class:`UncontrolledController` — ``uncontrolled``: charge at a_max from arrival until
+  SoC_d is reached; the last charging step is partial, ``(SoC_d - SoC)/eta``, so SoC stops
+  exactly at SoC_d (no overshoot); nothing is done once SoC >= SoC_d (no discharge).
+* :class:`ThresholdController` — ``threshold``: price psi_t at or below the
+  ``threshold_low_quantile`` of *training* prices: charge at a_max; at or above the
+  ``threshold_high_quantile``: discharge at a_min; else idle. Then a floor keeps the
+  target reachable: after the step the SoC must be at least
+  ``SoC_d - eta * a_max * (hours left after this step)`` (what full-rate charging can
+  still lift to SoC_d by t_d) and, likewise, high enough that full-rate charging can still
+  follow the anxiety curve SoC_x(j) at every later anxious hour j; charging is forced (up
+  to a_max) to meet the floor. Hence a target that is reachable at arrival
+  (SoC_a + eta * a_max * T >= SoC_d) is always met.
+* :class:`MPCController` — ``mpc``: each hour, solve the session LP
+  (:mod:`fedcharge.evaluation.lp`) over the remaining hours from the current SoC, with
+  psi_t known and the prices of hours t+1 .. t_d-1 forecast, and apply the first action.
+  The forecast is the conditional mean of the price model
+  (:meth:`fedcharge.prices.model.PriceModel.conditional_mean`) given the prices up to
+  psi_t only; the model is fitted on the *training hours* of the run's price series
+  (:func:`fit_forecast_model`), so no evaluation price enters its parameters either.
+* :class:`OptimalController` — ``optimal``: the perfect-foresight LP plan of the session
+  (an upper bound: no controller can score more on any session).
+* :class:`PolicyController` — ``policy``: a trained SAC actor's deterministic (mean)
+  action; one policy for all sessions, or one per user type (local-only runs).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Protocol
+
+import numpy as np
+import pandas as pd
+
+from fedcharge.config import Config
+from fedcharge.env.session import Session
+from fedcharge.evaluation.lp import SessionLP, anxiety_targets
+
+REFERENCE_CONTROLLERS = ("uncontrolled", "threshold", "mpc", "optimal")
+
+
+@dataclass(frozen=True)
+class StepContext:
+    """What a controller knows at step k of a session (k = 0 at arrival)."""
+
+    session: Session
+    k: int
+    soc: float
+
+    @property
+    def steps_left(self) -> int:
+        """Actions still to take, this one included (T - k)."""
+        return self.session.duration_h - self.k
+
+    @property
+    def price_now(self) -> float:
+        """psi_t, $/MWh (known at t: it is in the state)."""
+        return float(self.session.session_prices_usd_per_mwh[self.k])
+
+    @property
+    def known_prices(self) -> np.ndarray:
+        """Every price the session carries up to and including psi_t (history first)."""
+        return self.session.prices_usd_per_mwh[: self.session.history_h + self.k + 1]
+
+
+class Controller(Protocol):
+    name: str
+    causal: bool
+
+    def begin(self, session: Session) -> None: ...
+
+    def act(self, obs: np.ndarray, ctx: StepContext) -> float: ...
+
+
+class _Base:
+    name = "base"
+    causal = True
+
+    def __init__(self, config: Config) -> None:
+        b = config.battery
+        self.a_min, self.a_max, self.eta = float(b.a_min), float(b.a_max), float(b.efficiency)
+
+    def begin(self, session: Session) -> None:  # noqa: D401 - default: nothing to prepare
+        return None
+
+
+class UncontrolledController(_Base):
+    """Charge at a_max from arrival until SoC_d, stopping exactly at SoC_d."""
+
+    name = "uncontrolled"
+
+    def act(self, obs: np.ndarray, ctx: StepContext) -> float:
+        need = ctx.session.soc_departure - ctx.soc
+        if need <= 0:
+            return 0.0
+        return min(self.a_max, need / self.eta)
+
+
+class ThresholdController(_Base):
+    """Price-threshold heuristic with a reachability (and anxiety) floor; see the module docstring."""
+
+    name = "threshold"
+
+    def __init__(self, config: Config, low_usd_per_mwh: float, high_usd_per_mwh: float,
+                 respect_anxiety: bool = True) -> None:
+        super().__init__(config)
+        if low_usd_per_mwh > high_usd_per_mwh:
+            raise ValueError(f"threshold low {low_usd_per_mwh} > high {high_usd_per_mwh}")
+        self.low, self.high = float(low_usd_per_mwh), float(high_usd_per_mwh)
+        self.respect_anxiety = respect_anxiety
+
+    @classmethod
+    def from_prices(cls, config: Config, train_prices_usd_per_mwh: np.ndarray, **kw) -> "ThresholdController":
+        """Thresholds at the config's quantiles of the training prices."""
+        ev = config.evaluation
+        p = np.asarray(train_prices_usd_per_mwh, dtype=np.float64)
+        lo, hi = np.quantile(p, [ev.threshold_low_quantile, ev.threshold_high_quantile])
+        return cls(config, float(lo), float(hi), **kw)
+
+    def floor_after_step(self, ctx: StepContext) -> float:
+        """Least SoC allowed at t + 1: every later target must stay reachable at full rate.
+
+        Targets: SoC_d at t_d and (``respect_anxiety``) SoC_x(j) at each anxious hour
+        j > t; from SoC at t + 1, full-rate charging adds at most eta * a_max per hour.
+        """
+        s = ctx.session
+        T, k1 = s.duration_h, ctx.k + 1
+        floor = s.soc_departure - self.eta * self.a_max * (T - k1)
+        if self.respect_anxiety and k1 < T:
+            j = np.arange(k1, T)
+            inside, socx = anxiety_targets(s, j)
+            if inside.any():
+                need = socx[inside] - self.eta * self.a_max * (j[inside] - k1)
+                floor = max(floor, float(need.max()))
+        return floor
+
+    def act(self, obs: np.ndarray, ctx: StepContext) -> float:
+        price = ctx.price_now
+        if price <= self.low:
+            a = self.a_max
+        elif price >= self.high:
+            a = self.a_min
+        else:
+            a = 0.0
+        a = max(a, (self.floor_after_step(ctx) - ctx.soc) / self.eta)
+        return float(min(max(a, self.a_min), self.a_max))
+
+
+# --------------------------------------------------------------------------- forecasts
+def fit_forecast_model(prices) -> Any:
+    """The price model fitted on the training hours of ``prices`` (a PriceData) only.
+
+    :meth:`PriceModel.fit` needs consecutive hours, so evaluation hours are replaced by
+    the training median of their (day type, hour) cell before fitting — they then carry
+    no information (residual ~0, never a spike). Spike start probabilities, diluted by
+    those filler hours, are scaled back by (all hours / training hours).
+    """
+    from fedcharge.prices.model import PriceModel
+
+    s = prices.series
+    x = s.to_numpy(dtype=np.float64).copy()
+    train = np.asarray(prices.is_train, dtype=bool)
+    idx = s.index
+    cell = np.asarray(idx.day_of_week >= 5, dtype=np.int64) * 24 + np.asarray(idx.hour, dtype=np.int64)
+    med = pd.Series(x[train]).groupby(cell[train]).median()
+    overall = float(np.median(x[train]))
+    fill = np.array([med.get(c, overall) for c in cell[~train]])
+    x[~train] = fill
+    model = PriceModel.fit(pd.Series(x, index=idx, name=prices.region or "train"),
+                           label=f"{prices.region or 'prices'} (training hours)")
+    scale = len(x) / max(int(train.sum()), 1)
+    probs = [float(min(p * scale, 1.0)) for p in model.spike_start_prob]
+    return model.model_copy(update={"spike_start_prob": probs})
+
+
+class ModelForecaster:
+    """psi_{t+1} .. psi_{t_d - 1}: ``model.conditional_mean`` given the prices up to psi_t only.
+
+    The session's hours (history + session) are indexed once per session; each step
+    passes the known prefix as history and the remaining hours as the horizon. Sessions
+    without a ``start_time`` (not tied to a date) get a flat forecast: the mean of the
+    known prices of the last 24 h.
+    """
+
+    def __init__(self, model: Any) -> None:
+        self.model = model
+        self._tz = model.timezone
+        self._key = None
+        self._index = None
+
+    def _hours(self, session: Session) -> pd.DatetimeIndex:
+        key = (session.start_time, session.arrival_h, session.departure_h, session.history_h)
+        if key != self._key:
+            t_a = pd.Timestamp(session.start_time)
+            t_a = t_a.tz_localize(self._tz) if t_a.tzinfo is None else t_a.tz_convert(self._tz)
+            self._index = pd.date_range(t_a - pd.Timedelta(hours=session.history_h),
+                                        periods=session.prices_usd_per_mwh.size, freq="h")
+            self._key = key
+        return self._index
+
+    def __call__(self, session: Session, k: int) -> np.ndarray:
+        T, n = session.duration_h, session.history_h
+        horizon = T - k - 1
+        known = session.prices_usd_per_mwh[: n + k + 1]
+        if horizon <= 0:
+            return np.empty(0)
+        if not session.start_time:
+            return np.full(horizon, float(np.mean(known[-24:])))
+        idx = self._hours(session)
+        return np.asarray(self.model.conditional_mean(known, idx[: n + k + 1], idx[n + k + 1 : n + T]),
+                          dtype=np.float64)
+
+
+class MPCController(_Base):
+    """Receding-horizon LP with a causal price forecast; see the module docstring."""
+
+    name = "mpc"
+
+    def __init__(self, config: Config, forecaster: Callable[[Session, int], np.ndarray]) -> None:
+        super().__init__(config)
+        self.forecaster = forecaster
+        self.lp = SessionLP(config)
+        self.solve_time_s = 0.0
+        self.solves = 0
+
+    def act(self, obs: np.ndarray, ctx: StepContext) -> float:
+        future = self.forecaster(ctx.session, ctx.k)
+        prices = np.concatenate([[ctx.price_now], future])
+        sol = self.lp.solve(ctx.session, k0=ctx.k, soc=ctx.soc, prices_usd_per_mwh=prices)
+        self.solve_time_s += sol.solve_time_s
+        self.solves += 1
+        return float(sol.actions[0])
+
+
+class OptimalController(_Base):
+    """Perfect foresight: the session LP's plan (non-causal upper bound)."""
+
+    name = "optimal"
+    causal = False
+
+    def __init__(self, config: Config) -> None:
+        super().__init__(config)
+        self.lp = SessionLP(config)
+        self.plan = None
+        self.solve_time_s = 0.0
+        self.solves = 0
+
+    def begin(self, session: Session) -> None:
+        self.plan = self.lp.solve(session)
+        self.solve_time_s += self.plan.solve_time_s
+        self.solves += 1
+
+    def act(self, obs: np.ndarray, ctx: StepContext) -> float:
+        return float(self.plan.actions[ctx.k])
+
+
+class PolicyController:
+    """A trained actor, deterministic mean action.
+
+    Args:
+        policy: an object with ``act(obs, deterministic=True)`` (e.g. SACAgent), or a
+            mapping user type -> such an object (one policy per type: local-only runs).
+        name: the controller's name in tables (default "policy").
+    """
+
+    causal = True
+
+    def __init__(self, policy: Any | Mapping[str, Any], name: str = "policy") -> None:
+        self.name = name
+        self._policies = policy if isinstance(policy, Mapping) else None
+        self._single = None if isinstance(policy, Mapping) else policy
+        self._current = self._single
+
+    def policy_for(self, user_type: str) -> Any:
+        if self._policies is None:
+            return self._single
+        if user_type not in self._policies:
+            raise KeyError(f"no policy for user type {user_type!r}; have {sorted(self._policies)}")
+        return self._policies[user_type]
+
+    def begin(self, session: Session) -> None:
+        self._current = self.policy_for(session.user_type)
+
+    def act(self, obs: np.ndarray, ctx: StepContext) -> float:
+        a = np.asarray(self._current.act(obs, deterministic=True), dtype=np.float64)
+        return float(a.reshape(-1)[0])
+
+
+class CallableController(_Base):
+    """Wrap ``fn(obs, ctx) -> action`` as a causal controller (tests, quick experiments)."""
+
+    def __init__(self, config: Config, fn: Callable[[np.ndarray, StepContext], float], name: str = "callable") -> None:
+        super().__init__(config)
+        self.fn = fn
+        self.name = name
+
+    def act(self, obs: np.ndarray, ctx: StepContext) -> float:
+        return float(self.fn(obs, ctx))
+
+
+def make_reference_controller(name: str, config: Config, prices=None, forecast_model: Any = None):
+    """One of :data:`REFERENCE_CONTROLLERS`. ``prices`` (PriceData) is needed by
+    ``threshold`` (training quantiles) and ``mpc`` (forecast model fitted on training
+    hours, unless ``forecast_model`` is given)."""
+    if name == "uncontrolled":
+        return UncontrolledController(config)
+    if name == "optimal":
+        return OptimalController(config)
+    if name == "threshold":
+        if prices is None:
+            raise ValueError("the threshold controller needs the price data (training quantiles)")
+        return ThresholdController.from_prices(config, prices.prices_usd_per_mwh[prices.is_train])
+    if name == "mpc":
+        if forecast_model is None:
+            if prices is None:
+                raise ValueError("the mpc controller needs the price data (forecast model)")
+            forecast_model = fit_forecast_model(prices)
+        return MPCController(config, ModelForecaster(forecast_model))
+    raise ValueError(f"unknown controller {name!r}; known: {', '.join(REFERENCE_CONTROLLERS)}, policy")

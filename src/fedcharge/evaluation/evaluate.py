@@ -1,0 +1,394 @@
+"""Score controllers on the run's evaluation sessions (SPEC §8).
+
+Every controller plays every evaluation session through :class:`EVChargingEnv` (the
+environment computes reward, projection and bills; nothing is re-implemented here).
+Per session: reward and its three parts, cost in $ (sum of price x energy, negative =
+net revenue), energy charged and discharged (kWh, energy through the charger as the
+environment bills it), unmet SoC at departure max(SoC_d - SoC_T, 0) and the final SoC.
+
+Summary per controller and user type (plus ``all``: every session pooled): the means,
+and the headline **share of optimal savings captured**
+
+    share = (mean R_ctrl - mean R_uncontrolled) / (mean R_optimal - mean R_uncontrolled)
+
+computed on the *means* of the group. ``uncontrolled`` and ``optimal`` are therefore
+always evaluated. Sessions where the optimum equals uncontrolled (|gap| <= 1e-9, e.g.
+an EV that arrives already above SoC_d in a flat-price hour) are counted in
+``zero_gap_sessions``; a group whose mean gap is ~0 gets ``share = NaN`` (never a
+division by zero).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from fedcharge.config import Config
+from fedcharge.env.ev_env import EVChargingEnv
+from fedcharge.env.session import Session
+from fedcharge.evaluation.controllers import (
+    REFERENCE_CONTROLLERS,
+    PolicyController,
+    StepContext,
+    make_reference_controller,
+)
+
+ZERO_GAP = 1e-9
+METRICS = (
+    "reward",
+    "reward_price",
+    "reward_anxiety",
+    "reward_departure",
+    "cost_usd",
+    "energy_charged_kwh",
+    "energy_discharged_kwh",
+    "unmet_soc",
+    "soc_final",
+)
+SUMMARY_FILE = "evaluation.csv"
+JSON_FILE = "evaluation.json"
+PER_SESSION_FILE = "evaluation_sessions.csv"
+
+
+class _NoSampler:
+    """The evaluation env only plays given sessions."""
+
+    prices = None
+
+    def sample(self, rng):  # pragma: no cover - guard
+        raise RuntimeError("the evaluation environment plays given sessions only")
+
+
+def evaluation_env(cfg: Config, prices) -> EVChargingEnv:
+    """A single EVChargingEnv with the training-set observation scaling of ``prices``."""
+    return EVChargingEnv(
+        cfg,
+        _NoSampler(),
+        price_mean_usd_per_mwh=prices.train_mean_usd_per_mwh,
+        price_std_usd_per_mwh=prices.train_std_usd_per_mwh,
+    )
+
+
+def play_session(controller, env: EVChargingEnv, session: Session, trace: bool = False) -> dict[str, Any]:
+    """Play one session; returns its metrics (and with ``trace`` the hourly steps)."""
+    obs, _ = env.reset(options={"session": session})
+    controller.begin(session)
+    soc = float(session.soc_arrival)
+    out = dict.fromkeys(METRICS, 0.0)
+    steps = []
+    for k in range(session.duration_h):
+        a = controller.act(obs, StepContext(session, k, soc))
+        obs, r, terminated, _, info = env.step(np.array([a], dtype=np.float64))
+        out["reward"] += r
+        out["reward_price"] += info["reward_price"]
+        out["reward_anxiety"] += info["reward_anxiety"]
+        out["reward_departure"] += info["reward_departure"]
+        out["cost_usd"] += info["cost_usd"]
+        e = info["energy_kwh"]
+        if e > 0:
+            out["energy_charged_kwh"] += e
+        else:
+            out["energy_discharged_kwh"] -= e
+        if trace:
+            steps.append(
+                {
+                    "k": k,
+                    "hour": info["hour"],
+                    "soc": soc,
+                    "soc_end": info["soc"],
+                    "action": info["action_applied"],
+                    "price_usd_per_mwh": info["price_usd_per_mwh"],
+                    "energy_kwh": e,
+                    "cost_usd": info["cost_usd"],
+                    "reward": r,
+                }
+            )
+        soc = float(info["soc"])
+    out["soc_final"] = soc
+    out["unmet_soc"] = max(float(session.soc_departure) - soc, 0.0)
+    if trace:
+        out["trace"] = steps
+    return out
+
+
+def run_controller(controller, sessions: Mapping[str, Sequence[Session]], env: EVChargingEnv) -> pd.DataFrame:
+    """One row per session: controller, user_type, session (index), duration_h, METRICS."""
+    rows = []
+    for user_type, ss in sessions.items():
+        for i, s in enumerate(ss):
+            m = play_session(controller, env, s)
+            rows.append({"controller": controller.name, "user_type": user_type, "session": i,
+                         "duration_h": s.duration_h, **m})
+    return pd.DataFrame(rows)
+
+
+def share_of_savings(r: float, r_uncontrolled: float, r_optimal: float, eps: float = ZERO_GAP) -> float:
+    """(R - R_unc) / (R_opt - R_unc); NaN where the optimum does not beat uncontrolled by > eps."""
+    gap = r_optimal - r_uncontrolled
+    if not (abs(gap) > eps):
+        return float("nan")
+    return (r - r_uncontrolled) / gap
+
+
+def summarize(per_session: pd.DataFrame) -> pd.DataFrame:
+    """Means per (controller, user_type) and pooled (``all``), with the share of optimal savings."""
+    df = per_session
+    if not {"uncontrolled", "optimal"} <= set(df["controller"]):
+        raise ValueError("summarize needs the uncontrolled and optimal controllers in the results")
+    pooled = df.assign(user_type="all")
+    both = pd.concat([df, pooled], ignore_index=True)
+    g = both.groupby(["controller", "user_type"], sort=False)
+    summary = g[list(METRICS)].mean().reset_index()
+    summary.insert(2, "sessions", g.size().to_numpy())
+    # zero-gap sessions (optimum == uncontrolled) per user type
+    key = ["user_type", "session"]
+    unc = df[df.controller == "uncontrolled"].set_index(key)["reward"]
+    opt = df[df.controller == "optimal"].set_index(key)["reward"]
+    gap = (opt - unc).reset_index(name="gap")
+    zero = gap.assign(zero=gap["gap"].abs() <= ZERO_GAP)
+    zero_by = zero.groupby("user_type")["zero"].sum().to_dict()
+    zero_by["all"] = int(zero["zero"].sum())
+    means = summary.set_index(["controller", "user_type"])["reward"]
+    shares = []
+    for _, row in summary.iterrows():
+        ut = row["user_type"]
+        shares.append(share_of_savings(row["reward"], means[("uncontrolled", ut)], means[("optimal", ut)]))
+    summary["share_of_optimal_savings"] = shares
+    summary["zero_gap_sessions"] = [int(zero_by.get(ut, 0)) for ut in summary["user_type"]]
+    return summary
+
+
+@dataclass
+class EvaluationResult:
+    summary: pd.DataFrame
+    per_session: pd.DataFrame
+    seconds: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    def share(self, controller: str, user_type: str) -> float:
+        row = self.summary[(self.summary.controller == controller) & (self.summary.user_type == user_type)]
+        return float(row["share_of_optimal_savings"].iloc[0])
+
+    def mean_share_over_types(self, controller: str) -> float:
+        s = self.summary[(self.summary.controller == controller) & (self.summary.user_type != "all")]
+        return float(s["share_of_optimal_savings"].mean())
+
+    def to_json(self) -> dict[str, Any]:
+        def clean(v):
+            if isinstance(v, float) and not math.isfinite(v):
+                return None
+            if isinstance(v, (np.floating,)):
+                return clean(float(v))
+            if isinstance(v, (np.integer,)):
+                return int(v)
+            return v
+
+        rows = [{k: clean(v) for k, v in r.items()} for r in self.summary.to_dict(orient="records")]
+        controllers = list(dict.fromkeys(self.summary["controller"]))
+        return {
+            "controllers": controllers,
+            "user_types": [u for u in dict.fromkeys(self.summary["user_type"]) if u != "all"],
+            "summary": rows,
+            "share_mean_over_types": {c: clean(self.mean_share_over_types(c)) for c in controllers},
+            "seconds": self.seconds,
+            "notes": self.notes,
+        }
+
+
+def evaluate_controllers(
+    cfg: Config,
+    prices,
+    sessions: Mapping[str, Sequence[Session]],
+    controllers: Sequence[Any],
+) -> EvaluationResult:
+    """Play every controller on every session; ``uncontrolled`` and ``optimal`` are added if missing."""
+    env = evaluation_env(cfg, prices)
+    ctrls = list(controllers)
+    names = [c.name for c in ctrls]
+    if len(set(names)) != len(names):
+        raise ValueError(f"controller names must be unique, got {names}")
+    for needed in ("optimal", "uncontrolled"):
+        if needed not in names:
+            ctrls.insert(0, make_reference_controller(needed, cfg, prices))
+    order = {n: i for i, n in enumerate(["uncontrolled", "threshold", "mpc", "optimal"])}
+    ctrls.sort(key=lambda c: order.get(c.name, 10))
+    frames, seconds = [], {}
+    for c in ctrls:
+        t0 = time.perf_counter()
+        frames.append(run_controller(c, sessions, env))
+        seconds[c.name] = time.perf_counter() - t0
+    per_session = pd.concat(frames, ignore_index=True)
+    result = EvaluationResult(summarize(per_session), per_session, seconds)
+    # sanity: the perfect-foresight optimum bounds every controller on every session
+    key = ["user_type", "session"]
+    opt = per_session[per_session.controller == "optimal"].set_index(key)["reward"]
+    for c in ctrls:
+        if c.name == "optimal":
+            continue
+        r = per_session[per_session.controller == c.name].set_index(key)["reward"]
+        worst = float((r - opt).max())
+        if worst > 1e-6:  # pragma: no cover - would be a bug in the LP or the environment
+            result.notes.append(f"WARNING: {c.name} beats the optimum by {worst:.3g} on some session")
+    n = sum(len(v) for v in sessions.values())
+    for c in ctrls:
+        if getattr(c, "solves", 0):
+            result.notes.append(
+                f"{c.name}: {c.solves} LP solves, {1e3 * c.solve_time_s / c.solves:.3f} ms per solve (HiGHS)"
+            )
+    result.notes.append(f"{n} sessions ({', '.join(f'{k}: {len(v)}' for k, v in sessions.items())})")
+    return result
+
+
+# --------------------------------------------------------------------------- runs
+def load_run_prices(cfg: Config):
+    """The run's price data (``fedcharge.prices.load_prices``)."""
+    from fedcharge.prices import load_prices  # provided by the prices package
+
+    return load_prices(cfg.prices)
+
+
+def run_info(run_dir: Path) -> dict[str, Any] | None:
+    p = Path(run_dir) / "run.json"
+    if not p.is_file():
+        return None
+    return json.loads(p.read_text())
+
+
+def has_trained_policy(run_dir: Path) -> bool:
+    ck = Path(run_dir) / "checkpoints"
+    return ck.is_dir() and any(ck.glob("*_latest.npz"))
+
+
+def load_run_policy(run_dir: Path, cfg: Config, name: str = "policy") -> PolicyController:
+    """The trained controller of a run: the global model (federated, centralized), or each
+    agent's own model for its user type (local-only runs, or where no global model exists)."""
+    from fedcharge.federation.checkpoint import load_policy
+
+    run_dir = Path(run_dir)
+    info = run_info(run_dir) or {}
+    mode = info.get("mode", cfg.federation.mode)
+    agents = info.get("agents", cfg.federation.agents)
+    agents = [a if isinstance(a, str) else a.get("user_type", a.get("name")) for a in agents]
+    global_ck = run_dir / "checkpoints" / "global_latest.npz"
+    if mode != "local" and global_ck.is_file():
+        return PolicyController(load_policy(run_dir, which="global"), name=name)
+    per_type: dict[str, Any] = {}
+    for i, ut in enumerate(agents):
+        if ut not in per_type and (run_dir / "checkpoints" / f"agent_{i}_latest.npz").is_file():
+            per_type[ut] = load_policy(run_dir, which=i)
+    if not per_type:
+        raise FileNotFoundError(f"{run_dir}: no checkpoints (checkpoints/global_latest.npz or agent_<i>_latest.npz)")
+    return PolicyController(per_type, name=name)
+
+
+def build_controllers(names: Sequence[str], cfg: Config, prices, run_dir: Path | None) -> list[Any]:
+    out = []
+    for n in names:
+        if n == "policy":
+            if run_dir is None or not has_trained_policy(run_dir):
+                raise FileNotFoundError(
+                    f"controller 'policy' needs a trained run (checkpoints/ in {run_dir}); "
+                    f"train with `fedcharge train --out DIR` or pick from {', '.join(REFERENCE_CONTROLLERS)}"
+                )
+            out.append(load_run_policy(run_dir, cfg))
+        else:
+            out.append(make_reference_controller(n, cfg, prices))
+    return out
+
+
+def default_controllers(run_dir: Path | None) -> list[str]:
+    names = list(REFERENCE_CONTROLLERS)
+    if run_dir is not None and has_trained_policy(run_dir):
+        names.append("policy")
+    return names
+
+
+def evaluate_run(
+    run_dir: Path,
+    cfg: Config,
+    controllers: Sequence[str] | None = None,
+    prices=None,
+    write: bool = True,
+) -> EvaluationResult:
+    """Evaluate ``controllers`` (default: the reference ones, plus ``policy`` if the run has
+    checkpoints) on the run's evaluation sessions; write evaluation.csv/.json (and the
+    per-session CSV) into ``run_dir``."""
+    from fedcharge.evaluation.sessions import evaluation_sessions
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if prices is None:
+        prices = load_run_prices(cfg)
+    names = list(controllers) if controllers else default_controllers(run_dir)
+    sessions = evaluation_sessions(cfg, prices, run_dir)
+    ctrls = build_controllers(names, cfg, prices, run_dir)
+    result = evaluate_controllers(cfg, prices, sessions, ctrls)
+    if write:
+        write_result(result, run_dir)
+    return result
+
+
+def write_result(result: EvaluationResult, run_dir: Path) -> list[Path]:
+    run_dir = Path(run_dir)
+    paths = [run_dir / SUMMARY_FILE, run_dir / JSON_FILE, run_dir / PER_SESSION_FILE]
+    result.summary.to_csv(paths[0], index=False, float_format="%.6g")
+    paths[1].write_text(json.dumps(result.to_json(), indent=2))
+    result.per_session.to_csv(paths[2], index=False, float_format="%.8g")
+    return paths
+
+
+def print_table(result: EvaluationResult, console=None, title: str = "Evaluation") -> None:
+    """Rich table of the summary."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console()
+    if not console.is_terminal and console.width < 140:  # pipes/CI: do not squeeze the table
+        console = Console(width=140)
+    t = Table(title=title)
+    cols = [
+        ("controller", "controller", None),
+        ("user_type", "user type", None),
+        ("sessions", "n", "{:d}"),
+        ("reward", "reward", "{:.2f}"),
+        ("reward_price", "price", "{:.2f}"),
+        ("reward_anxiety", "anxiety", "{:.2f}"),
+        ("reward_departure", "depart.", "{:.2f}"),
+        ("cost_usd", "cost $", "{:.3f}"),
+        ("energy_charged_kwh", "kWh in", "{:.1f}"),
+        ("energy_discharged_kwh", "kWh out", "{:.1f}"),
+        ("unmet_soc", "unmet SoC", "{:.4f}"),
+        ("share_of_optimal_savings", "share of opt. savings", "{:.3f}"),
+    ]
+    for _, label, _ in cols:
+        t.add_column(label, justify="left" if label in ("controller", "user type") else "right")
+    sm = result.summary
+    types = [u for u in dict.fromkeys(sm["user_type"]) if u != "all"] + ["all"]
+    for i, ut in enumerate(types):
+        if i:
+            t.add_section()
+        for _, row in sm[sm.user_type == ut].iterrows():
+            cells = []
+            for key, _, fmt in cols:
+                v = row[key]
+                if fmt is None:
+                    cells.append(str(v))
+                elif isinstance(v, float) and not math.isfinite(v):
+                    cells.append("n/a")
+                else:
+                    cells.append(fmt.format(int(v) if fmt == "{:d}" else v))
+            style = "bold" if row["controller"] not in REFERENCE_CONTROLLERS else None
+            t.add_row(*cells, style=style)
+    console.print(t)
+    zero = result.summary.drop_duplicates("user_type")[["user_type", "zero_gap_sessions"]]
+    z = {r.user_type: int(r.zero_gap_sessions) for r in zero.itertuples()}
+    console.print(f"sessions where optimal == uncontrolled (share undefined for them alone): {z}")
+    for n in result.notes:
+        console.print(f"[dim]{n}[/]")

@@ -1,0 +1,291 @@
+"""The perfect-foresight optimum of one session: a linear program solved with HiGHS.
+
+The LP maximises exactly the reward of :class:`fedcharge.env.EVChargingEnv` over the
+steps ``k0 .. T-1`` of a session (``k0 = 0``: the whole session), starting from SoC
+``s`` at step ``k0``, with the prices ``psi_j`` of those steps (the real ones for the
+optimum; a forecast for MPC)::
+
+    max  sum_j -sigma_p * psi_j * scale * a_j  -  sigma_x * sum_{j in A} u_j  -  sigma_d * v
+    s.t. s_{j+1} = s_j + eta * a_j                 (j = 0 .. m-1, s_0 = s fixed)
+         a_min <= a_j <= a_max,   0 <= s_j <= 1
+         u_j >= SoC_x(k0 + j) - s_j,  u_j >= 0     (j in A: steps with t >= t_x, j >= 1)
+         v   >= SoC_d - s_m,          v   >= 0
+
+with ``m = T - k0`` and ``SoC_x`` computed exactly as the environment does. The
+anxiety penalty of step ``k0`` itself depends only on the fixed ``s`` and is a
+constant of the objective. Every LP-feasible action is left untouched by the
+environment's projection (it keeps SoC in [0, 1] by construction), and every action
+sequence the environment can play is LP-feasible after projection, so
+
+* replaying :attr:`LPSolution.actions` through the environment gives
+  :attr:`LPSolution.objective` (to solver precision, ~1e-9), and
+* no controller — causal or not — can score more on the session than the optimum.
+
+HiGHS is called through ``highspy`` (one ``Highs`` object reused across solves);
+``scipy.optimize.linprog(method="highs")`` is the fallback where highspy is missing.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from fedcharge.config import Config
+from fedcharge.env.session import Session
+
+try:  # pragma: no cover - the import itself
+    import highspy
+
+    _HAVE_HIGHSPY = True
+except ImportError:  # pragma: no cover
+    highspy = None
+    _HAVE_HIGHSPY = False
+
+
+_BANNER_SHOWN = False
+
+
+def _new_highs():
+    """A silent ``highspy.Highs``: the first one made in a process prints HiGHS's banner to
+    the C-level stdout, which would land in the middle of the CLI's tables."""
+    global _BANNER_SHOWN
+    if _BANNER_SHOWN:
+        return highspy.Highs()
+    import os
+    import sys
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            h = highspy.Highs()
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        _BANNER_SHOWN = True
+    return h
+
+
+@dataclass(frozen=True)
+class LPSolution:
+    """Optimal plan of steps ``k0 .. T-1``.
+
+    Attributes:
+        actions: (m,) a_j, fraction of capacity (applied as is by the environment).
+        soc: (m + 1,) SoC at the start of each step and at departure (``soc[0]`` = s).
+        objective: the LP's optimal value as HiGHS reports it, as a reward (price +
+            anxiety + departure of those steps, including the constant anxiety term of
+            step ``k0``).
+        reward_price, reward_anxiety, reward_departure: the three parts recomputed
+            from ``actions`` with the environment's arithmetic; their sum equals
+            ``objective`` to solver precision.
+        solve_time_s: wall time of the HiGHS call.
+    """
+
+    actions: np.ndarray
+    soc: np.ndarray
+    objective: float
+    reward_price: float
+    reward_anxiety: float
+    reward_departure: float
+    solve_time_s: float
+
+
+def anxiety_targets(session: Session, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(inside, SoC_x) at arrival-relative steps ``k``, as :class:`EVChargingEnv` computes them."""
+    s = session
+    k = np.asarray(steps, dtype=np.int64)
+    inside = s.arrival_h + k >= s.anxious_h
+    socx = np.array(
+        [s.soc_departure * math.expm1(-s.d2 * int(kk) / s.duration_h) / math.expm1(-s.d2) for kk in k],
+        dtype=np.float64,
+    )
+    return inside, np.where(inside, socx, 0.0)
+
+
+class SessionLP:
+    """Builds and solves the session LP; reuse one instance for many solves (MPC)."""
+
+    def __init__(self, config: Config | None = None, backend: str | None = None) -> None:
+        cfg = config if config is not None else Config()
+        b, r = cfg.battery, cfg.reward
+        self.a_min, self.a_max, self.eta = float(b.a_min), float(b.a_max), float(b.efficiency)
+        self.sigma_p, self.sigma_x, self.sigma_d = float(r.sigma_p), float(r.sigma_x), float(r.sigma_d)
+        self.price_scale = float(r.price_scale)
+        if backend is None:
+            backend = "highspy" if _HAVE_HIGHSPY else "scipy"
+        if backend not in ("highspy", "scipy"):
+            raise ValueError(f"backend must be 'highspy' or 'scipy', got {backend!r}")
+        if backend == "highspy" and not _HAVE_HIGHSPY:
+            raise ImportError("highspy is not installed; use backend='scipy'")
+        self.backend = backend
+        self._h = None
+        if backend == "highspy":
+            self._h = _new_highs()
+            self._h.setOptionValue("output_flag", False)
+            self._h.setOptionValue("solver", "simplex")
+            self._h.setOptionValue("primal_feasibility_tolerance", 1e-10)
+            self._h.setOptionValue("dual_feasibility_tolerance", 1e-10)
+
+    # ------------------------------------------------------------------ model
+    def _build(self, session: Session, k0: int, soc: float, prices: np.ndarray):
+        """Sparse LP in 'minimise c.x, row_lo <= A x <= row_hi, lo <= x <= hi' form."""
+        T = session.duration_h
+        m = T - k0
+        eta = self.eta
+        inside, socx = anxiety_targets(session, np.arange(k0, T))
+        anx_j = [j for j in range(1, m) if inside[j]]
+        n_a, n_s, n_u = m, m, len(anx_j)
+        ia = 0  # a_j -> ia + j
+        is_ = m  # s_{j+1} -> is_ + j   (j = 0..m-1)
+        iu = 2 * m
+        iv = 2 * m + n_u
+        n = iv + 1
+        c = np.zeros(n)
+        c[ia : ia + m] = self.sigma_p * self.price_scale * prices
+        c[iu : iu + n_u] = self.sigma_x
+        c[iv] = self.sigma_d
+        lo = np.concatenate([np.full(n_a, self.a_min), np.zeros(n_s), np.zeros(n_u), [0.0]])
+        hi = np.concatenate([np.full(n_a, self.a_max), np.ones(n_s), np.full(n_u, np.inf), [np.inf]])
+        rows, cols, vals, rlo, rhi = [], [], [], [], []
+        r = 0
+        # dynamics: s_{j+1} - s_j - eta a_j = 0 (s_0 = soc constant)
+        for j in range(m):
+            rows += [r, r]
+            cols += [is_ + j, ia + j]
+            vals += [1.0, -eta]
+            rhs = soc if j == 0 else 0.0
+            if j > 0:
+                rows.append(r)
+                cols.append(is_ + j - 1)
+                vals.append(-1.0)
+            rlo.append(rhs)
+            rhi.append(rhs)
+            r += 1
+        # anxiety epigraph: u_j + s_j >= SoC_x(k0 + j)   (s_j is variable is_ + j - 1)
+        for q, j in enumerate(anx_j):
+            rows += [r, r]
+            cols += [iu + q, is_ + j - 1]
+            vals += [1.0, 1.0]
+            rlo.append(float(socx[j]))
+            rhi.append(np.inf)
+            r += 1
+        # departure epigraph: v + s_m >= SoC_d
+        rows += [r, r]
+        cols += [iv, is_ + m - 1]
+        vals += [1.0, 1.0]
+        rlo.append(float(session.soc_departure))
+        rhi.append(np.inf)
+        r += 1
+        const = -self.sigma_x * max(float(socx[0]) - soc, 0.0) if inside[0] else 0.0
+        return c, lo, hi, np.array(rows), np.array(cols), np.array(vals), np.array(rlo), np.array(rhi), const
+
+    # ------------------------------------------------------------------ solve
+    def solve(
+        self,
+        session: Session,
+        k0: int = 0,
+        soc: float | None = None,
+        prices_usd_per_mwh: np.ndarray | None = None,
+    ) -> LPSolution:
+        """Optimal plan of steps ``k0 .. T-1`` from SoC ``soc`` (default: the session's arrival SoC).
+
+        ``prices_usd_per_mwh``: the m = T - k0 prices of those steps (default: the
+        session's real prices, i.e. perfect foresight).
+        """
+        T = session.duration_h
+        if not (0 <= k0 < T):
+            raise ValueError(f"k0={k0} outside the session's steps 0..{T - 1}")
+        soc = float(session.soc_arrival if soc is None else soc)
+        if not (0.0 <= soc <= 1.0):
+            raise ValueError(f"soc={soc} outside [0, 1]")
+        if prices_usd_per_mwh is None:
+            prices = session.session_prices_usd_per_mwh[k0:]
+        else:
+            prices = np.asarray(prices_usd_per_mwh, dtype=np.float64)
+        m = T - k0
+        if prices.shape != (m,):
+            raise ValueError(f"need {m} prices for steps {k0}..{T - 1}, got shape {prices.shape}")
+        c, lo, hi, rows, cols, vals, rlo, rhi, const = self._build(session, k0, soc, prices)
+        t0 = time.perf_counter()
+        solver = self._solve_highspy if self.backend == "highspy" else self._solve_scipy
+        x, min_value = solver(c, lo, hi, rows, cols, vals, rlo, rhi)
+        dt = time.perf_counter() - t0
+        a = np.clip(x[:m], self.a_min, self.a_max) + 0.0  # + 0.0: no negative zeros
+        return self._evaluate_plan(session, k0, soc, prices, a, dt, const - min_value)
+
+    def _evaluate_plan(self, session, k0, soc, prices, a, dt, objective) -> LPSolution:
+        """Reward of plan ``a`` with the environment's own arithmetic (and projection)."""
+        m = a.size
+        eta = self.eta
+        inside, socx = anxiety_targets(session, np.arange(k0, k0 + m))
+        s = np.empty(m + 1)
+        s[0] = soc
+        applied = np.empty(m)
+        rp = rx = 0.0
+        for j in range(m):
+            aj = min(max(float(a[j]), -s[j] / eta), (1.0 - s[j]) / eta)
+            applied[j] = aj
+            rp += -self.sigma_p * (float(prices[j]) * self.price_scale) * aj
+            if inside[j]:
+                rx += -self.sigma_x * max(float(socx[j]) - s[j], 0.0)
+            s[j + 1] = min(max(s[j] + eta * aj, 0.0), 1.0)
+        rd = -self.sigma_d * max(float(session.soc_departure) - s[m], 0.0)
+        return LPSolution(applied, s, float(objective), rp, rx, rd, dt)
+
+    def _solve_highspy(self, c, lo, hi, rows, cols, vals, rlo, rhi) -> tuple[np.ndarray, float]:
+        h = self._h
+        n, nr = c.size, rlo.size
+        order = np.lexsort((rows, cols))
+        rows, cols, vals = rows[order], cols[order], vals[order]
+        start = np.searchsorted(cols, np.arange(n + 1)).astype(np.int32)
+        inf = highspy.kHighsInf
+        lp = highspy.HighsLp()
+        lp.num_col_ = n
+        lp.num_row_ = nr
+        lp.col_cost_ = c
+        lp.col_lower_ = lo
+        lp.col_upper_ = np.where(np.isinf(hi), inf, hi)
+        lp.row_lower_ = rlo
+        lp.row_upper_ = np.where(np.isinf(rhi), inf, rhi)
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+        lp.a_matrix_.start_ = start
+        lp.a_matrix_.index_ = rows.astype(np.int32)
+        lp.a_matrix_.value_ = vals
+        h.clearModel()
+        h.passModel(lp)
+        h.run()
+        status = h.getModelStatus()
+        if status != highspy.HighsModelStatus.kOptimal:
+            raise RuntimeError(f"HiGHS did not solve the session LP: {h.modelStatusToString(status)}")
+        return np.asarray(h.getSolution().col_value, dtype=np.float64), float(h.getInfo().objective_function_value)
+
+    @staticmethod
+    def _solve_scipy(c, lo, hi, rows, cols, vals, rlo, rhi) -> tuple[np.ndarray, float]:
+        from scipy.optimize import linprog
+        from scipy.sparse import coo_matrix
+
+        A = coo_matrix((vals, (rows, cols)), shape=(rlo.size, c.size)).tocsr()
+        eq = rlo == rhi
+        ge = ~eq
+        res = linprog(
+            c,
+            A_ub=-A[ge] if ge.any() else None,
+            b_ub=-rlo[ge] if ge.any() else None,
+            A_eq=A[eq],
+            b_eq=rlo[eq],
+            bounds=list(zip(lo, [None if np.isinf(v) else v for v in hi])),
+            method="highs",
+        )
+        if res.status != 0:
+            raise RuntimeError(f"HiGHS (scipy) did not solve the session LP: {res.message}")
+        return np.asarray(res.x, dtype=np.float64), float(res.fun)
+
+
+def solve_session(session: Session, config: Config | None = None) -> LPSolution:
+    """Perfect-foresight optimum of a whole session (convenience wrapper)."""
+    return SessionLP(config).solve(session)

@@ -1,0 +1,329 @@
+"""Embedded runtime of ``fedcharge train``: Flower's simulation runtime on this machine.
+
+Nothing to start by hand, offline, no packages installed at run time, no telemetry, and every
+process it starts ended when it returns (also on Ctrl-C or an error):
+
+* ``runtime="simulation"`` (default): :func:`flwr.simulation.run_simulation` in this process; the
+  ServerApp runs in a thread of this process, the ClientApps in Ray actors of a private Ray
+  instance (temp dir under a fresh ``/tmp/fcray-*``, removed afterwards) that ``run_simulation``
+  shuts down itself; a ``finally`` calls ``ray.shutdown()`` again in case it was interrupted.
+* ``runtime="superlink"``: Flower's supported CLI path — a private ``flower-superlink --simulation``
+  on free loopback ports with ``FLWR_HOME`` inside the run's temp dir, then ``flwr run . <fed>
+  --stream``; the SuperLink (and the SuperExec / simulation / Ray processes under it) run in their
+  own process group, which is killed at exit.
+
+Progress: a thread polls ``DIR/rounds.csv`` (appended by the ServerApp every round) and drives a
+rich progress bar with ETA and the latest mean training reward of the agents.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from fedcharge.config import Config
+from fedcharge.federation.checkpoint import read_run_info
+from fedcharge.federation.task import FederationError, RunSettings, num_agents
+
+QUIET_ENV = {
+    "FLWR_TELEMETRY_ENABLED": "0",
+    "FLWR_DISABLE_UPDATE_CHECK": "1",
+    "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1",
+    "RAY_DEDUP_LOGS": "0",
+    "RAY_USAGE_STATS_ENABLED": "0",
+    "RAY_ENABLE_UV_RUN_RUNTIME_ENV": "0",
+    "TOKENIZERS_PARALLELISM": "false",
+}
+
+PROJECT_ROOT = Path(__file__).resolve().parents[3]
+
+
+def apply_quiet_env() -> None:
+    for k, v in QUIET_ENV.items():
+        os.environ.setdefault(k, v)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# ----------------------------------------------------------------------------- progress
+def _read_rounds(out_dir: Path) -> list[dict[str, str]]:
+    p = out_dir / "rounds.csv"
+    if not p.is_file():
+        return []
+    with p.open(newline="") as f:
+        return [r for r in csv.DictReader(f) if r.get("round")]
+
+
+class _Progress:
+    """Polls rounds.csv; rich bar over rounds with ETA and the latest mean reward."""
+
+    def __init__(self, out_dir: Path, start: int, total: int, enabled: bool, console=None) -> None:
+        self.out_dir, self.start, self.total = out_dir, start, total
+        self.enabled = enabled
+        self.console = console
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> "_Progress":
+        if self.enabled:
+            self._thread = threading.Thread(target=self._run, daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+    def _run(self) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
+            TimeRemainingColumn
+
+        cols = [TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.fields[info]}")]
+        with Progress(*cols, console=self.console, transient=False, refresh_per_second=4) as prog:
+            task = prog.add_task("rounds", total=self.total, completed=self.start, info="starting Flower...")
+            while True:
+                stop = self._stop.wait(0.3)
+                rows = _read_rounds(self.out_dir)
+                if rows:
+                    last = rows[-1]
+                    done = int(last["round"])
+                    mr = float(last["mean_reward"]) if last["mean_reward"] not in ("", "nan") else math.nan
+                    info = f"mean reward {mr:8.2f}"
+                    if int(last["failed"] or 0):
+                        info += f"  [yellow]{last['failed']} failed[/]"
+                    prog.update(task, completed=done, info=info)
+                if stop:
+                    break
+
+
+# ----------------------------------------------------------------------------- runtimes
+def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path) -> None:
+    import logging
+
+    from flwr.simulation import run_simulation
+
+    from fedcharge.federation.client_app import app as client_app
+    from fedcharge.federation.server_app import make_server_app
+
+    ray_tmp = tmp / "ray"
+    ray_tmp.mkdir()
+    backend_config = {
+        "client_resources": {"num_cpus": cfg.federation.client_num_cpus, "num_gpus": 0.0},
+        "init_args": {
+            "_temp_dir": str(ray_tmp),
+            "num_cpus": os.cpu_count() or 1,
+            "num_gpus": 0,
+            "include_dashboard": False,
+            "logging_level": logging.ERROR,
+            "log_to_driver": True,
+        },
+    }
+    try:
+        run_simulation(
+            server_app=make_server_app(settings),
+            client_app=client_app,
+            num_supernodes=n_nodes,
+            backend_name="ray",
+            backend_config=backend_config,
+        )
+    finally:
+        try:
+            import ray
+
+            if ray.is_initialized():
+                ray.shutdown()
+        except Exception:  # pragma: no cover
+            pass
+
+
+def descendants(pid: int) -> list[int]:
+    """All descendant process ids of ``pid`` (from /proc; children first-level first)."""
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        children.setdefault(ppid, []).append(int(d.name))
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        for c in children.get(p, []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # pragma: no cover
+        return True
+    try:  # a zombie is dead for our purposes
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def kill_tree(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """End ``proc``, its process group and every descendant (SuperExec, simulation, Ray detach
+    into their own sessions): SIGTERM, wait up to ``timeout``, then SIGKILL what is left."""
+    pids = [proc.pid] + descendants(proc.pid)
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, sig)
+        for p in pids:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(p, sig)
+        deadline = time.monotonic() + (timeout if sig == signal.SIGTERM else 5.0)
+        while time.monotonic() < deadline:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=0.1)
+            if not any(_alive(p) for p in pids):
+                return
+            pids += [c for p in list(pids) for c in descendants(p) if c not in pids]
+
+
+def _wait_port(port: int, proc: subprocess.Popen, timeout: float, log: Path) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise FederationError(f"flower-superlink exited with code {proc.returncode}; see {log}")
+        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return
+        time.sleep(0.1)
+    raise FederationError(f"flower-superlink did not open port {port} within {timeout:.0f}s; see {log}")
+
+
+def _bin(name: str) -> str:
+    cand = Path(sys.executable).with_name(name)
+    return str(cand) if cand.exists() else name
+
+
+def _run_superlink(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, app_dir: Path) -> None:
+    """``flwr run`` against a private local SuperLink (simulation mode) that we start and stop."""
+    home = tmp / "flwr-home"
+    home.mkdir()
+    env = dict(os.environ)
+    env.update(QUIET_ENV)
+    env["FLWR_HOME"] = str(home)
+    env["TMPDIR"] = str(tmp)
+    # the SuperLink spawns flower-superexec / flwr-simulation by name
+    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    http = free_port()  # Flower 1.42: Control, Fleet and Runtime APIs share this HTTP port
+    log_path = Path(settings.out_dir) / "superlink.log"
+    link_log = log_path.open("w")
+    link = subprocess.Popen(
+        [_bin("flower-superlink"), "--insecure", "--simulation", "--isolation", "subprocess",
+         "--host", "127.0.0.1", "--port", str(http),
+         "--disable-runtime-dependency-installation",
+         "--database", str(tmp / "state.db")],
+        env=env, stdout=link_log, stderr=subprocess.STDOUT, start_new_session=True, cwd=tmp,
+    )
+    try:
+        _wait_port(http, link, 60.0, log_path)
+        (home / "config.toml").write_text(
+            "[superlink]\ndefault = \"fedcharge\"\n\n[superlink.fedcharge]\n"
+            f"address = \"127.0.0.1:{http}\"\ninsecure = true\n"
+        )
+        # the simulation config's CPU counts are integers: one logical CPU per ClientApp and as
+        # many logical CPUs as nodes, so all agents train concurrently (as with 0.6 in-process)
+        fed_conf = f"num-supernodes={n_nodes} client-resources-num-cpus=1 init-args-num-cpus={n_nodes}"
+        rc = settings.to_run_config()
+        rc_args = " ".join(f"{k}={_toml(v)}" for k, v in rc.items())
+        cmd = [_bin("flwr"), "run", str(app_dir), "fedcharge", "--stream", "--run-config", rc_args,
+               "--federation-config", fed_conf]
+        with (Path(settings.out_dir) / "flwr-run.log").open("w") as f:
+            res = subprocess.run(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, cwd=app_dir)
+        if res.returncode != 0:
+            raise FederationError(f"`flwr run` exited with code {res.returncode}; see {settings.out_dir}/flwr-run.log")
+    finally:
+        kill_tree(link)
+        link_log.close()
+
+
+def _toml(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def train(
+    cfg: Config,
+    out_dir: str | os.PathLike[str],
+    *,
+    resume: bool = False,
+    runtime: str = "simulation",
+    progress: bool = True,
+    console=None,
+    state_store: str = "file",
+    fail_spec: str = "",
+    app_dir: str | os.PathLike[str] | None = None,
+) -> dict[str, Any]:
+    """Train ``cfg`` (mode, agents, rounds from ``cfg.federation``) into ``out_dir``; returns run.json.
+
+    ``resume``: continue the run in ``out_dir`` from its last completed round (its config.yaml is
+    used; ``cfg.federation.num_rounds`` may extend it). Raises :class:`FederationError` if the run
+    failed (e.g. every client failed in a round).
+    """
+    apply_quiet_env()
+    out = Path(out_dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "config.yaml"
+    if resume:
+        info = read_run_info(out)
+        if not info or not cfg_path.is_file():
+            raise FederationError(f"--resume: {out} has no run.json/config.yaml of an earlier run")
+    cfg_path.write_text(cfg.to_yaml())
+    settings = RunSettings(config_path=str(cfg_path), out_dir=str(out), num_rounds=cfg.federation.num_rounds,
+                           mode=cfg.federation.mode, resume=resume, state_store=state_store, fail_spec=fail_spec)
+    start = int(read_run_info(out).get("rounds_completed", 0)) if resume else 0
+    if not resume:
+        for name in ("rounds.csv", "metrics.csv", "eval_metrics.csv", "run.json"):
+            (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / "state", ignore_errors=True)
+    n_nodes = num_agents(cfg)
+    tmp = Path(tempfile.mkdtemp(prefix="fcray-"))  # short: Ray's socket paths must stay < 108 chars
+    t0 = time.time()
+    try:
+        with _Progress(out, start, cfg.federation.num_rounds, progress, console):
+            if runtime == "simulation":
+                _run_simulation(settings, n_nodes, cfg, tmp)
+            elif runtime == "superlink":
+                _run_superlink(settings, n_nodes, cfg, tmp, Path(app_dir) if app_dir else PROJECT_ROOT)
+            else:
+                raise ValueError(f"runtime must be 'simulation' or 'superlink', got {runtime!r}")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    info = read_run_info(out)
+    info["runtime_wall_s"] = time.time() - t0
+    status = info.get("status")
+    if status != "completed":
+        err = info.get("error") or f"the run ended with status {status!r} (see the log above)"
+        raise FederationError(err)
+    return info

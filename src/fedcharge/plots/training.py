@@ -1,0 +1,95 @@
+"""Paper Fig. 5: training reward of each agent and the global average, with price and anxiety parts.
+
+Reads ``DIR/metrics.csv`` of a ``fedcharge train`` run (one row per agent per round). One panel
+per agent (up to three in the paper's 2×2 grid; more agents make the grid larger) and one for the
+global average over agents; each shows the episode reward, its price part and its anxiety part
+(thin: per round; thick: moving average).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+PARTS = (("reward", "reward", "tab:blue"), ("reward_price", "price part", "tab:green"),
+         ("reward_anxiety", "anxiety part", "tab:red"))
+
+
+def read_training_metrics(run_dir: str | os.PathLike[str]) -> dict[str, dict[str, np.ndarray]]:
+    """{panel label: {"round": (R,), "reward": (R,), ...}} — per agent, plus "global average"."""
+    path = Path(run_dir) / "metrics.csv"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: not a `fedcharge train` run directory")
+    with path.open(newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r.get("status", "ok") == "ok" and r.get("reward") not in (None, "")]
+    if not rows:
+        raise ValueError(f"{path} has no completed rounds yet")
+    per: dict[str, dict[int, dict[str, float]]] = {}
+    for r in rows:
+        label = f"agent {r['agent']} ({r['user_type']})"
+        per.setdefault(label, {})[int(r["round"])] = {k: float(r[k]) for k, _, _ in PARTS}
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for label in sorted(per, key=lambda s: int(s.split()[1])):
+        rounds = sorted(per[label])
+        out[label] = {"round": np.array(rounds)} | {
+            k: np.array([per[label][i][k] for i in rounds]) for k, _, _ in PARTS
+        }
+    all_rounds = sorted({int(r["round"]) for r in rows})
+    glob = {"round": np.array(all_rounds)}
+    for k, _, _ in PARTS:
+        glob[k] = np.array([np.mean([float(r[k]) for r in rows if int(r["round"]) == i]) for i in all_rounds])
+    out["global average"] = glob
+    return out
+
+
+def _smooth(y: np.ndarray, w: int) -> np.ndarray:
+    if w <= 1 or len(y) < 2:
+        return y
+    w = min(w, len(y))
+    c = np.cumsum(np.insert(y, 0, 0.0))
+    head = c[1:w] / np.arange(1, w)
+    return np.concatenate([head, (c[w:] - c[:-w]) / w])
+
+
+def plot_training_curves(run_dir: str | os.PathLike[str], out: str | os.PathLike[str] | None = None,
+                         window: int | None = None) -> Path:
+    """Write the Fig. 5 PNG (default ``run_dir/training.png``) and return its path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    data = read_training_metrics(run_dir)
+    n = len(data)
+    ncols = 2
+    nrows = max(2, math.ceil(n / ncols))
+    fig, axes = plt.subplots(nrows, ncols, figsize=(11, 3.6 * nrows), sharex=True, squeeze=False)
+    n_rounds = max(len(d["round"]) for d in data.values())
+    w = window if window is not None else max(1, n_rounds // 25)
+    for ax, (label, d) in zip(axes.flat, data.items()):
+        for key, name, color in PARTS:
+            ax.plot(d["round"], d[key], color=color, alpha=0.25, lw=0.8)
+            ax.plot(d["round"], _smooth(d[key], w), color=color, lw=1.8, label=name)
+        ax.axhline(0.0, color="0.6", lw=0.6)
+        ax.set_title(label)
+        ax.set_ylabel("episode reward")
+        ax.grid(alpha=0.3)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    for ax in axes[-1]:
+        ax.set_xlabel("training episode (federated round)")
+    axes.flat[0].legend(loc="lower right", fontsize=8)
+    fig.suptitle(f"Training reward per agent and global average ({Path(run_dir).name}; "
+                 f"thick: moving average over {w})", fontsize=11)
+    fig.tight_layout()
+    path = Path(out) if out is not None else Path(run_dir) / "training.png"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,211 @@
+"""``fedcharge report DIR``: one self-contained HTML page of a run (images base64-embedded).
+
+Sections: the run (run.json), the resolved config (YAML), training curves (paper Fig. 5,
+:func:`fedcharge.plots.training.plot_training_curves`, when DIR has metrics.csv), trip
+distributions (Fig. 3, :func:`fedcharge.plots.trips.plot_trip_distributions`), the
+evaluation table (DIR/evaluation.csv) and the one-week simulation (Fig. 6, DIR/week/).
+
+With ``compute=True`` (the default) a missing evaluation or week simulation is computed
+first (``fedcharge evaluate`` / ``simulate-week`` with their defaults); with
+``compute=False`` the page says which command would fill the gap.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime
+import html
+import json
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from fedcharge.config import Config
+
+CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1250px;margin:2em auto;
+     padding:0 1em;color:#222;line-height:1.45}
+h1{font-size:1.6em;margin-bottom:.2em} h2{margin-top:1.8em;border-bottom:1px solid #ddd;padding-bottom:.2em}
+table{border-collapse:collapse;font-size:.86em;margin:.6em 0}
+th,td{border:1px solid #ccc;padding:3px 7px;text-align:right} th{background:#f3f3f3}
+td:first-child,td:nth-child(2){text-align:left}
+tr.sep td{border-top:2px solid #888}
+img{max-width:100%;border:1px solid #eee;margin:.4em 0}
+pre{background:#f7f7f7;padding:.8em;overflow:auto;font-size:.8em;max-height:32em}
+.note{color:#666;font-size:.9em} .headline{font-size:1.05em;background:#eef6ee;padding:.6em;border-radius:4px}
+"""
+
+SUMMARY_COLUMNS = [
+    ("controller", "controller", "{}"),
+    ("user_type", "user type", "{}"),
+    ("sessions", "n", "{:.0f}"),
+    ("reward", "reward", "{:.2f}"),
+    ("reward_price", "price part", "{:.2f}"),
+    ("reward_anxiety", "anxiety part", "{:.2f}"),
+    ("reward_departure", "departure part", "{:.2f}"),
+    ("cost_usd", "cost $", "{:.3f}"),
+    ("energy_charged_kwh", "kWh in", "{:.1f}"),
+    ("energy_discharged_kwh", "kWh out", "{:.1f}"),
+    ("unmet_soc", "unmet SoC", "{:.4f}"),
+    ("share_of_optimal_savings", "share of optimal savings", "{:.3f}"),
+]
+
+
+def _img(path: Path, alt: str) -> str:
+    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
+
+
+def _fmt(v: Any, fmt: str) -> str:
+    if v is None or (isinstance(v, float) and v != v):
+        return "n/a"
+    try:
+        return fmt.format(v)
+    except (ValueError, TypeError):
+        return html.escape(str(v))
+
+
+def summary_table_html(summary: pd.DataFrame) -> str:
+    head = "".join(f"<th>{html.escape(label)}</th>" for _, label, _ in SUMMARY_COLUMNS)
+    rows = []
+    types = [u for u in dict.fromkeys(summary["user_type"]) if u != "all"] + ["all"]
+    for ut in types:
+        first = True
+        for _, r in summary[summary.user_type == ut].iterrows():
+            cls = ' class="sep"' if first and rows else ""
+            first = False
+            cells = "".join(f"<td>{_fmt(r.get(key), fmt)}</td>" for key, _, fmt in SUMMARY_COLUMNS)
+            rows.append(f"<tr{cls}>{cells}</tr>")
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(rows)}</tbody></table>"
+
+
+def _headline(summary: pd.DataFrame) -> str:
+    learned = [c for c in dict.fromkeys(summary["controller"]) if c not in ("uncontrolled", "optimal")]
+    parts = []
+    for c in learned:
+        s = summary[(summary.controller == c) & (summary.user_type != "all")]
+        per = ", ".join(f"{r.user_type} {_fmt(r.share_of_optimal_savings, '{:.2f}')}" for r in s.itertuples())
+        parts.append(f"<b>{html.escape(c)}</b>: {per} (mean {_fmt(s.share_of_optimal_savings.mean(), '{:.2f}')})")
+    if not parts:
+        return ""
+    return ('<p class="headline">Share of the optimal savings captured, '
+            "(R − R<sub>uncontrolled</sub>) / (R<sub>optimal</sub> − R<sub>uncontrolled</sub>) on evaluation "
+            "days:<br>" + "<br>".join(parts) + "</p>")
+
+
+def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: bool = True,
+                 console=None) -> Path:
+    """Write ``out`` (default ``run_dir/report.html``) and return its path."""
+    run_dir = Path(run_dir)
+    out = Path(out) if out is not None else run_dir / "report.html"
+    notes: list[str] = []
+    sections: list[str] = []
+    info = {}
+    if (run_dir / "run.json").is_file():
+        try:
+            info = json.loads((run_dir / "run.json").read_text())
+        except json.JSONDecodeError:
+            info = {}
+
+    # -- run + config
+    keys = ("mode", "agents", "rounds_completed", "status", "runtime_wall_s")
+    run_rows = "".join(
+        f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(info[k]))}</td></tr>" for k in keys if k in info
+    )
+    sections.append("<h2>Run</h2>" + (f"<table>{run_rows}</table>" if run_rows else
+                                      '<p class="note">No run.json: not a training run (reference controllers only).</p>'))
+    sections.append(f"<h2>Configuration</h2><pre>{html.escape(cfg.to_yaml())}</pre>")
+
+    with tempfile.TemporaryDirectory(prefix="fcreport-") as tmp:
+        tmp = Path(tmp)
+        # -- training curves (Fig. 5)
+        body = ""
+        if (run_dir / "metrics.csv").is_file():
+            try:
+                from fedcharge.plots.training import plot_training_curves
+
+                body = _img(plot_training_curves(run_dir, tmp / "training.png"), "training curves")
+            except (ImportError, FileNotFoundError, ValueError, KeyError) as exc:
+                body = f'<p class="note">training curves unavailable: {html.escape(str(exc))}</p>'
+        else:
+            body = '<p class="note">No metrics.csv (train with <code>fedcharge train --out DIR</code>).</p>'
+        sections.append("<h2>Training (Fig. 5)</h2>" + body)
+
+        # -- trips (Fig. 3)
+        from fedcharge.plots.trips import plot_trip_distributions
+
+        sections.append("<h2>Trip distributions (Fig. 3)</h2>"
+                        + _img(plot_trip_distributions(cfg, tmp / "trips.png"), "trip distributions"))
+
+    # -- evaluation
+    eval_csv = run_dir / "evaluation.csv"
+    if not eval_csv.is_file() and compute:
+        from fedcharge.evaluation.evaluate import evaluate_run
+
+        if console is not None:
+            console.print("report: no evaluation.csv, evaluating first ...")
+        evaluate_run(run_dir, cfg)
+    if eval_csv.is_file():
+        summary = pd.read_csv(eval_csv)
+        extra = ""
+        if (run_dir / "evaluation.json").is_file():
+            ej = json.loads((run_dir / "evaluation.json").read_text())
+            extra = "".join(f'<p class="note">{html.escape(n)}</p>' for n in ej.get("notes", []))
+        zero = summary.drop_duplicates("user_type")[["user_type", "zero_gap_sessions"]]
+        zero_txt = ", ".join(f"{r.user_type}: {r.zero_gap_sessions}" for r in zero.itertuples())
+        sections.append(
+            "<h2>Evaluation (evaluation days, fixed sessions)</h2>" + _headline(summary)
+            + summary_table_html(summary)
+            + f'<p class="note">Rewards are per session (mean); cost $ = Σ price × energy (negative: net '
+              f"revenue). Sessions where optimal == uncontrolled: {html.escape(zero_txt)}.</p>" + extra
+        )
+    else:
+        sections.append('<h2>Evaluation</h2><p class="note">Not evaluated yet: <code>fedcharge evaluate DIR</code>.</p>')
+
+    # -- week
+    week = run_dir / "week"
+    if not (week / "week.png").is_file() and compute:
+        from fedcharge.evaluation.evaluate import build_controllers, has_trained_policy, load_run_prices
+        from fedcharge.evaluation.week import simulate_week, write_week
+
+        if console is not None:
+            console.print("report: no week simulation, simulating first ...")
+        main = "policy" if has_trained_policy(run_dir) else "mpc"
+        prices = load_run_prices(cfg)
+        names = list(dict.fromkeys([main, "uncontrolled", "optimal"]))
+        res = simulate_week(cfg, prices, build_controllers(names, cfg, prices, run_dir))
+        write_week(res, week, cfg.battery.capacity_kwh, main_controller=main)
+    if (week / "week.png").is_file():
+        body = _img(week / "week.png", "one week")
+        if (week / "costs.csv").is_file():
+            costs = pd.read_csv(week / "costs.csv")
+            t = costs.pivot_table(index=["ev", "user_type"], columns="controller", values="cost_usd", sort=False)
+            head = "".join(f"<th>{html.escape(str(c))} $</th>" for c in t.columns)
+            rows = "".join(
+                f"<tr><td>EV {ev + 1}</td><td>{html.escape(ut)}</td>"
+                + "".join(f"<td>{v:.2f}</td>" for v in r.to_numpy()) + "</tr>"
+                for (ev, ut), r in t.iterrows()
+            )
+            body = (f"<table><thead><tr><th>EV</th><th>user type</th>{head}</tr></thead><tbody>{rows}</tbody>"
+                    "</table><p class=\"note\">Week cost per EV ($, negative = net revenue).</p>" + body)
+        for p in sorted(week.glob("ev*_*.png")):
+            body += _img(p, p.stem)
+        sections.append("<h2>One week on evaluation prices (Fig. 6)</h2>" + body)
+    else:
+        sections.append('<h2>One week</h2><p class="note">Not simulated yet: <code>fedcharge simulate-week DIR</code>.</p>')
+
+    now = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
+    title = f"fedcharge report: {run_dir.name}"
+    page = (
+        f"<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>"
+        f"<style>{CSS}</style></head><body><h1>{html.escape(title)}</h1>"
+        f'<p class="note">{html.escape(str(run_dir.resolve()))} — generated {now}</p>'
+        + "".join(sections)
+        + "".join(f'<p class="note">{html.escape(n)}</p>' for n in notes)
+        + "</body></html>"
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(page, encoding="utf-8")
+    return out

@@ -1,0 +1,98 @@
+"""`fedcharge evaluate` / `simulate-week` on folders without training and on (stand-in) trained runs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from fedcharge.cli import app
+from fedcharge.config import Config
+
+runner = CliRunner()
+
+
+def small_config(sessions: int = 4, mode: str = "federated") -> Config:
+    cfg = Config()
+    cfg.evaluation.sessions_per_type = sessions
+    cfg.federation.mode = mode
+    cfg.sac.actor_hidden = [16, 16]
+    cfg.sac.critic_hidden = [16, 16]
+    return cfg
+
+
+def fake_run(tmp_path, mode: str = "federated", sessions: int = 4):
+    """A run directory as `fedcharge train` leaves it, with randomly initialised weights."""
+    from fedcharge.federation.checkpoint import save_weights
+    from fedcharge.federation.task import new_agent
+
+    run = tmp_path / f"run_{mode}"
+    run.mkdir()
+    cfg = small_config(sessions, mode)
+    (run / "config.yaml").write_text(cfg.to_yaml())
+    agents = cfg.federation.agents
+    (run / "run.json").write_text(json.dumps({"mode": mode, "agents": agents, "status": "completed"}))
+    for i in range(len(agents)):
+        save_weights(run / "checkpoints" / f"agent_{i}_latest.npz", new_agent(cfg, seed=i).get_weights())
+    save_weights(run / "checkpoints" / "global_latest.npz", new_agent(cfg, seed=99).get_weights())
+    return run, cfg
+
+
+def test_evaluate_without_training_with_config(tmp_path):
+    cfg_path = tmp_path / "c.yaml"
+    cfg_path.write_text(yaml.safe_dump({"evaluation": {"sessions_per_type": 3}}))
+    out = tmp_path / "ref"
+    r = runner.invoke(app, ["evaluate", str(out), "--config", str(cfg_path),
+                            "--controllers", "uncontrolled,threshold,optimal"])
+    assert r.exit_code == 0, r.output
+    assert "share of opt. savings" in r.output
+    s = pd.read_csv(out / "evaluation.csv")
+    assert set(s.controller) == {"uncontrolled", "threshold", "optimal"}
+    assert (s.sessions[s.user_type != "all"] == 3).all()
+    assert (out / "eval_sessions.json").is_file()
+
+
+def test_evaluate_errors_exit_2(tmp_path):
+    r = runner.invoke(app, ["evaluate", str(tmp_path / "x"), "--controllers", "policy"])
+    assert r.exit_code == 2 and "trained run" in r.output
+    r = runner.invoke(app, ["evaluate", str(tmp_path / "y"), "--controllers", "nonsense"])
+    assert r.exit_code == 2 and "unknown controller" in r.output
+
+
+@pytest.mark.parametrize("mode", ["federated", "local"])
+def test_evaluate_trained_run_includes_policy(tmp_path, mode):
+    run, cfg = fake_run(tmp_path, mode)
+    r = runner.invoke(app, ["evaluate", str(run), "--controllers", "uncontrolled,optimal,policy"])
+    assert r.exit_code == 0, r.output
+    per = pd.read_csv(run / "evaluation_sessions.csv")
+    ps = per.pivot_table(index=["user_type", "session"], columns="controller", values="reward")
+    assert (ps["optimal"] - ps["policy"] >= -1e-7).all()
+    data = json.loads((run / "evaluation.json").read_text())
+    assert "policy" in data["controllers"]
+
+
+def test_local_run_uses_each_agents_own_policy(tmp_path):
+    from fedcharge.evaluation.evaluate import load_run_policy
+
+    run, cfg = fake_run(tmp_path, "local")
+    ctrl = load_run_policy(run, cfg)
+    w0 = ctrl.policy_for("standard").get_weights()["actor.mu.bias"]
+    w2 = ctrl.policy_for("overtime").get_weights()["actor.mu.bias"]
+    assert not np.array_equal(w0, w2)
+    run_f, cfg_f = fake_run(tmp_path, "federated")
+    g = load_run_policy(run_f, cfg_f)
+    assert g.policy_for("standard") is g.policy_for("early")
+
+
+def test_simulate_week_cli_on_trained_run(tmp_path):
+    run, _ = fake_run(tmp_path, "federated")
+    r = runner.invoke(app, ["simulate-week", str(run)])
+    assert r.exit_code == 0, r.output
+    costs = pd.read_csv(run / "week" / "costs.csv")
+    assert set(costs.controller) == {"policy", "uncontrolled", "optimal"}
+    assert (run / "week" / "week.png").is_file() and (run / "week" / "trace.csv").is_file()
+    assert "2017-01-23" in r.output

@@ -1,0 +1,425 @@
+"""Tests of the SAC learner (fedcharge.learner, SPEC §5, issue 3 section 1).
+
+Most tests use a tiny gymnasium env of their own (:class:`ToyEnv`) or synthetic transitions;
+the last one trains on a real :class:`fedcharge.env.EVChargingEnv` session with a cheap night
+and an expensive evening.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from fedcharge.config import SACConfig
+from fedcharge.learner import (
+    Actor,
+    QNetwork,
+    ReplayBuffer,
+    SACAgent,
+    TwinQNetwork,
+    run_episodes,
+    set_num_threads,
+    train_round,
+)
+from fedcharge.learner.networks import squashed_gaussian_log_prob
+
+D = 6
+LOW, HIGH = -0.2, 0.2
+
+
+class ToyEnv(gym.Env):
+    """Episodes of 5 steps; obs (D,) random; reward = -1000 (a - 0.1)^2 split into two 'parts'."""
+
+    def __init__(self, length: int = 5) -> None:
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (D,), np.float32)
+        self.action_space = gym.spaces.Box(np.float32(LOW), np.float32(HIGH), (1,), np.float32)
+        self.length = length
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.k = 0
+        return self.np_random.normal(size=D).astype(np.float32), {}
+
+    def step(self, action):
+        a = float(np.asarray(action).reshape(()))
+        assert LOW <= a <= HIGH
+        self.k += 1
+        r_price = -1000.0 * (a - 0.1) ** 2
+        r_dep = -1.0 if self.k == self.length else 0.0
+        obs = self.np_random.normal(size=D).astype(np.float32)
+        info = {"reward_price": r_price, "reward_anxiety": 0.0, "reward_departure": r_dep, "action_applied": a}
+        return obs, r_price + r_dep, self.k == self.length, False, info
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: small networks are fastest (and least disturbed by other jobs) so."""
+    prev = set_num_threads(1)
+    yield
+    set_num_threads(prev)
+
+
+def synthetic(n: int, seed: int = 0, d: int = D) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {
+        "obs": rng.normal(size=(n, d)).astype(np.float32),
+        "action": rng.uniform(LOW, HIGH, size=(n, 1)).astype(np.float32),
+        "reward": rng.normal(size=n).astype(np.float32),
+        "next_obs": rng.normal(size=(n, d)).astype(np.float32),
+        "terminated": (rng.random(n) < 0.2).astype(np.float32),
+    }
+
+
+def filled_agent(seed: int = 0, n: int = 512, cfg: SACConfig | None = None, data_seed: int = 0) -> SACAgent:
+    agent = SACAgent(D, LOW, HIGH, cfg or SACConfig(), seed=seed)
+    t = synthetic(n, data_seed)
+    agent.buffer.add_batch(t["obs"], t["action"], t["reward"], t["next_obs"], t["terminated"])
+    return agent
+
+
+def all_state_tensors(agent: SACAgent) -> dict[str, np.ndarray]:
+    """Every learnable/learned number: weights, targets, alpha, optimiser moments."""
+    out = {k: v for k, v in agent.get_weights().items()}
+    for n, p in agent.critic_target.named_parameters():
+        out[f"target.{n}"] = p.detach().numpy().copy()
+    out["log_alpha"] = agent.log_alpha.detach().numpy().copy()
+    for name, opt in (("a", agent.actor_opt), ("c", agent.critic_opt), ("t", agent.alpha_opt)):
+        for i, st in enumerate(opt.state.values()):
+            out[f"{name}{i}.m"] = st["exp_avg"].numpy().copy()
+            out[f"{name}{i}.v"] = st["exp_avg_sq"].numpy().copy()
+    return out
+
+
+def assert_same(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+# ----------------------------------------------------------------------------- buffer
+def test_buffer_ring_sample_and_state_roundtrip():
+    buf = ReplayBuffer(obs_dim=3, capacity=5, seed=1)
+    for i in range(3):
+        buf.add(np.full(3, i), [i / 10], float(i), np.full(3, i + 0.5), i == 2)
+    assert len(buf) == 3
+    sd = buf.state_dict()
+    assert sd["obs"].shape == (3, 3) and sd["reward"].shape == (3,)  # only the filled part
+    # batch wraps the ring: 3 + 4 = 7 > 5 -> the oldest two are overwritten
+    buf.add_batch(np.arange(12).reshape(4, 3) + 100, np.zeros((4, 1)), np.arange(4) + 10.0, np.zeros((4, 3)), np.ones(4))
+    assert len(buf) == 5
+    sd = buf.state_dict()
+    np.testing.assert_array_equal(sd["reward"], [12.0, 13.0, 2.0, 10.0, 11.0])  # storage order
+    assert sd["pos"] == 2
+    np.testing.assert_array_equal(np.roll(sd["reward"], -sd["pos"]), [2.0, 10.0, 11.0, 12.0, 13.0])  # oldest first
+    np.testing.assert_array_equal(sd["terminated"], [1, 1, 1, 1, 1])
+    b = buf.sample(64)
+    assert b["obs"].shape == (64, 3) and b["action"].shape == (64, 1) and b["reward"].shape == (64, 1)
+    assert b["next_obs"].shape == (64, 3) and b["terminated"].shape == (64, 1)
+    assert all(t.dtype == torch.float32 for t in b.values())
+    assert set(b["reward"].flatten().tolist()) <= {2.0, 10.0, 11.0, 12.0, 13.0}
+    # rows stay consistent: obs of reward 10 is [100, 101, 102]
+    rows = b["reward"][:, 0] == 10.0
+    if rows.any():
+        np.testing.assert_array_equal(b["obs"][rows][0].numpy(), [100, 101, 102])
+    other = ReplayBuffer(obs_dim=3, capacity=5, seed=99)
+    other.load_state_dict(buf.state_dict())
+    assert len(other) == 5
+    other.add(np.zeros(3), [0.0], 99.0, np.zeros(3), False)  # overwrites the oldest (reward 2)
+    buf.add(np.zeros(3), [0.0], 99.0, np.zeros(3), False)
+    np.testing.assert_array_equal(np.roll(other.state_dict()["reward"], -3), [10.0, 11.0, 12.0, 13.0, 99.0])
+    np.testing.assert_array_equal(other.sample(32)["obs"].numpy(), buf.sample(32)["obs"].numpy())
+    with pytest.raises(ValueError):
+        ReplayBuffer(obs_dim=4, capacity=5, seed=0).load_state_dict(sd)
+
+
+# ----------------------------------------------------------------------------- networks
+def test_actions_within_bounds_including_extreme_obs():
+    for low, high in ((LOW, HIGH), (-0.05, 0.3)):
+        agent = SACAgent(D, low, high, SACConfig(), seed=3)
+        with torch.no_grad():  # make the policy extreme: huge mean, huge std
+            agent.actor.mu.bias.fill_(1e3)
+            agent.actor.log_std.bias.fill_(50.0)
+        obs = np.concatenate([
+            np.zeros((1, D)), np.full((1, D), 1e30), np.full((1, D), -1e30),
+            np.random.default_rng(0).normal(scale=1e4, size=(500, D)),
+        ]).astype(np.float32)
+        for det in (False, True):
+            a = agent.act(obs, deterministic=det)
+            assert a.shape == (obs.shape[0], 1) and a.dtype == np.float32
+            assert np.all(np.isfinite(a)) and a.min() >= np.float32(low) and a.max() <= np.float32(high)
+        one = agent.act(obs[1])
+        assert one.shape == (1,) and low <= one[0] <= high
+
+
+def test_log_prob_correction_matches_closed_form_and_integrates_to_one():
+    torch.manual_seed(0)
+    low, high = -0.05, 0.3
+    actor = Actor(D, low, high).double()
+    obs = torch.randn(256, D, dtype=torch.float64)
+    noise = torch.randn(256, 1, dtype=torch.float64).clamp(-2.5, 2.5)
+    action, log_prob = actor.action_log_prob(obs, noise)
+    _, log_prob_norm = actor(obs, noise)  # what SAC uses: density of the normalised action in (-1, 1)
+    torch.testing.assert_close(log_prob_norm - math.log((high - low) / 2), log_prob)
+    mu, log_std = actor.dist_params(obs)
+    scale, bias = (high - low) / 2, (high + low) / 2
+    y = (action - bias) / scale
+    u = torch.atanh(y)
+    # change of variables a = scale * tanh(u) + bias: p_a(a) = N(u; mu, std) / (scale * (1 - y^2))
+    expected = torch.distributions.Normal(mu, log_std.exp()).log_prob(u) - torch.log(scale * (1 - y.square()))
+    torch.testing.assert_close(log_prob, expected, rtol=0, atol=1e-6)
+    # numerically: the density over [low, high] integrates to 1
+    for m, s in ((0.0, 0.0), (1.0, -0.7), (-0.3, 0.2)):  # little mass beyond |u| > 6
+        a = torch.linspace(low, high, 200_001, dtype=torch.float64)[1:-1].unsqueeze(1)
+        uu = torch.atanh((a - bias) / scale)
+        lp = squashed_gaussian_log_prob(uu, torch.full_like(uu, m), torch.full_like(uu, s), scale)
+        integral = torch.trapezoid(lp.exp().squeeze(1), a.squeeze(1)).item()
+        assert integral == pytest.approx(1.0, abs=2e-3), (m, s, integral)
+
+
+def test_twin_critic_is_two_independent_qnetworks():
+    """Member k of the stacked critic equals a plain QNetwork, in values and in gradients."""
+    torch.manual_seed(0)
+    twin = TwinQNetwork(D)
+    q = [QNetwork(D), QNetwork(D)]
+    for k in (0, 1):
+        q[k].load_state_dict({n: t.clone() for n, t in twin.member_state(k).items()})
+    obs, act, y = torch.randn(64, D), torch.rand(64, 1) * 0.4 - 0.2, torch.randn(64, 1)
+    out = twin(obs, act)
+    assert out.shape == (2, 64, 1)
+    for k in (0, 1):
+        torch.testing.assert_close(out[k], q[k](obs, act), rtol=1e-5, atol=1e-6)
+    (out - y).square().mean(dim=(1, 2)).sum().backward()
+    for k in (0, 1):
+        ((q[k](obs, act) - y) ** 2).mean().backward()
+        for li in range(4):
+            w = getattr(twin, f"w{li}").grad[k]
+            torch.testing.assert_close(w.t(), q[k].net[2 * li].weight.grad, rtol=1e-4, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- federation weights
+def test_get_weights_keys_shapes_and_set_weights_leaves_local_state():
+    agent = filled_agent(seed=0)
+    agent.update(20)
+    w = agent.get_weights()
+    prefixes = {k.split(".", 1)[0] for k in w}
+    assert prefixes == {"actor", "critic1", "critic2"}
+    assert all(isinstance(v, np.ndarray) and v.dtype == np.float32 for v in w.values())
+    assert w["critic1.net.0.weight"].shape == (128, D + 1) and w["critic2.net.6.weight"].shape == (1, 128)
+    assert w["actor.trunk.0.weight"].shape == (128, D) and w["actor.mu.weight"].shape == (1, 128)
+    assert sum(k.startswith("actor.trunk.") and k.endswith(".weight") for k in w) == 4
+    assert sum(k.startswith("critic1.") and k.endswith(".weight") for k in w) == 4
+    # copies, not views
+    w["actor.mu.bias"][:] = 123.0
+    assert agent.get_weights()["actor.mu.bias"][0] != 123.0
+
+    # the exported critic1 is exactly what agent.critic1 computes
+    q = QNetwork(D)
+    q.load_state_dict({k[len("critic1."):]: torch.from_numpy(v) for k, v in w.items() if k.startswith("critic1.")})
+    obs, act = torch.randn(8, D), torch.zeros(8, 1)
+    torch.testing.assert_close(q(obs, act), agent.critic1(obs, act), rtol=1e-5, atol=1e-6)
+
+    other = filled_agent(seed=7)
+    other.update(20)
+    before = all_state_tensors(other)
+    src = agent.get_weights()
+    other.set_weights(src)
+    after = all_state_tensors(other)
+    for k in after:
+        if k.startswith(("actor.", "critic1.", "critic2.")):
+            np.testing.assert_array_equal(after[k], src[k], err_msg=k)
+        else:  # targets, log_alpha, optimiser moments: untouched
+            np.testing.assert_array_equal(after[k], before[k], err_msg=k)
+    obs_np = np.random.default_rng(1).normal(size=(10, D)).astype(np.float32)
+    np.testing.assert_array_equal(other.act(obs_np, True), agent.act(obs_np, True))
+    other.sync_targets()
+    for k in (0, 1):
+        for n, t in other.critic_target.member_state(k).items():
+            np.testing.assert_array_equal(t.numpy(), src[f"critic{k + 1}.{n}"])
+    other.set_weights(src)  # set_weights itself never touches the (now synced) targets: still equal
+
+    bad = dict(src)
+    bad["critic2.net.2.weight"] = np.zeros((128, 127), np.float32)
+    with pytest.raises(ValueError, match="shape"):
+        other.set_weights(bad)
+    np.testing.assert_array_equal(other.get_weights()["critic2.net.2.weight"], src["critic2.net.2.weight"])
+    missing = {k: v for k, v in src.items() if k != "actor.log_std.bias"}
+    with pytest.raises(ValueError, match="missing"):
+        other.set_weights(missing)
+    with pytest.raises(ValueError, match="unexpected"):
+        other.set_weights({**src, "critic1_target.net.0.weight": src["critic1.net.0.weight"]})
+
+
+# ----------------------------------------------------------------------------- determinism, persistence
+def test_seeded_training_is_deterministic():
+    a, b, c = filled_agent(seed=5), filled_agent(seed=5), filled_agent(seed=6)
+    for agent in (a, b, c):
+        agent.update(150)
+    assert_same(all_state_tensors(a), all_state_tensors(b))
+    np.testing.assert_array_equal(a.act(np.ones(D, np.float32)), b.act(np.ones(D, np.float32)))
+    assert not np.array_equal(a.get_weights()["actor.mu.weight"], c.get_weights()["actor.mu.weight"])
+
+
+def test_run_and_train_round_deterministic_in_env():
+    out = []
+    for _ in range(2):
+        agent = SACAgent(D, LOW, HIGH, SACConfig(learning_starts=10, batch_size=16), seed=2)
+        env = ToyEnv()
+        rng = np.random.default_rng(11)
+        rounds = [train_round(agent, env, 3, rng) for _ in range(3)]
+        out.append((rounds, all_state_tensors(agent)))
+    assert out[0][0] == out[1][0]
+    assert_same(out[0][1], out[1][1])
+
+
+def test_save_load_roundtrip_acts_and_continues_identically(tmp_path):
+    agent = filled_agent(seed=4, n=300)
+    agent.update(40)
+    agent.act(np.zeros(D, np.float32))  # advance the noise generator
+    path = tmp_path / "agent.pt"
+    agent.save(path)
+    loaded = SACAgent.load(path)
+    assert len(loaded.buffer) == 300 and loaded.num_updates == 40
+    assert loaded.cfg == agent.cfg and loaded.seed == agent.seed
+    assert_same(all_state_tensors(agent), all_state_tensors(loaded))
+    obs = np.random.default_rng(3).normal(size=(16, D)).astype(np.float32)
+    np.testing.assert_array_equal(agent.act(obs), loaded.act(obs))  # stochastic: same RNG state
+    np.testing.assert_array_equal(agent.act(obs, True), loaded.act(obs, True))
+    la, lb = agent.update(30), loaded.update(30)
+    assert la == lb
+    assert_same(all_state_tensors(agent), all_state_tensors(loaded))
+    # state_dict holds the buffer's filled part only, not its capacity
+    sd = agent.state_dict()
+    assert sd["buffer"]["obs"].shape == (300, D)
+
+
+# ----------------------------------------------------------------------------- learning
+def test_update_is_noop_before_learning_starts():
+    cfg = SACConfig(batch_size=64, learning_starts=200)
+    agent = filled_agent(n=150, cfg=cfg)
+    before = agent.get_weights()
+    assert agent.update(10) == {}
+    assert agent.num_updates == 0
+    assert_same(before, agent.get_weights())
+
+
+def test_critic_loss_falls_on_fixed_batch():
+    cfg = SACConfig(batch_size=128, buffer_size=128)
+    agent = filled_agent(n=128, cfg=cfg, seed=1)  # the buffer is exactly one fixed batch
+    first = agent.update(5)["critic_loss"]
+    for _ in range(4):
+        last = agent.update(50)["critic_loss"]
+    assert last < 0.3 * first, (first, last)
+
+    # all transitions terminal: the target is y = r exactly, a plain regression that must fit
+    t = synthetic(128, seed=3)
+    t["terminated"][:] = 1.0
+    agent = SACAgent(D, LOW, HIGH, cfg, seed=1)
+    agent.buffer.add_batch(t["obs"], t["action"], t["reward"], t["next_obs"], t["terminated"])
+    obs, act = torch.from_numpy(t["obs"]), torch.from_numpy(t["action"])
+    rew = torch.from_numpy(t["reward"]).unsqueeze(1)
+
+    def mse() -> float:
+        with torch.no_grad():
+            return float((agent.critic(obs, act) - rew).square().mean())
+
+    start = mse()
+    agent.update(200)
+    assert mse() < 0.1 * start, (start, mse())
+
+
+@pytest.mark.parametrize("target_entropy, direction", [(-6.0, -1), (4.0, +1)])
+def test_alpha_moves_toward_target_entropy(target_entropy, direction):
+    agent = filled_agent(cfg=SACConfig(target_entropy=target_entropy), seed=2)
+    stats = agent.update(1)
+    entropy = stats["entropy"]
+    assert (entropy - target_entropy) * direction < 0  # entropy on the other side of the target
+    alphas = [agent.alpha]
+    for _ in range(4):
+        agent.update(10)
+        alphas.append(agent.alpha)
+    steps = np.diff([1.0, *alphas])
+    if direction < 0:  # entropy above target -> alpha decreases
+        assert np.all(steps < 0), alphas
+    else:  # entropy below target -> alpha increases
+        assert np.all(steps > 0), alphas
+
+
+def test_run_episodes_stores_sent_action_and_sums_parts():
+    agent = SACAgent(D, LOW, HIGH, SACConfig(), seed=0)
+    env = ToyEnv(length=5)
+    stats = run_episodes(agent, env, 3, np.random.default_rng(0))
+    assert len(stats) == 3 and all(s.steps == 5 and s.terminated for s in stats)
+    assert len(agent.buffer) == 15
+    for s in stats:
+        assert s.reward == pytest.approx(s.reward_price + s.reward_anxiety + s.reward_departure)
+        assert s.reward_departure == -1.0
+    sd = agent.buffer.state_dict()
+    np.testing.assert_array_equal(sd["terminated"], np.tile([0, 0, 0, 0, 1], 3))
+    assert np.all((sd["action"] >= LOW) & (sd["action"] <= HIGH))
+    # rewards stored are -100 (a - 0.1)^2 (+ -1 on the last step) of the stored action
+    np.testing.assert_allclose(sd["reward"], -1000 * (sd["action"][:, 0] - 0.1) ** 2 - sd["terminated"], rtol=1e-5)
+    # next_obs of step k is obs of step k+1 within an episode
+    np.testing.assert_array_equal(sd["next_obs"][:4], sd["obs"][1:5])
+    n = len(agent.buffer)
+    run_episodes(agent, env, 2, np.random.default_rng(0), deterministic=True, store=False)
+    assert len(agent.buffer) == n
+
+    r = train_round(SACAgent(D, LOW, HIGH, SACConfig(), seed=0), env, 2, np.random.default_rng(0))
+    assert set(r) >= {"reward", "reward_price", "reward_anxiety", "reward_departure", "steps", "critic_loss",
+                      "actor_loss", "alpha", "num_examples"}
+    assert r["steps"] == 5 and r["num_examples"] == 10 and r["updates"] == 0  # below learning_starts
+    assert r["critic_loss"] == 0.0 and r["alpha"] == 1.0
+
+
+def test_learns_toy_target_action():
+    """Short training on ToyEnv (reward -1000 (a - 0.1)^2): the deterministic action approaches 0.1."""
+    agent = SACAgent(D, LOW, HIGH, SACConfig(learning_starts=64, batch_size=64), seed=0)
+    env, rng = ToyEnv(), np.random.default_rng(0)
+    for _ in range(25):
+        train_round(agent, env, 4, rng)
+    a = agent.act(np.random.default_rng(1).normal(size=(50, D)).astype(np.float32), deterministic=True)
+    assert abs(float(a.mean()) - 0.1) < 0.04, float(a.mean())
+
+
+# ----------------------------------------------------------------------------- the real environment
+def test_policy_charges_more_in_cheap_night_than_expensive_evening():
+    """One home session 18:00 -> 08:00, evening $120/MWh, night $15/MWh: after a short budget
+    the trained (deterministic) policy charges more in the cheap hours than in the expensive ones."""
+    from fedcharge.config import Config
+    from fedcharge.env import EVChargingEnv, Session
+
+    cfg = Config()
+    n = cfg.prices.history_h
+    hours = np.arange(18 - n, 18 + 14) % 24  # history + session, hour of day
+    prices = np.where((hours >= 17) & (hours < 23), 120.0, 15.0)  # expensive 17-23, cheap otherwise
+    session = Session(arrival_h=18, departure_h=32, anxious_h=30, soc_arrival=0.3, soc_departure=0.9,
+                      d2=9.0, prices_usd_per_mwh=prices)
+
+    class One:
+        prices = None
+
+        def sample(self, rng):
+            return session
+
+    env = EVChargingEnv(cfg, One(), price_mean_usd_per_mwh=40.0, price_std_usd_per_mwh=40.0)
+    obs_dim = env.observation_space.shape[0]
+    agent = SACAgent(obs_dim, cfg.battery.a_min, cfg.battery.a_max, cfg.sac, seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(30):  # 60 sessions, 840 steps and updates
+        train_round(agent, env, 2, rng)
+
+    obs, _ = env.reset(options={"session": session})
+    applied, price = [], []
+    done = False
+    while not done:
+        obs, _r, done, _tr, info = env.step(agent.act(obs, deterministic=True))
+        applied.append(info["action_applied"])
+        price.append(info["price_usd_per_mwh"])
+    applied, price = np.array(applied), np.array(price)
+    cheap, dear = applied[price < 50].mean(), applied[price > 50].mean()
+    assert cheap > dear + 0.05, (applied.round(3), price)
+    assert math.isfinite(cheap)
