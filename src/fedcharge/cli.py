@@ -46,10 +46,10 @@ def _load(config: Optional[Path]):
 @app.command()
 def demo(
     config: Optional[Path] = ConfigOpt,
-    controller: str = typer.Option("uncontrolled", help="uncontrolled | threshold"),
+    controller: str = typer.Option("threshold", help="uncontrolled | threshold | mpc"),
     seed: int = typer.Option(0, help="seed of the week's itineraries"),
 ) -> None:
-    """Play one week of sessions for each user type with a simple controller and print costs."""
+    """Play one evaluation week per user type with a simple controller; print the week's costs."""
     from fedcharge.demo import run_demo
 
     cfg = _load(config)
