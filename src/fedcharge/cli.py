@@ -6,6 +6,7 @@ Heavy imports (torch, flwr) happen inside the commands that need them.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Optional
 
@@ -111,8 +112,9 @@ def train(
             cfg.federation.mode = mode
     except ValueError as exc:
         _fail(f"invalid --rounds/--mode: {exc}")
-    if not verbose:
-        logging.getLogger("flwr").setLevel(logging.WARNING)
+    if not verbose:  # Flower's INFO lines (and its run_simulation notice) would break the progress bar
+        os.environ.setdefault("FLWR_LOG_LEVEL", "ERROR")
+        logging.getLogger("flwr").setLevel(logging.ERROR)
     console.print(
         f"fedcharge train: mode [bold]{cfg.federation.mode}[/], agents {cfg.federation.agents}, "
         f"{cfg.federation.num_rounds} rounds -> {out}"
