@@ -2,8 +2,8 @@
 
     python benchmarks/train_throughput.py                   # everything
     python benchmarks/train_throughput.py --only learner    # agent-updates/s: SACAgent vs SB3 SAC
-    python benchmarks/train_throughput.py --only flower     # Flower overhead per round   (TODO, federation)
-    python benchmarks/train_throughput.py --only paper      # paper run wall time          (TODO, federation)
+    python benchmarks/train_throughput.py --only federation # Flower overhead per round + paper run wall time
+    python benchmarks/train_throughput.py --only federation --rounds 20   # a shorter run
 
 Learner part: agent-updates/s (one update = one SAC gradient step on a batch of 128) of
 ``fedcharge.learner.SACAgent`` and of ``stable_baselines3.SAC`` with the same networks
@@ -31,6 +31,9 @@ import sys
 import tempfile
 import time
 from typing import Any
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
 
 OBS_DIM = 29  # n + 6 with n = 23 hours of price history (SPEC §4)
 A_LOW, A_HIGH = -0.2, 0.2
@@ -168,24 +171,22 @@ def bench_learner(args: argparse.Namespace) -> dict[str, Any]:
 
 
 # =============================================================================== federation part
-# TODO(federation engineer): "Flower overhead per round" — e.g. time R rounds of the federated
-# run with a tiny local budget minus the same local work without Flower; print seconds/round.
-def bench_flower(args: argparse.Namespace) -> dict[str, Any]:
-    print("== flower: overhead per round == (TODO: federation engineer)")
-    return {}
+def bench_federation(args: argparse.Namespace) -> dict[str, Any]:
+    """Flower overhead per round and the end-to-end wall time, from ONE run of ``args.rounds``
+    rounds of the paper configuration through the embedded runtime (what ``fedcharge train``
+    runs); see benchmarks/flower_overhead.py for the definitions."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from flower_overhead import run_once
 
-
-# TODO(federation engineer): "end-to-end paper run wall time" — 3 agents x 250 rounds
-# (configs/paper.yaml) through `fedcharge train`; print wall seconds.
-def bench_paper(args: argparse.Namespace) -> dict[str, Any]:
-    print("== paper: end-to-end wall time, 3 agents x 250 rounds == (TODO: federation engineer)")
-    return {}
+    label = f"paper run: {args.rounds} rounds x 3 agents (configs/paper.yaml, simulation runtime)"
+    return run_once(args.rounds, "simulation", "file", str(REPO / "configs" / "paper.yaml"), label)
 
 
 # =============================================================================== main
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--only", choices=["learner", "flower", "paper"], default=None)
+    p.add_argument("--only", choices=["learner", "federation"], default=None)
+    p.add_argument("--rounds", type=int, default=250, help="rounds of the paper run (federation part)")
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts (learner)")
     p.add_argument("--updates", type=int, default=500, help="updates per timed repeat (learner)")
     p.add_argument("--repeats", type=int, default=3)
@@ -206,10 +207,8 @@ def main(argv: list[str] | None = None) -> None:
     out: dict[str, Any] = {}
     if args.only in (None, "learner"):
         out["learner"] = bench_learner(args)
-    if args.only in (None, "flower"):
-        out["flower"] = bench_flower(args)
-    if args.only in (None, "paper"):
-        out["paper"] = bench_paper(args)
+    if args.only in (None, "federation"):
+        out["federation"] = bench_federation(args)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)

@@ -213,6 +213,15 @@ class SACConfig(_Model):
     learning_starts: int = Field(128, ge=0, description="transitions in the buffer before updates start")
     updates_per_step: float = Field(1.0, gt=0, description="gradient steps per environment step collected")
     log_std_bounds: tuple[float, float] = (-20.0, 2.0)
+    reward_scale: float = Field(
+        1.0, gt=0, description="learner-side: rewards are multiplied by this in the SAC update (1: paper)"
+    )
+    obs_transform: Literal["none", "symlog", "clip"] = Field(
+        "none",
+        description="learner-side observation squashing before the networks: none (paper), "
+        "symlog (sign(x) log(1 + |x|), tames price z-scores of ~20), clip (to +-obs_clip)",
+    )
+    obs_clip: float = Field(5.0, gt=0, description="bound used by obs_transform=clip")
     device: str = "cpu"
     num_threads: int | None = Field(
         1, ge=1, description="torch intra-op threads per agent (None: torch's default); 1 is fastest on small CPUs"

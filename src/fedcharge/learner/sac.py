@@ -115,6 +115,10 @@ class SACAgent:
         self.tau = float(cfg.tau)
         self.batch_size = int(cfg.batch_size)
         self.target_entropy = float(cfg.target_entropy) if cfg.target_entropy is not None else -float(ACTION_DIM)
+        # learner-side options (defaults: the paper's plain SAC)
+        self.reward_scale = float(getattr(cfg, "reward_scale", 1.0))
+        self.obs_transform = str(getattr(cfg, "obs_transform", "none"))
+        self.obs_clip = float(getattr(cfg, "obs_clip", 5.0))
 
         init_seed, noise_seed, buffer_seed = _derive_seeds(self.seed, 3)
         with torch.random.fork_rng(devices=[]):
@@ -169,6 +173,20 @@ class SACAgent:
             "seed": self.seed,
         }
 
+    # ------------------------------------------------------------------ input transforms
+    def _obs_in(self, o: Tensor) -> Tensor:
+        """The observation the networks see (``cfg.obs_transform``; identity for the paper's "none").
+
+        Stateless, so an agent rebuilt from the config (evaluation, federation) applies the same
+        transform; the buffer keeps raw observations.
+        """
+        mode = self.obs_transform
+        if mode == "none":
+            return o
+        if mode == "symlog":
+            return torch.sign(o) * torch.log1p(o.abs())
+        return o.clamp(-self.obs_clip, self.obs_clip)
+
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
@@ -183,6 +201,7 @@ class SACAgent:
             o = o.unsqueeze(0)
         if o.ndim != 2 or o.shape[1] != self.obs_dim:
             raise ValueError(f"obs must have shape ({self.obs_dim},) or (B, {self.obs_dim}), got {tuple(np.shape(obs))}")
+        o = self._obs_in(o)
         if deterministic:
             a = self.actor.mean_action(o)
         else:
@@ -212,6 +231,9 @@ class SACAgent:
             rows = self.buffer.sample_rows(m, self.batch_size).to(self.device)  # (m, B, W)
             f = self.buffer.split(rows)
             obs, act, rew, nobs, term = f["obs"], f["action"], f["reward"], f["next_obs"], f["terminated"]
+            obs, nobs = self._obs_in(obs), self._obs_in(nobs)
+            if self.reward_scale != 1.0:
+                rew = rew * self.reward_scale
             # noise[i, 0]: for a' ~ pi(.|s') in the target; noise[i, 1]: for a~ ~ pi(.|s) in the actor loss
             noise = torch.randn(m, 2, self.batch_size, ACTION_DIM, generator=self.generator, device=self.device)
             for i in range(m):
