@@ -105,13 +105,18 @@ def train(
         _fail("give --out DIR (a new run) or --resume DIR (continue one)")
     else:
         cfg = _load(config)
-    try:
+    if rounds is not None or mode is not None:
+        from fedcharge.config import config_from_dict
+
+        data = cfg.model_dump(mode="json")
         if rounds is not None:
-            cfg.federation.num_rounds = rounds
+            data["federation"]["num_rounds"] = rounds
         if mode is not None:
-            cfg.federation.mode = mode
-    except ValueError as exc:
-        _fail(f"invalid --rounds/--mode: {exc}")
+            data["federation"]["mode"] = mode
+        try:
+            cfg = config_from_dict(data, "--rounds/--mode")
+        except ConfigError as exc:
+            _fail(str(exc))
     if not verbose:  # Flower's INFO lines (and its run_simulation notice) would break the progress bar
         os.environ.setdefault("FLWR_LOG_LEVEL", "ERROR")
         logging.getLogger("flwr").setLevel(logging.ERROR)
