@@ -2,6 +2,9 @@
 evaluate both on the fixed evaluation sessions, print the share of optimal savings per user type.
 
     /work/venv/bin/python benchmarks/quality.py                       # paper config, 250 rounds
+    /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml   # the tuned set-up
+    /work/venv/bin/python benchmarks/quality.py --config configs/paper.yaml --config configs/quality.yaml
+                                                                      # both, OUT/<config name>/...
     /work/venv/bin/python benchmarks/quality.py --rounds 20           # a dry run
     /work/venv/bin/python benchmarks/quality.py --set sac.updates_per_step=4 --set federation.episodes_per_round=2
     /work/venv/bin/python benchmarks/quality.py --skip-train --out DIR   # re-evaluate existing runs
@@ -42,7 +45,8 @@ def _set(overrides: dict, dotted: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", type=Path, default=REPO / "configs" / "paper.yaml")
+    ap.add_argument("--config", type=Path, action="append", default=None,
+                    help="config YAML (repeatable: each is trained and reported; default configs/paper.yaml)")
     ap.add_argument("--caiso", type=Path, default=CAISO, help="the CAISO 2017 workbook")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "quality")
     ap.add_argument("--rounds", type=int, default=None, help="federated rounds (default: the config's)")
@@ -74,13 +78,46 @@ def main(argv: list[str] | None = None) -> int:
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     args.out.mkdir(parents=True, exist_ok=True)
+    configs = args.config or [REPO / "configs" / "paper.yaml"]
+    multi = len(configs) > 1
+    everything: dict[str, dict] = {}
+    for config in configs:
+        out_dir = args.out / Path(config).stem if multi else args.out
+        out_dir.mkdir(parents=True, exist_ok=True)
+        if multi:
+            console.rule(f"[bold]config {config}")
+        everything[str(config)] = _run_config(
+            Path(config), out_dir, args, overrides, modes, controllers, console, evaluate_run, print_table, load_config
+        )
+    if multi:
+        from rich.table import Table
 
+        t = Table(title="share of optimal savings captured (policy), all configs")
+        t.add_column("config")
+        t.add_column("mode")
+        types = list(next(iter(next(iter(everything.values()))["results"].values()))["share_policy"])
+        for ut in types + ["mean"]:
+            t.add_column(ut, justify="right")
+        t.add_column("train s", justify="right")
+        for c, o in everything.items():
+            for m, r in o["results"].items():
+                vals = [r["share_policy"][ut] for ut in types] + [r["share_policy_mean_over_types"]]
+                tw = r["train_wall_s"]
+                t.add_row(Path(c).stem, m, *(f"{v:.3f}" for v in vals), "-" if tw is None else f"{tw:.0f}")
+        console.print(t)
+        (args.out / "quality.json").write_text(json.dumps(everything, indent=2, default=str))
+        console.print(f"wrote {args.out / 'quality.json'}")
+    return 0
+
+
+def _run_config(config, out_dir, args, overrides, modes, controllers, console, evaluate_run, print_table, load_config):
+    """Train (unless --skip-train) and evaluate every mode of one config; print and save its verdict."""
     results: dict[str, dict] = {}
     for mode in modes:
         over = json.loads(json.dumps(overrides))
         over.setdefault("federation", {})["mode"] = mode
-        cfg = load_config(args.config, over)
-        run_dir = args.out / mode
+        cfg = load_config(config, over)
+        run_dir = out_dir / mode
         t_train = None
         if not args.skip_train:
             from fedcharge.federation.runtime import train
@@ -135,10 +172,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     for k, v in verdict.items():
         console.print(f"{k}: {'[green]yes[/]' if v else '[red]no[/]'}")
-    out = {"results": results, "verdict": verdict, "config": str(args.config), "caiso": str(args.caiso)}
-    (args.out / "quality.json").write_text(json.dumps(out, indent=2, default=str))
-    console.print(f"wrote {args.out / 'quality.json'}")
-    return 0
+    out = {"results": results, "verdict": verdict, "config": str(config), "caiso": str(args.caiso)}
+    (out_dir / "quality.json").write_text(json.dumps(out, indent=2, default=str))
+    console.print(f"wrote {out_dir / 'quality.json'}")
+    return out
 
 
 if __name__ == "__main__":
