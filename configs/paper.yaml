@@ -51,6 +51,9 @@ prices:
   history_h: 23               # n: the state holds psi_{t-n} .. psi_t
   train_last_day_of_month: 20
 
+observation:
+  hour_of_day: false          # the paper's state (n + 6); true appends sin/cos of the hour of day
+
 sac:
   actor_hidden: [128, 128, 128, 128]
   critic_hidden: [128, 128, 128]

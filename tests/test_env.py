@@ -268,3 +268,51 @@ def test_vector_env_autoreset_and_bad_actions():
         venv.step(np.array([[0.0], [np.nan], [0.0]]))
     with pytest.raises(ValueError, match="shape"):
         venv.step(np.zeros((2, 1)))
+
+
+def test_hour_of_day_features_optional():
+    cfg = small_cfg(2)
+    cfg.observation.hour_of_day = True
+    s = Session(0, 8, 8, 0.5, 0.9, 9.0, np.full(10, 20.0), start_time="2017-01-02T18:00:00-08:00")
+    env = EVChargingEnv(cfg, ListSampler([s]), 20.0, 5.0)
+    assert env.observation_space.shape == (2 + 8,)  # n + 6 + sin/cos
+    obs, _ = env.reset(options={"session": s})
+    np.testing.assert_allclose(obs[-2:], [-1.0, 0.0], atol=1e-6)  # 18:00
+    for _ in range(6):
+        obs, *_ = env.step(np.array([0.0]))
+    np.testing.assert_allclose(obs[-2:], [0.0, 1.0], atol=1e-6)  # midnight
+    obs, *_ = env.step(np.array([0.0]))
+    np.testing.assert_allclose(obs[-2:], [np.sin(np.pi / 12), np.cos(np.pi / 12)], atol=1e-6)  # 01:00
+    # off by default: the paper's n + 6
+    assert EVChargingEnv(small_cfg(2), ListSampler([s]), 20.0, 5.0).observation_space.shape == (8,)
+    no_time = Session(0, 8, 8, 0.5, 0.9, 9.0, np.full(10, 20.0))
+    with pytest.raises(ValueError, match="start_time"):
+        env.reset(options={"session": no_time})
+
+
+def test_vector_env_matches_single_env_with_hour_features():
+    rng = np.random.default_rng(5)
+    cfg = Config()
+    cfg.observation.hour_of_day = True
+    sessions = []
+    for i in range(20):
+        s = random_session(rng, 23)
+        sessions.append(Session(**{**s.to_dict(), "prices_usd_per_mwh": s.prices_usd_per_mwh,
+                                   "start_time": f"2017-01-05T{i % 24:02d}:00:00-08:00"}))
+    venv = VecEVChargingEnv(20, sessions, cfg, 25.0, 40.0)
+    ov, _ = venv.reset()
+    acts = rng.uniform(-0.2, 0.2, size=(3, 20, 1))
+    steps = [ov]
+    for t in range(3):
+        o, _, term, _, info = venv.step(acts[t])
+        o = o.copy()
+        if "final_obs" in info:
+            o[np.flatnonzero(info["_final_obs"])] = info["final_obs"]
+        steps.append(o)
+    for i, s in enumerate(sessions):
+        env = EVChargingEnv(cfg, ListSampler([s]), 25.0, 40.0)
+        o, _ = env.reset(options={"session": s})
+        np.testing.assert_allclose(o, steps[0][i], atol=1e-6)
+        for t in range(min(3, s.duration_h)):
+            o, *_ = env.step(acts[t, i])
+            np.testing.assert_allclose(o, steps[t + 1][i], atol=1e-6)

@@ -195,6 +195,16 @@ class PricesConfig(_Model):
         return self
 
 
+# --------------------------------------------------------------------------- observation
+class ObservationConfig(_Model):
+    """Optional extra state features (beyond the paper's n + 6; off by default = the paper)."""
+
+    hour_of_day: bool = Field(
+        False,
+        description="append sin/cos of the local hour of day (from the session's start_time): state n + 8",
+    )
+
+
 # --------------------------------------------------------------------------- SAC
 class SACConfig(_Model):
     """Soft Actor-Critic hyper-parameters (SPEC §5)."""
@@ -275,6 +285,7 @@ class Config(_Model):
     users: UsersConfig = Field(default_factory=UsersConfig)
     reward: RewardConfig = Field(default_factory=RewardConfig)
     prices: PricesConfig = Field(default_factory=PricesConfig)
+    observation: ObservationConfig = Field(default_factory=ObservationConfig)
     sac: SACConfig = Field(default_factory=SACConfig)
     federation: FederationConfig = Field(default_factory=FederationConfig)
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)

@@ -17,6 +17,8 @@ Observation (float32, dimension n + 6):
     [n + 3]   SoC_t
     [n + 4]   SoC_x(t) (0 before t_x)
     [n + 5]   SoC_d
+    [n + 6], [n + 7]  sin, cos of 2 pi h / 24, h the local hour of day — only with
+              ``observation.hour_of_day`` (not in the paper; off by default)
 The terminal observation (at t_d, where no action is taken) repeats the last price
 window, since the price of hour t_d is not part of the session.
 """
@@ -91,7 +93,9 @@ class EVChargingEnv(gym.Env):
         self.sigma_p, self.sigma_x, self.sigma_d = float(r.sigma_p), float(r.sigma_x), float(r.sigma_d)
         self.price_scale = float(r.price_scale)
 
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n + 6,), dtype=np.float32)
+        self.hour_of_day = bool(cfg.observation.hour_of_day)
+        dim = n + 6 + (2 if self.hour_of_day else 0)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
         self.action_space = spaces.Box(
             np.float32(self.a_min), np.float32(self.a_max), shape=(1,), dtype=np.float32
         )
@@ -99,7 +103,8 @@ class EVChargingEnv(gym.Env):
         self.session: Session | None = None
         self._k = 0  # steps taken in this session: t = t_a + k
         self._soc = 0.0
-        self._obs = np.zeros(n + 6, dtype=np.float32)
+        self._obs = np.zeros(dim, dtype=np.float32)
+        self._hour0 = 0
 
     # ------------------------------------------------------------------ helpers
     def _anxiety_soc(self, k: int) -> float:
@@ -118,6 +123,10 @@ class EVChargingEnv(gym.Env):
         self._obs[n + 3] = self._soc
         self._obs[n + 4] = self._anxiety_soc(k)
         self._obs[n + 5] = s.soc_departure
+        if self.hour_of_day:
+            angle = (self._hour0 + k) % 24 * (2.0 * math.pi / 24.0)
+            self._obs[n + 6] = math.sin(angle)
+            self._obs[n + 7] = math.cos(angle)
 
     def _price_window(self, k: int) -> np.ndarray:
         """Normalised prices psi_{t-n} .. psi_t of step k, shape (n + 1,), float32."""
@@ -156,6 +165,8 @@ class EVChargingEnv(gym.Env):
         self.session = session
         self._anx_rate = -session.d2 / session.duration_h
         self._anx_scale = session.soc_departure / math.expm1(-session.d2)
+        if self.hour_of_day:
+            self._hour0 = session.arrival_hour_of_day
         self._k = 0
         self._soc = float(session.soc_arrival)
         self._obs[: self.history_h + 1] = self._price_window(0)

@@ -77,6 +77,13 @@ class Session:
         return self.departure_h - self.arrival_h
 
     @property
+    def arrival_hour_of_day(self) -> int:
+        """Local clock hour (0..23) of t_a, from ``start_time``; ValueError if it has none."""
+        if not self.start_time:
+            raise ValueError("this session has no start_time, so no hour of day (observation.hour_of_day)")
+        return int(self.start_time[11:13]) if len(self.start_time) >= 13 else 0
+
+    @property
     def history_h(self) -> int:
         """n, the past hours of price carried before t_a."""
         return int(self.prices_usd_per_mwh.size - self.duration_h)

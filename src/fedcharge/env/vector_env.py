@@ -54,6 +54,13 @@ class SessionBank:
     def __len__(self) -> int:
         return len(self.sessions)
 
+    @property
+    def arrival_hour_of_day(self) -> np.ndarray:
+        """(M,) int64 local hour of t_a (needs every session's start_time)."""
+        if not hasattr(self, "_hod"):
+            self._hod = np.array([s.arrival_hour_of_day for s in self.sessions], dtype=np.int64)
+        return self._hod
+
 
 class VecEVChargingEnv(VectorEnv):
     """``num_envs`` EVs, each in its own session, stepped together.
@@ -99,11 +106,14 @@ class VecEVChargingEnv(VectorEnv):
         self.price_std_usd_per_mwh = float(price_std_usd_per_mwh)
         self.copy_obs = copy_obs
 
-        self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=(n + 6,), dtype=np.float32)
+        self.hour_of_day = bool(cfg.observation.hour_of_day)
+        extra = 2 if self.hour_of_day else 0
+        dim = n + 6 + extra
+        self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
         self.single_action_space = spaces.Box(
             np.float32(self.a_min), np.float32(self.a_max), shape=(1,), dtype=np.float32
         )
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(num_envs, n + 6), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(num_envs, dim), dtype=np.float32)
         self.action_space = spaces.Box(
             np.float32(self.a_min), np.float32(self.a_max), shape=(num_envs, 1), dtype=np.float32
         )
@@ -111,7 +121,7 @@ class VecEVChargingEnv(VectorEnv):
         self._norm_prices = (
             (self.bank.prices_usd_per_mwh - self.price_mean_usd_per_mwh) / self.price_std_usd_per_mwh
         ).astype(np.float32)
-        self._obs = np.zeros((num_envs, n + 6), dtype=np.float32)
+        self._obs = np.zeros((num_envs, dim), dtype=np.float32)
         self._obs_flat = self._obs.reshape(-1)
         self._rows = np.arange(num_envs)
         self.session_index = np.zeros(num_envs, dtype=np.int64)
@@ -129,7 +139,9 @@ class VecEVChargingEnv(VectorEnv):
         self._rate = np.zeros(num_envs, dtype=np.float64)  # -d2 / T
         self._scale = np.zeros(num_envs, dtype=np.float64)  # d1 / expm1(-d2)
         # work buffers
-        self._tail = np.zeros((6, num_envs), dtype=np.float32)  # obs columns n .. n+5
+        self._tail = np.zeros((6 + extra, num_envs), dtype=np.float32)  # obs columns n ..
+        self._hour0 = np.zeros(num_envs, dtype=np.int64)
+        self._bank_hour0 = self.bank.arrival_hour_of_day if self.hour_of_day else None
         self._w = np.zeros(num_envs, dtype=np.float64)
         self._wi = np.zeros(num_envs, dtype=np.int64)
 
@@ -157,6 +169,11 @@ class VecEVChargingEnv(VectorEnv):
         socx = self._scale[rows] * np.expm1(self._rate[rows] * k)
         obs[rows, n + 4] = np.where(k >= self._tx[rows], socx, 0.0)
         obs[rows, n + 5] = self._socd[rows]
+        if self.hour_of_day:
+            self._hour0[rows] = self._bank_hour0[sessions]
+            angle = self._hour0[rows] % 24 * (2.0 * np.pi / 24.0)
+            obs[rows, n + 6] = np.sin(angle)
+            obs[rows, n + 7] = np.cos(angle)
 
     def _anxiety_soc_into(self, out: np.ndarray) -> np.ndarray:
         """SoC_x(t) of every EV at its current step into ``out`` (float64), before t_x included."""
@@ -255,6 +272,10 @@ class VecEVChargingEnv(VectorEnv):
         socx[k < self._tx] = 0.0
         tail[4] = socx
         tail[5] = self._socd
+        if self.hour_of_day:
+            angle = (self._hour0 + k) % 24 * (2.0 * np.pi / 24.0)
+            np.sin(angle, out=tail[6], casting="same_kind")
+            np.cos(angle, out=tail[7], casting="same_kind")
         obs[:, n:] = tail.T
         obs[done_rows, : n + 1] = kept_window
 
