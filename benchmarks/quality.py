@@ -1,11 +1,10 @@
 """Quality benchmark (issue 4 §6): train on the real CAISO 2017 file, federated and local-only,
 evaluate both on the fixed evaluation sessions, print the share of optimal savings per user type.
 
-    /work/venv/bin/python benchmarks/quality.py                       # paper config, 250 rounds
-    /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml   # the tuned set-up
-    /work/venv/bin/python benchmarks/quality.py --config configs/paper.yaml --config configs/quality.yaml
-                                                                      # both, OUT/<config name>/...
-    /work/venv/bin/python benchmarks/quality.py --rounds 20           # a dry run
+    /work/venv/bin/python benchmarks/quality.py                       # paper AND quality configs (~17 min)
+    /work/venv/bin/python benchmarks/quality.py --config configs/paper.yaml     # paper only, 250 rounds
+    /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml   # the tuned set-up only
+    /work/venv/bin/python benchmarks/quality.py --config configs/paper.yaml --rounds 20   # a dry run
     /work/venv/bin/python benchmarks/quality.py --set sac.updates_per_step=4 --set federation.episodes_per_round=2
     /work/venv/bin/python benchmarks/quality.py --skip-train --out DIR   # re-evaluate existing runs
 
@@ -46,7 +45,8 @@ def _set(overrides: dict, dotted: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", type=Path, action="append", default=None,
-                    help="config YAML (repeatable: each is trained and reported; default configs/paper.yaml)")
+                    help="config YAML (repeatable: each is trained and reported, under OUT/<config name>/ when "
+                         "several; default: configs/paper.yaml and configs/quality.yaml)")
     ap.add_argument("--caiso", type=Path, default=CAISO, help="the CAISO 2017 workbook")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "quality")
     ap.add_argument("--rounds", type=int, default=None, help="federated rounds (default: the config's)")
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     args.out.mkdir(parents=True, exist_ok=True)
-    configs = args.config or [REPO / "configs" / "paper.yaml"]
+    configs = args.config or [REPO / "configs" / "paper.yaml", REPO / "configs" / "quality.yaml"]
     multi = len(configs) > 1
     everything: dict[str, dict] = {}
     for config in configs:

@@ -1,0 +1,93 @@
+# Tuned set-up for the quality benchmark (issue 4 §6): the paper's battery, users, reward, prices and
+# network sizes unchanged; what differs: the training budget (rounds x episodes), three SAC
+# settings (lr_critic, target_entropy, obs_transform) and the optional hour-of-day state feature.
+# Every difference from configs/paper.yaml is marked "# quality:" with the reason and the
+# measurement behind it (CAISO 2017 file, 2-core box, share of optimal savings per user type).
+#   paper.yaml   (250 rounds x 1 episode):  federated 0.626 / 0.547 / 0.437, local 0.601 / 0.450 / 0.416
+#   150 x 10, symlog, target_entropy -3, no hour: federated 0.698 / 0.685 / 0.509, local 0.698 / 0.668 / 0.546
+#   this file (200 x 20, + hour of day):         federated 0.740 / 0.727 / 0.588, local 0.700 / 0.702 / 0.530
+# Both runs (federated + local) train in 12.4 min on the 2-core box (target: within 30 min); the
+# 0.80 target is NOT reached yet (see issue 4 §6 notes).
+# Run: /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml
+battery:
+  capacity_kwh: 60.0          # reporting only (kWh, kW, $)
+  a_min: -0.2                 # discharge per hour, fraction of capacity
+  a_max: 0.2                  # charge per hour, fraction of capacity
+  efficiency: 0.98            # eta, SoC' = SoC + eta * a
+  driving_consumption_per_h: 0.05
+
+users:
+  # arrival / departure ~ Normal(mean, std) hours of the day; departure past 24 h = next day
+  types:
+    - name: standard          # user 1, NHTS 2017
+      home:   {arrival_mean_h: 18.8, arrival_std_h: 1.6, departure_mean_h: 9.1,  departure_std_h: 1.3}
+      office: {arrival_mean_h: 9.8,  arrival_std_h: 1.9, departure_mean_h: 18.4, departure_std_h: 1.1}
+      public: {arrival_mean_h: 11.6, arrival_std_h: 1.6, departure_mean_h: 15.6, departure_std_h: 1.7}
+      soc_departure: [0.85, 0.95]
+      anxious_duration_h: [1.0, 4.0]
+    - name: early             # user 2: early to work, early home
+      home:   {arrival_mean_h: 16.8, arrival_std_h: 1.6, departure_mean_h: 7.2,  departure_std_h: 1.2}
+      office: {arrival_mean_h: 9.0,  arrival_std_h: 1.9, departure_mean_h: 15.4, departure_std_h: 1.1}
+      public: {arrival_mean_h: 11.6, arrival_std_h: 1.6, departure_mean_h: 15.6, departure_std_h: 1.7}
+      soc_departure: [0.85, 0.90]
+      anxious_duration_h: [1.0, 2.0]
+    - name: overtime          # user 3: works overtime, home late
+      home:   {arrival_mean_h: 22.5, arrival_std_h: 1.6, departure_mean_h: 10.8, departure_std_h: 1.2}
+      office: {arrival_mean_h: 11.6, arrival_std_h: 1.5, departure_mean_h: 21.4, departure_std_h: 1.8}
+      public: {arrival_mean_h: 11.6, arrival_std_h: 1.6, departure_mean_h: 15.6, departure_std_h: 1.7}
+      soc_departure: [0.90, 0.95]
+      anxious_duration_h: [2.0, 4.0]
+  d2_mean: 9.0
+  d2_std: 1.0
+  d2_bounds: [6.0, 12.0]
+  initial_soc: [0.0, 0.95]
+  min_session_h: 2
+
+reward:
+  sigma_p: 8.0
+  sigma_x: 15.0
+  sigma_d: 35.0
+  price_scale: 0.1            # $/MWh -> ¢/kWh
+
+prices:
+  source: model               # offline default: the price model fitted on CAISO 2017 DLAP_PGAE
+  # source: caiso             # the real file (not shipped):
+  # path: ../../shared/data/CAISO_LoadSettlementPriceReport_2017_Jan01-Jun19.xlsx   # relative to this file
+  region: DLAP_PGAE-APND
+  model_start: "2017-01-01"
+  model_days: 170
+  model_seed: 2017
+  history_h: 23               # n: the state holds psi_{t-n} .. psi_t
+  train_last_day_of_month: 20
+
+observation:
+  hour_of_day: true           # quality: paper false (state n + 6). The policy otherwise has to infer
+                              # the hour (and so the daily price shape) from the price window; the
+                              # MPC reference knows it. With it (and 200 x 20): federated +0.04..0.08
+                              # per type over the same set-up at 150 x 10 without it
+
+sac:
+  actor_hidden: [128, 128, 128, 128]
+  critic_hidden: [128, 128, 128]
+  lr_actor: 1.0e-3
+  lr_critic: 1.0e-3           # quality: paper 1e-2 (high for Adam with rewards up to ~1e2 at price spikes)
+  lr_alpha: 1.0e-2
+  batch_size: 128
+  buffer_size: 100000
+  gamma: 0.99
+  tau: 0.005
+  target_entropy: -3.0        # quality: paper -dim(A) = -1 (normalised-action scale); a more
+                              # deterministic behaviour policy is closer to the deterministic mean
+                              # action that is evaluated (screen D vs B: +0.01..0.02 per type)
+  updates_per_step: 1.0       # as the paper; 2.0 measured no better (screen C) at 2x the cost
+  obs_transform: symlog       # quality: learner-side sign(x) log(1 + |x|) of the observation; the
+                              # env's price z-scores reach ~20 at the $900 spikes (screen B)
+
+federation:
+  mode: federated             # federated | local | centralized
+  agents: [standard, early, overtime]
+  num_rounds: 200             # quality: paper 250; fewer Flower rounds (~0.5 s overhead each) ...
+  episodes_per_round: 20      # quality: paper 1; ... but 16x the sessions (4000 per agent): the
+                              # paper's 250 sessions per agent are the main shortfall
+  weighting: equal            # equal (paper) | samples
+  eval_every: 10
