@@ -316,3 +316,57 @@ def test_vector_env_matches_single_env_with_hour_features():
         for t in range(min(3, s.duration_h)):
             o, *_ = env.step(acts[t, i])
             np.testing.assert_allclose(o, steps[t + 1][i], atol=1e-6)
+
+
+def test_price_forecast_features():
+    cfg = small_cfg(2)
+    cfg.observation.price_forecast_h = 3
+    profile = np.zeros((2, 24))
+    profile[0] = np.arange(24) * 10.0  # weekday: 10 $/MWh per hour of day
+    profile[1] = 500.0  # weekend
+    # Friday 22:00, 4 hours: forecasts run into Saturday (weekend) after midnight
+    s = Session(0, 4, 4, 0.5, 0.9, 9.0, np.full(6, 20.0), start_time="2017-01-06T22:00:00-08:00")
+    env = EVChargingEnv(cfg, ListSampler([s]), 0.0, 10.0, price_profile_usd_per_mwh=profile)
+    assert env.observation_space.shape == (2 + 6 + 3,)
+    obs, _ = env.reset(options={"session": s})
+    np.testing.assert_allclose(obs[-3:], [23.0, 50.0, 50.0])  # 23:00 Fri, 00:00 and 01:00 Sat; /10
+    obs, *_ = env.step(np.array([0.0]))
+    np.testing.assert_allclose(obs[-3:], [50.0, 50.0, 50.0])
+    with pytest.raises(ValueError, match="price_forecast_h"):
+        EVChargingEnv(cfg, ListSampler([s]), 0.0, 10.0)  # no profile and no prices to build one
+
+    # the vectorised env gives the same observations
+    cfg2 = Config()
+    cfg2.observation.price_forecast_h = 6
+    cfg2.observation.hour_of_day = True
+    rng = np.random.default_rng(9)
+    sessions = [
+        Session(**{**random_session(rng, 23).to_dict(), "start_time": f"2017-01-0{1 + i % 7}T{(5 * i) % 24:02d}:00:00-08:00"})
+        for i in range(12)
+    ]
+    profile2 = rng.normal(30, 10, (2, 24))
+    venv = VecEVChargingEnv(12, sessions, cfg2, 25.0, 40.0, price_profile_usd_per_mwh=profile2)
+    ov, _ = venv.reset()
+    acts = rng.uniform(-0.2, 0.2, size=(2, 12, 1))
+    o1, _, term, _, info = venv.step(acts[0])
+    o1 = o1.copy()
+    if "final_obs" in info:
+        o1[np.flatnonzero(info["_final_obs"])] = info["final_obs"]
+    for i, s in enumerate(sessions):
+        env = EVChargingEnv(cfg2, ListSampler([s]), 25.0, 40.0, price_profile_usd_per_mwh=profile2)
+        o, _ = env.reset(options={"session": s})
+        np.testing.assert_allclose(o, ov[i], atol=1e-6)
+        o, *_ = env.step(acts[0, i])
+        np.testing.assert_allclose(o, o1[i], atol=1e-6)
+
+
+def test_train_profile_from_price_data():
+    import pandas as pd
+
+    from fedcharge.prices import PriceData
+
+    idx = pd.date_range("2017-01-01", periods=24 * 31, freq="h", tz="America/Los_Angeles")
+    values = idx.hour.to_numpy() + 100.0 * (idx.day_of_week.to_numpy() >= 5) + 1000.0 * (idx.day.to_numpy() > 20)
+    prof = PriceData(pd.Series(values.astype(float), index=idx)).train_profile_usd_per_mwh()
+    np.testing.assert_allclose(prof[0], np.arange(24))  # weekdays of days 1..20 only (eval days excluded)
+    np.testing.assert_allclose(prof[1], np.arange(24) + 100.0)

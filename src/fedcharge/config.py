@@ -201,7 +201,14 @@ class ObservationConfig(_Model):
 
     hour_of_day: bool = Field(
         False,
-        description="append sin/cos of the local hour of day (from the session's start_time): state n + 8",
+        description="append sin/cos of the local hour of day (from the session's start_time): state + 2",
+    )
+    price_forecast_h: int = Field(
+        0,
+        ge=0,
+        le=48,
+        description="append a causal forecast of the next K hours' prices (training-day mean by weekday/"
+        "weekend and hour, normalised like the prices): state + K; 0 = off",
     )
 
 

@@ -19,6 +19,9 @@ Observation (float32, dimension n + 6):
     [n + 5]   SoC_d
     [n + 6], [n + 7]  sin, cos of 2 pi h / 24, h the local hour of day — only with
               ``observation.hour_of_day`` (not in the paper; off by default)
+    then K values, with ``observation.price_forecast_h = K`` (not in the paper; 0 by default):
+              a causal forecast of psi_{t+1} .. psi_{t+K}, the training-day mean price of that
+              weekday/weekend hour, normalised like the prices
 The terminal observation (at t_d, where no action is taken) repeats the last price
 window, since the price of hour t_d is not part of the session.
 """
@@ -68,6 +71,7 @@ class EVChargingEnv(gym.Env):
         price_mean_usd_per_mwh: float | None = None,
         price_std_usd_per_mwh: float | None = None,
         render_mode: str | None = None,
+        price_profile_usd_per_mwh: np.ndarray | None = None,
     ) -> None:
         self.config = cfg = config if config is not None else Config()
         if sampler is None:
@@ -94,7 +98,19 @@ class EVChargingEnv(gym.Env):
         self.price_scale = float(r.price_scale)
 
         self.hour_of_day = bool(cfg.observation.hour_of_day)
-        dim = n + 6 + (2 if self.hour_of_day else 0)
+        self.forecast_h = K = int(cfg.observation.price_forecast_h)
+        self._forecast_at = n + 6 + (2 if self.hour_of_day else 0)
+        dim = self._forecast_at + K
+        self._profile_norm = None
+        if K:
+            if price_profile_usd_per_mwh is None:
+                if prices is None:
+                    raise ValueError("observation.price_forecast_h needs price_profile_usd_per_mwh or a sampler with prices")
+                price_profile_usd_per_mwh = prices.train_profile_usd_per_mwh()
+            profile = np.asarray(price_profile_usd_per_mwh, dtype=np.float64)
+            if profile.shape != (2, 24):
+                raise ValueError(f"price_profile_usd_per_mwh must have shape (2, 24), got {profile.shape}")
+            self._profile_norm = (profile - self.price_mean_usd_per_mwh) / self.price_std_usd_per_mwh
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
         self.action_space = spaces.Box(
             np.float32(self.a_min), np.float32(self.a_max), shape=(1,), dtype=np.float32
@@ -127,6 +143,8 @@ class EVChargingEnv(gym.Env):
             angle = (self._hour0 + k) % 24 * (2.0 * math.pi / 24.0)
             self._obs[n + 6] = math.sin(angle)
             self._obs[n + 7] = math.cos(angle)
+        if self.forecast_h:
+            self._obs[self._forecast_at :] = self._forecast[k + 1 : k + 1 + self.forecast_h]
 
     def _price_window(self, k: int) -> np.ndarray:
         """Normalised prices psi_{t-n} .. psi_t of step k, shape (n + 1,), float32."""
@@ -167,6 +185,9 @@ class EVChargingEnv(gym.Env):
         self._anx_scale = session.soc_departure / math.expm1(-session.d2)
         if self.hour_of_day:
             self._hour0 = session.arrival_hour_of_day
+        if self.forecast_h:  # normalised forecast of every hour t_a .. t_d + K, float32
+            steps = session.duration_h + self.forecast_h + 1
+            self._forecast = session.forecast_profile(self._profile_norm, steps).astype(np.float32)
         self._k = 0
         self._soc = float(session.soc_arrival)
         self._obs[: self.history_h + 1] = self._price_window(0)

@@ -84,6 +84,24 @@ class Session:
         return int(self.start_time[11:13]) if len(self.start_time) >= 13 else 0
 
     @property
+    def arrival_weekday(self) -> int:
+        """Local weekday (Mon = 0) of t_a, from ``start_time``; ValueError if it has none."""
+        if not self.start_time:
+            raise ValueError("this session has no start_time, so no weekday (observation.price_forecast_h)")
+        import datetime
+
+        return datetime.datetime.fromisoformat(self.start_time).weekday()
+
+    def forecast_profile(self, profile: np.ndarray, steps: int) -> np.ndarray:
+        """``profile[weekend, hour]`` of the hours t_a, t_a + 1, ..., t_a + steps - 1, shape (steps,).
+
+        Hours are counted on the session's local clock from ``start_time`` (24 per day).
+        """
+        h = self.arrival_hour_of_day + np.arange(steps)
+        weekday = (self.arrival_weekday + h // 24) % 7
+        return profile[(weekday >= 5).astype(int), h % 24]
+
+    @property
     def history_h(self) -> int:
         """n, the past hours of price carried before t_a."""
         return int(self.prices_usd_per_mwh.size - self.duration_h)

@@ -84,6 +84,7 @@ class VecEVChargingEnv(VectorEnv):
         price_mean_usd_per_mwh: float = 0.0,
         price_std_usd_per_mwh: float = 1.0,
         copy_obs: bool = True,
+        price_profile_usd_per_mwh: np.ndarray | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -108,7 +109,9 @@ class VecEVChargingEnv(VectorEnv):
 
         self.hour_of_day = bool(cfg.observation.hour_of_day)
         extra = 2 if self.hour_of_day else 0
-        dim = n + 6 + extra
+        self.forecast_h = K = int(cfg.observation.price_forecast_h)
+        self._forecast_at = n + 6 + extra
+        dim = self._forecast_at + K
         self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
         self.single_action_space = spaces.Box(
             np.float32(self.a_min), np.float32(self.a_max), shape=(1,), dtype=np.float32
@@ -142,6 +145,18 @@ class VecEVChargingEnv(VectorEnv):
         self._tail = np.zeros((6 + extra, num_envs), dtype=np.float32)  # obs columns n ..
         self._hour0 = np.zeros(num_envs, dtype=np.int64)
         self._bank_hour0 = self.bank.arrival_hour_of_day if self.hour_of_day else None
+        if K:  # per bank session, the normalised forecast of hours t_a .. t_a + T_max + K (float32)
+            if price_profile_usd_per_mwh is None:
+                raise ValueError("observation.price_forecast_h needs price_profile_usd_per_mwh")
+            prof = (np.asarray(price_profile_usd_per_mwh, dtype=np.float64) - self.price_mean_usd_per_mwh) / (
+                self.price_std_usd_per_mwh
+            )
+            width = int(self.bank.duration_h.max()) + K + 1
+            self._fc_width = width
+            self._fc_flat = np.stack(
+                [s.forecast_profile(prof, width).astype(np.float32) for s in self.bank.sessions]
+            ).reshape(-1)
+            self._fc_offsets = np.arange(1, K + 1)
         self._w = np.zeros(num_envs, dtype=np.float64)
         self._wi = np.zeros(num_envs, dtype=np.int64)
 
@@ -174,6 +189,8 @@ class VecEVChargingEnv(VectorEnv):
             angle = self._hour0[rows] % 24 * (2.0 * np.pi / 24.0)
             obs[rows, n + 6] = np.sin(angle)
             obs[rows, n + 7] = np.cos(angle)
+        if self.forecast_h:
+            obs[rows, self._forecast_at :] = self._fc_flat[(sessions * self._fc_width)[:, None] + self._fc_offsets]
 
     def _anxiety_soc_into(self, out: np.ndarray) -> np.ndarray:
         """SoC_x(t) of every EV at its current step into ``out`` (float64), before t_x included."""
@@ -276,7 +293,10 @@ class VecEVChargingEnv(VectorEnv):
             angle = (self._hour0 + k) % 24 * (2.0 * np.pi / 24.0)
             np.sin(angle, out=tail[6], casting="same_kind")
             np.cos(angle, out=tail[7], casting="same_kind")
-        obs[:, n:] = tail.T
+        obs[:, n : n + tail.shape[0]] = tail.T
+        if self.forecast_h:
+            idx = (self.session_index * self._fc_width + k)[:, None] + self._fc_offsets
+            obs[:, self._forecast_at :] = self._fc_flat.take(idx)
         obs[done_rows, : n + 1] = kept_window
 
         energy_kwh = a * self.capacity_kwh

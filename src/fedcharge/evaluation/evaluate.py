@@ -73,6 +73,7 @@ def evaluation_env(cfg: Config, prices) -> EVChargingEnv:
         _NoSampler(),
         price_mean_usd_per_mwh=prices.train_mean_usd_per_mwh,
         price_std_usd_per_mwh=prices.train_std_usd_per_mwh,
+        price_profile_usd_per_mwh=prices.train_profile_usd_per_mwh() if cfg.observation.price_forecast_h else None,
     )
 
 

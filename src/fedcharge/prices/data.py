@@ -55,6 +55,24 @@ class PriceData:
     def train_std_usd_per_mwh(self) -> float:
         return float(self.prices_usd_per_mwh[self.is_train].std())
 
+    def train_profile_usd_per_mwh(self) -> np.ndarray:
+        """Mean training-hour price by (weekday / weekend, local hour), shape (2, 24).
+
+        A causal price forecast from training data only (row 0: Mon..Fri, row 1: Sat, Sun);
+        an hour never seen in training takes the training mean.
+        """
+        idx = self.series.index[self.is_train]
+        p = self.prices_usd_per_mwh[self.is_train]
+        weekend = (idx.day_of_week >= 5).astype(int)
+        out = np.full((2, 24), p.mean() if p.size else 0.0)
+        sums = np.zeros((2, 24))
+        counts = np.zeros((2, 24))
+        np.add.at(sums, (weekend, idx.hour), p)
+        np.add.at(counts, (weekend, idx.hour), 1)
+        seen = counts > 0
+        out[seen] = sums[seen] / counts[seen]
+        return out
+
     def split_mask(self, split: str) -> np.ndarray:
         """Boolean per hour for ``"train"``, ``"eval"`` or ``"all"``."""
         if split == "train":
