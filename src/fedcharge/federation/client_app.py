@@ -36,7 +36,6 @@ from fedcharge.federation.task import (
     round_rng,
     save_state_file,
     should_fail,
-    sync_targets,
     weights_to_arrayrecord,
 )
 
@@ -102,7 +101,7 @@ def train(msg: Message, context: Context) -> Message:
     if cfg.federation.mode != "local":
         agent.set_weights(arrayrecord_to_weights(msg.content["arrays"]))
         if fresh:
-            sync_targets(agent)
+            agent.sync_targets()
 
     t1 = time.perf_counter()
     env = get_env(cfg, user_type, "train")

@@ -184,11 +184,6 @@ def new_agent(cfg: Config, seed: int, user_type: str | None = None):
     )
 
 
-def sync_targets(agent) -> None:
-    """Target critics := critics (after a fresh agent first loads the global weights)."""
-    agent.critic_target.load_state_dict(agent.critic.state_dict())
-
-
 # ----------------------------------------------------------------------------- records
 def weights_to_arrayrecord(weights: dict[str, np.ndarray]):
     from flwr.app import Array, ArrayRecord
@@ -263,26 +258,13 @@ def save_state_file(agent_obj, state_dir: Path, agent: int, server_round: int, k
 
 
 def agent_to_bytes(agent_obj) -> bytes:
-    import torch
-
-    from fedcharge.learner.sac import _to_torch  # the learner's own save format
-
+    """The agent's whole state in the learner's own format (:meth:`SACAgent.save`)."""
     buf = io.BytesIO()
-    torch.save(_to_torch(agent_obj.state_dict()), buf)
+    agent_obj.save(buf)
     return buf.getvalue()
 
 
 def agent_from_bytes(data: bytes):
-    import torch
-
-    from fedcharge.config import SACConfig
     from fedcharge.learner import SACAgent
-    from fedcharge.learner.sac import _to_numpy_buffer  # the learner's own loader helper
 
-    d = _to_numpy_buffer(torch.load(io.BytesIO(data), map_location="cpu", weights_only=True))
-    init = d["init"]
-    agent = SACAgent(
-        init["obs_dim"], init["action_low"], init["action_high"], SACConfig.model_validate(init["cfg"]), init["seed"]
-    )
-    agent.load_state_dict(d)
-    return agent
+    return SACAgent.load(io.BytesIO(data))

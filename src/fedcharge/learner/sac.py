@@ -35,7 +35,7 @@ from __future__ import annotations
 import copy
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import torch
@@ -392,14 +392,16 @@ class SACAgent:
         self.buffer.load_state_dict(d["buffer"])
         self.num_updates = int(d.get("num_updates", 0))
 
-    def save(self, path: str | os.PathLike[str]) -> None:
-        """``torch.save`` of :meth:`state_dict` (numpy arrays stored as tensors, so loading needs no pickle)."""
-        torch.save(_to_torch(self.state_dict()), Path(path))
+    def save(self, path: str | os.PathLike[str] | BinaryIO) -> None:
+        """``torch.save`` of :meth:`state_dict` to a path or a binary file object (numpy arrays
+        stored as tensors, so loading needs no pickle)."""
+        torch.save(_to_torch(self.state_dict()), path if hasattr(path, "write") else Path(path))
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> "SACAgent":
+    def load(cls, path: str | os.PathLike[str] | BinaryIO) -> "SACAgent":
         """An agent rebuilt from :meth:`save` (constructor arguments included in the file)."""
-        d = _to_numpy_buffer(torch.load(Path(path), map_location="cpu", weights_only=True))
+        src = path if hasattr(path, "read") else Path(path)
+        d = _to_numpy_buffer(torch.load(src, map_location="cpu", weights_only=True))
         init = d["init"]
         agent = cls(
             init["obs_dim"], init["action_low"], init["action_high"], SACConfig.model_validate(init["cfg"]), init["seed"]
