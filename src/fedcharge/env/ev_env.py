@@ -181,8 +181,7 @@ class EVChargingEnv(gym.Env):
 
             session = dataclasses.replace(session, prices_usd_per_mwh=session.prices_usd_per_mwh[extra:])
         self.session = session
-        self._anx_rate = -session.d2 / session.duration_h
-        self._anx_scale = session.soc_departure / math.expm1(-session.d2)
+        self._anx_rate, self._anx_scale = session.anxiety_rate_scale
         if self.hour_of_day:
             self._hour0 = session.arrival_hour_of_day
         if self.forecast_h:  # normalised forecast of every hour t_a .. t_d + K, float32

@@ -77,6 +77,21 @@ class Session:
         return self.departure_h - self.arrival_h
 
     @property
+    def anxiety_rate_scale(self) -> tuple[float, float]:
+        """(-d_2 / T, d_1 / expm1(-d_2)): SoC_x at step k is ``scale * expm1(rate * k)``."""
+        import math
+
+        return -self.d2 / self.duration_h, self.soc_departure / math.expm1(-self.d2)
+
+    def anxiety_soc_at(self, k: int) -> float:
+        """SoC_x(t_a + k) of paper eq. 3, in the factored form every fedcharge env uses
+        (ignores the anxious time: callers gate on t >= t_x)."""
+        import math
+
+        rate, scale = self.anxiety_rate_scale
+        return scale * math.expm1(rate * k)
+
+    @property
     def arrival_hour_of_day(self) -> int:
         """Local clock hour (0..23) of t_a, from ``start_time``; ValueError if it has none."""
         if not self.start_time:

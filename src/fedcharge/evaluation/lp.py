@@ -27,7 +27,6 @@ HiGHS is called through ``highspy`` (one ``Highs`` object reused across solves);
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -100,10 +99,7 @@ def anxiety_targets(session: Session, steps: np.ndarray) -> tuple[np.ndarray, np
     s = session
     k = np.asarray(steps, dtype=np.int64)
     inside = s.arrival_h + k >= s.anxious_h
-    socx = np.array(
-        [s.soc_departure * math.expm1(-s.d2 * int(kk) / s.duration_h) / math.expm1(-s.d2) for kk in k],
-        dtype=np.float64,
-    )
+    socx = np.array([s.anxiety_soc_at(int(kk)) for kk in k], dtype=np.float64)
     return inside, np.where(inside, socx, 0.0)
 
 
