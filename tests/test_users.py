@@ -10,7 +10,6 @@ import pytest
 from scipy.stats import norm
 
 from fedcharge.config import Config, PlaceTimes, UsersConfig
-from fedcharge.prices.data import PriceData
 from fedcharge.users import (
     PLACES,
     MixtureSampler,
@@ -21,17 +20,12 @@ from fedcharge.users import (
     with_arrival_soc,
 )
 
-TZ = "America/Los_Angeles"
+from synthetic import TZ, synthetic_prices  # noqa: E402
 CFG = Config()
 USERS = CFG.users
 TYPES = {t.name: t for t in USERS.types}
 
 
-def synthetic_prices(start="2017-01-01", end="2017-06-20") -> PriceData:
-    """Hourly series with the CAISO file's span (2017-01-01 .. 06-19), DST-correct."""
-    idx = pd.date_range(start, end, freq="h", tz=TZ, inclusive="left")
-    vals = 30.0 + 10.0 * np.sin(2 * np.pi * np.arange(idx.size) / 24.0) + np.arange(idx.size) * 1e-3
-    return PriceData(pd.Series(vals, index=idx))
 
 
 PRICES = synthetic_prices()

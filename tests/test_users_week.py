@@ -10,16 +10,15 @@ from fedcharge.config import BatteryConfig, Config
 from fedcharge.prices.data import PriceData
 from fedcharge.users import WeekItinerary, week_itinerary, week_start_days
 
-TZ = "America/Los_Angeles"
+from synthetic import TZ
+from synthetic import synthetic_prices as _synthetic_prices
 CFG = Config()
 USERS = CFG.users
 TYPES = {t.name: t for t in USERS.types}
 
 
 def synthetic_prices(start="2017-01-01", end="2017-06-20") -> PriceData:
-    idx = pd.date_range(start, end, freq="h", tz=TZ, inclusive="left")
-    vals = 30.0 + 10.0 * np.sin(2 * np.pi * np.arange(idx.size) / 24.0)
-    return PriceData(pd.Series(vals, index=idx))
+    return _synthetic_prices(start, end, trend=0.0)
 
 
 PRICES = synthetic_prices()

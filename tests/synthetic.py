@@ -1,0 +1,17 @@
+"""Shared test data: a synthetic, DST-correct hourly price series spanning the CAISO file's dates."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from fedcharge.prices.data import PriceData
+
+TZ = "America/Los_Angeles"
+
+
+def synthetic_prices(start: str = "2017-01-01", end: str = "2017-06-20", trend: float = 1e-3) -> PriceData:
+    """30 + 10 sin(2 pi h / 24) $/MWh plus ``trend`` per hour, on real hours from ``start`` to ``end``."""
+    idx = pd.date_range(start, end, freq="h", tz=TZ, inclusive="left")
+    vals = 30.0 + 10.0 * np.sin(2 * np.pi * np.arange(idx.size) / 24.0) + np.arange(idx.size) * trend
+    return PriceData(pd.Series(vals, index=idx))
