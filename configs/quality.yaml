@@ -5,7 +5,9 @@
 # measurement behind it (CAISO 2017 file, 2-core box, share of optimal savings per user type).
 #   paper.yaml   (250 rounds x 1 episode):  federated 0.626 / 0.547 / 0.437, local 0.601 / 0.450 / 0.416
 #   150 x 10, symlog, target_entropy -3, no hour: federated 0.698 / 0.685 / 0.509, local 0.698 / 0.668 / 0.546
-#   this file (200 x 20, + hour of day):         federated 0.740 / 0.727 / 0.588, local 0.700 / 0.702 / 0.530
+#   200 x 20, + hour of day:                     federated 0.740 / 0.727 / 0.588, local 0.700 / 0.702 / 0.530
+#   this file (200 x 40, learning_starts 2000, tau 0.01): federated 0.771 / 0.750 / 0.625,
+#                                                local 0.744 / 0.731 / 0.618 (training 11.8 + 11.0 min)
 # Both runs (federated + local) train in 12.4 min on the 2-core box (target: within 30 min); the
 # 0.80 target is NOT reached yet (see issue 4 §6 notes).
 # Run: /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml
@@ -75,7 +77,8 @@ sac:
   batch_size: 128
   buffer_size: 100000
   gamma: 0.99
-  tau: 0.005
+  tau: 0.01                   # quality: paper 0.005; faster-moving targets with the larger budget
+  learning_starts: 2000       # quality: default 128; a first batch of varied sessions before updating
   target_entropy: -3.0        # quality: paper -dim(A) = -1 (normalised-action scale); a more
                               # deterministic behaviour policy is closer to the deterministic mean
                               # action that is evaluated (screen D vs B: +0.01..0.02 per type)
@@ -87,7 +90,8 @@ federation:
   mode: federated             # federated | local | centralized
   agents: [standard, early, overtime]
   num_rounds: 200             # quality: paper 250; fewer Flower rounds (~0.5 s overhead each) ...
-  episodes_per_round: 20      # quality: paper 1; ... but 16x the sessions (4000 per agent): the
-                              # paper's 250 sessions per agent are the main shortfall
+  episodes_per_round: 40      # quality: paper 1; ... but 32x the sessions (8000 per agent): the
+                              # paper's 250 sessions per agent are the main shortfall (20 -> 40:
+                              # +0.02..0.04 per type, together with tau / learning_starts above)
   weighting: equal            # equal (paper) | samples
   eval_every: 10
