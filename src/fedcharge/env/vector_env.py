@@ -177,12 +177,10 @@ class VecEVChargingEnv(VectorEnv):
         self._scale[rows] = bk.soc_departure[sessions] / np.expm1(-d2)
         obs = self._obs
         obs[rows, : n + 1] = self._norm_prices[sessions, : n + 1]
-        k = np.zeros(rows.size, dtype=np.int64)
         obs[rows, n + 1] = T / OBS_TIME_SCALE_H
         obs[rows, n + 2] = self._tx[rows] / OBS_TIME_SCALE_H
         obs[rows, n + 3] = self._soc[rows]
-        socx = self._scale[rows] * np.expm1(self._rate[rows] * k)
-        obs[rows, n + 4] = np.where(k >= self._tx[rows], socx, 0.0)
+        obs[rows, n + 4] = 0.0  # SoC_x(t_a) = d_1 * expm1(0) / expm1(-d_2) = 0, inside t_x or not
         obs[rows, n + 5] = self._socd[rows]
         if self.hour_of_day:
             self._hour0[rows] = self._bank_hour0[sessions]
