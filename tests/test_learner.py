@@ -331,6 +331,38 @@ def test_critic_loss_falls_on_fixed_batch():
     assert mse() < 0.1 * start, (start, mse())
 
 
+@pytest.mark.parametrize("kind, reward", [("mse", 0.0), ("mse", 50.0), ("huber", 0.0), ("huber", 50.0)])
+def test_critic_loss_kinds_match_hand_formula(kind, reward):
+    """One terminal transition, replicated: y = r, and the reported loss (taken before the step)
+    is sum_k l(Q_k(s, a) - r) with l(e) = e^2 (mse) or Huber(delta=2): e^2/2 inside, 2(|e| - 1) beyond."""
+    cfg = SACConfig(batch_size=16, learning_starts=0, critic_loss=kind, huber_delta=2.0)
+    agent = SACAgent(D, LOW, HIGH, cfg, seed=4)
+    t = synthetic(1, seed=5)
+    rep = {k: np.repeat(v, 16, axis=0) for k, v in t.items()}
+    rep["reward"][:] = reward
+    rep["terminated"][:] = 1.0
+    agent.buffer.add_batch(rep["obs"], rep["action"], rep["reward"], rep["next_obs"], rep["terminated"])
+    with torch.no_grad():
+        q = [float(c(torch.from_numpy(t["obs"]), torch.from_numpy(t["action"]))) for c in (agent.critic1, agent.critic2)]
+    errs = [qk - reward for qk in q]
+    if kind == "mse":
+        expected = sum(e * e for e in errs)
+    else:
+        expected = sum(0.5 * e * e if abs(e) <= 2.0 else 2.0 * (abs(e) - 1.0) for e in errs)
+    if reward == 50.0:
+        assert all(abs(e) > 2.0 for e in errs)  # the linear branch is the one tested
+    else:
+        assert all(abs(e) < 2.0 for e in errs)
+    assert agent.update(1)["critic_loss"] == pytest.approx(expected, rel=1e-5)
+
+
+def test_huber_config_validated():
+    with pytest.raises(ValueError):
+        SACConfig(critic_loss="l1")
+    with pytest.raises(ValueError):
+        SACConfig(huber_delta=0.0)
+
+
 @pytest.mark.parametrize("target_entropy, direction", [(-6.0, -1), (4.0, +1)])
 def test_alpha_moves_toward_target_entropy(target_entropy, direction):
     agent = filled_agent(cfg=SACConfig(target_entropy=target_entropy), seed=2)

@@ -239,6 +239,12 @@ class SACConfig(_Model):
         "symlog (sign(x) log(1 + |x|), tames price z-scores of ~20), clip (to +-obs_clip)",
     )
     obs_clip: float = Field(5.0, gt=0, description="bound used by obs_transform=clip")
+    critic_loss: Literal["mse", "huber"] = Field(
+        "mse",
+        description="critic regression loss: mse (paper) or huber (quadratic within huber_delta of the "
+        "target, linear beyond: a $900/MWh price spike moves the critics like a large error, not a squared one)",
+    )
+    huber_delta: float = Field(1.0, gt=0, description="the Huber loss's quadratic-to-linear point (reward units)")
     device: str = "cpu"
     num_threads: int | None = Field(
         1, ge=1, description="torch intra-op threads per agent (None: torch's default); 1 is fastest on small CPUs"

@@ -3,7 +3,7 @@
 One gradient step (:meth:`SACAgent._update_step`) reads in the paper's / CleanRL's order:
 
 1. critic target  y = r + gamma (1 - done) (min_k Qbar_k(s', a') - alpha log pi(a'|s')),  a' ~ pi(.|s')
-2. critic loss    sum_k MSE(Q_k(s, a), y)                                   -> critic Adam step
+2. critic loss    sum_k MSE(Q_k(s, a), y)  (or Huber, ``critic_loss: huber``) -> critic Adam step
 3. actor loss     mean(alpha log pi(a~|s) - min_k Q_k(s, a~)),  a~ ~ pi(.|s) -> actor Adam step
 4. temperature    -mean(log_alpha (log pi(a~|s) + target_entropy).detach()) -> alpha Adam step
 5. Polyak         Qbar <- (1 - tau) Qbar + tau Q
@@ -119,6 +119,8 @@ class SACAgent:
         self.reward_scale = float(getattr(cfg, "reward_scale", 1.0))
         self.obs_transform = str(getattr(cfg, "obs_transform", "none"))
         self.obs_clip = float(getattr(cfg, "obs_clip", 5.0))
+        self.critic_loss_kind = str(getattr(cfg, "critic_loss", "mse"))
+        self.huber_delta = float(getattr(cfg, "huber_delta", 1.0))
 
         init_seed, noise_seed, buffer_seed = _derive_seeds(self.seed, 3)
         with torch.random.fork_rng(devices=[]):
@@ -266,9 +268,9 @@ class SACAgent:
             q_next = self.critic_target(next_obs, next_action).amin(dim=0)  # (B, 1): min_k Qbar_k
             y = reward + self.gamma * (1.0 - terminated) * (q_next - alpha * next_log_prob)  # (B, 1)
 
-        # (2) critic loss: MSE(Q1, y) + MSE(Q2, y)
+        # (2) critic loss: MSE(Q1, y) + MSE(Q2, y)  (Huber instead of MSE with critic_loss=huber)
         q = self.critic(obs, action)  # (2, B, 1)
-        critic_loss = (q - y).square().mean(dim=(1, 2)).sum()
+        critic_loss = self._regression_loss(q - y).mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
@@ -294,6 +296,13 @@ class SACAgent:
             torch._foreach_lerp_(self._target_params, self._critic_params, self.tau)
 
         return torch.stack([critic_loss.detach(), actor_loss.detach(), alpha, -log_prob.mean()])
+
+    def _regression_loss(self, err: Tensor) -> Tensor:
+        """Elementwise critic loss of the error Q - y: err^2 (mse), or Huber with delta d:
+        err^2 / 2 for |err| <= d, d (|err| - d / 2) beyond (torch's ``huber_loss``)."""
+        if self.critic_loss_kind == "huber":
+            return torch.nn.functional.huber_loss(err, torch.zeros_like(err), reduction="none", delta=self.huber_delta)
+        return err.square()
 
     def sync_targets(self) -> None:
         """Hard copy critics -> target critics (e.g. a fresh agent that has just loaded global weights)."""
