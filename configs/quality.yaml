@@ -63,6 +63,14 @@ prices:
   train_last_day_of_month: 20
 
 observation:
+  price_history_h: 0          # quality: paper n = 23 (prices.history_h). With the 24-h window in the
+                              # state the policy memorises the 119 training days: on held-out days
+                              # of those same training days it reached 0.78-0.80 of the optimal
+                              # savings (overtime, one agent, 150 x 40) but only 0.60-0.62 on
+                              # evaluation days. With psi_t alone (plus the profile forecast below)
+                              # the two agree and evaluation rises to 0.66-0.69 (screen, same sessions)
+  price_forecast_h: 12        # quality: paper 0. The training-day mean price of the next 12 hours
+                              # (weekday/weekend x hour): what the window was used to guess
   hour_of_day: true           # quality: paper false (state n + 6). The policy otherwise has to infer
                               # the hour (and so the daily price shape) from the price window; the
                               # MPC reference knows it. With it (and 200 x 20): federated +0.04..0.08
@@ -83,6 +91,8 @@ sac:
                               # deterministic behaviour policy is closer to the deterministic mean
                               # action that is evaluated (screen D vs B: +0.01..0.02 per type)
   updates_per_step: 1.0       # as the paper; 2.0 measured no better (screen C) at 2x the cost
+  critic_loss: huber          # quality: paper MSE. Price spikes (~$900/MWh: rewards of ~1e2) dominate a
+  huber_delta: 5.0            # squared loss; Huber (delta 5) +0.03 over MSE in the screen above
   obs_transform: symlog       # quality: learner-side sign(x) log(1 + |x|) of the observation; the
                               # env's price z-scores reach ~20 at the $900 spikes (screen B)
 

@@ -370,3 +370,50 @@ def test_train_profile_from_price_data():
     prof = PriceData(pd.Series(values.astype(float), index=idx)).train_profile_usd_per_mwh()
     np.testing.assert_allclose(prof[0], np.arange(24))  # weekdays of days 1..20 only (eval days excluded)
     np.testing.assert_allclose(prof[1], np.arange(24) + 100.0)
+
+
+def test_state_price_window_shorter_than_session_history():
+    """observation.price_history_h = m < n: the state holds psi_{t-m} .. psi_t of sessions that carry n hours."""
+    cfg = Config()
+    cfg.prices.history_h = 4
+    cfg.observation.price_history_h = 1
+    assert cfg.state_history_h == 1
+    prices = np.array([10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0])  # n = 4 history, T = 3: psi_{t_a} = 50
+    s = Session(0, 3, 3, 0.5, 0.9, 9.0, prices)
+    env = EVChargingEnv(cfg, ListSampler([s]), 0.0, 10.0)
+    assert env.observation_space.shape == (1 + 1 + 5,)
+    obs, _ = env.reset(options={"session": s})
+    np.testing.assert_allclose(obs[:2], [4.0, 5.0])  # psi_{t-1}, psi_t normalised by (0, 10)
+    np.testing.assert_allclose(obs[2:], [3 / 24, 3 / 24, 0.5, 0.0, 0.9], atol=1e-7)
+    obs, r, *_ , info = env.step(np.array([0.1]))
+    assert r == pytest.approx(-8.0 * 5.0 * 0.1)  # the price part bills psi_t = 50 $/MWh = 5 ¢/kWh
+    np.testing.assert_allclose(obs[:2], [5.0, 6.0])
+    obs, *_ = env.step(np.array([0.0]))
+    np.testing.assert_allclose(obs[:2], [6.0, 7.0])
+    obs, _, term, *_ = env.step(np.array([0.0]))
+    assert term
+    np.testing.assert_allclose(obs[:2], [6.0, 7.0])  # the terminal obs repeats the last window
+
+    # the vectorised env cuts the same window from the bank
+    rng = np.random.default_rng(11)
+    sessions = [random_session(rng, 4) for _ in range(8)]
+    venv = VecEVChargingEnv(8, sessions, cfg, 25.0, 40.0)
+    ov, _ = venv.reset()
+    acts = rng.uniform(-0.2, 0.2, size=(8, 1))
+    o1, *_, info = venv.step(acts)
+    o1 = o1.copy()
+    if "final_obs" in info:
+        o1[np.flatnonzero(info["_final_obs"])] = info["final_obs"]
+    for i, si in enumerate(sessions):
+        e = EVChargingEnv(cfg, ListSampler([si]), 25.0, 40.0)
+        o, _ = e.reset(options={"session": si})
+        np.testing.assert_allclose(o, ov[i], atol=1e-6)
+        o, *_ = e.step(acts[i])
+        np.testing.assert_allclose(o, o1[i], atol=1e-6)
+
+
+def test_state_price_window_longer_than_history_is_a_config_error():
+    from fedcharge.config import config_from_dict
+
+    with pytest.raises(ValueError, match="observation.price_history_h=5 must be <= prices.history_h=3"):
+        config_from_dict({"prices": {"history_h": 3}, "observation": {"price_history_h": 5}})

@@ -197,7 +197,15 @@ class PricesConfig(_Model):
 
 # --------------------------------------------------------------------------- observation
 class ObservationConfig(_Model):
-    """Optional extra state features (beyond the paper's n + 6; off by default = the paper)."""
+    """Optional state features (beyond the paper's n + 6; the defaults are the paper's state)."""
+
+    price_history_h: int | None = Field(
+        None,
+        ge=0,
+        description="past hours of prices in the state, psi_{t-m} .. psi_t (at most prices.history_h); "
+        "None: prices.history_h, the paper's n. Sessions still carry prices.history_h hours of "
+        "history (the MPC forecaster reads them); only the state's window is shorter",
+    )
 
     hour_of_day: bool = Field(
         False,
@@ -309,7 +317,19 @@ class Config(_Model):
         for a in self.federation.agents:
             if a not in known:
                 raise ValueError(f"federation.agents: unknown user type {a!r}; known: {known}")
+        m = self.observation.price_history_h
+        if m is not None and m > self.prices.history_h:
+            raise ValueError(
+                f"observation.price_history_h={m} must be <= prices.history_h={self.prices.history_h} "
+                "(the state's price window is cut from the history a session carries)"
+            )
         return self
+
+    @property
+    def state_history_h(self) -> int:
+        """m: past hours of prices in the state (``observation.price_history_h``, default the paper's n)."""
+        m = self.observation.price_history_h
+        return int(self.prices.history_h if m is None else m)
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)

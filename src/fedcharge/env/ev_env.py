@@ -10,7 +10,8 @@ At hour t the agent chooses a_t in [a_min, a_max] (fraction of capacity) and
     r_depart  = -sigma_d * max(SoC_d - SoC_{t_d}, 0)         on the last step (t + 1 = t_d), else 0
     r_t       = r_price + r_anxiety + r_depart
 
-Observation (float32, dimension n + 6):
+Observation (float32, dimension n + 6; n here is the state's price window, ``cfg.state_history_h``:
+``prices.history_h`` by default (the paper), shorter with ``observation.price_history_h``):
     [0 .. n]  prices psi_{t-n} .. psi_t, normalised (p - mean) / std with training statistics
     [n + 1]   hours until departure / 24
     [n + 2]   hours until the anxious time / 24 (0 once inside it)
@@ -52,7 +53,8 @@ class EVChargingEnv(gym.Env):
     """Gymnasium environment of one EV's charging session.
 
     Args:
-        config: the fedcharge config (battery, reward, prices.history_h); defaults if None.
+        config: the fedcharge config (battery, reward, the state's price window
+            ``cfg.state_history_h``); defaults if None.
         sampler: draws a session at each ``reset`` (e.g. :class:`fedcharge.users.SessionSampler`).
             If None, the default sampler of the config (all user types pooled, training days).
         price_mean_usd_per_mwh, price_std_usd_per_mwh: observation scaling of prices;
@@ -88,7 +90,7 @@ class EVChargingEnv(gym.Env):
             raise ValueError(f"price_std_usd_per_mwh must be > 0, got {price_std_usd_per_mwh}")
         self.price_mean_usd_per_mwh = float(price_mean_usd_per_mwh)
         self.price_std_usd_per_mwh = float(price_std_usd_per_mwh)
-        self.history_h = n = cfg.prices.history_h
+        self.history_h = n = cfg.state_history_h  # sessions with more history are trimmed at reset
         b = cfg.battery
         self.a_min, self.a_max, self.eta = float(b.a_min), float(b.a_max), float(b.efficiency)
         self._inv_eta = 1.0 / self.eta

@@ -1,7 +1,8 @@
 """VecEVChargingEnv: many EVs stepped at once with numpy, same semantics as EVChargingEnv.
 
 State is held as arrays of shape (num_envs,) and the observation buffer as
-(num_envs, n + 6) float32; one ``step`` costs a fixed handful of vectorised numpy
+(num_envs, n + 6) float32 (n: the state's price window ``cfg.state_history_h``; plus the optional
+features of EVChargingEnv); one ``step`` costs a fixed handful of vectorised numpy
 operations whatever the number of EVs. Sessions come from a :class:`SessionBank`
 (padded arrays of many sessions); a finished EV is reset at once to the next
 session of the bank (same-step autoreset: its terminal observation is in
@@ -67,7 +68,8 @@ class VecEVChargingEnv(VectorEnv):
 
     Args:
         num_envs: number of EVs.
-        bank: sessions to play; EV i starts on session ``i % len(bank)`` at reset
+        bank: sessions to play (a SessionBank built with the state's window ``cfg.state_history_h``,
+            or sessions carrying at least that much history, which are cut to it); EV i starts on session ``i % len(bank)`` at reset
             (or on ``options["sessions"]``) and, when done, takes the next unplayed
             session of the bank (cycling).
         config, price_mean_usd_per_mwh, price_std_usd_per_mwh: as in EVChargingEnv.
@@ -92,7 +94,7 @@ class VecEVChargingEnv(VectorEnv):
             raise ValueError(f"price_std_usd_per_mwh must be > 0, got {price_std_usd_per_mwh}")
         cfg = config if config is not None else Config()
         self.config = cfg
-        n = self.history_h = cfg.prices.history_h
+        n = self.history_h = cfg.state_history_h
         self.bank = bank if isinstance(bank, SessionBank) else SessionBank(bank, n)
         if self.bank.history_h != n:
             raise ValueError(f"bank has history_h={self.bank.history_h}, config needs {n}")
