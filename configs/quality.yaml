@@ -1,15 +1,20 @@
 # Tuned set-up for the quality benchmark (issue 4 §6): the paper's battery, users, reward, prices and
-# network sizes unchanged; what differs: the training budget (rounds x episodes), three SAC
-# settings (lr_critic, target_entropy, obs_transform) and the optional hour-of-day state feature.
+# network sizes unchanged; what differs: the training budget (rounds x episodes), SAC settings
+# (lr_critic, tau, learning_starts, target_entropy, obs_transform, critic_loss) and the state
+# (psi_t instead of the 24-h window, a 12-h profile forecast, the hour of day).
 # Every difference from configs/paper.yaml is marked "# quality:" with the reason and the
-# measurement behind it (CAISO 2017 file, 2-core box, share of optimal savings per user type).
+# measurement behind it (CAISO 2017 file, 2-core box, share of optimal savings per user type
+# standard / early / overtime, 200 evaluation sessions each):
 #   paper.yaml   (250 rounds x 1 episode):  federated 0.626 / 0.547 / 0.437, local 0.601 / 0.450 / 0.416
 #   150 x 10, symlog, target_entropy -3, no hour: federated 0.698 / 0.685 / 0.509, local 0.698 / 0.668 / 0.546
 #   200 x 20, + hour of day:                     federated 0.740 / 0.727 / 0.588, local 0.700 / 0.702 / 0.530
-#   this file (200 x 40, learning_starts 2000, tau 0.01): federated 0.771 / 0.750 / 0.625,
-#                                                local 0.744 / 0.731 / 0.618 (training 11.8 + 11.0 min)
-# Both runs (federated + local) train in 12.4 min on the 2-core box (target: within 30 min); the
-# 0.80 target is NOT reached yet (see issue 4 §6 notes).
+#   200 x 40, learning_starts 2000, tau 0.01:    federated 0.771 / 0.750 / 0.625, local 0.744 / 0.731 / 0.618
+#   this file (+ psi_t only, 12-h forecast, Huber): federated 0.778 / 0.768 / 0.726 (mean 0.757),
+#                                                local 0.783 / 0.777 / 0.674 (mean 0.745)
+#   references on the same sessions: MPC (price-model forecast) 0.804 / 0.801 / 0.719, threshold
+#   0.560 / 0.574 / 0.292
+# Training 10.7 + 10.9 min, the whole benchmark 21.7 min on the 2-core box (target: within 30 min);
+# the 0.80 target is NOT reached yet (see issue 4 §6 notes).
 # Run: /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml
 battery:
   capacity_kwh: 60.0          # reporting only (kWh, kW, $)
