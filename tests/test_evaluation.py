@@ -26,6 +26,7 @@ from fedcharge.evaluation import (
     share_of_savings,
     summarize,
 )
+from fedcharge.evaluation.controllers import ModelForecaster
 from fedcharge.evaluation.evaluate import evaluation_env
 from fedcharge.evaluation.sessions import (
     SESSIONS_FILE,
@@ -361,3 +362,38 @@ def test_sessions_cover_the_runs_agent_types_only(cfg, prices):
     # a type's sessions do not depend on which other types are drawn
     full = draw_evaluation_sessions(cfg, prices)
     assert [s.to_dict() for s in got["early"]] == [s.to_dict() for s in full["early"]]
+
+
+def test_persistence_forecast_by_hand():
+    from fedcharge.evaluation.controllers import persistence_forecast
+
+    known = np.arange(30, dtype=np.float64)  # psi_t = 29, so psi_{t+j-24} = 5 + j
+    fb = np.full(30, -1.0)
+    f = persistence_forecast(known, 30, fb)
+    np.testing.assert_array_equal(f[:24], 5.0 + np.arange(1, 25))  # j = 1 .. 24: a day earlier
+    np.testing.assert_array_equal(f[24:], np.arange(25, 31) - 19.0)  # j = 25 .. 30: two days earlier
+    short = persistence_forecast(np.array([1.0, 2.0, 3.0]), 3, np.array([7.0, 8.0, 9.0]))
+    np.testing.assert_array_equal(short, [7.0, 8.0, 9.0])  # a day earlier is not known: the fallback
+
+
+class _ConstantModel:
+    timezone = "America/Los_Angeles"
+
+    def conditional_mean(self, known, known_index, future_index):
+        return np.full(len(future_index), 100.0)
+
+
+def test_mpc_persistence_blend_and_causality():
+    n, T = 23, 6
+    prices = np.arange(n + T, dtype=np.float64) * 2.0  # psi at session step k: 2 (n + k)
+    s = Session(0, T, T, 0.4, 0.9, 9.0, prices, start_time="2017-03-06T18:00:00-08:00")
+    f = ModelForecaster(_ConstantModel(), persistence_weight=0.25)(s, 1)  # at t = t_a + 1: psi_{t+1..t_d-1}
+    t = n + 1
+    expected = 0.75 * 100.0 + 0.25 * prices[t + np.arange(1, T - 1) - 24]
+    np.testing.assert_allclose(f, expected)
+    p2 = prices.copy()
+    p2[t + 1 :] += 1e3  # the future moves; the forecast does not
+    s2 = Session(**{**s.to_dict(), "prices_usd_per_mwh": p2})
+    np.testing.assert_allclose(ModelForecaster(_ConstantModel(), persistence_weight=0.25)(s2, 1), expected)
+    with pytest.raises(ValueError, match="persistence_weight"):
+        ModelForecaster(_ConstantModel(), persistence_weight=1.5)

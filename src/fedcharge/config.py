@@ -286,6 +286,13 @@ class EvaluationConfig(_Model):
     seed: int = 12345
     threshold_low_quantile: float = Field(0.3, ge=0, le=1)
     threshold_high_quantile: float = Field(0.7, ge=0, le=1)
+    mpc_persistence_weight: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="MPC forecast = (1 - w) * price-model conditional mean + w * the same hour's price a "
+        "day earlier (two days where a day earlier is still unknown); 0: the price model alone",
+    )
     week_seed: int = 7
 
     @model_validator(mode="after")

@@ -33,6 +33,9 @@ Controllers:
   (:meth:`fedcharge.prices.model.PriceModel.conditional_mean`) given the prices up to
   psi_t only; the model is fitted on the *training hours* of the run's price series
   (:func:`fit_forecast_model`), so no evaluation price enters its parameters either.
+  With ``evaluation.mpc_persistence_weight`` = w > 0 the forecast is blended with persistence:
+  (1 - w) * conditional mean + w * the price of the same hour one day earlier (two days
+  earlier for hours more than a day ahead), known prices only.
 * :class:`OptimalController` — ``optimal``: the perfect-foresight LP plan of the session
   (an upper bound: no controller can score more on any session).
 * :class:`PolicyController` — ``policy``: a trained SAC actor's deterministic (mean)
@@ -197,8 +200,11 @@ class ModelForecaster:
     known prices of the last 24 h.
     """
 
-    def __init__(self, model: Any) -> None:
+    def __init__(self, model: Any, persistence_weight: float = 0.0) -> None:
+        if not 0.0 <= persistence_weight <= 1.0:
+            raise ValueError(f"persistence_weight must be in [0, 1], got {persistence_weight}")
         self.model = model
+        self.persistence_weight = float(persistence_weight)
         self._tz = model.timezone
         self._key = None
         self._index = None
@@ -222,8 +228,23 @@ class ModelForecaster:
         if not session.start_time:
             return np.full(horizon, float(np.mean(known[-24:])))
         idx = self._hours(session)
-        return np.asarray(self.model.conditional_mean(known, idx[: n + k + 1], idx[n + k + 1 : n + T]),
+        mean = np.asarray(self.model.conditional_mean(known, idx[: n + k + 1], idx[n + k + 1 : n + T]),
                           dtype=np.float64)
+        w = self.persistence_weight
+        return mean if w == 0.0 else (1.0 - w) * mean + w * persistence_forecast(known, horizon, mean)
+
+
+def persistence_forecast(known: np.ndarray, horizon: int, fallback: np.ndarray) -> np.ndarray:
+    """psi_{t+j}, j = 1 .. horizon, forecast by the latest known price of the same hour of day:
+    psi_{t+j-24} for j <= 24, psi_{t+j-48} beyond; ``fallback[j-1]`` where that hour is not in
+    ``known`` (psi_.. psi_t, the last entry being psi_t)."""
+    t = known.size - 1
+    out = np.asarray(fallback, dtype=np.float64).copy()
+    for j in range(1, horizon + 1):
+        i = t + j - (24 if j <= 24 else 48)
+        if 0 <= i <= t:
+            out[j - 1] = known[i]
+    return out
 
 
 class MPCController(_Base):
@@ -330,5 +351,7 @@ def make_reference_controller(name: str, config: Config, prices=None, forecast_m
             if prices is None:
                 raise ValueError("the mpc controller needs the price data (forecast model)")
             forecast_model = fit_forecast_model(prices)
-        return MPCController(config, ModelForecaster(forecast_model))
+        return MPCController(
+            config, ModelForecaster(forecast_model, persistence_weight=config.evaluation.mpc_persistence_weight)
+        )
     raise ValueError(f"unknown controller {name!r}; known: {', '.join(REFERENCE_CONTROLLERS)}, policy")
