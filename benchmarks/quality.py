@@ -1,12 +1,14 @@
 """Quality benchmark (issue 4 §6): train on the real CAISO 2017 file, federated and local-only,
 evaluate both on the fixed evaluation sessions, print the share of optimal savings per user type.
 
-    /work/venv/bin/python benchmarks/quality.py                       # paper AND quality configs (~17 min)
+    /work/venv/bin/python benchmarks/quality.py                       # paper AND quality configs (~28 min)
     /work/venv/bin/python benchmarks/quality.py --config configs/paper.yaml     # paper only, 250 rounds
     /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml   # the tuned set-up only
     /work/venv/bin/python benchmarks/quality.py --config configs/paper.yaml --rounds 20   # a dry run
     /work/venv/bin/python benchmarks/quality.py --set sac.updates_per_step=4 --set federation.episodes_per_round=2
     /work/venv/bin/python benchmarks/quality.py --skip-train --out DIR   # re-evaluate existing runs
+    /work/venv/bin/python benchmarks/quality.py --skip-train --out DIR --config configs/quality.yaml --train-days 200
+                                                # + the policy on training-day sessions (memorisation check)
 
 Targets (issue 4): share >= 0.80 for every user type (goal 0.90), and federated >= local-only on
 the user-type average. Training uses ``fedcharge.federation.runtime.train`` (what
@@ -56,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--controllers", default="uncontrolled,threshold,optimal,policy",
                     help="controllers to evaluate (mpc adds ~30 s per run)")
     ap.add_argument("--skip-train", action="store_true", help="evaluate the runs already in --out")
+    ap.add_argument("--train-days", type=int, default=0, metavar="N",
+                    help="also score the policy on N fresh sessions per user type drawn on *training* days "
+                         "(against evaluation days: how much of the policy is memorised price days)")
     args = ap.parse_args(argv)
 
     from rich.console import Console
@@ -110,6 +115,26 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _train_day_shares(cfg, run_dir: Path, n: int) -> dict[str, float]:
+    """Share of optimal savings of the run's policy on ``n`` sessions per user type drawn on
+    training days (seeded, fresh sessions: the price days are the ones trained on)."""
+    import numpy as np
+
+    from fedcharge.evaluation.evaluate import evaluate_controllers, load_run_policy, load_run_prices
+    from fedcharge.evaluation.sessions import run_user_types
+    from fedcharge.users import SessionSampler
+
+    prices = load_run_prices(cfg)
+    index = {t.name: i for i, t in enumerate(cfg.users.types)}
+    sessions = {}
+    for name in run_user_types(cfg):
+        ut = cfg.users.types[index[name]]
+        sampler = SessionSampler(ut, cfg.users, prices, split="train", history_h=cfg.prices.history_h)
+        sessions[name] = sampler.sample_many(n, np.random.default_rng([cfg.evaluation.seed, 1000 + index[name]]))
+    res = evaluate_controllers(cfg, prices, sessions, [load_run_policy(run_dir, cfg)])
+    return {ut: res.share("policy", ut) for ut in sessions}
+
+
 def _run_config(config, out_dir, args, overrides, modes, controllers, console, evaluate_run, print_table, load_config):
     """Train (unless --skip-train) and evaluate every mode of one config; print and save its verdict."""
     results: dict[str, dict] = {}
@@ -145,6 +170,12 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
             "share_threshold": {ut: res.share("threshold", ut) for ut in types} if "threshold" in controllers else None,
             "overrides": over,
         }
+        if args.train_days:
+            on_train = _train_day_shares(cfg, run_dir, args.train_days)
+            results[mode]["share_policy_train_days"] = on_train
+            console.print(f"{mode}: share on {args.train_days} training-day sessions per type: "
+                          + ", ".join(f"{ut} {v:.3f}" for ut, v in on_train.items())
+                          + "   (evaluation days: " + ", ".join(f"{ut} {v:.3f}" for ut, v in shares.items()) + ")")
 
     # ---------------------------------------------------------------- verdict
     from rich.table import Table
