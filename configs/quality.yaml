@@ -10,7 +10,8 @@
 #   200 x 20, + hour of day:                     federated 0.740 / 0.727 / 0.588, local 0.700 / 0.702 / 0.530
 #   200 x 40, learning_starts 2000, tau 0.01:    federated 0.771 / 0.750 / 0.625, local 0.744 / 0.731 / 0.618
 #   this file (+ psi_t only, 12-h forecast, Huber): federated 0.778 / 0.768 / 0.726 (mean 0.757),
-#                                                local 0.783 / 0.777 / 0.674 (mean 0.745)
+#                                                local 0.783 / 0.777 / 0.674 (mean 0.745);
+#                                                federated with federation.seed=1: 0.782 / 0.786 / 0.721
 #   references on the same sessions: MPC (price-model forecast) 0.804 / 0.801 / 0.719, threshold
 #   0.560 / 0.574 / 0.292
 # Training 10.7 + 10.9 min, the whole benchmark 21.7 min on the 2-core box (target: within 30 min);
