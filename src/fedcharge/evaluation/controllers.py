@@ -237,7 +237,7 @@ class ModelForecaster:
 def persistence_forecast(known: np.ndarray, horizon: int, fallback: np.ndarray) -> np.ndarray:
     """psi_{t+j}, j = 1 .. horizon, forecast by the latest known price of the same hour of day:
     psi_{t+j-24} for j <= 24, psi_{t+j-48} beyond; ``fallback[j-1]`` where that hour is not in
-    ``known`` (psi_.. psi_t, the last entry being psi_t)."""
+    ``known`` (the prices up to psi_t, its last entry)."""
     t = known.size - 1
     out = np.asarray(fallback, dtype=np.float64).copy()
     for j in range(1, horizon + 1):
