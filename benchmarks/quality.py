@@ -118,19 +118,11 @@ def main(argv: list[str] | None = None) -> int:
 def _train_day_shares(cfg, run_dir: Path, n: int) -> dict[str, float]:
     """Share of optimal savings of the run's policy on ``n`` sessions per user type drawn on
     training days (seeded, fresh sessions: the price days are the ones trained on)."""
-    import numpy as np
-
     from fedcharge.evaluation.evaluate import evaluate_controllers, load_run_policy, load_run_prices
-    from fedcharge.evaluation.sessions import run_user_types
-    from fedcharge.users import SessionSampler
+    from fedcharge.evaluation.sessions import draw_sessions
 
     prices = load_run_prices(cfg)
-    index = {t.name: i for i, t in enumerate(cfg.users.types)}
-    sessions = {}
-    for name in run_user_types(cfg):
-        ut = cfg.users.types[index[name]]
-        sampler = SessionSampler(ut, cfg.users, prices, split="train", history_h=cfg.prices.history_h)
-        sessions[name] = sampler.sample_many(n, np.random.default_rng([cfg.evaluation.seed, 1000 + index[name]]))
+    sessions = draw_sessions(cfg, prices, "train", n, cfg.evaluation.seed, stream=1000)
     res = evaluate_controllers(cfg, prices, sessions, [load_run_policy(run_dir, cfg)])
     return {ut: res.share("policy", ut) for ut in sessions}
 

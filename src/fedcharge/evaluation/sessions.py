@@ -34,23 +34,33 @@ def run_user_types(cfg: Config) -> list[str]:
     return list(dict.fromkeys(cfg.federation.agents))
 
 
-def draw_evaluation_sessions(cfg: Config, prices) -> dict[str, list[Session]]:
-    """Fresh draw: user type name -> sessions (eval split, seeded).
+def draw_sessions(
+    cfg: Config, prices, split: str, per_type: int, seed: int, stream: int = 0
+) -> dict[str, list[Session]]:
+    """Fresh seeded draw on ``split`` days: user type name -> ``per_type`` sessions, for every
+    type of :func:`run_user_types`.
 
-    User type ``name`` draws from ``default_rng([seed, i])`` with ``i`` its index in
-    ``cfg.users.types`` (so a type's sessions do not depend on which others are drawn).
+    User type ``name`` draws from ``default_rng([seed, stream + i])`` with ``i`` its index in
+    ``cfg.users.types`` (so a type's sessions do not depend on which others are drawn);
+    ``stream`` keeps other draws from the same seed apart.
     """
     from fedcharge.users import SessionSampler
 
-    ev = cfg.evaluation
     out: dict[str, list[Session]] = {}
     index = {t.name: i for i, t in enumerate(cfg.users.types)}
     for name in run_user_types(cfg):
         i = index[name]
         ut = cfg.users.types[i]
-        sampler = SessionSampler(ut, cfg.users, prices, split="eval", history_h=cfg.prices.history_h)
-        out[ut.name] = sampler.sample_many(ev.sessions_per_type, np.random.default_rng([ev.seed, i]))
+        sampler = SessionSampler(ut, cfg.users, prices, split=split, history_h=cfg.prices.history_h)
+        out[ut.name] = sampler.sample_many(per_type, np.random.default_rng([seed, stream + i]))
     return out
+
+
+def draw_evaluation_sessions(cfg: Config, prices) -> dict[str, list[Session]]:
+    """Fresh draw of the evaluation sessions: :func:`draw_sessions` on the eval split,
+    ``cfg.evaluation.sessions_per_type`` per type, seed ``cfg.evaluation.seed``, stream 0."""
+    ev = cfg.evaluation
+    return draw_sessions(cfg, prices, "eval", ev.sessions_per_type, ev.seed)
 
 
 def save_sessions(path: Path, sessions: dict[str, list[Session]], cfg: Config) -> Path:
