@@ -270,7 +270,7 @@ class SACAgent:
 
         # (2) critic loss: MSE(Q1, y) + MSE(Q2, y)  (Huber instead of MSE with critic_loss=huber)
         q = self.critic(obs, action)  # (2, B, 1)
-        critic_loss = self._regression_loss(q - y).mean(dim=(1, 2)).sum()
+        critic_loss = self._regression_loss(q, y).mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
@@ -297,12 +297,12 @@ class SACAgent:
 
         return torch.stack([critic_loss.detach(), actor_loss.detach(), alpha, -log_prob.mean()])
 
-    def _regression_loss(self, err: Tensor) -> Tensor:
-        """Elementwise critic loss of the error Q - y: err^2 (mse), or Huber with delta d:
-        err^2 / 2 for |err| <= d, d (|err| - d / 2) beyond (torch's ``huber_loss``)."""
+    def _regression_loss(self, q: Tensor, y: Tensor) -> Tensor:
+        """Elementwise critic loss, q (2, B, 1) against y (B, 1): (q - y)^2 (mse), or Huber with
+        delta d of e = q - y: e^2 / 2 for |e| <= d, d (|e| - d / 2) beyond (torch's ``huber_loss``)."""
         if self.critic_loss_kind == "huber":
-            return torch.nn.functional.huber_loss(err, torch.zeros_like(err), reduction="none", delta=self.huber_delta)
-        return err.square()
+            return torch.nn.functional.huber_loss(q, y.expand_as(q), reduction="none", delta=self.huber_delta)
+        return (q - y).square()
 
     def sync_targets(self) -> None:
         """Hard copy critics -> target critics (e.g. a fresh agent that has just loaded global weights)."""
