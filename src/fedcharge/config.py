@@ -324,6 +324,10 @@ class Config(_Model):
         for a in self.federation.agents:
             if a not in known:
                 raise ValueError(f"federation.agents: unknown user type {a!r}; known: {known}")
+        return self
+
+    @model_validator(mode="after")
+    def _state_window_fits(self) -> "Config":
         m = self.observation.price_history_h
         if m is not None and m > self.prices.history_h:
             raise ValueError(

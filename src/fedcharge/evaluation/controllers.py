@@ -239,11 +239,11 @@ def persistence_forecast(known: np.ndarray, horizon: int, fallback: np.ndarray) 
     psi_{t+j-24} for j <= 24, psi_{t+j-48} beyond; ``fallback[j-1]`` where that hour is not in
     ``known`` (the prices up to psi_t, its last entry)."""
     t = known.size - 1
+    j = np.arange(1, horizon + 1)
+    i = t + j - np.where(j <= 24, 24, 48)
+    ok = (i >= 0) & (i <= t)
     out = np.asarray(fallback, dtype=np.float64).copy()
-    for j in range(1, horizon + 1):
-        i = t + j - (24 if j <= 24 else 48)
-        if 0 <= i <= t:
-            out[j - 1] = known[i]
+    out[ok] = known[i[ok]]
     return out
 
 
