@@ -334,6 +334,12 @@ def test_price_forecast_features():
     np.testing.assert_allclose(obs[-3:], [50.0, 50.0, 50.0])
     with pytest.raises(ValueError, match="price_forecast_h"):
         EVChargingEnv(cfg, ListSampler([s]), 0.0, 10.0)  # no profile and no prices to build one
+    # a profile of the wrong shape or with NaN is refused by both envs, before any session is read
+    for bad, msg in [(np.zeros(24), r"shape \(2, 24\)"), (np.full((2, 24), np.nan), "NaN")]:
+        with pytest.raises(ValueError, match=msg):
+            EVChargingEnv(cfg, ListSampler([s]), 0.0, 10.0, price_profile_usd_per_mwh=bad)
+        with pytest.raises(ValueError, match=msg):
+            VecEVChargingEnv(1, [s], cfg, 0.0, 10.0, price_profile_usd_per_mwh=bad)
 
     # the vectorised env gives the same observations
     cfg2 = Config()
@@ -384,6 +390,7 @@ def test_state_price_window_shorter_than_session_history():
     assert env.observation_space.shape == (1 + 1 + 5,)
     obs, _ = env.reset(options={"session": s})
     np.testing.assert_allclose(obs[:2], [4.0, 5.0])  # psi_{t-1}, psi_t normalised by (0, 10)
+    assert env.unwrapped.session is s  # the session as given (its full history read at an offset), not a copy
     np.testing.assert_allclose(obs[2:], [3 / 24, 3 / 24, 0.5, 0.0, 0.9], atol=1e-7)
     obs, r, *_ , info = env.step(np.array([0.1]))
     assert r == pytest.approx(-8.0 * 5.0 * 0.1)  # the price part bills psi_t = 50 $/MWh = 5 ¢/kWh

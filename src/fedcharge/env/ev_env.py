@@ -40,6 +40,17 @@ from fedcharge.config import Config
 from fedcharge.env.session import Session
 
 
+def normalised_price_profile(profile_usd_per_mwh: Any, mean_usd_per_mwh: float, std_usd_per_mwh: float) -> np.ndarray:
+    """The price profile ``[weekend, hour]`` (shape (2, 24), $/MWh) on the observation's scale:
+    (profile - mean) / std, float64. Shared by the single and the vectorised env."""
+    profile = np.asarray(profile_usd_per_mwh, dtype=np.float64)
+    if profile.shape != (2, 24):
+        raise ValueError(f"price_profile_usd_per_mwh must have shape (2, 24), got {profile.shape}")
+    if not np.all(np.isfinite(profile)):
+        raise ValueError("price_profile_usd_per_mwh holds NaN or inf")
+    return (profile - float(mean_usd_per_mwh)) / float(std_usd_per_mwh)
+
+
 class SessionSource(Protocol):
     """Anything that draws sessions: ``sample(rng) -> Session``."""
 
@@ -90,7 +101,7 @@ class EVChargingEnv(gym.Env):
             raise ValueError(f"price_std_usd_per_mwh must be > 0, got {price_std_usd_per_mwh}")
         self.price_mean_usd_per_mwh = float(price_mean_usd_per_mwh)
         self.price_std_usd_per_mwh = float(price_std_usd_per_mwh)
-        self.history_h = n = cfg.state_history_h  # sessions with more history are trimmed at reset
+        self.history_h = n = cfg.state_history_h  # sessions may carry more history (read at an offset)
         b = cfg.battery
         self.a_min, self.a_max, self.eta = float(b.a_min), float(b.a_max), float(b.efficiency)
         self._inv_eta = 1.0 / self.eta
@@ -109,10 +120,9 @@ class EVChargingEnv(gym.Env):
                 if prices is None:
                     raise ValueError("observation.price_forecast_h needs price_profile_usd_per_mwh or a sampler with prices")
                 price_profile_usd_per_mwh = prices.train_profile_usd_per_mwh()
-            profile = np.asarray(price_profile_usd_per_mwh, dtype=np.float64)
-            if profile.shape != (2, 24):
-                raise ValueError(f"price_profile_usd_per_mwh must have shape (2, 24), got {profile.shape}")
-            self._profile_norm = (profile - self.price_mean_usd_per_mwh) / self.price_std_usd_per_mwh
+            self._profile_norm = normalised_price_profile(
+                price_profile_usd_per_mwh, self.price_mean_usd_per_mwh, self.price_std_usd_per_mwh
+            )
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
         self.action_space = spaces.Box(
             np.float32(self.a_min), np.float32(self.a_max), shape=(1,), dtype=np.float32
@@ -123,6 +133,7 @@ class EVChargingEnv(gym.Env):
         self._soc = 0.0
         self._obs = np.zeros(dim, dtype=np.float32)
         self._hour0 = 0
+        self._p0 = 0
 
     # ------------------------------------------------------------------ helpers
     def _anxiety_soc(self, k: int) -> float:
@@ -151,7 +162,7 @@ class EVChargingEnv(gym.Env):
     def _price_window(self, k: int) -> np.ndarray:
         """Normalised prices psi_{t-n} .. psi_t of step k, shape (n + 1,), float32."""
         s, n = self.session, self.history_h
-        raw = s.prices_usd_per_mwh[k : k + n + 1]
+        raw = s.prices_usd_per_mwh[self._p0 + k : self._p0 + k + n + 1]
         return ((raw - self.price_mean_usd_per_mwh) / self.price_std_usd_per_mwh).astype(np.float32)
 
     def _validate_action(self, action: Any) -> float:
@@ -177,11 +188,8 @@ class EVChargingEnv(gym.Env):
             raise ValueError(
                 f"session carries {session.history_h} hours of price history; the state needs n={self.history_h}"
             )
-        if session.history_h > self.history_h:  # trim extra history so index n is t_a
-            extra = session.history_h - self.history_h
-            import dataclasses
-
-            session = dataclasses.replace(session, prices_usd_per_mwh=session.prices_usd_per_mwh[extra:])
+        # a session may carry more history than the state's window: read its prices at an offset
+        self._p0 = session.history_h - self.history_h  # index of psi_{t_a - n} in session.prices_usd_per_mwh
         self.session = session
         self._anx_rate, self._anx_scale = session.anxiety_rate_scale
         if self.hour_of_day:
@@ -208,7 +216,7 @@ class EVChargingEnv(gym.Env):
         a = min(max(requested, self.a_min), self.a_max)
         a = min(max(a, -soc * self._inv_eta), (1.0 - soc) * self._inv_eta)
 
-        price_usd_per_mwh = float(s.prices_usd_per_mwh[n + k])
+        price_usd_per_mwh = float(s.prices_usd_per_mwh[s.history_h + k])
         reward_price = -self.sigma_p * (price_usd_per_mwh * self.price_scale) * a
         soc_x = self._anxiety_soc(k)
         inside_anxious = s.arrival_h + k >= s.anxious_h

@@ -18,7 +18,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from fedcharge.config import Config
-from fedcharge.env.ev_env import OBS_TIME_SCALE_H
+from fedcharge.env.ev_env import OBS_TIME_SCALE_H, normalised_price_profile
 from fedcharge.env.session import Session
 
 
@@ -150,8 +150,8 @@ class VecEVChargingEnv(VectorEnv):
         if K:  # per bank session, the normalised forecast of hours t_a .. t_a + T_max + K (float32)
             if price_profile_usd_per_mwh is None:
                 raise ValueError("observation.price_forecast_h needs price_profile_usd_per_mwh")
-            prof = (np.asarray(price_profile_usd_per_mwh, dtype=np.float64) - self.price_mean_usd_per_mwh) / (
-                self.price_std_usd_per_mwh
+            prof = normalised_price_profile(
+                price_profile_usd_per_mwh, self.price_mean_usd_per_mwh, self.price_std_usd_per_mwh
             )
             width = int(self.bank.duration_h.max()) + K + 1
             self._fc_width = width
