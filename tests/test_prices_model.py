@@ -188,6 +188,41 @@ def test_conditional_mean_structure(model):
         model.conditional_mean(hist_base, hist_idx, hist_idx[-3:])
 
 
+@pytest.mark.parametrize("first, steps, horizon", [(0, 4, 3), (23, 14, 12), (40, 30, 24)])
+def test_rolling_conditional_mean_is_conditional_mean_per_origin(model, first, steps, horizon):
+    """Row j equals conditional_mean given the prices up to hour first + j, also across the DST
+    spring-forward day (2017-03-12 has 23 hours) and with spike hours in the history."""
+    series = model.generate("2017-03-09", 6, seed=5)
+    x = series.to_numpy().copy()
+    x[[30, 31, 55]] += [700.0, 400.0, 900.0]  # spikes: carried, not propagated
+    idx = series.index
+    rolled = model.rolling_conditional_mean(x, idx, first, steps, horizon)
+    assert rolled.shape == (steps, horizon)
+    for j in range(steps):
+        t = first + j
+        expected = model.conditional_mean(x[: t + 1], idx[: t + 1], idx[t + 1 : t + 1 + horizon])
+        np.testing.assert_allclose(rolled[j], expected, rtol=0, atol=1e-9)
+    # causal: prices after the last origin change nothing
+    y = x.copy()
+    y[first + steps :] += 1e3
+    np.testing.assert_array_equal(model.rolling_conditional_mean(y, idx, first, steps, horizon), rolled)
+
+
+def test_rolling_conditional_mean_rejects_bad_input(model):
+    idx = pd.date_range("2017-05-01", periods=40, freq="h", tz=TZ)
+    x = np.full(40, 30.0)
+    with pytest.raises(ValueError, match="index has 40 hours; 42 needed"):
+        model.rolling_conditional_mean(x, idx, 30, 10, 2)
+    with pytest.raises(ValueError, match="NaN"):
+        model.rolling_conditional_mean(np.where(np.arange(40) == 3, np.nan, x), idx, 10, 5, 3)
+    with pytest.raises(ValueError, match="timezone-aware"):
+        model.rolling_conditional_mean(x, idx.tz_localize(None), 10, 5, 3)
+    with pytest.raises(ValueError, match="consecutive"):
+        model.rolling_conditional_mean(x, idx.delete(5), 10, 5, 3)
+    with pytest.raises(ValueError, match="horizon >= 1"):
+        model.rolling_conditional_mean(x, idx, 10, 5, 0)
+
+
 def test_conditional_mean_beats_the_profile_on_real_prices(model, pgae):
     x, idx = pgae.to_numpy(), pgae.index
     y_clip = np.minimum(x, 200.0)  # score on clipped prices: unforecastable spikes would dominate

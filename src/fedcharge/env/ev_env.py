@@ -34,6 +34,7 @@ from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
+import pandas as pd
 from gymnasium import spaces
 
 from fedcharge.config import Config
@@ -85,6 +86,7 @@ class EVChargingEnv(gym.Env):
         price_std_usd_per_mwh: float | None = None,
         render_mode: str | None = None,
         price_profile_usd_per_mwh: np.ndarray | None = None,
+        price_model: Any = None,
     ) -> None:
         self.config = cfg = config if config is not None else Config()
         if sampler is None:
@@ -115,7 +117,17 @@ class EVChargingEnv(gym.Env):
         self._forecast_at = n + 6 + (2 if self.hour_of_day else 0)
         dim = self._forecast_at + K
         self._profile_norm = None
-        if K:
+        self.forecast_source = cfg.observation.price_forecast_source
+        self.price_model = None
+        if K and self.forecast_source == "model":
+            if price_model is None:
+                if prices is None:
+                    raise ValueError("observation.price_forecast_source 'model' needs price_model or a sampler with prices")
+                from fedcharge.prices.forecast import training_model
+
+                price_model = training_model(prices)
+            self.price_model = price_model
+        elif K:
             if price_profile_usd_per_mwh is None:
                 if prices is None:
                     raise ValueError("observation.price_forecast_h needs price_profile_usd_per_mwh or a sampler with prices")
@@ -157,7 +169,30 @@ class EVChargingEnv(gym.Env):
             self._obs[n + 6] = math.sin(angle)
             self._obs[n + 7] = math.cos(angle)
         if self.forecast_h:
-            self._obs[self._forecast_at :] = self._forecast[k + 1 : k + 1 + self.forecast_h]
+            if self.price_model is None:  # the profile of hours t+1 .. t+K
+                self._obs[self._forecast_at :] = self._forecast[k + 1 : k + 1 + self.forecast_h]
+            else:  # the forecast made at t (the terminal observation repeats the last one)
+                self._obs[self._forecast_at :] = self._forecast[min(k, s.duration_h - 1)]
+
+    def _session_forecast(self, session: Session) -> np.ndarray:
+        """The state's normalised price forecast for the session, float32.
+
+        profile: shape (T + K + 1,), the profile of every hour t_a .. t_d + K;
+        model: shape (T, K), row k the model's conditional mean of hours t+1 .. t+K given the
+        session's prices up to psi_t (its whole history included), t = t_a + k.
+        """
+        K = self.forecast_h
+        if self.price_model is None:
+            return session.forecast_profile(self._profile_norm, session.duration_h + K + 1).astype(np.float32)
+        if not session.start_time:
+            raise ValueError("observation.price_forecast_source 'model' needs sessions with a start_time")
+        n, T = session.history_h, session.duration_h
+        t_a = pd.Timestamp(session.start_time)
+        tz = self.price_model.timezone
+        t_a = t_a.tz_localize(tz) if t_a.tzinfo is None else t_a.tz_convert(tz)
+        hours = pd.date_range(t_a - pd.Timedelta(hours=n), periods=n + T + K, freq="h")
+        mean = self.price_model.rolling_conditional_mean(session.prices_usd_per_mwh, hours, n, T, K)
+        return ((mean - self.price_mean_usd_per_mwh) / self.price_std_usd_per_mwh).astype(np.float32)
 
     def _price_window(self, k: int) -> np.ndarray:
         """Normalised prices psi_{t-n} .. psi_t of step k, shape (n + 1,), float32."""
@@ -194,9 +229,8 @@ class EVChargingEnv(gym.Env):
         self._anx_rate, self._anx_scale = session.anxiety_rate_scale
         if self.hour_of_day:
             self._hour0 = session.arrival_hour_of_day
-        if self.forecast_h:  # normalised forecast of every hour t_a .. t_d + K, float32
-            steps = session.duration_h + self.forecast_h + 1
-            self._forecast = session.forecast_profile(self._profile_norm, steps).astype(np.float32)
+        if self.forecast_h:
+            self._forecast = self._session_forecast(session)
         self._k = 0
         self._soc = float(session.soc_arrival)
         self._obs[: self.history_h + 1] = self._price_window(0)

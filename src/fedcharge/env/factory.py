@@ -12,6 +12,10 @@ def make_sampler(cfg: Config, user_type: str | None = None, split: str = "train"
     from fedcharge.users import MixtureSampler, SessionSampler
 
     prices = load_prices(cfg.prices)
+    if split == "train" and cfg.prices.train_synthetic_days:
+        from fedcharge.prices.forecast import synthetic_training_prices
+
+        prices = synthetic_training_prices(prices, cfg.prices.train_synthetic_days, seed=cfg.prices.model_seed + 1)
     n = cfg.prices.history_h
     if user_type is not None:
         return SessionSampler(cfg.users.type_named(user_type), cfg.users, prices, split=split, history_h=n)
@@ -28,14 +32,24 @@ def default_sampler(cfg: Config):
 def make_env(cfg: Config | None = None, user_type: str | None = None, split: str = "train") -> EVChargingEnv:
     """An EVChargingEnv whose sessions come from ``user_type`` (None: pooled) on ``split`` days.
 
-    Observation scaling always uses training-set price statistics.
+    Observation scaling (and the state's price profile or forecast model) always comes from the
+    training hours of the configured price series, also when the training sessions are drawn on
+    synthetic days (``prices.train_synthetic_days``), so training and evaluation see one scale.
     """
+    from fedcharge.prices import load_prices
+
     cfg = cfg if cfg is not None else Config()
     sampler = make_sampler(cfg, user_type, split)
-    prices = sampler.prices
+    prices = load_prices(cfg.prices)
+    forecast = cfg.observation.price_forecast_h > 0
+    model = forecast and cfg.observation.price_forecast_source == "model"
+    if model:
+        from fedcharge.prices.forecast import training_model
     return EVChargingEnv(
         cfg,
         sampler,
         price_mean_usd_per_mwh=prices.train_mean_usd_per_mwh,
         price_std_usd_per_mwh=prices.train_std_usd_per_mwh,
+        price_profile_usd_per_mwh=prices.train_profile_usd_per_mwh() if forecast and not model else None,
+        price_model=training_model(prices) if model else None,
     )

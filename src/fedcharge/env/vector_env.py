@@ -147,6 +147,11 @@ class VecEVChargingEnv(VectorEnv):
         self._tail = np.zeros((6 + extra, num_envs), dtype=np.float32)  # obs columns n ..
         self._hour0 = np.zeros(num_envs, dtype=np.int64)
         self._bank_hour0 = self.bank.arrival_hour_of_day if self.hour_of_day else None
+        if K and cfg.observation.price_forecast_source != "profile":
+            raise ValueError(
+                "the vectorised env supports observation.price_forecast_source 'profile' only; "
+                "use EVChargingEnv for 'model'"
+            )
         if K:  # per bank session, the normalised forecast of hours t_a .. t_a + T_max + K (float32)
             if price_profile_usd_per_mwh is None:
                 raise ValueError("observation.price_forecast_h needs price_profile_usd_per_mwh")

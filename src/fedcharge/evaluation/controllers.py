@@ -166,29 +166,11 @@ class ThresholdController(_Base):
 
 # --------------------------------------------------------------------------- forecasts
 def fit_forecast_model(prices) -> Any:
-    """The price model fitted on the training hours of ``prices`` (a PriceData) only.
+    """The price model fitted on the training hours of ``prices`` (a PriceData) only:
+    :func:`fedcharge.prices.forecast.fit_training_model` (see there)."""
+    from fedcharge.prices.forecast import fit_training_model
 
-    :meth:`PriceModel.fit` needs consecutive hours, so evaluation hours are replaced by
-    the training median of their (day type, hour) cell before fitting — they then carry
-    no information (residual ~0, never a spike). Spike start probabilities, diluted by
-    those filler hours, are scaled back by (all hours / training hours).
-    """
-    from fedcharge.prices.model import PriceModel
-
-    s = prices.series
-    x = s.to_numpy(dtype=np.float64).copy()
-    train = np.asarray(prices.is_train, dtype=bool)
-    idx = s.index
-    cell = np.asarray(idx.day_of_week >= 5, dtype=np.int64) * 24 + np.asarray(idx.hour, dtype=np.int64)
-    med = pd.Series(x[train]).groupby(cell[train]).median()
-    overall = float(np.median(x[train]))
-    fill = np.array([med.get(c, overall) for c in cell[~train]])
-    x[~train] = fill
-    model = PriceModel.fit(pd.Series(x, index=idx, name=prices.region or "train"),
-                           label=f"{prices.region or 'prices'} (training hours)")
-    scale = len(x) / max(int(train.sum()), 1)
-    probs = [float(min(p * scale, 1.0)) for p in model.spike_start_prob]
-    return model.model_copy(update={"spike_start_prob": probs})
+    return fit_training_model(prices)
 
 
 class ModelForecaster:
@@ -350,7 +332,9 @@ def make_reference_controller(name: str, config: Config, prices=None, forecast_m
         if forecast_model is None:
             if prices is None:
                 raise ValueError("the mpc controller needs the price data (forecast model)")
-            forecast_model = fit_forecast_model(prices)
+            from fedcharge.prices.forecast import training_model
+
+            forecast_model = training_model(prices)
         return MPCController(
             config, ModelForecaster(forecast_model, persistence_weight=config.evaluation.mpc_persistence_weight)
         )

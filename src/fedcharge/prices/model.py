@@ -427,6 +427,86 @@ class PriceModel(BaseModel):
         f_fut = f_hat * phi ** (dz - dh[-1]).astype(np.float64)
         return base + lam[hz] * f_fut + buf[L - 1 + ahead]
 
+    def rolling_conditional_mean(self, prices, index: pd.DatetimeIndex, first: int, steps: int,
+                                 horizon: int) -> np.ndarray:
+        """:meth:`conditional_mean` for ``steps`` consecutive forecast origins at once, shape (steps, horizon).
+
+        Row j is ``conditional_mean(prices[:first + j + 1], index[:first + j + 1],
+        index[first + j + 1 : first + j + 1 + horizon])``: the next ``horizon`` hours given the
+        prices up to hour ``first + j`` only (the same numbers, to float rounding; tested). The
+        index work (hours, day codes, profile) is done once for all origins, so a session's
+        forecasts cost about one :meth:`conditional_mean` call. ``prices`` needs the hours up to
+        ``first + steps - 1``; ``index`` (tz-aware consecutive hours) up to
+        ``first + steps - 1 + horizon``.
+        """
+        first, steps, horizon = int(first), int(steps), int(horizon)
+        if first < 0 or steps < 1 or horizon < 1:
+            raise ValueError(f"need first >= 0, steps >= 1, horizon >= 1; got {first}, {steps}, {horizon}")
+        index = pd.DatetimeIndex(index)
+        if index.tz is None:
+            raise ValueError("index must be timezone-aware")
+        n_hist = first + steps
+        if len(index) < n_hist + horizon:
+            raise ValueError(f"index has {len(index)} hours; {n_hist + horizon} needed")
+        x = np.asarray(prices, dtype=np.float64).ravel()[:n_hist]
+        if x.size < n_hist:
+            raise ValueError(f"prices has {x.size} hours; {n_hist} needed")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("prices holds NaN or inf")
+        idx = index[: n_hist + horizon]
+        if np.any(np.diff(idx.as_unit("ns").asi8) != 3_600_000_000_000):
+            raise ValueError("index must be consecutive real hours")
+        hh, _ = _hour_features(idx, self.timezone)
+        prof = self._profile_at(idx)
+        base = prof + self.spike_share()[hh] * self.spike_mean
+        codes = _day_codes(idx, self.timezone)
+        lam = np.asarray(self.factor_loading)
+        phi = self.factor_ar
+        s2 = self._ar_marginal_var()
+        # residuals of the history; spike hours carry the previous residual (a causal fill)
+        r = x - prof[:n_hist]
+        spike = r > self.spike_threshold
+        if spike.any():
+            r = pd.Series(np.where(spike, np.nan, r)).ffill().fillna(0.0).to_numpy()
+        lh = lam[hh[:n_hist]]
+        dh = codes[:n_hist]
+        # the daily factor of every day, filtered on all of its hours (used for days before an origin's day)
+        days = np.unique(dh)
+        f_full, P_full = {}, {}
+        f_hat, P = 0.0, 1.0
+        for d in days:
+            m0, P0 = (0.0, 1.0) if d == dh[0] else (phi * f_hat, phi**2 * P + (1.0 - phi**2))
+            sel = dh == d
+            P = 1.0 / (1.0 / P0 + np.sum(lh[sel] ** 2) / s2)
+            f_hat = P * (m0 / P0 + np.sum(lh[sel] * r[sel]) / s2)
+            f_full[d], P_full[d] = f_hat, P
+        L = max(self.ar_lags)
+        out = np.empty((steps, horizon))
+        buf = np.zeros((steps, L + horizon))
+        f_now = np.empty(steps)
+        for j in range(steps):
+            t = first + j
+            d = dh[t]
+            m0, P0 = (0.0, 1.0) if d == dh[0] else (phi * f_full[d - 1], phi**2 * P_full[d - 1] + (1.0 - phi**2))
+            start = int(np.searchsorted(dh, d))  # first hour of the origin's day
+            sl = slice(start, t + 1)
+            P_t = 1.0 / (1.0 / P0 + np.sum(lh[sl] ** 2) / s2)
+            f_t = P_t * (m0 / P0 + np.sum(lh[sl] * r[sl]) / s2)
+            f_now[j] = f_t
+            lo = max(0, t + 1 - L)
+            f_day = np.array([f_t if dh[i] == d else f_full[dh[i]] for i in range(lo, t + 1)])
+            eps = r[lo : t + 1] - lh[lo : t + 1] * f_day
+            buf[j, L - eps.size : L] = eps
+        for jj in range(horizon):  # AR recursion with zero future innovations, all origins at once
+            c = L + jj
+            buf[:, c] = sum(coef * buf[:, c - k] for k, coef in zip(self.ar_lags, self.ar_coefs))
+        for j in range(steps):
+            t = first + j
+            fut = slice(t + 1, t + 1 + horizon)
+            f_fut = f_now[j] * phi ** (codes[fut] - dh[t]).astype(np.float64)
+            out[j] = base[fut] + lam[hh[fut]] * f_fut + buf[j, L:]
+        return out
+
     def _ar_marginal_var(self) -> float:
         """Marginal variance of the hourly AR residual (mean innovation variance x impulse energy)."""
         a = np.zeros(max(self.ar_lags) + 1)
