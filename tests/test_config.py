@@ -53,6 +53,7 @@ def test_yaml_roundtrip(tmp_path):
         ({"reward": {"sigma_d": -0.5}}, "reward.sigma_d", "-0.5", "ge 0"),
         ({"users": {"d2_std": -1}}, "users.d2_std", "-1", "ge 0"),
         ({"sac": {"gamma": 1.5}}, "sac.gamma", "1.5", "le 1"),
+        ({"prices": {"train_synthetic_days": -5}}, "prices.train_synthetic_days", "-5", "ge 0"),
     ],
 )
 def test_out_of_range_names_field_value_range(data, field, value, allowed):
@@ -73,6 +74,7 @@ def test_out_of_range_names_field_value_range(data, field, value, allowed):
         ({"federation": {"agents": ["standard", "nobody"]}}, "nobody"),
         ({"federation": {"mode": "solo"}}, "federation.mode"),
         ({"prices": {"source": "caiso"}}, "prices.path is not set"),
+        ({"observation": {"price_forecast_source": "oracle"}}, "observation.price_forecast_source"),
     ],
 )
 def test_bad_values_rejected(data, fragment):

@@ -21,10 +21,14 @@ Observation (float32, dimension n + 6; n here is the state's price window, ``cfg
     [n + 6], [n + 7]  sin, cos of 2 pi h / 24, h the local hour of day — only with
               ``observation.hour_of_day`` (not in the paper; off by default)
     then K values, with ``observation.price_forecast_h = K`` (not in the paper; 0 by default):
-              a causal forecast of psi_{t+1} .. psi_{t+K}, the training-day mean price of that
-              weekday/weekend hour, normalised like the prices
+              a causal forecast of psi_{t+1} .. psi_{t+K}, normalised like the prices:
+              ``price_forecast_source: profile`` the training-day mean price of that
+              weekday/weekend hour; ``model`` the conditional mean of the price model fitted
+              on the training hours, given the session's prices up to psi_t (its history
+              included): the MPC reference's forecast
 The terminal observation (at t_d, where no action is taken) repeats the last price
-window, since the price of hour t_d is not part of the session.
+window (and, with the model forecast, the last forecast), since the price of hour t_d is
+not part of the session.
 """
 
 from __future__ import annotations
