@@ -151,12 +151,14 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
         print_table(res, console, title=f"{mode}: evaluation on CAISO 2017 evaluation days")
         types = [t.name for t in cfg.users.types]
         shares = {ut: res.share("policy", ut) for ut in types}
+        intervals = {ut: res.share_interval("policy", ut) for ut in types}
         results[mode] = {
             "run_dir": str(run_dir),
             "rounds": cfg.federation.num_rounds,
             "train_wall_s": t_train,
             "eval_wall_s": t_eval,
             "share_policy": shares,
+            "share_policy_interval95": intervals,  # bootstrap over the evaluation sessions
             "share_policy_mean_over_types": res.mean_share_over_types("policy"),
             "share_policy_pooled": res.share("policy", "all"),
             "share_threshold": {ut: res.share("threshold", ut) for ut in types} if "threshold" in controllers else None,
@@ -181,9 +183,14 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
         row = [ut]
         for m, r in results.items():
             v = r["share_policy_mean_over_types"] if ut == "mean" else r["share_policy"][ut]
-            row.append("n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}")
+            cell = "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"
+            lo_hi = r.get("share_policy_interval95", {}).get(ut)
+            if lo_hi and not any(math.isnan(x) for x in lo_hi):
+                cell += f" [{lo_hi[0]:.3f}, {lo_hi[1]:.3f}]"
+            row.append(cell)
         t.add_row(*row)
     console.print(t)
+    console.print("In brackets: the 95% bootstrap interval over the evaluation sessions (which sessions were drawn).")
     verdict = {}
     for m, r in results.items():
         vals = list(r["share_policy"].values())

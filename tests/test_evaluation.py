@@ -317,6 +317,40 @@ def test_summarize_means_and_zero_gap_sessions():
     assert sm.loc[("x", "all"), "sessions"] == 4
 
 
+def test_share_interval_is_a_session_bootstrap():
+    """Two sessions: a resample is {0,0}, {0,1}/{1,0} or {1,1}, whose shares are 0.5, 0.7 and 0.9 (each
+    worked by hand below); {0,0} and {1,1} each have probability 1/4 > 2.5 %, so the 95 % interval
+    is exactly [0.5, 0.9]. Identical sessions give a zero-width interval at the point share."""
+    from fedcharge.evaluation.evaluate import EvaluationResult
+
+    def frame(sessions):
+        rows = []
+        for i, (u, o, c) in enumerate(sessions):
+            for ctrl, r in (("uncontrolled", u), ("optimal", o), ("x", c)):
+                rows.append({"controller": ctrl, "user_type": "A", "session": i, "duration_h": 3, "reward": r,
+                             "reward_price": r, "reward_anxiety": 0.0, "reward_departure": 0.0, "cost_usd": 0.0,
+                             "energy_charged_kwh": 0.0, "energy_discharged_kwh": 0.0, "unmet_soc": 0.0,
+                             "soc_final": 0.9})
+        df = pd.DataFrame(rows)
+        return EvaluationResult(summarize(df), df)
+
+    # session 0: (0 - -10) / (10 - -10) = 0.5; session 1: (8 + 10) / 20 = 0.9; both: (4 + 10) / 20 = 0.7
+    res = frame([(-10.0, 10.0, 0.0), (-10.0, 10.0, 8.0)])
+    assert res.share("x", "A") == pytest.approx(0.7)
+    lo, hi = res.share_interval("x", "A", resamples=4000, seed=1)
+    assert (lo, hi) == (pytest.approx(0.5), pytest.approx(0.9))
+    assert res.share_interval("x", "all", resamples=4000, seed=1) == (lo, hi)  # one type: pooled = A
+    assert res.share_interval("x", "A", level=0.4, resamples=4000, seed=1) == (pytest.approx(0.7), pytest.approx(0.7))
+    same = frame([(-10.0, 10.0, 0.0)] * 5)
+    assert same.share_interval("x", "A") == (pytest.approx(0.5), pytest.approx(0.5))
+    flat = frame([(-4.0, -4.0, -6.0)] * 3)  # the optimum never beats uncontrolled
+    assert all(math.isnan(v) for v in flat.share_interval("x", "A"))
+    with pytest.raises(ValueError, match="level"):
+        res.share_interval("x", "A", level=1.0)
+    with pytest.raises(ValueError, match="no results of controller 'mpc'"):
+        res.share_interval("mpc", "A")
+
+
 # --------------------------------------------------------------------------- sessions + run
 def test_evaluation_sessions_saved_and_reused(cfg, prices, tmp_path):
     first = evaluation_sessions(cfg, prices, tmp_path)
@@ -346,6 +380,9 @@ def test_evaluate_run_without_training_writes_outputs(cfg, prices, tmp_path):
     assert set(summary["user_type"]) == {"standard", "early", "overtime", "all"}
     data = json.loads((tmp_path / "evaluation.json").read_text())
     assert data["user_types"] == ["standard", "early", "overtime"]
+    lo, hi = data["share_interval95"]["threshold"]["standard"]  # the session bootstrap brackets the share
+    assert lo <= res.share("threshold", "standard") <= hi
+    assert data["share_interval95"]["optimal"]["all"] == [pytest.approx(1.0), pytest.approx(1.0)]
     opt = summary[(summary.controller == "optimal")]
     assert np.allclose(opt["share_of_optimal_savings"].dropna(), 1.0)
     assert (tmp_path / "evaluation_sessions.csv").is_file()

@@ -187,6 +187,33 @@ class EvaluationResult:
         row = self.summary[(self.summary.controller == controller) & (self.summary.user_type == user_type)]
         return float(row["share_of_optimal_savings"].iloc[0])
 
+    def share_interval(
+        self, controller: str, user_type: str, level: float = 0.95, resamples: int = 2000, seed: int = 0
+    ) -> tuple[float, float]:
+        """Percentile bootstrap interval of :meth:`share` over the sessions (``user_type="all"``: pooled).
+
+        Each resample draws the sessions with replacement and recomputes the share from the
+        mean rewards of ``controller``, uncontrolled and optimal on the *same* drawn sessions;
+        it says how much the figure depends on which sessions were drawn. ``(nan, nan)`` where
+        a resample's optimum does not beat uncontrolled.
+        """
+        if not 0.0 < level < 1.0:
+            raise ValueError(f"level must be in (0, 1), got {level}")
+        df = self.per_session if user_type == "all" else self.per_session[self.per_session.user_type == user_type]
+        wide = df.pivot_table(index=["user_type", "session"], columns="controller", values="reward")
+        if controller not in wide or wide.empty:
+            raise ValueError(f"no results of controller {controller!r} for user type {user_type!r}")
+        r = wide[[controller, "uncontrolled", "optimal"]].to_numpy()  # (sessions, 3)
+        rng = np.random.default_rng(seed)
+        idx = rng.integers(0, len(r), size=(int(resamples), len(r)))
+        m = r[idx].mean(axis=1)  # (resamples, 3)
+        gap = m[:, 2] - m[:, 1]
+        if np.any(np.abs(gap) <= ZERO_GAP):
+            return float("nan"), float("nan")
+        shares = (m[:, 0] - m[:, 1]) / gap
+        lo, hi = np.quantile(shares, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+        return float(lo), float(hi)
+
     def mean_share_over_types(self, controller: str) -> float:
         s = self.summary[(self.summary.controller == controller) & (self.summary.user_type != "all")]
         return float(s["share_of_optimal_savings"].mean())
@@ -208,6 +235,11 @@ class EvaluationResult:
             "user_types": [u for u in dict.fromkeys(self.summary["user_type"]) if u != "all"],
             "summary": rows,
             "share_mean_over_types": {c: clean(self.mean_share_over_types(c)) for c in controllers},
+            # 95 % bootstrap interval of the share over the sessions (see share_interval)
+            "share_interval95": {
+                c: {u: [clean(v) for v in self.share_interval(c, u)] for u in dict.fromkeys(self.summary["user_type"])}
+                for c in controllers
+            },
             "seconds": self.seconds,
             "notes": self.notes,
         }
