@@ -434,3 +434,78 @@ def test_mpc_persistence_blend_and_causality():
     np.testing.assert_allclose(ModelForecaster(_ConstantModel(), persistence_weight=0.25)(s2, 1), expected)
     with pytest.raises(ValueError, match="persistence_weight"):
         ModelForecaster(_ConstantModel(), persistence_weight=1.5)
+
+
+# --------------------------------------------------------------------------- scenario MPC
+def test_scenario_lp_reduces_to_the_session_lp_and_is_bounded_by_clairvoyance(cfg):
+    lp = SessionLP(cfg)
+    rng = np.random.default_rng(4)
+    s = Session(0, 8, 5, 0.3, 0.9, 9.0, rng.normal(30, 20, N_HIST + 8), start_time="2017-03-06T18:00:00-08:00")
+    k0, soc = 2, 0.45
+    path = rng.normal(30, 25, 6)
+    det = lp.solve(s, k0=k0, soc=soc, prices_usd_per_mwh=path)
+    # one scenario, or the same scenario three times: the deterministic LP
+    for S in (1, 3):
+        a0, obj = lp.solve_scenarios(s, k0, soc, np.tile(path, (S, 1)))
+        assert obj == pytest.approx(det.objective, abs=1e-7)
+        assert a0 == pytest.approx(det.actions[0], abs=1e-7)
+    # different scenarios: sharing the first action costs against knowing the scenario
+    paths = rng.normal(30, 40, (5, 6))
+    paths[:, 0] = path[0]
+    a0, obj = lp.solve_scenarios(s, k0, soc, paths)
+    clairvoyant = np.mean([lp.solve(s, k0=k0, soc=soc, prices_usd_per_mwh=p).objective for p in paths])
+    assert obj <= clairvoyant + 1e-7
+    assert cfg.battery.a_min <= a0 <= cfg.battery.a_max
+    with pytest.raises(ValueError, match=r"shape \(S, 6\)"):
+        lp.solve_scenarios(s, k0, soc, paths[:, :5])
+
+
+def test_price_model_paths_scatter_around_the_conditional_mean():
+    from fedcharge.prices import default_price_model
+
+    model = default_price_model()
+    series = model.generate("2017-04-03", 3, seed=2)
+    x, idx = series.to_numpy(), series.index
+    hist, past, ahead = x[:30], idx[:30], idx[30:42]
+    paths = model.sample_paths(hist, past, ahead, 20000, np.random.default_rng(0))
+    assert paths.shape == (20000, 12)
+    assert paths.min() >= model.floor and paths.max() <= model.cap
+    mean = model.conditional_mean(hist, past, ahead)
+    # the mean of the paths is the conditional mean up to Monte-Carlo error and the floor/cap clip
+    assert np.abs(paths.mean(axis=0) - mean).max() < 2.0
+    assert (paths.std(axis=0) > 5.0).all()  # and they do scatter
+    # causal and seeded: later prices change nothing; same generator state, same paths
+    y = x.copy()
+    y[30:] += 500.0
+    again = model.sample_paths(y[:30], past, ahead, 20000, np.random.default_rng(0))
+    np.testing.assert_array_equal(again, paths)
+    with pytest.raises(ValueError, match="num_paths"):
+        model.sample_paths(hist, past, ahead, 0, np.random.default_rng(0))
+
+
+def test_scenario_mpc_is_causal_order_free_and_below_the_optimum(cfg, prices, sessions):
+    c = cfg.model_copy(deep=True)
+    c.evaluation.smpc_scenarios = 5
+    smpc = make_reference_controller("smpc", c, prices)
+    s = next(x for x in sessions["overtime"] if x.duration_h >= 8)
+    k = 3
+    p2 = s.prices_usd_per_mwh.copy()
+    p2[s.history_h + k + 1 :] += 500.0
+    s2 = Session(**{**s.to_dict(), "prices_usd_per_mwh": p2})
+    obs = np.zeros(N_HIST + 6, dtype=np.float32)
+    smpc.begin(s)
+    a1 = smpc.act(obs, StepContext(s, k, 0.4))
+    smpc.begin(s2)
+    assert smpc.act(obs, StepContext(s2, k, 0.4)) == a1  # the future moved; the action did not
+    # a session's actions do not depend on what was played before
+    other = next(x for x in sessions["standard"] if x.duration_h >= 4)
+    smpc.begin(other)
+    smpc.act(obs, StepContext(other, 0, 0.5))
+    smpc.begin(s)
+    assert smpc.act(obs, StepContext(s, k, 0.4)) == a1
+    few = {"overtime": sessions["overtime"][:6]}
+    res = evaluate_controllers(c, prices, few, [smpc])
+    assert not any("WARNING" in n for n in res.notes)  # never beats the optimum on any session
+    assert res.share("smpc", "overtime") <= 1.0
+    with pytest.raises(ValueError, match="smpc"):
+        make_reference_controller("smpc", c, None)

@@ -158,7 +158,7 @@ def plot_training(
 ControllersOpt = typer.Option(
     None,
     "--controllers",
-    help="comma-separated: uncontrolled,threshold,mpc,optimal,policy "
+    help="comma-separated: uncontrolled,threshold,mpc,smpc,optimal,policy "
     "(default: the four reference controllers, plus policy when DIR holds checkpoints)",
 )
 

@@ -307,6 +307,9 @@ class EvaluationConfig(_Model):
         description="MPC forecast = (1 - w) * price-model conditional mean + w * the same hour's price a "
         "day earlier (two days where a day earlier is still unknown); 0: the price model alone",
     )
+    smpc_scenarios: int = Field(
+        20, ge=1, le=500, description="price scenarios per hour of the scenario MPC reference (controller smpc)"
+    )
     week_seed: int = 7
 
     @model_validator(mode="after")

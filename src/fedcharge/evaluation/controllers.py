@@ -44,6 +44,8 @@ Controllers:
 
 from __future__ import annotations
 
+import time
+
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Protocol
 
@@ -55,6 +57,7 @@ from fedcharge.env.session import Session
 from fedcharge.evaluation.lp import SessionLP, anxiety_targets
 
 REFERENCE_CONTROLLERS = ("uncontrolled", "threshold", "mpc", "optimal")
+OPTIONAL_CONTROLLERS = ("smpc",)  # on request only (``--controllers``): slower
 
 
 @dataclass(frozen=True)
@@ -250,6 +253,65 @@ class MPCController(_Base):
         return float(sol.actions[0])
 
 
+class StochasticMPCController(_Base):
+    """Scenario (two-stage stochastic) MPC: each hour, S price paths of the rest of the session from
+    the price model given the prices so far (:meth:`PriceModel.sample_paths`), one LP over all of
+    them with a shared first action (:meth:`SessionLP.solve_scenarios`); that action is played.
+
+    Unlike :class:`MPCController` (one forecast, the mean) it weighs the spread of the prices.
+    With ``persistence_weight`` w (``evaluation.mpc_persistence_weight``) the paths are shifted
+    by w (yesterday's same-hour price - the conditional mean), so they centre on the MPC's
+    blended forecast.
+    The scenarios of a session are drawn from a generator seeded by ``seed`` and the session,
+    so a session's actions do not depend on the order sessions are played in.
+    """
+
+    name = "smpc"
+
+    def __init__(self, config: Config, model: Any, num_scenarios: int = 20, seed: int = 0,
+                 persistence_weight: float = 0.0) -> None:
+        super().__init__(config)
+        if num_scenarios < 1:
+            raise ValueError(f"num_scenarios must be >= 1, got {num_scenarios}")
+        if not 0.0 <= persistence_weight <= 1.0:
+            raise ValueError(f"persistence_weight must be in [0, 1], got {persistence_weight}")
+        self.persistence_weight = float(persistence_weight)
+        self.model = model
+        self.num_scenarios = int(num_scenarios)
+        self.seed = int(seed)
+        self.lp = SessionLP(config)
+        self._hours = ModelForecaster(model)._hours
+        self._rng = np.random.default_rng(self.seed)
+        self.solves = 0
+        self.solve_time_s = 0.0
+
+    def begin(self, session: Session) -> None:
+        key = [self.seed, session.arrival_h, session.departure_h, int(round(session.soc_arrival * 1e6))]
+        self._rng = np.random.default_rng(key)
+
+    def act(self, obs: np.ndarray, ctx: StepContext) -> float:
+        s, k = ctx.session, ctx.k
+        T, n = s.duration_h, s.history_h
+        if not s.start_time:
+            raise ValueError("the smpc controller needs sessions with a start_time")
+        horizon = T - k - 1
+        if horizon == 0:
+            paths = np.full((1, 1), ctx.price_now)
+        else:
+            idx = self._hours(s)
+            known, past, ahead = ctx.known_prices, idx[: n + k + 1], idx[n + k + 1 : n + T]
+            future = self.model.sample_paths(known, past, ahead, self.num_scenarios, self._rng)
+            if self.persistence_weight:  # centre the scenarios on the MPC's blended forecast
+                mean = np.asarray(self.model.conditional_mean(known, past, ahead), dtype=np.float64)
+                future = future + self.persistence_weight * (persistence_forecast(known, horizon, mean) - mean)
+            paths = np.concatenate([np.full((future.shape[0], 1), ctx.price_now), future], axis=1)
+        t0 = time.perf_counter()
+        a0, _ = self.lp.solve_scenarios(s, k, ctx.soc, paths)
+        self.solve_time_s += time.perf_counter() - t0
+        self.solves += 1
+        return a0
+
+
 class OptimalController(_Base):
     """Perfect foresight: the session LP's plan (non-causal upper bound)."""
 
@@ -338,4 +400,16 @@ def make_reference_controller(name: str, config: Config, prices=None, forecast_m
         return MPCController(
             config, ModelForecaster(forecast_model, persistence_weight=config.evaluation.mpc_persistence_weight)
         )
-    raise ValueError(f"unknown controller {name!r}; known: {', '.join(REFERENCE_CONTROLLERS)}, policy")
+    if name == "smpc":
+        if forecast_model is None:
+            if prices is None:
+                raise ValueError("the smpc controller needs the price data (price model)")
+            from fedcharge.prices.forecast import training_model
+
+            forecast_model = training_model(prices)
+        ev = config.evaluation
+        return StochasticMPCController(config, forecast_model, ev.smpc_scenarios, seed=ev.seed,
+                                       persistence_weight=ev.mpc_persistence_weight)
+    raise ValueError(
+        f"unknown controller {name!r}; known: {', '.join(REFERENCE_CONTROLLERS + OPTIONAL_CONTROLLERS)}, policy"
+    )

@@ -214,6 +214,45 @@ class SessionLP:
         a = np.clip(x[:m], self.a_min, self.a_max) + 0.0  # + 0.0: no negative zeros
         return self._evaluate_plan(session, k0, soc, prices, a, dt, const - min_value)
 
+    def solve_scenarios(self, session: Session, k0: int, soc: float, price_paths: np.ndarray) -> tuple[float, float]:
+        """Two-stage stochastic version of :meth:`solve` for scenario MPC.
+
+        ``price_paths`` (S, m): S price scenarios of steps ``k0 .. T-1`` (the first column is
+        the known psi_t). Maximises the mean over the scenarios of the session LP's objective,
+        one copy of the LP per scenario, with one shared first action (non-anticipativity:
+        the action taken now cannot depend on which scenario comes true; later actions may).
+        Returns (the first action, the mean objective).
+        """
+        paths = np.atleast_2d(np.asarray(price_paths, dtype=np.float64))
+        m = session.duration_h - k0
+        if paths.ndim != 2 or paths.shape[1] != m or paths.shape[0] < 1:
+            raise ValueError(f"need price paths of shape (S, {m}) for steps {k0}..{session.duration_h - 1}, got {paths.shape}")
+        S = paths.shape[0]
+        blocks = [self._build(session, k0, float(soc), p) for p in paths]
+        n, nr = blocks[0][0].size, blocks[0][6].size
+        c = np.concatenate([b[0] for b in blocks]) / S
+        lo = np.concatenate([b[1] for b in blocks])
+        hi = np.concatenate([b[2] for b in blocks])
+        rows = [b[3] + i * nr for i, b in enumerate(blocks)]
+        cols = [b[4] + i * n for i, b in enumerate(blocks)]
+        vals = [b[5] for b in blocks]
+        rlo = [b[6] for b in blocks]
+        rhi = [b[7] for b in blocks]
+        # a_0 of scenario i equals a_0 of scenario 0 (a_0 is column 0 of each block)
+        na = np.arange(1, S)
+        r0 = S * nr + na - 1
+        rows += [r0, r0]
+        cols += [na * n, np.zeros(S - 1, dtype=np.int64)]
+        vals += [np.ones(S - 1), -np.ones(S - 1)]
+        rlo.append(np.zeros(S - 1))
+        rhi.append(np.zeros(S - 1))
+        x, min_value = (self._solve_highspy if self.backend == "highspy" else self._solve_scipy)(
+            c, lo, hi, np.concatenate(rows), np.concatenate(cols), np.concatenate(vals),
+            np.concatenate(rlo), np.concatenate(rhi),
+        )
+        a0 = float(np.clip(x[0], self.a_min, self.a_max)) + 0.0
+        return a0, float(blocks[0][8] - min_value)
+
     def _evaluate_plan(self, session, k0, soc, prices, a, dt, objective) -> LPSolution:
         """Reward of plan ``a`` with the environment's own arithmetic (and projection)."""
         m = a.size

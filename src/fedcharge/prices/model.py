@@ -507,6 +507,62 @@ class PriceModel(BaseModel):
             out[j] = base[fut] + lam[hh[fut]] * f_fut + buf[j, L:]
         return out
 
+    def sample_paths(self, history_prices, history_index: pd.DatetimeIndex | None,
+                     horizon_index: pd.DatetimeIndex, num_paths: int,
+                     rng: np.random.Generator) -> np.ndarray:
+        """``num_paths`` price paths of ``horizon_index`` given the past prices, shape (num_paths, H).
+
+        Each path is :meth:`conditional_mean` plus the model's own deviations from it: the
+        hourly AR residual driven by fresh innovations (Student-t where the model has one),
+        a daily-factor deviation (AR(1) across local days from N(0, 1)) and the spike chain
+        (started off) with lognormal jumps, less the expected spike contribution the mean
+        already holds, clipped to [floor, cap]. The deviations ignore the history beyond
+        what the conditional mean uses, so the paths scatter around that mean. For
+        scenario-based (stochastic) MPC.
+        """
+        mean = self.conditional_mean(history_prices, history_index, horizon_index)
+        horizon_index = pd.DatetimeIndex(horizon_index)
+        S, H = int(num_paths), len(horizon_index)
+        if S < 1:
+            raise ValueError(f"num_paths must be >= 1, got {num_paths}")
+        hz, _ = _hour_features(horizon_index, self.timezone)
+        sig = np.asarray(self.innovation_std)[hz]
+        if self.innovation_df is None:
+            z = rng.standard_normal((S, H))
+        else:
+            nu = self.innovation_df
+            z = rng.standard_t(nu, (S, H)) * np.sqrt((nu - 2.0) / nu)
+        a = np.zeros(max(self.ar_lags) + 1)
+        a[0] = 1.0
+        for k, c in zip(self.ar_lags, self.ar_coefs):
+            a[k] = -c
+        dev = lfilter([1.0], a, sig * z, axis=1)
+        codes = _day_codes(horizon_index, self.timezone)
+        nd = int(codes.max()) + 1
+        phi = self.factor_ar
+        fz = rng.standard_normal((S, nd))
+        f = np.empty((S, nd))
+        f[:, 0] = fz[:, 0] * np.sqrt(1.0 - phi**2)
+        for d in range(1, nd):
+            f[:, d] = phi * f[:, d - 1] + np.sqrt(1.0 - phi**2) * fz[:, d]
+        dev = dev + np.asarray(self.factor_loading)[hz] * f[:, codes]
+        u = rng.random((S, H))
+        lz = rng.standard_normal((S, H))
+        p_start = np.asarray(self.spike_start_prob)[hz]
+        q, rho = self.spike_continue_prob, self.spike_log_corr
+        on = np.zeros((S, H), dtype=bool)
+        state = np.zeros(S, dtype=bool)
+        prev = np.zeros(S)
+        for t in range(H):
+            cur = np.where(state, rho * prev + np.sqrt(1.0 - rho**2) * lz[:, t], lz[:, t])
+            state = np.where(state, u[:, t] < q, u[:, t] < p_start[t])
+            on[:, t] = state
+            lz[:, t] = cur
+            prev = cur
+        jump = np.where(on, np.exp(self.spike_log_mu + self.spike_log_sigma * lz), 0.0)
+        dev = dev + jump - self.spike_share()[hz] * self.spike_mean
+        return np.clip(mean + dev, self.floor, self.cap)
+
     def _ar_marginal_var(self) -> float:
         """Marginal variance of the hourly AR residual (mean innovation variance x impulse energy)."""
         a = np.zeros(max(self.ar_lags) + 1)
