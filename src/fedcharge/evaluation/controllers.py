@@ -36,6 +36,12 @@ Controllers:
   With ``evaluation.mpc_persistence_weight`` = w > 0 the forecast is blended with persistence:
   (1 - w) * conditional mean + w * the price of the same hour one day earlier (two days
   earlier for hours more than a day ahead), known prices only.
+* :class:`StochasticMPCController` — ``smpc`` (on request, not in the default set): scenario
+  MPC. Each hour, ``evaluation.smpc_scenarios`` price paths of hours t+1 .. t_d-1 drawn from
+  the same training-hours price model given the prices up to psi_t
+  (:meth:`~fedcharge.prices.model.PriceModel.sample_paths`), one LP over all of them with a
+  shared first action (:meth:`~fedcharge.evaluation.lp.SessionLP.solve_scenarios`); that
+  action is applied. It plans for the spread of the prices, not only their mean.
 * :class:`OptimalController` — ``optimal``: the perfect-foresight LP plan of the session
   (an upper bound: no controller can score more on any session).
 * :class:`PolicyController` — ``policy``: a trained SAC actor's deterministic (mean)
@@ -45,7 +51,6 @@ Controllers:
 from __future__ import annotations
 
 import time
-
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Protocol
 
