@@ -75,6 +75,11 @@ class EVChargingEnv(gym.Env):
             If None, the default sampler of the config (all user types pooled, training days).
         price_mean_usd_per_mwh, price_std_usd_per_mwh: observation scaling of prices;
             default: the training-set statistics of ``sampler.prices`` when it has them.
+        render_mode: unused (no rendering); kept for the Gymnasium signature.
+        price_profile_usd_per_mwh: (2, 24) $/MWh, weekday/weekend x hour, for the ``profile``
+            forecast; default: the training-day profile of ``sampler.prices``.
+        price_model: a :class:`~fedcharge.prices.model.PriceModel` for the ``model`` forecast;
+            default: the one fitted on the training hours of ``sampler.prices``.
 
     ``reset(options={"session": Session})`` plays a given session instead of sampling one;
     the current session is ``env.unwrapped.session``.
