@@ -17,7 +17,7 @@
 #                                                a second federated run: 0.811 / 0.819 / 0.725
 #   references on the same sessions: MPC (price-model forecast) 0.804 / 0.801 / 0.719, threshold
 #   0.560 / 0.574 / 0.292
-# Training 11.0 + 11.0 min, the whole benchmark 23.5 min on the 2-core box (target: within 30 min);
+# Training 11.0 + 11.0 min, the whole benchmark 22.3 min on the 2-core box (target: within 30 min);
 # the 0.80 target is reached for standard and early, NOT for overtime (see issue 4 §6 notes).
 # Run: /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml
 battery:
