@@ -40,16 +40,23 @@ def make_env(cfg: Config | None = None, user_type: str | None = None, split: str
 
     cfg = cfg if cfg is not None else Config()
     sampler = make_sampler(cfg, user_type, split)
-    prices = load_prices(cfg.prices)
+    return EVChargingEnv(cfg, sampler, **state_price_inputs(cfg, load_prices(cfg.prices)))
+
+
+def state_price_inputs(cfg: Config, prices) -> dict:
+    """The price-derived inputs of :class:`EVChargingEnv`, all from the training hours of ``prices``
+    (a PriceData): the observation scaling, and the profile or the fitted price model of the
+    state's forecast (``observation.price_forecast_h`` / ``price_forecast_source``), else None."""
     forecast = cfg.observation.price_forecast_h > 0
     model = forecast and cfg.observation.price_forecast_source == "model"
+    price_model = None
     if model:
         from fedcharge.prices.forecast import training_model
-    return EVChargingEnv(
-        cfg,
-        sampler,
-        price_mean_usd_per_mwh=prices.train_mean_usd_per_mwh,
-        price_std_usd_per_mwh=prices.train_std_usd_per_mwh,
-        price_profile_usd_per_mwh=prices.train_profile_usd_per_mwh() if forecast and not model else None,
-        price_model=training_model(prices) if model else None,
-    )
+
+        price_model = training_model(prices)
+    return {
+        "price_mean_usd_per_mwh": prices.train_mean_usd_per_mwh,
+        "price_std_usd_per_mwh": prices.train_std_usd_per_mwh,
+        "price_profile_usd_per_mwh": prices.train_profile_usd_per_mwh() if forecast and not model else None,
+        "price_model": price_model,
+    }

@@ -68,23 +68,9 @@ class _NoSampler:
 
 def evaluation_env(cfg: Config, prices) -> EVChargingEnv:
     """A single EVChargingEnv with the training-set observation scaling of ``prices``."""
-    return EVChargingEnv(
-        cfg,
-        _NoSampler(),
-        price_mean_usd_per_mwh=prices.train_mean_usd_per_mwh,
-        price_std_usd_per_mwh=prices.train_std_usd_per_mwh,
-        price_profile_usd_per_mwh=prices.train_profile_usd_per_mwh() if cfg.observation.price_forecast_h else None,
-        price_model=_forecast_model(cfg, prices),
-    )
+    from fedcharge.env.factory import state_price_inputs
 
-
-def _forecast_model(cfg: Config, prices):
-    """The state's forecast model (``price_forecast_source: model``): fitted on the training hours."""
-    if not cfg.observation.price_forecast_h or cfg.observation.price_forecast_source != "model":
-        return None
-    from fedcharge.prices.forecast import training_model
-
-    return training_model(prices)
+    return EVChargingEnv(cfg, _NoSampler(), **state_price_inputs(cfg, prices))
 
 
 def play_session(controller, env: EVChargingEnv, session: Session, trace: bool = False) -> dict[str, Any]:
