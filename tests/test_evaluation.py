@@ -479,6 +479,12 @@ def test_price_model_paths_scatter_around_the_conditional_mean():
     y[30:] += 500.0
     again = model.sample_paths(y[:30], past, ahead, 20000, np.random.default_rng(0))
     np.testing.assert_array_equal(again, paths)
+    # an explicit centre replaces the mean; the deviations are the same draws
+    shifted = model.sample_paths(hist, past, ahead, 20000, np.random.default_rng(0), centre=mean + 7.0)
+    inside = (paths > model.floor + 7.0) & (paths < model.cap - 7.0)
+    np.testing.assert_allclose(shifted[inside], paths[inside] + 7.0)
+    with pytest.raises(ValueError, match=r"centre must have shape \(12,\)"):
+        model.sample_paths(hist, past, ahead, 3, np.random.default_rng(0), centre=mean[:5])
     with pytest.raises(ValueError, match="num_paths"):
         model.sample_paths(hist, past, ahead, 0, np.random.default_rng(0))
 

@@ -264,9 +264,9 @@ class StochasticMPCController(_Base):
     them with a shared first action (:meth:`SessionLP.solve_scenarios`); that action is played.
 
     Unlike :class:`MPCController` (one forecast, the mean) it weighs the spread of the prices.
-    With ``persistence_weight`` w (``evaluation.mpc_persistence_weight``) the paths are shifted
-    by w (yesterday's same-hour price - the conditional mean), so they centre on the MPC's
-    blended forecast.
+    The paths centre on the MPC's forecast (:class:`ModelForecaster`): the conditional mean, or
+    with ``persistence_weight`` w (``evaluation.mpc_persistence_weight``) its blend with
+    yesterday's same-hour prices.
     The scenarios of a session are drawn from a generator seeded by ``seed`` and the session,
     so a session's actions do not depend on the order sessions are played in.
     """
@@ -278,14 +278,11 @@ class StochasticMPCController(_Base):
         super().__init__(config)
         if num_scenarios < 1:
             raise ValueError(f"num_scenarios must be >= 1, got {num_scenarios}")
-        if not 0.0 <= persistence_weight <= 1.0:
-            raise ValueError(f"persistence_weight must be in [0, 1], got {persistence_weight}")
-        self.persistence_weight = float(persistence_weight)
         self.model = model
+        self.forecaster = ModelForecaster(model, persistence_weight)  # the paths' centre
         self.num_scenarios = int(num_scenarios)
         self.seed = int(seed)
         self.lp = SessionLP(config)
-        self._hours = ModelForecaster(model)._hours
         self._rng = np.random.default_rng(self.seed)
         self.solves = 0
         self.solve_time_s = 0.0
@@ -303,12 +300,10 @@ class StochasticMPCController(_Base):
         if horizon == 0:
             paths = np.full((1, 1), ctx.price_now)
         else:
-            idx = self._hours(s)
-            known, past, ahead = ctx.known_prices, idx[: n + k + 1], idx[n + k + 1 : n + T]
-            future = self.model.sample_paths(known, past, ahead, self.num_scenarios, self._rng)
-            if self.persistence_weight:  # centre the scenarios on the MPC's blended forecast
-                mean = np.asarray(self.model.conditional_mean(known, past, ahead), dtype=np.float64)
-                future = future + self.persistence_weight * (persistence_forecast(known, horizon, mean) - mean)
+            centre = self.forecaster(s, k)  # psi_{t+1} .. psi_{t_d - 1}, prices up to psi_t only
+            idx = self.forecaster._hours(s)
+            future = self.model.sample_paths(ctx.known_prices, idx[: n + k + 1], idx[n + k + 1 : n + T],
+                                             self.num_scenarios, self._rng, centre=centre)
             paths = np.concatenate([np.full((future.shape[0], 1), ctx.price_now), future], axis=1)
         t0 = time.perf_counter()
         a0, _ = self.lp.solve_scenarios(s, k, ctx.soc, paths)

@@ -509,7 +509,7 @@ class PriceModel(BaseModel):
 
     def sample_paths(self, history_prices, history_index: pd.DatetimeIndex | None,
                      horizon_index: pd.DatetimeIndex, num_paths: int,
-                     rng: np.random.Generator) -> np.ndarray:
+                     rng: np.random.Generator, centre=None) -> np.ndarray:
         """``num_paths`` price paths of ``horizon_index`` given the past prices, shape (num_paths, H).
 
         Each path is :meth:`conditional_mean` plus the model's own deviations from it: the
@@ -518,11 +518,17 @@ class PriceModel(BaseModel):
         (started off) with lognormal jumps, less the expected spike contribution the mean
         already holds, clipped to [floor, cap]. The deviations ignore the history beyond
         what the conditional mean uses, so the paths scatter around that mean. For
-        scenario-based (stochastic) MPC.
+        scenario-based (stochastic) MPC. ``centre`` (H,) replaces the conditional mean as the
+        centre of the paths (e.g. a blended forecast); the deviations stay the same.
         """
-        mean = self.conditional_mean(history_prices, history_index, horizon_index)
+        if centre is None:
+            mean = self.conditional_mean(history_prices, history_index, horizon_index)
+        else:
+            mean = np.asarray(centre, dtype=np.float64)
         horizon_index = pd.DatetimeIndex(horizon_index)
         S, H = int(num_paths), len(horizon_index)
+        if mean.shape != (H,):
+            raise ValueError(f"centre must have shape ({H},), got {mean.shape}")
         if S < 1:
             raise ValueError(f"num_paths must be >= 1, got {num_paths}")
         hz, _ = _hour_features(horizon_index, self.timezone)
