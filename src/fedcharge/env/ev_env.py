@@ -126,9 +126,8 @@ class EVChargingEnv(gym.Env):
         self._forecast_at = n + 6 + (2 if self.hour_of_day else 0)
         dim = self._forecast_at + K
         self._profile_norm = None
-        self.forecast_source = cfg.observation.price_forecast_source
         self.price_model = None
-        if K and self.forecast_source == "model":
+        if K and cfg.observation.price_forecast_source == "model":
             if price_model is None:
                 if prices is None:
                     raise ValueError("observation.price_forecast_source 'model' needs price_model or a sampler with prices")
@@ -259,7 +258,7 @@ class EVChargingEnv(gym.Env):
         a = min(max(requested, self.a_min), self.a_max)
         a = min(max(a, -soc * self._inv_eta), (1.0 - soc) * self._inv_eta)
 
-        price_usd_per_mwh = float(s.prices_usd_per_mwh[s.history_h + k])
+        price_usd_per_mwh = float(s.prices_usd_per_mwh[self._p0 + n + k])  # psi_t
         reward_price = -self.sigma_p * (price_usd_per_mwh * self.price_scale) * a
         soc_x = self._anxiety_soc(k)
         inside_anxious = s.arrival_h + k >= s.anxious_h
