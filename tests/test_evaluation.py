@@ -234,14 +234,20 @@ def test_no_causal_controller_beats_the_optimum(cfg, prices, sessions):
     assert ps["mpc"].mean() > ps["uncontrolled"].mean()
 
 
+def with_future_moved(s: Session, k: int, by_usd_per_mwh: float) -> Session:
+    """``s`` with every price after step k's psi_t raised by ``by_usd_per_mwh`` (what a causal
+    controller at step k must not react to)."""
+    p = s.prices_usd_per_mwh.copy()
+    p[s.history_h + k + 1 :] += by_usd_per_mwh
+    return Session(**{**s.to_dict(), "prices_usd_per_mwh": p})
+
+
 def test_mpc_is_causal(cfg, prices, sessions):
     """Changing prices after hour t leaves MPC's action at t unchanged."""
     mpc = make_reference_controller("mpc", cfg, prices)
     s = next(x for x in sessions["standard"] if x.duration_h >= 8)
     k = 3
-    p2 = s.prices_usd_per_mwh.copy()
-    p2[s.history_h + k + 1 :] += 500.0
-    s2 = Session(**{**s.to_dict(), "prices_usd_per_mwh": p2})
+    s2 = with_future_moved(s, k, 500.0)
     ctx = StepContext(s, k, 0.4)
     ctx2 = StepContext(s2, k, 0.4)
     obs = np.zeros(N_HIST + 6, dtype=np.float32)
@@ -428,9 +434,7 @@ def test_mpc_persistence_blend_and_causality():
     t = n + 1
     expected = 0.75 * 100.0 + 0.25 * prices[t + np.arange(1, T - 1) - 24]
     np.testing.assert_allclose(f, expected)
-    p2 = prices.copy()
-    p2[t + 1 :] += 1e3  # the future moves; the forecast does not
-    s2 = Session(**{**s.to_dict(), "prices_usd_per_mwh": p2})
+    s2 = with_future_moved(s, 1, 1e3)  # the future moves; the forecast does not
     np.testing.assert_allclose(ModelForecaster(_ConstantModel(), persistence_weight=0.25)(s2, 1), expected)
     with pytest.raises(ValueError, match="persistence_weight"):
         ModelForecaster(_ConstantModel(), persistence_weight=1.5)
@@ -495,9 +499,7 @@ def test_scenario_mpc_is_causal_order_free_and_below_the_optimum(cfg, prices, se
     smpc = make_reference_controller("smpc", c, prices)
     s = next(x for x in sessions["overtime"] if x.duration_h >= 8)
     k = 3
-    p2 = s.prices_usd_per_mwh.copy()
-    p2[s.history_h + k + 1 :] += 500.0
-    s2 = Session(**{**s.to_dict(), "prices_usd_per_mwh": p2})
+    s2 = with_future_moved(s, k, 500.0)
     obs = np.zeros(N_HIST + 6, dtype=np.float32)
     smpc.begin(s)
     a1 = smpc.act(obs, StepContext(s, k, 0.4))
