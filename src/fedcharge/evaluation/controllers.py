@@ -379,9 +379,9 @@ class CallableController(_Base):
 
 
 def make_reference_controller(name: str, config: Config, prices=None, forecast_model: Any = None):
-    """One of :data:`REFERENCE_CONTROLLERS`. ``prices`` (PriceData) is needed by
-    ``threshold`` (training quantiles) and ``mpc`` (forecast model fitted on training
-    hours, unless ``forecast_model`` is given)."""
+    """One of :data:`REFERENCE_CONTROLLERS` or :data:`OPTIONAL_CONTROLLERS`. ``prices`` (PriceData)
+    is needed by ``threshold`` (training quantiles), ``mpc`` and ``smpc`` (the price model fitted
+    on the training hours, unless ``forecast_model`` is given)."""
     if name == "uncontrolled":
         return UncontrolledController(config)
     if name == "optimal":
@@ -390,24 +390,16 @@ def make_reference_controller(name: str, config: Config, prices=None, forecast_m
         if prices is None:
             raise ValueError("the threshold controller needs the price data (training quantiles)")
         return ThresholdController.from_prices(config, prices.prices_usd_per_mwh[prices.is_train])
-    if name == "mpc":
+    if name in ("mpc", "smpc"):
         if forecast_model is None:
             if prices is None:
-                raise ValueError("the mpc controller needs the price data (forecast model)")
-            from fedcharge.prices.forecast import training_model
-
-            forecast_model = training_model(prices)
-        return MPCController(
-            config, ModelForecaster(forecast_model, persistence_weight=config.evaluation.mpc_persistence_weight)
-        )
-    if name == "smpc":
-        if forecast_model is None:
-            if prices is None:
-                raise ValueError("the smpc controller needs the price data (price model)")
+                raise ValueError(f"the {name} controller needs the price data (forecast model)")
             from fedcharge.prices.forecast import training_model
 
             forecast_model = training_model(prices)
         ev = config.evaluation
+        if name == "mpc":
+            return MPCController(config, ModelForecaster(forecast_model, persistence_weight=ev.mpc_persistence_weight))
         return StochasticMPCController(config, forecast_model, ev.smpc_scenarios, seed=ev.seed,
                                        persistence_weight=ev.mpc_persistence_weight)
     raise ValueError(
