@@ -188,10 +188,46 @@ def test_conditional_mean_structure(model):
         model.conditional_mean(hist_base, hist_idx, hist_idx[-3:])
 
 
+def reference_conditional_mean(model, hist, history_index, horizon_index):
+    """An independent per-origin implementation of the conditional mean: the daily factor
+    filtered day by day (Gaussian prior from the previous day's AR(1)), then the AR recursion of
+    the remaining residual. The oracle ``rolling_conditional_mean`` (and so ``conditional_mean``,
+    one origin of it) is held to."""
+    from fedcharge.prices.model import _HOUR, _day_codes, _hour_features
+
+    hist = np.asarray(hist, dtype=np.float64)
+    ahead = np.asarray((horizon_index - history_index[-1]) / _HOUR).astype(np.int64)
+    base = model._profile_at(horizon_index) + model.spike_share()[_hour_features(horizon_index, TZ)[0]] * model.spike_mean
+    r = hist - model._profile_at(history_index)
+    r = pd.Series(np.where(r > model.spike_threshold, np.nan, r)).ffill().fillna(0.0).to_numpy()
+    lam, phi, s2 = np.asarray(model.factor_loading), model.factor_ar, model._ar_marginal_var()
+    hh, _ = _hour_features(history_index, TZ)
+    codes = _day_codes(history_index.append(horizon_index), TZ)
+    dh, dz = codes[: len(hist)], codes[len(hist):]
+    f_hat, P = 0.0, 1.0
+    f_day = np.zeros(len(hist))
+    for d in np.unique(dh):
+        sel = dh == d
+        m0, P0 = (0.0, 1.0) if d == dh[0] else (phi * f_hat, phi**2 * P + (1.0 - phi**2))
+        P = 1.0 / (1.0 / P0 + np.sum(lam[hh[sel]] ** 2) / s2)
+        f_hat = P * (m0 / P0 + np.sum(lam[hh[sel]] * r[sel]) / s2)
+        f_day[sel] = f_hat
+    eps = r - lam[hh] * f_day
+    L, K = max(model.ar_lags), int(ahead.max())
+    buf = np.zeros(L + K)
+    m = min(L, len(eps))
+    buf[L - m:L] = eps[len(eps) - m:]
+    for j in range(K):
+        buf[L + j] = sum(c * buf[L + j - k] for k, c in zip(model.ar_lags, model.ar_coefs))
+    f_fut = f_hat * phi ** (dz - dh[-1]).astype(np.float64)
+    return base + lam[_hour_features(horizon_index, TZ)[0]] * f_fut + buf[L - 1 + ahead]
+
+
 @pytest.mark.parametrize("first, steps, horizon", [(0, 4, 3), (23, 14, 12), (40, 30, 24)])
 def test_rolling_conditional_mean_is_conditional_mean_per_origin(model, first, steps, horizon):
-    """Row j equals conditional_mean given the prices up to hour first + j, also across the DST
-    spring-forward day (2017-03-12 has 23 hours) and with spike hours in the history."""
+    """Row j equals the reference conditional mean given the prices up to hour first + j, also
+    across the DST spring-forward day (2017-03-12 has 23 hours) and with spike hours in the
+    history; ``conditional_mean`` agrees, also for a horizon that starts hours later."""
     series = model.generate("2017-03-09", 6, seed=5)
     x = series.to_numpy().copy()
     x[[30, 31, 55]] += [700.0, 400.0, 900.0]  # spikes: carried, not propagated
@@ -200,8 +236,13 @@ def test_rolling_conditional_mean_is_conditional_mean_per_origin(model, first, s
     assert rolled.shape == (steps, horizon)
     for j in range(steps):
         t = first + j
-        expected = model.conditional_mean(x[: t + 1], idx[: t + 1], idx[t + 1 : t + 1 + horizon])
+        expected = reference_conditional_mean(model, x[: t + 1], idx[: t + 1], idx[t + 1 : t + 1 + horizon])
         np.testing.assert_allclose(rolled[j], expected, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(model.conditional_mean(x[: t + 1], idx[: t + 1], idx[t + 1 : t + 1 + horizon]),
+                                   expected, rtol=0, atol=1e-9)
+        later = idx[t + 3 : t + 3 + horizon]  # a horizon that starts 3 hours after the last price
+        np.testing.assert_allclose(model.conditional_mean(x[: t + 1], idx[: t + 1], later),
+                                   reference_conditional_mean(model, x[: t + 1], idx[: t + 1], later), rtol=0, atol=1e-9)
     # causal: prices after the last origin change nothing
     y = x.copy()
     y[first + steps :] += 1e3

@@ -368,6 +368,7 @@ class PriceModel(BaseModel):
         mean jump). History hours above the spike threshold are treated as
         spikes: their residual is carried over from the previous hour, so a spike
         does not propagate through the AR part. Empty history: the unconditional mean.
+        One origin of :meth:`rolling_conditional_mean`, which does the filtering.
         """
         horizon_index = pd.DatetimeIndex(horizon_index)
         if horizon_index.tz is None:
@@ -380,52 +381,21 @@ class PriceModel(BaseModel):
             raise ValueError(f"history_prices ({len(hist)}) and history_index ({len(history_index)}) differ in length")
         if not np.all(np.isfinite(hist)):
             raise ValueError("history_prices holds NaN or inf")
-        base = self._profile_at(horizon_index) + self.spike_share()[_hour_features(horizon_index, self.timezone)[0]] * self.spike_mean
+        if len(horizon_index) == 0:
+            return np.empty(0)
         if len(hist) == 0:
-            return base
+            hz, _ = _hour_features(horizon_index, self.timezone)
+            return self._profile_at(horizon_index) + self.spike_share()[hz] * self.spike_mean
         hns = history_index.as_unit("ns").asi8
         if len(hns) > 1 and np.any(np.diff(hns) != 3_600_000_000_000):
             raise ValueError("history_index must be consecutive real hours")
-        last = history_index[-1]
-        ahead = np.asarray((horizon_index - last) / _HOUR)
+        ahead = np.asarray((horizon_index - history_index[-1]) / _HOUR)
         if np.any(ahead < 1) or np.any(ahead != np.round(ahead)):
             raise ValueError("every horizon hour must be a whole number of hours after the last history hour")
         ahead = ahead.astype(np.int64)
-        r = hist - self._profile_at(history_index)
-        spike = r > self.spike_threshold
-        if spike.any():
-            r = pd.Series(np.where(spike, np.nan, r)).ffill().fillna(0.0).to_numpy()
-        # daily factor: filtered day by day (Gaussian prior from the previous day's AR(1))
-        lam = np.asarray(self.factor_loading)
-        phi = self.factor_ar
-        hh, _ = _hour_features(history_index, self.timezone)
-        both = history_index.append(horizon_index)
-        codes = _day_codes(both, self.timezone)
-        dh, dz = codes[: len(hist)], codes[len(hist):]
-        s2 = self._ar_marginal_var()
-        f_hat, P = 0.0, 1.0
-        f_day = np.zeros(len(hist))
-        for d in np.unique(dh):
-            sel = dh == d
-            m0, P0 = phi * f_hat, phi**2 * P + (1.0 - phi**2)
-            if d == dh[0]:
-                m0, P0 = 0.0, 1.0
-            lh = lam[hh[sel]]
-            P = 1.0 / (1.0 / P0 + np.sum(lh**2) / s2)
-            f_hat = P * (m0 / P0 + np.sum(lh * r[sel]) / s2)
-            f_day[sel] = f_hat
-        eps = r - lam[hh] * f_day
-        L = max(self.ar_lags)
         K = int(ahead.max())
-        buf = np.zeros(L + K)
-        m = min(L, len(eps))
-        buf[L - m:L] = eps[len(eps) - m:]
-        for j in range(K):
-            t = L + j
-            buf[t] = sum(c * buf[t - k] for k, c in zip(self.ar_lags, self.ar_coefs))
-        hz, _ = _hour_features(horizon_index, self.timezone)
-        f_fut = f_hat * phi ** (dz - dh[-1]).astype(np.float64)
-        return base + lam[hz] * f_fut + buf[L - 1 + ahead]
+        hours = pd.date_range(history_index[0], periods=len(hist) + K, freq="h")  # consecutive real hours
+        return self.rolling_conditional_mean(hist, hours, len(hist) - 1, 1, K)[0, ahead - 1]
 
     def rolling_conditional_mean(self, prices, index: pd.DatetimeIndex, first: int, steps: int,
                                  horizon: int) -> np.ndarray:
