@@ -452,13 +452,54 @@ def test_model_price_forecast_features():
     assert term
     np.testing.assert_array_equal(obs[-3:], last)  # the terminal observation repeats the last forecast
 
-    # a session without a date has no forecast; the vectorised env refuses the model source
+    # a session without a date has no forecast
     with pytest.raises(ValueError, match="start_time"):
         env.reset(options={"session": Session(0, T, T, 0.5, 0.9, 9.0, prices)})
-    with pytest.raises(ValueError, match="profile' only"):
+    with pytest.raises(ValueError, match="needs price_model"):
         VecEVChargingEnv(1, [s], cfg, 20.0, 10.0)
     with pytest.raises(ValueError, match="needs price_model or a sampler with prices"):
         EVChargingEnv(cfg, ListSampler([s]), 20.0, 10.0)
+
+
+def test_vector_env_model_forecast_matches_the_single_env():
+    """The vectorised env's model forecast features equal EVChargingEnv's at every step of sessions of
+    different lengths (terminal observations and the autoreset onto the next bank session included)."""
+    from fedcharge.prices import default_price_model
+
+    model = default_price_model()
+    cfg = small_cfg(3)
+    cfg.observation.price_forecast_h = 4
+    cfg.observation.price_forecast_source = "model"
+    series = model.generate("2017-03-10", 4, seed=2)  # across the DST day 2017-03-12
+    x, idx = series.to_numpy(), series.index
+    rng = np.random.default_rng(4)
+    sessions = []
+    for i in range(6):
+        a, T = int(rng.integers(3, 60)), int(rng.integers(2, 7))
+        sessions.append(Session(0, T, max(T - 2, 0), float(rng.uniform(0, 0.9)), 0.9, 9.0, x[a - 3 : a + T],
+                                start_time=idx[a].isoformat()))
+    venv = VecEVChargingEnv(3, sessions, cfg, 20.0, 10.0, price_model=model)
+    obs_v, _ = venv.reset()
+    singles = [EVChargingEnv(cfg, ListSampler([s]), 20.0, 10.0, price_model=model) for s in sessions]
+    current = [0, 1, 2]  # bank session of each EV; the next free one is 3
+    for e in current:
+        np.testing.assert_allclose(obs_v[e], singles[e].reset(options={"session": sessions[e]})[0], rtol=1e-6, atol=1e-6)
+    next_free, compared = 3, 0
+    for _ in range(12):
+        acts = rng.uniform(-0.2, 0.2, size=(3, 1)).astype(np.float32)
+        obs_v, _, term, _, info = venv.step(acts)
+        for e in range(3):
+            o, _, t_s, *_ = singles[current[e]].step(acts[e])
+            assert bool(term[e]) == t_s
+            got = info["final_obs"][list(np.flatnonzero(info["_final_obs"])).index(e)] if t_s else obs_v[e]
+            np.testing.assert_allclose(got, o, rtol=1e-6, atol=1e-6)
+            compared += 1
+            if t_s:  # the EV moves on to the next bank session
+                current[e] = next_free % len(sessions)
+                next_free += 1
+                o = singles[current[e]].reset(options={"session": sessions[current[e]]})[0]
+                np.testing.assert_allclose(obs_v[e], o, rtol=1e-6, atol=1e-6)
+    assert compared == 36
 
 
 def test_synthetic_training_days():

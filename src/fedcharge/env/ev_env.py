@@ -56,6 +56,22 @@ def normalised_price_profile(profile_usd_per_mwh: Any, mean_usd_per_mwh: float, 
     return (profile - float(mean_usd_per_mwh)) / float(std_usd_per_mwh)
 
 
+def session_model_forecast(session: Session, price_model: Any, horizon_h: int, mean_usd_per_mwh: float,
+                           std_usd_per_mwh: float) -> np.ndarray:
+    """The ``model`` forecast features of a session, shape (T, K) float32: row k is the price model's
+    conditional mean of hours t+1 .. t+K given the session's prices up to psi_t (its whole history
+    included), t = t_a + k, on the observation's scale (p - mean) / std. Shared by both envs."""
+    if not session.start_time:
+        raise ValueError("observation.price_forecast_source 'model' needs sessions with a start_time")
+    n, T, K = session.history_h, session.duration_h, int(horizon_h)
+    t_a = pd.Timestamp(session.start_time)
+    tz = price_model.timezone
+    t_a = t_a.tz_localize(tz) if t_a.tzinfo is None else t_a.tz_convert(tz)
+    hours = pd.date_range(t_a - pd.Timedelta(hours=n), periods=n + T + K, freq="h")
+    mean = price_model.rolling_conditional_mean(session.prices_usd_per_mwh, hours, n, T, K)
+    return ((mean - mean_usd_per_mwh) / std_usd_per_mwh).astype(np.float32)
+
+
 class SessionSource(Protocol):
     """Anything that draws sessions: ``sample(rng) -> Session``."""
 
@@ -192,15 +208,7 @@ class EVChargingEnv(gym.Env):
         K = self.forecast_h
         if self.price_model is None:
             return session.forecast_profile(self._profile_norm, session.duration_h + K + 1).astype(np.float32)
-        if not session.start_time:
-            raise ValueError("observation.price_forecast_source 'model' needs sessions with a start_time")
-        n, T = session.history_h, session.duration_h
-        t_a = pd.Timestamp(session.start_time)
-        tz = self.price_model.timezone
-        t_a = t_a.tz_localize(tz) if t_a.tzinfo is None else t_a.tz_convert(tz)
-        hours = pd.date_range(t_a - pd.Timedelta(hours=n), periods=n + T + K, freq="h")
-        mean = self.price_model.rolling_conditional_mean(session.prices_usd_per_mwh, hours, n, T, K)
-        return ((mean - self.price_mean_usd_per_mwh) / self.price_std_usd_per_mwh).astype(np.float32)
+        return session_model_forecast(session, self.price_model, K, self.price_mean_usd_per_mwh, self.price_std_usd_per_mwh)
 
     def _price_window(self, k: int) -> np.ndarray:
         """Normalised prices psi_{t-n} .. psi_t of step k, shape (n + 1,), float32."""

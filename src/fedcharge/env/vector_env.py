@@ -18,7 +18,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from fedcharge.config import Config
-from fedcharge.env.ev_env import OBS_TIME_SCALE_H, normalised_price_profile
+from fedcharge.env.ev_env import OBS_TIME_SCALE_H, normalised_price_profile, session_model_forecast
 from fedcharge.env.session import Session
 
 
@@ -73,6 +73,9 @@ class VecEVChargingEnv(VectorEnv):
             (or on ``options["sessions"]``) and, when done, takes the next unplayed
             session of the bank (cycling).
         config, price_mean_usd_per_mwh, price_std_usd_per_mwh: as in EVChargingEnv.
+        price_profile_usd_per_mwh: (2, 24) $/MWh, for ``observation.price_forecast_source: profile``.
+        price_model: a :class:`~fedcharge.prices.model.PriceModel`, for the ``model`` forecast (every
+            bank session needs a ``start_time``); the features are computed once per bank session.
         copy_obs: return a copy of the observation buffer (default) or the buffer itself.
     """
 
@@ -87,6 +90,7 @@ class VecEVChargingEnv(VectorEnv):
         price_std_usd_per_mwh: float = 1.0,
         copy_obs: bool = True,
         price_profile_usd_per_mwh: np.ndarray | None = None,
+        price_model: Any = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -147,23 +151,34 @@ class VecEVChargingEnv(VectorEnv):
         self._tail = np.zeros((6 + extra, num_envs), dtype=np.float32)  # obs columns n ..
         self._hour0 = np.zeros(num_envs, dtype=np.int64)
         self._bank_hour0 = self.bank.arrival_hour_of_day if self.hour_of_day else None
-        if K and cfg.observation.price_forecast_source != "profile":
-            raise ValueError(
-                "the vectorised env supports observation.price_forecast_source 'profile' only; "
-                "use EVChargingEnv for 'model'"
-            )
-        if K:  # per bank session, the normalised forecast of hours t_a .. t_a + T_max + K (float32)
+        # the forecast features of every bank session, flat: EV on session i at step k reads
+        # _fc_flat[i * _fc_stride + k * _fc_step + _fc_offsets]
+        if K and cfg.observation.price_forecast_source == "model":
+            # per session a (T_max + 1, K) table: row k the forecast made at t_a + k; rows from T - 1
+            # on repeat the last one (the terminal observation repeats it, as in the single env)
+            if price_model is None:
+                raise ValueError("observation.price_forecast_source 'model' needs price_model")
+            rows = int(self.bank.duration_h.max()) + 1
+            table = np.empty((len(self.bank), rows, K), dtype=np.float32)
+            for i, s in enumerate(self.bank.sessions):
+                f = session_model_forecast(s, price_model, K, self.price_mean_usd_per_mwh, self.price_std_usd_per_mwh)
+                table[i, : f.shape[0]] = f
+                table[i, f.shape[0] :] = f[-1]
+            self._fc_flat = table.reshape(-1)
+            self._fc_stride, self._fc_step = rows * K, K
+            self._fc_offsets = np.arange(K)
+        elif K:  # per bank session, the normalised profile of hours t_a .. t_a + T_max + K (float32)
             if price_profile_usd_per_mwh is None:
                 raise ValueError("observation.price_forecast_h needs price_profile_usd_per_mwh")
             prof = normalised_price_profile(
                 price_profile_usd_per_mwh, self.price_mean_usd_per_mwh, self.price_std_usd_per_mwh
             )
             width = int(self.bank.duration_h.max()) + K + 1
-            self._fc_width = width
             self._fc_flat = np.stack(
                 [s.forecast_profile(prof, width).astype(np.float32) for s in self.bank.sessions]
             ).reshape(-1)
-            self._fc_offsets = np.arange(1, K + 1)
+            self._fc_stride, self._fc_step = width, 1
+            self._fc_offsets = np.arange(1, K + 1)  # the profile of hours t+1 .. t+K
         self._w = np.zeros(num_envs, dtype=np.float64)
         self._wi = np.zeros(num_envs, dtype=np.int64)
 
@@ -195,7 +210,7 @@ class VecEVChargingEnv(VectorEnv):
             obs[rows, n + 6] = np.sin(angle)
             obs[rows, n + 7] = np.cos(angle)
         if self.forecast_h:
-            obs[rows, self._forecast_at :] = self._fc_flat[(sessions * self._fc_width)[:, None] + self._fc_offsets]
+            obs[rows, self._forecast_at :] = self._fc_flat[(sessions * self._fc_stride)[:, None] + self._fc_offsets]
 
     def _anxiety_soc_into(self, out: np.ndarray) -> np.ndarray:
         """SoC_x(t) of every EV at its current step into ``out`` (float64), before t_x included."""
@@ -300,7 +315,7 @@ class VecEVChargingEnv(VectorEnv):
             np.cos(angle, out=tail[7], casting="same_kind")
         obs[:, n : n + tail.shape[0]] = tail.T
         if self.forecast_h:
-            idx = (self.session_index * self._fc_width + k)[:, None] + self._fc_offsets
+            idx = (self.session_index * self._fc_stride + k * self._fc_step)[:, None] + self._fc_offsets
             obs[:, self._forecast_at :] = self._fc_flat.take(idx)
         obs[done_rows, : n + 1] = kept_window
 
