@@ -418,9 +418,13 @@ def test_learns_toy_target_action():
 
 
 # ----------------------------------------------------------------------------- the real environment
-def test_policy_charges_more_in_cheap_night_than_expensive_evening():
+@pytest.mark.parametrize("critic", ["q", "post_decision"])
+def test_policy_charges_more_in_cheap_night_than_expensive_evening(critic):
     """One home session 18:00 -> 08:00, evening $120/MWh, night $15/MWh: after a short budget
-    the trained (deterministic) policy charges more in the cheap hours than in the expensive ones."""
+    the trained (deterministic) policy charges more in the cheap hours than in the expensive ones
+    (the paper's critic, and the post-decision one)."""
+    from fedcharge.learner.post_decision import PostDecisionModel
+
     from fedcharge.config import Config
     from fedcharge.env import EVChargingEnv, Session
 
@@ -439,7 +443,9 @@ def test_policy_charges_more_in_cheap_night_than_expensive_evening():
 
     env = EVChargingEnv(cfg, One(), price_mean_usd_per_mwh=40.0, price_std_usd_per_mwh=40.0)
     obs_dim = env.observation_space.shape[0]
-    agent = SACAgent(obs_dim, cfg.battery.a_min, cfg.battery.a_max, cfg.sac, seed=0)
+    cfg.sac.critic = critic
+    agent = SACAgent(obs_dim, cfg.battery.a_min, cfg.battery.a_max, cfg.sac, seed=0,
+                     post_decision=PostDecisionModel.for_env(env))
     rng = np.random.default_rng(0)
     for _ in range(30):  # 60 sessions, 840 steps and updates
         train_round(agent, env, 2, rng)

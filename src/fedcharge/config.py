@@ -267,6 +267,12 @@ class SACConfig(_Model):
         "target, linear beyond: a $900/MWh price spike moves the critics like a large error, not a squared one)",
     )
     huber_delta: float = Field(1.0, gt=0, description="the Huber loss's quadratic-to-linear point (reward units)")
+    critic: Literal["q", "post_decision"] = Field(
+        "q",
+        description="q (paper): networks Q_k(s, a); post_decision: Q_k(s, a) = r(s, a) + W_k(post-decision "
+        "state), the step's reward and SoC' computed exactly from the observation and the battery "
+        "(fedcharge.learner.post_decision), the networks learning only what follows",
+    )
     device: str = "cpu"
     num_threads: int | None = Field(
         1, ge=1, description="torch intra-op threads per agent (None: torch's default); 1 is fastest on small CPUs"

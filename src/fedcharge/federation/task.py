@@ -175,12 +175,18 @@ def new_agent(cfg: Config, seed: int, user_type: str | None = None):
     from fedcharge.learner import SACAgent
 
     env = get_env(cfg, user_type if user_type is not None else (cfg.federation.agents[0]), "train")
+    post_decision = None
+    if cfg.sac.critic == "post_decision":
+        from fedcharge.learner.post_decision import PostDecisionModel
+
+        post_decision = PostDecisionModel.for_env(env)
     return SACAgent(
         int(env.observation_space.shape[0]),
         float(np.asarray(env.action_space.low).reshape(-1)[0]),
         float(np.asarray(env.action_space.high).reshape(-1)[0]),
         cfg.sac,
         seed=seed,
+        post_decision=post_decision,
     )
 
 

@@ -8,6 +8,10 @@ One gradient step (:meth:`SACAgent._update_step`) reads in the paper's / CleanRL
 4. temperature    -mean(log_alpha (log pi(a~|s) + target_entropy).detach()) -> alpha Adam step
 5. Polyak         Qbar <- (1 - tau) Qbar + tau Q
 
+With ``sac.critic: post_decision`` every Q_k above is r(s, a) + (1 - last) W_k(post(s, a)): the
+step's reward and post-decision state are computed exactly (:mod:`fedcharge.learner.post_decision`)
+and the networks W_k learn only what follows; the five steps are the same.
+
 log pi is the log-density of the normalised action tanh(u) in (-1, 1) (Stable-Baselines3's
 convention; see :mod:`fedcharge.learner.networks`), so the entropy and ``target_entropy``
 (default -dim(A)) are on that scale whatever [a_min, a_max] is.
@@ -44,6 +48,7 @@ from torch import Tensor
 from fedcharge.config import SACConfig
 from fedcharge.learner.buffer import ReplayBuffer
 from fedcharge.learner.networks import Actor, TwinQNetwork
+from fedcharge.learner.post_decision import PostDecisionModel
 
 ACTION_DIM = 1
 _STATE_VERSION = 1
@@ -104,7 +109,11 @@ class SACAgent:
     ``generator`` (policy noise), ``num_updates`` (gradient steps done so far).
     """
 
-    def __init__(self, obs_dim: int, action_low: float, action_high: float, cfg: SACConfig, seed: int = 0) -> None:
+    def __init__(self, obs_dim: int, action_low: float, action_high: float, cfg: SACConfig, seed: int = 0,
+                 post_decision: PostDecisionModel | None = None) -> None:
+        if cfg.critic == "post_decision" and post_decision is None:
+            raise ValueError("sac.critic 'post_decision' needs the env's PostDecisionModel (PostDecisionModel.for_env(env))")
+        self.post_decision = post_decision if cfg.critic == "post_decision" else None
         self.obs_dim = int(obs_dim)
         self.action_low = float(action_low)
         self.action_high = float(action_high)
@@ -128,7 +137,9 @@ class SACAgent:
             self.actor = Actor(
                 self.obs_dim, self.action_low, self.action_high, cfg.actor_hidden, tuple(cfg.log_std_bounds)
             ).to(self.device)
-            self.critic = TwinQNetwork(self.obs_dim, cfg.critic_hidden, ACTION_DIM).to(self.device)
+            # post_decision: the networks are W_k(post-decision state), no action input
+            critic_action_dim = 0 if self.post_decision is not None else ACTION_DIM
+            self.critic = TwinQNetwork(self.obs_dim, cfg.critic_hidden, critic_action_dim).to(self.device)
         self.critic_target = copy.deepcopy(self.critic)
         self.critic_target.requires_grad_(False)
         self.log_alpha = torch.tensor(float(np.log(cfg.initial_alpha)), device=self.device, requires_grad=True)
@@ -173,6 +184,7 @@ class SACAgent:
             "action_high": self.action_high,
             "cfg": self.cfg.model_dump(mode="json"),
             "seed": self.seed,
+            "post_decision": self.post_decision.as_dict() if self.post_decision is not None else None,
         }
 
     # ------------------------------------------------------------------ input transforms
@@ -188,6 +200,20 @@ class SACAgent:
         if mode == "symlog":
             return torch.sign(o) * torch.log1p(o.abs())
         return o.clamp(-self.obs_clip, self.obs_clip)
+
+    def q_values(self, net: TwinQNetwork, obs_in: Tensor, obs: Tensor, action: Tensor) -> Tensor:
+        """Q_k(s, a) of every member of ``net`` (the critic or its target), shape (K, B, 1).
+
+        ``obs_in`` is the transformed observation (:meth:`_obs_in`) and ``obs`` the raw one, both
+        (B, D); ``action`` (B, 1). Plain critic (``sac.critic: q``, the paper): ``net(obs_in, a)``.
+        ``post_decision``: r(s, a) + (1 - last) W_k(post(s, a)), see
+        :mod:`fedcharge.learner.post_decision`.
+        """
+        if self.post_decision is None:
+            return net(obs_in, action)
+        reward, post, last = self.post_decision(obs, action)
+        w = net(self._obs_in(post), action[:, :0])
+        return reward.unsqueeze(0) + (1.0 - last).unsqueeze(0) * w
 
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
@@ -233,13 +259,15 @@ class SACAgent:
             rows = self.buffer.sample_rows(m, self.batch_size).to(self.device)  # (m, B, W)
             f = self.buffer.split(rows)
             obs, act, rew, nobs, term = f["obs"], f["action"], f["reward"], f["next_obs"], f["terminated"]
-            obs, nobs = self._obs_in(obs), self._obs_in(nobs)
+            obs_in, nobs_in = self._obs_in(obs), self._obs_in(nobs)
             if self.reward_scale != 1.0:
                 rew = rew * self.reward_scale
             # noise[i, 0]: for a' ~ pi(.|s') in the target; noise[i, 1]: for a~ ~ pi(.|s) in the actor loss
             noise = torch.randn(m, 2, self.batch_size, ACTION_DIM, generator=self.generator, device=self.device)
             for i in range(m):
-                stats[start + i] = self._update_step(obs[i], act[i], rew[i], nobs[i], term[i], noise[i, 0], noise[i, 1])
+                stats[start + i] = self._update_step(
+                    obs_in[i], act[i], rew[i], nobs_in[i], term[i], noise[i, 0], noise[i, 1], obs[i], nobs[i]
+                )
         self.num_updates += n
         critic_loss, actor_loss, alpha, entropy = stats.mean(dim=0).tolist()
         return {"critic_loss": critic_loss, "actor_loss": actor_loss, "alpha": alpha, "entropy": entropy}
@@ -253,11 +281,14 @@ class SACAgent:
         terminated: Tensor,
         noise_next: Tensor,
         noise_now: Tensor,
+        obs_raw: Tensor | None = None,
+        next_obs_raw: Tensor | None = None,
     ) -> Tensor:
         """One SAC gradient step on a batch.
 
-        Shapes: ``obs``/``next_obs`` (B, D); ``action``, ``reward``, ``terminated``,
-        ``noise_next``, ``noise_now`` (B, 1). Returns the detached stats
+        Shapes: ``obs``/``next_obs`` (B, D), transformed by :meth:`_obs_in` (``obs_raw`` /
+        ``next_obs_raw``: before it, needed by the post-decision critic); ``action``, ``reward``,
+        ``terminated``, ``noise_next``, ``noise_now`` (B, 1). Returns the detached stats
         ``[critic_loss, actor_loss, alpha, entropy]`` as a (4,) tensor.
         """
         alpha = self.log_alpha.detach().exp()  # ()
@@ -265,11 +296,11 @@ class SACAgent:
         # (1) critic target, no gradient
         with torch.no_grad():
             next_action, next_log_prob = self.actor(next_obs, noise_next)  # (B, 1), (B, 1)
-            q_next = self.critic_target(next_obs, next_action).amin(dim=0)  # (B, 1): min_k Qbar_k
+            q_next = self.q_values(self.critic_target, next_obs, next_obs_raw, next_action).amin(dim=0)  # min_k Qbar_k
             y = reward + self.gamma * (1.0 - terminated) * (q_next - alpha * next_log_prob)  # (B, 1)
 
         # (2) critic loss: MSE(Q1, y) + MSE(Q2, y)  (Huber instead of MSE with critic_loss=huber)
-        q = self.critic(obs, action)  # (2, B, 1)
+        q = self.q_values(self.critic, obs, obs_raw, action)  # (2, B, 1)
         critic_loss = self._regression_loss(q, y).mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -277,7 +308,7 @@ class SACAgent:
 
         # (3) actor loss, gradient into the actor's parameters only
         new_action, log_prob = self.actor(obs, noise_now)  # (B, 1), (B, 1)
-        q_pi = self.critic(obs, new_action).amin(dim=0)  # (B, 1), with the critics just updated
+        q_pi = self.q_values(self.critic, obs, obs_raw, new_action).amin(dim=0)  # (B, 1), critics just updated
         actor_loss = (alpha * log_prob - q_pi).mean()
         grads = torch.autograd.grad(actor_loss, self._actor_params)
         for p, g in zip(self._actor_params, grads):
@@ -412,8 +443,10 @@ class SACAgent:
         src = path if hasattr(path, "read") else Path(path)
         d = _to_numpy_buffer(torch.load(src, map_location="cpu", weights_only=True))
         init = d["init"]
+        pd = init.get("post_decision")
         agent = cls(
-            init["obs_dim"], init["action_low"], init["action_high"], SACConfig.model_validate(init["cfg"]), init["seed"]
+            init["obs_dim"], init["action_low"], init["action_high"], SACConfig.model_validate(init["cfg"]), init["seed"],
+            post_decision=PostDecisionModel.from_dict(pd) if pd else None,
         )
         agent.load_state_dict(d)
         return agent

@@ -1,0 +1,156 @@
+"""The post-decision critic (``sac.critic: post_decision``, fedcharge.learner.post_decision)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from fedcharge.config import Config, SACConfig
+from fedcharge.env import EVChargingEnv, Session
+from fedcharge.learner import SACAgent, set_num_threads, train_round
+from fedcharge.learner.post_decision import PostDecisionModel
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    prev = set_num_threads(1)
+    yield
+    set_num_threads(prev)
+
+
+class Given:
+    """Session source that plays the given sessions in turn."""
+
+    prices = None
+
+    def __init__(self, sessions):
+        self.sessions, self.i = list(sessions), 0
+
+    def sample(self, rng):
+        s = self.sessions[self.i % len(self.sessions)]
+        self.i += 1
+        return s
+
+
+def sessions(n_hist: int) -> list[Session]:
+    rng = np.random.default_rng(3)
+    out = []
+    # a full battery (charging is projected), an empty one (discharging is projected), an
+    # anxious window from the start, and a short session that ends short of SoC_d
+    for soc0, T, tx in [(0.97, 6, 3), (0.02, 5, 2), (0.4, 4, 0), (0.1, 2, 1)]:
+        prices = rng.normal(30.0, 40.0, n_hist + T)
+        out.append(Session(0, T, tx, soc0, 0.9, 9.0, prices))
+    return out
+
+
+def cfg_for(n_hist: int = 2) -> Config:
+    cfg = Config()
+    cfg.prices.history_h = n_hist
+    cfg.observation.hour_of_day = False
+    return cfg
+
+
+def test_model_reproduces_the_env_step():
+    """Reward, SoC' and 'last' computed from (obs, action) equal what EVChargingEnv.step gives,
+    including the battery projection, the anxiety penalty and the departure penalty."""
+    cfg = cfg_for(2)
+    ss = sessions(2)
+    env = EVChargingEnv(cfg, Given(ss), 25.0, 40.0)
+    model = PostDecisionModel.for_env(env)
+    assert (model.price_index, model.soc_index) == (2, 5)
+    rng = np.random.default_rng(0)
+    checked = projected = anxious = departed = 0
+    for s in ss:
+        obs, _ = env.reset(options={"session": s})
+        done = False
+        while not done:
+            a = np.array([rng.choice([-0.3, -0.2, 0.05, 0.2, 0.25])], dtype=np.float32)
+            r, post, last = model(torch.as_tensor(obs[None]), torch.as_tensor(a[None]))
+            nobs, reward, done, _, info = env.step(a)
+            assert float(r) == pytest.approx(reward, abs=1e-4)
+            assert float(post[0, model.soc_index]) == pytest.approx(info["soc"], abs=1e-6)
+            np.testing.assert_array_equal(np.delete(post[0].numpy(), model.soc_index), np.delete(obs, model.soc_index))
+            assert bool(last) == done
+            checked += 1
+            projected += info["action_projected"] and abs(a[0]) <= 0.2
+            anxious += info["reward_anxiety"] < 0
+            departed += info["reward_departure"] < 0
+            obs = nobs
+    assert checked == 17 and projected > 0 and anxious > 0 and departed > 0
+
+
+def post_agent(n_hist: int = 2, seed: int = 0) -> tuple[SACAgent, EVChargingEnv]:
+    cfg = cfg_for(n_hist)
+    env = EVChargingEnv(cfg, Given(sessions(n_hist)), 25.0, 40.0)
+    sac = SACConfig(critic="post_decision", learning_starts=16, batch_size=16, obs_transform="symlog")
+    agent = SACAgent(env.observation_space.shape[0], -0.2, 0.2, sac, seed=seed, post_decision=PostDecisionModel.for_env(env))
+    return agent, env
+
+
+def test_q_is_reward_plus_w_of_the_post_decision_state_and_w_is_masked_at_departure():
+    agent, env = post_agent()
+    model = agent.post_decision
+    obs = []
+    for s in sessions(2):
+        o, _ = env.reset(options={"session": s})
+        done = False
+        while not done:
+            obs.append(o)
+            o, _, done, _, _ = env.step(np.array([0.0], dtype=np.float32))
+    obs_t = torch.as_tensor(np.stack(obs))
+    act = torch.full((len(obs), 1), 0.1)
+    with torch.no_grad():
+        q = agent.q_values(agent.critic, agent._obs_in(obs_t), obs_t, act)
+        r, post, last = model(obs_t, act)
+        w = agent.critic(agent._obs_in(post), act[:, :0])
+    assert q.shape == (2, len(obs), 1)
+    is_last = last[:, 0] == 1.0
+    assert int(is_last.sum()) == 4  # one departure step per session
+    torch.testing.assert_close(q[:, is_last], r[is_last].unsqueeze(0).expand(2, -1, -1))  # nothing follows t_d
+    torch.testing.assert_close(q[:, ~is_last], (r + w)[:, ~is_last])
+    assert not torch.allclose(w[0], w[1])  # two critics
+    # the networks see no action: actions the battery projects to the same one have the same Q
+    full = obs_t[:1].clone()
+    full[0, model.soc_index] = 0.97
+    with torch.no_grad():
+        q1 = agent.q_values(agent.critic, agent._obs_in(full), full, torch.tensor([[0.1]]))
+        q2 = agent.q_values(agent.critic, agent._obs_in(full), full, torch.tensor([[0.2]]))
+    torch.testing.assert_close(q1, q2)  # (1 - 0.97) / 0.98 < 0.1: both charge to SoC 1
+
+
+def test_post_decision_agent_trains_saves_and_loads(tmp_path):
+    agent, env = post_agent(seed=1)
+    rng = np.random.default_rng(0)
+    stats = [train_round(agent, env, 4, rng) for _ in range(4)]
+    assert stats[-1]["updates"] > 0 and np.isfinite(stats[-1]["critic_loss"])
+    w = agent.get_weights()
+    assert w["critic1.net.0.weight"].shape == (128, agent.obs_dim)  # W_k: the post-decision state only
+    agent.save(tmp_path / "a.pt")
+    back = SACAgent.load(tmp_path / "a.pt")
+    assert back.post_decision == agent.post_decision
+    obs, _ = env.reset(options={"session": sessions(2)[0]})
+    o = torch.as_tensor(obs[None])
+    with torch.no_grad():
+        torch.testing.assert_close(back.q_values(back.critic, back._obs_in(o), o, torch.tensor([[0.05]])),
+                                   agent.q_values(agent.critic, agent._obs_in(o), o, torch.tensor([[0.05]])))
+
+
+def test_post_decision_needs_the_env_model():
+    with pytest.raises(ValueError, match="needs the env's PostDecisionModel"):
+        SACAgent(8, -0.2, 0.2, SACConfig(critic="post_decision"))
+    with pytest.raises(TypeError, match="needs an EVChargingEnv"):
+        PostDecisionModel.for_env(object())
+
+
+def test_new_agent_builds_the_model_from_the_config():
+    """What the Flower client builds: the model matches the config's env (state window, scaling)."""
+    from fedcharge.federation.task import get_env, new_agent
+
+    cfg = Config()
+    cfg.sac.critic = "post_decision"
+    cfg.observation.price_history_h = 0
+    agent = new_agent(cfg, seed=0, user_type="standard")
+    env = get_env(cfg, "standard")
+    assert agent.post_decision == PostDecisionModel.for_env(env)
+    assert agent.post_decision.price_index == 0 and agent.post_decision.soc_index == 3
