@@ -64,6 +64,8 @@ sac:
   buffer_size: 100000
   gamma: 0.99
   tau: 0.005
+  critic: q                   # the paper: networks Q_k(s, a). post_decision: Q_k = r(s, a) + W_k(post-decision
+                              # state), the step's reward computed exactly (fedcharge.learner.post_decision)
 
 federation:
   mode: federated             # federated | local | centralized

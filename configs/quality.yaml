@@ -1,6 +1,6 @@
 # Tuned set-up for the quality benchmark (issue 4 §6): the paper's battery, users, reward, prices and
 # network sizes unchanged; what differs: the training budget (rounds x episodes), SAC settings
-# (lr_critic, tau, learning_starts, target_entropy, obs_transform, critic_loss), the state
+# (lr_critic, tau, learning_starts, target_entropy, obs_transform, critic_loss, critic), the state
 # (psi_t instead of the 24-h window, a 12-h price-model forecast, the hour of day) and the days the
 # agents train on (synthetic days of the price model fitted on the training hours).
 # Every difference from configs/paper.yaml is marked "# quality:" with the reason and the
@@ -12,13 +12,18 @@
 #   200 x 40, learning_starts 2000, tau 0.01:    federated 0.771 / 0.750 / 0.625, local 0.744 / 0.731 / 0.618
 #   + psi_t only, 12-h profile forecast, Huber:  federated 0.778 / 0.768 / 0.726 (mean 0.757),
 #                                                local 0.783 / 0.777 / 0.674 (mean 0.745)
-#   this file (+ model forecast, synthetic days): federated 0.816 / 0.805 / 0.721 (mean 0.781),
+#   + model forecast, synthetic days:            federated 0.816 / 0.805 / 0.721 (mean 0.781),
 #                                                local 0.795 / 0.793 / 0.709 (mean 0.765);
-#                                                a second federated run: 0.811 / 0.819 / 0.725
+#                                                more federated runs: 0.811 / 0.819 / 0.725, 0.817 / 0.811 / 0.730
+#   this file (+ post-decision critic):          federated 0.820 / 0.822 / 0.743 (mean 0.795),
+#                                                local 0.808 / 0.822 / 0.735 (mean 0.788)
 #   references on the same sessions: MPC (price-model forecast) 0.804 / 0.801 / 0.719, threshold
 #   0.560 / 0.574 / 0.292
-# Training 11.0 + 11.0 min, the whole benchmark 22.3 min on the 2-core box (target: within 30 min);
-# the 0.80 target is reached for standard and early, NOT for overtime (see issue 4 §6 notes).
+# Training: 11.0 + 11.0 min, the whole benchmark 22.3 min on the 2-core box of session 3, before the
+# post-decision critic (target: within 30 min). Session 4's box was slower: the run before it took
+# 15.6 min for the federated training alone, the run of this file 20.6 + 20.8 min with other jobs
+# beside it; one post-decision update costs 1.0-1.13x a plain one (measured side by side).
+# The 0.80 target is reached for standard and early, NOT for overtime (see issue 4 §6 notes).
 # Run: /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml
 battery:
   capacity_kwh: 60.0          # reporting only (kWh, kW, $)
@@ -114,6 +119,11 @@ sac:
   updates_per_step: 1.0       # as the paper; 2.0 measured no better (screen C) at 2x the cost
   critic_loss: huber          # quality: paper MSE. Price spikes (~$900/MWh: rewards of ~1e2) dominate a
   huber_delta: 5.0            # squared loss; Huber (delta 5) +0.03 over MSE in the screen above
+  critic: post_decision       # quality: paper q. Q_k(s, a) = r(s, a) + W_k(post-decision state): the step's
+                              # reward and SoC' are computed exactly, the networks learn only what follows
+                              # (fedcharge.learner.post_decision). Federated 0.817 / 0.811 / 0.730 ->
+                              # 0.820 / 0.822 / 0.743, local 0.795 / 0.793 / 0.709 -> 0.808 / 0.822 / 0.735;
+                              # one overtime agent at 50 rounds 0.662-0.687 -> 0.701-0.716
   obs_transform: symlog       # quality: learner-side sign(x) log(1 + |x|) of the observation; the
                               # env's price z-scores reach ~20 at the $900 spikes (screen B)
 

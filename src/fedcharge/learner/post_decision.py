@@ -24,7 +24,7 @@ paper budget (250 episodes) 0.318 / 0.227 -> 0.389 / 0.462 (seeds 0 / 1); qualit
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -86,24 +86,50 @@ class PostDecisionModel:
     def from_dict(cls, d: dict[str, Any]) -> "PostDecisionModel":
         return cls(**d)
 
-    def __call__(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """obs (B, D) raw, action (B, 1) as sent -> reward (B, 1), post-decision obs (B, D), last (B, 1).
-
-        The action is projected as the environment does (box, then what the battery can take);
-        ``last`` is 1.0 on the step that ends at departure (the departure penalty is in its reward).
-        """
+    def prepare(self, obs: Tensor) -> "Prepared":
+        """The action-independent part of a batch's step, obs (B, D) raw -> :class:`Prepared`
+        (every field (B, 1)); computed once per batch, reused for every action (:meth:`step`)."""
         col = lambda i: obs[:, i : i + 1]  # noqa: E731 - a column, kept 2-D
         soc = col(self.soc_index)
         psi_ckwh = (col(self.price_index) * self.price_std_usd_per_mwh + self.price_mean_usd_per_mwh) * self.price_scale
-        a = action.clamp(self.a_min, self.a_max)
-        a = torch.minimum(torch.maximum(a, -soc / self.efficiency), (1.0 - soc) / self.efficiency)
-        soc_next = (soc + self.efficiency * a).clamp(0.0, 1.0)
         last = ((col(self.hours_left_index) * self.time_scale_h - 1.0).abs() < 1e-3).to(obs.dtype)
-        reward = (
-            -self.sigma_p * psi_ckwh * a
-            - self.sigma_x * torch.relu(col(self.soc_anxiety_index) - soc)  # SoC_x = 0 before t_x: no penalty
-            - self.sigma_d * torch.relu(col(self.soc_departure_index) - soc_next) * last
+        return Prepared(
+            soc=soc,
+            # projection: the action box, then what the battery can take (SoC stays in [0, 1])
+            low=torch.clamp(-soc / self.efficiency, min=self.a_min),
+            high=torch.clamp((1.0 - soc) / self.efficiency, max=self.a_max),
+            price_coef=-self.sigma_p * psi_ckwh,
+            anxiety=-self.sigma_x * torch.relu(col(self.soc_anxiety_index) - soc),  # SoC_x = 0 before t_x
+            soc_departure=col(self.soc_departure_index),
+            last=last,
         )
+
+    def step(self, prep: "Prepared", action: Tensor) -> tuple[Tensor, Tensor]:
+        """action (B, 1) as sent -> reward (B, 1) and SoC_{t+1} (B, 1), projected as the env does."""
+        a = torch.clamp(action, prep.low, prep.high)
+        soc_next = torch.clamp(prep.soc + self.efficiency * a, 0.0, 1.0)
+        reward = prep.price_coef * a + prep.anxiety - self.sigma_d * torch.relu(prep.soc_departure - soc_next) * prep.last
+        return reward, soc_next
+
+    def __call__(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """obs (B, D) raw, action (B, 1) as sent -> reward (B, 1), post-decision obs (B, D), last (B, 1).
+
+        ``last`` is 1.0 on the step that ends at departure (the departure penalty is in its reward).
+        """
+        prep = self.prepare(obs)
+        reward, soc_next = self.step(prep, action)
         i = self.soc_index
         post = torch.cat([obs[:, :i], soc_next, obs[:, i + 1 :]], dim=1)
-        return reward, post, last
+        return reward, post, prep.last
+
+
+class Prepared(NamedTuple):
+    """Action-independent quantities of a batch (each (B, 1)), see :meth:`PostDecisionModel.prepare`."""
+
+    soc: Tensor
+    low: Tensor  # least action: max(a_min, -SoC / eta)
+    high: Tensor  # largest action: min(a_max, (1 - SoC) / eta)
+    price_coef: Tensor  # -sigma_p psi_t (¢/kWh): the price part is price_coef * a
+    anxiety: Tensor  # the anxiety part (action-independent)
+    soc_departure: Tensor
+    last: Tensor  # 1.0 on the step that ends at departure

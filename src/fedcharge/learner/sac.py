@@ -201,19 +201,23 @@ class SACAgent:
             return torch.sign(o) * torch.log1p(o.abs())
         return o.clamp(-self.obs_clip, self.obs_clip)
 
-    def q_values(self, net: TwinQNetwork, obs_in: Tensor, obs: Tensor, action: Tensor) -> Tensor:
+    def q_values(self, net: TwinQNetwork, obs_in: Tensor, obs: Tensor, action: Tensor, prepared: Any = None) -> Tensor:
         """Q_k(s, a) of every member of ``net`` (the critic or its target), shape (K, B, 1).
 
         ``obs_in`` is the transformed observation (:meth:`_obs_in`) and ``obs`` the raw one, both
         (B, D); ``action`` (B, 1). Plain critic (``sac.critic: q``, the paper): ``net(obs_in, a)``.
         ``post_decision``: r(s, a) + (1 - last) W_k(post(s, a)), see
-        :mod:`fedcharge.learner.post_decision`.
+        :mod:`fedcharge.learner.post_decision`; ``prepared`` (``post_decision.prepare(obs)``)
+        saves recomputing the action-independent part for a second action on the same batch.
         """
-        if self.post_decision is None:
+        model = self.post_decision
+        if model is None:
             return net(obs_in, action)
-        reward, post, last = self.post_decision(obs, action)
-        w = net(self._obs_in(post), action[:, :0])
-        return reward.unsqueeze(0) + (1.0 - last).unsqueeze(0) * w
+        prep = prepared if prepared is not None else model.prepare(obs)
+        reward, soc_next = model.step(prep, action)
+        post_in = obs_in.clone()  # the post-decision state: SoC_t replaced by SoC_{t+1}
+        post_in[:, model.soc_index : model.soc_index + 1] = self._obs_in(soc_next)
+        return torch.addcmul(reward.unsqueeze(0), (1.0 - prep.last).unsqueeze(0), net(post_in, action[:, :0]))
 
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
@@ -300,7 +304,8 @@ class SACAgent:
             y = reward + self.gamma * (1.0 - terminated) * (q_next - alpha * next_log_prob)  # (B, 1)
 
         # (2) critic loss: MSE(Q1, y) + MSE(Q2, y)  (Huber instead of MSE with critic_loss=huber)
-        q = self.q_values(self.critic, obs, obs_raw, action)  # (2, B, 1)
+        prepared = self.post_decision.prepare(obs_raw) if self.post_decision is not None else None
+        q = self.q_values(self.critic, obs, obs_raw, action, prepared)  # (2, B, 1)
         critic_loss = self._regression_loss(q, y).mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -308,7 +313,7 @@ class SACAgent:
 
         # (3) actor loss, gradient into the actor's parameters only
         new_action, log_prob = self.actor(obs, noise_now)  # (B, 1), (B, 1)
-        q_pi = self.q_values(self.critic, obs, obs_raw, new_action).amin(dim=0)  # (B, 1), critics just updated
+        q_pi = self.q_values(self.critic, obs, obs_raw, new_action, prepared).amin(dim=0)  # (B, 1), critics just updated
         actor_loss = (alpha * log_prob - q_pi).mean()
         grads = torch.autograd.grad(actor_loss, self._actor_params)
         for p, g in zip(self._actor_params, grads):
