@@ -139,6 +139,10 @@ def test_post_decision_agent_trains_saves_and_loads(tmp_path):
 def test_post_decision_needs_the_env_model():
     with pytest.raises(ValueError, match="needs the env's PostDecisionModel"):
         SACAgent(8, -0.2, 0.2, SACConfig(critic="post_decision"))
+    agent, _ = post_agent()
+    with pytest.raises(ValueError, match="reward_scale = 1"):
+        SACAgent(agent.obs_dim, -0.2, 0.2, SACConfig(critic="post_decision", reward_scale=0.1),
+                 post_decision=agent.post_decision)
     with pytest.raises(TypeError, match="needs an EVChargingEnv"):
         PostDecisionModel.for_env(object())
 

@@ -113,6 +113,8 @@ class SACAgent:
                  post_decision: PostDecisionModel | None = None) -> None:
         if cfg.critic == "post_decision" and post_decision is None:
             raise ValueError("sac.critic 'post_decision' needs the env's PostDecisionModel (PostDecisionModel.for_env(env))")
+        if cfg.critic == "post_decision" and cfg.reward_scale != 1.0:
+            raise ValueError("sac.critic 'post_decision' computes the reward itself: it needs sac.reward_scale = 1")
         self.post_decision = post_decision if cfg.critic == "post_decision" else None
         self.obs_dim = int(obs_dim)
         self.action_low = float(action_low)
