@@ -1,4 +1,5 @@
-"""Shared test data: a synthetic, DST-correct hourly price series spanning the CAISO file's dates."""
+"""Shared test data: a synthetic, DST-correct hourly price series spanning the CAISO file's dates,
+and a session source that plays given sessions."""
 
 from __future__ import annotations
 
@@ -15,3 +16,15 @@ def synthetic_prices(start: str = "2017-01-01", end: str = "2017-06-20", trend: 
     idx = pd.date_range(start, end, freq="h", tz=TZ, inclusive="left")
     vals = 30.0 + 10.0 * np.sin(2 * np.pi * np.arange(idx.size) / 24.0) + np.arange(idx.size) * trend
     return PriceData(pd.Series(vals, index=idx))
+
+
+class ListSampler:
+    """Session source for tests: draws one of the given sessions with the env's rng."""
+
+    prices = None
+
+    def __init__(self, sessions):
+        self.sessions = list(sessions)
+
+    def sample(self, rng):
+        return self.sessions[int(rng.integers(len(self.sessions)))]

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from fedcharge.config import Config
 from fedcharge.env import ENV_ID, EVChargingEnv, Session, SessionBank, VecEVChargingEnv, anxiety_soc
+from synthetic import ListSampler
 
 ETA = 0.98
 
@@ -22,18 +23,6 @@ def small_cfg(history_h: int = 2) -> Config:
     cfg = Config()
     cfg.prices.history_h = history_h
     return cfg
-
-
-class ListSampler:
-    """Session source for tests: draws one of the given sessions with the env's rng."""
-
-    prices = None
-
-    def __init__(self, sessions):
-        self.sessions = list(sessions)
-
-    def sample(self, rng):
-        return self.sessions[int(rng.integers(len(self.sessions)))]
 
 
 def random_session(rng: np.random.Generator, n: int) -> Session:

@@ -10,6 +10,7 @@ from fedcharge.config import Config, SACConfig
 from fedcharge.env import EVChargingEnv, Session
 from fedcharge.learner import SACAgent, set_num_threads, train_round
 from fedcharge.learner.post_decision import PostDecisionModel
+from synthetic import ListSampler
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -17,20 +18,6 @@ def _one_thread():
     prev = set_num_threads(1)
     yield
     set_num_threads(prev)
-
-
-class Given:
-    """Session source that plays the given sessions in turn."""
-
-    prices = None
-
-    def __init__(self, sessions):
-        self.sessions, self.i = list(sessions), 0
-
-    def sample(self, rng):
-        s = self.sessions[self.i % len(self.sessions)]
-        self.i += 1
-        return s
 
 
 def sessions(n_hist: int) -> list[Session]:
@@ -56,7 +43,7 @@ def test_model_reproduces_the_env_step():
     including the battery projection, the anxiety penalty and the departure penalty."""
     cfg = cfg_for(2)
     ss = sessions(2)
-    env = EVChargingEnv(cfg, Given(ss), 25.0, 40.0)
+    env = EVChargingEnv(cfg, ListSampler(ss), 25.0, 40.0)
     model = PostDecisionModel.for_env(env)
     assert (model.price_index, model.soc_index) == (2, 5)
     rng = np.random.default_rng(0)
@@ -82,7 +69,7 @@ def test_model_reproduces_the_env_step():
 
 def post_agent(n_hist: int = 2, seed: int = 0) -> tuple[SACAgent, EVChargingEnv]:
     cfg = cfg_for(n_hist)
-    env = EVChargingEnv(cfg, Given(sessions(n_hist)), 25.0, 40.0)
+    env = EVChargingEnv(cfg, ListSampler(sessions(n_hist)), 25.0, 40.0)
     sac = SACConfig(critic="post_decision", learning_starts=16, batch_size=16, obs_transform="symlog")
     agent = SACAgent(env.observation_space.shape[0], -0.2, 0.2, sac, seed=seed, post_decision=PostDecisionModel.for_env(env))
     return agent, env
