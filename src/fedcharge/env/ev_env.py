@@ -79,6 +79,8 @@ class SessionSource(Protocol):
 
 
 OBS_TIME_SCALE_H = 24.0
+#: offsets from psi_t (observation index n) of the time and SoC features (the module docstring's layout)
+OBS_HOURS_LEFT, OBS_HOURS_TO_ANXIOUS, OBS_SOC, OBS_SOC_ANXIETY, OBS_SOC_DEPARTURE = 1, 2, 3, 4, 5
 
 
 class EVChargingEnv(gym.Env):
@@ -183,11 +185,11 @@ class EVChargingEnv(gym.Env):
     def _write_time_features(self) -> None:
         s, n, k = self.session, self.history_h, self._k
         t = s.arrival_h + k
-        self._obs[n + 1] = (s.departure_h - t) / OBS_TIME_SCALE_H
-        self._obs[n + 2] = max(s.anxious_h - t, 0) / OBS_TIME_SCALE_H
-        self._obs[n + 3] = self._soc
-        self._obs[n + 4] = self._anxiety_soc(k)
-        self._obs[n + 5] = s.soc_departure
+        self._obs[n + OBS_HOURS_LEFT] = (s.departure_h - t) / OBS_TIME_SCALE_H
+        self._obs[n + OBS_HOURS_TO_ANXIOUS] = max(s.anxious_h - t, 0) / OBS_TIME_SCALE_H
+        self._obs[n + OBS_SOC] = self._soc
+        self._obs[n + OBS_SOC_ANXIETY] = self._anxiety_soc(k)
+        self._obs[n + OBS_SOC_DEPARTURE] = s.soc_departure
         if self.hour_of_day:
             angle = (self._hour0 + k) % 24 * (2.0 * math.pi / 24.0)
             self._obs[n + 6] = math.sin(angle)

@@ -67,15 +67,15 @@ class PostDecisionModel:
                 f"sac.critic 'post_decision' needs an EVChargingEnv (its reward and battery); "
                 f"{type(env).__name__} lacks {', '.join(missing)}"
             )
-        from fedcharge.env.ev_env import OBS_TIME_SCALE_H
+        from fedcharge.env import ev_env as layout
 
         n = int(env.history_h)
         return cls(
-            price_index=n, hours_left_index=n + 1, soc_index=n + 3, soc_anxiety_index=n + 4,
-            soc_departure_index=n + 5,
+            price_index=n, hours_left_index=n + layout.OBS_HOURS_LEFT, soc_index=n + layout.OBS_SOC,
+            soc_anxiety_index=n + layout.OBS_SOC_ANXIETY, soc_departure_index=n + layout.OBS_SOC_DEPARTURE,
             price_mean_usd_per_mwh=float(env.price_mean_usd_per_mwh),
             price_std_usd_per_mwh=float(env.price_std_usd_per_mwh), price_scale=float(env.price_scale),
-            time_scale_h=float(OBS_TIME_SCALE_H), sigma_p=float(env.sigma_p), sigma_x=float(env.sigma_x),
+            time_scale_h=float(layout.OBS_TIME_SCALE_H), sigma_p=float(env.sigma_p), sigma_x=float(env.sigma_x),
             sigma_d=float(env.sigma_d), a_min=float(env.a_min), a_max=float(env.a_max), efficiency=float(env.eta),
         )
 
