@@ -153,6 +153,54 @@ def test_fit_recovers_its_own_parameters(model):
     assert np.mean(m2.spike_start_prob) == pytest.approx(np.mean(model.spike_start_prob), rel=0.5)
 
 
+def test_fit_takes_nothing_from_unusable_hours(model):
+    """Hours marked not ``usable`` only keep the series consecutive: whatever they hold, the fit
+    is the same, and it matches the law of the usable hours. Treating median filler as data
+    instead (what fitting the training hours did before ``usable``) dilutes the residual
+    scale: a spike threshold and innovation scale far too small."""
+    gen = model.generate("2017-01-01", 150, seed=3)
+    use = np.asarray(gen.index.day <= 20)
+    rng = np.random.default_rng(0)
+    filler = gen.to_numpy().copy()
+    cell = (gen.index.day_of_week >= 5).astype(int) * 24 + gen.index.hour
+    med = pd.Series(filler[use]).groupby(np.asarray(cell)[use]).median()
+    filler[~use] = med.loc[np.asarray(cell)[~use]].to_numpy()
+    garbage = gen.to_numpy().copy()
+    garbage[~use] = rng.uniform(-150.0, 1000.0, int((~use).sum()))
+    a = PriceModel.fit(pd.Series(filler, index=gen.index), usable=use)
+    b = PriceModel.fit(pd.Series(garbage, index=gen.index), usable=use)
+    assert a == b
+    assert a.fitted_on["hours"] == int(use.sum())
+    whole = PriceModel.fit(gen)  # the same law on every hour
+    assert a.spike_threshold == pytest.approx(whole.spike_threshold, rel=0.1)
+    assert np.mean(a.innovation_std) == pytest.approx(np.mean(whole.innovation_std), rel=0.1)
+    assert a.ar_coefs[0] == pytest.approx(whole.ar_coefs[0], abs=0.1)
+    assert np.mean(a.spike_start_prob) == pytest.approx(np.mean(whole.spike_start_prob), rel=0.35)
+    naive = PriceModel.fit(pd.Series(filler, index=gen.index))
+    assert naive.spike_threshold < 0.8 * whole.spike_threshold
+    with pytest.raises(PriceDataError, match="usable has 10 values"):
+        PriceModel.fit(gen, usable=np.ones(10, bool))
+    with pytest.raises(PriceDataError, match="at least 48 usable hours"):
+        PriceModel.fit(gen, usable=np.arange(len(gen)) < 30)
+
+
+def test_training_model_sees_no_evaluation_price(model):
+    """``fit_training_model`` takes every statistic from the training hours: evaluation prices
+    replaced by anything give the same model, whose scales are those of the whole series."""
+    from fedcharge.prices import PriceData
+    from fedcharge.prices.forecast import fit_training_model
+
+    gen = model.generate("2017-01-01", 120, seed=8)
+    data = PriceData(gen, region="gen")
+    other = gen.copy()
+    other[~data.is_train] = np.random.default_rng(1).uniform(-150.0, 1000.0, int((~data.is_train).sum()))
+    fitted = fit_training_model(data)
+    assert fitted == fit_training_model(PriceData(other, region="gen"))
+    assert fitted.fitted_on["hours"] == int(data.is_train.sum())
+    # and the residual scale is that of the prices, not diluted by the filler of the evaluation hours
+    assert fitted.spike_threshold == pytest.approx(PriceModel.fit(gen).spike_threshold, rel=0.15)
+
+
 def test_fit_rejects_bad_series():
     idx = pd.date_range("2017-01-01", periods=30, freq="h", tz=TZ)
     with pytest.raises(PriceDataError, match="at least 48 hours"):

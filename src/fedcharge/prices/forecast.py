@@ -21,10 +21,10 @@ _SYNTHETIC: dict[tuple[int, int, int], tuple[PriceData, PriceData]] = {}
 def fit_training_model(prices: PriceData) -> PriceModel:
     """The price model fitted on the training hours of ``prices`` only.
 
-    :meth:`PriceModel.fit` needs consecutive hours, so evaluation hours are replaced by
-    the training median of their (day type, hour) cell before fitting — they then carry
-    no information (residual ~0, never a spike). Spike start probabilities, diluted by
-    those filler hours, are scaled back by (all hours / training hours).
+    :meth:`PriceModel.fit` needs consecutive hours, so evaluation hours are replaced by the
+    training median of their (day type, hour) cell and passed as not ``usable``: the fit takes
+    no statistic from them (no profile cell, AR row, factor day or spike count), and no
+    evaluation price enters the model.
     """
     s = prices.series
     x = s.to_numpy(dtype=np.float64).copy()
@@ -33,13 +33,9 @@ def fit_training_model(prices: PriceData) -> PriceModel:
     cell = np.asarray(idx.day_of_week >= 5, dtype=np.int64) * 24 + np.asarray(idx.hour, dtype=np.int64)
     med = pd.Series(x[train]).groupby(cell[train]).median()
     overall = float(np.median(x[train]))
-    fill = np.array([med.get(c, overall) for c in cell[~train]])
-    x[~train] = fill
-    model = PriceModel.fit(pd.Series(x, index=idx, name=prices.region or "train"),
-                           label=f"{prices.region or 'prices'} (training hours)")
-    scale = len(x) / max(int(train.sum()), 1)
-    probs = [float(min(p * scale, 1.0)) for p in model.spike_start_prob]
-    return model.model_copy(update={"spike_start_prob": probs})
+    x[~train] = np.array([med.get(c, overall) for c in cell[~train]])
+    return PriceModel.fit(pd.Series(x, index=idx, name=prices.region or "train"), usable=train,
+                          label=f"{prices.region or 'prices'} (training hours)")
 
 
 def training_model(prices: PriceData) -> PriceModel:

@@ -125,8 +125,15 @@ class PriceModel(BaseModel):
     @classmethod
     def fit(cls, series: pd.Series, *, label: str | None = None, spike_k: float = 5.0,
             ar_lags: tuple[int, ...] = (1, 2, 24), student_t: bool = True, daily_factor: bool = True,
+            usable=None,
             floor: float = -150.0, cap: float = 1000.0) -> "PriceModel":
-        """Fit to an hourly series on continuous real hours (tz-aware index; >= 2 days)."""
+        """Fit to an hourly series on continuous real hours (tz-aware index; >= 2 days).
+
+        ``usable`` (bool per hour, default all): the hours the statistics are taken from. The
+        others only keep the hours consecutive (e.g. held-out evaluation hours filled with
+        anything): they enter no profile cell, no AR row (as target or lag), no daily-factor
+        day and no spike count.
+        """
         if not isinstance(series.index, pd.DatetimeIndex) or series.index.tz is None:
             raise PriceDataError("PriceModel.fit needs a series on a timezone-aware DatetimeIndex")
         x = series.to_numpy(dtype=np.float64)
@@ -138,13 +145,18 @@ class PriceModel(BaseModel):
         if np.any(steps != 3_600_000_000_000):
             i = int(np.flatnonzero(steps != 3_600_000_000_000)[0])
             raise PriceDataError(f"PriceModel.fit: not consecutive real hours at {series.index[i]}")
+        use = np.ones(len(x), dtype=bool) if usable is None else np.asarray(usable, dtype=bool).ravel()
+        if use.shape != x.shape:
+            raise PriceDataError(f"PriceModel.fit: usable has {use.size} values for {len(x)} hours")
+        if use.sum() < 48:
+            raise PriceDataError(f"PriceModel.fit needs at least 48 usable hours, got {int(use.sum())}")
         tz = str(series.index.tz)
         h, w = _hour_features(series.index, tz)
         cell = w * 24 + h
 
         def cell_stat(v: np.ndarray, fn, mask: np.ndarray | None = None) -> np.ndarray:
             out = np.full(48, np.nan)
-            m_all = np.ones(len(v), bool) if mask is None else mask
+            m_all = use if mask is None else (mask & use)
             for c in range(48):
                 sel = m_all & (cell == c)
                 if sel.any():
@@ -157,12 +169,14 @@ class PriceModel(BaseModel):
 
         med = cell_stat(x, np.median)
         r = x - med[cell]
-        mad = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        ru = r[use]
+        mad = 1.4826 * float(np.median(np.abs(ru - np.median(ru))))
         mad = max(mad, 1e-6)
         threshold = spike_k * mad
         spike = r > threshold
-        # base: spike hours interpolated from their neighbours
-        b = pd.Series(np.where(spike, np.nan, x)).interpolate(limit_direction="both").to_numpy()
+        spike &= use
+        # base: spike hours interpolated from their usable neighbours
+        b = pd.Series(np.where(spike | ~use, np.nan, x)).interpolate(limit_direction="both").to_numpy()
         jumps = (x - b)[spike]
         jumps = jumps[jumps > 0]
         prof = cell_stat(b, np.mean, ~spike)
@@ -176,8 +190,8 @@ class PriceModel(BaseModel):
             ndays = int(day_code.max()) + 1
             D = np.zeros((ndays, 24))
             cnt = np.zeros((ndays, 24))
-            np.add.at(D, (day_code, h), e)
-            np.add.at(cnt, (day_code, h), 1.0)
+            np.add.at(D, (day_code[use], h[use]), e[use])
+            np.add.at(cnt, (day_code[use], h[use]), 1.0)
             full_days = cnt.sum(axis=1) >= 23
             D = np.where(cnt > 0, D / np.maximum(cnt, 1), 0.0)
             if full_days.sum() >= 7:
@@ -192,10 +206,10 @@ class PriceModel(BaseModel):
                     phi_f = float(np.clip(np.corrcoef(f[fc], f[fc + 1])[0, 1], -0.99, 0.99)) if len(fc) > 2 else 0.0
                     e = e - loading[h] * f[day_code]
 
-        # AR on the residual, on rows where target and all lags are observed (no spike)
+        # AR on the residual, on rows where target and all lags are usable and no spike
         lags = sorted(int(k) for k in ar_lags)
         L = max(lags)
-        ok = ~spike
+        ok = ~spike & use
         rows = np.arange(L, len(e))
         valid = ok[rows].copy()
         for k in lags:
@@ -223,18 +237,21 @@ class PriceModel(BaseModel):
             kurt = float(np.mean(z**4) / np.mean(z**2) ** 2 - 3.0)
             df = float(np.clip(4.0 + 6.0 / kurt, 4.5, 200.0)) if kurt > 0.03 else None
 
-        # spikes: start probability by hour (shrunk), continuation, lognormal jumps
+        # spikes: start probability by hour (shrunk), continuation, lognormal jumps; counted on
+        # usable hours whose previous hour is usable too
         prev = np.concatenate([[False], spike[:-1]])
-        start = spike & ~prev
-        n_free = ~prev
+        use2 = use & np.concatenate([[False], use[:-1]])
+        start = spike & ~prev & use2
+        n_free = ~prev & use2
         p_all = start.sum() / max(n_free.sum(), 1)
         p_h = np.empty(24)
         for hh in range(24):
             sel = n_free & (h == hh)
             p_h[hh] = (start[sel].sum() + 24 * p_all) / (sel.sum() + 24)
-        cont = float(spike[1:][spike[:-1]].mean()) if spike[:-1].any() else 0.0
+        on_prev = spike[:-1] & use2[1:]
+        cont = float(spike[1:][on_prev].mean()) if on_prev.any() else 0.0
         jall = x - b
-        pair = spike[1:] & spike[:-1] & (jall[1:] > 0) & (jall[:-1] > 0)
+        pair = spike[1:] & spike[:-1] & use2[1:] & (jall[1:] > 0) & (jall[:-1] > 0)
         rho_j = 0.0
         if pair.sum() >= 3:
             rho_j = float(np.clip(np.corrcoef(np.log(jall[1:][pair]), np.log(jall[:-1][pair]))[0, 1], -0.9, 0.9))
@@ -245,12 +262,13 @@ class PriceModel(BaseModel):
             lmu, lsig = float(np.log(max(threshold, 1.0))), 0.5
 
         idx = series.index
+        xu = x[use]
         return cls(
             label=label if label is not None else str(series.name or ""),
             timezone=tz,
             fitted_on={
-                "start": str(idx[0]), "end": str(idx[-1]), "hours": int(len(x)),
-                "mean": float(x.mean()), "std": float(x.std()), "negative_share": float((x < 0).mean()),
+                "start": str(idx[0]), "end": str(idx[-1]), "hours": int(use.sum()),
+                "mean": float(xu.mean()), "std": float(xu.std()), "negative_share": float((xu < 0).mean()),
                 "spike_hours": int(spike.sum()), "robust_std": mad,
             },
             profile=[prof[:24].round(6).tolist(), prof[24:].round(6).tolist()],
