@@ -18,7 +18,16 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from fedcharge.config import Config
-from fedcharge.env.ev_env import OBS_TIME_SCALE_H, normalised_price_profile, session_model_forecast
+from fedcharge.env.ev_env import (
+    OBS_HOURS_LEFT,
+    OBS_HOURS_TO_ANXIOUS,
+    OBS_SOC,
+    OBS_SOC_ANXIETY,
+    OBS_SOC_DEPARTURE,
+    OBS_TIME_SCALE_H,
+    normalised_price_profile,
+    session_model_forecast,
+)
 from fedcharge.env.session import Session
 
 
@@ -199,11 +208,11 @@ class VecEVChargingEnv(VectorEnv):
         self._scale[rows] = bk.soc_departure[sessions] / np.expm1(-d2)
         obs = self._obs
         obs[rows, : n + 1] = self._norm_prices[sessions, : n + 1]
-        obs[rows, n + 1] = T / OBS_TIME_SCALE_H
-        obs[rows, n + 2] = self._tx[rows] / OBS_TIME_SCALE_H
-        obs[rows, n + 3] = self._soc[rows]
-        obs[rows, n + 4] = 0.0  # SoC_x(t_a) = d_1 * expm1(0) / expm1(-d_2) = 0, inside t_x or not
-        obs[rows, n + 5] = self._socd[rows]
+        obs[rows, n + OBS_HOURS_LEFT] = T / OBS_TIME_SCALE_H
+        obs[rows, n + OBS_HOURS_TO_ANXIOUS] = self._tx[rows] / OBS_TIME_SCALE_H
+        obs[rows, n + OBS_SOC] = self._soc[rows]
+        obs[rows, n + OBS_SOC_ANXIETY] = 0.0  # SoC_x(t_a) = d_1 * expm1(0) / expm1(-d_2) = 0, inside t_x or not
+        obs[rows, n + OBS_SOC_DEPARTURE] = self._socd[rows]
         if self.hour_of_day:
             self._hour0[rows] = self._bank_hour0[sessions]
             angle = self._hour0[rows] % 24 * (2.0 * np.pi / 24.0)
@@ -300,15 +309,15 @@ class VecEVChargingEnv(VectorEnv):
         tail, wi = self._tail, self._wi
         self._norm_flat.take(self._ptr, out=tail[0], mode="clip")
         np.subtract(self._T, k, out=wi)
-        np.divide(wi, OBS_TIME_SCALE_H, out=tail[1])
+        np.divide(wi, OBS_TIME_SCALE_H, out=tail[OBS_HOURS_LEFT])
         np.subtract(self._tx, k, out=wi)
         np.maximum(wi, 0, out=wi)
-        np.divide(wi, OBS_TIME_SCALE_H, out=tail[2])
-        tail[3] = soc
+        np.divide(wi, OBS_TIME_SCALE_H, out=tail[OBS_HOURS_TO_ANXIOUS])
+        tail[OBS_SOC] = soc
         socx = self._anxiety_soc_into(w)
         socx[k < self._tx] = 0.0
-        tail[4] = socx
-        tail[5] = self._socd
+        tail[OBS_SOC_ANXIETY] = socx
+        tail[OBS_SOC_DEPARTURE] = self._socd
         if self.hour_of_day:
             angle = (self._hour0 + k) % 24 * (2.0 * np.pi / 24.0)
             np.sin(angle, out=tail[6], casting="same_kind")
