@@ -25,7 +25,10 @@ hours where neither target nor lags is a spike, the innovation scale per hour
 is the std of the AR residuals, the Student-t degrees of freedom follow from
 their excess kurtosis (method of moments), the spike probabilities are counts
 shrunk towards the all-hours rate, and the jump distribution is the lognormal
-maximum-likelihood fit of the jumps.
+maximum-likelihood fit of the jumps. ``fit(..., usable=mask)`` takes every one of
+these statistics from the usable hours only; the other hours merely keep the
+series consecutive (how the training-hours model of a run is fitted with the
+evaluation days held out).
 
 Time convention: like every series in fedcharge, tz-aware continuous real
 hours stamped at the start of the hour; :meth:`PriceModel.generate` produces 23
