@@ -15,14 +15,19 @@
 #   + model forecast, synthetic days:            federated 0.816 / 0.805 / 0.721 (mean 0.781),
 #                                                local 0.795 / 0.793 / 0.709 (mean 0.765);
 #                                                more federated runs: 0.811 / 0.819 / 0.725, 0.817 / 0.811 / 0.730
-#   this file (+ post-decision critic):          federated 0.820 / 0.822 / 0.743 (mean 0.795),
+#   + post-decision critic:                      federated 0.820 / 0.822 / 0.743 (mean 0.795),
 #                                                local 0.808 / 0.822 / 0.735 (mean 0.788)
-#   references on the same sessions: MPC (price-model forecast) 0.804 / 0.801 / 0.719, threshold
-#   0.560 / 0.574 / 0.292
-# Training: 11.0 + 11.0 min, the whole benchmark 22.3 min on the 2-core box of session 3, before the
-# post-decision critic (target: within 30 min). Session 4's box was slower: the run before it took
-# 15.6 min for the federated training alone, the run of this file 20.6 + 20.8 min with other jobs
-# beside it; one post-decision update costs 1.0-1.13x a plain one (measured side by side).
+#   + training-hours price model fitted on the training hours alone (before: evaluation hours
+#     filled with medians counted as data, which halved the residual scale; session 5), 200 rounds:
+#                                                federated 0.808 / 0.819 / 0.728 (mean 0.785),
+#                                                local 0.808 / 0.807 / 0.747 (mean 0.787)
+#   this file (the same, 120 rounds):            federated 0.816 / 0.826 / 0.758 (mean 0.800),
+#                                                local 0.813 / 0.814 / 0.743 (mean 0.790)
+#   references on the same sessions: MPC (price-model forecast) 0.835 / 0.830 / 0.767 (0.804 / 0.801 /
+#   0.719 with the old fit), threshold 0.560 / 0.574 / 0.292
+# Time, the whole benchmark alone on the 2-core box of session 5: 24.5 min (training 12.0 + 11.7 min,
+# evaluation 20 + 23 s; target: within 30 min). The same box at 200 rounds: 19.2 min for the
+# federated training alone. (Session 3's box, plain critic, 200 rounds: 22.3 min in all.)
 # The 0.80 target is reached for standard and early, NOT for overtime (see issue 4 §6 notes).
 # Run: /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml
 battery:
@@ -130,8 +135,11 @@ sac:
 federation:
   mode: federated             # federated | local | centralized
   agents: [standard, early, overtime]
-  num_rounds: 200             # quality: paper 250; fewer Flower rounds (~0.5 s overhead each) ...
-  episodes_per_round: 40      # quality: paper 1; ... but 32x the sessions (8000 per agent): the
+  num_rounds: 120             # quality: paper 250; fewer Flower rounds (~0.5 s overhead each) ...
+                              # (200 -> 120: federated 0.808 / 0.819 / 0.728 -> 0.816 / 0.826 / 0.758,
+                              # local 0.808 / 0.807 / 0.747 -> 0.813 / 0.814 / 0.743; one overtime agent
+                              # alone: 0.719 / 0.740 / 0.724 / 0.743 at 25 / 50 / 75 / 100 rounds)
+  episodes_per_round: 40      # quality: paper 1; ... but 19x the sessions (4800 per agent): the
                               # paper's 250 sessions per agent are the main shortfall (20 -> 40:
                               # +0.02..0.04 per type, together with tau / learning_starts above)
   weighting: equal            # equal (paper) | samples
