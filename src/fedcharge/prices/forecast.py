@@ -21,20 +21,13 @@ _SYNTHETIC: dict[tuple[int, int, int], tuple[PriceData, PriceData]] = {}
 def fit_training_model(prices: PriceData) -> PriceModel:
     """The price model fitted on the training hours of ``prices`` only.
 
-    :meth:`PriceModel.fit` needs consecutive hours, so evaluation hours are replaced by the
-    training median of their (day type, hour) cell and passed as not ``usable``: the fit takes
-    no statistic from them (no profile cell, AR row, factor day or spike count), and no
-    evaluation price enters the model.
+    :meth:`PriceModel.fit` needs consecutive hours, so the evaluation hours stay in the series,
+    zeroed and passed as not ``usable``: the fit takes no statistic from them (no profile cell,
+    AR row, factor day or spike count), and no evaluation price enters the model.
     """
-    s = prices.series
-    x = s.to_numpy(dtype=np.float64).copy()
     train = np.asarray(prices.is_train, dtype=bool)
-    idx = s.index
-    cell = np.asarray(idx.day_of_week >= 5, dtype=np.int64) * 24 + np.asarray(idx.hour, dtype=np.int64)
-    med = pd.Series(x[train]).groupby(cell[train]).median()
-    overall = float(np.median(x[train]))
-    x[~train] = np.array([med.get(c, overall) for c in cell[~train]])
-    return PriceModel.fit(pd.Series(x, index=idx, name=prices.region or "train"), usable=train,
+    x = np.where(train, prices.series.to_numpy(dtype=np.float64), 0.0)
+    return PriceModel.fit(pd.Series(x, index=prices.series.index, name=prices.region or "train"), usable=train,
                           label=f"{prices.region or 'prices'} (training hours)")
 
 

@@ -128,7 +128,7 @@ class PriceModel(BaseModel):
     @classmethod
     def fit(cls, series: pd.Series, *, label: str | None = None, spike_k: float = 5.0,
             ar_lags: tuple[int, ...] = (1, 2, 24), student_t: bool = True, daily_factor: bool = True,
-            usable=None,
+            usable: np.ndarray | None = None,
             floor: float = -150.0, cap: float = 1000.0) -> "PriceModel":
         """Fit to an hourly series on continuous real hours (tz-aware index; >= 2 days).
 
