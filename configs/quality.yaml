@@ -22,7 +22,9 @@
 #                                                federated 0.808 / 0.819 / 0.728 (mean 0.785),
 #                                                local 0.808 / 0.807 / 0.747 (mean 0.787)
 #   this file (the same, 120 rounds):            federated 0.816 / 0.826 / 0.758 (mean 0.800),
-#                                                local 0.813 / 0.814 / 0.743 (mean 0.790)
+#                                                local 0.813 / 0.814 / 0.743 (mean 0.790);
+#                                                federation.seed 1: federated 0.818 / 0.824 / 0.748
+#                                                (0.797), local 0.807 / 0.812 / 0.733 (0.784)
 #   references on the same sessions: MPC (price-model forecast) 0.835 / 0.830 / 0.767 (0.804 / 0.801 /
 #   0.719 with the old fit), threshold 0.560 / 0.574 / 0.292
 # Time, the whole benchmark alone on the 2-core box of session 5: 24.5 min (training 12.0 + 11.7 min,
