@@ -3,7 +3,7 @@ evaluate both on the fixed evaluation sessions, print the share of optimal savin
 
     /work/venv/bin/python benchmarks/quality.py                       # paper AND quality configs
     /work/venv/bin/python benchmarks/quality.py --config configs/paper.yaml     # paper only, 250 rounds
-    /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml   # the tuned set-up only (~25 min, 2 cores)
+    /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml   # the tuned set-up only (~27 min, 2 cores)
     /work/venv/bin/python benchmarks/quality.py --config configs/paper.yaml --rounds 20   # a dry run
     /work/venv/bin/python benchmarks/quality.py --set sac.updates_per_step=4 --set federation.episodes_per_round=2
     /work/venv/bin/python benchmarks/quality.py --skip-train --out DIR   # re-evaluate existing runs

@@ -5,7 +5,8 @@
 # agents train on (synthetic days of the price model fitted on the training hours).
 # Every difference from configs/paper.yaml is marked "# quality:" with the reason and the
 # measurement behind it (CAISO 2017 file, 2-core box, share of optimal savings per user type
-# standard / early / overtime, 200 evaluation sessions each):
+# standard / early / overtime; the tuning history below is on the default 200 evaluation sessions
+# each, the last lines on this file's 1000):
 #   paper.yaml   (250 rounds x 1 episode):  federated 0.626 / 0.547 / 0.437, local 0.601 / 0.450 / 0.416
 #   150 x 10, symlog, target_entropy -3, no hour: federated 0.698 / 0.685 / 0.509, local 0.698 / 0.668 / 0.546
 #   200 x 20, + hour of day:                     federated 0.740 / 0.727 / 0.588, local 0.700 / 0.702 / 0.530
@@ -21,16 +22,22 @@
 #     filled with medians counted as data, which halved the residual scale; session 5), 200 rounds:
 #                                                federated 0.808 / 0.819 / 0.728 (mean 0.785),
 #                                                local 0.808 / 0.807 / 0.747 (mean 0.787)
-#   this file (the same, 120 rounds):            federated 0.816 / 0.826 / 0.758 (mean 0.800),
+#   the same, 120 rounds, 200 sessions:          federated 0.816 / 0.826 / 0.758 (mean 0.800),
 #                                                local 0.813 / 0.814 / 0.743 (mean 0.790);
 #                                                federation.seed 1: federated 0.818 / 0.824 / 0.748
-#                                                (0.797), local 0.807 / 0.812 / 0.733 (0.784)
-#   references on the same sessions: MPC (price-model forecast) 0.835 / 0.830 / 0.767 (0.804 / 0.801 /
-#   0.719 with the old fit), threshold 0.560 / 0.574 / 0.292
-# Time, the whole benchmark alone on the 2-core box of session 5: 24.5 min (training 12.0 + 11.7 min,
-# evaluation 20 + 23 s; target: within 30 min). The same box at 200 rounds: 19.2 min for the
-# federated training alone. (Session 3's box, plain critic, 200 rounds: 22.3 min in all.)
-# The 0.80 target is reached for standard and early, NOT for overtime (see issue 4 §6 notes).
+#                                                (0.797), local 0.807 / 0.812 / 0.733 (0.784);
+#                                                MPC 0.835 / 0.830 / 0.767 (a favourable draw, see evaluation:)
+#   THIS FILE (120 rounds, 1000 sessions):       federated 0.783 / 0.824 / 0.678 (mean 0.762),
+#                                                local 0.775 / 0.818 / 0.667 (mean 0.753);
+#                                                federation.seed 1 (runs re-scored on the same sessions):
+#                                                federated 0.777 / 0.825 / 0.687 (0.763), local 0.776 /
+#                                                0.820 / 0.667 (0.754)
+#   references on the same 1000 sessions: MPC (price-model forecast) 0.799 / 0.835 / 0.710,
+#   threshold 0.474 / 0.612 / 0.259
+# Time, the whole benchmark alone on the 2-core box of session 6: 27.0 min (training 11.8 + 11.9 min,
+# evaluation with MPC 98 + 98 s; target: within 30 min). Session 5, 200 sessions: 24.5 min.
+# The 0.80 target is reached for early only; standard 0.783 (MPC 0.799) and overtime 0.678 (MPC 0.710)
+# fall short, as does every causal controller measured on overtime (README, "Beyond the paper's set-up").
 # Run: /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml
 battery:
   capacity_kwh: 60.0          # reporting only (kWh, kW, $)
@@ -146,3 +153,11 @@ federation:
                               # +0.02..0.04 per type, together with tau / learning_starts above)
   weighting: equal            # equal (paper) | samples
   eval_every: 10
+
+evaluation:
+  sessions_per_type: 1000     # quality: default 200. The share of a 200-session draw swings by up to
+                              # 0.05 per type from draw to draw (the 120-round federated policy on five
+                              # 200-session draws, overtime: 0.758 / 0.707 / 0.738 / 0.688 / 0.666);
+                              # 1000 sessions narrow the 95 % interval to about +-0.02 (+-0.03 overtime);
+                              # evaluation takes ~100 s per run instead of ~20 s
+  seed: 12345

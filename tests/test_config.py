@@ -33,6 +33,14 @@ def test_paper_yaml_equals_defaults():
     assert load_config(REPO / "configs" / "paper.yaml") == Config()
 
 
+def test_quality_yaml_keeps_the_paper_model():
+    """configs/quality.yaml validates and changes how agents learn and are scored, not the MDP."""
+    q, paper = load_config(REPO / "configs" / "quality.yaml"), Config()
+    assert (q.battery, q.users, q.reward) == (paper.battery, paper.users, paper.reward)
+    assert q.evaluation.sessions_per_type == 1000 and paper.evaluation.sessions_per_type == 200
+    assert q.evaluation.seed == paper.evaluation.seed
+
+
 def test_yaml_roundtrip(tmp_path):
     c = config_from_dict({"reward": {"sigma_p": 4.0}, "federation": {"num_rounds": 7}})
     p = tmp_path / "c.yaml"
