@@ -81,6 +81,8 @@ class SessionSource(Protocol):
 OBS_TIME_SCALE_H = 24.0
 #: offsets from psi_t (observation index n) of the time and SoC features (the module docstring's layout)
 OBS_HOURS_LEFT, OBS_HOURS_TO_ANXIOUS, OBS_SOC, OBS_SOC_ANXIETY, OBS_SOC_DEPARTURE = 1, 2, 3, 4, 5
+#: offsets of sin / cos of the hour of day (``observation.hour_of_day``); the forecast follows
+OBS_HOUR_SIN, OBS_HOUR_COS = 6, 7
 
 
 class EVChargingEnv(gym.Env):
@@ -141,7 +143,7 @@ class EVChargingEnv(gym.Env):
 
         self.hour_of_day = bool(cfg.observation.hour_of_day)
         self.forecast_h = K = int(cfg.observation.price_forecast_h)
-        self._forecast_at = n + 6 + (2 if self.hour_of_day else 0)
+        self._forecast_at = n + (OBS_HOUR_COS + 1 if self.hour_of_day else OBS_HOUR_SIN)
         dim = self._forecast_at + K
         self._profile_norm = None
         self.price_model = None
@@ -192,8 +194,8 @@ class EVChargingEnv(gym.Env):
         self._obs[n + OBS_SOC_DEPARTURE] = s.soc_departure
         if self.hour_of_day:
             angle = (self._hour0 + k) % 24 * (2.0 * math.pi / 24.0)
-            self._obs[n + 6] = math.sin(angle)
-            self._obs[n + 7] = math.cos(angle)
+            self._obs[n + OBS_HOUR_SIN] = math.sin(angle)
+            self._obs[n + OBS_HOUR_COS] = math.cos(angle)
         if self.forecast_h:
             if self.price_model is None:  # the profile of hours t+1 .. t+K
                 self._obs[self._forecast_at :] = self._forecast[k + 1 : k + 1 + self.forecast_h]

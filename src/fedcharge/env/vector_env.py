@@ -19,6 +19,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from fedcharge.config import Config
 from fedcharge.env.ev_env import (
+    OBS_HOUR_COS,
+    OBS_HOUR_SIN,
     OBS_HOURS_LEFT,
     OBS_HOURS_TO_ANXIOUS,
     OBS_SOC,
@@ -123,9 +125,8 @@ class VecEVChargingEnv(VectorEnv):
         self.copy_obs = copy_obs
 
         self.hour_of_day = bool(cfg.observation.hour_of_day)
-        extra = 2 if self.hour_of_day else 0
         self.forecast_h = K = int(cfg.observation.price_forecast_h)
-        self._forecast_at = n + 6 + extra
+        self._forecast_at = n + (OBS_HOUR_COS + 1 if self.hour_of_day else OBS_HOUR_SIN)
         dim = self._forecast_at + K
         self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
         self.single_action_space = spaces.Box(
@@ -157,7 +158,7 @@ class VecEVChargingEnv(VectorEnv):
         self._rate = np.zeros(num_envs, dtype=np.float64)  # -d2 / T
         self._scale = np.zeros(num_envs, dtype=np.float64)  # d1 / expm1(-d2)
         # work buffers
-        self._tail = np.zeros((6 + extra, num_envs), dtype=np.float32)  # obs columns n ..
+        self._tail = np.zeros((self._forecast_at - n, num_envs), dtype=np.float32)  # obs columns n .. before the forecast
         self._hour0 = np.zeros(num_envs, dtype=np.int64)
         self._bank_hour0 = self.bank.arrival_hour_of_day if self.hour_of_day else None
         # the forecast features of every bank session, flat: EV on session i at step k reads
@@ -216,8 +217,8 @@ class VecEVChargingEnv(VectorEnv):
         if self.hour_of_day:
             self._hour0[rows] = self._bank_hour0[sessions]
             angle = self._hour0[rows] % 24 * (2.0 * np.pi / 24.0)
-            obs[rows, n + 6] = np.sin(angle)
-            obs[rows, n + 7] = np.cos(angle)
+            obs[rows, n + OBS_HOUR_SIN] = np.sin(angle)
+            obs[rows, n + OBS_HOUR_COS] = np.cos(angle)
         if self.forecast_h:
             obs[rows, self._forecast_at :] = self._fc_flat[(sessions * self._fc_stride)[:, None] + self._fc_offsets]
 
@@ -320,8 +321,8 @@ class VecEVChargingEnv(VectorEnv):
         tail[OBS_SOC_DEPARTURE] = self._socd
         if self.hour_of_day:
             angle = (self._hour0 + k) % 24 * (2.0 * np.pi / 24.0)
-            np.sin(angle, out=tail[6], casting="same_kind")
-            np.cos(angle, out=tail[7], casting="same_kind")
+            np.sin(angle, out=tail[OBS_HOUR_SIN], casting="same_kind")
+            np.cos(angle, out=tail[OBS_HOUR_COS], casting="same_kind")
         obs[:, n : n + tail.shape[0]] = tail.T
         if self.forecast_h:
             idx = (self.session_index * self._fc_stride + k * self._fc_step)[:, None] + self._fc_offsets
