@@ -254,7 +254,7 @@ class PriceModel(BaseModel):
         on_prev = spike[:-1] & use2[1:]
         cont = float(spike[1:][on_prev].mean()) if on_prev.any() else 0.0
         jall = x - b
-        pair = spike[1:] & spike[:-1] & use2[1:] & (jall[1:] > 0) & (jall[:-1] > 0)
+        pair = spike[1:] & spike[:-1] & (jall[1:] > 0) & (jall[:-1] > 0)  # spike hours are usable
         rho_j = 0.0
         if pair.sum() >= 3:
             rho_j = float(np.clip(np.corrcoef(np.log(jall[1:][pair]), np.log(jall[:-1][pair]))[0, 1], -0.9, 0.9))
