@@ -1,4 +1,4 @@
-"""Quality benchmark (issue 4 §6): train on the real CAISO 2017 file, federated and local-only,
+"""Quality benchmark: train on the real CAISO 2017 file, federated and local-only,
 evaluate both on the fixed evaluation sessions, print the share of optimal savings per user type.
 
     /work/venv/bin/python benchmarks/quality.py                       # paper AND quality configs
@@ -10,7 +10,7 @@ evaluate both on the fixed evaluation sessions, print the share of optimal savin
     /work/venv/bin/python benchmarks/quality.py --skip-train --out DIR --config configs/quality.yaml --train-days 200
                                                 # + the policy on training-day sessions (memorisation check)
 
-Targets (issue 4): share >= 0.80 for every user type (goal 0.90), and federated >= local-only on
+Targets: share >= 0.80 for every user type (goal 0.90), and federated >= local-only on
 the user-type average. Training uses ``fedcharge.federation.runtime.train`` (what
 ``fedcharge train`` runs); evaluation uses ``fedcharge.evaluation.evaluate_run``. Both runs
 get the same evaluation sessions (same config seed; each run directory saves its copy).

@@ -1,4 +1,4 @@
-"""Training throughput figures of fedcharge (issue 3, section 4). Prints figures; not a test.
+"""Training throughput figures of fedcharge. Prints figures; not a test.
 
     python benchmarks/train_throughput.py                   # everything
     python benchmarks/train_throughput.py --only learner    # agent-updates/s: SACAgent vs SB3 SAC
@@ -35,7 +35,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
-OBS_DIM = 29  # n + 6 with n = 23 hours of price history (SPEC §4)
+OBS_DIM = 29  # n + 6 with n = 23 hours of price history (docs/model.md §4)
 A_LOW, A_HIGH = -0.2, 0.2
 
 
@@ -114,7 +114,7 @@ def _worker_sb3(threads: int, updates: int, repeats: int, warmup: int, fill: int
             seed=0,
             verbose=0,
         )
-        # SB3 has one learning rate for all optimisers; give each its own (SPEC §5) and keep them.
+        # SB3 has one learning rate for all optimisers; give each its own (docs/model.md §5) and keep them.
         for opt, lr in ((model.actor.optimizer, cfg.lr_actor), (model.critic.optimizer, cfg.lr_critic),
                         (model.ent_coef_optimizer, cfg.lr_alpha)):
             for g in opt.param_groups:

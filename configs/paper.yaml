@@ -1,4 +1,4 @@
-# The paper's set-up (SPEC.md §1–§6): every value spelled out. Built-in defaults are the same,
+# The paper's set-up (docs/model.md §1–§6): every value spelled out. Built-in defaults are the same,
 # so `fedcharge train` with no --config runs this too.
 battery:
   capacity_kwh: 60.0          # reporting only (kWh, kW, $)

@@ -1,4 +1,4 @@
-"""The validated config: SPEC defaults, the paper YAML, and clear errors on bad values."""
+"""The validated config: the model defaults (docs/model.md), the paper YAML, and clear errors on bad values."""
 
 from __future__ import annotations
 

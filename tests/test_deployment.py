@@ -1,4 +1,4 @@
-"""Deployment runtime (issue 3 §2): a real SuperLink and three SuperNodes on loopback, `flwr run`.
+"""Deployment runtime: a real SuperLink and three SuperNodes on loopback, `flwr run`.
 
 Starts ``flower-superlink --insecure`` and three ``flower-supernode --insecure --node-config
 'agent-index=i ...'`` on free ports, runs 2 rounds with ``flwr run`` (``FLWR_HOME`` in a temp

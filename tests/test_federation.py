@@ -1,4 +1,4 @@
-"""Federation on Flower (issue 3 §2–§3): ClientApp/ServerApp glue, modes, faults, privacy, run dir.
+"""Federation on Flower: ClientApp/ServerApp glue, modes, faults, privacy, run dir.
 
 Flower runs here use the embedded simulation runtime with tiny budgets (2–3 rounds, batch 8).
 """
@@ -106,7 +106,7 @@ def _context(index: int):
 
 
 def test_privacy_reply_holds_only_model_arrays_and_allowed_scalars(tmp_path):
-    """SPEC §6: what a client sends is the weights and the allowed scalar metrics — nothing else."""
+    """docs/model.md §6: what a client sends is the weights and the allowed scalar metrics — nothing else."""
     from flwr.app import ArrayRecord, MetricRecord
 
     from fedcharge.federation.client_app import train

@@ -1,4 +1,4 @@
-"""Tests of the SAC learner (fedcharge.learner, SPEC §5, issue 3 section 1).
+"""Tests of the SAC learner (fedcharge.learner, docs/model.md §5).
 
 Most tests use a tiny gymnasium env of their own (:class:`ToyEnv`) or synthetic transitions;
 the last one trains on a real :class:`fedcharge.env.EVChargingEnv` session with a cheap night

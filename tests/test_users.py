@@ -1,4 +1,4 @@
-"""Session sampler (SPEC §3): trip-time statistics, place rule, split rule, DST, ranges."""
+"""Session sampler (docs/model.md §3): trip-time statistics, place rule, split rule, DST, ranges."""
 
 from __future__ import annotations
 

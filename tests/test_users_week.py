@@ -1,4 +1,4 @@
-"""Week itineraries (SPEC §3, paper Fig. 6 set-up): Monday start, place order, driving."""
+"""Week itineraries (docs/model.md §3, paper Fig. 6 set-up): Monday start, place order, driving."""
 
 from __future__ import annotations
 

@@ -154,7 +154,7 @@ def plot_training(
     console.print(f"wrote {path}")
 
 
-# --------------------------------------------------------------------------- evaluation (issue 4)
+# --------------------------------------------------------------------------- evaluation
 ControllersOpt = typer.Option(
     None,
     "--controllers",

@@ -1,6 +1,6 @@
-"""The one validated configuration of fedcharge (SPEC.md §1–§8).
+"""The one validated configuration of fedcharge (docs/model.md).
 
-Every number of the model is a field here, with SPEC's default. A YAML file
+Every number of the model is a field here, with the default of docs/model.md. A YAML file
 (``configs/paper.yaml`` is the paper's set-up) overrides any subset::
 
     cfg = load_config("configs/paper.yaml")
@@ -30,7 +30,7 @@ class _Model(BaseModel):
 
 # --------------------------------------------------------------------------- battery
 class BatteryConfig(_Model):
-    """EV battery and charger (SPEC §2). SoC and actions are fractions of capacity."""
+    """EV battery and charger (docs/model.md §2). SoC and actions are fractions of capacity."""
 
     capacity_kwh: float = Field(60.0, gt=0, description="battery capacity, kWh (reporting only)")
     a_min: float = Field(-0.2, lt=0, ge=-1, description="largest discharge per hour, fraction of capacity (< 0)")
@@ -68,7 +68,7 @@ def _range_validator(lo_bound: float, hi_bound: float):
 
 
 class UserTypeConfig(_Model):
-    """One EV user type (SPEC §3 table)."""
+    """One EV user type (docs/model.md §3 table)."""
 
     name: str = Field(min_length=1)
     home: PlaceTimes
@@ -89,7 +89,7 @@ def _pt(am: float, asd: float, dm: float, dsd: float) -> PlaceTimes:
 
 
 def default_user_types() -> list[UserTypeConfig]:
-    """The three user types of SPEC §3 (home / office / public)."""
+    """The three user types of docs/model.md §3 (home / office / public)."""
     return [
         UserTypeConfig(
             name="standard",
@@ -119,7 +119,7 @@ def default_user_types() -> list[UserTypeConfig]:
 
 
 class UsersConfig(_Model):
-    """User types and the session distribution shared by all of them (SPEC §3)."""
+    """User types and the session distribution shared by all of them (docs/model.md §3)."""
 
     types: list[UserTypeConfig] = Field(default_factory=default_user_types, min_length=1)
     d2_mean: float = 9.0
@@ -156,7 +156,7 @@ class UsersConfig(_Model):
 
 # --------------------------------------------------------------------------- reward
 class RewardConfig(_Model):
-    """Reward sensitivities (SPEC §4). Price in the reward is in ¢/kWh = $/MWh * price_scale."""
+    """Reward sensitivities (docs/model.md §4). Price in the reward is in ¢/kWh = $/MWh * price_scale."""
 
     sigma_p: float = Field(8.0, ge=0, description="price sensitivity")
     sigma_x: float = Field(15.0, ge=0, description="anxiety sensitivity")
@@ -166,7 +166,7 @@ class RewardConfig(_Model):
 
 # --------------------------------------------------------------------------- prices
 class PricesConfig(_Model):
-    """Where prices come from and how they are split (SPEC §1).
+    """Where prices come from and how they are split (docs/model.md §1).
 
     ``source: model`` (offline default) generates hourly prices from the fitted
     price model (parameters shipped with the package, or ``model_params``);
@@ -236,7 +236,7 @@ class ObservationConfig(_Model):
 
 # --------------------------------------------------------------------------- SAC
 class SACConfig(_Model):
-    """Soft Actor-Critic hyper-parameters (SPEC §5)."""
+    """Soft Actor-Critic hyper-parameters (docs/model.md §5)."""
 
     actor_hidden: list[int] = Field(default_factory=lambda: [128, 128, 128, 128], min_length=1)
     critic_hidden: list[int] = Field(default_factory=lambda: [128, 128, 128], min_length=1)
@@ -281,7 +281,7 @@ class SACConfig(_Model):
 
 # --------------------------------------------------------------------------- federation
 class FederationConfig(_Model):
-    """Horizontal FRL on Flower (SPEC §6, paper Algorithm 1)."""
+    """Horizontal FRL on Flower (docs/model.md §6, paper Algorithm 1)."""
 
     mode: Literal["federated", "local", "centralized"] = "federated"
     agents: list[str] = Field(
@@ -300,7 +300,7 @@ class FederationConfig(_Model):
 
 # --------------------------------------------------------------------------- evaluation
 class EvaluationConfig(_Model):
-    """Evaluation sessions and reference controllers (SPEC §8)."""
+    """Evaluation sessions and reference controllers (docs/model.md §8)."""
 
     sessions_per_type: int = Field(200, ge=1)
     seed: int = 12345

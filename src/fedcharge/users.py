@@ -1,4 +1,4 @@
-"""EV users and their trips (SPEC §3): plug-in session sampler and week itineraries.
+"""EV users and their trips (docs/model.md §3): plug-in session sampler and week itineraries.
 
 Times of the user-type table (:class:`fedcharge.config.PlaceTimes`) are *wall-clock*
 hours after a day's local midnight; a value past 24 h is the next day. Sessions

@@ -1,4 +1,4 @@
-"""EVChargingEnv: one EV plug-in session as a Gymnasium environment (SPEC §2, §4).
+"""EVChargingEnv: one EV plug-in session as a Gymnasium environment (docs/model.md §2, §4).
 
 An episode is one session, from arrival t_a to departure t_d, one step per hour.
 At hour t the agent chooses a_t in [a_min, a_max] (fraction of capacity) and

@@ -1,4 +1,4 @@
-"""One plug-in session: the episode of the MDP (SPEC §3–§4)."""
+"""One plug-in session: the episode of the MDP (docs/model.md §3–§4)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Controllers that play an evaluation session, one interface for all of them (SPEC §8).
+"""Controllers that play an evaluation session, one interface for all of them (docs/model.md §8).
 
 A controller plays one session at a time::
 

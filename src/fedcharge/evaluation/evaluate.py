@@ -1,4 +1,4 @@
-"""Score controllers on the run's evaluation sessions (SPEC §8).
+"""Score controllers on the run's evaluation sessions (docs/model.md §8).
 
 Every controller plays every evaluation session through :class:`EVChargingEnv` (the
 environment computes reward, projection and bills; nothing is re-implemented here).

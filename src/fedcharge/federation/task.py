@@ -1,6 +1,6 @@
 """Thin glue between Flower and the learner (no algorithm here: SAC lives in ``fedcharge.learner``).
 
-What crosses the network (SPEC §6): one ArrayRecord of the flat weights dict of
+What crosses the network (docs/model.md §6): one ArrayRecord of the flat weights dict of
 :meth:`SACAgent.get_weights` (keys ``actor.*``, ``critic1.*``, ``critic2.*``) and one
 MetricRecord of the scalars in :data:`ALLOWED_METRICS`. Replay buffers, targets, alpha and
 optimiser states never leave a node.
@@ -27,7 +27,7 @@ import yaml
 
 from fedcharge.config import Config, config_from_dict, load_config
 
-#: scalars a client may report (SPEC §6: the episode reward and its parts, plus bookkeeping)
+#: scalars a client may report (docs/model.md §6: the episode reward and its parts, plus bookkeeping)
 ALLOWED_METRICS = (
     "reward",
     "reward_price",

@@ -1,4 +1,4 @@
-"""The local learner: Soft Actor-Critic (SPEC §5) and the local part of paper Algorithm 1."""
+"""The local learner: Soft Actor-Critic (docs/model.md §5) and the local part of paper Algorithm 1."""
 
 from fedcharge.learner.buffer import ReplayBuffer
 from fedcharge.learner.networks import Actor, QNetwork, TwinQNetwork

@@ -1,4 +1,4 @@
-"""Replay buffer of one agent (SPEC §5: 1e5 transitions; SPEC §6: it never leaves the agent).
+"""Replay buffer of one agent (docs/model.md §5: 1e5 transitions; docs/model.md §6: it never leaves the agent).
 
 Storage is ONE preallocated ``float32`` numpy array of shape ``(capacity, W)``; each row is a
 transition laid out as::

@@ -1,4 +1,4 @@
-"""Networks of the SAC learner (SPEC §5).
+"""Networks of the SAC learner (docs/model.md §5).
 
 * :class:`Actor`: obs (B, D) -> 4 x 128 ReLU -> two heads, mu (B, 1) and log sigma (B, 1);
   a reparameterised Gaussian sample u = mu + sigma * eps is squashed, y = tanh(u) in (-1, 1),
@@ -61,7 +61,7 @@ def squashed_gaussian_log_prob(
 
 
 class Actor(nn.Module):
-    """Squashed-Gaussian policy pi(a | s) on [action_low, action_high] (SPEC §5).
+    """Squashed-Gaussian policy pi(a | s) on [action_low, action_high] (docs/model.md §5).
 
     Parameters: ``trunk`` (the hidden ReLU stack), heads ``mu`` and ``log_std``.
     """

@@ -1,6 +1,6 @@
 """The known part of an EV session's MDP, for a post-decision-state critic (``sac.critic: post_decision``).
 
-Within a step, everything but the prices is known to the EV's own controller (SPEC §2, §4): the
+Within a step, everything but the prices is known to the EV's own controller (docs/model.md §2, §4): the
 battery (projection onto what it can take, SoC' = SoC + eta a) and the reward formula. Given the
 observation s_t (which holds psi_t, SoC_t, SoC_x(t), SoC_d and the hours until departure) and an
 action a_t, both the reward r(s_t, a_t) and the *post-decision state* (s_t with SoC_t replaced by

@@ -1,4 +1,4 @@
-"""Soft Actor-Critic agent of one EV user (SPEC §5), the local learner of paper Algorithm 1.
+"""Soft Actor-Critic agent of one EV user (docs/model.md §5), the local learner of paper Algorithm 1.
 
 One gradient step (:meth:`SACAgent._update_step`) reads in the paper's / CleanRL's order:
 
@@ -362,7 +362,7 @@ class SACAgent:
         Keys ``actor.<param>`` (``actor.trunk.0.weight`` ... ``actor.mu.bias``, ``actor.log_std.bias``)
         and ``critic1.<param>``, ``critic2.<param>`` in :class:`QNetwork` layout
         (``critic1.net.0.weight`` (128, D+1) ... ``critic1.net.6.bias`` (1,)).
-        Targets, alpha, optimiser states and the buffer are not included (SPEC §6).
+        Targets, alpha, optimiser states and the buffer are not included (docs/model.md §6).
         """
         out: dict[str, np.ndarray] = {}
         for n, p in self.actor.named_parameters():
@@ -375,7 +375,7 @@ class SACAgent:
     def set_weights(self, weights: dict[str, np.ndarray]) -> None:
         """Load actor + both critics from a :meth:`get_weights`-shaped dict.
 
-        Targets, log_alpha, optimiser states and the buffer stay local (SPEC §6). Raises
+        Targets, log_alpha, optimiser states and the buffer stay local (docs/model.md §6). Raises
         ``ValueError`` (and changes nothing) on missing or extra keys or a wrong shape.
         """
         expected = self.weight_shapes()

@@ -1,4 +1,4 @@
-"""The paper's train/evaluation split (SPEC §1): days 1..20 of each month train, the rest evaluate."""
+"""The paper's train/evaluation split (docs/model.md §1): days 1..20 of each month train, the rest evaluate."""
 
 from __future__ import annotations
 
