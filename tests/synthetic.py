@@ -28,3 +28,10 @@ class ListSampler:
 
     def sample(self, rng):
         return self.sessions[int(rng.integers(len(self.sessions)))]
+
+
+def paper_anxiety_soc(t, t_a, t_d, d1, d2):
+    """SoC_x(t) = d_1 (exp(-d_2 (t - t_a)/(t_d - t_a)) - 1) / (exp(-d_2) - 1), paper eq. 3 written out
+    directly: the reference the environments' factored form is checked against. Elementwise."""
+    frac = (np.asarray(t, dtype=np.float64) - t_a) / (np.asarray(t_d, dtype=np.float64) - t_a)
+    return d1 * np.expm1(-d2 * frac) / np.expm1(-np.asarray(d2, dtype=np.float64))

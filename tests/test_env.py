@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 import warnings
 
 import gymnasium as gym
@@ -13,8 +15,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fedcharge.config import Config
-from fedcharge.env import ENV_ID, EVChargingEnv, Session, SessionBank, VecEVChargingEnv, anxiety_soc
+from fedcharge.env import ENV_ID, EVChargingEnv, Session, SessionBank, VecEVChargingEnv
 from synthetic import ListSampler
+from synthetic import paper_anxiety_soc as anxiety_soc
 
 ETA = 0.98
 
@@ -172,9 +175,23 @@ def test_env_checkers():
         sb3_check(EVChargingEnv(Config(), ListSampler(sessions), 25.0, 40.0), warn=True)
 
 
-def test_registered_id():
-    assert ENV_ID in gym.registry
-    assert gym.spec(ENV_ID).entry_point == "fedcharge.env.ev_env:EVChargingEnv"
+def test_import_fedcharge_registers_the_env_and_gym_make_plays_it():
+    """A fresh interpreter: ``import fedcharge`` alone registers the id; gym.make builds the default
+    config's env and a seeded reset is reproducible."""
+    code = (
+        "import gymnasium as gym, fedcharge, numpy as np\n"
+        "assert 'fedcharge/EVCharging-v0' in gym.registry\n"
+        "e = gym.make('fedcharge/EVCharging-v0')\n"
+        "o1, _ = e.reset(seed=3); o2, _ = e.reset(seed=3)\n"
+        "assert np.array_equal(o1, o2) and o1.shape == (29,)\n"
+        "o, r, term, trunc, info = e.step(np.array([0.1], dtype=np.float32))\n"
+        "print(type(e.unwrapped).__name__, e.unwrapped.session.user_type in ('standard', 'early', 'overtime'), "
+        "np.isfinite(r))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["EVChargingEnv", "True", "True"]
+    assert gym.spec(ENV_ID).entry_point == "fedcharge.env.factory:make_env"
 
 
 def test_observation_and_action_spaces():

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from fedcharge.config import Config
-from fedcharge.env.session import Session
+from fedcharge.session import Session
 from fedcharge.evaluation import (
     CallableController,
     OptimalController,

@@ -54,7 +54,7 @@ import numpy as np
 import pandas as pd
 
 from fedcharge.config import BatteryConfig, PlaceTimes, UsersConfig, UserTypeConfig
-from fedcharge.env.session import Session
+from fedcharge.session import Session
 from fedcharge.prices.data import PriceData
 
 PLACES: tuple[str, str, str] = ("home", "office", "public")

@@ -1,16 +1,15 @@
-"""The EV charging MDP as Gymnasium environments (single and vectorised)."""
+"""The EV charging MDP as Gymnasium environments (single and vectorised).
 
-import gymnasium as gym
+``import fedcharge`` registers :data:`ENV_ID`; ``gymnasium.make(ENV_ID)`` builds the config's
+:class:`EVChargingEnv` through :func:`make_env` (keyword arguments ``config``, ``user_type``,
+``split``).
+"""
 
+from fedcharge import ENV_ID
 from fedcharge.env.ev_env import EVChargingEnv
 from fedcharge.env.factory import make_env, make_sampler
-from fedcharge.env.session import Session, anxiety_soc
 from fedcharge.env.vector_env import SessionBank, VecEVChargingEnv
-
-ENV_ID = "fedcharge/EVCharging-v0"
-
-if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="fedcharge.env.ev_env:EVChargingEnv")
+from fedcharge.session import Session
 
 __all__ = [
     "ENV_ID",
@@ -18,7 +17,6 @@ __all__ = [
     "Session",
     "SessionBank",
     "VecEVChargingEnv",
-    "anxiety_soc",
     "make_env",
     "make_sampler",
 ]

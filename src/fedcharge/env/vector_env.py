@@ -1,9 +1,9 @@
 """VecEVChargingEnv: many EVs stepped at once with numpy, same semantics as EVChargingEnv.
 
 State is held as arrays of shape (num_envs,) and the observation buffer as
-(num_envs, n + 6) float32 (n: the state's price window ``cfg.state_history_h``; plus the optional
-features of EVChargingEnv); one ``step`` costs a fixed handful of vectorised numpy
-operations whatever the number of EVs. Sessions come from a :class:`SessionBank`
+(num_envs, dim) float32 (the :class:`~fedcharge.mdp.ObservationLayout` of EVChargingEnv); the step
+is the same :class:`~fedcharge.mdp.ChargingMDP` arithmetic on arrays, so one ``step`` costs a fixed
+handful of vectorised numpy operations whatever the number of EVs. Sessions come from a :class:`SessionBank`
 (padded arrays of many sessions); a finished EV is reset at once to the next
 session of the bank (same-step autoreset: its terminal observation is in
 ``info["final_obs"]``, rows flagged by ``info["_final_obs"]``).
@@ -18,19 +18,10 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from fedcharge.config import Config
-from fedcharge.env.ev_env import (
-    OBS_HOUR_COS,
-    OBS_HOUR_SIN,
-    OBS_HOURS_LEFT,
-    OBS_HOURS_TO_ANXIOUS,
-    OBS_SOC,
-    OBS_SOC_ANXIETY,
-    OBS_SOC_DEPARTURE,
-    OBS_TIME_SCALE_H,
-    normalised_price_profile,
-    session_model_forecast,
-)
-from fedcharge.env.session import Session
+from fedcharge.env.ev_env import normalised_price_profile, session_model_forecast
+from fedcharge.mdp import ChargingMDP, ObservationLayout, RewardParts, anxiety_rate_scale, anxiety_soc, cost_usd
+from fedcharge.prices.model import PriceModel
+from fedcharge.session import Session
 
 
 class SessionBank:
@@ -101,7 +92,7 @@ class VecEVChargingEnv(VectorEnv):
         price_std_usd_per_mwh: float = 1.0,
         copy_obs: bool = True,
         price_profile_usd_per_mwh: np.ndarray | None = None,
-        price_model: Any = None,
+        price_model: PriceModel | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -114,28 +105,17 @@ class VecEVChargingEnv(VectorEnv):
         if self.bank.history_h != n:
             raise ValueError(f"bank has history_h={self.bank.history_h}, config needs {n}")
         self.num_envs = num_envs
-        b, r = cfg.battery, cfg.reward
-        self.a_min, self.a_max, self.eta = float(b.a_min), float(b.a_max), float(b.efficiency)
-        self._inv_eta = 1.0 / self.eta
-        self.capacity_kwh = float(b.capacity_kwh)
-        self.sigma_p, self.sigma_x, self.sigma_d = float(r.sigma_p), float(r.sigma_x), float(r.sigma_d)
-        self.price_scale = float(r.price_scale)
+        self.mdp = mdp = ChargingMDP.from_config(cfg)
+        self.layout = layout = ObservationLayout.from_config(cfg)
         self.price_mean_usd_per_mwh = float(price_mean_usd_per_mwh)
         self.price_std_usd_per_mwh = float(price_std_usd_per_mwh)
         self.copy_obs = copy_obs
 
-        self.hour_of_day = bool(cfg.observation.hour_of_day)
-        self.forecast_h = K = int(cfg.observation.price_forecast_h)
-        self._forecast_at = n + (OBS_HOUR_COS + 1 if self.hour_of_day else OBS_HOUR_SIN)
-        dim = self._forecast_at + K
+        K, dim = layout.forecast_h, layout.dim
         self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
-        self.single_action_space = spaces.Box(
-            np.float32(self.a_min), np.float32(self.a_max), shape=(1,), dtype=np.float32
-        )
+        self.single_action_space = spaces.Box(np.float32(mdp.a_min), np.float32(mdp.a_max), shape=(1,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(num_envs, dim), dtype=np.float32)
-        self.action_space = spaces.Box(
-            np.float32(self.a_min), np.float32(self.a_max), shape=(num_envs, 1), dtype=np.float32
-        )
+        self.action_space = spaces.Box(np.float32(mdp.a_min), np.float32(mdp.a_max), shape=(num_envs, 1), dtype=np.float32)
         # normalised prices of the whole bank, float32 as in the single env
         self._norm_prices = (
             (self.bank.prices_usd_per_mwh - self.price_mean_usd_per_mwh) / self.price_std_usd_per_mwh
@@ -158,9 +138,9 @@ class VecEVChargingEnv(VectorEnv):
         self._rate = np.zeros(num_envs, dtype=np.float64)  # -d2 / T
         self._scale = np.zeros(num_envs, dtype=np.float64)  # d1 / expm1(-d2)
         # work buffers
-        self._tail = np.zeros((self._forecast_at - n, num_envs), dtype=np.float32)  # obs columns n .. before the forecast
+        self._tail = np.zeros((layout.forecast_start - n, num_envs), dtype=np.float32)  # obs columns n .. before the forecast
         self._hour0 = np.zeros(num_envs, dtype=np.int64)
-        self._bank_hour0 = self.bank.arrival_hour_of_day if self.hour_of_day else None
+        self._bank_hour0 = self.bank.arrival_hour_of_day if layout.hour_of_day else None
         # the forecast features of every bank session, flat: EV on session i at step k reads
         # _fc_flat[i * _fc_stride + k * _fc_step + _fc_offsets]
         if K and cfg.observation.price_forecast_source == "model":
@@ -189,8 +169,6 @@ class VecEVChargingEnv(VectorEnv):
             ).reshape(-1)
             self._fc_stride, self._fc_step = width, 1
             self._fc_offsets = np.arange(1, K + 1)  # the profile of hours t+1 .. t+K
-        self._w = np.zeros(num_envs, dtype=np.float64)
-        self._wi = np.zeros(num_envs, dtype=np.int64)
 
     # ------------------------------------------------------------------ internals
     def _start(self, rows: np.ndarray, sessions: np.ndarray) -> None:
@@ -204,30 +182,26 @@ class VecEVChargingEnv(VectorEnv):
         self._T[rows] = T
         self._tx[rows] = bk.anxious_rel_h[sessions]
         self._socd[rows] = bk.soc_departure[sessions]
-        d2 = bk.d2[sessions]
-        self._rate[rows] = -d2 / T
-        self._scale[rows] = bk.soc_departure[sessions] / np.expm1(-d2)
-        obs = self._obs
+        self._rate[rows], self._scale[rows] = anxiety_rate_scale(bk.soc_departure[sessions], bk.d2[sessions], T)
+        obs, lay = self._obs, self.layout
         obs[rows, : n + 1] = self._norm_prices[sessions, : n + 1]
-        obs[rows, n + OBS_HOURS_LEFT] = T / OBS_TIME_SCALE_H
-        obs[rows, n + OBS_HOURS_TO_ANXIOUS] = self._tx[rows] / OBS_TIME_SCALE_H
-        obs[rows, n + OBS_SOC] = self._soc[rows]
-        obs[rows, n + OBS_SOC_ANXIETY] = 0.0  # SoC_x(t_a) = d_1 * expm1(0) / expm1(-d_2) = 0, inside t_x or not
-        obs[rows, n + OBS_SOC_DEPARTURE] = self._socd[rows]
-        if self.hour_of_day:
+        obs[rows, lay.hours_left] = lay.hours_feature(T)
+        obs[rows, lay.hours_to_anxious] = lay.hours_feature(self._tx[rows])
+        obs[rows, lay.soc] = self._soc[rows]
+        obs[rows, lay.soc_anxiety] = 0.0  # SoC_x(t_a) = d_1 * expm1(0) / expm1(-d_2) = 0, inside t_x or not
+        obs[rows, lay.soc_departure] = self._socd[rows]
+        if lay.hour_of_day:
+            assert self._bank_hour0 is not None
             self._hour0[rows] = self._bank_hour0[sessions]
             angle = self._hour0[rows] % 24 * (2.0 * np.pi / 24.0)
-            obs[rows, n + OBS_HOUR_SIN] = np.sin(angle)
-            obs[rows, n + OBS_HOUR_COS] = np.cos(angle)
-        if self.forecast_h:
-            obs[rows, self._forecast_at :] = self._fc_flat[(sessions * self._fc_stride)[:, None] + self._fc_offsets]
+            obs[rows, n + lay.HOUR_SIN] = np.sin(angle)
+            obs[rows, n + lay.HOUR_COS] = np.cos(angle)
+        if lay.forecast_h:
+            obs[rows, lay.forecast_start :] = self._fc_flat[(sessions * self._fc_stride)[:, None] + self._fc_offsets]
 
-    def _anxiety_soc_into(self, out: np.ndarray) -> np.ndarray:
-        """SoC_x(t) of every EV at its current step into ``out`` (float64), before t_x included."""
-        np.multiply(self._rate, self._k, out=out)
-        np.expm1(out, out=out)
-        out *= self._scale
-        return out
+    def _anxiety_soc(self) -> np.ndarray:
+        """SoC_x(t) of every EV at its current step (float64, (num_envs,)), before t_x included."""
+        return anxiety_soc(self._k, self._rate, self._scale)
 
     def _take_sessions(self, count: int) -> np.ndarray:
         idx = (self._next_session + np.arange(count)) % len(self.bank)
@@ -268,29 +242,13 @@ class VecEVChargingEnv(VectorEnv):
         if not np.isfinite(np.add.reduce(a_req)) and not np.all(np.isfinite(a_req)):
             bad = int(np.flatnonzero(~np.isfinite(a_req))[0])
             raise ValueError(f"actions must be finite; EV {bad} got {a_req[bad]}")
-        n, soc, k, w = self.history_h, self._soc, self._k, self._w
+        n, soc, k, mdp, lay = self.history_h, self._soc, self._k, self.mdp, self.layout
 
-        # projection: action box, then what the battery can take
-        a = np.clip(a_req, self.a_min, self.a_max)
-        np.maximum(a, np.multiply(soc, -self._inv_eta, out=w), out=a)
-        np.subtract(1.0, soc, out=w)
-        w *= self._inv_eta
-        np.minimum(a, w, out=a)
-
+        a = mdp.project(a_req, soc)
         price = self._prices_flat.take(self._ptr)
-        reward_price = price * self.price_scale
-        reward_price *= -self.sigma_p
-        reward_price *= a
-        inside = k >= self._tx
-        gap = self._anxiety_soc_into(w)
-        gap -= soc
-        np.maximum(gap, 0.0, out=gap)
-        gap *= -self.sigma_x
-        reward_anxiety = np.where(inside, gap, 0.0)
-
-        soc_next = a * self.eta
-        soc_next += soc
-        np.clip(soc_next, 0.0, 1.0, out=soc_next)
+        reward_price = mdp.reward_price(price, a)
+        reward_anxiety = mdp.reward_anxiety(self._anxiety_soc(), soc, inside=k >= self._tx)
+        soc_next = mdp.next_soc(soc, a)
         soc[:] = soc_next  # in place: soc_next is handed out in info, autoreset must not touch it
         k += 1
         self._ptr += 1
@@ -298,38 +256,31 @@ class VecEVChargingEnv(VectorEnv):
         done_rows = np.flatnonzero(terminated)
         reward_departure = np.zeros(self.num_envs)
         if done_rows.size:
-            gap_d = np.maximum(self._socd[done_rows] - soc_next[done_rows], 0.0)
-            reward_departure[done_rows] = -self.sigma_d * gap_d
-        reward = reward_price + reward_anxiety
-        reward += reward_departure
+            reward_departure[done_rows] = mdp.reward_departure(self._socd[done_rows], soc_next[done_rows])
+        reward = RewardParts(reward_price, reward_anxiety, reward_departure).total
 
         # observation: shift the price window by one hour (one flat memmove), then the tail
         obs = self._obs
         kept_window = obs[done_rows, : n + 1]  # terminal obs repeats the last window (a copy)
         self._obs_flat[:-1] = self._obs_flat[1:]
-        tail, wi = self._tail, self._wi
+        tail = self._tail  # row j: observation column n + j
         self._norm_flat.take(self._ptr, out=tail[0], mode="clip")
-        np.subtract(self._T, k, out=wi)
-        np.divide(wi, OBS_TIME_SCALE_H, out=tail[OBS_HOURS_LEFT])
-        np.subtract(self._tx, k, out=wi)
-        np.maximum(wi, 0, out=wi)
-        np.divide(wi, OBS_TIME_SCALE_H, out=tail[OBS_HOURS_TO_ANXIOUS])
-        tail[OBS_SOC] = soc
-        socx = self._anxiety_soc_into(w)
-        socx[k < self._tx] = 0.0
-        tail[OBS_SOC_ANXIETY] = socx
-        tail[OBS_SOC_DEPARTURE] = self._socd
-        if self.hour_of_day:
+        tail[lay.HOURS_LEFT] = lay.hours_feature(self._T - k)
+        tail[lay.HOURS_TO_ANXIOUS] = lay.hours_feature(np.maximum(self._tx - k, 0))
+        tail[lay.SOC] = soc
+        tail[lay.SOC_ANXIETY] = np.where(k < self._tx, 0.0, self._anxiety_soc())
+        tail[lay.SOC_DEPARTURE] = self._socd
+        if lay.hour_of_day:
             angle = (self._hour0 + k) % 24 * (2.0 * np.pi / 24.0)
-            np.sin(angle, out=tail[OBS_HOUR_SIN], casting="same_kind")
-            np.cos(angle, out=tail[OBS_HOUR_COS], casting="same_kind")
+            np.sin(angle, out=tail[lay.HOUR_SIN], casting="same_kind")
+            np.cos(angle, out=tail[lay.HOUR_COS], casting="same_kind")
         obs[:, n : n + tail.shape[0]] = tail.T
-        if self.forecast_h:
+        if lay.forecast_h:
             idx = (self.session_index * self._fc_stride + k * self._fc_step)[:, None] + self._fc_offsets
-            obs[:, self._forecast_at :] = self._fc_flat.take(idx)
+            obs[:, lay.forecast_start :] = self._fc_flat.take(idx)
         obs[done_rows, : n + 1] = kept_window
 
-        energy_kwh = a * self.capacity_kwh
+        energy_kwh = mdp.energy_kwh(a)
         info: dict[str, Any] = {
             "reward_price": reward_price,
             "reward_anxiety": reward_anxiety,
@@ -339,7 +290,7 @@ class VecEVChargingEnv(VectorEnv):
             "action_projected": a != a_req,
             "price_usd_per_mwh": price,
             "energy_kwh": energy_kwh,
-            "cost_usd": price * energy_kwh / 1000.0,
+            "cost_usd": cost_usd(price, energy_kwh),
             "session_index": self.session_index.copy(),
         }
         if done_rows.size:

@@ -58,8 +58,11 @@ import numpy as np
 import pandas as pd
 
 from fedcharge.config import Config
-from fedcharge.env.session import Session
-from fedcharge.evaluation.lp import SessionLP, anxiety_targets
+from fedcharge.evaluation.lp import SessionLP
+from fedcharge.mdp import ChargingMDP
+from fedcharge.prices.data import PriceData
+from fedcharge.prices.model import PriceModel
+from fedcharge.session import Session
 
 REFERENCE_CONTROLLERS = ("uncontrolled", "threshold", "mpc", "optimal")
 OPTIONAL_CONTROLLERS = ("smpc",)  # on request only (``--controllers``): slower
@@ -103,8 +106,8 @@ class _Base:
     causal = True
 
     def __init__(self, config: Config) -> None:
-        b = config.battery
-        self.a_min, self.a_max, self.eta = float(b.a_min), float(b.a_max), float(b.efficiency)
+        self.mdp = mdp = ChargingMDP.from_config(config)
+        self.a_min, self.a_max, self.eta = mdp.a_min, mdp.a_max, mdp.efficiency  # the battery's limits
 
     def begin(self, session: Session) -> None:  # noqa: D401 - default: nothing to prepare
         return None
@@ -154,7 +157,7 @@ class ThresholdController(_Base):
         floor = s.soc_departure - self.eta * self.a_max * (T - k1)
         if self.respect_anxiety and k1 < T:
             j = np.arange(k1, T)
-            inside, socx = anxiety_targets(s, j)
+            inside, socx = s.anxiety_targets(j)
             if inside.any():
                 need = socx[inside] - self.eta * self.a_max * (j[inside] - k1)
                 floor = max(floor, float(need.max()))
@@ -173,12 +176,9 @@ class ThresholdController(_Base):
 
 
 # --------------------------------------------------------------------------- forecasts
-def fit_forecast_model(prices) -> Any:
-    """The price model fitted on the training hours of ``prices`` (a PriceData) only:
-    :func:`fedcharge.prices.forecast.fit_training_model` (see there)."""
-    from fedcharge.prices.forecast import fit_training_model
-
-    return fit_training_model(prices)
+def fit_forecast_model(prices: PriceData) -> PriceModel:
+    """The price model fitted on the training hours of ``prices`` only (:meth:`PriceData.training_model`)."""
+    return prices.training_model()
 
 
 class ModelForecaster:
@@ -394,9 +394,7 @@ def make_reference_controller(name: str, config: Config, prices=None, forecast_m
         if forecast_model is None:
             if prices is None:
                 raise ValueError(f"the {name} controller needs the price data (forecast model)")
-            from fedcharge.prices.forecast import training_model
-
-            forecast_model = training_model(prices)
+            forecast_model = prices.training_model()
         ev = config.evaluation
         if name == "mpc":
             return MPCController(config, ModelForecaster(forecast_model, persistence_weight=ev.mpc_persistence_weight))

@@ -32,7 +32,7 @@ import pandas as pd
 
 from fedcharge.config import Config
 from fedcharge.env.ev_env import EVChargingEnv
-from fedcharge.env.session import Session
+from fedcharge.session import Session
 from fedcharge.evaluation.controllers import (
     REFERENCE_CONTROLLERS,
     PolicyController,

@@ -1,17 +1,20 @@
 """The perfect-foresight optimum of one session: a linear program solved with HiGHS.
 
-The LP maximises exactly the reward of :class:`fedcharge.env.EVChargingEnv` over the
-steps ``k0 .. T-1`` of a session (``k0 = 0``: the whole session), starting from SoC
+The LP maximises exactly the reward of the MDP (:class:`fedcharge.mdp.ChargingMDP`, the
+arithmetic of :class:`fedcharge.env.EVChargingEnv`) over the steps ``k0 .. T-1`` of a session (``k0 = 0``: the whole session), starting from SoC
 ``s`` at step ``k0``, with the prices ``psi_j`` of those steps (the real ones for the
 optimum; a forecast for MPC)::
 
-    max  sum_j -sigma_p * psi_j * scale * a_j  -  sigma_x * sum_{j in A} u_j  -  sigma_d * v
+    max  sum_j c(psi_j) * a_j  -  sigma_x * sum_{j in A} u_j  -  sigma_d * v
     s.t. s_{j+1} = s_j + eta * a_j                 (j = 0 .. m-1, s_0 = s fixed)
          a_min <= a_j <= a_max,   0 <= s_j <= 1
          u_j >= SoC_x(k0 + j) - s_j,  u_j >= 0     (j in A: steps with t >= t_x, j >= 1)
          v   >= SoC_d - s_m,          v   >= 0
 
-with ``m = T - k0`` and ``SoC_x`` computed exactly as the environment does. The
+with ``m = T - k0``, ``c(psi) = -sigma_p * psi * price_scale`` the MDP's price coefficient
+(:meth:`~fedcharge.mdp.ChargingMDP.price_coefficient`) and ``SoC_x`` computed exactly as the
+environment does (:meth:`fedcharge.session.Session.anxiety_targets`). Every coefficient comes from
+the MDP; a plan's reward is recomputed by the MDP's own step (:meth:`SessionLP.evaluate_plan`). The
 anxiety penalty of step ``k0`` itself depends only on the fixed ``s`` and is a
 constant of the objective. Every LP-feasible action is left untouched by the
 environment's projection (it keeps SoC in [0, 1] by construction), and every action
@@ -27,13 +30,16 @@ HiGHS is called through ``highspy`` (one ``Highs`` object reused across solves);
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from fedcharge.config import Config
-from fedcharge.env.session import Session
+from fedcharge.mdp import ChargingMDP
+from fedcharge.session import Session
 
 try:  # pragma: no cover - the import itself
     import highspy
@@ -53,9 +59,6 @@ def _new_highs():
     global _BANNER_SHOWN
     if _BANNER_SHOWN:
         return highspy.Highs()
-    import os
-    import sys
-
     sys.stdout.flush()
     saved = os.dup(1)
     try:
@@ -95,23 +98,15 @@ class LPSolution:
 
 
 def anxiety_targets(session: Session, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(inside, SoC_x) at arrival-relative steps ``k``, as :class:`EVChargingEnv` computes them."""
-    s = session
-    k = np.asarray(steps, dtype=np.int64)
-    inside = s.arrival_h + k >= s.anxious_h
-    socx = np.array([s.anxiety_soc_at(int(kk)) for kk in k], dtype=np.float64)
-    return inside, np.where(inside, socx, 0.0)
+    """(inside, SoC_x) at arrival-relative steps ``k`` (:meth:`Session.anxiety_targets`)."""
+    return session.anxiety_targets(steps)
 
 
 class SessionLP:
     """Builds and solves the session LP; reuse one instance for many solves (MPC)."""
 
     def __init__(self, config: Config | None = None, backend: str | None = None) -> None:
-        cfg = config if config is not None else Config()
-        b, r = cfg.battery, cfg.reward
-        self.a_min, self.a_max, self.eta = float(b.a_min), float(b.a_max), float(b.efficiency)
-        self.sigma_p, self.sigma_x, self.sigma_d = float(r.sigma_p), float(r.sigma_x), float(r.sigma_d)
-        self.price_scale = float(r.price_scale)
+        self.mdp = ChargingMDP.from_config(config if config is not None else Config())
         if backend is None:
             backend = "highspy" if _HAVE_HIGHSPY else "scipy"
         if backend not in ("highspy", "scipy"):
@@ -132,8 +127,9 @@ class SessionLP:
         """Sparse LP in 'minimise c.x, row_lo <= A x <= row_hi, lo <= x <= hi' form."""
         T = session.duration_h
         m = T - k0
-        eta = self.eta
-        inside, socx = anxiety_targets(session, np.arange(k0, T))
+        mdp = self.mdp
+        eta = mdp.efficiency
+        inside, socx = session.anxiety_targets(np.arange(k0, T))
         anx_j = [j for j in range(1, m) if inside[j]]
         n_a, n_s, n_u = m, m, len(anx_j)
         ia = 0  # a_j -> ia + j
@@ -142,11 +138,11 @@ class SessionLP:
         iv = 2 * m + n_u
         n = iv + 1
         c = np.zeros(n)
-        c[ia : ia + m] = self.sigma_p * self.price_scale * prices
-        c[iu : iu + n_u] = self.sigma_x
-        c[iv] = self.sigma_d
-        lo = np.concatenate([np.full(n_a, self.a_min), np.zeros(n_s), np.zeros(n_u), [0.0]])
-        hi = np.concatenate([np.full(n_a, self.a_max), np.ones(n_s), np.full(n_u, np.inf), [np.inf]])
+        c[ia : ia + m] = -mdp.price_coefficient(prices)  # HiGHS minimises minus the reward
+        c[iu : iu + n_u] = mdp.sigma_x
+        c[iv] = mdp.sigma_d
+        lo = np.concatenate([np.full(n_a, mdp.a_min), np.zeros(n_s), np.zeros(n_u), [0.0]])
+        hi = np.concatenate([np.full(n_a, mdp.a_max), np.ones(n_s), np.full(n_u, np.inf), [np.inf]])
         rows, cols, vals, rlo, rhi = [], [], [], [], []
         r = 0
         # dynamics: s_{j+1} - s_j - eta a_j = 0 (s_0 = soc constant)
@@ -177,7 +173,7 @@ class SessionLP:
         rlo.append(float(session.soc_departure))
         rhi.append(np.inf)
         r += 1
-        const = -self.sigma_x * max(float(socx[0]) - soc, 0.0) if inside[0] else 0.0
+        const = mdp.reward_anxiety(float(socx[0]), soc, inside=bool(inside[0]))
         return c, lo, hi, np.array(rows), np.array(cols), np.array(vals), np.array(rlo), np.array(rhi), const
 
     # ------------------------------------------------------------------ solve
@@ -211,8 +207,8 @@ class SessionLP:
         solver = self._solve_highspy if self.backend == "highspy" else self._solve_scipy
         x, min_value = solver(c, lo, hi, rows, cols, vals, rlo, rhi)
         dt = time.perf_counter() - t0
-        a = np.clip(x[:m], self.a_min, self.a_max) + 0.0  # + 0.0: no negative zeros
-        return self._evaluate_plan(session, k0, soc, prices, a, dt, const - min_value)
+        a = np.clip(x[:m], self.mdp.a_min, self.mdp.a_max) + 0.0  # + 0.0: no negative zeros
+        return self.evaluate_plan(session, k0, soc, prices, a, dt, const - min_value)
 
     def solve_scenarios(self, session: Session, k0: int, soc: float, price_paths: np.ndarray) -> tuple[float, float]:
         """Two-stage stochastic version of :meth:`solve` for scenario MPC.
@@ -250,27 +246,29 @@ class SessionLP:
             c, lo, hi, np.concatenate(rows), np.concatenate(cols), np.concatenate(vals),
             np.concatenate(rlo), np.concatenate(rhi),
         )
-        a0 = float(np.clip(x[0], self.a_min, self.a_max)) + 0.0
+        a0 = float(np.clip(x[0], self.mdp.a_min, self.mdp.a_max)) + 0.0
         return a0, float(blocks[0][8] - min_value)
 
-    def _evaluate_plan(self, session, k0, soc, prices, a, dt, objective) -> LPSolution:
-        """Reward of plan ``a`` with the environment's own arithmetic (and projection)."""
+    def evaluate_plan(self, session: Session, k0: int, soc: float, prices: np.ndarray, a: np.ndarray,
+                      solve_time_s: float, objective: float) -> LPSolution:
+        """The plan ``a`` (m actions from step ``k0``, SoC ``soc``) replayed by the MDP's own step
+        (projection, reward parts, SoC update) on ``prices`` ($/MWh, shape (m,))."""
+        mdp = self.mdp
         m = a.size
-        eta = self.eta
-        inside, socx = anxiety_targets(session, np.arange(k0, k0 + m))
+        inside, socx = session.anxiety_targets(np.arange(k0, k0 + m))
         s = np.empty(m + 1)
         s[0] = soc
         applied = np.empty(m)
         rp = rx = 0.0
         for j in range(m):
-            aj = min(max(float(a[j]), -s[j] / eta), (1.0 - s[j]) / eta)
+            sj = float(s[j])
+            aj = mdp.project(float(a[j]), sj)
             applied[j] = aj
-            rp += -self.sigma_p * (float(prices[j]) * self.price_scale) * aj
-            if inside[j]:
-                rx += -self.sigma_x * max(float(socx[j]) - s[j], 0.0)
-            s[j + 1] = min(max(s[j] + eta * aj, 0.0), 1.0)
-        rd = -self.sigma_d * max(float(session.soc_departure) - s[m], 0.0)
-        return LPSolution(applied, s, float(objective), rp, rx, rd, dt)
+            rp += mdp.reward_price(float(prices[j]), aj)
+            rx += mdp.reward_anxiety(float(socx[j]), sj, inside=bool(inside[j]))
+            s[j + 1] = mdp.next_soc(sj, aj)
+        rd = mdp.reward_departure(float(session.soc_departure), float(s[m]))
+        return LPSolution(applied, s, float(objective), rp, rx, rd, solve_time_s)
 
     def _solve_highspy(self, c, lo, hi, rows, cols, vals, rlo, rhi) -> tuple[np.ndarray, float]:
         h = self._h
@@ -301,6 +299,7 @@ class SessionLP:
 
     @staticmethod
     def _solve_scipy(c, lo, hi, rows, cols, vals, rlo, rhi) -> tuple[np.ndarray, float]:
+        # local: scipy.optimize (~0.3 s to import) serves only this fallback backend
         from scipy.optimize import linprog
         from scipy.sparse import coo_matrix
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from fedcharge.config import Config
-from fedcharge.env.session import Session
+from fedcharge.session import Session
 
 SESSIONS_FILE = "eval_sessions.json"
 FORMAT_VERSION = 1

@@ -16,9 +16,7 @@ immediate reward. This is the post-decision value function of approximate dynami
 energy storage (Powell, *Approximate Dynamic Programming*, ch. 4), inside SAC: the targets, the
 losses and the update order of :mod:`fedcharge.learner.sac` are unchanged.
 
-Screen (overtime agent alone, CAISO file, 200 evaluation sessions; share of optimal savings):
-paper budget (250 episodes) 0.318 / 0.227 -> 0.389 / 0.462 (seeds 0 / 1); quality set-up at
-150 x 40 0.734 / 0.721 -> 0.747 / 0.745.
+Measured effect: docs/results.md.
 """
 
 from __future__ import annotations
@@ -29,86 +27,84 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
+from fedcharge.mdp import ChargingMDP, ObservationLayout
+
 
 @dataclass(frozen=True)
 class PostDecisionModel:
     """Reward and post-decision state of one step, from the observation (see the module docstring).
 
-    Indices are positions in the *raw* observation (before the learner's ``obs_transform``);
-    prices there are normalised as (p - mean) / std in $/MWh; hours as h / time_scale_h.
+    The arithmetic is the MDP's (:class:`~fedcharge.mdp.ChargingMDP`, torch form); the columns are
+    read at the env's :class:`~fedcharge.mdp.ObservationLayout`, in the *raw* observation (before the
+    learner's ``obs_transform``), where prices are normalised as (p - mean) / std in $/MWh.
     """
 
-    price_index: int  # psi_t
-    hours_left_index: int  # hours until departure
-    soc_index: int  # SoC_t
-    soc_anxiety_index: int  # SoC_x(t) (0 before t_x)
-    soc_departure_index: int  # SoC_d
+    mdp: ChargingMDP
+    layout: ObservationLayout
     price_mean_usd_per_mwh: float
     price_std_usd_per_mwh: float
-    price_scale: float  # $/MWh -> ¢/kWh
-    time_scale_h: float
-    sigma_p: float
-    sigma_x: float
-    sigma_d: float
-    a_min: float
-    a_max: float
-    efficiency: float
 
     @classmethod
     def for_env(cls, env: Any) -> "PostDecisionModel":
-        """The model of an :class:`~fedcharge.env.EVChargingEnv` (its observation layout, scaling,
-        reward weights and battery)."""
+        """The model of an :class:`~fedcharge.env.EVChargingEnv` (its MDP, observation layout and
+        price scaling)."""
         env = getattr(env, "unwrapped", env)
-        needed = ("history_h", "price_mean_usd_per_mwh", "price_std_usd_per_mwh", "price_scale",
-                  "sigma_p", "sigma_x", "sigma_d", "a_min", "a_max", "eta")
+        needed = ("mdp", "layout", "price_mean_usd_per_mwh", "price_std_usd_per_mwh")
         missing = [a for a in needed if not hasattr(env, a)]
         if missing:
             raise TypeError(
                 f"sac.critic 'post_decision' needs an EVChargingEnv (its reward and battery); "
                 f"{type(env).__name__} lacks {', '.join(missing)}"
             )
-        from fedcharge.env import ev_env as layout
+        return cls(mdp=env.mdp, layout=env.layout, price_mean_usd_per_mwh=float(env.price_mean_usd_per_mwh),
+                   price_std_usd_per_mwh=float(env.price_std_usd_per_mwh))
 
-        n = int(env.history_h)
-        return cls(
-            price_index=n, hours_left_index=n + layout.OBS_HOURS_LEFT, soc_index=n + layout.OBS_SOC,
-            soc_anxiety_index=n + layout.OBS_SOC_ANXIETY, soc_departure_index=n + layout.OBS_SOC_DEPARTURE,
-            price_mean_usd_per_mwh=float(env.price_mean_usd_per_mwh),
-            price_std_usd_per_mwh=float(env.price_std_usd_per_mwh), price_scale=float(env.price_scale),
-            time_scale_h=float(layout.OBS_TIME_SCALE_H), sigma_p=float(env.sigma_p), sigma_x=float(env.sigma_x),
-            sigma_d=float(env.sigma_d), a_min=float(env.a_min), a_max=float(env.a_max), efficiency=float(env.eta),
-        )
+    @property
+    def price_index(self) -> int:
+        """Column of psi_t."""
+        return self.layout.price_now
+
+    @property
+    def soc_index(self) -> int:
+        """Column of SoC_t."""
+        return self.layout.soc
 
     def as_dict(self) -> dict[str, Any]:
+        """Plain data (saved with the agent's state)."""
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "PostDecisionModel":
-        return cls(**d)
+        """Inverse of :meth:`as_dict`."""
+        return cls(mdp=ChargingMDP(**d["mdp"]), layout=ObservationLayout(**d["layout"]),
+                   price_mean_usd_per_mwh=float(d["price_mean_usd_per_mwh"]),
+                   price_std_usd_per_mwh=float(d["price_std_usd_per_mwh"]))
 
     def prepare(self, obs: Tensor) -> "Prepared":
         """The action-independent part of a batch's step, obs (B, D) raw -> :class:`Prepared`
         (every field (B, 1)); computed once per batch, reused for every action (:meth:`step`)."""
+        lay, mdp = self.layout, self.mdp
         col = lambda i: obs[:, i : i + 1]  # noqa: E731 - a column, kept 2-D
-        soc = col(self.soc_index)
-        psi_ckwh = (col(self.price_index) * self.price_std_usd_per_mwh + self.price_mean_usd_per_mwh) * self.price_scale
-        last = ((col(self.hours_left_index) * self.time_scale_h - 1.0).abs() < 1e-3).to(obs.dtype)
+        soc = col(lay.soc)
+        price_usd_per_mwh = col(lay.price_now) * self.price_std_usd_per_mwh + self.price_mean_usd_per_mwh
+        last = ((col(lay.hours_left) * lay.time_scale_h - 1.0).abs() < 1e-3).to(obs.dtype)
+        low, high = mdp.battery_bounds(soc)
         return Prepared(
             soc=soc,
-            # projection: the action box, then what the battery can take (SoC stays in [0, 1])
-            low=torch.clamp(-soc / self.efficiency, min=self.a_min),
-            high=torch.clamp((1.0 - soc) / self.efficiency, max=self.a_max),
-            price_coef=-self.sigma_p * psi_ckwh,
-            anxiety=-self.sigma_x * torch.relu(col(self.soc_anxiety_index) - soc),  # SoC_x = 0 before t_x
-            soc_departure=col(self.soc_departure_index),
+            low=low,
+            high=high,
+            price_coef=mdp.price_coefficient(price_usd_per_mwh),
+            anxiety=mdp.reward_anxiety(col(lay.soc_anxiety), soc),  # SoC_x = 0 before t_x in the state
+            soc_departure=col(lay.soc_departure),
             last=last,
         )
 
     def step(self, prep: "Prepared", action: Tensor) -> tuple[Tensor, Tensor]:
         """action (B, 1) as sent -> reward (B, 1) and SoC_{t+1} (B, 1), projected as the env does."""
-        a = torch.clamp(action, prep.low, prep.high)
-        soc_next = torch.clamp(prep.soc + self.efficiency * a, 0.0, 1.0)
-        reward = prep.price_coef * a + prep.anxiety - self.sigma_d * torch.relu(prep.soc_departure - soc_next) * prep.last
+        mdp = self.mdp
+        a = mdp.project(action, prep.soc, bounds=(prep.low, prep.high))
+        soc_next = mdp.next_soc(prep.soc, a)
+        reward = prep.price_coef * a + prep.anxiety + mdp.reward_departure(prep.soc_departure, soc_next) * prep.last
         return reward, soc_next
 
     def __call__(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -127,9 +123,9 @@ class Prepared(NamedTuple):
     """Action-independent quantities of a batch (each (B, 1)), see :meth:`PostDecisionModel.prepare`."""
 
     soc: Tensor
-    low: Tensor  # least action: max(a_min, -SoC / eta)
-    high: Tensor  # largest action: min(a_max, (1 - SoC) / eta)
-    price_coef: Tensor  # -sigma_p psi_t (¢/kWh): the price part is price_coef * a
+    low: Tensor  # least action the battery can take: -SoC / eta
+    high: Tensor  # largest action the battery can take: (1 - SoC) / eta
+    price_coef: Tensor  # -sigma_p psi_t price_scale: the price part is price_coef * a
     anxiety: Tensor  # the anxiety part (action-independent)
     soc_departure: Tensor
     last: Tensor  # 1.0 on the step that ends at departure

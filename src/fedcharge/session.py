@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import datetime
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from fedcharge.mdp import anxiety_rate_scale, anxiety_soc
 
 
 @dataclass(frozen=True)
@@ -78,18 +81,23 @@ class Session:
 
     @property
     def anxiety_rate_scale(self) -> tuple[float, float]:
-        """(-d_2 / T, d_1 / expm1(-d_2)): SoC_x at step k is ``scale * expm1(rate * k)``."""
-        import math
-
-        return -self.d2 / self.duration_h, self.soc_departure / math.expm1(-self.d2)
+        """(-d_2 / T, d_1 / expm1(-d_2)): SoC_x at step k is ``scale * expm1(rate * k)``
+        (:func:`fedcharge.mdp.anxiety_rate_scale`)."""
+        return anxiety_rate_scale(self.soc_departure, self.d2, self.duration_h)
 
     def anxiety_soc_at(self, k: int) -> float:
-        """SoC_x(t_a + k) of paper eq. 3, in the factored form every fedcharge env uses
-        (ignores the anxious time: callers gate on t >= t_x)."""
-        import math
-
+        """SoC_x(t_a + k) of paper eq. 3 (:func:`fedcharge.mdp.anxiety_soc`; ignores the anxious
+        time: callers gate on t >= t_x)."""
         rate, scale = self.anxiety_rate_scale
-        return scale * math.expm1(rate * k)
+        return float(anxiety_soc(int(k), rate, scale))
+
+    def anxiety_targets(self, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(inside, SoC_x) at arrival-relative steps ``k`` (int array): whether t = t_a + k is at or
+        after the anxious time, and SoC_x there (0 before t_x), as the environments compute them."""
+        k = np.asarray(steps, dtype=np.int64)
+        inside = self.arrival_h + k >= self.anxious_h
+        socx = np.array([self.anxiety_soc_at(int(kk)) for kk in k], dtype=np.float64)
+        return inside, np.where(inside, socx, 0.0)
 
     @property
     def arrival_hour_of_day(self) -> int:
@@ -103,8 +111,6 @@ class Session:
         """Local weekday (Mon = 0) of t_a, from ``start_time``; ValueError if it has none."""
         if not self.start_time:
             raise ValueError("this session has no start_time, so no weekday (observation.price_forecast_h)")
-        import datetime
-
         return datetime.datetime.fromisoformat(self.start_time).weekday()
 
     def forecast_profile(self, profile: np.ndarray, steps: int) -> np.ndarray:
@@ -144,11 +150,3 @@ class Session:
     def from_dict(cls, d: dict) -> "Session":
         return cls(**{**d, "prices_usd_per_mwh": np.asarray(d["prices_usd_per_mwh"], dtype=np.float64)})
 
-
-def anxiety_soc(t: np.ndarray | float, t_a, t_d, d1, d2) -> np.ndarray | float:
-    """SoC_x(t) = d_1 (exp(-d_2 (t - t_a)/(t_d - t_a)) - 1) / (exp(-d_2) - 1)  (paper eq. 3).
-
-    0 at t = t_a, d_1 at t = t_d, increasing in t for d_2 > 0. Works elementwise on arrays.
-    """
-    frac = (np.asarray(t, dtype=np.float64) - t_a) / (np.asarray(t_d, dtype=np.float64) - t_a)
-    return d1 * np.expm1(-d2 * frac) / np.expm1(-np.asarray(d2, dtype=np.float64))

@@ -1,0 +1,253 @@
+"""The EV charging MDP in one place: battery step, reward parts, anxiety curve, observation layout.
+
+Every form of the model takes its arithmetic from here (docs/model.md §2, §4):
+
+* :class:`~fedcharge.env.EVChargingEnv` steps one EV with python floats,
+* :class:`~fedcharge.env.VecEVChargingEnv` steps many EVs with numpy arrays,
+* the session LP (:mod:`fedcharge.evaluation.lp`) takes its objective coefficients and replays
+  its plans with it, the controllers their battery limits,
+* the post-decision critic (:mod:`fedcharge.learner.post_decision`) computes the step's reward
+  with torch tensors.
+
+Each formula is written once; :func:`clip` and :func:`relu` pick the float / numpy / torch
+operation, so the four forms give the same numbers in the same floating-point order. One step
+of an EV at hour t, with a_t the requested action (fraction of capacity)::
+
+    a_t       <- project(a_t, SoC_t): onto [a_min, a_max], then onto what the battery can take
+    r_price    = -sigma_p * (psi_t * price_scale) * a_t      psi_t in $/MWh, psi_t * price_scale in ¢/kWh
+    r_anxiety  = -sigma_x * max(SoC_x(t) - SoC_t, 0)         from the anxious time t_x on, else 0
+    SoC_{t+1}  = clip(SoC_t + eta * a_t, 0, 1)
+    r_depart   = -sigma_d * max(SoC_d - SoC_{t_d}, 0)        on the step that ends at departure, else 0
+    r_t        = r_price + r_anxiety + r_depart
+
+This module imports only numpy and the config (no torch: a tensor is recognised by duck typing).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple, TypeVar
+
+import numpy as np
+
+from fedcharge.config import Config
+
+X = TypeVar("X")  # float, numpy array or torch tensor
+
+
+# --------------------------------------------------------------------------- elementwise ops
+def clip(x: X, low: Any, high: Any) -> X:
+    """min(max(x, low), high) for a float, a numpy array or a torch tensor (bounds scalars or alike)."""
+    if isinstance(x, float):
+        return min(max(x, low), high)  # type: ignore[return-value]
+    if isinstance(x, np.ndarray):
+        return np.minimum(np.maximum(x, low), high)  # type: ignore[return-value]
+    return x.clamp(low, high)  # type: ignore[attr-defined]
+
+
+def relu(x: X) -> X:
+    """max(x, 0) for a float, a numpy array or a torch tensor."""
+    if isinstance(x, float):
+        return max(x, 0.0)  # type: ignore[return-value]
+    if isinstance(x, np.ndarray):
+        return np.maximum(x, 0.0)  # type: ignore[return-value]
+    return x.clamp(min=0.0)  # type: ignore[attr-defined]
+
+
+def _where(cond: Any, x: Any, other: float) -> Any:
+    """x where cond else ``other``: a python conditional for a bool, np.where for arrays."""
+    if isinstance(cond, (bool, np.bool_)):
+        return x if cond else other
+    return np.where(cond, x, other)
+
+
+# --------------------------------------------------------------------------- anxiety curve
+def anxiety_rate_scale(soc_departure: Any, d2: Any, duration_h: Any) -> tuple[Any, Any]:
+    """(rate, scale) = (-d_2 / T, d_1 / expm1(-d_2)) of a session (floats) or of many (arrays):
+    SoC_x at step k is ``scale * expm1(rate * k)`` (:func:`anxiety_soc`), d_1 = SoC_d, T = t_d - t_a."""
+    expm1 = np.expm1 if isinstance(d2, np.ndarray) else math.expm1
+    return -d2 / duration_h, soc_departure / expm1(-d2)
+
+
+def anxiety_soc(k: Any, rate: Any, scale: Any) -> Any:
+    """SoC_x(t_a + k) = d_1 (exp(-d_2 k / T) - 1) / (exp(-d_2) - 1) (paper eq. 3), in the factored
+    form ``scale * expm1(rate * k)`` of :func:`anxiety_rate_scale`. 0 at k = 0, d_1 at k = T.
+    ``k`` an int (float result) or arrays (elementwise). The anxious time is not applied here."""
+    if isinstance(k, (int, np.integer)) and not isinstance(rate, np.ndarray):
+        return scale * math.expm1(rate * k)
+    return np.expm1(np.multiply(rate, k)) * scale
+
+
+def cost_usd(price_usd_per_mwh: X, energy_kwh: Any) -> X:
+    """What an hour's energy costs (USD; < 0: earned by discharging): psi_t * E / 1000."""
+    return price_usd_per_mwh * energy_kwh / 1000.0  # type: ignore[operator, no-any-return]
+
+
+# --------------------------------------------------------------------------- the step
+class RewardParts(NamedTuple):
+    """The reward of one step in its three parts (floats, or arrays of one value per EV)."""
+
+    price: Any
+    anxiety: Any
+    departure: Any
+
+    @property
+    def total(self) -> Any:
+        """r_t = r_price + r_anxiety + r_depart."""
+        return self.price + self.anxiety + self.departure
+
+
+@dataclass(frozen=True)
+class ChargingMDP:
+    """Battery and reward of one EV (docs/model.md §2, §4), built once from the config.
+
+    Attributes:
+        a_min, a_max: largest discharge (< 0) / charge (> 0) per hour, fraction of capacity.
+        efficiency: eta in SoC' = SoC + eta * a.
+        capacity_kwh: battery capacity (reporting: energy in kWh = a * capacity_kwh).
+        sigma_p, sigma_x, sigma_d: sensitivities to price, range anxiety and unmet SoC at departure.
+        price_scale: $/MWh -> the reward's price unit (0.1: ¢/kWh).
+    """
+
+    a_min: float
+    a_max: float
+    efficiency: float
+    capacity_kwh: float
+    sigma_p: float
+    sigma_x: float
+    sigma_d: float
+    price_scale: float
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> "ChargingMDP":
+        """The MDP of ``cfg.battery`` and ``cfg.reward``."""
+        b, r = cfg.battery, cfg.reward
+        return cls(
+            a_min=float(b.a_min), a_max=float(b.a_max), efficiency=float(b.efficiency),
+            capacity_kwh=float(b.capacity_kwh), sigma_p=float(r.sigma_p), sigma_x=float(r.sigma_x),
+            sigma_d=float(r.sigma_d), price_scale=float(r.price_scale),
+        )
+
+    # ------------------------------------------------------------------ battery
+    @property
+    def inverse_efficiency(self) -> float:
+        """1 / eta."""
+        return 1.0 / self.efficiency
+
+    def battery_bounds(self, soc: X) -> tuple[X, X]:
+        """(least, largest) action the battery can take at SoC ``soc``: SoC' stays in [0, 1]."""
+        inv = self.inverse_efficiency
+        return -soc * inv, (1.0 - soc) * inv  # type: ignore[operator, return-value]
+
+    def project(self, action: X, soc: Any, bounds: tuple[Any, Any] | None = None) -> X:
+        """The applied action: ``action`` onto [a_min, a_max], then onto what the battery can take
+        (:meth:`battery_bounds` of ``soc``, or the precomputed ``bounds``)."""
+        low, high = self.battery_bounds(soc) if bounds is None else bounds
+        return clip(clip(action, self.a_min, self.a_max), low, high)
+
+    def next_soc(self, soc: Any, action: X) -> X:
+        """SoC_{t+1} = clip(SoC_t + eta * a_t, 0, 1) for an applied (projected) action."""
+        return clip(action * self.efficiency + soc, 0.0, 1.0)  # type: ignore[operator]
+
+    def energy_kwh(self, action: X) -> X:
+        """Energy into the battery in one hour (kWh; < 0: discharged) of an applied action."""
+        return action * self.capacity_kwh  # type: ignore[operator, no-any-return]
+
+    # ------------------------------------------------------------------ reward
+    def price_coefficient(self, price_usd_per_mwh: X) -> X:
+        """-sigma_p * psi_t * price_scale: the price part of the reward per unit of action
+        (the price reward is linear in the action; the LP minimises minus this)."""
+        return -self.sigma_p * (price_usd_per_mwh * self.price_scale)  # type: ignore[operator, no-any-return]
+
+    def reward_price(self, price_usd_per_mwh: Any, action: X) -> X:
+        """r_price = -sigma_p * (psi_t * price_scale) * a_t."""
+        return self.price_coefficient(price_usd_per_mwh) * action  # type: ignore[no-any-return]
+
+    def reward_anxiety(self, soc_anxiety: Any, soc: Any, inside: Any = None) -> Any:
+        """r_anxiety = -sigma_x * max(SoC_x(t) - SoC_t, 0) where ``inside`` (t >= t_x), else 0.
+
+        ``inside`` None: no gate (the caller's SoC_x is already 0 before t_x, as in the state)."""
+        penalty = -self.sigma_x * relu(soc_anxiety - soc)
+        return penalty if inside is None else _where(inside, penalty, 0.0)
+
+    def reward_departure(self, soc_departure: Any, soc_final: Any) -> Any:
+        """r_depart = -sigma_d * max(SoC_d - SoC_{t_d}, 0) (only the step that ends at t_d has it)."""
+        return -self.sigma_d * relu(soc_departure - soc_final)
+
+
+# --------------------------------------------------------------------------- observation
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Where each feature sits in the observation vector (float32, docs/model.md §4).
+
+    ``[0 .. n]`` prices psi_{t-n} .. psi_t normalised (p - mean) / std; then hours until
+    departure / 24, hours until the anxious time / 24 (0 once inside it), SoC_t, SoC_x(t) (0 before
+    t_x), SoC_d; then sin, cos of the local hour of day (``hour_of_day``); then K price-forecast
+    values (``forecast_h = K``).
+    """
+
+    history_h: int  # n: the state holds psi_{t-n} .. psi_t
+    hour_of_day: bool = False
+    forecast_h: int = 0
+    time_scale_h: float = 24.0  # hours are observed as h / time_scale_h
+
+    #: offsets from psi_t (index n) of the features after the price window
+    HOURS_LEFT = 1
+    HOURS_TO_ANXIOUS = 2
+    SOC = 3
+    SOC_ANXIETY = 4
+    SOC_DEPARTURE = 5
+    HOUR_SIN = 6
+    HOUR_COS = 7
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> "ObservationLayout":
+        """The layout of the state ``cfg`` configures (window ``cfg.state_history_h``)."""
+        o = cfg.observation
+        return cls(history_h=int(cfg.state_history_h), hour_of_day=bool(o.hour_of_day),
+                   forecast_h=int(o.price_forecast_h))
+
+    @property
+    def price_now(self) -> int:
+        """Index of psi_t."""
+        return self.history_h
+
+    @property
+    def hours_left(self) -> int:
+        """Index of (t_d - t) / time_scale_h."""
+        return self.history_h + self.HOURS_LEFT
+
+    @property
+    def hours_to_anxious(self) -> int:
+        """Index of max(t_x - t, 0) / time_scale_h."""
+        return self.history_h + self.HOURS_TO_ANXIOUS
+
+    @property
+    def soc(self) -> int:
+        """Index of SoC_t."""
+        return self.history_h + self.SOC
+
+    @property
+    def soc_anxiety(self) -> int:
+        """Index of SoC_x(t) (0 before t_x)."""
+        return self.history_h + self.SOC_ANXIETY
+
+    @property
+    def soc_departure(self) -> int:
+        """Index of SoC_d."""
+        return self.history_h + self.SOC_DEPARTURE
+
+    @property
+    def forecast_start(self) -> int:
+        """Index of the first forecast value (= the dimension without a forecast)."""
+        return self.history_h + (self.HOUR_COS + 1 if self.hour_of_day else self.HOUR_SIN)
+
+    @property
+    def dim(self) -> int:
+        """Length of the observation vector."""
+        return self.forecast_start + self.forecast_h
+
+    def hours_feature(self, hours: X) -> X:
+        """An hour count as observed: hours / time_scale_h."""
+        return hours / self.time_scale_h  # type: ignore[operator, no-any-return]

@@ -1,0 +1,107 @@
+"""fedcharge.mdp: the one model of the step, worked out by hand, and its float / numpy / torch forms agreeing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fedcharge.config import Config
+from fedcharge.mdp import ChargingMDP, ObservationLayout, RewardParts, anxiety_rate_scale, anxiety_soc, clip, cost_usd
+from synthetic import paper_anxiety_soc
+
+MDP = ChargingMDP.from_config(Config())  # a in [-0.2, 0.2], eta 0.98, sigma 8 / 15 / 35, 0.1 ¢/kWh per $/MWh
+
+
+def test_from_config_takes_every_number_of_the_config():
+    cfg = Config()
+    cfg.battery.efficiency, cfg.reward.sigma_d, cfg.battery.capacity_kwh = 0.9, 50.0, 75.0
+    m = ChargingMDP.from_config(cfg)
+    assert (m.a_min, m.a_max, m.efficiency, m.capacity_kwh) == (-0.2, 0.2, 0.9, 75.0)
+    assert (m.sigma_p, m.sigma_x, m.sigma_d, m.price_scale) == (8.0, 15.0, 50.0, 0.1)
+
+
+def test_projection_box_then_battery_by_hand():
+    assert MDP.project(0.5, 0.3) == 0.2  # box
+    assert MDP.project(-0.5, 0.3) == -0.2
+    assert MDP.project(0.2, 0.9) == pytest.approx(0.1 / 0.98)  # only 0.1 of room: SoC' = 1
+    assert MDP.project(-0.2, 0.05) == pytest.approx(-0.05 / 0.98)  # only 0.05 to give: SoC' = 0
+    assert MDP.project(0.07, 0.5) == 0.07  # inside everything: untouched
+    assert MDP.next_soc(0.9, MDP.project(0.2, 0.9)) == pytest.approx(1.0)
+    assert MDP.next_soc(0.5, 0.1) == pytest.approx(0.598)
+
+
+def test_reward_parts_by_hand():
+    # psi = 50 $/MWh = 5 ¢/kWh; charging 0.1: -8 * 5 * 0.1 = -4
+    assert MDP.reward_price(50.0, 0.1) == pytest.approx(-4.0)
+    assert MDP.price_coefficient(50.0) == pytest.approx(-40.0)
+    # anxiety: SoC_x 0.6, SoC 0.5 -> -15 * 0.1; outside the anxious time 0; SoC above the target 0
+    assert MDP.reward_anxiety(0.6, 0.5, inside=True) == pytest.approx(-1.5)
+    assert MDP.reward_anxiety(0.6, 0.5, inside=False) == 0.0
+    assert MDP.reward_anxiety(0.4, 0.5, inside=True) == 0.0
+    # departure: 0.9 wanted, 0.8 reached -> -35 * 0.1
+    assert MDP.reward_departure(0.9, 0.8) == pytest.approx(-3.5)
+    assert MDP.reward_departure(0.9, 0.95) == 0.0
+    assert RewardParts(-4.0, -1.5, -3.5).total == pytest.approx(-9.0)
+    assert MDP.energy_kwh(0.1) == pytest.approx(6.0)
+    assert cost_usd(50.0, 6.0) == pytest.approx(0.3)
+
+
+def test_anxiety_curve_is_paper_eq3():
+    T, d1, d2 = 8, 0.9, 9.0
+    rate, scale = anxiety_rate_scale(d1, d2, T)
+    k = np.arange(T + 1)
+    assert np.allclose(anxiety_soc(k, rate, scale), paper_anxiety_soc(k, 0, T, d1, d2), atol=1e-15)
+    assert anxiety_soc(0, rate, scale) == 0.0
+    assert anxiety_soc(T, rate, scale) == pytest.approx(d1)
+    # many sessions at once (arrays of rate, scale) equal one at a time
+    rates, scales = anxiety_rate_scale(np.array([d1, 0.85]), np.array([d2, 6.0]), np.array([T, 5]))
+    assert anxiety_soc(np.array([3, 2]), rates, scales)[1] == anxiety_soc(2, *anxiety_rate_scale(0.85, 6.0, 5))
+
+
+def test_float_numpy_and_torch_forms_agree_on_a_grid():
+    """One formula, three number types: the same values (float64 exactly; float32 to rounding)."""
+    rng = np.random.default_rng(0)
+    soc = rng.uniform(0, 1, 500)
+    act = rng.uniform(-0.5, 0.5, 500)
+    price = rng.uniform(-20, 300, 500)
+    socx = rng.uniform(0, 1, 500)
+    inside = rng.uniform(size=500) < 0.5
+    a_vec = MDP.project(act, soc)
+    parts_vec = (MDP.reward_price(price, a_vec), MDP.reward_anxiety(socx, soc, inside),
+                 MDP.reward_departure(0.9, MDP.next_soc(soc, a_vec)))
+    for i in range(500):
+        a = MDP.project(float(act[i]), float(soc[i]))
+        assert a == a_vec[i]
+        assert MDP.reward_price(float(price[i]), a) == parts_vec[0][i]
+        assert MDP.reward_anxiety(float(socx[i]), float(soc[i]), bool(inside[i])) == parts_vec[1][i]
+        assert MDP.reward_departure(0.9, MDP.next_soc(float(soc[i]), a)) == parts_vec[2][i]
+    t = lambda x: torch.tensor(x, dtype=torch.float64)  # noqa: E731
+    a_t = MDP.project(t(act), t(soc))
+    assert torch.equal(a_t, t(a_vec))
+    assert torch.equal(MDP.reward_price(t(price), a_t), t(parts_vec[0]))
+    assert torch.equal(MDP.reward_anxiety(t(socx) * t(inside), t(soc)),
+                       t(MDP.reward_anxiety(socx * inside, soc)))
+    assert torch.equal(MDP.next_soc(t(soc), a_t), t(MDP.next_soc(soc, a_vec)))
+
+
+def test_clip_keeps_the_number_type():
+    assert isinstance(clip(0.5, 0.0, 0.2), float)
+    assert isinstance(clip(np.array([0.5]), 0.0, 0.2), np.ndarray)
+    assert isinstance(clip(torch.tensor([0.5]), 0.0, 0.2), torch.Tensor)
+
+
+def test_observation_layout_offsets_and_dimension():
+    lay = ObservationLayout(history_h=23)
+    assert (lay.price_now, lay.hours_left, lay.hours_to_anxious, lay.soc, lay.soc_anxiety, lay.soc_departure) == (
+        23, 24, 25, 26, 27, 28)
+    assert lay.dim == 29 and lay.forecast_start == 29
+    assert ObservationLayout(history_h=5, hour_of_day=True, forecast_h=4).dim == 5 + 8 + 4
+    assert ObservationLayout(history_h=5, forecast_h=4).forecast_start == 11
+    assert lay.hours_feature(6) == 0.25
+    cfg = Config()
+    cfg.observation.hour_of_day = True
+    assert ObservationLayout.from_config(cfg).dim == 31
+    assert math.isclose(ObservationLayout.from_config(cfg).time_scale_h, 24.0)
