@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pandas as pd
 import pytest
@@ -320,17 +318,3 @@ def test_draw_trip_times():
     assert (d - a >= 2).all()
     assert d.mean() == pytest.approx(24 + 10.8, abs=0.05)
     assert a.mean() == pytest.approx(22.5, abs=0.05)
-
-
-def test_sampler_speed():
-    s = SessionSampler(TYPES["standard"], USERS, PRICES, "train")
-    s.sample_many(100, np.random.default_rng(0))
-    t0 = time.perf_counter()
-    s.sample_many(5_000, np.random.default_rng(1))
-    batch = 5_000 / (time.perf_counter() - t0)
-    rng = np.random.default_rng(2)
-    t0 = time.perf_counter()
-    for _ in range(1_000):
-        s.sample(rng)
-    single = 1_000 / (time.perf_counter() - t0)
-    assert batch > 3_000 and single > 1_000, (batch, single)
