@@ -154,6 +154,7 @@ def test_local_mode_ignores_global_weights_federated_loads_them(tmp_path):
 
 
 # ----------------------------------------------------------------------------- end to end (simulation)
+@pytest.mark.slow
 def test_federated_run_with_a_failing_client_then_resume(tmp_path, monkeypatch):
     from fedcharge.federation.runtime import train
 
@@ -202,6 +203,7 @@ def test_federated_run_with_a_failing_client_then_resume(tmp_path, monkeypatch):
     assert task.latest_state(out / "state", 1, 99)[1] == 3
 
 
+@pytest.mark.slow
 def test_all_clients_failing_stops_with_a_clear_error(tmp_path):
     """Centralised mode (one agent on pooled data): its only client fails in round 2."""
     from fedcharge.federation.runtime import train

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 
+import pytest
 from typer.testing import CliRunner
 
 from fedcharge.cli import app
@@ -31,6 +32,7 @@ def _run_dir(tmp_path, with_metrics: bool):
     return run, cfg
 
 
+@pytest.mark.slow
 def test_report_computes_missing_parts_and_embeds_images(tmp_path):
     run, cfg = _run_dir(tmp_path, with_metrics=True)
     path = build_report(run, cfg)
