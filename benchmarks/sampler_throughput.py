@@ -5,8 +5,8 @@
 Two figures for one user type on the training split of the config's price series (the offline
 price model by default): sessions/s of one ``sample_many(batch)`` call (the vectorised draw), and
 sessions/s of ``single`` successive ``sample()`` calls (one session at a time, as an environment's
-``reset`` draws them). A warm-up draw of 100 sessions comes first. Reference figures on a 2-core
-machine: about 3,000 sessions/s or more batched, 1,000 or more one at a time.
+``reset`` draws them). A warm-up draw of 100 sessions comes first. Measured figures:
+docs/results.md §15.
 """
 
 from __future__ import annotations
@@ -48,8 +48,8 @@ def main() -> None:
     cfg = load_config(args.config)
     batched, one = measure(cfg, args.user_type, args.batch, args.single)
     print(f"session sampler, user type {args.user_type!r}, training split, {cfg.prices.source} prices")
-    print(f"  sample_many({args.batch}):     {batched:12,.0f} sessions/s")
-    print(f"  sample() x {args.single}:       {one:12,.0f} sessions/s")
+    print(f"  {f'sample_many({args.batch})':<22}{batched:12,.0f} sessions/s")
+    print(f"  {f'sample() x {args.single}':<22}{one:12,.0f} sessions/s")
 
 
 if __name__ == "__main__":
