@@ -10,16 +10,15 @@ from __future__ import annotations
 from rich.console import Console
 
 from fedcharge.config import Config
+from fedcharge.evaluation.controllers import make_reference_controller
+from fedcharge.evaluation.week import print_week, simulate_week
+from fedcharge.prices import load_prices
 
 DEMO_CONTROLLERS = ("uncontrolled", "threshold", "mpc")
 
 
 def run_demo(cfg: Config, controller: str = "threshold", seed: int = 0, console: Console | None = None):
     """Simulate the week with ``controller`` (+ uncontrolled and optimal); print and return the result."""
-    from fedcharge.evaluation.controllers import make_reference_controller
-    from fedcharge.evaluation.week import print_week, simulate_week
-    from fedcharge.prices import load_prices
-
     if controller not in DEMO_CONTROLLERS:
         raise ValueError(f"demo controller must be one of {', '.join(DEMO_CONTROLLERS)}, got {controller!r}")
     console = console or Console()

@@ -19,6 +19,7 @@ import numpy as np
 
 from fedcharge.config import Config
 from fedcharge.session import Session
+from fedcharge.users import SessionSampler
 
 SESSIONS_FILE = "eval_sessions.json"
 FORMAT_VERSION = 1
@@ -44,8 +45,6 @@ def draw_sessions(
     ``cfg.users.types`` (so a type's sessions do not depend on which others are drawn);
     ``stream`` keeps other draws from the same seed apart.
     """
-    from fedcharge.users import SessionSampler
-
     out: dict[str, list[Session]] = {}
     index = {t.name: i for i, t in enumerate(cfg.users.types)}
     for name in run_user_types(cfg):

@@ -13,7 +13,12 @@ import math
 import os
 from pathlib import Path
 
-import numpy as np
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no screen
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 PARTS = (("reward", "reward", "tab:blue"), ("reward_price", "price part", "tab:green"),
          ("reward_anxiety", "anxiety part", "tab:red"))
@@ -58,12 +63,6 @@ def _smooth(y: np.ndarray, w: int) -> np.ndarray:
 def plot_training_curves(run_dir: str | os.PathLike[str], out: str | os.PathLike[str] | None = None,
                          window: int | None = None) -> Path:
     """Write the Fig. 5 PNG (default ``run_dir/training.png``) and return its path."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import MaxNLocator
-
     data = read_training_metrics(run_dir)
     n = len(data)
     ncols = 2

@@ -14,6 +14,12 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from fedcharge.prices.caiso import list_regions, load_caiso_series
+from fedcharge.prices.data import PriceData
+from fedcharge.prices.errors import PriceDataError
+from fedcharge.prices.fetch import OASIS_BASE_URL, fetch_oasis_lmp, write_series_csv
+from fedcharge.prices.model import PriceModel, price_stats
+
 app = typer.Typer(help="CAISO prices: fetch, fit the offline price model.", no_args_is_help=True)
 console = Console()
 err_console = Console(stderr=True)
@@ -27,9 +33,6 @@ def _fail(msg: str) -> None:
 
 
 def _load(file: Path, region: str, fill_gaps: int):
-    from fedcharge.prices.caiso import load_caiso_series
-    from fedcharge.prices.errors import PriceDataError
-
     try:
         return load_caiso_series(file, region, fill_gaps_max_h=fill_gaps)
     except (PriceDataError, ValueError, OSError) as exc:
@@ -48,8 +51,6 @@ def fetch(
     pause_s: float = typer.Option(5.0, help="seconds between live requests (OASIS throttles)"),
 ) -> None:
     """Download hourly CAISO LMPs from OASIS for a node and date range (cached)."""
-    from fedcharge.prices.errors import PriceDataError
-    from fedcharge.prices.fetch import OASIS_BASE_URL, fetch_oasis_lmp, write_series_csv
 
     try:
         s = fetch_oasis_lmp(node, start, end, market=market, cache_dir=cache_dir,
@@ -88,8 +89,6 @@ def fit(
     fill_gaps: int = typer.Option(0, help="fill gaps up to this many hours by linear interpolation (reported)"),
 ) -> None:
     """Fit the price model to a file and print fitted statistics against the data."""
-    from fedcharge.prices.errors import PriceDataError
-    from fedcharge.prices.model import PriceModel, price_stats
 
     s = _load(file, region, fill_gaps)
     try:
@@ -123,9 +122,6 @@ def show(
     fill_gaps: int = typer.Option(0, help="fill gaps up to this many hours by linear interpolation (reported)"),
 ) -> None:
     """Summary of a price file: hours, range, statistics, train/eval split counts, regions."""
-    from fedcharge.prices.caiso import list_regions
-    from fedcharge.prices.data import PriceData
-    from fedcharge.prices.model import price_stats
 
     s = _load(file, region, fill_gaps)
     pdata = PriceData(series=s, region=region, train_last_day_of_month=train_last_day)

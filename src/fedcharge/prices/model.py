@@ -45,9 +45,16 @@ from typing import Optional
 import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-from scipy.signal import lfilter
 
 from fedcharge.prices.errors import PriceDataError
+
+
+def lfilter(b: list[float], a: np.ndarray | list[float], x: np.ndarray, axis: int = -1) -> np.ndarray:
+    """scipy.signal.lfilter (an AR recursion); imported here on first use: scipy.signal takes ~0.7 s
+    to import, which every ``fedcharge`` command would otherwise pay at start-up."""
+    from scipy.signal import lfilter as _lfilter  # local: scipy.signal is slow to import (see above)
+
+    return np.asarray(_lfilter(b, a, x, axis=axis))
 
 DEFAULT_PARAMS_RESOURCE = "price_model_dlap_pgae_2017.json"
 _HOUR = pd.Timedelta(hours=1)
