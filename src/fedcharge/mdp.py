@@ -27,32 +27,33 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple, TypeVar
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from fedcharge.config import Config
 
-X = TypeVar("X")  # float, numpy array or torch tensor
+#: a python float, a numpy array or a torch tensor: every formula below takes any of them
+X = Any
 
 
 # --------------------------------------------------------------------------- elementwise ops
 def clip(x: X, low: Any, high: Any) -> X:
     """min(max(x, low), high) for a float, a numpy array or a torch tensor (bounds scalars or alike)."""
     if isinstance(x, float):
-        return min(max(x, low), high)  # type: ignore[return-value]
+        return min(max(x, low), high)
     if isinstance(x, np.ndarray):
-        return np.minimum(np.maximum(x, low), high)  # type: ignore[return-value]
-    return x.clamp(low, high)  # type: ignore[attr-defined]
+        return np.minimum(np.maximum(x, low), high)
+    return x.clamp(low, high)
 
 
 def relu(x: X) -> X:
     """max(x, 0) for a float, a numpy array or a torch tensor."""
     if isinstance(x, float):
-        return max(x, 0.0)  # type: ignore[return-value]
+        return max(x, 0.0)
     if isinstance(x, np.ndarray):
-        return np.maximum(x, 0.0)  # type: ignore[return-value]
-    return x.clamp(min=0.0)  # type: ignore[attr-defined]
+        return np.maximum(x, 0.0)
+    return x.clamp(min=0.0)
 
 
 def _where(cond: Any, x: Any, other: float) -> Any:
@@ -81,7 +82,7 @@ def anxiety_soc(k: Any, rate: Any, scale: Any) -> Any:
 
 def cost_usd(price_usd_per_mwh: X, energy_kwh: Any) -> X:
     """What an hour's energy costs (USD; < 0: earned by discharging): psi_t * E / 1000."""
-    return price_usd_per_mwh * energy_kwh / 1000.0  # type: ignore[operator, no-any-return]
+    return price_usd_per_mwh * energy_kwh / 1000.0
 
 
 # --------------------------------------------------------------------------- the step
@@ -138,7 +139,7 @@ class ChargingMDP:
     def battery_bounds(self, soc: X) -> tuple[X, X]:
         """(least, largest) action the battery can take at SoC ``soc``: SoC' stays in [0, 1]."""
         inv = self.inverse_efficiency
-        return -soc * inv, (1.0 - soc) * inv  # type: ignore[operator, return-value]
+        return -soc * inv, (1.0 - soc) * inv
 
     def project(self, action: X, soc: Any, bounds: tuple[Any, Any] | None = None) -> X:
         """The applied action: ``action`` onto [a_min, a_max], then onto what the battery can take
@@ -148,21 +149,21 @@ class ChargingMDP:
 
     def next_soc(self, soc: Any, action: X) -> X:
         """SoC_{t+1} = clip(SoC_t + eta * a_t, 0, 1) for an applied (projected) action."""
-        return clip(action * self.efficiency + soc, 0.0, 1.0)  # type: ignore[operator]
+        return clip(action * self.efficiency + soc, 0.0, 1.0)
 
     def energy_kwh(self, action: X) -> X:
         """Energy into the battery in one hour (kWh; < 0: discharged) of an applied action."""
-        return action * self.capacity_kwh  # type: ignore[operator, no-any-return]
+        return action * self.capacity_kwh
 
     # ------------------------------------------------------------------ reward
     def price_coefficient(self, price_usd_per_mwh: X) -> X:
         """-sigma_p * psi_t * price_scale: the price part of the reward per unit of action
         (the price reward is linear in the action; the LP minimises minus this)."""
-        return -self.sigma_p * (price_usd_per_mwh * self.price_scale)  # type: ignore[operator, no-any-return]
+        return -self.sigma_p * (price_usd_per_mwh * self.price_scale)
 
     def reward_price(self, price_usd_per_mwh: Any, action: X) -> X:
         """r_price = -sigma_p * (psi_t * price_scale) * a_t."""
-        return self.price_coefficient(price_usd_per_mwh) * action  # type: ignore[no-any-return]
+        return self.price_coefficient(price_usd_per_mwh) * action
 
     def reward_anxiety(self, soc_anxiety: Any, soc: Any, inside: Any = None) -> Any:
         """r_anxiety = -sigma_x * max(SoC_x(t) - SoC_t, 0) where ``inside`` (t >= t_x), else 0.
@@ -250,4 +251,4 @@ class ObservationLayout:
 
     def hours_feature(self, hours: X) -> X:
         """An hour count as observed: hours / time_scale_h."""
-        return hours / self.time_scale_h  # type: ignore[operator, no-any-return]
+        return hours / self.time_scale_h

@@ -76,7 +76,7 @@ __all__ = [
 ]
 
 
-def _round_h(x: np.ndarray) -> np.ndarray:
+def _round_h(x: np.ndarray | float) -> np.ndarray:
     """Nearest whole hour, halves up (9.5 -> 10), as int64."""
     return np.floor(np.asarray(x, dtype=np.float64) + 0.5).astype(np.int64)
 

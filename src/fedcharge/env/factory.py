@@ -7,10 +7,10 @@ from typing import Any
 from fedcharge.config import Config
 from fedcharge.env.ev_env import EVChargingEnv
 from fedcharge.prices import PriceData, load_prices
-from fedcharge.users import MixtureSampler, SessionSampler
+from fedcharge.users import MixtureSampler, SessionSampler, Split
 
 
-def make_sampler(cfg: Config, user_type: str | None = None, split: str = "train") -> SessionSampler | MixtureSampler:
+def make_sampler(cfg: Config, user_type: str | None = None, split: Split = "train") -> SessionSampler | MixtureSampler:
     """Session sampler of one user type (``None``: all types of the config pooled) on ``split`` days.
 
     Training sessions are drawn on ``prices.train_synthetic_days`` synthetic days of the
@@ -27,7 +27,7 @@ def make_sampler(cfg: Config, user_type: str | None = None, split: str = "train"
     )
 
 
-def make_env(config: Config | None = None, user_type: str | None = None, split: str = "train",
+def make_env(config: Config | None = None, user_type: str | None = None, split: Split = "train",
              **env_kwargs: Any) -> EVChargingEnv:
     """An EVChargingEnv whose sessions come from ``user_type`` (None: pooled) on ``split`` days.
 

@@ -58,7 +58,7 @@ import numpy as np
 import pandas as pd
 
 from fedcharge.config import Config
-from fedcharge.evaluation.lp import SessionLP
+from fedcharge.evaluation.lp import LPSolution, SessionLP
 from fedcharge.mdp import ChargingMDP
 from fedcharge.prices.data import PriceData
 from fedcharge.prices.model import PriceModel
@@ -196,8 +196,8 @@ class ModelForecaster:
         self.model = model
         self.persistence_weight = float(persistence_weight)
         self._tz = model.timezone
-        self._key = None
-        self._index = None
+        self._key: tuple[str, int, int, int] | None = None
+        self._index: pd.DatetimeIndex | None = None
 
     def _hours(self, session: Session) -> pd.DatetimeIndex:
         key = (session.start_time, session.arrival_h, session.departure_h, session.history_h)
@@ -321,7 +321,7 @@ class OptimalController(_Base):
     def __init__(self, config: Config) -> None:
         super().__init__(config)
         self.lp = SessionLP(config)
-        self.plan = None
+        self.plan: LPSolution | None = None
         self.solve_time_s = 0.0
         self.solves = 0
 
@@ -331,6 +331,8 @@ class OptimalController(_Base):
         self.solves += 1
 
     def act(self, obs: np.ndarray, ctx: StepContext) -> float:
+        if self.plan is None:
+            raise RuntimeError("call begin(session) before act()")
         return float(self.plan.actions[ctx.k])
 
 
@@ -349,7 +351,7 @@ class PolicyController:
         self.name = name
         self._policies = policy if isinstance(policy, Mapping) else None
         self._single = None if isinstance(policy, Mapping) else policy
-        self._current = self._single
+        self._current: Any = self._single
 
     def policy_for(self, user_type: str) -> Any:
         if self._policies is None:

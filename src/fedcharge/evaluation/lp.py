@@ -46,7 +46,6 @@ try:  # pragma: no cover - the import itself
 
     _HAVE_HIGHSPY = True
 except ImportError:  # pragma: no cover
-    highspy = None
     _HAVE_HIGHSPY = False
 
 
@@ -272,6 +271,7 @@ class SessionLP:
 
     def _solve_highspy(self, c, lo, hi, rows, cols, vals, rlo, rhi) -> tuple[np.ndarray, float]:
         h = self._h
+        assert h is not None, "the highspy backend has a Highs object"
         n, nr = c.size, rlo.size
         order = np.lexsort((rows, cols))
         rows, cols, vals = rows[order], cols[order], vals[order]

@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from fedcharge.config import Config
+from fedcharge.prices.data import PriceData
 from fedcharge.session import Session
-from fedcharge.users import SessionSampler
+from fedcharge.users import SessionSampler, Split
 
 SESSIONS_FILE = "eval_sessions.json"
 FORMAT_VERSION = 1
@@ -36,7 +37,7 @@ def run_user_types(cfg: Config) -> list[str]:
 
 
 def draw_sessions(
-    cfg: Config, prices, split: str, per_type: int, seed: int, stream: int = 0
+    cfg: Config, prices: PriceData, split: Split, per_type: int, seed: int, stream: int = 0
 ) -> dict[str, list[Session]]:
     """Fresh seeded draw on ``split`` days: user type name -> ``per_type`` sessions, for every
     type of :func:`run_user_types`.

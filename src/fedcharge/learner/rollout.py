@@ -56,8 +56,10 @@ def run_episodes(
     Returns per-episode sums of the reward and of ``info``'s parts ``reward_price``,
     ``reward_anxiety``, ``reward_departure``.
     """
-    low = np.asarray(env.action_space.low, dtype=np.float32).reshape(-1)
-    high = np.asarray(env.action_space.high, dtype=np.float32).reshape(-1)
+    box = env.action_space
+    assert isinstance(box, gym.spaces.Box), f"a continuous (Box) action space is needed, got {box}"
+    low = np.asarray(box.low, dtype=np.float32).reshape(-1)
+    high = np.asarray(box.high, dtype=np.float32).reshape(-1)
     out: list[EpisodeStats] = []
     for _ in range(int(num_episodes)):
         seed = int(rng.integers(0, 2**31 - 1))

@@ -386,7 +386,7 @@ def load_caiso_series(path: str | Path, region: str = "DLAP_PGAE-APND", *, tz: s
     path = _check_file(Path(path))
     if _is_oasis(path):
         df = _read_oasis_frame(path)
-        node = region
+        node: str | None = region
         node_col = "NODE" if "NODE" in df.columns else ("NODE_ID" if "NODE_ID" in df.columns else None)
         if node_col is not None and region:
             nodes = df[node_col].dropna().astype(str).unique().tolist()
