@@ -3,7 +3,7 @@
     python benchmarks/env_throughput.py [--seconds 2] [--sizes 1 1000 100000]
 
 Prints EV-steps/s for each and the ratio to the single env measured in the same run.
-Run pinned to one core for the issue's target (>= 1e7 EV-steps/s at 100,000 EVs):
+Run pinned to one core for the target (>= 1e7 EV-steps/s at 100,000 EVs):
     taskset -c 0 python benchmarks/env_throughput.py
 Sessions come from the config's sampler (offline price model by default, all user types);
 ``--config configs/quality.yaml`` measures that state (a 12-h model forecast, computed once per

@@ -1,13 +1,13 @@
 """Quality benchmark: train on the real CAISO 2017 file, federated and local-only,
 evaluate both on the fixed evaluation sessions, print the share of optimal savings per user type.
 
-    /work/venv/bin/python benchmarks/quality.py                       # paper AND quality configs
-    /work/venv/bin/python benchmarks/quality.py --config configs/paper.yaml     # paper only, 250 rounds
-    /work/venv/bin/python benchmarks/quality.py --config configs/quality.yaml   # the tuned set-up only (~27 min, 2 cores)
-    /work/venv/bin/python benchmarks/quality.py --config configs/paper.yaml --rounds 20   # a dry run
-    /work/venv/bin/python benchmarks/quality.py --set sac.updates_per_step=4 --set federation.episodes_per_round=2
-    /work/venv/bin/python benchmarks/quality.py --skip-train --out DIR   # re-evaluate existing runs
-    /work/venv/bin/python benchmarks/quality.py --skip-train --out DIR --config configs/quality.yaml --train-days 200
+    python benchmarks/quality.py                       # paper AND quality configs
+    python benchmarks/quality.py --config configs/paper.yaml     # paper only, 250 rounds
+    python benchmarks/quality.py --config configs/quality.yaml   # the tuned set-up only (~27 min, 2 cores)
+    python benchmarks/quality.py --config configs/paper.yaml --rounds 20   # a dry run
+    python benchmarks/quality.py --set sac.updates_per_step=4 --set federation.episodes_per_round=2
+    python benchmarks/quality.py --skip-train --out DIR   # re-evaluate existing runs
+    python benchmarks/quality.py --skip-train --out DIR --config configs/quality.yaml --train-days 200
                                                 # + the policy on training-day sessions (memorisation check)
 
 Targets: share >= 0.80 for every user type (goal 0.90), and federated >= local-only on

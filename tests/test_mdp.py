@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from fedcharge.config import Config
-from fedcharge.mdp import ChargingMDP, ObservationLayout, RewardParts, anxiety_rate_scale, anxiety_soc, clip, cost_usd
+from fedcharge.mdp import (REWARD_PARTS, ChargingMDP, ObservationLayout, RewardParts, anxiety_rate_scale, anxiety_soc,
+                           clip, cost_usd)
 from synthetic import paper_anxiety_soc
 
 MDP = ChargingMDP.from_config(Config())  # a in [-0.2, 0.2], eta 0.98, sigma 8 / 15 / 35, 0.1 ¢/kWh per $/MWh
@@ -47,6 +48,28 @@ def test_reward_parts_by_hand():
     assert RewardParts(-4.0, -1.5, -3.5).total == pytest.approx(-9.0)
     assert MDP.energy_kwh(0.1) == pytest.approx(6.0)
     assert cost_usd(50.0, 6.0) == pytest.approx(0.3)
+
+
+def test_the_whole_step_in_the_order_of_the_equations():
+    # SoC 0.9, asking 0.2 at 50 $/MWh on the last step, SoC_x 0.95 inside, SoC_d 0.99:
+    # projected to 0.1 / 0.98, SoC' = 1.0, price -8 * 5 * 0.1 / 0.98, anxiety -15 * 0.05, departure 0
+    a, soc_next, parts = MDP.step(0.2, 0.9, 50.0, 0.95, 0.99, inside=True, last=True)
+    assert a == pytest.approx(0.1 / 0.98) and soc_next == pytest.approx(1.0)
+    assert parts == pytest.approx((-4.0 / 0.98, -0.75, 0.0))
+    assert parts.total == pytest.approx(-4.0 / 0.98 - 0.75)
+    # not the last step: no departure part even if SoC_d is missed
+    assert MDP.step(-0.2, 0.5, 50.0, 0.0, 0.99, inside=False, last=False).reward == (pytest.approx(8.0), 0.0, 0.0)
+    assert MDP.step(0.0, 0.5, 50.0, 0.0, 0.9, last=True).reward.departure == pytest.approx(-14.0)
+    assert REWARD_PARTS == ("reward_price", "reward_anxiety", "reward_departure")
+    assert parts.named() == {"reward_price": parts.price, "reward_anxiety": parts.anxiety, "reward_departure": 0.0}
+    # the arrays and the torch 0/1 mask give the same step
+    vec = MDP.step(np.array([0.2, 0.0]), np.array([0.9, 0.5]), np.array([50.0, 50.0]), np.array([0.95, 0.0]),
+                   np.array([0.99, 0.9]), inside=np.array([True, False]), last=np.array([True, True]))
+    assert vec.reward.departure[1] == pytest.approx(-14.0) and vec.reward.anxiety[0] == pytest.approx(-0.75)
+    ten = MDP.step(torch.tensor([0.2, 0.0], dtype=torch.float64), torch.tensor([0.9, 0.5], dtype=torch.float64),
+                   torch.tensor([50.0, 50.0], dtype=torch.float64), torch.tensor([0.95, 0.0], dtype=torch.float64),
+                   torch.tensor([0.99, 0.9], dtype=torch.float64), last=torch.tensor([1.0, 1.0], dtype=torch.float64))
+    assert torch.equal(ten.reward.total, torch.from_numpy(vec.reward.total))
 
 
 def test_anxiety_curve_is_paper_eq3():

@@ -56,13 +56,6 @@ def relu(x: X) -> X:
     return x.clamp(min=0.0)
 
 
-def _where(cond: Any, x: Any, other: float) -> Any:
-    """x where cond else ``other``: a python conditional for a bool, np.where for arrays."""
-    if isinstance(cond, (bool, np.bool_)):
-        return x if cond else other
-    return np.where(cond, x, other)
-
-
 # --------------------------------------------------------------------------- anxiety curve
 def anxiety_rate_scale(soc_departure: Any, d2: Any, duration_h: Any) -> tuple[Any, Any]:
     """(rate, scale) = (-d_2 / T, d_1 / expm1(-d_2)) of a session (floats) or of many (arrays):
@@ -85,9 +78,23 @@ def cost_usd(price_usd_per_mwh: X, energy_kwh: Any) -> X:
     return price_usd_per_mwh * energy_kwh / 1000.0
 
 
+def _gate(mask: Any, x: Any) -> Any:
+    """x where ``mask`` else 0: a python conditional for a bool, np.where for a numpy mask, a product
+    for a torch 0/1 mask."""
+    if isinstance(mask, (bool, np.bool_)):
+        return x if mask else 0.0
+    if isinstance(mask, np.ndarray):
+        return np.where(mask, x, 0.0)
+    return x * mask
+
+
 # --------------------------------------------------------------------------- the step
 class RewardParts(NamedTuple):
-    """The reward of one step in its three parts (floats, or arrays of one value per EV)."""
+    """The reward of one step in its parts (floats, or arrays / tensors of one value per EV).
+
+    A new reward term is a field here and its formula in :meth:`ChargingMDP.step`: every form of
+    the model (both envs, the post-decision critic, the LP's replay, the recorded metrics) picks it up.
+    """
 
     price: Any
     anxiety: Any
@@ -95,8 +102,27 @@ class RewardParts(NamedTuple):
 
     @property
     def total(self) -> Any:
-        """r_t = r_price + r_anxiety + r_depart."""
-        return self.price + self.anxiety + self.departure
+        """r_t, the sum of the parts."""
+        total = self[0]
+        for part in self[1:]:
+            total = total + part
+        return total
+
+    def named(self) -> dict[str, Any]:
+        """The parts under their metric names (:data:`REWARD_PARTS`): ``{"reward_price": ..., ...}``."""
+        return {f"reward_{k}": v for k, v in zip(self._fields, self)}
+
+
+#: metric names of the reward's parts, as in the env's ``info`` and the run's metrics
+REWARD_PARTS: tuple[str, ...] = tuple(f"reward_{k}" for k in RewardParts._fields)
+
+
+class Step(NamedTuple):
+    """One step of the MDP: the applied action, SoC_{t+1} and the reward's parts."""
+
+    action: Any
+    soc_next: Any
+    reward: RewardParts
 
 
 @dataclass(frozen=True)
@@ -170,11 +196,32 @@ class ChargingMDP:
 
         ``inside`` None: no gate (the caller's SoC_x is already 0 before t_x, as in the state)."""
         penalty = -self.sigma_x * relu(soc_anxiety - soc)
-        return penalty if inside is None else _where(inside, penalty, 0.0)
+        return penalty if inside is None else _gate(inside, penalty)
 
     def reward_departure(self, soc_departure: Any, soc_final: Any) -> Any:
         """r_depart = -sigma_d * max(SoC_d - SoC_{t_d}, 0) (only the step that ends at t_d has it)."""
         return -self.sigma_d * relu(soc_departure - soc_final)
+
+    # ------------------------------------------------------------------ the whole step
+    def step(self, action: X, soc: X, price_usd_per_mwh: X, soc_anxiety: X, soc_departure: X, *,
+             inside: Any = None, last: Any = False, bounds: tuple[Any, Any] | None = None) -> Step:
+        """One step at hour t, in the order of the MDP's equations.
+
+        Args:
+            action: a_t as requested (projected here).
+            soc: SoC_t; price_usd_per_mwh: psi_t; soc_anxiety: SoC_x(t); soc_departure: SoC_d.
+            inside: t >= t_x (None: no gate, SoC_x is already 0 before t_x).
+            last: the step ends at departure (t + 1 = t_d): the departure part applies.
+            bounds: :meth:`battery_bounds` of ``soc`` if already computed.
+        """
+        a = self.project(action, soc, bounds)
+        soc_next = self.next_soc(soc, a)
+        reward = RewardParts(
+            price=self.reward_price(price_usd_per_mwh, a),
+            anxiety=self.reward_anxiety(soc_anxiety, soc, inside),
+            departure=_gate(last, self.reward_departure(soc_departure, soc_next)),
+        )
+        return Step(a, soc_next, reward)
 
 
 # --------------------------------------------------------------------------- observation

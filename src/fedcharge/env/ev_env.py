@@ -239,25 +239,20 @@ class EVChargingEnv(gym.Env):
         requested = self._validate_action(action)
         soc = self._soc
 
-        a = mdp.project(requested, soc)
         price_usd_per_mwh = float(s.prices_usd_per_mwh[self._p0 + n + k])  # psi_t
-        reward_price = mdp.reward_price(price_usd_per_mwh, a)
-        reward_anxiety = mdp.reward_anxiety(self._anxiety_soc(k), soc, inside=s.arrival_h + k >= s.anxious_h)
-        soc_next = mdp.next_soc(soc, a)
+        terminated = k + 1 == s.duration_h
+        a, soc_next, parts = mdp.step(requested, soc, price_usd_per_mwh, self._anxiety_soc(k), s.soc_departure,
+                                      inside=s.arrival_h + k >= s.anxious_h, last=terminated)
+        reward = parts.total
         self._k = k = k + 1
         self._soc = soc_next
-        terminated = k == s.duration_h
-        reward_departure = mdp.reward_departure(s.soc_departure, soc_next) if terminated else 0.0
-        reward = reward_price + reward_anxiety + reward_departure
 
         if not terminated:
             self._obs[: n + 1] = self._price_window(k)
         self._write_time_features()
         energy_kwh = mdp.energy_kwh(a)
         info = {
-            "reward_price": reward_price,
-            "reward_anxiety": reward_anxiety,
-            "reward_departure": reward_departure,
+            **parts.named(),
             "soc": soc_next,
             "soc_before": soc,
             "action_requested": requested,

@@ -19,7 +19,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from fedcharge.config import Config
 from fedcharge.env.ev_env import normalised_price_profile, session_model_forecast
-from fedcharge.mdp import ChargingMDP, ObservationLayout, RewardParts, anxiety_rate_scale, anxiety_soc, cost_usd
+from fedcharge.mdp import ChargingMDP, ObservationLayout, anxiety_rate_scale, anxiety_soc, cost_usd
 from fedcharge.prices.model import PriceModel
 from fedcharge.session import Session
 
@@ -244,20 +244,15 @@ class VecEVChargingEnv(VectorEnv):
             raise ValueError(f"actions must be finite; EV {bad} got {a_req[bad]}")
         n, soc, k, mdp, lay = self.history_h, self._soc, self._k, self.mdp, self.layout
 
-        a = mdp.project(a_req, soc)
         price = self._prices_flat.take(self._ptr)
-        reward_price = mdp.reward_price(price, a)
-        reward_anxiety = mdp.reward_anxiety(self._anxiety_soc(), soc, inside=k >= self._tx)
-        soc_next = mdp.next_soc(soc, a)
+        terminated = k + 1 == self._T
+        a, soc_next, parts = mdp.step(a_req, soc, price, self._anxiety_soc(), self._socd, inside=k >= self._tx,
+                                      last=terminated)
+        reward = parts.total
         soc[:] = soc_next  # in place: soc_next is handed out in info, autoreset must not touch it
         k += 1
         self._ptr += 1
-        terminated = k == self._T
         done_rows = np.flatnonzero(terminated)
-        reward_departure = np.zeros(self.num_envs)
-        if done_rows.size:
-            reward_departure[done_rows] = mdp.reward_departure(self._socd[done_rows], soc_next[done_rows])
-        reward = RewardParts(reward_price, reward_anxiety, reward_departure).total
 
         # observation: shift the price window by one hour (one flat memmove), then the tail
         obs = self._obs
@@ -282,9 +277,7 @@ class VecEVChargingEnv(VectorEnv):
 
         energy_kwh = mdp.energy_kwh(a)
         info: dict[str, Any] = {
-            "reward_price": reward_price,
-            "reward_anxiety": reward_anxiety,
-            "reward_departure": reward_departure,
+            **parts.named(),
             "soc": soc_next,
             "action_applied": a,
             "action_projected": a != a_req,

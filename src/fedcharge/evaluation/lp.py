@@ -258,15 +258,14 @@ class SessionLP:
         s = np.empty(m + 1)
         s[0] = soc
         applied = np.empty(m)
-        rp = rx = 0.0
+        rp = rx = rd = 0.0
         for j in range(m):
-            sj = float(s[j])
-            aj = mdp.project(float(a[j]), sj)
-            applied[j] = aj
-            rp += mdp.reward_price(float(prices[j]), aj)
-            rx += mdp.reward_anxiety(float(socx[j]), sj, inside=bool(inside[j]))
-            s[j + 1] = mdp.next_soc(sj, aj)
-        rd = mdp.reward_departure(float(session.soc_departure), float(s[m]))
+            step = mdp.step(float(a[j]), float(s[j]), float(prices[j]), float(socx[j]), float(session.soc_departure),
+                            inside=bool(inside[j]), last=j == m - 1)
+            applied[j], s[j + 1] = step.action, step.soc_next
+            rp += step.reward.price
+            rx += step.reward.anxiety
+            rd += step.reward.departure
         return LPSolution(applied, s, float(objective), rp, rx, rd, solve_time_s)
 
     def _solve_highspy(self, c, lo, hi, rows, cols, vals, rlo, rhi) -> tuple[np.ndarray, float]:

@@ -89,23 +89,15 @@ class PostDecisionModel:
         price_usd_per_mwh = col(lay.price_now) * self.price_std_usd_per_mwh + self.price_mean_usd_per_mwh
         last = ((col(lay.hours_left) * lay.time_scale_h - 1.0).abs() < 1e-3).to(obs.dtype)
         low, high = mdp.battery_bounds(soc)
-        return Prepared(
-            soc=soc,
-            low=low,
-            high=high,
-            price_coef=mdp.price_coefficient(price_usd_per_mwh),
-            anxiety=mdp.reward_anxiety(col(lay.soc_anxiety), soc),  # SoC_x = 0 before t_x in the state
-            soc_departure=col(lay.soc_departure),
-            last=last,
-        )
+        return Prepared(soc=soc, low=low, high=high, price_usd_per_mwh=price_usd_per_mwh,
+                        soc_anxiety=col(lay.soc_anxiety),  # 0 before t_x in the state: no gate needed
+                        soc_departure=col(lay.soc_departure), last=last)
 
     def step(self, prep: "Prepared", action: Tensor) -> tuple[Tensor, Tensor]:
         """action (B, 1) as sent -> reward (B, 1) and SoC_{t+1} (B, 1), projected as the env does."""
-        mdp = self.mdp
-        a = mdp.project(action, prep.soc, bounds=(prep.low, prep.high))
-        soc_next = mdp.next_soc(prep.soc, a)
-        reward = prep.price_coef * a + prep.anxiety + mdp.reward_departure(prep.soc_departure, soc_next) * prep.last
-        return reward, soc_next
+        _, soc_next, parts = self.mdp.step(action, prep.soc, prep.price_usd_per_mwh, prep.soc_anxiety,
+                                           prep.soc_departure, last=prep.last, bounds=(prep.low, prep.high))
+        return parts.total, soc_next
 
     def __call__(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """obs (B, D) raw, action (B, 1) as sent -> reward (B, 1), post-decision obs (B, D), last (B, 1).
@@ -125,7 +117,7 @@ class Prepared(NamedTuple):
     soc: Tensor
     low: Tensor  # least action the battery can take: -SoC / eta
     high: Tensor  # largest action the battery can take: (1 - SoC) / eta
-    price_coef: Tensor  # -sigma_p psi_t price_scale: the price part is price_coef * a
-    anxiety: Tensor  # the anxiety part (action-independent)
+    price_usd_per_mwh: Tensor  # psi_t, de-normalised
+    soc_anxiety: Tensor  # SoC_x(t), 0 before t_x
     soc_departure: Tensor
     last: Tensor  # 1.0 on the step that ends at departure

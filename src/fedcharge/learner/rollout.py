@@ -20,8 +20,8 @@ import gymnasium as gym
 import numpy as np
 
 from fedcharge.learner.sac import SACAgent
+from fedcharge.mdp import REWARD_PARTS
 
-REWARD_PARTS = ("reward_price", "reward_anxiety", "reward_departure")
 
 
 @dataclass
