@@ -519,7 +519,7 @@ def test_synthetic_training_days():
     cfg.prices.model_days = 40
     cfg.prices.train_synthetic_days = 30
     real = load_prices(cfg.prices)
-    env = make_env(cfg, "standard", "train")
+    env = make_env(cfg, "standard", "train", prices=real)
     syn = env.sampler.prices
     assert syn.region.startswith("synthetic")
     assert len(syn.series) == 30 * 24 and syn.is_train.all()
@@ -531,6 +531,8 @@ def test_synthetic_training_days():
     obs, info = env.reset(seed=3)
     start = pd.Timestamp(info["session"].start_time)
     assert syn.series.index[0] <= start <= syn.series.index[-1]
-    assert make_env(cfg, "standard", "eval").sampler.prices is real  # evaluation days are the real ones
+    assert make_env(cfg, "standard", "eval", prices=real).sampler.prices is real  # evaluation days are the real ones
+    other = make_env(cfg, "standard", "eval").sampler.prices  # loaded anew from the config: the same series
+    pd.testing.assert_series_equal(other.series, real.series)
     with pytest.raises(ValueError, match=">= 1"):
         synthetic_training_prices(real, 0, seed=1)

@@ -144,9 +144,7 @@ def test_synthetic_workbook_dst_mapping_and_cache(tmp_path, monkeypatch):
                                    pd.Timestamp("2017-03-12 03:00", tz=TZ)]
     assert day.iloc[2] == 113.0 and day.iloc[-1] == 133.0  # B: 10 + HE + 100
     assert len(list(cache.glob("caiso_workbook_*.pkl"))) == 1
-    # a second read (fresh process memo) comes from the pickle, not from Excel
-    caiso._raw_workbook_cached.cache_clear()
-    caiso._parsed_workbook.cache_clear()
+    # a second read comes from the pickle, not from Excel
     monkeypatch.setattr(pd, "read_excel", lambda *a, **k: (_ for _ in ()).throw(AssertionError("read_excel called")))
     s2 = load_caiso_series(path, "B", cache_dir=cache)
     pd.testing.assert_series_equal(s, s2)

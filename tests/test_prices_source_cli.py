@@ -15,14 +15,16 @@ TZ = "America/Los_Angeles"
 runner = CliRunner()
 
 
-def test_load_prices_model_default_is_memoised():
+def test_load_prices_model_default_is_seeded():
     cfg = PricesConfig()  # source "model", 170 days from 2017-01-01, seed 2017
     d = load_prices(cfg)
     assert isinstance(d, PriceData)
     assert len(d.series) == 170 * 24 - 1  # the DST day has 23 hours
     assert len(d.days("train")) == 119 and len(d.days("eval")) == 51
     assert int(d.is_train.sum()) == 2855 and int((~d.is_train).sum()) == 1224
-    assert load_prices(PricesConfig()) is d  # same values -> same object
+    again = load_prices(PricesConfig())  # same values -> a new object with the same series
+    assert again is not d
+    pd.testing.assert_series_equal(again.series, d.series)
     other = load_prices(PricesConfig(model_seed=1))
     assert other is not d and not np.allclose(other.prices_usd_per_mwh, d.prices_usd_per_mwh)
     expected = default_price_model().generate("2017-01-01", 170, 2017, TZ)
@@ -43,7 +45,8 @@ def test_load_prices_caiso(caiso_xlsx):
     d = load_prices(PricesConfig(source="caiso", path=caiso_xlsx, region="DLAP_SCE-APND"))
     assert d.region == "DLAP_SCE-APND" and len(d.series) == 4079
     assert d.series.mean() == pytest.approx(26.62, abs=0.005)
-    assert load_prices(PricesConfig(source="caiso", path=caiso_xlsx, region="DLAP_SCE-APND")) is d
+    again = load_prices(PricesConfig(source="caiso", path=caiso_xlsx, region="DLAP_SCE-APND"))  # from the cache folder
+    pd.testing.assert_series_equal(again.series, d.series)
     with pytest.raises(PriceDataError, match="prices.region = 'DLAP_XYZ' is not in the file; available: DLAP_PGAE-APND"):
         load_prices(PricesConfig(source="caiso", path=caiso_xlsx, region="DLAP_XYZ"))
 

@@ -10,13 +10,15 @@ from fedcharge.prices import PriceData, load_prices
 from fedcharge.users import MixtureSampler, SessionSampler, Split
 
 
-def make_sampler(cfg: Config, user_type: str | None = None, split: Split = "train") -> SessionSampler | MixtureSampler:
+def make_sampler(cfg: Config, user_type: str | None = None, split: Split = "train",
+                 prices: PriceData | None = None) -> SessionSampler | MixtureSampler:
     """Session sampler of one user type (``None``: all types of the config pooled) on ``split`` days.
 
-    Training sessions are drawn on ``prices.train_synthetic_days`` synthetic days of the
-    training-hours price model when the config asks for them, else on the series' training days.
+    ``prices``: the run's price series (default: loaded from ``cfg.prices``). Training sessions are
+    drawn on ``prices.train_synthetic_days`` synthetic days of the training-hours price model when the
+    config asks for them, else on the series' training days.
     """
-    prices = load_prices(cfg.prices)
+    prices = prices if prices is not None else load_prices(cfg.prices)
     if split == "train" and cfg.prices.train_synthetic_days:
         prices = prices.synthetic_training_prices(cfg.prices.train_synthetic_days, seed=cfg.prices.model_seed + 1)
     n = cfg.prices.history_h
@@ -28,18 +30,21 @@ def make_sampler(cfg: Config, user_type: str | None = None, split: Split = "trai
 
 
 def make_env(config: Config | None = None, user_type: str | None = None, split: Split = "train",
-             **env_kwargs: Any) -> EVChargingEnv:
+             prices: PriceData | None = None, **env_kwargs: Any) -> EVChargingEnv:
     """An EVChargingEnv whose sessions come from ``user_type`` (None: pooled) on ``split`` days.
 
     Observation scaling (and the state's price profile or forecast model) always comes from the
     training hours of the configured price series, also when the training sessions are drawn on
     synthetic days (``prices.train_synthetic_days``), so training and evaluation see one scale.
-    This is the entry point of ``gymnasium.make("fedcharge/EVCharging-v0", ...)``; ``env_kwargs``
-    (e.g. ``render_mode``) go to :class:`EVChargingEnv`.
+    ``prices``: the run's price series (default: loaded from ``cfg.prices``); whoever builds several
+    envs loads it once and passes it. This is the entry point of
+    ``gymnasium.make("fedcharge/EVCharging-v0", ...)``; ``env_kwargs`` (e.g. ``render_mode``) go to
+    :class:`EVChargingEnv`.
     """
     cfg = config if config is not None else Config()
-    sampler = make_sampler(cfg, user_type, split)
-    return EVChargingEnv(cfg, sampler, **{**state_price_inputs(cfg, load_prices(cfg.prices)), **env_kwargs})
+    prices = prices if prices is not None else load_prices(cfg.prices)
+    sampler = make_sampler(cfg, user_type, split, prices)
+    return EVChargingEnv(cfg, sampler, **{**state_price_inputs(cfg, prices), **env_kwargs})
 
 
 def state_price_inputs(cfg: Config, prices: PriceData) -> dict[str, Any]:

@@ -33,7 +33,6 @@ import pickle
 import re
 import warnings
 import zipfile
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -71,8 +70,9 @@ def _check_file(path: Path) -> Path:
     return path
 
 
-@lru_cache(maxsize=8)
 def _raw_workbook_cached(path_str: str, sha: str, cache_dir_str: str) -> pd.DataFrame:
+    """The workbook's raw frame: from its pickled copy in ``cache_dir_str`` (keyed by the file's
+    SHA-256) when there is one, else read with openpyxl and pickled there ("": no cache folder)."""
     cache_file = Path(cache_dir_str) / f"caiso_workbook_v{_CACHE_VERSION}_{sha[:32]}.pkl" if cache_dir_str else None
     if cache_file is not None and cache_file.is_file():
         try:
@@ -200,7 +200,7 @@ def read_caiso_workbook(path: str | Path, *, tz: str = DEFAULT_TZ, cache_dir: Pa
         except Exception as exc:
             raise PriceDataError(f"{path}: cannot read as CSV: {exc}") from exc
         return parse_workbook_frame(raw, source=str(path), tz=tz, row_offset=2)
-    return _parsed_workbook(str(path), _sha256(path), tz, _cache_key(cache_dir)).copy()
+    return _parsed_workbook(str(path), _sha256(path), tz, _cache_key(cache_dir))
 
 
 def _cache_key(cache_dir: Path | None | bool) -> str:
@@ -209,9 +209,8 @@ def _cache_key(cache_dir: Path | None | bool) -> str:
     return str(cache_dir if isinstance(cache_dir, (str, Path)) else cache_dir_default())
 
 
-@lru_cache(maxsize=8)
 def _parsed_workbook(path_str: str, sha: str, tz: str, cache_dir_str: str) -> pd.DataFrame:
-    raw = _raw_workbook_cached(path_str, sha, cache_dir_str).copy()
+    raw = _raw_workbook_cached(path_str, sha, cache_dir_str)
     return parse_workbook_frame(raw, source=path_str, tz=tz)
 
 
