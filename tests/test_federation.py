@@ -1,20 +1,27 @@
 """Federation on Flower: ClientApp/ServerApp glue, modes, faults, privacy, run dir.
 
 Flower runs here use the embedded simulation runtime with tiny budgets (2–3 rounds, batch 8).
+Client failures are real exceptions in a ClientApp (:mod:`faults`, a Flower mod around the
+production train function).
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from faults import failing_client_app
 
+from fedcharge import metrics as M
 from fedcharge.config import Config
 from fedcharge.federation import task
-from fedcharge.federation.checkpoint import load_policy, load_weights, save_weights
+from fedcharge.learner import ConfigMismatchError, SACAgent
+from fedcharge.run import AgentStates, RunDir
+from fedcharge.run.agents import RunResources, agent_seed
 
 WEIGHT_PREFIXES = ("actor.", "critic1.", "critic2.")
 
@@ -39,48 +46,59 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 
 # ----------------------------------------------------------------------------- units
-def test_fail_spec_parsing():
-    assert task.parse_fail_spec("1@2, 0@*") == {(1, 2), (0, None)}
-    assert task.should_fail("1@2", 1, 2) and not task.should_fail("1@2", 1, 3)
-    assert task.should_fail("0@*", 0, 7) and not task.should_fail("0@*", 1, 7)
-    assert task.parse_fail_spec("") == set()
-    with pytest.raises(ValueError, match="AGENT@ROUND"):
-        task.parse_fail_spec("one@two")
-
-
 def test_state_files_rotate_and_pick_latest_before_round(tmp_path):
     cfg = tiny_cfg()
-    agent = task.new_agent(cfg, 1, "standard")
+    agent = RunResources(cfg).new_agent(1, "standard")
+    states = AgentStates(tmp_path)
     for r in (1, 2, 3):
-        task.save_state_file(agent, tmp_path, 0, r)
+        states.save(agent, 0, r)
     names = sorted(p.name for p in tmp_path.iterdir())
     assert names == ["agent_0_r0002.pt", "agent_0_r0003.pt"]
-    assert task.latest_state(tmp_path, 0, 4)[1] == 3
-    assert task.latest_state(tmp_path, 0, 3)[1] == 2  # a resumed round 3 restarts from round 2's state
-    assert task.latest_state(tmp_path, 1, 4) is None
+    assert states.latest(0, 4)[1] == 3
+    assert states.latest(0, 3)[1] == 2  # a resumed round 3 restarts from round 2's state
+    assert states.latest(1, 4) is None
 
 
 def test_context_state_bytes_roundtrip():
     cfg = tiny_cfg()
-    agent = task.new_agent(cfg, 3, "early")
-    back = task.agent_from_bytes(task.agent_to_bytes(agent))
+    agent = RunResources(cfg).new_agent(3, "early")
+    buf = io.BytesIO()
+    agent.save(buf)
+    back = SACAgent.load(io.BytesIO(buf.getvalue()), config=cfg.sac)
+    assert back.cfg is cfg.sac
     for k, v in agent.get_weights().items():
         np.testing.assert_array_equal(v, back.get_weights()[k])
 
 
 def test_checkpoint_contract(tmp_path):
     cfg = tiny_cfg()
-    (tmp_path / "config.yaml").write_text(cfg.to_yaml())
-    w = task.new_agent(cfg, 5).get_weights()
-    save_weights(tmp_path / "checkpoints" / "global_latest.npz", w)
-    save_weights(tmp_path / "checkpoints" / "agent_2_latest.npz", {k: v + 1 for k, v in w.items()})
-    got = load_weights(tmp_path, "global")
+    run = RunDir(tmp_path)
+    agent = RunResources(cfg).new_agent(5)
+    w = agent.get_weights()
+    run.save_global(0, w, agent.dims())
+    run.save_agent(2, {k: v + 1 for k, v in w.items()})
+    got = run.load_weights("global")
     assert set(got) == set(w) and all(np.array_equal(got[k], w[k]) for k in w)
-    assert np.array_equal(load_weights(tmp_path, 2)["actor.mu.bias"], w["actor.mu.bias"] + 1)
-    pol = load_policy(tmp_path, "global")
+    assert all(np.array_equal(run.load_weights("global", round=0)[k], w[k]) for k in w)
+    assert np.array_equal(run.load_weights(2)["actor.mu.bias"], w["actor.mu.bias"] + 1)
+    pol = run.load_policy("global")
     assert all(np.array_equal(pol.get_weights()[k], w[k]) for k in w)
+    assert np.array_equal(run.load_policy(2).get_weights()["actor.mu.bias"], w["actor.mu.bias"] + 1)
     with pytest.raises(FileNotFoundError):
-        load_weights(tmp_path, 7)
+        run.load_weights(7)
+
+
+def test_config_text_is_parsed_once_per_process():
+    from fedcharge.run.agents import ConfigTextCache
+
+    cache = ConfigTextCache()
+    cfg = tiny_cfg()
+    text = cfg.to_yaml()
+    first = cache.get(text)
+    assert first.cfg == cfg and cache.get(str(text)) is first  # the same text: the same parsed config and envs
+    assert first.env("standard") is first.env("standard")
+    other = cache.get(tiny_cfg(num_rounds=5).to_yaml())
+    assert other is not first and other.cfg.federation.num_rounds == 5
 
 
 # ----------------------------------------------------------------------------- the ClientApp directly
@@ -90,7 +108,7 @@ def _train_message(cfg: Config, weights: dict[str, np.ndarray], server_round: in
     from flwr.app import ConfigRecord, Message, Metadata, RecordDict
 
     conf = ConfigRecord({"cfg-yaml": cfg.to_yaml(), "round": server_round, "state-dir": str(state_dir),
-                         "state-store": "file", "fail-agent": ""})
+                         "state-store": "file"})
     content = RecordDict({"arrays": task.weights_to_arrayrecord(weights), "config": conf})
     meta = Metadata(run_id=1, message_id=f"m{server_round}", src_node_id=1, dst_node_id=101,
                     reply_to_message_id="", group_id="1", created_at=time.time(), ttl=3600.0,
@@ -112,7 +130,7 @@ def test_privacy_reply_holds_only_model_arrays_and_allowed_scalars(tmp_path):
     from fedcharge.federation.client_app import train
 
     cfg = tiny_cfg()
-    glob = task.new_agent(cfg, 0).get_weights()
+    glob = RunResources(cfg).new_agent(0).get_weights()
     for r in (1, 2, 3):  # after round 3 the buffer holds transitions: they must not leak
         reply = train(_train_message(cfg, glob, r, tmp_path), _context(1))
     content = reply.content
@@ -126,23 +144,38 @@ def test_privacy_reply_holds_only_model_arrays_and_allowed_scalars(tmp_path):
         assert a.numpy().shape == glob[k].shape
     metrics = content["metrics"]
     assert isinstance(metrics, MetricRecord)
-    assert set(metrics.keys()) <= set(task.ALLOWED_METRICS)
+    assert set(metrics.keys()) == set(M.ALLOWED_METRICS)
     assert all(isinstance(v, (int, float)) for v in metrics.values()), "scalars only: no traces or lists"
     n_params = sum(int(np.prod(v.shape)) for v in glob.values())
     assert sum(a.numpy().size for a in arrays.values()) == n_params
     # and the agent did learn locally (its buffer stayed on the node, in its state file)
-    st = task.latest_state(tmp_path, 1, 99)
+    st = AgentStates(tmp_path).latest(1, 99)
     assert st is not None and st[1] == 3
+
+
+def test_restoring_a_state_saved_with_another_sac_config_is_refused(tmp_path):
+    from fedcharge.federation.client_app import train
+
+    cfg = tiny_cfg()
+    glob = RunResources(cfg).new_agent(0).get_weights()
+    train(_train_message(cfg, glob, 1, tmp_path), _context(0))  # leaves agent_0_r0001.pt
+    changed = tiny_cfg()
+    changed.sac.lr_actor = 3e-4
+    changed.sac.tau = 0.01
+    with pytest.raises(ConfigMismatchError, match=r"sac\.lr_actor: saved 0\.001, run 0\.0003; sac\.tau: saved 0\.005, run 0\.01\)"):
+        train(_train_message(changed, glob, 2, tmp_path), _context(0))
+    reply = train(_train_message(cfg, glob, 2, tmp_path), _context(0))  # the run's own config restores
+    assert int(reply.content["metrics"][M.ROUND]) == 2
 
 
 def test_local_mode_ignores_global_weights_federated_loads_them(tmp_path):
     from fedcharge.federation.client_app import train
 
     cfg = tiny_cfg(mode="local")
-    zeros = {k: np.zeros_like(v) for k, v in task.new_agent(cfg, 0).get_weights().items()}
+    zeros = {k: np.zeros_like(v) for k, v in RunResources(cfg).new_agent(0).get_weights().items()}
     reply = train(_train_message(cfg, zeros, 1, tmp_path / "local"), _context(0))
     up = task.arrayrecord_to_weights(reply.content["arrays"])
-    own = task.new_agent(cfg, task.agent_seed(cfg, 0), "standard").get_weights()
+    own = RunResources(cfg).new_agent(agent_seed(cfg, 0), "standard").get_weights()
     # local: starts from its own initialisation, never from the (zero) global model
     assert any(np.abs(up[k]).sum() > 0 for k in up)
     assert np.allclose(up["actor.log_std.bias"], own["actor.log_std.bias"], atol=1.0)
@@ -159,22 +192,26 @@ def test_federated_run_with_a_failing_client_then_resume(tmp_path, monkeypatch):
 
     out = tmp_path / "run"
     cfg = tiny_cfg(num_rounds=2)
-    info = train(cfg, out, progress=False, fail_spec="1@2")
+    info = train(cfg, out, progress=False, client_app=failing_client_app([(1, 2)]))
     assert info["status"] == "completed" and info["rounds_completed"] == 2
     assert info["failures_count"] == 1 and info["failures"][0]["round"] == 2
     assert info["failures"][0]["agent"] == 1 and "injected failure" in info["failures"][0]["reason"]
     rows = _rows(out / "metrics.csv")
+    assert tuple(rows[0]) == M.METRIC_COLUMNS
     assert [(r["round"], r["agent"], r["status"]) for r in rows] == [
         ("1", "0", "ok"), ("1", "1", "ok"), ("1", "2", "ok"), ("2", "0", "ok"), ("2", "1", "failed"), ("2", "2", "ok")]
     assert {r["user_type"] for r in rows} == {"standard", "early", "overtime"}
-    for col in ("reward", "reward_price", "reward_anxiety", "reward_departure", "steps", "critic_loss",
-                "actor_loss", "alpha"):
-        assert all(np.isfinite(float(r[col])) for r in rows if r["status"] == "ok"), col
+    for m in M.CLIENT_METRICS:
+        assert all(np.isfinite(float(r[m.column])) for r in rows if r["status"] == "ok"), m.column
+    assert all(r[m.column] == "" for r in rows if r["status"] == "failed" for m in M.CLIENT_METRICS)
+    assert any(float(r[M.CRITIC_LOSS.column]) > 0 for r in rows if r["status"] == "ok"), "the agents did update"
     ok = [r for r in rows if r["status"] == "ok"]
     for r in ok:  # the reward is the sum of its parts
         parts = float(r["reward_price"]) + float(r["reward_anxiety"]) + float(r["reward_departure"])
         assert float(r["reward"]) == pytest.approx(parts, abs=1e-6)
     ev = _rows(out / "eval_metrics.csv")
+    assert tuple(ev[0]) == M.EVAL_COLUMNS
+    assert tuple(_rows(out / "rounds.csv")[0]) == M.ROUND_COLUMNS
     assert {(e["round"], e["user_type"]) for e in ev} == {(str(r), t) for r in (1, 2)
                                                          for t in ("standard", "early", "overtime")}
     ck = out / "checkpoints"
@@ -182,11 +219,20 @@ def test_federated_run_with_a_failing_client_then_resume(tmp_path, monkeypatch):
                  "agent_0_latest.npz", "agent_1_latest.npz", "agent_2_latest.npz"):
         assert (ck / name).is_file(), name
     # round 2's global model is the equal-weight mean of the two agents that completed it
-    g2 = load_weights(out, "global", round=2)
-    a0, a2 = load_weights(out, 0), load_weights(out, 2)
+    run_dir = RunDir(out)
+    g2 = run_dir.load_weights("global", round=2)
+    a0, a2 = run_dir.load_weights(0), run_dir.load_weights(2)
     for k in g2:
         np.testing.assert_allclose(g2[k], (a0[k] + a2[k]) / 2, rtol=1e-5, atol=1e-6)
-    assert list((out / "tb").glob("events.out.tfevents.*"))
+    # TensorBoard: exactly the schema's tags
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (events,) = (out / "tb").glob("events.out.tfevents.*")
+    tags = set(EventAccumulator(str(events)).Reload().Tags()["scalars"])
+    want = {M.agent_tag(i, t, m) for i, t in enumerate(("standard", "early", "overtime"))
+            for m in M.CLIENT_METRICS if m.tag} | {M.global_mean_tag(m) for m in M.REWARDS}
+    want |= {M.eval_tag("global", t) for t in ("standard", "early", "overtime")}
+    assert tags == want | {"eval/mean_reward", "time/round_s", "faults/failed_clients"}
     assert (out / "config.yaml").read_text().startswith("battery:")
     run = json.loads((out / "run.json").read_text())
     assert run["mode"] == "federated" and run["agents"] == ["standard", "early", "overtime"]
@@ -199,7 +245,7 @@ def test_federated_run_with_a_failing_client_then_resume(tmp_path, monkeypatch):
     assert [(r["round"], r["agent"]) for r in rows if r["round"] == "3"] == [("3", "0"), ("3", "1"), ("3", "2")]
     assert len(rows) == 9
     assert (ck / "global_round_0003.npz").is_file()
-    assert task.latest_state(out / "state", 1, 99)[1] == 3
+    assert AgentStates(out / "state").latest(1, 99)[1] == 3
 
 
 def test_all_clients_failing_stops_with_a_clear_error(tmp_path):
@@ -209,7 +255,7 @@ def test_all_clients_failing_stops_with_a_clear_error(tmp_path):
     out = tmp_path / "central"
     cfg = tiny_cfg(mode="centralized", num_rounds=3, eval_every=0)
     with pytest.raises(task.FederationError, match="round 2: all 1 clients failed"):
-        train(cfg, out, progress=False, fail_spec="0@2")
+        train(cfg, out, progress=False, client_app=failing_client_app([(0, 2)]))
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "failed" and run["rounds_completed"] == 1 and run["agents"] == ["pooled"]
     assert (out / "checkpoints" / "global_round_0001.npz").is_file()

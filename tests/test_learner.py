@@ -7,6 +7,7 @@ and an expensive evening.
 
 from __future__ import annotations
 
+import json
 import math
 
 import gymnasium as gym
@@ -17,6 +18,7 @@ import torch
 from fedcharge.config import SACConfig
 from fedcharge.learner import (
     Actor,
+    ConfigMismatchError,
     QNetwork,
     ReplayBuffer,
     SACAgent,
@@ -294,6 +296,36 @@ def test_save_load_roundtrip_acts_and_continues_identically(tmp_path):
     # state_dict holds the buffer's filled part only, not its capacity
     sd = agent.state_dict()
     assert sd["buffer"]["obs"].shape == (300, D)
+
+
+def test_load_checks_the_state_against_the_runs_config_and_uses_it(tmp_path):
+    """A restored agent uses the run's SAC config object; a state saved with another one is refused."""
+    cfg = SACConfig(lr_actor=3e-4, batch_size=32)
+    agent = filled_agent(seed=5, n=64, cfg=cfg)
+    path = tmp_path / "agent.pt"
+    agent.save(path)
+    run_cfg = SACConfig(lr_actor=3e-4, batch_size=32)  # equal, but another object
+    back = SACAgent.load(path, config=run_cfg)
+    assert back.cfg is run_cfg and back.batch_size == 32
+    assert back.actor_opt.param_groups[0]["lr"] == 3e-4
+    assert_same(all_state_tensors(agent), all_state_tensors(back))
+    with pytest.raises(ConfigMismatchError) as err:
+        SACAgent.load(path, config=SACConfig(lr_actor=1e-3, batch_size=32, gamma=0.9))
+    msg = str(err.value)
+    assert "sac.lr_actor: saved 0.0003, run 0.001" in msg and "sac.gamma" in msg and "batch_size" not in msg
+    assert "agent.pt" in msg
+
+
+def test_dims_rebuild_the_same_networks_without_an_env():
+    agent = filled_agent(seed=6, n=16, cfg=SACConfig(actor_hidden=[32, 16], critic_hidden=[24, 24]))
+    dims = agent.dims()
+    assert dims["obs_dim"] == D and (dims["action_low"], dims["action_high"]) == (LOW, HIGH)
+    assert dims["sac"]["actor_hidden"] == [32, 16] and dims["sac"]["critic"] == "q" and dims["post_decision"] is None
+    back = SACAgent.from_dims(json.loads(json.dumps(dims)))
+    assert back.weight_shapes() == agent.weight_shapes()
+    back.set_weights(agent.get_weights())
+    obs = np.random.default_rng(1).normal(size=(8, D)).astype(np.float32)
+    np.testing.assert_array_equal(back.act(obs, True), agent.act(obs, True))
 
 
 # ----------------------------------------------------------------------------- learning

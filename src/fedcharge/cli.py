@@ -15,6 +15,7 @@ from rich.console import Console
 
 from fedcharge.config import ConfigError, load_config
 from fedcharge.prices.cli import app as prices_app
+from fedcharge.run import RunDir
 
 app = typer.Typer(
     name="fedcharge",
@@ -95,7 +96,7 @@ def train(
         if out is not None and out.resolve() != resume.resolve():
             _fail("--resume DIR continues DIR: leave out --out or give the same directory")
         out = resume
-        run_cfg = out / "config.yaml"
+        run_cfg = RunDir(out).config
         if not run_cfg.is_file():
             _fail(f"--resume: {run_cfg} not found (no earlier run in {out})")
         cfg = _load(run_cfg)
@@ -167,7 +168,7 @@ def _run_config(run_dir: Path, config: Optional[Path]):
     """--config if given, else RUN_DIR/config.yaml, else the built-in defaults."""
     if config is not None:
         return _load(config)
-    run_cfg = run_dir / "config.yaml"
+    run_cfg = RunDir(run_dir).config
     if run_cfg.is_file():
         return _load(run_cfg)
     console.print(f"[dim]{run_cfg} not found: using the built-in defaults (give --config to choose)[/]")
@@ -192,7 +193,8 @@ def evaluate(
     except (EvaluationSessionsError, FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:
         _fail(str(exc))
     print_table(result, console, title=f"Evaluation of {run_dir} (evaluation days)")
-    console.print(f"wrote {run_dir / 'evaluation.csv'}, {run_dir / 'evaluation.json'}")
+    run = RunDir(run_dir)
+    console.print(f"wrote {run.evaluation_csv}, {run.evaluation_json}")
 
 
 @app.command("simulate-week")
@@ -214,7 +216,7 @@ def simulate_week_cmd(
     try:
         prices = load_run_prices(cfg)
         result = simulate_week(cfg, prices, build_controllers(names, cfg, prices, run_dir))
-        paths = write_week(result, run_dir / "week", cfg.battery.capacity_kwh, main_controller=main)
+        paths = write_week(result, RunDir(run_dir).week, cfg.battery.capacity_kwh, main_controller=main)
     except (FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:
         _fail(str(exc))
     print_week(result, console)

@@ -22,7 +22,9 @@ from typing import Any
 
 import pandas as pd
 
+from fedcharge import metrics as M
 from fedcharge.config import Config
+from fedcharge.run import RunDir, write_text
 
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1250px;margin:2em auto;
@@ -41,10 +43,7 @@ SUMMARY_COLUMNS = [
     ("controller", "controller", "{}"),
     ("user_type", "user type", "{}"),
     ("sessions", "n", "{:.0f}"),
-    ("reward", "reward", "{:.2f}"),
-    ("reward_price", "price part", "{:.2f}"),
-    ("reward_anxiety", "anxiety part", "{:.2f}"),
-    ("reward_departure", "departure part", "{:.2f}"),
+    *((m.column, m.label, "{:.2f}") for m in M.REWARDS),
     ("cost_usd", "cost $", "{:.3f}"),
     ("energy_charged_kwh", "kWh in", "{:.1f}"),
     ("energy_discharged_kwh", "kWh out", "{:.1f}"),
@@ -99,15 +98,14 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
                  console=None) -> Path:
     """Write ``out`` (default ``run_dir/report.html``) and return its path."""
     run_dir = Path(run_dir)
-    out = Path(out) if out is not None else run_dir / "report.html"
+    run = RunDir(run_dir)
+    out = Path(out) if out is not None else run.report
     notes: list[str] = []
     sections: list[str] = []
-    info = {}
-    if (run_dir / "run.json").is_file():
-        try:
-            info = json.loads((run_dir / "run.json").read_text())
-        except json.JSONDecodeError:
-            info = {}
+    try:
+        info = run.read_info()
+    except json.JSONDecodeError:
+        info = {}
 
     # -- run + config
     keys = ("mode", "agents", "rounds_completed", "status", "runtime_wall_s")
@@ -122,7 +120,7 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
         tmp = Path(tmp)
         # -- training curves (Fig. 5)
         body = ""
-        if (run_dir / "metrics.csv").is_file():
+        if run.metrics.is_file():
             try:
                 from fedcharge.plots.training import plot_training_curves
 
@@ -140,7 +138,7 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
                         + _img(plot_trip_distributions(cfg, tmp / "trips.png"), "trip distributions"))
 
     # -- evaluation
-    eval_csv = run_dir / "evaluation.csv"
+    eval_csv = run.evaluation_csv
     if not eval_csv.is_file() and compute:
         from fedcharge.evaluation.evaluate import evaluate_run
 
@@ -150,8 +148,8 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
     if eval_csv.is_file():
         summary = pd.read_csv(eval_csv)
         extra = ""
-        if (run_dir / "evaluation.json").is_file():
-            ej = json.loads((run_dir / "evaluation.json").read_text())
+        if run.evaluation_json.is_file():
+            ej = json.loads(run.evaluation_json.read_text())
             extra = "".join(f'<p class="note">{html.escape(n)}</p>' for n in ej.get("notes", []))
         zero = summary.drop_duplicates("user_type")[["user_type", "zero_gap_sessions"]]
         zero_txt = ", ".join(f"{r.user_type}: {r.zero_gap_sessions}" for r in zero.itertuples())
@@ -165,7 +163,7 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
         sections.append('<h2>Evaluation</h2><p class="note">Not evaluated yet: <code>fedcharge evaluate DIR</code>.</p>')
 
     # -- week
-    week = run_dir / "week"
+    week = run.week
     if not (week / "week.png").is_file() and compute:
         from fedcharge.evaluation.evaluate import build_controllers, has_trained_policy, load_run_prices
         from fedcharge.evaluation.week import simulate_week, write_week
@@ -206,6 +204,4 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
         + "".join(f'<p class="note">{html.escape(n)}</p>' for n in notes)
         + "</body></html>"
     )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(page, encoding="utf-8")
-    return out
+    return write_text(out, page)

@@ -20,7 +20,6 @@ division by zero).
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -30,6 +29,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from fedcharge import metrics as M
 from fedcharge.config import Config
 from fedcharge.env.ev_env import EVChargingEnv
 from fedcharge.env.session import Session
@@ -39,22 +39,17 @@ from fedcharge.evaluation.controllers import (
     StepContext,
     make_reference_controller,
 )
+from fedcharge.run import RunDir, atomic_write, write_json
 
 ZERO_GAP = 1e-9
 METRICS = (
-    "reward",
-    "reward_price",
-    "reward_anxiety",
-    "reward_departure",
+    *(m.key for m in M.REWARDS),
     "cost_usd",
     "energy_charged_kwh",
     "energy_discharged_kwh",
     "unmet_soc",
     "soc_final",
 )
-SUMMARY_FILE = "evaluation.csv"
-JSON_FILE = "evaluation.json"
-PER_SESSION_FILE = "evaluation_sessions.csv"
 
 
 class _NoSampler:
@@ -83,10 +78,9 @@ def play_session(controller, env: EVChargingEnv, session: Session, trace: bool =
     for k in range(session.duration_h):
         a = controller.act(obs, StepContext(session, k, soc))
         obs, r, terminated, _, info = env.step(np.array([a], dtype=np.float64))
-        out["reward"] += r
-        out["reward_price"] += info["reward_price"]
-        out["reward_anxiety"] += info["reward_anxiety"]
-        out["reward_departure"] += info["reward_departure"]
+        out[M.REWARD.key] += r
+        for part in M.REWARD_PARTS:
+            out[part.key] += info[part.key]
         out["cost_usd"] += info["cost_usd"]
         e = info["energy_kwh"]
         if e > 0:
@@ -283,41 +277,34 @@ def load_run_prices(cfg: Config):
     return load_prices(cfg.prices)
 
 
-def run_info(run_dir: Path) -> dict[str, Any] | None:
-    p = Path(run_dir) / "run.json"
-    if not p.is_file():
-        return None
-    return json.loads(p.read_text())
-
-
 def has_trained_policy(run_dir: Path) -> bool:
-    ck = Path(run_dir) / "checkpoints"
-    return ck.is_dir() and any(ck.glob("*_latest.npz"))
+    """Whether ``run_dir`` holds a trained policy (checkpoints of ``fedcharge train``)."""
+    return RunDir(run_dir).has_policy()
 
 
 def load_run_policy(run_dir: Path, cfg: Config, name: str = "policy") -> PolicyController:
     """The trained controller of a run: the global model (federated, centralized), or each
-    agent's own model for its user type (local-only runs, or where no global model exists)."""
-    from fedcharge.federation.checkpoint import load_policy
+    agent's own model for its user type (local-only runs, or where no global model exists).
 
-    run_dir = Path(run_dir)
-    info = run_info(run_dir) or {}
+    The networks are built from the run's checkpoints alone (:meth:`RunDir.load_policy`)."""
+    run = RunDir(run_dir)
+    info = run.read_info()
     mode = info.get("mode", cfg.federation.mode)
     agents = info.get("agents", cfg.federation.agents)
     agents = [a if isinstance(a, str) else a.get("user_type", a.get("name")) for a in agents]
-    global_ck = run_dir / "checkpoints" / "global_latest.npz"
-    if mode != "local" and global_ck.is_file():
-        return PolicyController(load_policy(run_dir, which="global"), name=name)
+    if mode != "local" and run.weights_path("global").is_file():
+        return PolicyController(run.load_policy("global"), name=name)
     per_type: dict[str, Any] = {}
     for i, ut in enumerate(agents):
-        if ut not in per_type and (run_dir / "checkpoints" / f"agent_{i}_latest.npz").is_file():
-            per_type[ut] = load_policy(run_dir, which=i)
+        if ut not in per_type and run.weights_path(i).is_file():
+            per_type[ut] = run.load_policy(i)
     if not per_type:
         raise FileNotFoundError(f"{run_dir}: no checkpoints (checkpoints/global_latest.npz or agent_<i>_latest.npz)")
     return PolicyController(per_type, name=name)
 
 
-def build_controllers(names: Sequence[str], cfg: Config, prices, run_dir: Path | None) -> list[Any]:
+def build_controllers(names: Sequence[str], cfg: Config, prices: Any, run_dir: Path | None) -> list[Any]:
+    """The controllers named ``names`` (``policy``: the run's trained policy, see :func:`load_run_policy`)."""
     out = []
     for n in names:
         if n == "policy":
@@ -333,6 +320,7 @@ def build_controllers(names: Sequence[str], cfg: Config, prices, run_dir: Path |
 
 
 def default_controllers(run_dir: Path | None) -> list[str]:
+    """The reference controllers, plus ``policy`` where ``run_dir`` holds checkpoints."""
     names = list(REFERENCE_CONTROLLERS)
     if run_dir is not None and has_trained_policy(run_dir):
         names.append("policy")
@@ -365,12 +353,14 @@ def evaluate_run(
 
 
 def write_result(result: EvaluationResult, run_dir: Path) -> list[Path]:
-    run_dir = Path(run_dir)
-    paths = [run_dir / SUMMARY_FILE, run_dir / JSON_FILE, run_dir / PER_SESSION_FILE]
-    result.summary.to_csv(paths[0], index=False, float_format="%.6g")
-    paths[1].write_text(json.dumps(result.to_json(), indent=2))
-    result.per_session.to_csv(paths[2], index=False, float_format="%.8g")
-    return paths
+    """Atomically write evaluation.csv, evaluation.json and evaluation_sessions.csv into ``run_dir``."""
+    run = RunDir(run_dir)
+    return [
+        atomic_write(run.evaluation_csv, lambda p: result.summary.to_csv(p, index=False, float_format="%.6g")),
+        write_json(run.evaluation_json, result.to_json()),
+        atomic_write(run.evaluation_sessions,
+                     lambda p: result.per_session.to_csv(p, index=False, float_format="%.8g")),
+    ]
 
 
 def print_table(result: EvaluationResult, console=None, title: str = "Evaluation") -> None:

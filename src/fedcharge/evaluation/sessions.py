@@ -19,8 +19,9 @@ import numpy as np
 
 from fedcharge.config import Config
 from fedcharge.env.session import Session
+from fedcharge.run import RunDir, write_json
 
-SESSIONS_FILE = "eval_sessions.json"
+SESSIONS_FILE = RunDir(".").eval_sessions.name
 FORMAT_VERSION = 1
 
 
@@ -64,6 +65,7 @@ def draw_evaluation_sessions(cfg: Config, prices) -> dict[str, list[Session]]:
 
 
 def save_sessions(path: Path, sessions: dict[str, list[Session]], cfg: Config) -> Path:
+    """Atomically save ``sessions`` (with the config's seed, count and history length) as JSON."""
     data = {
         "format": FORMAT_VERSION,
         "seed": cfg.evaluation.seed,
@@ -71,12 +73,7 @@ def save_sessions(path: Path, sessions: dict[str, list[Session]], cfg: Config) -
         "history_h": cfg.prices.history_h,
         "sessions": {name: [s.to_dict() for s in ss] for name, ss in sessions.items()},
     }
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data))
-    tmp.replace(path)
-    return path
+    return write_json(path, data, indent=None)
 
 
 def load_sessions(path: Path) -> tuple[dict[str, list[Session]], dict]:
@@ -94,7 +91,7 @@ def load_sessions(path: Path) -> tuple[dict[str, list[Session]], dict]:
 
 def evaluation_sessions(cfg: Config, prices, run_dir: Path | None = None) -> dict[str, list[Session]]:
     """The run's evaluation sessions: read from ``run_dir/eval_sessions.json`` or drawn and saved there."""
-    path = Path(run_dir) / SESSIONS_FILE if run_dir is not None else None
+    path = RunDir(run_dir).eval_sessions if run_dir is not None else None
     if path is not None and path.is_file():
         sessions, meta = load_sessions(path)
         want = run_user_types(cfg)

@@ -38,6 +38,7 @@ import pandas as pd
 
 from fedcharge.config import Config
 from fedcharge.evaluation.evaluate import evaluation_env, play_session
+from fedcharge.run import atomic_write
 
 TRACE_COLUMNS = [
     "controller", "ev", "user_type", "hour", "timestamp", "place", "plugged", "soc", "soc_end",
@@ -179,21 +180,22 @@ def simulate_week(
 
 def write_week(result: WeekResult, out_dir: Path, capacity_kwh: float = 60.0,
                main_controller: str | None = None) -> list[Path]:
-    """trace.csv, costs.csv and the figures (one PNG per EV and ``week.png`` with all EVs)."""
+    """trace.csv, costs.csv and the figures (one PNG per EV and ``week.png`` with all EVs), each
+    written atomically into ``out_dir`` (``RunDir.week`` of a run)."""
     from fedcharge.plots.week import plot_week, plot_week_ev
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     main = main_controller or result.controllers[0]
-    paths = [out_dir / "trace.csv", out_dir / "costs.csv"]
-    result.trace.to_csv(paths[0], index=False, float_format="%.6g")
-    result.costs.to_csv(paths[1], index=False, float_format="%.6g")
+    paths = [atomic_write(out_dir / "trace.csv", lambda p: result.trace.to_csv(p, index=False, float_format="%.6g")),
+             atomic_write(out_dir / "costs.csv", lambda p: result.costs.to_csv(p, index=False, float_format="%.6g"))]
     compare = [c for c in ("uncontrolled", "optimal") if c != main and c in result.controllers]
-    paths.append(plot_week(result.trace, out_dir / "week.png", main, compare, start=result.start))
+    paths.append(atomic_write(out_dir / "week.png",
+                              lambda p: plot_week(result.trace, p, main, compare, start=result.start)))
     for ev in sorted(result.trace["ev"].unique()):
         ut = result.trace.loc[result.trace.ev == ev, "user_type"].iloc[0]
-        paths.append(plot_week_ev(result.trace, int(ev), out_dir / f"ev{ev}_{ut}.png", main, compare,
-                                  start=result.start))
+        paths.append(atomic_write(out_dir / f"ev{ev}_{ut}.png", lambda p, ev=int(ev): plot_week_ev(
+            result.trace, ev, p, main, compare, start=result.start)))
     return paths
 
 

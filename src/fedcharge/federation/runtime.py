@@ -19,7 +19,6 @@ rich progress bar with ETA and the latest mean training reward of the agents.
 from __future__ import annotations
 
 import contextlib
-import csv
 import math
 import os
 import shutil
@@ -31,11 +30,15 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fedcharge.config import Config
-from fedcharge.federation.checkpoint import read_run_info
-from fedcharge.federation.task import FederationError, RunSettings, num_agents
+from fedcharge.federation.task import FederationError, RunSettings
+from fedcharge.run import RunDir
+from fedcharge.run.agents import num_agents
+
+if TYPE_CHECKING:  # flwr: imported where used (keeps the CLI's start-up fast)
+    from flwr.clientapp import ClientApp
 
 QUIET_ENV = {
     "FLWR_TELEMETRY_ENABLED": "0",
@@ -52,29 +55,23 @@ PROJECT_ROOT = Path(__file__).resolve().parents[3]
 
 
 def apply_quiet_env() -> None:
+    """Set :data:`QUIET_ENV` in this process's environment (values already set are kept)."""
     for k, v in QUIET_ENV.items():
         os.environ.setdefault(k, v)
 
 
 def free_port() -> int:
+    """A free TCP port on 127.0.0.1."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
 
 # ----------------------------------------------------------------------------- progress
-def _read_rounds(out_dir: Path) -> list[dict[str, str]]:
-    p = out_dir / "rounds.csv"
-    if not p.is_file():
-        return []
-    with p.open(newline="") as f:
-        return [r for r in csv.DictReader(f) if r.get("round")]
-
-
 class _Progress:
     """Polls rounds.csv; rich bar over rounds with ETA and the latest mean reward."""
 
-    def __init__(self, out_dir: Path, start: int, total: int, enabled: bool, console=None) -> None:
+    def __init__(self, out_dir: RunDir, start: int, total: int, enabled: bool, console: Any = None) -> None:
         self.out_dir, self.start, self.total = out_dir, start, total
         self.enabled = enabled
         self.console = console
@@ -102,7 +99,7 @@ class _Progress:
             task = prog.add_task("rounds", total=self.total, completed=self.start, info="starting Flower...")
             while True:
                 stop = self._stop.wait(0.3)
-                rows = _read_rounds(self.out_dir)
+                rows = [r for r in self.out_dir.read_csv(self.out_dir.rounds) if r.get("round")]
                 if rows:
                     last = rows[-1]
                     done = int(last["round"])
@@ -116,12 +113,13 @@ class _Progress:
 
 
 # ----------------------------------------------------------------------------- runtimes
-def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path) -> None:
+def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, client_app: "ClientApp | None"
+                    ) -> None:
     import logging
 
-    from flwr.simulation import run_simulation
+    from flwr.simulation import run_simulation  # flwr: keeps the CLI's start-up fast
 
-    from fedcharge.federation.client_app import app as client_app
+    from fedcharge.federation import client_app as default_client  # flwr and torch, as above
     from fedcharge.federation.server_app import make_server_app
 
     ray_tmp = tmp / "ray"
@@ -139,8 +137,8 @@ def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path)
     }
     try:
         run_simulation(
-            server_app=make_server_app(settings),
-            client_app=client_app,
+            server_app=make_server_app(settings, cfg),  # the config object: parsed once, in the CLI
+            client_app=client_app if client_app is not None else default_client.app,
             num_supernodes=n_nodes,
             backend_name="ray",
             backend_config=backend_config,
@@ -235,7 +233,8 @@ def _run_superlink(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, 
     # the SuperLink spawns flower-superexec / flwr-simulation by name
     env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
     http = free_port()  # Flower 1.42: Control, Fleet and Runtime APIs share this HTTP port
-    log_path = Path(settings.out_dir) / "superlink.log"
+    run_dir = RunDir(Path(settings.out_dir))
+    log_path = run_dir.superlink_log
     link_log = log_path.open("w")
     link = subprocess.Popen(
         [_bin("flower-superlink"), "--insecure", "--simulation", "--isolation", "subprocess",
@@ -257,10 +256,10 @@ def _run_superlink(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, 
         rc_args = " ".join(f"{k}={_toml(v)}" for k, v in rc.items())
         cmd = [_bin("flwr"), "run", str(app_dir), "fedcharge", "--stream", "--run-config", rc_args,
                "--federation-config", fed_conf]
-        with (Path(settings.out_dir) / "flwr-run.log").open("w") as f:
+        with run_dir.flwr_log.open("w") as f:
             res = subprocess.run(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, cwd=app_dir)
         if res.returncode != 0:
-            raise FederationError(f"`flwr run` exited with code {res.returncode}; see {settings.out_dir}/flwr-run.log")
+            raise FederationError(f"`flwr run` exited with code {res.returncode}; see {run_dir.flwr_log}")
     finally:
         kill_tree(link)
         link_log.close()
@@ -281,47 +280,44 @@ def train(
     resume: bool = False,
     runtime: str = "simulation",
     progress: bool = True,
-    console=None,
+    console: Any = None,
     state_store: str = "file",
-    fail_spec: str = "",
     app_dir: str | os.PathLike[str] | None = None,
+    client_app: "ClientApp | None" = None,
 ) -> dict[str, Any]:
     """Train ``cfg`` (mode, agents, rounds from ``cfg.federation``) into ``out_dir``; returns run.json.
 
     ``resume``: continue the run in ``out_dir`` from its last completed round (its config.yaml is
-    used; ``cfg.federation.num_rounds`` may extend it). Raises :class:`FederationError` if the run
-    failed (e.g. every client failed in a round).
+    used; ``cfg.federation.num_rounds`` may extend it). ``client_app``: the ClientApp the
+    simulation runs (default :data:`fedcharge.federation.client_app.app`; ``runtime="superlink"``
+    runs the app of ``app_dir``). Raises :class:`FederationError` if the run failed (e.g. every
+    client failed in a round).
     """
     apply_quiet_env()
-    out = Path(out_dir).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    cfg_path = out / "config.yaml"
-    if resume:
-        info = read_run_info(out)
-        if not info or not cfg_path.is_file():
-            raise FederationError(f"--resume: {out} has no run.json/config.yaml of an earlier run")
-    cfg_path.write_text(cfg.to_yaml())
-    settings = RunSettings(config_path=str(cfg_path), out_dir=str(out), num_rounds=cfg.federation.num_rounds,
-                           mode=cfg.federation.mode, resume=resume, state_store=state_store, fail_spec=fail_spec)
-    start = int(read_run_info(out).get("rounds_completed", 0)) if resume else 0
+    out = RunDir(Path(out_dir).resolve())
+    out.path.mkdir(parents=True, exist_ok=True)
+    if resume and (not out.read_info() or not out.config.is_file()):
+        raise FederationError(f"--resume: {out.path} has no run.json/config.yaml of an earlier run")
+    out.write_config(cfg)
+    settings = RunSettings(config_path=str(out.config), out_dir=str(out.path), num_rounds=cfg.federation.num_rounds,
+                           mode=cfg.federation.mode, resume=resume, state_store=state_store)
+    start = int(out.read_info().get("rounds_completed", 0)) if resume else 0
     if not resume:
-        for name in ("rounds.csv", "metrics.csv", "eval_metrics.csv", "run.json"):
-            (out / name).unlink(missing_ok=True)
-        shutil.rmtree(out / "state", ignore_errors=True)
+        out.clear_training()
     n_nodes = num_agents(cfg)
     tmp = Path(tempfile.mkdtemp(prefix="fcray-"))  # short: Ray's socket paths must stay < 108 chars
     t0 = time.time()
     try:
         with _Progress(out, start, cfg.federation.num_rounds, progress, console):
             if runtime == "simulation":
-                _run_simulation(settings, n_nodes, cfg, tmp)
+                _run_simulation(settings, n_nodes, cfg, tmp, client_app)
             elif runtime == "superlink":
                 _run_superlink(settings, n_nodes, cfg, tmp, Path(app_dir) if app_dir else PROJECT_ROOT)
             else:
                 raise ValueError(f"runtime must be 'simulation' or 'superlink', got {runtime!r}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    info = read_run_info(out)
+    info = out.read_info()
     info["runtime_wall_s"] = time.time() - t0
     status = info.get("status")
     if status != "completed":

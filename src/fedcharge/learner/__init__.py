@@ -3,10 +3,11 @@
 from fedcharge.learner.buffer import ReplayBuffer
 from fedcharge.learner.networks import Actor, QNetwork, TwinQNetwork
 from fedcharge.learner.rollout import EpisodeStats, run_episodes, train_round
-from fedcharge.learner.sac import SACAgent, set_num_threads
+from fedcharge.learner.sac import ConfigMismatchError, SACAgent, set_num_threads
 
 __all__ = [
     "Actor",
+    "ConfigMismatchError",
     "EpisodeStats",
     "QNetwork",
     "ReplayBuffer",

@@ -19,9 +19,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from fedcharge import metrics as M
 from fedcharge.learner.sac import SACAgent
 
-REWARD_PARTS = ("reward_price", "reward_anxiety", "reward_departure")
+#: the env ``info`` keys of the reward's parts (:data:`fedcharge.metrics.REWARD_PARTS`)
+REWARD_PARTS = tuple(m.key for m in M.REWARD_PARTS)
 
 
 @dataclass
@@ -91,7 +93,7 @@ def run_episodes(
             agent.buffer.add_batch(np.stack(obs_l), np.stack(act_l), np.asarray(rew_l), np.stack(nobs_l), np.asarray(term_l))
         out.append(
             EpisodeStats(
-                total, parts["reward_price"], parts["reward_anxiety"], parts["reward_departure"], steps, bool(terminated)
+                total, *(parts[k] for k in REWARD_PARTS), steps, bool(terminated)
             )
         )
     return out
@@ -112,15 +114,12 @@ def train_round(agent: SACAgent, env: gym.Env, episodes: int, rng: np.random.Gen
     n_updates = int(round(agent.cfg.updates_per_step * steps))
     losses = agent.update(n_updates)
     n = max(len(stats), 1)
-    out: dict[str, float] = {
-        "reward": sum(s.reward for s in stats) / n,
-        "reward_price": sum(s.reward_price for s in stats) / n,
-        "reward_anxiety": sum(s.reward_anxiety for s in stats) / n,
-        "reward_departure": sum(s.reward_departure for s in stats) / n,
-        "steps": steps / n,
-        "critic_loss": losses.get("critic_loss", 0.0),
-        "actor_loss": losses.get("actor_loss", 0.0),
-        "alpha": losses.get("alpha", agent.alpha),
+    out: dict[str, float] = {m.key: sum(getattr(s, m.key) for s in stats) / n for m in M.REWARDS}
+    out |= {
+        M.STEPS.key: steps / n,
+        M.CRITIC_LOSS.key: losses.get("critic_loss", 0.0),
+        M.ACTOR_LOSS.key: losses.get("actor_loss", 0.0),
+        M.ALPHA.key: losses.get("alpha", agent.alpha),
         "entropy": losses.get("entropy", 0.0),
         "updates": float(n_updates if losses else 0),
         "num_examples": float(steps),

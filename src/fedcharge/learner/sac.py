@@ -189,6 +189,25 @@ class SACAgent:
             "post_decision": self.post_decision.as_dict() if self.post_decision is not None else None,
         }
 
+    def dims(self) -> dict[str, Any]:
+        """What the constructor needs to rebuild these networks, as JSON-able values.
+
+        ``obs_dim``, ``action_low`` / ``action_high`` (fractions of capacity per hour), the SAC
+        config (``sac``: hidden sizes, critic kind, observation transform, ...) and the
+        post-decision model (``None`` for the plain critic). :meth:`from_dims` inverts it.
+        """
+        init = self._init_args()
+        return {"obs_dim": init["obs_dim"], "action_low": init["action_low"], "action_high": init["action_high"],
+                "sac": init["cfg"], "post_decision": init["post_decision"]}
+
+    @classmethod
+    def from_dims(cls, dims: dict[str, Any], seed: int = 0) -> "SACAgent":
+        """A fresh agent with the networks described by :meth:`dims` (no environment needed)."""
+        pd = dims.get("post_decision")
+        return cls(int(dims["obs_dim"]), float(dims["action_low"]), float(dims["action_high"]),
+                   SACConfig.model_validate(dims["sac"]), seed=seed,
+                   post_decision=PostDecisionModel.from_dict(pd) if pd else None)
+
     # ------------------------------------------------------------------ input transforms
     def _obs_in(self, o: Tensor) -> Tensor:
         """The observation the networks see (``cfg.obs_transform``; identity for the paper's "none").
@@ -445,18 +464,39 @@ class SACAgent:
         torch.save(_to_torch(self.state_dict()), path if hasattr(path, "write") else Path(path))
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str] | BinaryIO) -> "SACAgent":
-        """An agent rebuilt from :meth:`save` (constructor arguments included in the file)."""
+    def load(cls, path: str | os.PathLike[str] | BinaryIO, config: SACConfig | None = None) -> "SACAgent":
+        """An agent rebuilt from :meth:`save` (constructor arguments included in the file).
+
+        ``config``: the run's SAC config. The state must have been saved with an equal one
+        (else :class:`ConfigMismatchError` names the differing fields), and the agent then
+        uses ``config`` itself, not the copy in the file. ``None``: the file's copy.
+        """
         src = path if hasattr(path, "read") else Path(path)
         d = _to_numpy_buffer(torch.load(src, map_location="cpu", weights_only=True))
         init = d["init"]
+        saved = SACConfig.model_validate(init["cfg"])
+        if config is not None:
+            check_same_config(saved, config, f"agent state {getattr(src, 'name', src)}")
         pd = init.get("post_decision")
         agent = cls(
-            init["obs_dim"], init["action_low"], init["action_high"], SACConfig.model_validate(init["cfg"]), init["seed"],
-            post_decision=PostDecisionModel.from_dict(pd) if pd else None,
+            init["obs_dim"], init["action_low"], init["action_high"], config if config is not None else saved,
+            init["seed"], post_decision=PostDecisionModel.from_dict(pd) if pd else None,
         )
         agent.load_state_dict(d)
         return agent
+
+
+class ConfigMismatchError(ValueError):
+    """An agent's saved state was made with a SAC config other than the run's."""
+
+
+def check_same_config(saved: SACConfig, run: SACConfig, what: str = "agent state") -> None:
+    """Raise :class:`ConfigMismatchError` naming every field where ``saved`` and ``run`` differ."""
+    a, b = saved.model_dump(mode="json"), run.model_dump(mode="json")
+    diff = [k for k in b if a.get(k) != b[k]]
+    if diff:
+        fields = "; ".join(f"sac.{k}: saved {a.get(k)!r}, run {b[k]!r}" for k in diff)
+        raise ConfigMismatchError(f"{what} was saved with another SAC config than the run's ({fields})")
 
 
 def _to_torch(obj: Any) -> Any:

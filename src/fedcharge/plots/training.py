@@ -8,24 +8,27 @@ global average over agents; each shows the episode reward, its price part and it
 
 from __future__ import annotations
 
-import csv
 import math
 import os
 from pathlib import Path
 
 import numpy as np
 
-PARTS = (("reward", "reward", "tab:blue"), ("reward_price", "price part", "tab:green"),
-         ("reward_anxiety", "anxiety part", "tab:red"))
+from fedcharge import metrics as M
+from fedcharge.run import RunDir, atomic_write
+
+#: (metrics.csv column, label, colour) of each curve
+PARTS = ((M.REWARD.column, M.REWARD.label, "tab:blue"), (M.REWARD_PRICE.column, M.REWARD_PRICE.label, "tab:green"),
+         (M.REWARD_ANXIETY.column, M.REWARD_ANXIETY.label, "tab:red"))
 
 
 def read_training_metrics(run_dir: str | os.PathLike[str]) -> dict[str, dict[str, np.ndarray]]:
     """{panel label: {"round": (R,), "reward": (R,), ...}} — per agent, plus "global average"."""
-    path = Path(run_dir) / "metrics.csv"
+    run = RunDir(Path(run_dir))
+    path = run.metrics
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: not a `fedcharge train` run directory")
-    with path.open(newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r.get("status", "ok") == "ok" and r.get("reward") not in (None, "")]
+    rows = [r for r in run.read_csv(path) if r.get("status", "ok") == "ok" and r.get(M.REWARD.column) not in (None, "")]
     if not rows:
         raise ValueError(f"{path} has no completed rounds yet")
     per: dict[str, dict[int, dict[str, float]]] = {}
@@ -88,8 +91,7 @@ def plot_training_curves(run_dir: str | os.PathLike[str], out: str | os.PathLike
     fig.suptitle(f"Training reward per agent and global average ({Path(run_dir).name}; "
                  f"thick: moving average over {w})", fontsize=11)
     fig.tight_layout()
-    path = Path(out) if out is not None else Path(run_dir) / "training.png"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    path = Path(out) if out is not None else RunDir(Path(run_dir)).training_png
+    atomic_write(path, lambda p: fig.savefig(p, dpi=110))
     plt.close(fig)
     return path

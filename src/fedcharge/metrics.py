@@ -1,0 +1,77 @@
+"""The one schema of the training metrics: what a client reports, where it is written, how it is plotted.
+
+Each :class:`Metric` names one scalar three ways: ``key`` as the ClientApp sends it in its
+MetricRecord (and as the learner and the environment's ``info`` spell it), ``column`` in
+``metrics.csv`` / ``eval_metrics.csv``, and ``tag``, its TensorBoard tag under
+``train/agent_<i>_<user type>/`` (``None``: not logged there). Client, server, the run
+recorder, the evaluation and the training plots all read the names from here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Metric:
+    """One scalar of a training round: client key, CSV column, TensorBoard tag, plot label."""
+
+    key: str
+    column: str
+    tag: str | None
+    label: str
+
+
+REWARD = Metric("reward", "reward", "reward", "reward")
+REWARD_PRICE = Metric("reward_price", "reward_price", "reward_price", "price part")
+REWARD_ANXIETY = Metric("reward_anxiety", "reward_anxiety", "reward_anxiety", "anxiety part")
+REWARD_DEPARTURE = Metric("reward_departure", "reward_departure", "reward_departure", "departure part")
+STEPS = Metric("steps", "steps", None, "steps per episode")
+CRITIC_LOSS = Metric("critic_loss", "critic_loss", "critic_loss", "critic loss")
+ACTOR_LOSS = Metric("actor_loss", "actor_loss", "actor_loss", "actor loss")
+ALPHA = Metric("alpha", "alpha", "alpha", "temperature")
+TRAIN_TIME = Metric("train-time", "train_time", None, "local training time, s")
+STATE_TIME = Metric("state-time", "state_time", None, "agent state restore + save time, s")
+
+#: the parts of the reward, as the environment's ``info`` reports them (reward = their sum)
+REWARD_PARTS = (REWARD_PRICE, REWARD_ANXIETY, REWARD_DEPARTURE)
+#: the episode reward and its parts
+REWARDS = (REWARD, *REWARD_PARTS)
+#: what the learner reports of one round (``fedcharge.learner.train_round``), in metrics.csv order
+LEARNER_METRICS = (*REWARDS, STEPS, CRITIC_LOSS, ACTOR_LOSS, ALPHA)
+#: what a client reports of one round, in metrics.csv order
+CLIENT_METRICS = (*LEARNER_METRICS, TRAIN_TIME, STATE_TIME)
+#: the scalars of one server-side evaluation of a policy on evaluation days
+EVAL_METRICS = (*REWARDS, STEPS)
+
+# bookkeeping keys of the client's MetricRecord (not written as metrics)
+NUM_EXAMPLES = "num-examples"  # transitions collected in the round (FedAvg weight with ``weighting: samples``)
+WEIGHT = "weight"  # constant 1.0 (FedAvg weight with ``weighting: equal``, the paper)
+AGENT_INDEX = "agent-index"
+ROUND = "round"
+
+#: every key a client may send (docs/model.md §6: the reward and its parts plus bookkeeping)
+ALLOWED_METRICS = (*(m.key for m in CLIENT_METRICS), NUM_EXAMPLES, WEIGHT, AGENT_INDEX, ROUND)
+
+#: metrics.csv: one row per agent per round
+METRIC_COLUMNS = ("round", "agent", "user_type", "status", *(m.column for m in CLIENT_METRICS))
+#: eval_metrics.csv: one row per evaluated policy and user type per evaluation round
+EVAL_COLUMNS = ("round", "policy", "agent", "user_type", *(m.column for m in EVAL_METRICS), "sessions")
+#: rounds.csv: one row per round (seconds, client counts, mean training reward)
+ROUND_COLUMNS = ("round", "wall_s", "train_time_max", "train_time_mean", "state_time_mean", "ok", "failed",
+                 "mean_reward")
+
+
+def agent_tag(agent: int, user_type: str, metric: Metric) -> str:
+    """TensorBoard tag of one agent's metric, e.g. ``train/agent_0_standard/reward``."""
+    return f"train/agent_{agent}_{user_type}/{metric.tag}"
+
+
+def global_mean_tag(metric: Metric) -> str:
+    """TensorBoard tag of the mean over agents, e.g. ``train/global_mean/reward``."""
+    return f"train/global_mean/{metric.tag}"
+
+
+def eval_tag(policy: str, user_type: str) -> str:
+    """TensorBoard tag of a policy's evaluation reward, e.g. ``eval/global_standard/reward``."""
+    return f"eval/{policy}_{user_type}/{REWARD.tag}"

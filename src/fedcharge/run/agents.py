@@ -1,0 +1,115 @@
+"""Who the agents of a run are, and what a process builds for them (the config, its envs, agents).
+
+Agent ``i`` is the i-th entry of ``cfg.federation.agents`` (a user type); in ``centralized``
+mode there is one agent on the pooled sessions of all types. Seeds and episode RNGs are
+functions of the config, the agent and the round only, so ``--resume`` replays them exactly.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import yaml
+
+from fedcharge.config import Config, config_from_dict
+
+if TYPE_CHECKING:  # torch-backed; imported where used
+    from fedcharge.env.ev_env import EVChargingEnv
+    from fedcharge.learner.sac import SACAgent
+
+POOLED = "pooled"
+
+
+def num_agents(cfg: Config) -> int:
+    """Federation nodes: one per configured agent, or one for ``centralized``."""
+    return 1 if cfg.federation.mode == "centralized" else len(cfg.federation.agents)
+
+
+def agent_user_type(cfg: Config, index: int) -> str | None:
+    """User type of agent ``index`` (``None``: pooled sessions of all types, centralised mode)."""
+    if cfg.federation.mode == "centralized":
+        return None
+    agents = cfg.federation.agents
+    if not 0 <= index < len(agents):
+        raise ValueError(f"agent index {index} out of range: federation.agents has {len(agents)} entries")
+    return agents[index]
+
+
+def user_type_label(cfg: Config, index: int) -> str:
+    """Agent ``index``'s user type as written in the run's tables (``pooled`` for centralised)."""
+    t = agent_user_type(cfg, index)
+    return POOLED if t is None else t
+
+
+def episodes_per_round(cfg: Config) -> int:
+    """Episodes an agent plays per round; the centralised agent plays all agents' share."""
+    e = cfg.federation.episodes_per_round
+    return e * len(cfg.federation.agents) if cfg.federation.mode == "centralized" else e
+
+
+def agent_seed(cfg: Config, index: int) -> int:
+    """Initialisation seed of agent ``index``'s networks."""
+    return int(cfg.federation.seed) * 1009 + 1 + int(index)
+
+
+def round_rng(cfg: Config, index: int, server_round: int) -> np.random.Generator:
+    """Episode RNG of one agent in one round: stateless, so ``--resume`` replays it exactly."""
+    return np.random.default_rng([int(cfg.federation.seed), int(index), int(server_round)])
+
+
+class RunResources:
+    """One run's parsed config and the environments built for it (samplers are stateless, so an
+    env serves every round). One per process: the ServerApp's, or a ClientApp process's."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self._envs: dict[tuple[str | None, str], EVChargingEnv] = {}
+
+    def env(self, user_type: str | None, split: str = "train") -> "EVChargingEnv":
+        """The :func:`fedcharge.env.make_env` env of ``user_type`` (None: pooled) on ``split`` days."""
+        key = (user_type, split)
+        if key not in self._envs:
+            from fedcharge.env import make_env  # loads price data: only where an env is needed
+
+            self._envs[key] = make_env(self.cfg, user_type=user_type, split=split)
+        return self._envs[key]
+
+    def new_agent(self, seed: int, user_type: str | None = None) -> "SACAgent":
+        """A fresh :class:`SACAgent` sized for the config's environment (the first agent's type
+        where ``user_type`` is None: every type has the same observation layout)."""
+        from fedcharge.learner import SACAgent  # torch: keeps the CLI's start-up fast
+
+        env = self.env(user_type if user_type is not None else self.cfg.federation.agents[0], "train")
+        post_decision = None
+        if self.cfg.sac.critic == "post_decision":
+            from fedcharge.learner.post_decision import PostDecisionModel  # torch, as above
+
+            post_decision = PostDecisionModel.for_env(env)
+        return SACAgent(
+            int(env.observation_space.shape[0]),
+            float(np.asarray(env.action_space.low).reshape(-1)[0]),
+            float(np.asarray(env.action_space.high).reshape(-1)[0]),
+            self.cfg.sac,
+            seed=seed,
+            post_decision=post_decision,
+        )
+
+
+class ConfigTextCache:
+    """The :class:`RunResources` of the config text last received, parsed once per process.
+
+    A client gets the run's YAML with every message; the same text gives back the same
+    resources (parsed config and envs), a different text replaces them.
+    """
+
+    def __init__(self) -> None:
+        self._text: str | None = None
+        self._resources: RunResources | None = None
+
+    def get(self, text: str) -> RunResources:
+        """The resources of config ``text`` (YAML of :meth:`Config.to_yaml`)."""
+        if self._resources is None or text != self._text:
+            cfg = config_from_dict(yaml.safe_load(text), source="<server config>")
+            self._text, self._resources = text, RunResources(cfg)
+        return self._resources

@@ -1,0 +1,174 @@
+"""What a training run leaves in its directory, round by round (no Flower here: plain values in).
+
+:class:`RunRecorder` writes run.json, metrics.csv, eval_metrics.csv, rounds.csv, the
+checkpoints and TensorBoard events of :class:`~fedcharge.run.RunDir`; the ServerApp hands it
+each round's client results (:class:`ClientResult`) and failures (:class:`ClientFailure`).
+Column names and TensorBoard tags come from :mod:`fedcharge.metrics`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fedcharge import metrics as M
+from fedcharge.config import Config
+from fedcharge.run.agents import num_agents, user_type_label
+from fedcharge.run.rundir import RunDir
+
+
+@dataclass
+class ClientResult:
+    """One client's reply of a round: its node, its MetricRecord as a dict, its uploaded weights."""
+
+    node: int
+    metrics: dict[str, float]
+    weights: dict[str, np.ndarray]
+
+
+@dataclass
+class ClientFailure:
+    """One client's failed round: its node and the reason Flower reported."""
+
+    node: int
+    reason: str
+
+
+class RunRecorder:
+    """Everything a training run leaves in its :class:`RunDir`, updated after every round.
+
+    ``resume``: continue the tables of an earlier run (rows of rounds after its last completed
+    round are dropped: the resumed run re-does them). ``warn`` receives warnings (failed
+    clients, TensorBoard unavailable).
+    """
+
+    def __init__(self, run_dir: RunDir, cfg: Config, resume: bool,
+                 warn: Callable[[str], None] = logging.getLogger(__name__).warning) -> None:
+        self.dir = run_dir
+        self.cfg = cfg
+        self.warn = warn
+        run_dir.checkpoints.mkdir(parents=True, exist_ok=True)
+        run_dir.state.path.mkdir(exist_ok=True)
+        prev = run_dir.read_info() if resume else {}
+        self.start_round = int(prev.get("rounds_completed", 0))
+        self.prev_wall = float(prev.get("wall_time_s", 0.0))
+        self.failures: list[dict[str, Any]] = list(prev.get("failures", []))
+        self.t0 = time.time()
+        self.node_agent: dict[int, int] = {}
+        run_dir.write_config(cfg)
+        keep = self.start_round if resume else None
+        run_dir.start_csv(run_dir.metrics, M.METRIC_COLUMNS, keep)
+        run_dir.start_csv(run_dir.eval_metrics, M.EVAL_COLUMNS, keep)
+        run_dir.start_csv(run_dir.rounds, M.ROUND_COLUMNS, keep)
+        self.last_eval: dict[str, Any] = dict(prev.get("last_eval", {}))
+        self.rounds_completed = self.start_round
+        self.status = "running"
+        self.error = ""
+        self._tb: Any = None
+        self.write_info()
+
+    @property
+    def tb(self) -> Any:
+        """The TensorBoard ``SummaryWriter`` of the run (``None`` where TensorBoard is unavailable)."""
+        if self._tb is None:
+            try:
+                from torch.utils.tensorboard import SummaryWriter  # torch: keeps the CLI's start-up fast
+
+                self._tb = SummaryWriter(str(self.dir.tb), purge_step=self.start_round + 1)
+            except Exception as exc:  # pragma: no cover - tensorboard missing
+                self.warn(f"TensorBoard disabled: {exc}")
+                self._tb = False
+        return self._tb or None
+
+    def write_info(self) -> None:
+        """(Re)write run.json: mode, agents, rounds completed, wall time (s), status, failures."""
+        cfg = self.cfg
+        self.dir.write_info({
+            "mode": cfg.federation.mode,
+            "agents": [user_type_label(cfg, i) for i in range(num_agents(cfg))],
+            "num_rounds": cfg.federation.num_rounds,
+            "rounds_completed": self.rounds_completed,
+            "wall_time_s": round(self.prev_wall + time.time() - self.t0, 3),
+            "status": self.status,
+            "error": self.error,
+            "failures_count": len(self.failures),
+            "failures": self.failures,
+            "last_eval": self.last_eval,
+            "weighting": cfg.federation.weighting,
+            "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        })
+
+    def save_global(self, server_round: int, weights: dict[str, np.ndarray], dims: dict[str, Any]) -> None:
+        """Checkpoint the global model after ``server_round`` (0: the initial model)."""
+        self.dir.save_global(server_round, weights, dims)
+
+    def record_round(self, server_round: int, results: Sequence[ClientResult], failures: Sequence[ClientFailure],
+                     wall_s: float) -> None:
+        """One round: a metrics.csv row per client, each upload, a rounds.csv row, TensorBoard."""
+        label = lambda i: user_type_label(self.cfg, i)  # noqa: E731
+        rows: list[list[Any]] = []
+        infos: list[dict[str, float]] = []
+        for res in results:
+            i = int(res.metrics[M.AGENT_INDEX])
+            self.node_agent[res.node] = i
+            self.dir.save_agent(i, res.weights)
+            info = {m.key: float(res.metrics[m.key]) for m in M.CLIENT_METRICS}
+            infos.append(info | {"agent": i})
+            rows.append([server_round, i, label(i), "ok"] + [info[m.key] for m in M.CLIENT_METRICS])
+        for fail in failures:
+            agent = self.node_agent.get(fail.node)
+            self.failures.append({"round": server_round, "node_id": int(fail.node), "agent": agent,
+                                  "reason": fail.reason[-500:]})
+            self.warn(f"round {server_round}: agent {agent} (node {fail.node}) failed: {fail.reason[-300:]}")
+            rows.append([server_round, "" if agent is None else agent, "" if agent is None else label(agent),
+                         "failed"] + [""] * len(M.CLIENT_METRICS))
+        rows.sort(key=lambda r: (r[1] == "", r[1]))
+        self.dir.append_csv(self.dir.metrics, rows)
+        mean_reward = float(np.mean([x[M.REWARD.key] for x in infos])) if infos else float("nan")
+        tt = [x[M.TRAIN_TIME.key] for x in infos] or [0.0]
+        st = [x[M.STATE_TIME.key] for x in infos] or [0.0]
+        self.dir.append_csv(self.dir.rounds, [[server_round, round(wall_s, 5), round(max(tt), 5),
+                                               round(float(np.mean(tt)), 5), round(float(np.mean(st)), 5),
+                                               len(results), len(failures), mean_reward]])
+        tb = self.tb
+        if tb is not None:
+            for x in infos:
+                for m in M.CLIENT_METRICS:
+                    if m.tag is not None:
+                        tb.add_scalar(M.agent_tag(int(x["agent"]), label(int(x["agent"])), m), x[m.key], server_round)
+            if infos:
+                for m in M.REWARDS:
+                    tb.add_scalar(M.global_mean_tag(m), float(np.mean([x[m.key] for x in infos])), server_round)
+            tb.add_scalar("time/round_s", wall_s, server_round)
+            tb.add_scalar("faults/failed_clients", len(failures), server_round)
+            tb.flush()
+
+    def record_eval(self, server_round: int, rows: list[dict[str, Any]]) -> None:
+        """One server-side evaluation: a row per policy and user type (keys :data:`EVAL_COLUMNS`)."""
+        self.dir.append_csv(self.dir.eval_metrics, [[server_round] + [r[c] for c in M.EVAL_COLUMNS[1:]] for r in rows])
+        mean = float(np.mean([r[M.REWARD.column] for r in rows]))
+        self.last_eval = {"round": server_round, "mean_reward": mean}
+        tb = self.tb
+        if tb is not None:
+            for r in rows:
+                tb.add_scalar(M.eval_tag(r["policy"], r["user_type"]), r[M.REWARD.column], server_round)
+            tb.add_scalar("eval/mean_reward", mean, server_round)
+            tb.flush()
+        self.write_info()
+
+    def round_done(self, server_round: int) -> None:
+        """Mark ``server_round`` completed in run.json."""
+        self.rounds_completed = server_round
+        self.write_info()
+
+    def close(self, status: str, error: str = "") -> None:
+        """Final run.json (``completed`` | ``failed`` | ``interrupted``) and close TensorBoard."""
+        self.status, self.error = status, error
+        self.write_info()
+        if self._tb:
+            self._tb.close()
