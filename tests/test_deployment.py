@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fedcharge.federation.checkpoint import load_weights
 from fedcharge.federation.runtime import QUIET_ENV, _alive, _wait_port, free_port, kill_tree
+from fedcharge.run import RunDir
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -80,8 +80,8 @@ def test_superlink_and_three_supernodes_on_loopback(tmp_path):
         # each node kept its state in its own node-local directory
         for i in range(3):
             assert list((tmp_path / f"node{i}").glob(f"agent_{i}_r0002.pt"))
-        g = load_weights(out, "global", round=2)
-        ups = [load_weights(out, i) for i in range(3)]
+        g = RunDir(out).load_weights("global", round=2)
+        ups = [RunDir(out).load_weights(i) for i in range(3)]
         assert set(g) == set(ups[0])
         for k in g:
             np.testing.assert_allclose(g[k], (ups[0][k] + ups[1][k] + ups[2][k]) / 3, rtol=1e-5, atol=1e-6)

@@ -27,18 +27,20 @@ def small_config(sessions: int = 4, mode: str = "federated") -> Config:
 
 def fake_run(tmp_path, mode: str = "federated", sessions: int = 4):
     """A run directory as `fedcharge train` leaves it, with randomly initialised weights."""
-    from fedcharge.federation.checkpoint import save_weights
-    from fedcharge.federation.task import new_agent
+    from fedcharge.run import RunDir
+    from fedcharge.run.agents import RunResources
 
     run = tmp_path / f"run_{mode}"
     run.mkdir()
     cfg = small_config(sessions, mode)
-    (run / "config.yaml").write_text(cfg.to_yaml())
+    rd, res = RunDir(run), RunResources(cfg)
+    rd.write_config(cfg)
     agents = cfg.federation.agents
-    (run / "run.json").write_text(json.dumps({"mode": mode, "agents": agents, "status": "completed"}))
+    rd.write_info({"mode": mode, "agents": agents, "status": "completed"})
     for i in range(len(agents)):
-        save_weights(run / "checkpoints" / f"agent_{i}_latest.npz", new_agent(cfg, seed=i).get_weights())
-    save_weights(run / "checkpoints" / "global_latest.npz", new_agent(cfg, seed=99).get_weights())
+        rd.save_agent(i, res.new_agent(seed=i).get_weights())
+    glob = res.new_agent(seed=99)
+    rd.save_global(1, glob.get_weights(), glob.dims())
     return run, cfg
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import csv
 
+from fedcharge.metrics import METRIC_COLUMNS
 from fedcharge.plots.training import plot_training_curves, read_training_metrics
-from fedcharge.federation.server_app import METRIC_COLUMNS
 
 
 def test_plot_training_writes_png_with_agents_and_global(tmp_path):

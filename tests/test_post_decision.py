@@ -136,12 +136,13 @@ def test_post_decision_needs_the_env_model():
 
 def test_new_agent_builds_the_model_from_the_config():
     """What the Flower client builds: the model matches the config's env (state window, scaling)."""
-    from fedcharge.federation.task import get_env, new_agent
+    from fedcharge.run.agents import RunResources
 
     cfg = Config()
     cfg.sac.critic = "post_decision"
     cfg.observation.price_history_h = 0
-    agent = new_agent(cfg, seed=0, user_type="standard")
-    env = get_env(cfg, "standard")
+    run = RunResources(cfg)
+    agent = run.new_agent(seed=0, user_type="standard")
+    env = run.env("standard")
     assert agent.post_decision == PostDecisionModel.for_env(env)
     assert agent.post_decision.price_index == 0 and agent.post_decision.soc_index == 3

@@ -1,0 +1,167 @@
+"""The run directory (fedcharge.run): atomic writes, checkpoints and policies, the recorder, the metric schema."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from fedcharge import metrics as M
+from fedcharge.config import Config
+from fedcharge.run import RunDir, atomic_write, save_weights, write_text
+from fedcharge.run.agents import RunResources
+from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
+
+
+def small_cfg() -> Config:
+    cfg = Config()
+    cfg.prices.model_days = 45
+    cfg.sac.actor_hidden = [16, 16]
+    cfg.sac.critic_hidden = [16, 16]
+    return cfg
+
+
+def _no_temp_files(d) -> bool:
+    return not [p.name for p in d.iterdir() if ".tmp" in p.name]
+
+
+# ----------------------------------------------------------------------------- atomic writes
+def test_a_failure_mid_write_leaves_the_old_file(tmp_path):
+    path = tmp_path / "run.json"
+    write_text(path, '{"rounds_completed": 3}')
+
+    def half_then_crash(tmp):
+        tmp.write_text('{"rounds_comp')
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(path, half_then_crash)
+    assert json.loads(path.read_text()) == {"rounds_completed": 3}
+    assert _no_temp_files(tmp_path)
+    run = RunDir(tmp_path)
+    with pytest.raises(TypeError):  # not JSON-serialisable: run.json stays as it was
+        run.write_info({"rounds_completed": 4, "bad": object()})
+    assert run.read_info() == {"rounds_completed": 3} and _no_temp_files(tmp_path)
+
+
+def test_a_checkpoint_interrupted_mid_save_keeps_the_previous_weights(tmp_path, monkeypatch):
+    run = RunDir(tmp_path)
+    old = {"actor.w": np.arange(6, dtype=np.float32).reshape(2, 3)}
+    save_weights(run.weights_path("global"), old)
+
+    def crash(path, **arrays):
+        with open(path, "wb") as f:
+            f.write(b"PK\x03\x04 half an npz")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(np, "savez", crash)
+    with pytest.raises(KeyboardInterrupt):
+        save_weights(run.weights_path("global"), {"actor.w": np.zeros((2, 3), np.float32)})
+    monkeypatch.undo()
+    np.testing.assert_array_equal(run.load_weights("global")["actor.w"], old["actor.w"])
+    assert _no_temp_files(run.checkpoints)
+
+
+def test_csv_tables_append_and_truncate_like_csv_writer(tmp_path):
+    run = RunDir(tmp_path)
+    run.start_csv(run.rounds, M.ROUND_COLUMNS)
+    run.append_csv(run.rounds, [[1, 0.5, 0.1, 0.1, 0.0, 3, 0, -1.5]])
+    run.append_csv(run.rounds, [[2, 0.25, 0.1, 0.1, 0.0, 2, 1, float("nan")], [3, 0.2, 0.1, 0.1, 0.0, 3, 0, -2.0]])
+    assert run.rounds.read_bytes() == (",".join(M.ROUND_COLUMNS) + "\r\n1,0.5,0.1,0.1,0.0,3,0,-1.5\r\n"
+                                       "2,0.25,0.1,0.1,0.0,2,1,nan\r\n3,0.2,0.1,0.1,0.0,3,0,-2.0\r\n").encode()
+    run.start_csv(run.rounds, M.ROUND_COLUMNS, keep_rounds=2)  # a run resumed after round 2
+    assert [r["round"] for r in run.read_csv(run.rounds)] == ["1", "2"]
+    assert _no_temp_files(tmp_path)
+
+
+# ----------------------------------------------------------------------------- policies
+def test_a_policy_loads_from_its_checkpoint_without_price_data(tmp_path, monkeypatch):
+    cfg = small_cfg()
+    cfg.sac.critic = "post_decision"
+    agent = RunResources(cfg).new_agent(seed=3)  # training builds the env (and loads prices) once
+    run = RunDir(tmp_path)
+    run.write_config(cfg)
+    run.write_info({"mode": "federated", "agents": cfg.federation.agents})
+    run.save_global(1, agent.get_weights(), agent.dims())
+
+    import fedcharge.prices
+
+    def no_prices(*args, **kwargs):
+        raise AssertionError("price data loaded to build a policy")
+
+    monkeypatch.setattr(fedcharge.prices, "load_prices", no_prices)
+    with pytest.raises(AssertionError):  # the guard works: building an env now fails
+        RunResources(cfg).env("standard")
+    policy = run.load_policy("global")
+    assert policy.post_decision == agent.post_decision and policy.obs_dim == agent.obs_dim
+    obs = np.random.default_rng(0).normal(size=(5, agent.obs_dim)).astype(np.float32)
+    np.testing.assert_array_equal(policy.act(obs, deterministic=True), agent.act(obs, deterministic=True))
+
+    from fedcharge.evaluation.evaluate import load_run_policy
+
+    ctrl = load_run_policy(tmp_path, cfg)
+    np.testing.assert_array_equal(ctrl.policy_for("early").act(obs, True), agent.act(obs, True))
+
+
+def test_a_checkpoint_without_dimensions_is_a_clear_error(tmp_path):
+    run = RunDir(tmp_path)
+    save_weights(run.weights_path("global"), {"actor.w": np.zeros(2, np.float32)})
+    assert run.has_policy()
+    with pytest.raises(FileNotFoundError, match="policy.json"):
+        run.load_policy()
+
+
+# ----------------------------------------------------------------------------- recorder and schema
+def _result(node: int, agent: int, reward_parts: tuple[float, float, float]) -> ClientResult:
+    values = {m.key: float(k + 1) for k, m in enumerate(M.CLIENT_METRICS)}
+    values |= {m.key: v for m, v in zip(M.REWARD_PARTS, reward_parts)} | {M.REWARD.key: sum(reward_parts)}
+    values |= {M.AGENT_INDEX: agent, M.ROUND: 1, M.NUM_EXAMPLES: 10.0, M.WEIGHT: 1.0}
+    return ClientResult(node, values, {"actor.w": np.full(2, agent, np.float32)})
+
+
+def test_recorder_writes_the_schema_and_the_plots_read_it(tmp_path):
+    from fedcharge.plots.training import read_training_metrics
+
+    cfg = small_cfg()
+    run = RunDir(tmp_path)
+    rec = RunRecorder(run, cfg, resume=False, warn=lambda s: None)
+    rec.record_round(1, [_result(12, 2, (-1.0, -2.0, 0.0)), _result(10, 0, (3.0, -1.0, -1.0))], [], 0.5)
+    rec.record_round(2, [_result(10, 0, (1.0, 0.0, 0.0))], [ClientFailure(12, "boom")], 0.25)
+    rec.round_done(2)
+    with run.metrics.open(newline="") as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == M.METRIC_COLUMNS
+    assert [r[:4] for r in rows[1:]] == [["1", "0", "standard", "ok"], ["1", "2", "overtime", "ok"],
+                                         ["2", "0", "standard", "ok"], ["2", "2", "overtime", "failed"]]
+    by_col = dict(zip(M.METRIC_COLUMNS, rows[1]))
+    assert float(by_col[M.REWARD.column]) == 1.0 and float(by_col[M.REWARD_PRICE.column]) == 3.0
+    assert float(by_col[M.TRAIN_TIME.column]) == M.CLIENT_METRICS.index(M.TRAIN_TIME) + 1
+    assert rows[4][4:] == [""] * len(M.CLIENT_METRICS)
+    np.testing.assert_array_equal(run.load_weights(2)["actor.w"], [2, 2])
+    rounds = run.read_csv(run.rounds)
+    assert [float(r["mean_reward"]) for r in rounds] == [-1.0, 1.0] and rounds[1]["failed"] == "1"
+    info = run.read_info()
+    assert info["rounds_completed"] == 2 and info["failures"][0]["agent"] == 2
+    data = read_training_metrics(tmp_path)
+    assert list(data) == ["agent 0 (standard)", "agent 2 (overtime)", "global average"]
+    np.testing.assert_array_equal(data["global average"][M.REWARD.column], [-1.0, 1.0])
+    np.testing.assert_array_equal(data["agent 0 (standard)"][M.REWARD_PRICE.column], [3.0, 1.0])
+    rec.close("completed")
+    # resume after round 1: round 2's rows go, round 1's stay
+    RunRecorder(run, cfg, resume=True, warn=lambda s: None)
+    assert {r["round"] for r in run.read_csv(run.metrics)} == {"1", "2"}  # run.json says 2 completed
+    run.write_info(info | {"rounds_completed": 1})
+    RunRecorder(run, cfg, resume=True, warn=lambda s: None).close("completed")
+    assert {r["round"] for r in run.read_csv(run.metrics)} == {"1"}
+    assert _no_temp_files(tmp_path)
+
+
+def test_client_metrics_are_what_the_learner_reports():
+    from fedcharge.learner.rollout import REWARD_PARTS, EpisodeStats
+
+    assert REWARD_PARTS == tuple(m.key for m in M.REWARD_PARTS)
+    assert [m.key for m in M.EVAL_METRICS] == [f for f in EpisodeStats.__dataclass_fields__ if f != "terminated"]
+    assert set(M.ALLOWED_METRICS) >= {m.key for m in M.CLIENT_METRICS}
+    assert len(set(M.METRIC_COLUMNS)) == len(M.METRIC_COLUMNS)
