@@ -17,8 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fedcharge.federation.runtime import QUIET_ENV, _alive, _wait_port, free_port, kill_tree
+from fedcharge.federation.runtime import QUIET_ENV, _wait_port
 from fedcharge.run import RunDir
+from fedcharge.run.processes import alive, free_port, kill_tree
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -93,5 +94,5 @@ def test_superlink_and_three_supernodes_on_loopback(tmp_path):
             kill_tree(p)
         for f in logs:
             f.close()
-    left = [p for p in all_pids if _alive(p)]
+    left = [p for p in all_pids if alive(p)]
     assert not left, f"processes left running: {left}"

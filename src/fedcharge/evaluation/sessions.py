@@ -21,7 +21,7 @@ from fedcharge.config import Config
 from fedcharge.env.session import Session
 from fedcharge.run import RunDir, write_json
 
-SESSIONS_FILE = RunDir(".").eval_sessions.name
+SESSIONS_FILE = RunDir(Path(".")).eval_sessions.name
 FORMAT_VERSION = 1
 
 

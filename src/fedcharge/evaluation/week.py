@@ -194,8 +194,11 @@ def write_week(result: WeekResult, out_dir: Path, capacity_kwh: float = 60.0,
                               lambda p: plot_week(result.trace, p, main, compare, start=result.start)))
     for ev in sorted(result.trace["ev"].unique()):
         ut = result.trace.loc[result.trace.ev == ev, "user_type"].iloc[0]
-        paths.append(atomic_write(out_dir / f"ev{ev}_{ut}.png", lambda p, ev=int(ev): plot_week_ev(
-            result.trace, ev, p, main, compare, start=result.start)))
+
+        def plot_ev(p: Path, ev: int = int(ev)) -> Path:
+            return plot_week_ev(result.trace, ev, p, main, compare, start=result.start)
+
+        paths.append(atomic_write(out_dir / f"ev{ev}_{ut}.png", plot_ev))
     return paths
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import io
 import time
 from pathlib import Path
+from typing import Any, cast
 
 from flwr.app import ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
@@ -45,11 +46,11 @@ def agent_index(context: Context) -> int:
 @app.train()
 def train(msg: Message, context: Context) -> Message:
     """One round of local training of this node's agent; replies with its weights and metrics."""
-    conf = msg.content["config"]
+    conf = msg.content.config_records["config"]
     run = resources.get(str(conf["cfg-yaml"]))
     cfg = run.cfg
     set_num_threads(cfg.sac.num_threads)  # small networks, several agents per machine
-    server_round = int(conf["round"])
+    server_round = int(cast(int, conf["round"]))
     index = 0 if cfg.federation.mode == "centralized" else agent_index(context)
     in_context = str(conf.get("state-store", "file")) == "context"
     sd = context.node_config.get("state-dir", conf.get("state-dir", ""))
@@ -58,15 +59,15 @@ def train(msg: Message, context: Context) -> Message:
     t0 = time.perf_counter()
     rec = context.state.config_records.get(_STATE_KEY) if in_context else None
     found = states.latest(index, server_round) if states is not None else None
-    if rec is not None and int(rec["round"]) < server_round:
-        agent, fresh = SACAgent.load(io.BytesIO(bytes(rec["agent"])), config=cfg.sac), False
+    if rec is not None and int(cast(int, rec["round"])) < server_round:
+        agent, fresh = SACAgent.load(io.BytesIO(cast(bytes, rec["agent"])), config=cfg.sac), False
     elif found is not None:
         agent, fresh = SACAgent.load(found[0], config=cfg.sac), False
     else:
         agent, fresh = run.new_agent(agent_seed(cfg, index), agent_user_type(cfg, index)), True
     t_restore = time.perf_counter() - t0
     if cfg.federation.mode != "local":
-        agent.set_weights(arrayrecord_to_weights(msg.content["arrays"]))
+        agent.set_weights(arrayrecord_to_weights(msg.content.array_records["arrays"]))
         if fresh:
             agent.sync_targets()
 
@@ -84,7 +85,7 @@ def train(msg: Message, context: Context) -> Message:
         states.save(agent, index, server_round)
     state_time = t_restore + (time.perf_counter() - t2)
 
-    metrics = {m.key: float(stats[m.key]) for m in M.LEARNER_METRICS} | {
+    metrics: dict[str, Any] = {m.key: float(stats[m.key]) for m in M.LEARNER_METRICS} | {
         M.NUM_EXAMPLES: float(max(stats["num_examples"], 1.0)), M.WEIGHT: 1.0, M.AGENT_INDEX: index,
         M.ROUND: server_round, M.TRAIN_TIME.key: train_time, M.STATE_TIME.key: state_time}
     content = RecordDict({"arrays": weights_to_arrayrecord(agent.get_weights()), "metrics": MetricRecord(metrics)})

@@ -12,22 +12,19 @@ process it starts ended when it returns (also on Ctrl-C or an error):
   --stream``; the SuperLink (and the SuperExec / simulation / Ray processes under it) run in their
   own process group, which is killed at exit.
 
-Progress: a thread polls ``DIR/rounds.csv`` (appended by the ServerApp every round) and drives a
-rich progress bar with ETA and the latest mean training reward of the agents.
+Progress: :class:`fedcharge.run.progress.TrainingProgress` polls ``DIR/rounds.csv``.
 """
 
 from __future__ import annotations
 
 import contextlib
-import math
+import logging
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -36,6 +33,8 @@ from fedcharge.config import Config
 from fedcharge.federation.task import FederationError, RunSettings
 from fedcharge.run import RunDir
 from fedcharge.run.agents import num_agents
+from fedcharge.run.processes import free_port, kill_tree
+from fedcharge.run.progress import TrainingProgress
 
 if TYPE_CHECKING:  # flwr: imported where used (keeps the CLI's start-up fast)
     from flwr.clientapp import ClientApp
@@ -60,71 +59,17 @@ def apply_quiet_env() -> None:
         os.environ.setdefault(k, v)
 
 
-def free_port() -> int:
-    """A free TCP port on 127.0.0.1."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-# ----------------------------------------------------------------------------- progress
-class _Progress:
-    """Polls rounds.csv; rich bar over rounds with ETA and the latest mean reward."""
-
-    def __init__(self, out_dir: RunDir, start: int, total: int, enabled: bool, console: Any = None) -> None:
-        self.out_dir, self.start, self.total = out_dir, start, total
-        self.enabled = enabled
-        self.console = console
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def __enter__(self) -> "_Progress":
-        if self.enabled:
-            self._thread = threading.Thread(target=self._run, daemon=True)
-            self._thread.start()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
-
-    def _run(self) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
-            TimeRemainingColumn
-
-        cols = [TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.fields[info]}")]
-        with Progress(*cols, console=self.console, transient=False, refresh_per_second=4) as prog:
-            task = prog.add_task("rounds", total=self.total, completed=self.start, info="starting Flower...")
-            while True:
-                stop = self._stop.wait(0.3)
-                rows = [r for r in self.out_dir.read_csv(self.out_dir.rounds) if r.get("round")]
-                if rows:
-                    last = rows[-1]
-                    done = int(last["round"])
-                    mr = float(last["mean_reward"]) if last["mean_reward"] not in ("", "nan") else math.nan
-                    info = f"mean reward {mr:8.2f}"
-                    if int(last["failed"] or 0):
-                        info += f"  [yellow]{last['failed']} failed[/]"
-                    prog.update(task, completed=done, info=info)
-                if stop:
-                    break
-
-
 # ----------------------------------------------------------------------------- runtimes
 def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, client_app: "ClientApp | None"
                     ) -> None:
-    import logging
-
     from flwr.simulation import run_simulation  # flwr: keeps the CLI's start-up fast
 
     from fedcharge.federation import client_app as default_client  # flwr and torch, as above
-    from fedcharge.federation.server_app import make_server_app
+    from fedcharge.federation.server_app import make_server_app  # flwr and torch, as above
 
     ray_tmp = tmp / "ray"
     ray_tmp.mkdir()
-    backend_config = {
+    backend_config: dict[str, dict[str, Any]] = {
         "client_resources": {"num_cpus": cfg.federation.client_num_cpus, "num_gpus": 0.0},
         "init_args": {
             "_temp_dir": str(ray_tmp),
@@ -145,65 +90,12 @@ def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path,
         )
     finally:
         try:
-            import ray
+            import ray  # installed with flwr[simulation]; only this runtime needs it
 
             if ray.is_initialized():
                 ray.shutdown()
         except Exception:  # pragma: no cover
             pass
-
-
-def descendants(pid: int) -> list[int]:
-    """All descendant process ids of ``pid`` (from /proc; children first-level first)."""
-    children: dict[int, list[int]] = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            stat = (d / "stat").read_text()
-            ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        except (OSError, ValueError, IndexError):
-            continue
-        children.setdefault(ppid, []).append(int(d.name))
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        for c in children.get(p, []):
-            out.append(c)
-            todo.append(c)
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # pragma: no cover
-        return True
-    try:  # a zombie is dead for our purposes
-        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
-def kill_tree(proc: subprocess.Popen, timeout: float = 10.0) -> None:
-    """End ``proc``, its process group and every descendant (SuperExec, simulation, Ray detach
-    into their own sessions): SIGTERM, wait up to ``timeout``, then SIGKILL what is left."""
-    pids = [proc.pid] + descendants(proc.pid)
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, sig)
-        for p in pids:
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.kill(p, sig)
-        deadline = time.monotonic() + (timeout if sig == signal.SIGTERM else 5.0)
-        while time.monotonic() < deadline:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                proc.wait(timeout=0.1)
-            if not any(_alive(p) for p in pids):
-                return
-            pids += [c for p in list(pids) for c in descendants(p) if c not in pids]
 
 
 def _wait_port(port: int, proc: subprocess.Popen, timeout: float, log: Path) -> None:
@@ -308,7 +200,7 @@ def train(
     tmp = Path(tempfile.mkdtemp(prefix="fcray-"))  # short: Ray's socket paths must stay < 108 chars
     t0 = time.time()
     try:
-        with _Progress(out, start, cfg.federation.num_rounds, progress, console):
+        with TrainingProgress(out, start, cfg.federation.num_rounds, progress, console):
             if runtime == "simulation":
                 _run_simulation(settings, n_nodes, cfg, tmp, client_app)
             elif runtime == "superlink":

@@ -29,7 +29,7 @@ from fedcharge.config import Config
 from fedcharge.federation.task import FederationError, RunSettings, arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import SACAgent, run_episodes, set_num_threads
 from fedcharge.run import RunDir
-from fedcharge.run.agents import RunResources, agent_user_type, num_agents
+from fedcharge.run.agents import RunResources, num_agents, user_type_label
 from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
 
 
@@ -57,9 +57,9 @@ class FedChargeAvg(FedAvg):
         valid = [m for m in replies if not m.has_error()]
         errors = [m for m in replies if m.has_error()]
         arrays, metrics = super().aggregate_train(server_round, replies) if valid else (None, None)
-        results = [ClientResult(m.metadata.src_node_id, dict(m.content["metrics"]),
-                                arrayrecord_to_weights(m.content["arrays"])) for m in valid]
-        failures = [ClientFailure(m.metadata.src_node_id, m.error.reason) for m in errors]
+        results = [ClientResult(m.metadata.src_node_id, dict(m.content.metric_records["metrics"]),  # type: ignore[arg-type]
+                                arrayrecord_to_weights(m.content.array_records["arrays"])) for m in valid]
+        failures = [ClientFailure(m.metadata.src_node_id, m.error.reason or "") for m in errors]
         self.rec.record_round(r, results, failures, time.perf_counter() - self._t_round)
         if arrays is None or len(arrays) == 0:
             reasons = "; ".join(f.reason[-200:] for f in failures) or "no replies (timeout?)"
@@ -83,7 +83,7 @@ def make_evaluate_fn(run: RunResources, recorder: RunRecorder) -> Callable[[int,
         if server_round == 0 or every <= 0 or not (r % every == 0 or r == cfg.federation.num_rounds):
             return None
         policy = policy or run.new_agent(seed=cfg.federation.seed)
-        jobs = ([(f"agent_{i}", i, agent_user_type(cfg, i)) for i in range(num_agents(cfg))] if local
+        jobs = ([(f"agent_{i}", i, user_type_label(cfg, i)) for i in range(num_agents(cfg))] if local
                 else [("global", "", t) for t in types])
         rows = []
         for name, idx, utype in jobs:

@@ -64,7 +64,7 @@ class RunSettings:
         """The run's Config: the YAML of ``config-path`` (or defaults) with mode / rounds overrides."""
         cfg = load_config(self.config_path or None)
         if self.mode:
-            cfg.federation.mode = self.mode  # validated by pydantic (validate_assignment)
+            cfg.federation.mode = self.mode  # type: ignore[assignment]  # validated by pydantic on assignment
         if self.num_rounds > 0:
             cfg.federation.num_rounds = self.num_rounds
         return cfg

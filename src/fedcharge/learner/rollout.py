@@ -93,7 +93,8 @@ def run_episodes(
             agent.buffer.add_batch(np.stack(obs_l), np.stack(act_l), np.asarray(rew_l), np.stack(nobs_l), np.asarray(term_l))
         out.append(
             EpisodeStats(
-                total, *(parts[k] for k in REWARD_PARTS), steps, bool(terminated)
+                total, parts[M.REWARD_PRICE.key], parts[M.REWARD_ANXIETY.key], parts[M.REWARD_DEPARTURE.key], steps,
+                bool(terminated),
             )
         )
     return out

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import yaml
+from gymnasium import spaces
 
 from fedcharge.config import Config, config_from_dict
 
@@ -86,10 +87,12 @@ class RunResources:
             from fedcharge.learner.post_decision import PostDecisionModel  # torch, as above
 
             post_decision = PostDecisionModel.for_env(env)
+        obs, act = env.observation_space, env.action_space
+        assert isinstance(obs, spaces.Box) and isinstance(act, spaces.Box)
         return SACAgent(
-            int(env.observation_space.shape[0]),
-            float(np.asarray(env.action_space.low).reshape(-1)[0]),
-            float(np.asarray(env.action_space.high).reshape(-1)[0]),
+            int(obs.shape[0]),
+            float(np.asarray(act.low).reshape(-1)[0]),
+            float(np.asarray(act.high).reshape(-1)[0]),
             self.cfg.sac,
             seed=seed,
             post_decision=post_decision,

@@ -46,8 +46,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from fedcharge.config import Config, load_config
+
 if TYPE_CHECKING:  # torch-backed; imported where used
-    from fedcharge.config import Config
     from fedcharge.learner.sac import SACAgent
 
 
@@ -80,7 +81,7 @@ def write_json(path: str | os.PathLike[str], data: Any, indent: int | None = 2) 
 
 def save_weights(path: str | os.PathLike[str], weights: dict[str, np.ndarray]) -> Path:
     """Atomically ``np.savez`` a flat weights dict."""
-    return atomic_write(path, lambda tmp: np.savez(tmp, **weights))
+    return atomic_write(path, lambda tmp: np.savez(tmp, **weights))  # type: ignore[arg-type]  # numpy's stub
 
 
 def _csv_text(rows: Iterable[Sequence[Any]]) -> str:
@@ -166,14 +167,12 @@ class RunDir:
         """Atomically (re)write run.json."""
         write_json(self.info, info)
 
-    def write_config(self, cfg: "Config") -> None:
+    def write_config(self, cfg: Config) -> None:
         """Atomically write the resolved config as config.yaml."""
         write_text(self.config, cfg.to_yaml())
 
-    def read_config(self) -> "Config":
+    def read_config(self) -> Config:
         """The run's config.yaml (``FileNotFoundError`` where there is none)."""
-        from fedcharge.config import load_config
-
         if not self.config.is_file():
             raise FileNotFoundError(f"no {self.config}: not a fedcharge training run directory")
         return load_config(self.config)
