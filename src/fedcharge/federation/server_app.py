@@ -17,8 +17,8 @@ import time
 from collections.abc import Callable, Iterable
 from logging import ERROR, INFO, WARNING
 from pathlib import Path
+from typing import Any
 
-import numpy as np
 from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord
 from flwr.common.logger import log
 from flwr.serverapp import Grid, ServerApp
@@ -27,16 +27,17 @@ from flwr.serverapp.strategy import FedAvg
 from fedcharge import metrics as M
 from fedcharge.config import Config
 from fedcharge.federation.task import FederationError, RunSettings, arrayrecord_to_weights, weights_to_arrayrecord
-from fedcharge.learner import SACAgent, run_episodes, set_num_threads
+from fedcharge.learner import set_num_threads
 from fedcharge.run import RunDir
-from fedcharge.run.agents import RunResources, num_agents, user_type_label
+from fedcharge.run.agents import RunResources, num_agents
+from fedcharge.run.evaluation import RoundEvaluator
 from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
 
 
 class FedChargeAvg(FedAvg):
     """Flower's FedAvg, recording every round (global round numbers: ``offset`` + Flower's)."""
 
-    def __init__(self, cfg: Config, recorder: RunRecorder, dims: dict) -> None:
+    def __init__(self, cfg: Config, recorder: RunRecorder, dims: dict[str, Any]) -> None:
         n = num_agents(cfg)
         super().__init__(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=n, min_available_nodes=n,
                          min_evaluate_nodes=0,  # evaluation runs on the server (evaluate_fn)
@@ -46,12 +47,14 @@ class FedChargeAvg(FedAvg):
 
     def configure_train(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
                         ) -> Iterable[Message]:
+        """FedAvg's train messages, with the global round number (``round``) in their config."""
         self._t_round = time.perf_counter()
         config[M.ROUND] = self.offset + server_round
         return super().configure_train(server_round, arrays, config, grid)
 
     def aggregate_train(self, server_round: int, replies: Iterable[Message]
                         ) -> tuple[ArrayRecord | None, MetricRecord | None]:
+        """FedAvg's average of the replies; records the round and checkpoints the global model."""
         replies = list(replies)
         r = self.offset + server_round
         valid = [m for m in replies if not m.has_error()]
@@ -69,36 +72,13 @@ class FedChargeAvg(FedAvg):
         return arrays, metrics
 
 
-def make_evaluate_fn(run: RunResources, recorder: RunRecorder) -> Callable[[int, ArrayRecord], MetricRecord | None]:
-    """Server-side evaluation every ``eval_every`` rounds: deterministic policy, evaluation days."""
-    cfg, offset = run.cfg, recorder.start_round
-    every, n_sessions = cfg.federation.eval_every, cfg.federation.eval_sessions
-    types = list(dict.fromkeys(cfg.federation.agents))
-    local = cfg.federation.mode == "local"
-    policy: SACAgent | None = None
+def evaluate_fn(evaluator: RoundEvaluator) -> Callable[[int, ArrayRecord], MetricRecord | None]:
+    """FedAvg's server-side ``evaluate_fn``: the global model after each round, on evaluation days."""
+    offset = evaluator.recorder.start_round
 
     def evaluate(server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
-        nonlocal policy
-        r = offset + server_round
-        if server_round == 0 or every <= 0 or not (r % every == 0 or r == cfg.federation.num_rounds):
-            return None
-        policy = policy or run.new_agent(seed=cfg.federation.seed)
-        jobs = ([(f"agent_{i}", i, user_type_label(cfg, i)) for i in range(num_agents(cfg))] if local
-                else [("global", "", t) for t in types])
-        rows = []
-        for name, idx, utype in jobs:
-            try:
-                policy.set_weights(recorder.dir.load_weights(int(idx)) if local else arrayrecord_to_weights(arrays))
-            except FileNotFoundError:
-                continue  # that agent has not completed a round yet
-            rng = np.random.default_rng([cfg.evaluation.seed, types.index(utype)])
-            stats = run_episodes(policy, run.env(utype, "eval"), n_sessions, rng, deterministic=True, store=False)
-            rows.append({"policy": name, "agent": idx, "user_type": utype, "sessions": n_sessions}
-                        | {m.column: float(np.mean([getattr(s, m.key) for s in stats])) for m in M.EVAL_METRICS})
-        if not rows:
-            return None
-        recorder.record_eval(r, rows)
-        return MetricRecord({"eval-mean-reward": float(np.mean([x[M.REWARD.column] for x in rows]))})
+        mean = evaluator(offset + server_round, lambda: arrayrecord_to_weights(arrays)) if server_round else None
+        return None if mean is None else MetricRecord({"eval-mean-reward": mean})
 
     return evaluate
 
@@ -127,7 +107,7 @@ def run_server(grid: Grid, settings: RunSettings, cfg: Config | None = None) -> 
                                      "state-store": settings.state_store})
         FedChargeAvg(cfg, recorder, agent.dims()).start(
             grid=grid, initial_arrays=weights_to_arrayrecord(initial), num_rounds=remaining, timeout=3600,
-            train_config=train_config, evaluate_fn=make_evaluate_fn(run, recorder))
+            train_config=train_config, evaluate_fn=evaluate_fn(RoundEvaluator(run, recorder)))
         recorder.close("completed")
     except BaseException as exc:
         msg = f"{type(exc).__name__}: {exc}"

@@ -10,7 +10,8 @@ from fedcharge.run.rundir import RunDir
 
 
 class TrainingProgress:
-    """Polls rounds.csv; rich bar over rounds with ETA and the latest mean reward."""
+    """Context manager: while open (and ``enabled``), a thread polls the run's rounds.csv and shows
+    a rich bar over rounds ``start``..``total`` with ETA, the latest mean reward and failures."""
 
     def __init__(self, out_dir: RunDir, start: int, total: int, enabled: bool, console: Any = None) -> None:
         self.out_dir, self.start, self.total = out_dir, start, total
