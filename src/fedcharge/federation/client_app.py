@@ -22,6 +22,7 @@ from flwr.app import ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
 from fedcharge import metrics as M
+from fedcharge.config import SACConfig
 from fedcharge.federation.task import arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import SACAgent, set_num_threads, train_round
 from fedcharge.run import AgentStates
@@ -43,6 +44,37 @@ def agent_index(context: Context) -> int:
                      "--node-config 'agent-index=<i>'")
 
 
+class NodeStore:
+    """Where this node keeps its agent between rounds: files in ``state-dir`` (node config, else the
+    server's), or Flower's ``context.state`` (``state-store = "context"``)."""
+
+    def __init__(self, context: Context, conf: ConfigRecord) -> None:
+        self.context = context
+        self.in_context = str(conf.get("state-store", "file")) == "context"
+        sd = context.node_config.get("state-dir", conf.get("state-dir", ""))
+        self.files = AgentStates(Path(str(sd))) if sd and not self.in_context else None
+
+    def restore(self, index: int, server_round: int, sac: SACConfig) -> SACAgent | None:
+        """The agent as saved after its last round before ``server_round`` (checked against ``sac``)."""
+        if self.in_context:
+            rec = self.context.state.config_records.get(_STATE_KEY)
+            if rec is not None and int(cast(int, rec["round"])) < server_round:
+                return SACAgent.load(io.BytesIO(cast(bytes, rec["agent"])), config=sac)
+        elif self.files is not None and (found := self.files.latest(index, server_round)) is not None:
+            return SACAgent.load(found[0], config=sac)
+        return None
+
+    def save(self, agent: SACAgent, index: int, server_round: int) -> None:
+        """Keep the agent's full state after ``server_round``."""
+        if self.in_context:
+            buf = io.BytesIO()
+            agent.save(buf)
+            self.context.state.config_records[_STATE_KEY] = ConfigRecord({"agent": buf.getvalue(),
+                                                                         "round": server_round})
+        elif self.files is not None:
+            self.files.save(agent, index, server_round)
+
+
 @app.train()
 def train(msg: Message, context: Context) -> Message:
     """One round of local training of this node's agent; replies with its weights and metrics."""
@@ -52,37 +84,25 @@ def train(msg: Message, context: Context) -> Message:
     set_num_threads(cfg.sac.num_threads)  # small networks, several agents per machine
     server_round = int(cast(int, conf["round"]))
     index = 0 if cfg.federation.mode == "centralized" else agent_index(context)
-    in_context = str(conf.get("state-store", "file")) == "context"
-    sd = context.node_config.get("state-dir", conf.get("state-dir", ""))
-    states = AgentStates(Path(str(sd))) if sd and not in_context else None
+    user_type = agent_user_type(cfg, index)
+    store = NodeStore(context, conf)
 
     t0 = time.perf_counter()
-    rec = context.state.config_records.get(_STATE_KEY) if in_context else None
-    found = states.latest(index, server_round) if states is not None else None
-    if rec is not None and int(cast(int, rec["round"])) < server_round:
-        agent, fresh = SACAgent.load(io.BytesIO(cast(bytes, rec["agent"])), config=cfg.sac), False
-    elif found is not None:
-        agent, fresh = SACAgent.load(found[0], config=cfg.sac), False
-    else:
-        agent, fresh = run.new_agent(agent_seed(cfg, index), agent_user_type(cfg, index)), True
+    agent = store.restore(index, server_round, cfg.sac)
+    fresh = agent is None
+    if agent is None:
+        agent = run.new_agent(agent_seed(cfg, index), user_type)
     t_restore = time.perf_counter() - t0
-    if cfg.federation.mode != "local":
+    if cfg.federation.mode != "local":  # the global actor + critics
         agent.set_weights(arrayrecord_to_weights(msg.content.array_records["arrays"]))
         if fresh:
             agent.sync_targets()
 
     t1 = time.perf_counter()
-    env = run.env(agent_user_type(cfg, index), "train")
-    stats = train_round(agent, env, episodes_per_round(cfg), round_rng(cfg, index, server_round))
+    stats = train_round(agent, run.env(user_type, "train"), episodes_per_round(cfg), round_rng(cfg, index, server_round))
     train_time = time.perf_counter() - t1
-
     t2 = time.perf_counter()
-    if in_context:
-        buf = io.BytesIO()
-        agent.save(buf)
-        context.state.config_records[_STATE_KEY] = ConfigRecord({"agent": buf.getvalue(), "round": server_round})
-    elif states is not None:
-        states.save(agent, index, server_round)
+    store.save(agent, index, server_round)
     state_time = t_restore + (time.perf_counter() - t2)
 
     metrics: dict[str, Any] = {m.key: float(stats[m.key]) for m in M.LEARNER_METRICS} | {
