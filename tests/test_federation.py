@@ -102,13 +102,14 @@ def test_config_text_is_parsed_once_per_process():
 
 
 # ----------------------------------------------------------------------------- the ClientApp directly
-def _train_message(cfg: Config, weights: dict[str, np.ndarray], server_round: int, state_dir: Path):
+def _train_message(cfg: Config, weights: dict[str, np.ndarray], server_round: int, state_dir: Path,
+                   store: str = "file"):
     import time
 
     from flwr.app import ConfigRecord, Message, Metadata, RecordDict
 
     conf = ConfigRecord({"cfg-yaml": cfg.to_yaml(), "round": server_round, "state-dir": str(state_dir),
-                         "state-store": "file"})
+                         "state-store": store})
     content = RecordDict({"arrays": task.weights_to_arrayrecord(weights), "config": conf})
     meta = Metadata(run_id=1, message_id=f"m{server_round}", src_node_id=1, dst_node_id=101,
                     reply_to_message_id="", group_id="1", created_at=time.time(), ttl=3600.0,
@@ -151,6 +152,22 @@ def test_privacy_reply_holds_only_model_arrays_and_allowed_scalars(tmp_path):
     # and the agent did learn locally (its buffer stayed on the node, in its state file)
     st = AgentStates(tmp_path).latest(1, 99)
     assert st is not None and st[1] == 3
+
+
+def test_context_state_store_keeps_the_agent_between_rounds(tmp_path):
+    from fedcharge.federation.client_app import train
+
+    cfg = tiny_cfg()
+    glob = RunResources(cfg).new_agent(0).get_weights()
+    ctx = _context(2)
+    sizes = []
+    for r in (1, 2):
+        train(_train_message(cfg, glob, r, tmp_path, store="context"), ctx)
+        rec = ctx.state.config_records["fedcharge-agent"]
+        assert int(rec["round"]) == r
+        sizes.append(len(SACAgent.load(io.BytesIO(rec["agent"]), config=cfg.sac).buffer))
+    assert 0 < sizes[0] < sizes[1], "round 2 continued round 1's agent (its buffer)"
+    assert not list(tmp_path.iterdir()), "no state files with state-store=context"
 
 
 def test_restoring_a_state_saved_with_another_sac_config_is_refused(tmp_path):

@@ -165,3 +165,14 @@ def test_client_metrics_are_what_the_learner_reports():
     assert [m.key for m in M.EVAL_METRICS] == [f for f in EpisodeStats.__dataclass_fields__ if f != "terminated"]
     assert set(M.ALLOWED_METRICS) >= {m.key for m in M.CLIENT_METRICS}
     assert len(set(M.METRIC_COLUMNS)) == len(M.METRIC_COLUMNS)
+
+
+def test_evaluation_and_the_cli_load_without_federation_flower_or_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys, fedcharge.cli, fedcharge.evaluation, fedcharge.evaluation.week, fedcharge.report, "
+            "fedcharge.run, fedcharge.plots.training; "
+            "print(sorted(m for m in sys.modules if m.startswith(('fedcharge.federation', 'flwr', 'torch', 'ray'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
