@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional
+from typing import NoReturn, Optional
 
 import typer
 from rich.console import Console
@@ -33,7 +33,7 @@ console = Console()
 ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default: built-in paper defaults)")
 
 
-def _fail(msg: str) -> None:
+def _fail(msg: str) -> NoReturn:
     console.print(f"[bold red]error:[/] {msg}")
     raise typer.Exit(code=2)
 

@@ -68,7 +68,7 @@ def _fmt(v: Any, fmt: str) -> str:
 
 def summary_table_html(summary: pd.DataFrame) -> str:
     head = "".join(f"<th>{html.escape(label)}</th>" for _, label, _ in SUMMARY_COLUMNS)
-    rows = []
+    rows: list[str] = []
     types = [u for u in dict.fromkeys(summary["user_type"]) if u != "all"] + ["all"]
     for ut in types:
         first = True
@@ -116,8 +116,8 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
                                       '<p class="note">No run.json: not a training run (reference controllers only).</p>'))
     sections.append(f"<h2>Configuration</h2><pre>{html.escape(cfg.to_yaml())}</pre>")
 
-    with tempfile.TemporaryDirectory(prefix="fcreport-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="fcreport-") as tmp_name:
+        tmp = Path(tmp_name)
         # -- training curves (Fig. 5)
         body = ""
         if run.metrics.is_file():

@@ -14,7 +14,7 @@ critic target still bootstraps through it.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -58,8 +58,9 @@ def run_episodes(
     Returns per-episode sums of the reward and of ``info``'s parts ``reward_price``,
     ``reward_anxiety``, ``reward_departure``.
     """
-    low = np.asarray(env.action_space.low, dtype=np.float32).reshape(-1)
-    high = np.asarray(env.action_space.high, dtype=np.float32).reshape(-1)
+    box = cast(gym.spaces.Box, env.action_space)
+    low = np.asarray(box.low, dtype=np.float32).reshape(-1)
+    high = np.asarray(box.high, dtype=np.float32).reshape(-1)
     out: list[EpisodeStats] = []
     for _ in range(int(num_episodes)):
         seed = int(rng.integers(0, 2**31 - 1))
