@@ -112,7 +112,8 @@ def test_lp_replay_reproduces_objective(cfg, prices, sessions):
         total, projected = replay(env, s, sol.actions)
         assert not projected
         assert abs(total - sol.objective) < 1e-6, (s, total, sol.objective)
-        assert abs(sol.reward_price + sol.reward_anxiety + sol.reward_departure - sol.objective) < 1e-6
+        assert abs(sol.reward.price + sol.reward.anxiety + sol.reward.departure - sol.objective) < 1e-6
+        assert sol.reward.total == pytest.approx(sol.objective, abs=1e-6)
         assert np.all(sol.soc >= -1e-12) and np.all(sol.soc <= 1 + 1e-12)
         checked += 1
     assert checked >= 50

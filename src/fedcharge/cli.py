@@ -6,15 +6,18 @@ Heavy imports (torch, flwr) happen inside the commands that need them.
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
-from typing import Optional
+from typing import NoReturn, Optional
 
 import typer
 from rich.console import Console
 
-from fedcharge.config import ConfigError, load_config
+from fedcharge.config import ConfigError, config_from_dict, load_config
 from fedcharge.prices.cli import app as prices_app
+from fedcharge.prices.errors import PriceDataError
+from fedcharge.run import RunDir
 
 app = typer.Typer(
     name="fedcharge",
@@ -32,7 +35,7 @@ console = Console()
 ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default: built-in paper defaults)")
 
 
-def _fail(msg: str) -> None:
+def _fail(msg: str) -> NoReturn:
     console.print(f"[bold red]error:[/] {msg}")
     raise typer.Exit(code=2)
 
@@ -51,6 +54,7 @@ def demo(
     seed: int = typer.Option(0, help="seed of the week's itineraries"),
 ) -> None:
     """Play one evaluation week per user type with a simple controller; print the week's costs."""
+    # the evaluation stack (HiGHS, the controllers) loads only for the commands that use it
     from fedcharge.demo import run_demo
 
     cfg = _load(config)
@@ -66,6 +70,7 @@ def plot_trips(
     out: Path = typer.Option(Path("trips.png"), "--out", "-o", help="PNG to write"),
 ) -> None:
     """Paper Fig. 3: arrival and departure distributions per place and user type."""
+    # matplotlib loads only for the commands that draw
     from fedcharge.plots.trips import plot_trip_distributions
 
     cfg = _load(config)
@@ -86,8 +91,7 @@ def train(
     verbose: bool = typer.Option(False, "--verbose", "-v", help="show Flower's log"),
 ) -> None:
     """Train the EV agents with federated SAC on Flower's simulation runtime (paper Algorithm 1)."""
-    import logging
-
+    # Flower, Ray and torch load only for training
     from fedcharge.federation.runtime import train as run_training
     from fedcharge.federation.task import FederationError
 
@@ -95,7 +99,7 @@ def train(
         if out is not None and out.resolve() != resume.resolve():
             _fail("--resume DIR continues DIR: leave out --out or give the same directory")
         out = resume
-        run_cfg = out / "config.yaml"
+        run_cfg = RunDir(out).config
         if not run_cfg.is_file():
             _fail(f"--resume: {run_cfg} not found (no earlier run in {out})")
         cfg = _load(run_cfg)
@@ -106,8 +110,6 @@ def train(
     else:
         cfg = _load(config)
     if rounds is not None or mode is not None:
-        from fedcharge.config import config_from_dict
-
         data = cfg.model_dump(mode="json")
         if rounds is not None:
             data["federation"]["num_rounds"] = rounds
@@ -145,6 +147,7 @@ def plot_training(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="PNG to write (default: RUN_DIR/training.png)"),
 ) -> None:
     """Paper Fig. 5: training reward of each agent and the global average, with price and anxiety parts."""
+    # matplotlib loads only for the commands that draw
     from fedcharge.plots.training import plot_training_curves
 
     try:
@@ -167,7 +170,7 @@ def _run_config(run_dir: Path, config: Optional[Path]):
     """--config if given, else RUN_DIR/config.yaml, else the built-in defaults."""
     if config is not None:
         return _load(config)
-    run_cfg = run_dir / "config.yaml"
+    run_cfg = RunDir(run_dir).config
     if run_cfg.is_file():
         return _load(run_cfg)
     console.print(f"[dim]{run_cfg} not found: using the built-in defaults (give --config to choose)[/]")
@@ -181,9 +184,9 @@ def evaluate(
     config: Optional[Path] = ConfigOpt,
 ) -> None:
     """Score controllers on the run's fixed evaluation sessions: table + DIR/evaluation.csv/.json."""
+    # the evaluation stack (HiGHS, the controllers, torch for a policy) loads only for the commands that use it
     from fedcharge.evaluation.evaluate import evaluate_run, print_table
     from fedcharge.evaluation.sessions import EvaluationSessionsError
-    from fedcharge.prices.errors import PriceDataError
 
     cfg = _run_config(run_dir, config)
     names = [n.strip() for n in controllers.split(",") if n.strip()] if controllers else None
@@ -192,7 +195,8 @@ def evaluate(
     except (EvaluationSessionsError, FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:
         _fail(str(exc))
     print_table(result, console, title=f"Evaluation of {run_dir} (evaluation days)")
-    console.print(f"wrote {run_dir / 'evaluation.csv'}, {run_dir / 'evaluation.json'}")
+    run = RunDir(run_dir)
+    console.print(f"wrote {run.evaluation_csv}, {run.evaluation_json}")
 
 
 @app.command("simulate-week")
@@ -204,9 +208,9 @@ def simulate_week_cmd(
     config: Optional[Path] = ConfigOpt,
 ) -> None:
     """Paper Fig. 6: one week of trips of each EV on evaluation prices -> DIR/week/ (trace, costs, PNGs)."""
+    # the evaluation stack and matplotlib load only for the commands that use them
     from fedcharge.evaluation.evaluate import build_controllers, has_trained_policy, load_run_prices
     from fedcharge.evaluation.week import print_week, simulate_week, write_week
-    from fedcharge.prices.errors import PriceDataError
 
     cfg = _run_config(run_dir, config)
     main = controller or ("policy" if has_trained_policy(run_dir) else "mpc")
@@ -214,7 +218,7 @@ def simulate_week_cmd(
     try:
         prices = load_run_prices(cfg)
         result = simulate_week(cfg, prices, build_controllers(names, cfg, prices, run_dir))
-        paths = write_week(result, run_dir / "week", cfg.battery.capacity_kwh, main_controller=main)
+        paths = write_week(result, RunDir(run_dir).week, cfg.battery.capacity_kwh, main_controller=main)
     except (FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:
         _fail(str(exc))
     print_week(result, console)
@@ -231,8 +235,8 @@ def report(
     config: Optional[Path] = ConfigOpt,
 ) -> None:
     """One self-contained HTML page: config, training curves, trips, evaluation table, the week."""
+    # the report loads the evaluation stack and matplotlib only for this command
     from fedcharge.evaluation.sessions import EvaluationSessionsError
-    from fedcharge.prices.errors import PriceDataError
     from fedcharge.report import build_report
 
     cfg = _run_config(run_dir, config)

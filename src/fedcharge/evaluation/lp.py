@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fedcharge.config import Config
-from fedcharge.mdp import ChargingMDP
+from fedcharge.mdp import ChargingMDP, RewardParts
 from fedcharge.session import Session
 
 try:  # pragma: no cover - the import itself
@@ -81,18 +81,15 @@ class LPSolution:
         objective: the LP's optimal value as HiGHS reports it, as a reward (price +
             anxiety + departure of those steps, including the constant anxiety term of
             step ``k0``).
-        reward_price, reward_anxiety, reward_departure: the three parts recomputed
-            from ``actions`` with the environment's arithmetic; their sum equals
-            ``objective`` to solver precision.
+        reward: the reward's parts (:class:`~fedcharge.mdp.RewardParts`) recomputed from ``actions``
+            by the MDP's step; their sum equals ``objective`` to solver precision.
         solve_time_s: wall time of the HiGHS call.
     """
 
     actions: np.ndarray
     soc: np.ndarray
     objective: float
-    reward_price: float
-    reward_anxiety: float
-    reward_departure: float
+    reward: RewardParts
     solve_time_s: float
 
 
@@ -258,15 +255,13 @@ class SessionLP:
         s = np.empty(m + 1)
         s[0] = soc
         applied = np.empty(m)
-        rp = rx = rd = 0.0
+        sums = [0.0] * len(RewardParts._fields)
         for j in range(m):
             step = mdp.step(float(a[j]), float(s[j]), float(prices[j]), float(socx[j]), float(session.soc_departure),
                             inside=bool(inside[j]), last=j == m - 1)
             applied[j], s[j + 1] = step.action, step.soc_next
-            rp += step.reward.price
-            rx += step.reward.anxiety
-            rd += step.reward.departure
-        return LPSolution(applied, s, float(objective), rp, rx, rd, solve_time_s)
+            sums = [total + part for total, part in zip(sums, step.reward)]
+        return LPSolution(applied, s, float(objective), RewardParts(*sums), solve_time_s)
 
     def _solve_highspy(self, c, lo, hi, rows, cols, vals, rlo, rhi) -> tuple[np.ndarray, float]:
         h = self._h

@@ -35,9 +35,14 @@ from typing import Any, Sequence
 
 import numpy as np
 import pandas as pd
+from rich.console import Console
+from rich.table import Table
 
 from fedcharge.config import Config
 from fedcharge.evaluation.evaluate import evaluation_env, play_session
+from fedcharge.plots.week import plot_week, plot_week_ev
+from fedcharge.run import atomic_write
+from fedcharge.users import week_itinerary, week_start_days, with_arrival_soc
 
 TRACE_COLUMNS = [
     "controller", "ev", "user_type", "hour", "timestamp", "place", "plugged", "soc", "soc_end",
@@ -63,7 +68,6 @@ def week_evs(cfg: Config) -> list[str]:
 
 def choose_week_start(prices, history_h: int) -> tuple[pd.Timestamp, list[str]]:
     """(Monday, notes): the first all-evaluation week, else the Monday with most eval days."""
-    from fedcharge.users import week_start_days
 
     full = week_start_days(prices, "eval", history_h)
     if full:
@@ -91,7 +95,6 @@ def choose_week_start(prices, history_h: int) -> tuple[pd.Timestamp, list[str]]:
 
 def simulate_itinerary(controller, itinerary, env, ev: int, capacity_kwh: float) -> tuple[list[dict], dict]:
     """Play one controller over one itinerary; (hourly rows, totals)."""
-    from fedcharge.users import with_arrival_soc
 
     rows: list[dict] = []
     soc = itinerary.initial_soc
@@ -147,22 +150,21 @@ def simulate_week(
     user_types: Sequence[str] | None = None,
 ) -> WeekResult:
     """Simulate the week for every EV under every controller (see the module docstring)."""
-    from fedcharge.users import week_itinerary
 
     n = cfg.prices.history_h
     notes: list[str] = []
     if start is None:
         start, notes = choose_week_start(prices, n)
-    start = pd.Timestamp(start)
-    if start.tzinfo is None:
-        start = start.tz_localize(prices.series.index.tz)
+    first = pd.Timestamp(start)
+    if first.tzinfo is None:
+        first = first.tz_localize(prices.series.index.tz)
     types = list(user_types) if user_types is not None else week_evs(cfg)
     env = evaluation_env(cfg, prices)
     index = prices.series.index
     all_rows, totals = [], []
     for i, name in enumerate(types):
         ut = cfg.users.type_named(name)
-        itin = week_itinerary(ut, cfg.users, cfg.battery, start, prices,
+        itin = week_itinerary(ut, cfg.users, cfg.battery, first, prices,
                               np.random.default_rng([cfg.evaluation.week_seed, i]), history_h=n)
         for c in controllers:
             rows, tot = simulate_itinerary(c, itin, env, i, cfg.battery.capacity_kwh)
@@ -174,26 +176,29 @@ def simulate_week(
             totals.append({"ev": i, "user_type": name, "controller": c.name, **tot})
     trace = pd.DataFrame(all_rows, columns=TRACE_COLUMNS)
     costs = pd.DataFrame(totals)
-    return WeekResult(trace, costs, start, [c.name for c in controllers], notes)
+    return WeekResult(trace, costs, first, [c.name for c in controllers], notes)
 
 
 def write_week(result: WeekResult, out_dir: Path, capacity_kwh: float = 60.0,
                main_controller: str | None = None) -> list[Path]:
-    """trace.csv, costs.csv and the figures (one PNG per EV and ``week.png`` with all EVs)."""
-    from fedcharge.plots.week import plot_week, plot_week_ev
+    """trace.csv, costs.csv and the figures (one PNG per EV and ``week.png`` with all EVs), each
+    written atomically into ``out_dir`` (``RunDir.week`` of a run)."""
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     main = main_controller or result.controllers[0]
-    paths = [out_dir / "trace.csv", out_dir / "costs.csv"]
-    result.trace.to_csv(paths[0], index=False, float_format="%.6g")
-    result.costs.to_csv(paths[1], index=False, float_format="%.6g")
+    paths = [atomic_write(out_dir / "trace.csv", lambda p: result.trace.to_csv(p, index=False, float_format="%.6g")),
+             atomic_write(out_dir / "costs.csv", lambda p: result.costs.to_csv(p, index=False, float_format="%.6g"))]
     compare = [c for c in ("uncontrolled", "optimal") if c != main and c in result.controllers]
-    paths.append(plot_week(result.trace, out_dir / "week.png", main, compare, start=result.start))
+    paths.append(atomic_write(out_dir / "week.png",
+                              lambda p: plot_week(result.trace, p, main, compare, start=result.start)))
     for ev in sorted(result.trace["ev"].unique()):
         ut = result.trace.loc[result.trace.ev == ev, "user_type"].iloc[0]
-        paths.append(plot_week_ev(result.trace, int(ev), out_dir / f"ev{ev}_{ut}.png", main, compare,
-                                  start=result.start))
+
+        def plot_ev(p: Path, ev: int = int(ev)) -> Path:
+            return plot_week_ev(result.trace, ev, p, main, compare, start=result.start)
+
+        paths.append(atomic_write(out_dir / f"ev{ev}_{ut}.png", plot_ev))
     return paths
 
 
@@ -204,8 +209,6 @@ def cost_table(result: WeekResult) -> pd.DataFrame:
 
 
 def print_week(result: WeekResult, console=None) -> None:
-    from rich.console import Console
-    from rich.table import Table
 
     console = console or Console()
     if not console.is_terminal and console.width < 120:  # pipes/CI: do not squeeze the table

@@ -13,30 +13,36 @@ critic target still bootstraps through it.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from fedcharge import metrics as M
 from fedcharge.learner.sac import SACAgent
 from fedcharge.mdp import REWARD_PARTS
 
 
-
 @dataclass
 class EpisodeStats:
-    """Sums over one episode. The parts are 0 where the env's ``info`` does not report them."""
+    """Sums over one episode: the reward and its parts (:data:`fedcharge.mdp.REWARD_PARTS`, read as
+    attributes too: ``stats.reward_price``; 0 where the env's ``info`` does not report them)."""
 
     reward: float
-    reward_price: float
-    reward_anxiety: float
-    reward_departure: float
     steps: int
     terminated: bool
+    parts: dict[str, float] = field(default_factory=lambda: dict.fromkeys(REWARD_PARTS, 0.0))
+
+    def __getattr__(self, name: str) -> float:
+        parts = self.__dict__.get("parts", {})
+        if name in parts:
+            return float(parts[name])
+        raise AttributeError(name)
 
     def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """reward, the parts, steps, terminated (flat)."""
+        return {"reward": self.reward, **self.parts, "steps": self.steps, "terminated": self.terminated}
 
 
 def run_episodes(
@@ -53,8 +59,7 @@ def run_episodes(
     Each episode is reset with ``seed`` drawn from ``rng`` (and ``reset_options`` if given, e.g.
     ``{"session": s}``). With ``store`` the transitions (obs, action sent clipped to the box,
     reward, next_obs, terminated) go into ``agent.buffer``, one ``add_batch`` per episode.
-    Returns per-episode sums of the reward and of ``info``'s parts ``reward_price``,
-    ``reward_anxiety``, ``reward_departure``.
+    Returns per-episode sums of the reward and of ``info``'s parts (:data:`~fedcharge.mdp.REWARD_PARTS`).
     """
     box = env.action_space
     assert isinstance(box, gym.spaces.Box), f"a continuous (Box) action space is needed, got {box}"
@@ -91,19 +96,14 @@ def run_episodes(
             obs = next_obs
         if store and obs_l:
             agent.buffer.add_batch(np.stack(obs_l), np.stack(act_l), np.asarray(rew_l), np.stack(nobs_l), np.asarray(term_l))
-        out.append(
-            EpisodeStats(
-                total, parts["reward_price"], parts["reward_anxiety"], parts["reward_departure"], steps, bool(terminated)
-            )
-        )
+        out.append(EpisodeStats(total, steps, bool(terminated), parts))
     return out
 
 
 def train_round(agent: SACAgent, env: gym.Env, episodes: int, rng: np.random.Generator) -> dict[str, float]:
     """One local round: play ``episodes`` episodes (stored), then ``round(updates_per_step * steps)`` updates.
 
-    Returns episode means of ``reward``, ``reward_price``, ``reward_anxiety``,
-    ``reward_departure`` and ``steps``; the update means ``critic_loss``, ``actor_loss``,
+    Returns episode means of ``reward``, its parts (:data:`~fedcharge.mdp.REWARD_PARTS`) and ``steps``; the update means ``critic_loss``, ``actor_loss``,
     ``alpha``, ``entropy``; ``updates`` (gradient steps done this round) and ``num_examples``
     (transitions collected this round: FedAvg's sample weight). Before learning starts
     (``updates == 0``) the losses and entropy are reported as 0.0 and ``alpha`` as the current
@@ -114,15 +114,12 @@ def train_round(agent: SACAgent, env: gym.Env, episodes: int, rng: np.random.Gen
     n_updates = int(round(agent.cfg.updates_per_step * steps))
     losses = agent.update(n_updates)
     n = max(len(stats), 1)
-    out: dict[str, float] = {
-        "reward": sum(s.reward for s in stats) / n,
-        "reward_price": sum(s.reward_price for s in stats) / n,
-        "reward_anxiety": sum(s.reward_anxiety for s in stats) / n,
-        "reward_departure": sum(s.reward_departure for s in stats) / n,
-        "steps": steps / n,
-        "critic_loss": losses.get("critic_loss", 0.0),
-        "actor_loss": losses.get("actor_loss", 0.0),
-        "alpha": losses.get("alpha", agent.alpha),
+    out: dict[str, float] = {m.key: sum(getattr(s, m.key) for s in stats) / n for m in M.REWARDS}
+    out |= {
+        M.STEPS.key: steps / n,
+        M.CRITIC_LOSS.key: losses.get("critic_loss", 0.0),
+        M.ACTOR_LOSS.key: losses.get("actor_loss", 0.0),
+        M.ALPHA.key: losses.get("alpha", agent.alpha),
         "entropy": losses.get("entropy", 0.0),
         "updates": float(n_updates if losses else 0),
         "num_examples": float(steps),

@@ -1,6 +1,7 @@
 """Soft Actor-Critic agent of one EV user (docs/model.md §5), the local learner of paper Algorithm 1.
 
-One gradient step (:meth:`SACAgent._update_step`) reads in the paper's / CleanRL's order:
+One gradient step (:meth:`SACAgent._update_step`) reads top to bottom in CleanRL's order (the
+paper's Algorithm 1 lists the temperature and the actor before the critics; docs/model.md §5):
 
 1. critic target  y = r + gamma (1 - done) (min_k Qbar_k(s', a') - alpha log pi(a'|s')),  a' ~ pi(.|s')
 2. critic loss    sum_k MSE(Q_k(s, a), y)  (or Huber, ``critic_loss: huber``) -> critic Adam step
@@ -25,7 +26,7 @@ and the Polyak update is one ``torch._foreach_lerp_``. Nothing is converted to P
 inside the loop. :meth:`SACAgent.update` turns on flush-to-zero of denormal floats
 (``torch.set_flush_denormal(True)``, a CPU flag of the calling thread, left on): Adam's moments
 of dead ReLU units decay geometrically into the denormal range after ~1k steps, and denormal
-arithmetic made the Adam step ~7x and a critic step ~1.7x slower (measured on the 2-core box).
+arithmetic made the Adam step ~7x and a critic step ~1.7x slower (measured on a 2-core machine).
 Values below 1.2e-38 become 0.
 
 Randomness: network initialisation uses ``seed`` under a forked global RNG (the caller's global
@@ -137,7 +138,8 @@ class SACAgent:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(init_seed)
             self.actor = Actor(
-                self.obs_dim, self.action_low, self.action_high, cfg.actor_hidden, tuple(cfg.log_std_bounds)
+                self.obs_dim, self.action_low, self.action_high, cfg.actor_hidden,
+                (float(cfg.log_std_bounds[0]), float(cfg.log_std_bounds[1])),
             ).to(self.device)
             # post_decision: the networks are W_k(post-decision state), no action input
             critic_action_dim = 0 if self.post_decision is not None else ACTION_DIM
@@ -146,9 +148,9 @@ class SACAgent:
         self.critic_target.requires_grad_(False)
         self.log_alpha = torch.tensor(float(np.log(cfg.initial_alpha)), device=self.device, requires_grad=True)
 
-        self._actor_params = list(self.actor.parameters())
-        self._critic_params = list(self.critic.parameters())
-        self._target_params = list(self.critic_target.parameters())
+        self._actor_params: list[Tensor] = list(self.actor.parameters())
+        self._critic_params: list[Tensor] = list(self.critic.parameters())
+        self._target_params: list[Tensor] = list(self.critic_target.parameters())
         self.actor_opt = _adam(self._actor_params, cfg.lr_actor)
         self.critic_opt = _adam(self._critic_params, cfg.lr_critic)
         self.alpha_opt = _adam([self.log_alpha], cfg.lr_alpha)
@@ -189,6 +191,25 @@ class SACAgent:
             "post_decision": self.post_decision.as_dict() if self.post_decision is not None else None,
         }
 
+    def dims(self) -> dict[str, Any]:
+        """What the constructor needs to rebuild these networks, as JSON-able values.
+
+        ``obs_dim``, ``action_low`` / ``action_high`` (fractions of capacity per hour), the SAC
+        config (``sac``: hidden sizes, critic kind, observation transform, ...) and the
+        post-decision model (``None`` for the plain critic). :meth:`from_dims` inverts it.
+        """
+        init = self._init_args()
+        return {"obs_dim": init["obs_dim"], "action_low": init["action_low"], "action_high": init["action_high"],
+                "sac": init["cfg"], "post_decision": init["post_decision"]}
+
+    @classmethod
+    def from_dims(cls, dims: dict[str, Any], seed: int = 0) -> "SACAgent":
+        """A fresh agent with the networks described by :meth:`dims` (no environment needed)."""
+        pd = dims.get("post_decision")
+        return cls(int(dims["obs_dim"]), float(dims["action_low"]), float(dims["action_high"]),
+                   SACConfig.model_validate(dims["sac"]), seed=seed,
+                   post_decision=PostDecisionModel.from_dict(pd) if pd else None)
+
     # ------------------------------------------------------------------ input transforms
     def _obs_in(self, o: Tensor) -> Tensor:
         """The observation the networks see (``cfg.obs_transform``; identity for the paper's "none").
@@ -203,7 +224,8 @@ class SACAgent:
             return torch.sign(o) * torch.log1p(o.abs())
         return o.clamp(-self.obs_clip, self.obs_clip)
 
-    def q_values(self, net: TwinQNetwork, obs_in: Tensor, obs: Tensor, action: Tensor, prepared: Any = None) -> Tensor:
+    def q_values(self, net: TwinQNetwork, obs_in: Tensor, obs: Tensor | None, action: Tensor,
+                 prepared: Any = None) -> Tensor:
         """Q_k(s, a) of every member of ``net`` (the critic or its target), shape (K, B, 1).
 
         ``obs_in`` is the transformed observation (:meth:`_obs_in`) and ``obs`` the raw one, both
@@ -215,6 +237,7 @@ class SACAgent:
         model = self.post_decision
         if model is None:
             return net(obs_in, action)
+        assert obs is not None, "the post-decision critic reads the raw observation"
         prep = prepared if prepared is not None else model.prepare(obs)
         reward, soc_next = model.step(prep, action)
         post_in = obs_in.clone()  # the post-decision state: SoC_t replaced by SoC_{t+1}
@@ -242,8 +265,8 @@ class SACAgent:
             noise = torch.randn(o.shape[0], ACTION_DIM, generator=self.generator, device=self.device)
             a, _ = self.actor(o, noise)
         # tanh can round to exactly +-1 in float32; the affine map can then overshoot by an ulp
-        a = a.clamp_(self.action_low, self.action_high).cpu().numpy()
-        return a[0] if single else a
+        out = a.clamp_(self.action_low, self.action_high).cpu().numpy()
+        return out[0] if single else out
 
     # ------------------------------------------------------------------ learning
     def update(self, num_updates: int) -> dict[str, float]:
@@ -306,7 +329,10 @@ class SACAgent:
             y = reward + self.gamma * (1.0 - terminated) * (q_next - alpha * next_log_prob)  # (B, 1)
 
         # (2) critic loss: MSE(Q1, y) + MSE(Q2, y)  (Huber instead of MSE with critic_loss=huber)
-        prepared = self.post_decision.prepare(obs_raw) if self.post_decision is not None else None
+        prepared = None
+        if self.post_decision is not None:
+            assert obs_raw is not None, "the post-decision critic reads the raw observation"
+            prepared = self.post_decision.prepare(obs_raw)
         q = self.q_values(self.critic, obs, obs_raw, action, prepared)  # (2, B, 1)
         critic_loss = self._regression_loss(q, y).mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad(set_to_none=True)
@@ -445,18 +471,39 @@ class SACAgent:
         torch.save(_to_torch(self.state_dict()), path if hasattr(path, "write") else Path(path))
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str] | BinaryIO) -> "SACAgent":
-        """An agent rebuilt from :meth:`save` (constructor arguments included in the file)."""
+    def load(cls, path: str | os.PathLike[str] | BinaryIO, config: SACConfig | None = None) -> "SACAgent":
+        """An agent rebuilt from :meth:`save` (constructor arguments included in the file).
+
+        ``config``: the run's SAC config. The state must have been saved with an equal one
+        (else :class:`ConfigMismatchError` names the differing fields), and the agent then
+        uses ``config`` itself, not the copy in the file. ``None``: the file's copy.
+        """
         src = path if hasattr(path, "read") else Path(path)
         d = _to_numpy_buffer(torch.load(src, map_location="cpu", weights_only=True))
         init = d["init"]
+        saved = SACConfig.model_validate(init["cfg"])
+        if config is not None:
+            check_same_config(saved, config, f"agent state {getattr(src, 'name', src)}")
         pd = init.get("post_decision")
         agent = cls(
-            init["obs_dim"], init["action_low"], init["action_high"], SACConfig.model_validate(init["cfg"]), init["seed"],
-            post_decision=PostDecisionModel.from_dict(pd) if pd else None,
+            init["obs_dim"], init["action_low"], init["action_high"], config if config is not None else saved,
+            init["seed"], post_decision=PostDecisionModel.from_dict(pd) if pd else None,
         )
         agent.load_state_dict(d)
         return agent
+
+
+class ConfigMismatchError(ValueError):
+    """An agent's saved state was made with a SAC config other than the run's."""
+
+
+def check_same_config(saved: SACConfig, run: SACConfig, what: str = "agent state") -> None:
+    """Raise :class:`ConfigMismatchError` naming every field where ``saved`` and ``run`` differ."""
+    a, b = saved.model_dump(mode="json"), run.model_dump(mode="json")
+    diff = [k for k in b if a.get(k) != b[k]]
+    if diff:
+        fields = "; ".join(f"sac.{k}: saved {a.get(k)!r}, run {b[k]!r}" for k in diff)
+        raise ConfigMismatchError(f"{what} was saved with another SAC config than the run's ({fields})")
 
 
 def _to_torch(obj: Any) -> Any:
