@@ -267,6 +267,24 @@ def test_federated_run_with_a_failing_client_then_resume(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
+def test_a_seeded_federated_run_is_bit_reproducible(tmp_path):
+    """Two runs of the same config give the same global models bit for bit, whatever order the
+    clients' replies arrive in (the server averages them in agent order)."""
+    from fedcharge.federation.runtime import train
+
+    cfg = tiny_cfg(num_rounds=2)
+    for name in ("a", "b"):
+        train(cfg, tmp_path / name, progress=False)
+    rows = _rows(tmp_path / "a" / "metrics.csv")
+    assert any(float(r[M.CRITIC_LOSS.column]) > 0 for r in rows), "the agents did update"
+    for r in (1, 2):
+        ga, gb = RunDir(tmp_path / "a").load_weights("global", round=r), RunDir(tmp_path / "b").load_weights("global", round=r)
+        assert ga.keys() == gb.keys()
+        for k in ga:
+            np.testing.assert_array_equal(ga[k], gb[k], err_msg=f"round {r} {k}")
+
+
+@pytest.mark.slow
 def test_all_clients_failing_stops_with_a_clear_error(tmp_path):
     """Centralised mode (one agent on pooled data): its only client fails in round 2."""
     from fedcharge.federation.runtime import train

@@ -54,8 +54,9 @@ class FedChargeAvg(FedAvg):
 
     def aggregate_train(self, server_round: int, replies: Iterable[Message]
                         ) -> tuple[ArrayRecord | None, MetricRecord | None]:
-        """FedAvg's average of the replies; records the round and checkpoints the global model."""
-        replies = list(replies)
+        """FedAvg's average of the replies (taken in agent order, so that a seeded run does not depend
+        on the order they arrived in); records the round and checkpoints the global model."""
+        replies = sorted(replies, key=_agent_order)
         r = self.offset + server_round
         valid = [m for m in replies if not m.has_error()]
         errors = [m for m in replies if m.has_error()]
@@ -70,6 +71,13 @@ class FedChargeAvg(FedAvg):
         self.rec.save_global(r, arrayrecord_to_weights(arrays), self.dims)
         self.rec.round_done(r)
         return arrays, metrics
+
+
+def _agent_order(msg: Message) -> tuple[int, int]:
+    """Sort key of a reply: valid replies by agent index, then the failed ones."""
+    if msg.has_error():
+        return (1, 0)
+    return (0, int(msg.content.metric_records["metrics"][M.AGENT_INDEX]))  # type: ignore[arg-type]
 
 
 def evaluate_fn(evaluator: RoundEvaluator) -> Callable[[int, ArrayRecord], MetricRecord | None]:
