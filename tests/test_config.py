@@ -11,7 +11,7 @@ from fedcharge.config import Config, ConfigError, config_from_dict, load_config
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_defaults_are_spec():
+def test_defaults_are_the_model():
     c = Config()
     assert (c.battery.a_min, c.battery.a_max, c.battery.efficiency) == (-0.2, 0.2, 0.98)
     assert (c.reward.sigma_p, c.reward.sigma_x, c.reward.sigma_d, c.reward.price_scale) == (8, 15, 35, 0.1)
