@@ -175,7 +175,8 @@ class Case:
 
     ``accept(ctx, result)`` -> note: where exit code 0 can be right, says whether it was (a note
     string: ok; None: silent). ``keep(ctx, result)`` -> problems: files of an earlier run that must
-    survive (any problem: lost). ``runner`` replaces the single command (signal cases).
+    survive (any problem: lost). ``forbid(ctx, result)`` -> side effects a refusal must not have
+    (e.g. a folder created; any: silent). ``runner`` replaces the single command (signal cases).
     """
 
     name: str
@@ -186,6 +187,7 @@ class Case:
     setup: Callable[[Ctx], None] | None = None
     accept: Callable[[Ctx, Result], str | None] | None = None
     keep: Callable[[Ctx, Result], list[str]] | None = None
+    forbid: Callable[[Ctx, Result], list[str]] | None = None
     timeout: float = 240
     runner: Callable[[Ctx], tuple[str, str]] | None = None
 
@@ -212,6 +214,10 @@ def classify(case: Case, ctx: Ctx, res: Result) -> tuple[str, str]:
             return "lost", "; ".join(problems)[:200]
     if TRACEBACK in res.out:
         return "traceback", first_line(res)
+    if case.forbid is not None:
+        effects = case.forbid(ctx, res)
+        if effects:
+            return "silent", "; ".join(effects) + f" (exit {res.rc}): " + first_line(res)
     if res.rc == 0:
         note = case.accept(ctx, res) if case.accept else None
         if note is not None:
@@ -393,7 +399,13 @@ def signal_runner(sig: signal.Signals, rounds: int = 60) -> Callable[[Ctx], tupl
             try:
                 rc = p.wait(20)
             except subprocess.TimeoutExpired:
-                return "hang", f"still running 20 s after {sig.name}"
+                try:
+                    p.wait(40)
+                    late = f"exited (rc {p.returncode}) {time.time() - t_sig:.0f} s after it"
+                except subprocess.TimeoutExpired:
+                    late = "still running 60 s after it"
+                info = run_info(run_dir)
+                return "hang", f"not gone 20 s after {sig.name}: {late}; run.json status {info.get('status')!r}"
             exit_s = time.time() - t_sig
             time.sleep(2)
             left = alive(kids, p.pid)
@@ -594,7 +606,7 @@ def build_cases() -> list[Case]:
            lambda ctx: ["train", "--out", "run", "-c", ctx.config(), "--rounds", "1"], r"exist|resume|already",
            fresh_copy, keep=unchanged))
     add(rd("--resume a missing dir", "refuse, naming it; not create it", ["train", "--resume", "nosuch_run"],
-           r"nosuch_run", keep=not_created("nosuch_run")))
+           r"nosuch_run", forbid=not_created("nosuch_run")))
     add(rd("--resume, latest global checkpoint truncated", "refuse naming the file, or resume from round 2's",
            ["train", "--resume", "run", "--rounds", "3"], r"global_latest|checkpoint|npz",
            corrupt_run("truncate"), keep=rows_kept, accept=resumed_ok(3), timeout=180))
@@ -621,11 +633,11 @@ def build_cases() -> list[Case]:
            lambda ctx: ctx.write("afile", "I am a file\n")))
     add(rd("evaluate a mistyped run dir", "refuse, naming it; not create it",
            lambda ctx: ["evaluate", "runz", "-c", ctx.config(), "--controllers", "uncontrolled"], r"runz",
-           keep=not_created("runz")))
+           forbid=not_created("runz")))
     for cmd, extra in (("evaluate", ["--controllers", "uncontrolled,policy"]), ("simulate-week", []),
                        ("report", [])):
         for how in ("truncate", "bitflip"):
-            add(rd(f"{cmd}: global_latest.npz {how}d", "refuse, naming the checkpoint", [cmd, "run", *extra],
+            add(rd(f"{cmd}: global_latest.npz {'truncated' if how == 'truncate' else 'bit-flipped'}", "refuse, naming the checkpoint", [cmd, "run", *extra],
                    r"global_latest|checkpoint|npz", corrupt_run(how), keep=unchanged, timeout=180))
     add(rd("evaluate: policy.json deleted", "refuse, naming policy.json",
            ["evaluate", "run", "--controllers", "uncontrolled,policy"], r"policy\.json",
@@ -651,7 +663,7 @@ def build_cases() -> list[Case]:
            r"nosuch", fresh_copy))
     add(rd("train --rounds -1", "refuse, naming rounds", lambda ctx: ["train", "--out", "run", "-c", ctx.config(),
                                                                      "--rounds", "-1"], r"rounds",
-           keep=not_created("run")))
+           forbid=not_created("run")))
     add(rd("train --mode nosuch", "refuse, naming the mode",
            lambda ctx: ["train", "--out", "run", "-c", ctx.config(), "--mode", "nosuch"], r"mode.*nosuch|nosuch.*mode"))
     add(rd("train --runtime nosuch", "refuse, naming the runtime",
