@@ -8,35 +8,51 @@ Every number of the model is a field here, with the default of docs/model.md. A 
     cfg.reward.sigma_p            # 8.0
 
 Unknown keys and out-of-range values raise :class:`ConfigError`, whose message
-names the field, the offending value and the allowed range.
+names the field, the offending value and the allowed range. Numbers are strict: a boolean or a
+string is not a number (``batch_size: true`` is refused, not read as 1), an integer field refuses
+a float, and every float must be finite (no NaN or infinity anywhere). A YAML file must be a
+non-empty mapping without duplicate keys.
 """
 
 from __future__ import annotations
 
+import datetime as _dt
+import re
+import zoneinfo
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
 
 
 class ConfigError(ValueError):
     """A configuration value is missing, unknown or out of range."""
 
 
+#: a number field refuses booleans and strings (``true`` is not 1, ``"5"`` is not 5); an integer
+#: field refuses floats; ``allow_inf_nan=False`` on every model keeps the floats finite
+Int = Annotated[int, Field(strict=True)]
+Float = Annotated[float, Field(strict=True)]
+Bool = Annotated[bool, Field(strict=True)]
+#: a layer width
+Width = Annotated[int, Field(strict=True, ge=1)]
+
+
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------- battery
 class BatteryConfig(_Model):
     """EV battery and charger (docs/model.md §2). SoC and actions are fractions of capacity."""
 
-    capacity_kwh: float = Field(60.0, gt=0, description="battery capacity, kWh (reporting only)")
-    a_min: float = Field(-0.2, lt=0, ge=-1, description="largest discharge per hour, fraction of capacity (< 0)")
-    a_max: float = Field(0.2, gt=0, le=1, description="largest charge per hour, fraction of capacity (> 0)")
-    efficiency: float = Field(0.98, gt=0, le=1, description="eta in SoC' = SoC + eta * a, in (0, 1]")
-    driving_consumption_per_h: float = Field(
+    capacity_kwh: Float = Field(60.0, gt=0, description="battery capacity, kWh (reporting only)")
+    a_min: Float = Field(-0.2, lt=0, ge=-1, description="largest discharge per hour, fraction of capacity (< 0)")
+    a_max: Float = Field(0.2, gt=0, le=1, description="largest charge per hour, fraction of capacity (> 0)")
+    efficiency: Float = Field(0.98, gt=0, le=1, description="eta in SoC' = SoC + eta * a, in (0, 1]")
+    driving_consumption_per_h: Float = Field(
         0.05, ge=0, le=1, description="SoC consumed per hour of driving (fraction of capacity)"
     )
 
@@ -49,10 +65,10 @@ class PlaceTimes(_Model):
     the next day.
     """
 
-    arrival_mean_h: float = Field(ge=0, lt=48)
-    arrival_std_h: float = Field(ge=0, le=12)
-    departure_mean_h: float = Field(ge=0, lt=48)
-    departure_std_h: float = Field(ge=0, le=12)
+    arrival_mean_h: Float = Field(ge=0, lt=48)
+    arrival_std_h: Float = Field(ge=0, le=12)
+    departure_mean_h: Float = Field(ge=0, lt=48)
+    departure_std_h: Float = Field(ge=0, le=12)
 
 
 def _range_validator(lo_bound: float, hi_bound: float):
@@ -74,8 +90,8 @@ class UserTypeConfig(_Model):
     home: PlaceTimes
     office: PlaceTimes
     public: PlaceTimes
-    soc_departure: tuple[float, float] = Field(description="SoC_d = d_1 ~ U[low, high], in [0, 1]")
-    anxious_duration_h: tuple[float, float] = Field(description="anxious duration ~ U[low, high], hours")
+    soc_departure: tuple[Float, Float] = Field(description="SoC_d = d_1 ~ U[low, high], in [0, 1]")
+    anxious_duration_h: tuple[Float, Float] = Field(description="anxious duration ~ U[low, high], hours")
 
     _soc = field_validator("soc_departure")(_range_validator(0.0, 1.0))
     _anx = field_validator("anxious_duration_h")(_range_validator(0.0, 48.0))
@@ -122,11 +138,11 @@ class UsersConfig(_Model):
     """User types and the session distribution shared by all of them (docs/model.md §3)."""
 
     types: list[UserTypeConfig] = Field(default_factory=default_user_types, min_length=1)
-    d2_mean: float = 9.0
-    d2_std: float = Field(1.0, ge=0)
-    d2_bounds: tuple[float, float] = (6.0, 12.0)
-    initial_soc: tuple[float, float] = (0.0, 0.95)
-    min_session_h: int = Field(2, ge=1, le=47)
+    d2_mean: Float = 9.0
+    d2_std: Float = Field(1.0, ge=0)
+    d2_bounds: tuple[Float, Float] = (6.0, 12.0)
+    initial_soc: tuple[Float, Float] = (0.0, 0.95)
+    min_session_h: Int = Field(2, ge=1, le=47)
 
     _init = field_validator("initial_soc")(_range_validator(0.0, 1.0))
 
@@ -158,10 +174,10 @@ class UsersConfig(_Model):
 class RewardConfig(_Model):
     """Reward sensitivities (docs/model.md §4). Price in the reward is in ¢/kWh = $/MWh * price_scale."""
 
-    sigma_p: float = Field(8.0, ge=0, description="price sensitivity")
-    sigma_x: float = Field(15.0, ge=0, description="anxiety sensitivity")
-    sigma_d: float = Field(35.0, ge=0, description="departure-target sensitivity")
-    price_scale: float = Field(0.1, gt=0, description="$/MWh -> reward price units (0.1: ¢/kWh)")
+    sigma_p: Float = Field(8.0, ge=0, description="price sensitivity")
+    sigma_x: Float = Field(15.0, ge=0, description="anxiety sensitivity")
+    sigma_d: Float = Field(35.0, ge=0, description="departure-target sensitivity")
+    price_scale: Float = Field(0.1, gt=0, description="$/MWh -> reward price units (0.1: ¢/kWh)")
 
 
 # --------------------------------------------------------------------------- prices
@@ -179,15 +195,19 @@ class PricesConfig(_Model):
     region: str = "DLAP_PGAE-APND"
     model_params: Path | None = Field(None, description="JSON of fitted price-model parameters")
     model_start: str = Field("2017-01-01", description="first day generated by the price model")
-    model_days: int = Field(170, ge=2, le=3660, description="days generated by the price model")
-    model_seed: int = 2017
-    history_h: int = Field(23, ge=0, le=167, description="n: past hours of prices in the state")
-    train_last_day_of_month: int = Field(20, ge=1, le=30, description="days 1..this of each month train")
-    fill_gaps_max_h: int = Field(
+    model_days: Int = Field(170, ge=2, le=3660, description="days generated by the price model")
+    model_seed: Int = 2017
+    history_h: Int = Field(23, ge=0, le=167, description="n: past hours of prices in the state")
+    train_last_day_of_month: Int = Field(20, ge=1, le=30, description="days 1..this of each month train")
+    fill_gaps_max_h: Int = Field(
         0, ge=0, le=24, description="interpolate gaps of at most this many hours (reported); 0: a gap is an error"
     )
-    timezone: str = "America/Los_Angeles"
-    train_synthetic_days: int = Field(
+    timezone: str = Field(
+        "America/Los_Angeles",
+        description="IANA zone of the market (local days, hours, DST); a price CSV whose times carry no "
+        "UTC offset is refused, not read in a guessed zone",
+    )
+    train_synthetic_days: Int = Field(
         0,
         ge=0,
         le=20_000,
@@ -195,6 +215,31 @@ class PricesConfig(_Model):
         "sessions on N days generated by the price model fitted on the training hours only (seed "
         "model_seed + 1); evaluation stays on the real evaluation days",
     )
+
+    @field_validator("timezone")
+    @classmethod
+    def _zone(cls, v: str) -> str:
+        try:
+            zoneinfo.ZoneInfo(v)
+        except (zoneinfo.ZoneInfoNotFoundError, ValueError):
+            raise ValueError(f"unknown time zone {v!r} (an IANA name such as America/Los_Angeles)") from None
+        return v
+
+    @field_validator("model_start")
+    @classmethod
+    def _date(cls, v: str) -> str:
+        try:
+            _dt.date.fromisoformat(v)
+        except ValueError:
+            raise ValueError(f"model_start {v!r} is not a date YYYY-MM-DD") from None
+        return v
+
+    @field_validator("region")
+    @classmethod
+    def _region(cls, v: str) -> str:
+        if not v.strip():
+            raise ValueError("region must not be empty")
+        return v
 
     @model_validator(mode="after")
     def _path_needed(self) -> "PricesConfig":
@@ -207,7 +252,7 @@ class PricesConfig(_Model):
 class ObservationConfig(_Model):
     """Optional state features (beyond the paper's n + 6; the defaults are the paper's state)."""
 
-    price_history_h: int | None = Field(
+    price_history_h: Int | None = Field(
         None,
         ge=0,
         description="past hours of prices in the state, psi_{t-m} .. psi_t (at most prices.history_h); "
@@ -215,11 +260,11 @@ class ObservationConfig(_Model):
         "history (the MPC forecaster reads them); only the state's window is shorter",
     )
 
-    hour_of_day: bool = Field(
+    hour_of_day: Bool = Field(
         False,
         description="append sin/cos of the local hour of day (from the session's start_time): state + 2",
     )
-    price_forecast_h: int = Field(
+    price_forecast_h: Int = Field(
         0,
         ge=0,
         le=48,
@@ -238,21 +283,25 @@ class ObservationConfig(_Model):
 class SACConfig(_Model):
     """Soft Actor-Critic hyper-parameters (docs/model.md §5)."""
 
-    actor_hidden: list[int] = Field(default_factory=lambda: [128, 128, 128, 128], min_length=1)
-    critic_hidden: list[int] = Field(default_factory=lambda: [128, 128, 128], min_length=1)
-    lr_actor: float = Field(1e-3, gt=0, lt=1)
-    lr_critic: float = Field(1e-2, gt=0, lt=1)
-    lr_alpha: float = Field(1e-2, gt=0, lt=1)
-    batch_size: int = Field(128, ge=1)
-    buffer_size: int = Field(100_000, ge=1)
-    gamma: float = Field(0.99, ge=0, le=1)
-    tau: float = Field(0.005, gt=0, le=1, description="Polyak factor zeta")
-    initial_alpha: float = Field(1.0, gt=0)
-    target_entropy: float | None = Field(None, description="None: -dim(A)")
-    learning_starts: int = Field(128, ge=0, description="transitions in the buffer before updates start")
-    updates_per_step: float = Field(1.0, gt=0, description="gradient steps per environment step collected")
-    log_std_bounds: tuple[float, float] = (-20.0, 2.0)
-    reward_scale: float = Field(
+    actor_hidden: list[Width] = Field(default_factory=lambda: [128, 128, 128, 128], min_length=1,
+                                      description="actor hidden layer widths (each >= 1)")
+    critic_hidden: list[Width] = Field(default_factory=lambda: [128, 128, 128], min_length=1,
+                                       description="critic hidden layer widths (each >= 1)")
+    lr_actor: Float = Field(1e-3, gt=0, lt=1)
+    lr_critic: Float = Field(1e-2, gt=0, lt=1)
+    lr_alpha: Float = Field(1e-2, gt=0, lt=1)
+    batch_size: Int = Field(128, ge=1, description="transitions per gradient step (<= buffer_size)")
+    buffer_size: Int = Field(100_000, ge=1, description="replay buffer capacity (>= batch_size and learning_starts)")
+    gamma: Float = Field(0.99, ge=0, le=1)
+    tau: Float = Field(0.005, gt=0, le=1, description="Polyak factor zeta")
+    initial_alpha: Float = Field(1.0, gt=0)
+    target_entropy: Float | None = Field(None, description="None: -dim(A)")
+    learning_starts: Int = Field(128, ge=0, description="transitions in the buffer before updates start")
+    updates_per_step: Float = Field(1.0, gt=0, description="gradient steps per environment step collected")
+    log_std_bounds: tuple[Float, Float] = Field(
+        (-20.0, 2.0), description="[low, high] clamp of the actor's log sigma; low < high"
+    )
+    reward_scale: Float = Field(
         1.0, gt=0, description="learner-side: rewards are multiplied by this in the SAC update (1: paper)"
     )
     obs_transform: Literal["none", "symlog", "clip"] = Field(
@@ -260,26 +309,62 @@ class SACConfig(_Model):
         description="learner-side observation squashing before the networks: none (paper), "
         "symlog (sign(x) log(1 + |x|), tames price z-scores of ~20), clip (to +-obs_clip)",
     )
-    obs_clip: float = Field(5.0, gt=0, description="bound used by obs_transform=clip")
+    obs_clip: Float = Field(5.0, gt=0, description="bound used by obs_transform=clip")
     critic_loss: Literal["mse", "huber"] = Field(
         "mse",
         description="critic regression loss: mse (paper) or huber (quadratic within huber_delta of the "
         "target, linear beyond: a $900/MWh price spike moves the critics like a large error, not a squared one)",
     )
-    huber_delta: float = Field(1.0, gt=0, description="the Huber loss's quadratic-to-linear point (reward units)")
+    huber_delta: Float = Field(1.0, gt=0, description="the Huber loss's quadratic-to-linear point (reward units)")
     critic: Literal["q", "post_decision"] = Field(
         "q",
         description="q (paper): networks Q_k(s, a); post_decision: Q_k(s, a) = r(s, a) + W_k(post-decision "
         "state), the step's reward and SoC' computed exactly from the observation and the battery "
         "(fedcharge.learner.post_decision), the networks learning only what follows",
     )
-    device: str = "cpu"
-    num_threads: int | None = Field(
+    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:N or mps")
+    num_threads: Int | None = Field(
         1, ge=1, description="torch intra-op threads per agent (None: torch's default); 1 is fastest on small CPUs"
     )
 
+    @field_validator("device")
+    @classmethod
+    def _device(cls, v: str) -> str:
+        if not re.fullmatch(r"cpu|cuda(:\d+)?|mps", v):
+            raise ValueError(f"unknown torch device {v!r}: use cpu, cuda, cuda:N or mps")
+        return v
+
+    @field_validator("log_std_bounds")
+    @classmethod
+    def _log_std(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not v[0] < v[1]:
+            raise ValueError(f"log_std_bounds {list(v)} must satisfy low < high")
+        return v
+
+    @model_validator(mode="after")
+    def _buffer_fits(self) -> "SACConfig":
+        if self.buffer_size < self.batch_size:
+            raise ValueError(
+                f"sac.buffer_size={self.buffer_size} < sac.batch_size={self.batch_size}: the buffer never "
+                "holds one batch, so not one gradient update would run"
+            )
+        if self.buffer_size < self.learning_starts:
+            raise ValueError(
+                f"sac.buffer_size={self.buffer_size} < sac.learning_starts={self.learning_starts}: the buffer "
+                "never holds enough transitions to start, so not one gradient update would run"
+            )
+        return self
+
 
 # --------------------------------------------------------------------------- federation
+#: a round metric a client sends only where ``federation.share_metrics`` names it (each tells a trip
+#: attribute); the schema of the names is :mod:`fedcharge.metrics` (its ``OPT_IN_METRICS``)
+SharedMetric = Literal["reward_anxiety", "reward_departure", "steps", "train-time", "state-time", "num-examples"]
+#: the opt-in parts of the reward: the reward and its price part are always sent, so sharing all
+#: but one of them would reveal that one as the difference
+OPT_IN_REWARD_PARTS = ("reward_anxiety", "reward_departure")
+
+
 class FederationConfig(_Model):
     """Horizontal FRL on Flower (docs/model.md §6, paper Algorithm 1)."""
 
@@ -289,34 +374,68 @@ class FederationConfig(_Model):
         min_length=1,
         description="user type of each agent (one agent per entry)",
     )
-    num_rounds: int = Field(250, ge=1)
-    episodes_per_round: int = Field(1, ge=1)
+    num_rounds: Int = Field(250, ge=1)
+    episodes_per_round: Int = Field(1, ge=1)
     weighting: Literal["equal", "samples"] = "equal"
-    eval_every: int = Field(10, ge=0, description="evaluate the global model every K rounds (0: never)")
-    eval_sessions: int = Field(20, ge=1, description="sessions per agent in the in-training evaluation")
-    seed: int = 0
-    client_num_cpus: float = Field(0.6, gt=0)
+    eval_every: Int = Field(10, ge=0, description="evaluate the global model every K rounds (0: never)")
+    eval_sessions: Int = Field(20, ge=1, description="sessions per agent in the in-training evaluation")
+    seed: Int = 0
+    client_num_cpus: Float = Field(0.6, gt=0)
+    # privacy of the round metrics (docs/model.md §6)
+    share_metrics: list[SharedMetric] = Field(
+        default_factory=list,
+        description="round metrics a client also sends beyond the default ones (reward, reward_price, "
+        "critic_loss, actor_loss, alpha + agent-index, round, weight), each revealing a trip attribute: "
+        "steps and num-examples: the plugged-in hours; reward_departure: the SoC missing at departure; "
+        "reward_anxiety: the SoC short near departure (share it with reward_departure or not at all: "
+        "reward - reward_price - one part is the other); train-time / state-time: grow with the session "
+        "length. [] (default): none of them leaves the node",
+    )
+
+    @field_validator("share_metrics")
+    @classmethod
+    def _share(cls, v: list[str]) -> list[str]:
+        if len(set(v)) != len(v):
+            raise ValueError(f"duplicate entries in {v}")
+        hidden = [p for p in OPT_IN_REWARD_PARTS if p not in v]
+        if len(hidden) == 1:  # the reward and its price part are sent: the part left out is the difference
+            shown = next(p for p in OPT_IN_REWARD_PARTS if p != hidden[0])
+            raise ValueError(
+                f"{shown} without {hidden[0]}: reward - reward_price - {shown} = {hidden[0]}, so the "
+                f"server would learn it anyway; share both or neither"
+            )
+        return v
+
+    @model_validator(mode="after")
+    def _weighting_shared(self) -> "FederationConfig":
+        if self.weighting == "samples" and "num-examples" not in self.share_metrics:
+            raise ValueError(
+                "weighting 'samples' averages by 'num-examples', which stays on the node: add "
+                "'num-examples' to federation.share_metrics (it reveals each user's plugged-in hours) "
+                "or use weighting 'equal'"
+            )
+        return self
 
 
 # --------------------------------------------------------------------------- evaluation
 class EvaluationConfig(_Model):
     """Evaluation sessions and reference controllers (docs/model.md §8)."""
 
-    sessions_per_type: int = Field(200, ge=1)
-    seed: int = 12345
-    threshold_low_quantile: float = Field(0.3, ge=0, le=1)
-    threshold_high_quantile: float = Field(0.7, ge=0, le=1)
-    mpc_persistence_weight: float = Field(
+    sessions_per_type: Int = Field(200, ge=1)
+    seed: Int = 12345
+    threshold_low_quantile: Float = Field(0.3, ge=0, le=1)
+    threshold_high_quantile: Float = Field(0.7, ge=0, le=1)
+    mpc_persistence_weight: Float = Field(
         0.0,
         ge=0,
         le=1,
         description="MPC forecast = (1 - w) * price-model conditional mean + w * the same hour's price a "
         "day earlier (two days where a day earlier is still unknown); 0: the price model alone",
     )
-    smpc_scenarios: int = Field(
+    smpc_scenarios: Int = Field(
         20, ge=1, le=500, description="price scenarios per hour of the scenario MPC reference (controller smpc)"
     )
-    week_seed: int = 7
+    week_seed: Int = 7
 
     @model_validator(mode="after")
     def _quantiles(self) -> "EvaluationConfig":
@@ -369,17 +488,46 @@ class Config(_Model):
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a duplicate key (safe_load keeps the last one silently) and
+    reads ``1e-3`` as a float (YAML 1.2; PyYAML's 1.1 rules make it the string ``"1e-3"``)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+            try:
+                first = seen.get(key)
+            except TypeError:  # an unhashable key: the base class reports it
+                continue
+            if first is not None:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r} (first on line {first})", key_node.start_mark)
+            seen[key] = key_node.start_mark.line + 1
+        return super().construct_mapping(node, deep=deep)
+
+
+_StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
 def _format_errors(err: ValidationError, source: str) -> str:
     lines = [f"invalid configuration ({source}):"]
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "<root>"
         val = e.get("input")
-        msg = e["msg"]
+        msg = e["msg"].removeprefix("Value error, ")
         if e["type"] == "extra_forbidden":
             msg = "unknown key"
         ctx = e.get("ctx") or {}
         bound = ", ".join(f"{k} {v}" for k, v in ctx.items() if k in ("gt", "ge", "lt", "le"))
         allowed = f" (allowed: {bound})" if bound else ""
+        if isinstance(val, dict) and e["type"] == "value_error":  # a rule across the section's fields
+            lines.append(f"  {loc}: {msg}")
+            continue
         shown = repr(val) if not isinstance(val, dict) else "{...}"
         lines.append(f"  {loc} = {shown}: {msg}{allowed}")
     return "\n".join(lines)
@@ -407,11 +555,12 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
             raise ConfigError(f"config file not found: {p}")
         source = str(p)
         try:
-            loaded = yaml.safe_load(p.read_text())
+            loaded = yaml.load(p.read_text(), Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
         except yaml.YAMLError as exc:
             raise ConfigError(f"{p}: not valid YAML: {exc}") from None
         if loaded is None:
-            loaded = {}
+            raise ConfigError(f"{p}: the file is empty (no configuration in it); leave out --config for the "
+                              "built-in defaults")
         if not isinstance(loaded, dict):
             raise ConfigError(f"{p}: top level must be a mapping, got {type(loaded).__name__}")
         data = loaded

@@ -9,9 +9,12 @@ recorder, the evaluation and the training plots all read the names from here.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import get_args
 
 from fedcharge import mdp
+from fedcharge.config import OPT_IN_REWARD_PARTS, SharedMetric
 
 
 @dataclass(frozen=True)
@@ -53,6 +56,23 @@ ROUND = "round"
 
 #: every key a client may send (docs/model.md §6: the reward and its parts plus bookkeeping)
 ALLOWED_METRICS = (*(m.key for m in CLIENT_METRICS), NUM_EXAMPLES, WEIGHT, AGENT_INDEX, ROUND)
+#: what a client sends only where ``federation.share_metrics`` names it (docs/model.md §6): each tells
+#: a trip attribute (steps, num-examples: the plugged-in hours; the anxiety and departure parts: the
+#: SoC short of the target near and at departure; the timings grow with the session length)
+OPT_IN_METRICS = tuple(k for k in ALLOWED_METRICS if k in get_args(SharedMetric))
+#: what a client always sends: the reward, its price part, the losses and the bookkeeping the server
+#: needs (the reward minus its price part is the anxiety and departure parts together, never one alone)
+DEFAULT_SHARED = tuple(k for k in ALLOWED_METRICS if k not in OPT_IN_METRICS)
+assert set(OPT_IN_METRICS) == set(get_args(SharedMetric)), "config.SharedMetric names a metric not in the schema"
+assert set(mdp.REWARD_PARTS) - set(DEFAULT_SHARED) == set(OPT_IN_REWARD_PARTS), "config.OPT_IN_REWARD_PARTS: the opt-in parts"
+
+
+def shared_keys(share: Iterable[str] = ()) -> tuple[str, ...]:
+    """The keys of a client's MetricRecord: :data:`DEFAULT_SHARED` plus the opted-in ``share``
+    (``federation.share_metrics``), in :data:`ALLOWED_METRICS` order."""
+    opted = set(share)
+    return tuple(k for k in ALLOWED_METRICS if k in DEFAULT_SHARED or k in opted)
+
 
 #: metrics.csv: one row per agent per round
 METRIC_COLUMNS = ("round", "agent", "user_type", "status", *(m.column for m in CLIENT_METRICS))
