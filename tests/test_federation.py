@@ -124,13 +124,25 @@ def _context(index: int):
                    run_config={})
 
 
-def test_privacy_reply_holds_only_model_arrays_and_allowed_scalars(tmp_path):
-    """docs/model.md §6: what a client sends is the weights and the allowed scalar metrics — nothing else."""
+#: what a reply holds by default: no steps, session length, departure shortfall or timings
+DEFAULT_REPLY = {"reward", "reward_price", "critic_loss", "actor_loss", "alpha", "weight", "agent-index", "round"}
+
+
+@pytest.mark.parametrize("share, want", [
+    ([], DEFAULT_REPLY),
+    (["steps", "reward_departure", "reward_anxiety"], DEFAULT_REPLY | {"steps", "reward_departure", "reward_anxiety"}),
+    (["num-examples"], DEFAULT_REPLY | {"num-examples"}),
+    (list(M.OPT_IN_METRICS), set(M.ALLOWED_METRICS)),
+])
+def test_privacy_reply_holds_only_model_arrays_and_allowed_scalars(tmp_path, share, want):
+    """docs/model.md §6: what a client sends is the weights and the scalar metrics the run shares —
+    nothing else: by default no trip attribute (steps, num-examples, the departure shortfall, the
+    anxiety part that would give it, the timings)."""
     from flwr.app import ArrayRecord, MetricRecord
 
     from fedcharge.federation.client_app import train
 
-    cfg = tiny_cfg()
+    cfg = tiny_cfg(share_metrics=share)
     glob = RunResources(cfg).new_agent(0).get_weights()
     for r in (1, 2, 3):  # after round 3 the buffer holds transitions: they must not leak
         reply = train(_train_message(cfg, glob, r, tmp_path), _context(1))
@@ -145,7 +157,8 @@ def test_privacy_reply_holds_only_model_arrays_and_allowed_scalars(tmp_path):
         assert a.numpy().shape == glob[k].shape
     metrics = content["metrics"]
     assert isinstance(metrics, MetricRecord)
-    assert set(metrics.keys()) == set(M.ALLOWED_METRICS)
+    assert set(metrics.keys()) == want
+    assert set(metrics.keys()) == set(M.shared_keys(share)) <= set(M.ALLOWED_METRICS)
     assert all(isinstance(v, (int, float)) for v in metrics.values()), "scalars only: no traces or lists"
     n_params = sum(int(np.prod(v.shape)) for v in glob.values())
     assert sum(a.numpy().size for a in arrays.values()) == n_params
@@ -197,7 +210,7 @@ def test_local_mode_ignores_global_weights_federated_loads_them(tmp_path):
     assert any(np.abs(up[k]).sum() > 0 for k in up)
     assert np.allclose(up["actor.log_std.bias"], own["actor.log_std.bias"], atol=1.0)
     cfg_f = tiny_cfg(mode="federated", episodes_per_round=1)
-    cfg_f.sac.learning_starts = 10_000  # no update: the upload equals what was loaded
+    cfg_f.sac.buffer_size = cfg_f.sac.learning_starts = 10_000  # no update: the upload equals what was loaded
     reply = train(_train_message(cfg_f, zeros, 1, tmp_path / "fed"), _context(0))
     up = task.arrayrecord_to_weights(reply.content["arrays"])
     assert all(np.array_equal(up[k], zeros[k]) for k in up)
@@ -209,7 +222,7 @@ def test_federated_run_with_a_failing_client_then_resume(tmp_path, monkeypatch):
     from fedcharge.federation.runtime import train
 
     out = tmp_path / "run"
-    cfg = tiny_cfg(num_rounds=2)
+    cfg = tiny_cfg(num_rounds=2, share_metrics=list(M.OPT_IN_METRICS))  # every column filled
     info = train(cfg, out, progress=False, client_app=failing_client_app([(1, 2)]))
     assert info["status"] == "completed" and info["rounds_completed"] == 2
     assert info["failures_count"] == 1 and info["failures"][0]["round"] == 2
@@ -256,7 +269,7 @@ def test_federated_run_with_a_failing_client_then_resume(tmp_path, monkeypatch):
     assert run["mode"] == "federated" and run["agents"] == ["standard", "early", "overtime"]
 
     # --resume: continue to 3 rounds from the last completed one
-    cfg3 = tiny_cfg(num_rounds=3)
+    cfg3 = tiny_cfg(num_rounds=3, share_metrics=list(M.OPT_IN_METRICS))
     info = train(cfg3, out, progress=False, resume=True)
     assert info["rounds_completed"] == 3 and info["failures_count"] == 1
     rows = _rows(out / "metrics.csv")
@@ -277,6 +290,15 @@ def test_a_seeded_federated_run_is_bit_reproducible(tmp_path):
         train(cfg, tmp_path / name, progress=False)
     rows = _rows(tmp_path / "a" / "metrics.csv")
     assert any(float(r[M.CRITIC_LOSS.column]) > 0 for r in rows), "the agents did update"
+    # the default shares no trip attribute: those cells stay empty, the shared ones are filled
+    private = [m.column for m in M.CLIENT_METRICS if m.key in M.OPT_IN_METRICS]
+    assert private == ["reward_anxiety", "reward_departure", "steps", "train_time", "state_time"]
+    assert all(r[c] == "" for r in rows for c in private)
+    assert all(np.isfinite(float(r[m.column])) for r in rows for m in M.CLIENT_METRICS if m.column not in private)
+    assert all(r["train_time_max"] == r["state_time_mean"] == "" for r in _rows(tmp_path / "a" / "rounds.csv"))
+    from fedcharge.plots.training import plot_training_curves
+
+    assert plot_training_curves(tmp_path / "a").is_file()  # the figure copes with the absent anxiety part
     for r in (1, 2):
         ga, gb = RunDir(tmp_path / "a").load_weights("global", round=r), RunDir(tmp_path / "b").load_weights("global", round=r)
         assert ga.keys() == gb.keys()
@@ -290,7 +312,7 @@ def test_all_clients_failing_stops_with_a_clear_error(tmp_path):
     from fedcharge.federation.runtime import train
 
     out = tmp_path / "central"
-    cfg = tiny_cfg(mode="centralized", num_rounds=3, eval_every=0)
+    cfg = tiny_cfg(mode="centralized", num_rounds=3, eval_every=0, share_metrics=["steps"])
     with pytest.raises(task.FederationError, match="round 2: all 1 clients failed"):
         train(cfg, out, progress=False, client_app=failing_client_app([(0, 2)]))
     run = json.loads((out / "run.json").read_text())

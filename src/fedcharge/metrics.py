@@ -11,10 +11,12 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import get_args
+from typing import TypeVar, get_args
 
 from fedcharge import mdp
 from fedcharge.config import OPT_IN_REWARD_PARTS, SharedMetric
+
+_V = TypeVar("_V")
 
 
 @dataclass(frozen=True)
@@ -74,11 +76,18 @@ def shared_keys(share: Iterable[str] = ()) -> tuple[str, ...]:
     return tuple(k for k in ALLOWED_METRICS if k in DEFAULT_SHARED or k in opted)
 
 
-#: metrics.csv: one row per agent per round
+def select_shared(metrics: dict[str, _V], share: Iterable[str] = ()) -> dict[str, _V]:
+    """The part of a client's round ``metrics`` that may leave its node (:func:`shared_keys`)."""
+    keep = shared_keys(share)
+    return {k: v for k, v in metrics.items() if k in keep}
+
+
+#: metrics.csv: one row per agent per round (a metric a client did not share: an empty cell)
 METRIC_COLUMNS = ("round", "agent", "user_type", "status", *(m.column for m in CLIENT_METRICS))
 #: eval_metrics.csv: one row per evaluated policy and user type per evaluation round
 EVAL_COLUMNS = ("round", "policy", "agent", "user_type", *(m.column for m in EVAL_METRICS), "sessions")
-#: rounds.csv: one row per round (seconds, client counts, mean training reward)
+#: rounds.csv: one row per round (seconds, client counts, mean training reward; the timings: empty
+#: unless the clients share train-time / state-time)
 ROUND_COLUMNS = ("round", "wall_s", "train_time_max", "train_time_mean", "state_time_mean", "ok", "failed",
                  "mean_reward")
 

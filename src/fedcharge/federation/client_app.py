@@ -3,7 +3,8 @@
 Each round: restore the agent (its node-local state of the previous round, checked against
 the run's config), load the global weights (not in ``local`` mode), play the round's
 episodes and update (:func:`fedcharge.learner.train_round`), save the state, reply with one
-ArrayRecord (the weights) and one MetricRecord (:data:`fedcharge.metrics.ALLOWED_METRICS`).
+ArrayRecord (the weights) and one MetricRecord: of :data:`fedcharge.metrics.ALLOWED_METRICS` only
+those the run shares (:func:`fedcharge.metrics.select_shared`; ``federation.share_metrics``).
 
 Which agent a node is and where it keeps its state: :mod:`fedcharge.federation.node_store`.
 """
@@ -60,5 +61,6 @@ def train(msg: Message, context: Context) -> Message:
     metrics: dict[str, Any] = {m.key: float(stats[m.key]) for m in M.LEARNER_METRICS} | {
         M.NUM_EXAMPLES: float(max(stats["num_examples"], 1.0)), M.WEIGHT: 1.0, M.AGENT_INDEX: index,
         M.ROUND: server_round, M.TRAIN_TIME.key: train_time, M.STATE_TIME.key: state_time}
-    content = RecordDict({"arrays": weights_to_arrayrecord(agent.get_weights()), "metrics": MetricRecord(metrics)})
+    shared = M.select_shared(metrics, cfg.federation.share_metrics)  # trip attributes stay on the node
+    content = RecordDict({"arrays": weights_to_arrayrecord(agent.get_weights()), "metrics": MetricRecord(shared)})
     return Message(content=content, reply_to=msg)

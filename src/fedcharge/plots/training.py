@@ -3,7 +3,8 @@
 Reads ``DIR/metrics.csv`` of a ``fedcharge train`` run (one row per agent per round). One panel
 per agent (up to three in the paper's 2×2 grid; more agents make the grid larger) and one for the
 global average over agents; each shows the episode reward, its price part and its anxiety part
-(thin: per round; thick: moving average).
+(thin: per round; thick: moving average). A part the clients did not share (its metrics.csv cells
+empty: ``federation.share_metrics``, docs/model.md §6) is left out of the figure.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ PARTS = ((M.REWARD.column, M.REWARD.label, "tab:blue"), (M.REWARD_PRICE.column, 
 
 
 def read_training_metrics(run_dir: str | os.PathLike[str]) -> dict[str, dict[str, np.ndarray]]:
-    """{panel label: {"round": (R,), "reward": (R,), ...}} — per agent, plus "global average"."""
+    """{panel label: {"round": (R,), "reward": (R,), ...}} — per agent, plus "global average"; only the
+    curves of :data:`PARTS` that every completed row has (the others were not shared)."""
     run = RunDir(Path(run_dir))
     path = run.metrics
     if not path.is_file():
@@ -36,19 +38,20 @@ def read_training_metrics(run_dir: str | os.PathLike[str]) -> dict[str, dict[str
     rows = [r for r in run.read_csv(path) if r.get("status", "ok") == "ok" and r.get(M.REWARD.column) not in (None, "")]
     if not rows:
         raise ValueError(f"{path} has no completed rounds yet")
+    keys = [k for k, _, _ in PARTS if all(r.get(k) not in (None, "") for r in rows)]
     per: dict[str, dict[int, dict[str, float]]] = {}
     for r in rows:
         label = f"agent {r['agent']} ({r['user_type']})"
-        per.setdefault(label, {})[int(r["round"])] = {k: float(r[k]) for k, _, _ in PARTS}
+        per.setdefault(label, {})[int(r["round"])] = {k: float(r[k]) for k in keys}
     out: dict[str, dict[str, np.ndarray]] = {}
     for label in sorted(per, key=lambda s: int(s.split()[1])):
         rounds = sorted(per[label])
         out[label] = {"round": np.array(rounds)} | {
-            k: np.array([per[label][i][k] for i in rounds]) for k, _, _ in PARTS
+            k: np.array([per[label][i][k] for i in rounds]) for k in keys
         }
     all_rounds = sorted({int(r["round"]) for r in rows})
     glob = {"round": np.array(all_rounds)}
-    for k, _, _ in PARTS:
+    for k in keys:
         glob[k] = np.array([np.mean([float(r[k]) for r in rows if int(r["round"]) == i]) for i in all_rounds])
     out["global average"] = glob
     return out
@@ -74,7 +77,7 @@ def plot_training_curves(run_dir: str | os.PathLike[str], out: str | os.PathLike
     n_rounds = max(len(d["round"]) for d in data.values())
     w = window if window is not None else max(1, n_rounds // 25)
     for ax, (label, d) in zip(axes.flat, data.items()):
-        for key, name, color in PARTS:
+        for key, name, color in (p for p in PARTS if p[0] in d):
             ax.plot(d["round"], d[key], color=color, alpha=0.25, lw=0.8)
             ax.plot(d["round"], _smooth(d[key], w), color=color, lw=1.8, label=name)
         ax.axhline(0.0, color="0.6", lw=0.6)

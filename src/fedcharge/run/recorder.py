@@ -3,7 +3,9 @@
 :class:`RunRecorder` writes run.json, metrics.csv, eval_metrics.csv, rounds.csv, the
 checkpoints and TensorBoard events of :class:`~fedcharge.run.RunDir`; the ServerApp hands it
 each round's client results (:class:`ClientResult`) and failures (:class:`ClientFailure`).
-Column names and TensorBoard tags come from :mod:`fedcharge.metrics`.
+Column names and TensorBoard tags come from :mod:`fedcharge.metrics`. A metric the clients do
+not share (``federation.share_metrics``, docs/model.md §6) is an empty cell in the tables and no
+TensorBoard scalar.
 """
 
 from __future__ import annotations
@@ -117,9 +119,9 @@ class RunRecorder:
             i = int(res.metrics[M.AGENT_INDEX])
             self.node_agent[res.node] = i
             self.dir.save_agent(i, res.weights)
-            info = {m.key: float(res.metrics[m.key]) for m in M.CLIENT_METRICS}
+            info = {m.key: float(res.metrics[m.key]) for m in M.CLIENT_METRICS if m.key in res.metrics}
             infos.append(info | {"agent": i})
-            rows.append([server_round, i, label(i), "ok"] + [info[m.key] for m in M.CLIENT_METRICS])
+            rows.append([server_round, i, label(i), "ok"] + [info.get(m.key, "") for m in M.CLIENT_METRICS])
         for fail in failures:
             agent = self.node_agent.get(fail.node)
             self.failures.append({"round": server_round, "node_id": int(fail.node), "agent": agent,
@@ -129,21 +131,24 @@ class RunRecorder:
                          "failed"] + [""] * len(M.CLIENT_METRICS))
         rows.sort(key=lambda r: (r[1] == "", r[1]))
         self.dir.append_csv(self.dir.metrics, rows)
-        mean_reward = float(np.mean([x[M.REWARD.key] for x in infos])) if infos else float("nan")
-        tt = [x[M.TRAIN_TIME.key] for x in infos] or [0.0]
-        st = [x[M.STATE_TIME.key] for x in infos] or [0.0]
-        self.dir.append_csv(self.dir.rounds, [[server_round, round(wall_s, 5), round(max(tt), 5),
-                                               round(float(np.mean(tt)), 5), round(float(np.mean(st)), 5),
+        mean_reward = _mean(infos, M.REWARD.key)
+        tt = [x[M.TRAIN_TIME.key] for x in infos if M.TRAIN_TIME.key in x]
+        st = [x[M.STATE_TIME.key] for x in infos if M.STATE_TIME.key in x]
+        self.dir.append_csv(self.dir.rounds, [[server_round, round(wall_s, 5),
+                                               round(max(tt), 5) if tt else "",
+                                               round(float(np.mean(tt)), 5) if tt else "",
+                                               round(float(np.mean(st)), 5) if st else "",
                                                len(results), len(failures), mean_reward]])
         tb = self.tb
         if tb is not None:
             for x in infos:
                 for m in M.CLIENT_METRICS:
-                    if m.tag is not None:
+                    if m.tag is not None and m.key in x:
                         tb.add_scalar(M.agent_tag(int(x["agent"]), label(int(x["agent"])), m), x[m.key], server_round)
             if infos:
                 for m in M.REWARDS:
-                    tb.add_scalar(M.global_mean_tag(m), float(np.mean([x[m.key] for x in infos])), server_round)
+                    if all(m.key in x for x in infos):
+                        tb.add_scalar(M.global_mean_tag(m), _mean(infos, m.key), server_round)
             tb.add_scalar("time/round_s", wall_s, server_round)
             tb.add_scalar("faults/failed_clients", len(failures), server_round)
             tb.flush()
@@ -172,3 +177,9 @@ class RunRecorder:
         self.write_info()
         if self._tb:
             self._tb.close()
+
+
+def _mean(infos: Sequence[dict[str, float]], key: str) -> float:
+    """The mean of ``key`` over the clients' metrics (NaN where none shared it)."""
+    vals = [x[key] for x in infos if key in x]
+    return float(np.mean(vals)) if vals else float("nan")
