@@ -117,3 +117,135 @@ def test_relative_price_path_resolved_against_yaml(tmp_path):
     p = tmp_path / "sub" / "c.yaml"
     p.write_text("prices: {source: caiso, path: ../prices.xlsx}\n")
     assert load_config(p).prices.path == (tmp_path / "prices.xlsx").resolve()
+
+
+# ----------------------------------------------------------------------------- configurations that trained wrong
+@pytest.mark.parametrize(
+    "data, fragment",
+    [
+        ({"sac": {"buffer_size": 64}}, "sac.buffer_size=64 < sac.batch_size=128: the buffer never holds one batch"),
+        ({"sac": {"buffer_size": 200, "batch_size": 8, "learning_starts": 500}}, "sac.learning_starts=500"),
+        ({"sac": {"actor_hidden": [128, 0]}}, "sac.actor_hidden.1 = 0: Input should be greater than or equal to 1"),
+        ({"sac": {"critic_hidden": [-4]}}, "sac.critic_hidden.0 = -4"),
+        ({"sac": {"log_std_bounds": [2.0, -20.0]}}, "sac.log_std_bounds = [2.0, -20.0]: log_std_bounds [2.0, -20.0] must satisfy low < high"),
+        ({"sac": {"log_std_bounds": [1.0, 1.0]}}, "low < high"),
+        ({"sac": {"log_std_bounds": [-20.0]}}, "sac.log_std_bounds.1"),
+        ({"battery": {"capacity_kwh": float("inf")}}, "battery.capacity_kwh = inf: Input should be a finite number"),
+        ({"reward": {"sigma_p": float("nan")}}, "reward.sigma_p = nan: Input should be a finite number"),
+        ({"sac": {"target_entropy": float("-inf")}}, "sac.target_entropy = -inf: Input should be a finite number"),
+        ({"users": {"d2_bounds": [6.0, float("inf")]}}, "users.d2_bounds.1 = inf"),
+        ({"sac": {"batch_size": True}}, "sac.batch_size = True: Input should be a valid integer"),
+        ({"sac": {"batch_size": "128"}}, "sac.batch_size = '128': Input should be a valid integer"),
+        ({"sac": {"batch_size": 12.5}}, "sac.batch_size = 12.5"),
+        ({"reward": {"sigma_p": False}}, "reward.sigma_p = False: Input should be a valid number"),
+        ({"federation": {"num_rounds": True}}, "federation.num_rounds = True"),
+        ({"observation": {"hour_of_day": 1}}, "observation.hour_of_day = 1: Input should be a valid boolean"),
+        ({"observation": {"hour_of_day": "yes"}}, "observation.hour_of_day = 'yes'"),
+        ({"sac": {"device": "gpu"}}, "sac.device = 'gpu': unknown torch device 'gpu': use cpu, cuda, cuda:N or mps"),
+        ({"sac": {"device": "cuda:x"}}, "unknown torch device 'cuda:x'"),
+        ({"prices": {"timezone": "America/Los_Angles"}}, "prices.timezone = 'America/Los_Angles': unknown time zone"),
+        ({"prices": {"timezone": ""}}, "unknown time zone ''"),
+        ({"prices": {"model_start": "2017-13-01"}}, "model_start '2017-13-01' is not a date YYYY-MM-DD"),
+        ({"prices": {"region": " "}}, "prices.region = ' ': region must not be empty"),
+        ({"prices": {"path": "x.xlsx"}}, "is set but prices.source is 'model': the file would be ignored"),
+        ({"evaluation": {"threshold_low_quantile": 0.8}}, "threshold_low_quantile 0.8 > threshold_high_quantile 0.7"),
+    ],
+)
+def test_configurations_that_would_train_wrong_are_refused(data, fragment):
+    with pytest.raises(ConfigError) as exc:
+        config_from_dict(data, "x.yaml")
+    msg = str(exc.value)
+    assert msg.startswith("invalid configuration (x.yaml):") and fragment in msg, msg
+
+
+@pytest.mark.parametrize("device", ["cpu", "cuda", "cuda:0", "cuda:12", "mps"])
+def test_known_devices_pass(device):
+    assert config_from_dict({"sac": {"device": device}}).sac.device == device
+
+
+def test_an_empty_yaml_file_is_refused_not_taken_as_the_defaults(tmp_path):
+    for text in ("", "\n# nothing here\n"):
+        p = tmp_path / "c.yaml"
+        p.write_text(text)
+        with pytest.raises(ConfigError, match="c.yaml: the file is empty"):
+            load_config(p)
+
+
+def test_a_duplicate_yaml_key_is_refused_not_the_last_kept(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("sac:\n  batch_size: 64\n  lr_actor: 1.0e-3\n  batch_size: 8\n")
+    with pytest.raises(ConfigError, match=r"duplicate key 'batch_size' \(first on line 2\)"):
+        load_config(p)
+    p.write_text("sac: {batch_size: 64}\nfederation: {num_rounds: 3}\nsac: {batch_size: 8}\n")
+    with pytest.raises(ConfigError, match="duplicate key 'sac'"):
+        load_config(p)
+
+
+def test_yaml_exponent_floats_are_numbers(tmp_path):
+    """PyYAML reads ``1e-3`` as a string; strict floats would refuse it, so the loader reads it as YAML 1.2 does."""
+    p = tmp_path / "c.yaml"
+    p.write_text("sac: {lr_actor: 1e-3, lr_critic: 5E-4, tau: 1.0e-2}\n")
+    s = load_config(p).sac
+    assert (s.lr_actor, s.lr_critic, s.tau) == (1e-3, 5e-4, 1e-2)
+
+
+def test_ints_still_pass_as_floats_and_tuples_from_lists():
+    c = config_from_dict({"reward": {"sigma_p": 8}, "users": {"d2_bounds": [6, 12]}})
+    assert c.reward.sigma_p == 8.0 and c.users.d2_bounds == (6.0, 12.0)
+
+
+def test_assignment_is_validated_too():
+    c = Config()
+    with pytest.raises(Exception, match="finite number"):
+        c.battery.capacity_kwh = float("inf")
+    with pytest.raises(Exception, match="valid integer"):
+        c.sac.batch_size = True  # type: ignore[assignment]
+
+
+# ----------------------------------------------------------------------------- the metrics a client shares
+def test_share_metrics_default_keeps_trip_attributes_on_the_node():
+    from fedcharge import metrics as M
+
+    f = Config().federation
+    assert f.share_metrics == []
+    assert set(M.shared_keys(f.share_metrics)) == {"reward", "reward_price", "critic_loss", "actor_loss", "alpha",
+                                                   "weight", "agent-index", "round"}
+    assert set(M.OPT_IN_METRICS) == {"steps", "num-examples", "reward_departure", "reward_anxiety", "train-time",
+                                     "state-time"}
+
+
+@pytest.mark.parametrize(
+    "fed, fragment",
+    [
+        ({"weighting": "samples"}, "federation: weighting 'samples' averages by 'num-examples', which stays on the node"),
+        ({"weighting": "samples", "share_metrics": ["steps"]}, "add 'num-examples' to federation.share_metrics"),
+        ({"share_metrics": ["reward_anxiety"]}, "reward_anxiety without reward_departure: reward - reward_price - "
+                                                "reward_anxiety = reward_departure"),
+        ({"share_metrics": ["reward_departure"]}, "reward_departure without reward_anxiety"),
+        ({"share_metrics": ["steps", "steps"]}, "duplicate entries"),
+        ({"share_metrics": ["critic_loss"]}, "federation.share_metrics.0 = 'critic_loss': Input should be"),
+        ({"share_metrics": "steps"}, "federation.share_metrics = 'steps': Input should be a valid list"),
+    ],
+)
+def test_share_metrics_is_validated(fed, fragment):
+    with pytest.raises(ConfigError) as exc:
+        config_from_dict({"federation": fed})
+    assert fragment in str(exc.value), str(exc.value)
+
+
+def test_samples_weighting_with_num_examples_shared_passes():
+    f = config_from_dict({"federation": {"weighting": "samples", "share_metrics": ["num-examples"]}}).federation
+    assert f.weighting == "samples" and f.share_metrics == ["num-examples"]
+
+
+def test_a_bad_config_is_one_clear_error_through_the_cli(tmp_path):
+    from typer.testing import CliRunner
+
+    from fedcharge.cli import app
+
+    p = tmp_path / "c.yaml"
+    p.write_text("sac: {batch_size: 256, buffer_size: 100}\n")
+    r = CliRunner().invoke(app, ["train", "-c", str(p), "--out", str(tmp_path / "run")])
+    out = " ".join(r.output.split())
+    assert r.exit_code == 2 and "error: invalid configuration" in out and "sac.buffer_size=100 < sac.batch_size=256" in out
+    assert "Traceback" not in r.output and not (tmp_path / "run").exists()

@@ -48,6 +48,7 @@ def test_evaluate_without_training_with_config(tmp_path):
     cfg_path = tmp_path / "c.yaml"
     cfg_path.write_text(yaml.safe_dump({"evaluation": {"sessions_per_type": 3}}))
     out = tmp_path / "ref"
+    out.mkdir()
     r = runner.invoke(app, ["evaluate", str(out), "--config", str(cfg_path),
                             "--controllers", "uncontrolled,threshold,optimal"])
     assert r.exit_code == 0, r.output
@@ -59,10 +60,25 @@ def test_evaluate_without_training_with_config(tmp_path):
 
 
 def test_evaluate_errors_exit_2(tmp_path):
-    r = runner.invoke(app, ["evaluate", str(tmp_path / "x"), "--controllers", "policy"])
+    r = runner.invoke(app, ["evaluate", str(tmp_path), "--controllers", "policy"])
     assert r.exit_code == 2 and "trained run" in r.output
-    r = runner.invoke(app, ["evaluate", str(tmp_path / "y"), "--controllers", "nonsense"])
+    r = runner.invoke(app, ["evaluate", str(tmp_path), "--controllers", "nonsense"])
     assert r.exit_code == 2 and "unknown controller" in r.output
+
+
+@pytest.mark.parametrize("command", ["evaluate", "simulate-week", "report"])
+def test_a_mistyped_run_directory_is_refused_not_created(tmp_path, command):
+    missing = tmp_path / "rnus" / "paper"
+    r = runner.invoke(app, [command, str(missing)])
+    assert r.exit_code == 2 and f"no run directory {missing}" in " ".join(r.output.split())
+    assert not missing.exists() and not missing.parent.exists()
+
+
+@pytest.mark.parametrize("controllers", [",", "", " , ,"])
+def test_evaluate_refuses_an_empty_controller_list(tmp_path, controllers):
+    r = runner.invoke(app, ["evaluate", str(tmp_path), "--controllers", controllers])
+    assert r.exit_code == 2 and "names no controller" in r.output
+    assert not (tmp_path / "evaluation.csv").exists()
 
 
 @pytest.mark.parametrize("mode", ["federated", "local"])

@@ -322,3 +322,23 @@ def test_oasis_error_zip_is_reported():
                                            "</m:OASISReport>")
     with pytest.raises(PriceDataError, match="OASIS error 1000: No data returned for the specified selection"):
         caiso.read_oasis_zip_bytes(buf.getvalue(), source="req")
+
+
+def test_series_csv_without_utc_offsets_is_refused_not_read_as_utc(tmp_path):
+    """A plain series CSV names no zone: naive times are refused (read as UTC they put every price 8 h off)."""
+    from fedcharge.prices.caiso import load_caiso_series
+
+    hours = pd.date_range("2017-01-01", periods=48, freq="h", tz="America/Los_Angeles")
+    prices = np.arange(48.0)
+    good, naive = tmp_path / "good.csv", tmp_path / "naive.csv"
+    pd.DataFrame({"time": [t.isoformat() for t in hours], "price_usd_per_mwh": prices}).to_csv(good, index=False)
+    pd.DataFrame({"time": [t.strftime("%Y-%m-%d %H:%M") for t in hours], "price_usd_per_mwh": prices}).to_csv(
+        naive, index=False)
+    s = load_caiso_series(good)
+    assert s.index[0] == pd.Timestamp("2017-01-01 00:00", tz="America/Los_Angeles") and s.iloc[0] == 0.0
+    with pytest.raises(PriceDataError, match=r"line 2: time '2017-01-01 00:00' has no UTC offset"):
+        load_caiso_series(naive)
+    utc = tmp_path / "utc.csv"  # Z is an offset
+    pd.DataFrame({"time": [t.tz_convert("UTC").strftime("%Y-%m-%dT%H:%MZ") for t in hours],
+                  "price_usd_per_mwh": prices}).to_csv(utc, index=False)
+    pd.testing.assert_series_equal(load_caiso_series(utc), s, check_names=False)

@@ -167,7 +167,11 @@ ControllersOpt = typer.Option(
 
 
 def _run_config(run_dir: Path, config: Optional[Path]):
-    """--config if given, else RUN_DIR/config.yaml, else the built-in defaults."""
+    """--config if given, else RUN_DIR/config.yaml, else the built-in defaults; RUN_DIR must exist
+    (a mistyped name is refused, not created)."""
+    if not run_dir.is_dir():
+        _fail(f"no run directory {run_dir}" + (" (a file)" if run_dir.exists() else "")
+              + "; for reference controllers only, create the folder first")
     if config is not None:
         return _load(config)
     run_cfg = RunDir(run_dir).config
@@ -189,7 +193,9 @@ def evaluate(
     from fedcharge.evaluation.sessions import EvaluationSessionsError
 
     cfg = _run_config(run_dir, config)
-    names = [n.strip() for n in controllers.split(",") if n.strip()] if controllers else None
+    names = [n.strip() for n in controllers.split(",") if n.strip()] if controllers is not None else None
+    if names == []:
+        _fail(f"--controllers {controllers!r} names no controller")
     try:
         result = evaluate_run(run_dir, cfg, names)
     except (EvaluationSessionsError, FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:

@@ -245,6 +245,9 @@ class PricesConfig(_Model):
     def _path_needed(self) -> "PricesConfig":
         if self.source == "caiso" and self.path is None:
             raise ValueError("prices.source is 'caiso' but prices.path is not set")
+        if self.source == "model" and self.path is not None:
+            raise ValueError(f"prices.path {str(self.path)!r} is set but prices.source is 'model': the file would "
+                             "be ignored (set source: caiso to read it, or drop path)")
         return self
 
 

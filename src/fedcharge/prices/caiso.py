@@ -14,7 +14,10 @@ hour, which does not exist, is never invented. The conversion goes through UTC,
 so nothing is shifted. A blank row whose label is past the day's length (the
 DST day's HE24) is dropped; a *price* on such a label is an error.
 
-OASIS CSVs carry ``INTERVALSTARTTIME_GMT`` (UTC), which is used directly.
+OASIS CSVs carry ``INTERVALSTARTTIME_GMT`` (UTC), which is used directly: the column's name
+states the zone, so a value written without an offset there is UTC by definition, not a guess.
+A plain series CSV (``time,price_usd_per_mwh``) names no zone: a time without a UTC offset is
+refused (:func:`read_series_csv`), never read as UTC or local time.
 Sub-hourly intervals (``PRC_INTVL_LMP`` 5-minute, ``PRC_RTPD_LMP`` 15-minute)
 are averaged to hours (unweighted mean of the intervals that start in the hour,
 which is the time-weighted mean for equal intervals).
@@ -404,6 +407,8 @@ def load_caiso_series(path: str | Path, region: str = "DLAP_PGAE-APND", *, tz: s
 
 # ----------------------------------------------------------------------------- plain series CSV
 SERIES_PRICE_COLUMNS = ("price_usd_per_mwh", "price")
+#: the end of an ISO-8601 time that carries its UTC offset: Z, +HH, +HHMM or +HH:MM
+_OFFSET = r"(?:[zZ]|[+-]\d\d(?::?\d\d)?)$"
 
 
 def _is_series_csv(path: Path) -> bool:
@@ -413,13 +418,25 @@ def _is_series_csv(path: Path) -> bool:
 
 
 def read_series_csv(path: str | Path, *, tz: str = DEFAULT_TZ, fill_gaps_max_h: int = 0, name: str = "") -> pd.Series:
-    """A plain hourly CSV: ``time`` (ISO-8601 with UTC offset) and ``price_usd_per_mwh`` (or ``price``)."""
+    """A plain hourly CSV: ``time`` (ISO-8601 with UTC offset) and ``price_usd_per_mwh`` (or ``price``).
+
+    A time without an offset (``2017-01-01 00:00``) is refused, never read in a guessed zone (UTC
+    would put every price 8 h off in California; local times are ambiguous at the DST fall-back
+    hour): write the offset (``2017-01-01T00:00:00-08:00``) or ``Z``.
+    """
     path = _check_file(Path(path))
     df = pd.read_csv(path, dtype=str, keep_default_na=False, na_values=[""])
     col = next((c for c in SERIES_PRICE_COLUMNS if c in df.columns), None)
     if "time" not in df.columns or col is None:
         raise PriceDataError(f"{path}: missing column(s); need 'time' and 'price_usd_per_mwh', found {list(df.columns)}")
     lines = np.arange(len(df)) + 2
+    naive = np.flatnonzero(~df["time"].fillna("").str.strip().str.contains(_OFFSET).to_numpy())
+    if len(naive):
+        i = int(naive[0])
+        raise PriceDataError(
+            f"{path}: line {lines[i]}: time {df['time'].iloc[i]!r} has no UTC offset; the zone is not guessed: "
+            "write it with its offset (2017-01-01T00:00:00-08:00) or Z"
+        )
     t = pd.to_datetime(df["time"], utc=True, errors="coerce", format="ISO8601")
     bad = np.flatnonzero(t.isna().to_numpy())
     if len(bad):
