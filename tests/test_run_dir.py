@@ -179,3 +179,37 @@ def test_evaluation_and_the_cli_load_without_federation_flower_or_torch():
             "print(sorted(m for m in sys.modules if m.startswith(('fedcharge.federation', 'flwr', 'torch', 'ray'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_recorder_and_plots_cope_with_metrics_a_client_did_not_share(tmp_path):
+    """By default a reply holds no steps, num-examples, anxiety/departure parts or timings
+    (docs/model.md §6): empty cells, empty rounds.csv timings, no TensorBoard scalar, no curve."""
+    from fedcharge.plots.training import plot_training_curves, read_training_metrics
+
+    cfg = small_cfg()
+    run = RunDir(tmp_path)
+    rec = RunRecorder(run, cfg, resume=False, warn=lambda s: None)
+    for r in (1, 2):
+        rec.record_round(r, [ClientResult(n, M.select_shared(_result(n, a, (-1.0, -2.0, -0.5)).metrics),
+                                          {"actor.w": np.zeros(2, np.float32)}) for n, a in ((10, 0), (12, 1))],
+                         [], 0.5)
+        rec.round_done(r)
+    rows = run.read_csv(run.metrics)
+    assert len(rows) == 4 and all(r["status"] == "ok" for r in rows)
+    for m in M.CLIENT_METRICS:
+        shared = m.key in M.DEFAULT_SHARED
+        assert all((r[m.column] != "") == shared for r in rows), m.column
+    assert float(rows[0][M.REWARD.column]) == -3.5 and float(rows[0][M.REWARD_PRICE.column]) == -1.0
+    rounds = run.read_csv(run.rounds)
+    assert [r["train_time_max"] for r in rounds] == ["", ""] and float(rounds[0]["mean_reward"]) == -3.5
+    assert run.read_info()["shared_metrics"] == list(M.DEFAULT_SHARED)
+    rec.close("completed")
+    data = read_training_metrics(tmp_path)
+    assert set(data["global average"]) == {"round", M.REWARD.column, M.REWARD_PRICE.column}
+    assert plot_training_curves(tmp_path).is_file()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (events,) = run.tb.glob("events.out.tfevents.*")
+    tags = set(EventAccumulator(str(events)).Reload().Tags()["scalars"])
+    assert not any(t.endswith(("/reward_anxiety", "/reward_departure")) for t in tags)
+    assert M.global_mean_tag(M.REWARD) in tags and M.agent_tag(0, "standard", M.CRITIC_LOSS) in tags

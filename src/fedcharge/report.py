@@ -111,7 +111,7 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
         info = {}
 
     # -- run + config
-    keys = ("mode", "agents", "rounds_completed", "status", "runtime_wall_s")
+    keys = ("mode", "agents", "rounds_completed", "status", "runtime_wall_s", "shared_metrics")
     run_rows = "".join(
         f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(info[k]))}</td></tr>" for k in keys if k in info
     )

@@ -102,6 +102,7 @@ class RunRecorder:
             "failures": self.failures,
             "last_eval": self.last_eval,
             "weighting": cfg.federation.weighting,
+            "shared_metrics": list(M.shared_keys(cfg.federation.share_metrics)),
             "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
         })
 
