@@ -148,6 +148,7 @@ def test_relative_price_path_resolved_against_yaml(tmp_path):
         ({"prices": {"model_start": "2017-13-01"}}, "model_start '2017-13-01' is not a date YYYY-MM-DD"),
         ({"prices": {"region": " "}}, "prices.region = ' ': region must not be empty"),
         ({"prices": {"path": "x.xlsx"}}, "is set but prices.source is 'model': the file would be ignored"),
+        ({"users": {"d2_mean": 20.0}}, "users.d2_mean=20.0 outside users.d2_bounds [6.0, 12.0]"),
         ({"evaluation": {"threshold_low_quantile": 0.8}}, "threshold_low_quantile 0.8 > threshold_high_quantile 0.7"),
     ],
 )

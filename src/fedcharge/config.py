@@ -157,6 +157,14 @@ class UsersConfig(_Model):
         return v
 
     @model_validator(mode="after")
+    def _d2_mean_inside(self) -> "UsersConfig":
+        lo, hi = self.d2_bounds
+        if not lo <= self.d2_mean <= hi:
+            raise ValueError(f"users.d2_mean={self.d2_mean} outside users.d2_bounds {list(self.d2_bounds)}: d_2 is "
+                             "clipped to the bounds, so most sessions would sit on one bound")
+        return self
+
+    @model_validator(mode="after")
     def _unique_names(self) -> "UsersConfig":
         names = [t.name for t in self.types]
         if len(set(names)) != len(names):
