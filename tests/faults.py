@@ -14,6 +14,7 @@ from flwr.clientapp import ClientApp
 from flwr.clientapp.typing import ClientAppCallable
 
 from fedcharge.federation import client_app
+from fedcharge.federation.node_store import agent_error_mod
 
 
 class InjectedFailure(RuntimeError):
@@ -33,6 +34,6 @@ def failing_client_app(failures: Iterable[tuple[int, int | None]]) -> ClientApp:
             raise InjectedFailure(f"injected failure of agent {agent} in round {server_round}")
         return call_next(msg, context)
 
-    app = ClientApp(mods=[fail_mod])
+    app = ClientApp(mods=[agent_error_mod, fail_mod])  # as the production app: errors name the agent
     app.train()(client_app.train)
     return app

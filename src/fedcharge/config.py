@@ -293,9 +293,29 @@ class FederationConfig(_Model):
     episodes_per_round: int = Field(1, ge=1)
     weighting: Literal["equal", "samples"] = "equal"
     eval_every: int = Field(10, ge=0, description="evaluate the global model every K rounds (0: never)")
+    # Flower's FedAvg tolerance of missing nodes (docs/deployment.md "A node that fails or disappears")
+    min_available_nodes: int | None = Field(
+        None, ge=1, description="nodes that must be connected before a round starts (None: all agents)")
+    min_train_nodes: int | None = Field(
+        None, ge=1, description="nodes asked to train in a round, at least (None: all agents)")
+    round_timeout_s: float = Field(
+        3600.0, gt=0, description="seconds a round waits for replies; a node silent that long fails the round")
     eval_sessions: int = Field(20, ge=1, description="sessions per agent in the in-training evaluation")
     seed: int = 0
     client_num_cpus: float = Field(0.6, gt=0)
+
+    @model_validator(mode="after")
+    def _min_nodes(self) -> "FederationConfig":
+        n = len(self.agents)
+        for name in ("min_available_nodes", "min_train_nodes"):
+            v = getattr(self, name)
+            if v is not None and v > n:
+                raise ValueError(f"{name} = {v} > the {n} agents of federation.agents")
+        if (self.min_available_nodes is not None and self.min_train_nodes is not None
+                and self.min_train_nodes > self.min_available_nodes):
+            raise ValueError(f"min_train_nodes = {self.min_train_nodes} > min_available_nodes = "
+                             f"{self.min_available_nodes}")
+        return self
 
 
 # --------------------------------------------------------------------------- evaluation

@@ -17,12 +17,12 @@ from flwr.app import Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
 from fedcharge import metrics as M
-from fedcharge.federation.node_store import NodeStore, agent_index
+from fedcharge.federation.node_store import NodeStore, agent_error_mod, agent_index
 from fedcharge.federation.task import arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import set_num_threads, train_round
 from fedcharge.run.agents import ConfigTextCache, agent_seed, agent_user_type, episodes_per_round, round_rng
 
-app = ClientApp()
+app = ClientApp(mods=[agent_error_mod])  # an error reply names the node's agent
 #: this process's parsed run config and the environments built for it
 resources = ConfigTextCache()
 

@@ -5,21 +5,58 @@ Which agent a node is: ``node_config["agent-index"]`` (deployment: ``flower-supe
 buffer, optimisers, targets, alpha) lives in files in ``node_config["state-dir"]``, else in the
 ``state-dir`` the server sends (one machine), or in Flower's ``context.state``
 (``state-store = "context"``; pickled with every message). It never leaves the node.
+
+A state that cannot be read (a truncated or corrupt file) is an error of that node's round
+(:class:`StateFileError`, naming the agent and the file), never a silent fresh start: the server
+records it as the agent's failure. Every error reply of a node names its agent
+(:func:`agent_error_mod`, ``agent-index=<i>: ...``), so the server can tell whose it is even
+for a node that never replied before.
 """
 
 from __future__ import annotations
 
 import io
+import re
+from logging import ERROR
 from pathlib import Path
 from typing import cast
 
-from flwr.app import ConfigRecord, Context
+from flwr.app import ConfigRecord, Context, Error, Message
+from flwr.clientapp.typing import ClientAppCallable
+from flwr.common.constant import ErrorCode
+from flwr.common.logger import log
 
 from fedcharge.config import SACConfig
-from fedcharge.learner import SACAgent
+from fedcharge.learner import ConfigMismatchError, SACAgent
 from fedcharge.run import AgentStates
 
 _STATE_KEY = "fedcharge-agent"
+_AGENT_TAG = re.compile(r"agent-index=(\d+):")
+
+
+class StateFileError(RuntimeError):
+    """The agent's saved state could not be read (its file is named in the message)."""
+
+
+def agent_error_mod(msg: Message, context: Context, call_next: ClientAppCallable) -> Message:
+    """A ClientApp mod: an exception of the round becomes an error reply that starts with
+    ``agent-index=<i>:`` (the node's agent), so that the server records it for that agent."""
+    try:
+        return call_next(msg, context)
+    except Exception as exc:
+        try:
+            tag = f"agent-index={agent_index(context)}: "
+        except Exception:  # the node config itself is wrong: the reason says so
+            tag = ""
+        log(ERROR, "fedcharge: the round failed on this node", exc_info=exc)
+        return Message(Error(code=ErrorCode.CLIENT_APP_RAISED_EXCEPTION, reason=f"{tag}{type(exc).__name__}: {exc}"),
+                       reply_to=msg)
+
+
+def agent_of_reason(reason: str) -> int | None:
+    """The agent index an error reply of :func:`agent_error_mod` names (``None``: none)."""
+    m = _AGENT_TAG.search(reason)
+    return int(m.group(1)) if m else None
 
 
 def agent_index(context: Context) -> int:
@@ -47,9 +84,9 @@ class NodeStore:
         if self.in_context:
             rec = self.context.state.config_records.get(_STATE_KEY)
             if rec is not None and int(cast(int, rec["round"])) < server_round:
-                return SACAgent.load(io.BytesIO(cast(bytes, rec["agent"])), config=sac)
+                return _load(io.BytesIO(cast(bytes, rec["agent"])), sac, index, "its state in context.state")
         elif self.files is not None and (found := self.files.latest(index, server_round)) is not None:
-            return SACAgent.load(found[0], config=sac)
+            return _load(found[0], sac, index, f"its state file {found[0]}")
         return None
 
     def save(self, agent: SACAgent, index: int, server_round: int) -> None:
@@ -61,3 +98,14 @@ class NodeStore:
                                                                          "round": server_round})
         elif self.files is not None:
             self.files.save(agent, index, server_round)
+
+
+def _load(src: Path | io.BytesIO, sac: SACConfig, index: int, what: str) -> SACAgent:
+    """:meth:`SACAgent.load`; an unreadable state is a :class:`StateFileError` naming agent and file."""
+    try:
+        return SACAgent.load(src, config=sac)
+    except ConfigMismatchError:
+        raise  # readable, but saved with another SAC config: already a clear error
+    except Exception as exc:
+        raise StateFileError(f"agent {index}: cannot restore {what} ({type(exc).__name__}: {exc}); "
+                             "the run does not start this agent afresh: restore or remove the file") from exc

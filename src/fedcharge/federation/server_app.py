@@ -7,6 +7,13 @@ hands each round's replies to the :class:`~fedcharge.run.recorder.RunRecorder` a
 run with a clear error when every client failed. The server evaluates the global model on
 evaluation days every ``eval_every`` rounds (``evaluate_fn``).
 
+Missing nodes are what Flower's FedAvg tolerates: a round starts once
+``federation.min_available_nodes`` nodes are connected and asks every connected node (at least
+``min_train_nodes``); it waits ``round_timeout_s`` for replies (default: all agents, 3600 s).
+Each failure is recorded for its agent: the node a reply answers is the one its request went to
+(the SuperLink's own "node unavailable" replies carry no node), a node that never answered is a
+failure of its round, and an agent whose node is no longer connected fails each round it misses.
+
 Run configuration (``[tool.flwr.app.config]`` / ``flwr run --run-config``; empty under
 ``run_simulation``): see :class:`~fedcharge.federation.task.RunSettings`.
 """
@@ -26,6 +33,7 @@ from flwr.serverapp.strategy import FedAvg
 
 from fedcharge import metrics as M
 from fedcharge.config import Config
+from fedcharge.federation.node_store import agent_of_reason
 from fedcharge.federation.task import FederationError, RunSettings, arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import set_num_threads
 from fedcharge.run import RunDir
@@ -38,19 +46,24 @@ class FedChargeAvg(FedAvg):
     """Flower's FedAvg, recording every round (global round numbers: ``offset`` + Flower's)."""
 
     def __init__(self, cfg: Config, recorder: RunRecorder, dims: dict[str, Any]) -> None:
-        n = num_agents(cfg)
-        super().__init__(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=n, min_available_nodes=n,
+        n, fed = num_agents(cfg), cfg.federation
+        min_train = min(fed.min_train_nodes or n, n)
+        super().__init__(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=min_train,
+                         min_available_nodes=min(fed.min_available_nodes or min_train, n),
                          min_evaluate_nodes=0,  # evaluation runs on the server (evaluate_fn)
                          weighted_by_key=M.NUM_EXAMPLES if cfg.federation.weighting == "samples" else M.WEIGHT)
         self.rec, self.dims, self.offset = recorder, dims, recorder.start_round
+        self.timeout = fed.round_timeout_s
         self._t_round = time.perf_counter()
+        self._sent: list[Message] = []
 
     def configure_train(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
                         ) -> Iterable[Message]:
         """FedAvg's train messages, with the global round number (``round``) in their config."""
         self._t_round = time.perf_counter()
         config[M.ROUND] = self.offset + server_round
-        return super().configure_train(server_round, arrays, config, grid)
+        self._sent = list(super().configure_train(server_round, arrays, config, grid))  # ids: set when sent
+        return self._sent
 
     def aggregate_train(self, server_round: int, replies: Iterable[Message]
                         ) -> tuple[ArrayRecord | None, MetricRecord | None]:
@@ -61,13 +74,20 @@ class FedChargeAvg(FedAvg):
         valid = [m for m in replies if not m.has_error()]
         errors = [m for m in replies if m.has_error()]
         arrays, metrics = super().aggregate_train(server_round, replies) if valid else (None, None)
-        results = [ClientResult(m.metadata.src_node_id, dict(m.content.metric_records["metrics"]),  # type: ignore[arg-type]
+        asked = {m.metadata.message_id: m.metadata.dst_node_id for m in self._sent}
+        node = lambda m: asked.get(m.metadata.reply_to_message_id, m.metadata.src_node_id)  # noqa: E731
+        results = [ClientResult(node(m), dict(m.content.metric_records["metrics"]),  # type: ignore[arg-type]
                                 arrayrecord_to_weights(m.content.array_records["arrays"])) for m in valid]
-        failures = [ClientFailure(m.metadata.src_node_id, m.error.reason or "") for m in errors]
+        failures = [ClientFailure(node(m), m.error.reason or "", agent_of_reason(m.error.reason or ""))
+                    for m in errors]
+        answered = {node(m) for m in replies}
+        failures += [ClientFailure(n, f"no reply within federation.round_timeout_s = {self.timeout:g} s")
+                     for n in dict.fromkeys(asked.values()) if n not in answered]
         self.rec.record_round(r, results, failures, time.perf_counter() - self._t_round)
         if arrays is None or len(arrays) == 0:
             reasons = "; ".join(f.reason[-200:] for f in failures) or "no replies (timeout?)"
-            raise FederationError(f"round {r}: all {len(replies)} clients failed, stopping the run: {reasons}")
+            raise FederationError(f"round {r}: all {len(asked) or len(replies)} clients failed, stopping the run: "
+                                  f"{reasons}")
         self.rec.save_global(r, arrayrecord_to_weights(arrays), self.dims)
         self.rec.round_done(r)
         return arrays, metrics
@@ -114,7 +134,8 @@ def run_server(grid: Grid, settings: RunSettings, cfg: Config | None = None) -> 
         train_config = ConfigRecord({"cfg-yaml": cfg.to_yaml(), "state-dir": str(out.state.path.resolve()),
                                      "state-store": settings.state_store})
         FedChargeAvg(cfg, recorder, agent.dims()).start(
-            grid=grid, initial_arrays=weights_to_arrayrecord(initial), num_rounds=remaining, timeout=3600,
+            grid=grid, initial_arrays=weights_to_arrayrecord(initial), num_rounds=remaining,
+            timeout=cfg.federation.round_timeout_s,
             train_config=train_config, evaluate_fn=evaluate_fn(RoundEvaluator(run, recorder)))
         recorder.close("completed")
     except BaseException as exc:

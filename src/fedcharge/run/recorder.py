@@ -33,10 +33,12 @@ class ClientResult:
 
 @dataclass
 class ClientFailure:
-    """One client's failed round: its node and the reason Flower reported."""
+    """One client's failed round: its node, the reason Flower reported, its agent where the reply
+    names it (else the agent that node played in an earlier reply of this run)."""
 
     node: int
     reason: str
+    agent: int | None = None
 
 
 class RunRecorder:
@@ -95,6 +97,7 @@ class RunRecorder:
             "rounds_completed": self.rounds_completed,
             "wall_time_s": round(self.prev_wall + time.time() - self.t0, 3),
             "status": self.status,
+            "status_detail": self.status_detail(),
             "error": self.error,
             "failures_count": len(self.failures),
             "failures": self.failures,
@@ -102,6 +105,17 @@ class RunRecorder:
             "weighting": cfg.federation.weighting,
             "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
         })
+
+    def status_detail(self) -> str:
+        """The status in words: ``completed``, or ``completed with failures: ...`` naming the agents whose
+        replies failed in this run (its run.json ``failures``), or the status."""
+        if self.status != "completed" or not self.failures:
+            return self.status
+        per: dict[str, list[int]] = {}
+        for f in self.failures:
+            per.setdefault("unknown agent" if f.get("agent") is None else f"agent {f['agent']}", []).append(f["round"])
+        parts = [f"{who} in {len(rs)} round(s) ({_span(rs)})" for who, rs in sorted(per.items())]
+        return f"completed with failures: {len(self.failures)} failed client replies: " + ", ".join(parts)
 
     def save_global(self, server_round: int, weights: dict[str, np.ndarray], dims: dict[str, Any]) -> None:
         """Checkpoint the global model after ``server_round`` (0: the initial model)."""
@@ -120,8 +134,16 @@ class RunRecorder:
             info = {m.key: float(res.metrics[m.key]) for m in M.CLIENT_METRICS}
             infos.append(info | {"agent": i})
             rows.append([server_round, i, label(i), "ok"] + [info[m.key] for m in M.CLIENT_METRICS])
+        failures = list(failures)
         for fail in failures:
-            agent = self.node_agent.get(fail.node)
+            if fail.agent is not None:
+                self.node_agent[fail.node] = fail.agent
+        seen = {res.metrics[M.AGENT_INDEX] for res in results} | {self.node_agent.get(f.node) for f in failures}
+        gone = {a: n for n, a in self.node_agent.items() if a not in seen}  # its node was not asked: not connected
+        failures += [ClientFailure(n, "its node is not connected to the SuperLink (not asked this round)", a)
+                     for a, n in sorted(gone.items())]
+        for fail in failures:
+            agent = fail.agent if fail.agent is not None else self.node_agent.get(fail.node)
             self.failures.append({"round": server_round, "node_id": int(fail.node), "agent": agent,
                                   "reason": fail.reason[-500:]})
             self.warn(f"round {server_round}: agent {agent} (node {fail.node}) failed: {fail.reason[-300:]}")
@@ -170,5 +192,20 @@ class RunRecorder:
         """Final run.json (``completed`` | ``failed`` | ``interrupted``) and close TensorBoard."""
         self.status, self.error = status, error
         self.write_info()
+        if status == "completed" and self.failures:
+            self.warn(f"run {self.status_detail()} (run.json: failures)")
         if self._tb:
             self._tb.close()
+
+
+def _span(rounds: list[int]) -> str:
+    """Rounds as ``1-3, 5``."""
+    rs, out = sorted(set(rounds)), []
+    i = 0
+    while i < len(rs):
+        j = i
+        while j + 1 < len(rs) and rs[j + 1] == rs[j] + 1:
+            j += 1
+        out.append(str(rs[i]) if i == j else f"{rs[i]}-{rs[j]}")
+        i = j + 1
+    return ", ".join(out)
