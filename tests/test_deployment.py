@@ -25,7 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
 
-def _tiny_yaml(path: Path) -> Path:
+def _tiny_yaml(path: Path, **fed) -> Path:
     from fedcharge.config import Config
 
     cfg = Config()
@@ -35,6 +35,8 @@ def _tiny_yaml(path: Path) -> Path:
     cfg.sac.buffer_size = 2000
     cfg.federation.num_rounds = 2
     cfg.federation.eval_every = 0
+    for k, v in fed.items():
+        setattr(cfg.federation, k, v)
     path.write_text(cfg.to_yaml())
     return path
 
@@ -87,6 +89,99 @@ def test_superlink_and_three_supernodes_on_loopback(tmp_path):
         for k in g:
             np.testing.assert_allclose(g[k], (ups[0][k] + ups[1][k] + ups[2][k]) / 3, rtol=1e-5, atol=1e-6)
         assert not all(np.array_equal(ups[0][k], ups[1][k]) for k in g), "agents trained differently"
+    finally:
+        for p in procs:
+            all_pids += [p.pid]
+        for p in reversed(procs):
+            kill_tree(p)
+        for f in logs:
+            f.close()
+    left = [p for p in all_pids if alive(p)]
+    assert not left, f"processes left running: {left}"
+
+
+@pytest.mark.slow
+def test_a_dead_supernode_costs_its_replies_not_the_run(tmp_path):
+    """SIGKILL agent 2's SuperNode after round 1 (min 2 nodes, a short round timeout): the run
+    completes with agents 0 and 1, every round of agent 2 after its death is a failure recorded for
+    agent 2, no row of the live agents is lost, and every round has its global checkpoint."""
+    import csv
+    import signal
+    import time
+
+    env = dict(os.environ)
+    env.update(QUIET_ENV)
+    env["FLWR_HOME"] = str(tmp_path / "flwr-home")
+    env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"
+    (tmp_path / "flwr-home").mkdir()
+    http = free_port()
+    out = tmp_path / "run"
+    rounds = 4
+    cfg_path = _tiny_yaml(tmp_path / "tiny.yaml", num_rounds=rounds, min_available_nodes=2, min_train_nodes=2,
+                          round_timeout_s=8.0)
+    procs: list[subprocess.Popen] = []
+    logs = []
+
+    def start(name: str, cmd: list[str]) -> subprocess.Popen:
+        f = (tmp_path / f"{name}.log").open("w")
+        logs.append(f)
+        p = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True, cwd=tmp_path)
+        procs.append(p)
+        return p
+
+    all_pids: list[int] = []
+    try:
+        link = start("superlink", [
+            str(BIN / "flower-superlink"), "--insecure", "--host", "127.0.0.1", "--port", str(http),
+            "--database", str(tmp_path / "superlink.db"), "--disable-runtime-dependency-installation"])
+        _wait_port(http, link, 60, tmp_path / "superlink.log")
+        nodes = [start(f"supernode{i}", [
+            str(BIN / "flower-supernode"), "--insecure", "--superlink", f"127.0.0.1:{http}",
+            "--port", str(free_port()),
+            "--node-config", f'agent-index={i} state-dir="{tmp_path / f"node{i}"}"']) for i in range(3)]
+        (tmp_path / "flwr-home" / "config.toml").write_text(
+            f'[superlink]\ndefault = "loopback"\n\n[superlink.loopback]\naddress = "127.0.0.1:{http}"\ninsecure = true\n')
+        flwr = [str(BIN / "flwr")]
+        deadline = time.monotonic() + 60  # with min 2 nodes, round 1 must not start before all three are up
+        while time.monotonic() < deadline:
+            ls = subprocess.run(flwr + ["supernode", "list", "loopback", "--format", "json"], env=env, cwd=tmp_path,
+                                capture_output=True, text=True, timeout=30)
+            if ls.stdout.count('"online"') >= 3:
+                break
+            time.sleep(0.5)
+        else:
+            pytest.fail(f"three SuperNodes did not come online: {ls.stdout[-2000:]} {ls.stderr[-2000:]}")
+        rc = f'config-path="{cfg_path}" out-dir="{out}" num-server-rounds={rounds}'
+        run_log = (tmp_path / "flwr-run.log").open("w")
+        logs.append(run_log)
+        runner = subprocess.Popen(flwr + ["run", str(REPO), "loopback", "--stream", "--run-config", rc], env=env,
+                                  cwd=tmp_path, stdout=run_log, stderr=subprocess.STDOUT, start_new_session=True)
+        procs.append(runner)
+        deadline = time.monotonic() + 240
+        while not (RunDir(out).rounds.is_file() and len(RunDir(out).rounds.read_text().splitlines()) >= 2):
+            assert runner.poll() is None and time.monotonic() < deadline, (tmp_path / "flwr-run.log").read_text()[-3000:]
+            time.sleep(0.2)
+        os.killpg(nodes[2].pid, signal.SIGKILL)  # the SuperNode and its ClientApp process
+        nodes[2].wait(10)
+        assert runner.wait(300) == 0, (tmp_path / "flwr-run.log").read_text()[-3000:]
+        run = json.loads((out / "run.json").read_text())
+        assert run["status"] == "completed" and run["rounds_completed"] == rounds, run
+        assert run["failures"] and all(f["agent"] == 2 for f in run["failures"]), run["failures"]
+        assert run["status_detail"].startswith("completed with failures") and "agent 2" in run["status_detail"]
+        with RunDir(out).metrics.open() as f:
+            rows = [(int(r["round"]), r["agent"], r["status"]) for r in csv.DictReader(f)]
+        for r in range(1, rounds + 1):  # the live agents: nothing lost
+            assert (r, "0", "ok") in rows and (r, "1", "ok") in rows, rows
+        assert (1, "2", "ok") in rows, rows
+        died = min(f["round"] for f in run["failures"])
+        assert died <= 3  # a failure costs at most its own round
+        assert all((r, "2", "failed") in rows for r in range(died, rounds + 1)), rows
+        assert all(row[1] != "" for row in rows), "every failure belongs to an agent"
+        for r in range(rounds + 1):
+            RunDir(out).load_weights("global", round=r)
+        g, ups = RunDir(out).load_weights("global", round=rounds), [RunDir(out).load_weights(i) for i in range(2)]
+        for k in g:  # the last round averages the two live agents
+            np.testing.assert_allclose(g[k], (ups[0][k] + ups[1][k]) / 2, rtol=1e-5, atol=1e-6)
     finally:
         for p in procs:
             all_pids += [p.pid]

@@ -301,3 +301,47 @@ def test_all_clients_failing_stops_with_a_clear_error(tmp_path):
     assert rows[0]["user_type"] == "pooled"
     # the pooled agent played all three agents' share of episodes
     assert float(rows[0]["steps"]) > 0
+
+
+# ----------------------------------------------------------------------------- an unreadable agent state
+def test_a_corrupt_state_file_is_an_error_reply_naming_the_agent_and_the_file(tmp_path):
+    """The production ClientApp: a truncated state file is an error reply (``agent-index=1: ...`` and the
+    file's path), not a fresh agent; the server records it for agent 1 even with no earlier reply."""
+    from fedcharge.federation.client_app import app, train
+    from fedcharge.federation.node_store import agent_of_reason
+
+    cfg = tiny_cfg()
+    glob = RunResources(cfg).new_agent(0).get_weights()
+    train(_train_message(cfg, glob, 1, tmp_path), _context(1))
+    path = tmp_path / "agent_1_r0001.pt"
+    path.write_bytes(path.read_bytes()[:100])  # truncated
+    reply = app(_train_message(cfg, glob, 2, tmp_path), _context(1))
+    assert reply.has_error()
+    reason = reply.error.reason
+    assert reason.startswith("agent-index=1: StateFileError: agent 1: cannot restore its state file") and str(path) in reason
+    assert agent_of_reason(reason) == 1
+    assert not (tmp_path / "agent_1_r0002.pt").exists(), "no fresh agent was trained over the corrupt state"
+
+
+def test_failures_are_recorded_for_their_agent_and_the_status_says_so(tmp_path):
+    """A failure names its agent from the reply (never seen before), from the node's earlier reply, or
+    as an agent whose node was not asked; run.json's status says the run completed with failures."""
+    from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
+
+    cfg = tiny_cfg(num_rounds=3)
+    rec = RunRecorder(RunDir(tmp_path), cfg, resume=False, warn=lambda s: None)
+    w = RunResources(cfg).new_agent(0).get_weights()
+    ok = lambda node, i, r: ClientResult(node, {m.key: 1.0 for m in M.CLIENT_METRICS} | {M.AGENT_INDEX: i}, w)  # noqa: E731
+    rec.record_round(1, [ok(10, 0, 1), ok(11, 1, 1)], [ClientFailure(12, "agent-index=2: boom", 2)], 1.0)
+    rec.record_round(2, [ok(10, 0, 2)], [ClientFailure(11, "no reply within federation.round_timeout_s = 8 s")], 1.0)
+    rec.record_round(3, [ok(10, 0, 3)], [], 1.0)  # nodes 11 and 12 no longer asked
+    rec.close("completed")
+    info = RunDir(tmp_path).read_info()
+    got = [(f["round"], f["agent"]) for f in info["failures"]]
+    assert got == [(1, 2), (2, 1), (2, 2), (3, 1), (3, 2)], info["failures"]
+    assert info["status"] == "completed"
+    assert info["status_detail"] == ("completed with failures: 5 failed client replies: agent 1 in 2 round(s) (2-3), "
+                                     "agent 2 in 3 round(s) (1-3)")
+    rows = _rows(RunDir(tmp_path).metrics)
+    assert [(r["round"], r["agent"], r["status"]) for r in rows if r["status"] == "failed"] == [
+        ("1", "2", "failed"), ("2", "1", "failed"), ("2", "2", "failed"), ("3", "1", "failed"), ("3", "2", "failed")]
