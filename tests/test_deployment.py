@@ -3,15 +3,19 @@
 Starts ``flower-superlink --insecure`` and three ``flower-supernode --insecure --node-config
 'agent-index=i ...'`` on free ports, runs 2 rounds with ``flwr run`` (``FLWR_HOME`` in a temp
 dir), checks the saved global model is the mean of the three uploaded models, and ends every
-process it started (process groups, then any descendant left).
+process it started (process groups, then any descendant left). A second run kills one SuperNode
+after round 1 (``federation.min_available_nodes: 2``): the others go on.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -102,13 +106,10 @@ def test_superlink_and_three_supernodes_on_loopback(tmp_path):
 
 @pytest.mark.slow
 def test_a_dead_supernode_costs_its_replies_not_the_run(tmp_path):
-    """SIGKILL agent 2's SuperNode after round 1 (min 2 nodes, a short round timeout): the run
+    """SIGKILL agent 2's SuperNode after round 1 (min 2 nodes, a round timeout of 90 s: round 1 starts
+    every ClientApp process): the run
     completes with agents 0 and 1, every round of agent 2 after its death is a failure recorded for
     agent 2, no row of the live agents is lost, and every round has its global checkpoint."""
-    import csv
-    import signal
-    import time
-
     env = dict(os.environ)
     env.update(QUIET_ENV)
     env["FLWR_HOME"] = str(tmp_path / "flwr-home")
@@ -116,9 +117,9 @@ def test_a_dead_supernode_costs_its_replies_not_the_run(tmp_path):
     (tmp_path / "flwr-home").mkdir()
     http = free_port()
     out = tmp_path / "run"
-    rounds = 4
+    rounds = 3
     cfg_path = _tiny_yaml(tmp_path / "tiny.yaml", num_rounds=rounds, min_available_nodes=2, min_train_nodes=2,
-                          round_timeout_s=8.0)
+                          round_timeout_s=90.0)
     procs: list[subprocess.Popen] = []
     logs = []
 
@@ -174,7 +175,7 @@ def test_a_dead_supernode_costs_its_replies_not_the_run(tmp_path):
             assert (r, "0", "ok") in rows and (r, "1", "ok") in rows, rows
         assert (1, "2", "ok") in rows, rows
         died = min(f["round"] for f in run["failures"])
-        assert died <= 3  # a failure costs at most its own round
+        assert died == 2  # killed before it could reply in round 2
         assert all((r, "2", "failed") in rows for r in range(died, rounds + 1)), rows
         assert all(row[1] != "" for row in rows), "every failure belongs to an agent"
         for r in range(rounds + 1):

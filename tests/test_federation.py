@@ -345,3 +345,26 @@ def test_failures_are_recorded_for_their_agent_and_the_status_says_so(tmp_path):
     rows = _rows(RunDir(tmp_path).metrics)
     assert [(r["round"], r["agent"], r["status"]) for r in rows if r["status"] == "failed"] == [
         ("1", "2", "failed"), ("2", "1", "failed"), ("2", "2", "failed"), ("3", "1", "failed"), ("3", "2", "failed")]
+
+
+@pytest.mark.slow
+def test_resuming_over_a_corrupt_state_file_records_the_agent_and_completes_with_failures(tmp_path):
+    """Simulation runtime: agent 1's state file is truncated between a run and its resume. Its rounds
+    fail with an error naming agent 1 and the file (the resumed server has never seen its node), the
+    others train, run.json says the run completed with failures."""
+    from fedcharge.federation.runtime import train
+
+    out = tmp_path / "run"
+    cfg = tiny_cfg(num_rounds=1, eval_every=0)
+    train(cfg, out, progress=False)
+    bad = AgentStates(out / "state").latest(1, 99)[0]
+    bad.write_bytes(b"not a torch file")
+    info = train(tiny_cfg(num_rounds=3, eval_every=0), out, progress=False, resume=True)
+    assert info["status"] == "completed" and info["rounds_completed"] == 3
+    assert [(f["round"], f["agent"]) for f in info["failures"]] == [(2, 1), (3, 1)], info["failures"]
+    assert all("StateFileError" in f["reason"] and str(bad) in f["reason"] for f in info["failures"])
+    assert info["status_detail"].startswith("completed with failures") and "agent 1 in 2 round(s) (2-3)" in info[
+        "status_detail"]
+    rows = [(r["round"], r["agent"], r["status"]) for r in _rows(out / "metrics.csv")]
+    assert rows == [("1", "0", "ok"), ("1", "1", "ok"), ("1", "2", "ok"), ("2", "0", "ok"), ("2", "1", "failed"),
+                    ("2", "2", "ok"), ("3", "0", "ok"), ("3", "1", "failed"), ("3", "2", "ok")]

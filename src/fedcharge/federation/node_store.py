@@ -107,5 +107,6 @@ def _load(src: Path | io.BytesIO, sac: SACConfig, index: int, what: str) -> SACA
     except ConfigMismatchError:
         raise  # readable, but saved with another SAC config: already a clear error
     except Exception as exc:
-        raise StateFileError(f"agent {index}: cannot restore {what} ({type(exc).__name__}: {exc}); "
+        detail = " ".join(str(exc).split())[:160]  # torch's unpickling errors run to pages
+        raise StateFileError(f"agent {index}: cannot restore {what} ({type(exc).__name__}: {detail}); "
                              "the run does not start this agent afresh: restore or remove the file") from exc
