@@ -117,3 +117,19 @@ def test_relative_price_path_resolved_against_yaml(tmp_path):
     p = tmp_path / "sub" / "c.yaml"
     p.write_text("prices: {source: caiso, path: ../prices.xlsx}\n")
     assert load_config(p).prices.path == (tmp_path / "prices.xlsx").resolve()
+
+
+def test_min_nodes_and_round_timeout():
+    fed = Config().federation  # the paper: every round needs every agent
+    assert (fed.min_available_nodes, fed.min_train_nodes, fed.round_timeout_s) == (None, None, 3600.0)
+    ok = config_from_dict({"federation": {"min_available_nodes": 2, "min_train_nodes": 2, "round_timeout_s": 60}})
+    assert ok.federation.min_available_nodes == 2
+    for data, fragment in [
+        ({"min_available_nodes": 4}, "min_available_nodes = 4 > the 3 agents"),
+        ({"min_train_nodes": 3, "min_available_nodes": 2}, "min_train_nodes = 3 > min_available_nodes = 2"),
+        ({"min_train_nodes": 0}, "federation.min_train_nodes"),
+        ({"round_timeout_s": 0}, "federation.round_timeout_s"),
+    ]:
+        with pytest.raises(ConfigError) as exc:
+            config_from_dict({"federation": data})
+        assert fragment in str(exc.value), str(exc.value)

@@ -108,7 +108,7 @@ class RunRecorder:
 
     def status_detail(self) -> str:
         """The status in words: ``completed``, or ``completed with failures: ...`` naming the agents whose
-        replies failed in this run (its run.json ``failures``), or the status."""
+        replies failed (run.json ``failures``, a resumed run's earlier ones included), or the status."""
         if self.status != "completed" or not self.failures:
             return self.status
         per: dict[str, list[int]] = {}
