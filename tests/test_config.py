@@ -250,3 +250,18 @@ def test_a_bad_config_is_one_clear_error_through_the_cli(tmp_path):
     out = " ".join(r.output.split())
     assert r.exit_code == 2 and "error: invalid configuration" in out and "sac.buffer_size=100 < sac.batch_size=256" in out
     assert "Traceback" not in r.output and not (tmp_path / "run").exists()
+
+def test_min_nodes_and_round_timeout():
+    fed = Config().federation  # the paper: every round needs every agent
+    assert (fed.min_available_nodes, fed.min_train_nodes, fed.round_timeout_s) == (None, None, 3600.0)
+    ok = config_from_dict({"federation": {"min_available_nodes": 2, "min_train_nodes": 2, "round_timeout_s": 60}})
+    assert ok.federation.min_available_nodes == 2
+    for data, fragment in [
+        ({"min_available_nodes": 4}, "min_available_nodes = 4 > the 3 agents"),
+        ({"min_train_nodes": 3, "min_available_nodes": 2}, "min_train_nodes = 3 > min_available_nodes = 2"),
+        ({"min_train_nodes": 0}, "federation.min_train_nodes"),
+        ({"round_timeout_s": 0}, "federation.round_timeout_s"),
+    ]:
+        with pytest.raises(ConfigError) as exc:
+            config_from_dict({"federation": data})
+        assert fragment in str(exc.value), str(exc.value)

@@ -389,6 +389,13 @@ class FederationConfig(_Model):
     episodes_per_round: Int = Field(1, ge=1)
     weighting: Literal["equal", "samples"] = "equal"
     eval_every: Int = Field(10, ge=0, description="evaluate the global model every K rounds (0: never)")
+    # Flower's FedAvg tolerance of missing nodes (docs/deployment.md "A node that fails or disappears")
+    min_available_nodes: Int | None = Field(
+        None, ge=1, description="nodes that must be connected before a round starts (None: all agents)")
+    min_train_nodes: Int | None = Field(
+        None, ge=1, description="nodes asked to train in a round, at least (None: all agents)")
+    round_timeout_s: Float = Field(
+        3600.0, gt=0, description="seconds a round waits for replies; a node silent that long fails the round")
     eval_sessions: Int = Field(20, ge=1, description="sessions per agent in the in-training evaluation")
     seed: Int = 0
     client_num_cpus: Float = Field(0.6, gt=0)
@@ -425,6 +432,19 @@ class FederationConfig(_Model):
                 "'num-examples' to federation.share_metrics (it reveals each user's plugged-in hours) "
                 "or use weighting 'equal'"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _min_nodes(self) -> "FederationConfig":
+        n = len(self.agents)
+        for name in ("min_available_nodes", "min_train_nodes"):
+            v = getattr(self, name)
+            if v is not None and v > n:
+                raise ValueError(f"{name} = {v} > the {n} agents of federation.agents")
+        if (self.min_available_nodes is not None and self.min_train_nodes is not None
+                and self.min_train_nodes > self.min_available_nodes):
+            raise ValueError(f"min_train_nodes = {self.min_train_nodes} > min_available_nodes = "
+                             f"{self.min_available_nodes}")
         return self
 
 
