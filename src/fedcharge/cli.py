@@ -8,16 +8,50 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
+import threading
+import zipfile
 from pathlib import Path
-from typing import NoReturn, Optional
+from typing import Any, NoReturn, Optional
 
+import click
 import typer
 from rich.console import Console
+from typer.core import TyperGroup
 
 from fedcharge.config import ConfigError, config_from_dict, load_config
 from fedcharge.prices.cli import app as prices_app
 from fedcharge.prices.errors import PriceDataError
 from fedcharge.run import RunDir
+from fedcharge.run.interrupt import RunInterrupted
+from fedcharge.run.rundir import CorruptFileError, RunDirBusyError
+
+_DEBUG = False
+FILE_ERRORS = (OSError, UnicodeError, CorruptFileError, RunDirBusyError, zipfile.BadZipFile, EOFError)
+
+
+def describe_error(exc: BaseException) -> str:
+    """One line for a file or I/O error: the file and what is wrong with it."""
+    if isinstance(exc, OSError) and exc.filename is not None:
+        where = str(exc.filename) + (f" -> {exc.filename2}" if exc.filename2 is not None else "")
+        return f"{where}: {exc.strerror or exc}"
+    if isinstance(exc, (CorruptFileError, RunDirBusyError)):
+        return str(exc)
+    return f"{type(exc).__name__}: {exc}"
+
+
+class _Commands(TyperGroup):
+    """Every command: a file or I/O error is one red line and exit code 2 (``--debug``: the traceback)."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except FILE_ERRORS as exc:
+            if _DEBUG:
+                raise
+            console.print(f"[bold red]error:[/] {describe_error(exc)}", soft_wrap=True)
+            raise typer.Exit(code=2) from None
+
 
 app = typer.Typer(
     name="fedcharge",
@@ -25,6 +59,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    cls=_Commands,
 )
 plot_app = typer.Typer(help="Figures of the paper (PNG).", no_args_is_help=True)
 app.add_typer(prices_app, name="prices")
@@ -35,8 +70,15 @@ console = Console()
 ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default: built-in paper defaults)")
 
 
+@app.callback()
+def _options(debug: bool = typer.Option(False, "--debug", help="show the traceback of an error")) -> None:
+    """Federated SAC for real-time EV charging / V2G control (Flower + PyTorch)."""
+    global _DEBUG
+    _DEBUG = debug
+
+
 def _fail(msg: str) -> NoReturn:
-    console.print(f"[bold red]error:[/] {msg}")
+    console.print(f"[bold red]error:[/] {msg}", soft_wrap=True)
     raise typer.Exit(code=2)
 
 
@@ -45,6 +87,10 @@ def _load(config: Optional[Path]):
         return load_config(config)
     except ConfigError as exc:
         _fail(str(exc))
+    except UnicodeDecodeError as exc:
+        if _DEBUG:
+            raise
+        _fail(f"{config}: not UTF-8 text (byte {exc.start}: {exc.reason})")
 
 
 @app.command()
@@ -88,6 +134,7 @@ def train(
         None, "--resume", help="run directory to continue from its last completed round (its config.yaml is used)"
     ),
     runtime: str = typer.Option("simulation", help="simulation (in-process) | superlink (flwr run, local SuperLink)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace the run already in --out (removes all its files)"),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="show Flower's log"),
 ) -> None:
     """Train the EV agents with federated SAC on Flower's simulation runtime (paper Algorithm 1)."""
@@ -126,19 +173,39 @@ def train(
         f"fedcharge train: mode [bold]{cfg.federation.mode}[/], agents {cfg.federation.agents}, "
         f"{cfg.federation.num_rounds} rounds -> {out}"
     )
+    if overwrite and resume is not None:
+        _fail("--resume continues the run in DIR; --overwrite would remove it: give one of them")
     try:
-        info = run_training(cfg, out, resume=resume is not None, runtime=runtime, progress=True, console=console)
+        info = run_training(cfg, out, resume=resume is not None, runtime=runtime, progress=True, console=console,
+                            overwrite=overwrite)
     except (FederationError, ConfigError, ValueError) as exc:
         _fail(str(exc))
-    except KeyboardInterrupt:
-        console.print(f"[yellow]interrupted[/]; continue with: fedcharge train --out {out} --resume")
-        raise typer.Exit(code=130)
+    except KeyboardInterrupt as exc:
+        _interrupted(out, exc)
     fails = info.get("failures_count", 0)
     console.print(
         f"done: {info['rounds_completed']} rounds in {info['runtime_wall_s']:.1f} s"
         + (f", [yellow]{fails} client failures[/]" if fails else "")
         + (f", last eval mean reward {info['last_eval']['mean_reward']:.2f}" if info.get("last_eval") else "")
     )
+
+
+def _interrupted(out: Path, exc: KeyboardInterrupt) -> NoReturn:
+    """One line after SIGINT / SIGTERM, then exit 130 / 143 (without waiting for Flower's threads)."""
+    sig = exc.signame if isinstance(exc, RunInterrupted) else "SIGINT"
+    code = exc.exit_code if isinstance(exc, RunInterrupted) else 130
+    try:
+        done = RunDir(out).read_info().get("rounds_completed", "?")
+    except (OSError, ValueError):
+        done = "?"
+    console.print(f"[yellow]interrupted[/] ({sig}) after round {done}; continue with: fedcharge train --resume {out}",
+                  soft_wrap=True)
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
+        # Flower's worker threads may still wait on Ray: the run is recorded and every child ended
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    raise typer.Exit(code=code)
 
 
 @plot_app.command("training")
@@ -216,9 +283,10 @@ def simulate_week_cmd(
     main = controller or ("policy" if has_trained_policy(run_dir) else "mpc")
     names = list(dict.fromkeys([main, "uncontrolled", "optimal"]))
     try:
+        source = RunDir(run_dir).policy_source()  # the checkpoints this week is simulated with
         prices = load_run_prices(cfg)
         result = simulate_week(cfg, prices, build_controllers(names, cfg, prices, run_dir))
-        paths = write_week(result, RunDir(run_dir).week, cfg.battery.capacity_kwh, main_controller=main)
+        paths = write_week(result, RunDir(run_dir).week, cfg.battery.capacity_kwh, main_controller=main, source=source)
     except (FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:
         _fail(str(exc))
     print_week(result, console)

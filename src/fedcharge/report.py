@@ -24,9 +24,11 @@ import pandas as pd
 
 from fedcharge import metrics as M
 from fedcharge.config import Config
-from fedcharge.evaluation.evaluate import build_controllers, evaluate_run, has_trained_policy, load_run_prices
+from fedcharge.evaluation.evaluate import (build_controllers, evaluate_run, evaluation_is_current, has_trained_policy,
+                                          load_run_prices)
 from fedcharge.evaluation.week import simulate_week, write_week
 from fedcharge.plots.training import plot_training_curves
+from fedcharge.run.rundir import CorruptFileError
 from fedcharge.run import RunDir, write_text
 
 CSS = """
@@ -107,7 +109,7 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
     sections: list[str] = []
     try:
         info = run.read_info()
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, CorruptFileError):
         info = {}
 
     # -- run + config
@@ -141,12 +143,17 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
 
     # -- evaluation
     eval_csv = run.evaluation_csv
-    if not eval_csv.is_file() and compute:
-    
+    stale_eval = eval_csv.is_file() and not evaluation_is_current(run_dir)
+    if (not eval_csv.is_file() or stale_eval) and compute:
         if console is not None:
-            console.print("report: no evaluation.csv, evaluating first ...")
+            console.print("report: " + ("evaluation.csv is older than the run's checkpoints, evaluating again ..."
+                                        if stale_eval else "no evaluation.csv, evaluating first ..."))
         evaluate_run(run_dir, cfg)
-    if eval_csv.is_file():
+        stale_eval = False
+    if stale_eval:
+        sections.append('<h2>Evaluation</h2><p class="note">evaluation.csv was computed from older checkpoints '
+                        'than the run holds now: <code>fedcharge evaluate DIR</code> again.</p>')
+    elif eval_csv.is_file():
         summary = pd.read_csv(eval_csv)
         extra = ""
         if run.evaluation_json.is_file():
@@ -165,16 +172,23 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
 
     # -- week
     week = run.week
-    if not (week / "week.png").is_file() and compute:
-        
+    have_week = (week / "week.png").is_file()
+    stale_week = have_week and not run.is_current(run.recorded_source(run.week_source))
+    if (not have_week or stale_week) and compute:
         if console is not None:
-            console.print("report: no week simulation, simulating first ...")
+            console.print("report: " + ("the week simulation is older than the run's checkpoints, simulating again ..."
+                                        if stale_week else "no week simulation, simulating first ..."))
         main = "policy" if has_trained_policy(run_dir) else "mpc"
+        source = run.policy_source()
         prices = load_run_prices(cfg)
         names = list(dict.fromkeys([main, "uncontrolled", "optimal"]))
         res = simulate_week(cfg, prices, build_controllers(names, cfg, prices, run_dir))
-        write_week(res, week, cfg.battery.capacity_kwh, main_controller=main)
-    if (week / "week.png").is_file():
+        write_week(res, week, cfg.battery.capacity_kwh, main_controller=main, source=source)
+        stale_week = False
+    if stale_week:
+        sections.append('<h2>One week</h2><p class="note">week/ was simulated with older checkpoints than the run '
+                        'holds now: <code>fedcharge simulate-week DIR</code> again.</p>')
+    elif (week / "week.png").is_file():
         body = _img(week / "week.png", "one week")
         if (week / "costs.csv").is_file():
             costs = pd.read_csv(week / "costs.csv")

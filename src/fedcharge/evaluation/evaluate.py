@@ -346,20 +346,29 @@ def evaluate_run(
     if prices is None:
         prices = load_run_prices(cfg)
     names = list(controllers) if controllers else default_controllers(run_dir)
+    source = RunDir(run_dir).policy_source()  # before loading: what this evaluation is of
     sessions = evaluation_sessions(cfg, prices, run_dir)
     ctrls = build_controllers(names, cfg, prices, run_dir)
     result = evaluate_controllers(cfg, prices, sessions, ctrls)
     if write:
-        write_result(result, run_dir)
+        write_result(result, run_dir, source)
     return result
 
 
-def write_result(result: EvaluationResult, run_dir: Path) -> list[Path]:
-    """Atomically write evaluation.csv, evaluation.json and evaluation_sessions.csv into ``run_dir``."""
+def evaluation_is_current(run_dir: Path) -> bool:
+    """Whether DIR/evaluation.json was computed from the run's current checkpoints (``policy_source``)."""
     run = RunDir(run_dir)
+    return run.is_current(run.recorded_source(run.evaluation_json, "policy_source"))
+
+
+def write_result(result: EvaluationResult, run_dir: Path, source: dict[str, Any] | None = None) -> list[Path]:
+    """Atomically write evaluation.csv, evaluation.json (with ``source``: the checkpoints it evaluated,
+    :meth:`RunDir.policy_source`) and evaluation_sessions.csv into ``run_dir``."""
+    run = RunDir(run_dir)
+    data = result.to_json() | {"policy_source": run.policy_source() if source is None else source}
     return [
         atomic_write(run.evaluation_csv, lambda p: result.summary.to_csv(p, index=False, float_format="%.6g")),
-        write_json(run.evaluation_json, result.to_json()),
+        write_json(run.evaluation_json, data),
         atomic_write(run.evaluation_sessions,
                      lambda p: result.per_session.to_csv(p, index=False, float_format="%.8g")),
     ]

@@ -41,7 +41,7 @@ from rich.table import Table
 from fedcharge.config import Config
 from fedcharge.evaluation.evaluate import evaluation_env, play_session
 from fedcharge.plots.week import plot_week, plot_week_ev
-from fedcharge.run import atomic_write
+from fedcharge.run import atomic_write, write_json
 from fedcharge.users import week_itinerary, week_start_days, with_arrival_soc
 
 TRACE_COLUMNS = [
@@ -180,12 +180,14 @@ def simulate_week(
 
 
 def write_week(result: WeekResult, out_dir: Path, capacity_kwh: float = 60.0,
-               main_controller: str | None = None) -> list[Path]:
+               main_controller: str | None = None, source: dict[str, Any] | None = None) -> list[Path]:
     """trace.csv, costs.csv and the figures (one PNG per EV and ``week.png`` with all EVs), each
-    written atomically into ``out_dir`` (``RunDir.week`` of a run)."""
+    written atomically into ``out_dir`` (``RunDir.week`` of a run); ``source`` (the checkpoints the
+    week was simulated with, :meth:`RunDir.policy_source`) goes to ``source.json``, last."""
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "source.json").unlink(missing_ok=True)  # until the new week is complete
     main = main_controller or result.controllers[0]
     paths = [atomic_write(out_dir / "trace.csv", lambda p: result.trace.to_csv(p, index=False, float_format="%.6g")),
              atomic_write(out_dir / "costs.csv", lambda p: result.costs.to_csv(p, index=False, float_format="%.6g"))]
@@ -199,6 +201,8 @@ def write_week(result: WeekResult, out_dir: Path, capacity_kwh: float = 60.0,
             return plot_week_ev(result.trace, ev, p, main, compare, start=result.start)
 
         paths.append(atomic_write(out_dir / f"ev{ev}_{ut}.png", plot_ev))
+    if source is not None:
+        write_json(out_dir / "source.json", source)
     return paths
 
 

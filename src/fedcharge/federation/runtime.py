@@ -12,6 +12,13 @@ process it starts ended when it returns (also on Ctrl-C or an error):
   --stream``; the SuperLink (and the SuperExec / simulation / Ray processes under it) run in their
   own process group, which is killed at exit.
 
+On SIGINT / SIGTERM (:mod:`fedcharge.run.interrupt`) the ServerApp's thread is stopped (it records
+the run as ``interrupted`` with its last completed round), Ray and any SuperLink are shut down,
+every child process ended, and :class:`~fedcharge.run.interrupt.RunInterrupted` raised: within
+seconds. The run directory is locked (:class:`~fedcharge.run.rundir.RunLock`) for the run's
+duration; ``--resume`` starts from the newest round whose global checkpoint and agent states read
+back intact.
+
 Progress: :class:`fedcharge.run.progress.TrainingProgress` polls ``DIR/rounds.csv``.
 """
 
@@ -21,6 +28,7 @@ import contextlib
 import logging
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -31,9 +39,10 @@ from typing import TYPE_CHECKING, Any
 
 from fedcharge.config import Config
 from fedcharge.federation.task import FederationError, RunSettings
-from fedcharge.run import RunDir
+from fedcharge.run import RunDir, interrupt
 from fedcharge.run.agents import num_agents
-from fedcharge.run.processes import free_port, kill_tree
+from fedcharge.run.processes import alive, descendants, free_port, kill_tree
+from fedcharge.run.rundir import CorruptFileError, RunDirBusyError, is_intact
 from fedcharge.run.progress import TrainingProgress
 
 if TYPE_CHECKING:  # flwr: imported where used (keeps the CLI's start-up fast)
@@ -88,6 +97,9 @@ def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path,
             backend_name="ray",
             backend_config=backend_config,
         )
+    except BaseException:
+        interrupt.stop_server_threads()  # the ServerApp thread would wait in send_and_receive for an hour
+        raise
     finally:
         try:
             import ray  # installed with flwr[simulation]; only this runtime needs it
@@ -176,39 +188,76 @@ def train(
     state_store: str = "file",
     app_dir: str | os.PathLike[str] | None = None,
     client_app: "ClientApp | None" = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Train ``cfg`` (mode, agents, rounds from ``cfg.federation``) into ``out_dir``; returns run.json.
 
     ``resume``: continue the run in ``out_dir`` from its last completed round (its config.yaml is
     used; ``cfg.federation.num_rounds`` may extend it). ``client_app``: the ClientApp the
     simulation runs (default :data:`fedcharge.federation.client_app.app`; ``runtime="superlink"``
-    runs the app of ``app_dir``). Raises :class:`FederationError` if the run failed (e.g. every
-    client failed in a round).
+    runs the app of ``app_dir``). A directory that already holds a run is refused
+    (:class:`~fedcharge.run.rundir.RunDirBusyError`) unless ``resume`` or ``overwrite`` (which
+    removes every file of the old run first); so is one locked by a live run. Raises
+    :class:`FederationError` if the run failed (e.g. every client failed in a round) and
+    :class:`~fedcharge.run.interrupt.RunInterrupted` on SIGINT / SIGTERM.
     """
     apply_quiet_env()
     out = RunDir(Path(out_dir).resolve())
     out.path.mkdir(parents=True, exist_ok=True)
-    if resume and (not out.read_info() or not out.config.is_file()):
-        raise FederationError(f"--resume: {out.path} has no run.json/config.yaml of an earlier run")
-    out.write_config(cfg)
-    settings = RunSettings(config_path=str(out.config), out_dir=str(out.path), num_rounds=cfg.federation.num_rounds,
-                           mode=cfg.federation.mode, resume=resume, state_store=state_store)
-    start = int(out.read_info().get("rounds_completed", 0)) if resume else 0
-    if not resume:
-        out.clear_training()
-    n_nodes = num_agents(cfg)
-    tmp = Path(tempfile.mkdtemp(prefix="fcray-"))  # short: Ray's socket paths must stay < 108 chars
-    t0 = time.time()
+    warn = _warner(console)
+    lock = out.lock(warn)
+    lock.acquire()
+    tmp: Path | None = None
     try:
-        with TrainingProgress(out, start, cfg.federation.num_rounds, progress, console):
-            if runtime == "simulation":
-                _run_simulation(settings, n_nodes, cfg, tmp, client_app)
-            elif runtime == "superlink":
-                _run_superlink(settings, n_nodes, cfg, tmp, Path(app_dir) if app_dir else PROJECT_ROOT)
-            else:
-                raise ValueError(f"runtime must be 'simulation' or 'superlink', got {runtime!r}")
+        if resume:
+            if not out.read_info() or not out.config.is_file():
+                raise FederationError(f"--resume: {out.path} has no run.json/config.yaml of an earlier run")
+            start = resume_round(out, num_agents(cfg), warn)
+        elif out.holds_run():
+            if not overwrite:
+                prev = out.read_info() if out.info.is_file() else {}
+                what = (f"a run ({prev.get('rounds_completed', '?')} rounds, {prev.get('status', '?')})" if prev
+                        else "files of a run")
+                raise RunDirBusyError(f"{out.path} already holds {what}: give --resume to continue it or "
+                                      "--overwrite to replace it (removes all of its files)")
+            out.clear_run()
+            start = 0
+        else:
+            start = 0
+        out.write_config(cfg)
+        settings = RunSettings(config_path=str(out.config), out_dir=str(out.path),
+                               num_rounds=cfg.federation.num_rounds, mode=cfg.federation.mode, resume=resume,
+                               state_store=state_store)
+        if not resume:
+            out.clear_training()
+        n_nodes = num_agents(cfg)
+        tmp = Path(tempfile.mkdtemp(prefix="fcray-"))  # short: Ray's socket paths must stay < 108 chars
+        t0 = time.time()
+        try:
+            with interrupt.signals_interrupt(), TrainingProgress(out, start, cfg.federation.num_rounds, progress,
+                                                                 console):
+                if runtime == "simulation":
+                    _run_simulation(settings, n_nodes, cfg, tmp, client_app)
+                elif runtime == "superlink":
+                    _run_superlink(settings, n_nodes, cfg, tmp, Path(app_dir) if app_dir else PROJECT_ROOT)
+                else:
+                    raise ValueError(f"runtime must be 'simulation' or 'superlink', got {runtime!r}")
+        except interrupt.RunInterrupted as exc:
+            _end_children()
+            _settle(out, "interrupted", f"interrupted by {exc.signame}", warn)
+            raise
+        except KeyboardInterrupt:
+            _end_children()
+            _settle(out, "interrupted", "interrupted", warn)
+            raise interrupt.RunInterrupted("SIGINT") from None
+        except BaseException as exc:
+            _end_children()
+            _settle(out, "failed", f"{type(exc).__name__}: {exc}", warn)
+            raise
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+        lock.release()
     info = out.read_info()
     info["runtime_wall_s"] = time.time() - t0
     status = info.get("status")
@@ -216,3 +265,63 @@ def train(
         err = info.get("error") or f"the run ended with status {status!r} (see the log above)"
         raise FederationError(err)
     return info
+
+
+def _warner(console: Any) -> Any:
+    def warn(msg: str) -> None:
+        if console is not None:
+            console.print(f"[yellow]warning:[/] {msg}")
+        else:
+            logging.getLogger(__name__).warning("%s", msg)
+    return warn
+
+
+def resume_round(out: RunDir, n_agents: int, warn: Any) -> int:
+    """The round ``--resume`` continues after: run.json's last completed round, or the newest round
+    before it whose global checkpoint and every agent's state file (where the run keeps them) read
+    back intact; run.json is set back to it (with a warning naming the files used)."""
+    info = out.read_info()
+    done = int(info.get("rounds_completed", 0))
+    states = out.state
+    with_states = [i for i in range(n_agents) if any(states.path.glob(f"agent_{i}_r*.pt"))]
+    for r in range(done, -1, -1):
+        bad = [p for p in [out.weights_path("global", r)] + ([states.file(i, r) for i in with_states] if r else [])
+               if not is_intact(p)]
+        if not bad:
+            break
+        warn(f"--resume: round {r} cannot be resumed from ({', '.join(str(p) for p in bad)} missing, truncated "
+             "or corrupt); trying the round before")
+    else:
+        raise CorruptFileError(out.checkpoints, "--resume: no intact global checkpoint to resume from")
+    if r != done:
+        used = [str(out.weights_path("global", r))] + ([str(states.file(i, r)) for i in with_states] if r else [])
+        warn(f"--resume: continuing after round {r} from {', '.join(used)}")
+        info["rounds_completed"] = r
+        out.write_info(info)
+    return r
+
+
+def _end_children(timeout: float = 5.0) -> None:
+    """SIGTERM, then SIGKILL, every process this one started that is still there (Ray's)."""
+    pids = descendants(os.getpid())
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for p in pids:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(p, sig)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and any(alive(p) for p in pids):
+            time.sleep(0.1)
+        pids = [p for p in pids if alive(p)]
+        if not pids:
+            return
+
+
+def _settle(out: RunDir, status: str, error: str, warn: Any) -> None:
+    """Where run.json still says ``running`` (the ServerApp could not close it), set ``status``."""
+    try:
+        info = out.read_info()
+        if info and info.get("status") == "running":
+            info.update(status=status, error=info.get("error") or error)
+            out.write_info(info)
+    except (OSError, ValueError) as exc:
+        warn(f"could not mark {out.info} {status}: {exc}")

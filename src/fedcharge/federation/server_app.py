@@ -13,6 +13,7 @@ Run configuration (``[tool.flwr.app.config]`` / ``flwr run --run-config``; empty
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable, Iterable
 from logging import ERROR, INFO, WARNING
@@ -28,7 +29,7 @@ from fedcharge import metrics as M
 from fedcharge.config import Config
 from fedcharge.federation.task import FederationError, RunSettings, arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import set_num_threads
-from fedcharge.run import RunDir
+from fedcharge.run import RunDir, interrupt
 from fedcharge.run.agents import RunResources, num_agents
 from fedcharge.run.evaluation import RoundEvaluator
 from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
@@ -106,7 +107,7 @@ def run_server(grid: Grid, settings: RunSettings, cfg: Config | None = None) -> 
             return
         agent = run.new_agent(seed=cfg.federation.seed)
         if recorder.start_round > 0:
-            initial = out.load_weights("global")
+            initial = out.load_weights("global", recorder.start_round)
             log(INFO, "fedcharge: resuming after round %d", recorder.start_round)
         else:
             initial = agent.get_weights()
@@ -120,7 +121,9 @@ def run_server(grid: Grid, settings: RunSettings, cfg: Config | None = None) -> 
     except BaseException as exc:
         msg = f"{type(exc).__name__}: {exc}"
         log(ERROR, "fedcharge: run failed: %s", msg)
-        recorder.close("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed", msg)
+        stopped = isinstance(exc, (KeyboardInterrupt, interrupt.ServerStopped))
+        with contextlib.suppress(OSError):  # a full disk: the runtime marks run.json where it can
+            recorder.close("interrupted" if stopped else "failed", msg)
         raise
 
 
@@ -132,10 +135,8 @@ def make_server_app(settings: RunSettings, cfg: Config | None = None) -> ServerA
     @bound.main()
     def _main(grid: Grid, context: Context) -> None:
         rc = dict(context.run_config or {})
-        if rc:
-            run_server(grid, RunSettings.from_run_config(rc))
-        else:
-            run_server(grid, settings, cfg)
+        with interrupt.server_thread():  # SIGINT / SIGTERM stop this thread (fedcharge.run.interrupt)
+            run_server(grid, RunSettings.from_run_config(rc)) if rc else run_server(grid, settings, cfg)
 
     return bound
 

@@ -26,19 +26,29 @@ Every ``.npz`` is ``np.savez`` of the flat weights dict (keys ``actor.*``, ``cri
 nothing is ever averaged into the agents; ``global_*`` there is only the (unused) mean of the
 uploads — load ``which=<agent index>`` instead.
 
-Every write goes to a temporary file in the same directory and is then ``os.replace``-d onto
-its name: a reader (the progress bar, a concurrent ``evaluate``) or a crash mid-write never
-sees a half-written file; the old file stays until the new one is complete.
+Every write goes to a temporary file in the same directory, is flushed to disk (``fsync``) and is
+then ``os.replace``-d onto its name: a reader (the progress bar, a concurrent ``evaluate``), a
+crash or a power cut mid-write never sees a half-written file; the old file stays until the new
+one is complete, and a failed write (a full disk) leaves no temporary file behind.
+
+A run directory is owned by one training run at a time: ``DIR/run.lock`` (:class:`RunLock`) holds
+the owner's pid and start time; a lock left by a dead process is taken over with a warning.
+A checkpoint or state file that does not read back (truncated, bit-flipped) raises
+:class:`CorruptFileError`; ``--resume`` falls back to the newest intact one.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
+import logging
 import os
 import re
 import shutil
+import time
+import zipfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,11 +72,83 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], Any]) -> 
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:
         write(tmp)
+        _fsync(tmp)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    _fsync(path.parent, directory=True)
     return path
+
+
+def _fsync(path: Path, directory: bool = False) -> None:
+    """Flush ``path`` (a file, or a directory's entries) to disk."""
+    if directory:
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except OSError:  # pragma: no cover - a platform without directory fds
+            return
+        try:
+            os.fsync(fd)
+        except OSError:  # pragma: no cover - some file systems refuse fsync on a directory
+            pass
+        finally:
+            os.close(fd)
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class CorruptFileError(ValueError):
+    """A run file that does not read back (truncated, bit-flipped, not what it should be)."""
+
+    def __init__(self, path: str | os.PathLike[str], what: str) -> None:
+        self.path = Path(path)
+        super().__init__(f"{self.path}: {what}")
+
+
+class RunDirBusyError(RuntimeError):
+    """The run directory is owned by another live run, or holds a run and no --overwrite/--resume."""
+
+
+def check_zip(path: str | os.PathLike[str]) -> None:
+    """Raise :class:`CorruptFileError` unless ``path`` is a complete zip archive whose every member
+    passes its CRC check (``.npz`` checkpoints and torch ``.pt`` states are zip archives)."""
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except FileNotFoundError:
+        raise
+    except (zipfile.BadZipFile, EOFError, ValueError, zipfile.LargeZipFile) as exc:
+        raise CorruptFileError(path, f"unreadable, truncated or corrupt ({exc})") from None
+    except OSError as exc:
+        raise CorruptFileError(path, f"unreadable ({exc.strerror or exc})") from None
+    except Exception as exc:  # zlib.error and the like on a flipped byte
+        raise CorruptFileError(path, f"corrupt ({type(exc).__name__}: {exc})") from None
+    if bad is not None:
+        raise CorruptFileError(path, f"corrupt: member {bad} fails its CRC check")
+
+
+def is_intact(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` passes :func:`check_zip`."""
+    try:
+        check_zip(path)
+    except (CorruptFileError, OSError):
+        return False
+    return True
+
+
+def file_digest(paths: Iterable[Path]) -> str:
+    """SHA-256 over the names and bytes of ``paths`` (what an evaluation was computed from)."""
+    h = hashlib.sha256()
+    for p in sorted(paths):
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
 
 
 def write_text(path: str | os.PathLike[str], text: str) -> Path:
@@ -114,9 +196,15 @@ class AgentStates:
                       if (m := _STATE_RE.match(p.name)) and int(m.group(1)) == agent)
 
     def latest(self, agent: int, before_round: int) -> tuple[Path, int] | None:
-        """(path, round) of the newest state of ``agent`` saved after a round < ``before_round``."""
+        """(path, round) of the newest intact state of ``agent`` saved after a round < ``before_round``
+        (a truncated or corrupt file is skipped with a warning: the next older one is used)."""
         older = [(r, p) for r, p in self._rounds(agent) if r < before_round]
-        return (older[-1][1], older[-1][0]) if older else None
+        for r, p in reversed(older):
+            if is_intact(p):
+                return p, r
+            logging.getLogger(__name__).warning("agent %d: state %s is corrupt or truncated; trying an older one",
+                                                agent, p)
+        return None
 
     def save(self, agent_obj: "SACAgent", agent: int, server_round: int, keep: int = 2) -> Path:
         """Atomically write the agent's full state for ``server_round``; keep the newest ``keep`` files."""
@@ -125,6 +213,89 @@ class AgentStates:
             if r < server_round:
                 p.unlink(missing_ok=True)
         return path
+
+
+def _proc_start(pid: int) -> str | None:
+    """The start time of process ``pid`` (clock ticks since boot, /proc), ``None`` if it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[1].split()
+    return None if fields[0] == "Z" else fields[19]
+
+
+class RunLock:
+    """``DIR/run.lock``: the one training run that owns a run directory (its pid and start time).
+
+    :meth:`acquire` creates it exclusively; a lock whose process is gone (or whose pid now belongs
+    to another process: the start times differ) is stale and taken over, ``warn`` says so; a lock
+    of a live process raises :class:`RunDirBusyError`. :meth:`release` removes it if it is ours.
+    """
+
+    def __init__(self, path: Path, warn: Callable[[str], None] | None = None) -> None:
+        self.path = Path(path)
+        self.warn = warn or logging.getLogger(__name__).warning
+        self.held = False
+
+    def owner(self) -> dict[str, Any] | None:
+        """The lock's content (``None`` where there is no lock; ``{}`` where it does not parse)."""
+        try:
+            return dict(json.loads(self.path.read_text()))
+        except FileNotFoundError:
+            return None
+        except (ValueError, UnicodeDecodeError, TypeError):
+            return {}
+
+    def owner_alive(self) -> bool:
+        """Whether the lock is held by a live process."""
+        own = self.owner()
+        if not own or "pid" not in own:
+            return False
+        start = _proc_start(int(own["pid"]))
+        return start is not None and str(own.get("proc_start")) == start
+
+    def acquire(self) -> None:
+        me = {"pid": os.getpid(), "proc_start": _proc_start(os.getpid()),
+              "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(3):
+            try:
+                fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                own = self.owner()
+                if own is None:
+                    continue  # released meanwhile
+                if self.owner_alive():
+                    raise RunDirBusyError(
+                        f"{self.path.parent} is in use by another fedcharge run (pid {own['pid']}, started "
+                        f"{own.get('started', '?')}); wait for it to end or choose another --out") from None
+                self.warn(f"{self.path.parent}: taking over the stale lock of a run that is gone "
+                          f"(pid {own.get('pid', '?')}, started {own.get('started', '?')})")
+                self.path.unlink(missing_ok=True)
+                continue
+            try:
+                os.write(fd, json.dumps(me).encode())
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            self.held = True
+            return
+        raise RunDirBusyError(f"{self.path}: could not take the lock")  # pragma: no cover - a race
+
+    def release(self) -> None:
+        if self.held:
+            own = self.owner()
+            if own is not None and own.get("pid") == os.getpid():
+                self.path.unlink(missing_ok=True)
+            self.held = False
+
+    def __enter__(self) -> "RunLock":
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
 
 
 @dataclass(frozen=True)
@@ -155,13 +326,43 @@ class RunDir:
     report = property(lambda self: self.path / "report.html", doc="the HTML report")
     superlink_log = property(lambda self: self.path / "superlink.log", doc="log of the private SuperLink")
     flwr_log = property(lambda self: self.path / "flwr-run.log", doc="log of `flwr run`")
+    lock_file = property(lambda self: self.path / "run.lock", doc="the owner of the directory (RunLock)")
+    week_source = property(lambda self: self.week / "source.json", doc="which checkpoints week/ was made from")
+
+    def lock(self, warn: Callable[[str], None] | None = None) -> RunLock:
+        """The directory's :class:`RunLock` (not yet acquired)."""
+        return RunLock(self.lock_file, warn)
+
+    def run_files(self) -> list[Path]:
+        """Every file and folder of a run this class names (what ``--overwrite`` removes)."""
+        return [self.config, self.info, self.metrics, self.eval_metrics, self.rounds, self.checkpoints,
+                self.state.path, self.tb, self.eval_sessions, self.evaluation_csv, self.evaluation_json,
+                self.evaluation_sessions, self.week, self.training_png, self.report, self.superlink_log,
+                self.flwr_log]
+
+    def holds_run(self) -> bool:
+        """Whether the directory holds (part of) a run: any of :meth:`run_files` exists."""
+        return any(p.exists() for p in self.run_files())
+
+    def clear_run(self) -> None:
+        """Remove every file and folder of an earlier run (``train --overwrite``)."""
+        for p in self.run_files():
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink(missing_ok=True)
+        for tmp in self.path.glob(".*.tmp*"):
+            tmp.unlink(missing_ok=True)
 
     # ------------------------------------------------------------------ run.json, config.yaml
     def read_info(self) -> dict[str, Any]:
-        """run.json as a dict (``{}`` where there is none)."""
+        """run.json as a dict (``{}`` where there is none; :class:`CorruptFileError` where it does not parse)."""
         if not self.info.is_file():
             return {}
-        return dict(json.loads(self.info.read_text()))
+        try:
+            return dict(json.loads(self.info.read_text(encoding="utf-8")))
+        except (ValueError, UnicodeDecodeError, TypeError) as exc:
+            raise CorruptFileError(self.info, f"not a valid run.json ({exc})") from None
 
     def write_info(self, info: dict[str, Any]) -> None:
         """Atomically (re)write run.json."""
@@ -226,8 +427,53 @@ class RunDir:
         path = self.weights_path(which, round)
         if not path.is_file():
             raise FileNotFoundError(f"no checkpoint {path} (is {self.path} a fedcharge training run?)")
-        with np.load(path) as z:
-            return {k: z[k].copy() for k in z.files}
+        check_zip(path)
+        try:
+            with np.load(path) as z:
+                return {k: z[k].copy() for k in z.files}
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+            raise CorruptFileError(path, f"not a readable checkpoint ({exc})") from None
+
+    def intact_global_round(self, up_to: int) -> int | None:
+        """The newest round ``<= up_to`` whose global checkpoint reads back intact (``None``: none does)."""
+        for r in range(up_to, -1, -1):
+            if is_intact(self.weights_path("global", r)):
+                return r
+        return None
+
+    def policy_files(self) -> list[Path]:
+        """The checkpoints a trained policy is loaded from (``*_latest.npz``)."""
+        return sorted(self.checkpoints.glob("*_latest.npz")) if self.checkpoints.is_dir() else []
+
+    def policy_source(self) -> dict[str, Any]:
+        """What a policy evaluation is computed from: the run's rounds completed and a digest of its
+        checkpoints (``{}`` where the directory holds no policy)."""
+        files = self.policy_files()
+        if not files:
+            return {}
+        return {"rounds_completed": int(self.read_info().get("rounds_completed", 0)),
+                "checkpoints_sha256": file_digest(files)}
+
+    def is_current(self, recorded: dict[str, Any] | None) -> bool:
+        """Whether ``recorded`` (the ``policy_source`` stored with an evaluation) matches the run now."""
+        now = self.policy_source()
+        if not now:
+            return True  # reference controllers only: nothing to go stale
+        if not recorded:
+            return False
+        return bool(recorded.get("checkpoints_sha256") == now["checkpoints_sha256"])
+
+    def recorded_source(self, path: Path, key: str | None = None) -> dict[str, Any] | None:
+        """The ``policy_source`` recorded in JSON file ``path`` (under ``key``), ``None`` where absent."""
+        if not path.is_file():
+            return None
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise CorruptFileError(path, f"not valid JSON ({exc})") from None
+        if key is not None:
+            data = data.get(key) if isinstance(data, dict) else None
+        return data if isinstance(data, dict) else None
 
     def save_global(self, server_round: int, weights: dict[str, np.ndarray], dims: dict[str, Any]) -> None:
         """The global model after ``server_round`` (0: initial), as that round's and the latest
@@ -256,6 +502,10 @@ class RunDir:
             raise FileNotFoundError(f"no {self.policy_dims} (the networks' dimensions): train the run again "
                                     "with this version of fedcharge")
         weights = self.load_weights(which, round)
-        agent = SACAgent.from_dims(json.loads(self.policy_dims.read_text()))
+        try:
+            dims = json.loads(self.policy_dims.read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise CorruptFileError(self.policy_dims, f"not valid JSON ({exc})") from None
+        agent = SACAgent.from_dims(dims)
         agent.set_weights(weights)
         return agent
