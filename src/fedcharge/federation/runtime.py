@@ -320,8 +320,8 @@ def _settle(out: RunDir, status: str, error: str, warn: Any) -> None:
     """Where run.json still says ``running`` (the ServerApp could not close it), set ``status``."""
     try:
         info = out.read_info()
-        if info and info.get("status") == "running":
-            info.update(status=status, error=info.get("error") or error)
+        if info and (info.get("status") == "running" or status == info.get("status") == "interrupted"):
+            info.update(status=status, error=error if status == "interrupted" else info.get("error") or error)
             out.write_info(info)
     except (OSError, ValueError) as exc:
         warn(f"could not mark {out.info} {status}: {exc}")

@@ -119,9 +119,9 @@ def run_server(grid: Grid, settings: RunSettings, cfg: Config | None = None) -> 
             train_config=train_config, evaluate_fn=evaluate_fn(RoundEvaluator(run, recorder)))
         recorder.close("completed")
     except BaseException as exc:
-        msg = f"{type(exc).__name__}: {exc}"
-        log(ERROR, "fedcharge: run failed: %s", msg)
         stopped = isinstance(exc, (KeyboardInterrupt, interrupt.ServerStopped))
+        msg = "interrupted" if stopped else f"{type(exc).__name__}: {exc}"
+        log(INFO if stopped else ERROR, "fedcharge: run %s", msg if stopped else f"failed: {msg}")
         with contextlib.suppress(OSError):  # a full disk: the runtime marks run.json where it can
             recorder.close("interrupted" if stopped else "failed", msg)
         raise

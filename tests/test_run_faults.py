@@ -1,0 +1,302 @@
+"""Faults around a run directory: signals, a second run, a full disk, corrupt and unreadable files.
+
+Every command turns a file or I/O error into one line (exit code 2, no traceback). Tests run as
+root, where a read-only directory still takes writes, so "cannot write" is a path under a regular
+file (mkdir raises NotADirectoryError) or a monkeypatched write raising ENOSPC.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_evaluation_cli import fake_run
+from test_federation import tiny_cfg
+from typer.testing import CliRunner
+
+from fedcharge.cli import app
+from fedcharge.run import RunDir, rundir
+from fedcharge.run.processes import alive, descendants
+from fedcharge.run.rundir import CorruptFileError, RunDirBusyError, RunLock
+
+runner = CliRunner()
+ENV = dict(os.environ, FLWR_TELEMETRY_ENABLED="0", FLWR_DISABLE_UPDATE_CHECK="1", COLUMNS="200")
+
+
+def _one_line_error(result, *needles: str) -> None:
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output, result.output
+    lines = [ln for ln in result.output.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, result.output
+    for n in needles:
+        assert n in lines[0], result.output
+
+
+def _truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _flip(path: Path) -> None:
+    b = bytearray(path.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    path.write_bytes(bytes(b))
+
+
+# ----------------------------------------------------------------------------- atomic writes
+def test_atomic_write_fsyncs_before_the_rename(tmp_path, monkeypatch):
+    calls: list[str] = []
+    real_fsync, real_replace = os.fsync, os.replace
+    monkeypatch.setattr(os, "fsync", lambda fd: (calls.append("fsync"), real_fsync(fd))[1])
+    monkeypatch.setattr(os, "replace", lambda a, b: (calls.append("replace"), real_replace(a, b))[1])
+    rundir.write_text(tmp_path / "a.txt", "x")
+    assert calls[:2] == ["fsync", "replace"], calls
+    assert (tmp_path / "a.txt").read_text() == "x"
+
+
+def test_full_disk_leaves_no_temporary_file_and_the_old_file(tmp_path, monkeypatch):
+    target = tmp_path / "w.npz"
+    rundir.save_weights(target, {"a": np.zeros(3)})
+
+    def enospc(file, **kw):
+        Path(file).write_bytes(b"half")
+        raise OSError(errno.ENOSPC, "No space left on device", str(file))
+
+    monkeypatch.setattr(np, "savez", enospc)
+    with pytest.raises(OSError):
+        rundir.save_weights(target, {"a": np.ones(3)})
+    assert [p.name for p in tmp_path.iterdir()] == ["w.npz"]
+    with np.load(target) as z:
+        assert (z["a"] == 0).all()
+
+
+# ----------------------------------------------------------------------------- ownership
+def test_lock_refuses_a_live_owner_and_takes_over_a_dead_ones(tmp_path):
+    first = RunLock(tmp_path / "run.lock")
+    first.acquire()
+    with pytest.raises(RunDirBusyError, match="in use by another fedcharge run"):
+        RunLock(tmp_path / "run.lock").acquire()
+    first.release()
+    assert not (tmp_path / "run.lock").exists()
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    (tmp_path / "run.lock").write_text(json.dumps({"pid": dead.pid, "proc_start": "1", "started": "then"}))
+    warnings: list[str] = []
+    lock = RunLock(tmp_path / "run.lock", warn=warnings.append)
+    lock.acquire()
+    assert warnings and "stale lock" in warnings[0] and str(dead.pid) in warnings[0]
+    assert json.loads((tmp_path / "run.lock").read_text())["pid"] == os.getpid()
+    lock.release()
+
+
+def test_a_second_train_into_a_locked_directory_is_refused(tmp_path):
+    from fedcharge.federation.runtime import train
+
+    owner = subprocess.Popen(["sleep", "60"])
+    try:
+        (tmp_path / "run.lock").write_text(json.dumps({"pid": owner.pid, "proc_start": rundir._proc_start(owner.pid),
+                                                        "started": "now"}))
+        with pytest.raises(RunDirBusyError, match=f"pid {owner.pid}"):
+            train(tiny_cfg(), tmp_path, progress=False)
+        assert not (tmp_path / "config.yaml").exists() and (tmp_path / "run.lock").exists()
+    finally:
+        owner.kill()
+        owner.wait()
+
+
+def _old_run(path: Path) -> RunDir:
+    run = RunDir(path)
+    run.write_info({"mode": "federated", "rounds_completed": 5, "status": "completed"})
+    run.write_config(tiny_cfg())
+    run.save_global(5, {"actor.w": np.zeros(2)}, {"obs_dim": 1})
+    for p in (run.evaluation_json, run.evaluation_csv, run.report, run.tb / "events.out.tfevents.old",
+              run.week / "week.png"):
+        rundir.write_text(p, "old")
+    return run
+
+
+def test_train_into_an_existing_run_refuses_without_overwrite(tmp_path):
+    run = _old_run(tmp_path / "d")
+    r = runner.invoke(app, ["train", "--out", str(run.path), "--rounds", "1"], env=ENV)
+    _one_line_error(r, "already holds a run (5 rounds, completed)", "--overwrite", "--resume")
+    assert run.weights_path("global", 5).is_file() and run.evaluation_json.is_file()
+    r = runner.invoke(app, ["train", "--resume", str(run.path), "--overwrite"], env=ENV)
+    assert r.exit_code == 2 and "give one of them" in r.output
+
+
+def test_clear_run_removes_every_file_of_the_old_run(tmp_path):
+    run = _old_run(tmp_path / "d")
+    (run.path / "mine.txt").write_text("not a run file")
+    run.clear_run()
+    assert sorted(p.name for p in run.path.iterdir()) == ["mine.txt"]
+    assert not run.holds_run()
+
+
+# ----------------------------------------------------------------------------- stale results
+def test_report_does_not_show_an_evaluation_of_older_checkpoints(tmp_path):
+    from fedcharge.evaluation.evaluate import evaluate_run, evaluation_is_current
+    from fedcharge.report import build_report
+    from fedcharge.run.agents import RunResources
+
+    run_path, cfg = fake_run(tmp_path, sessions=2)
+    evaluate_run(run_path, cfg, ["uncontrolled", "policy"])
+    assert evaluation_is_current(run_path)
+    rec = json.loads((run_path / "evaluation.json").read_text())["policy_source"]
+    assert len(rec["checkpoints_sha256"]) == 64
+    glob = RunResources(cfg).new_agent(seed=7)  # the run trained on: a newer global model
+    RunDir(run_path).save_global(2, glob.get_weights(), glob.dims())
+    assert not evaluation_is_current(run_path)
+    page = build_report(run_path, cfg, tmp_path / "r.html", compute=False).read_text()
+    assert "computed from older checkpoints" in page and "share of optimal savings" not in page
+
+
+# ----------------------------------------------------------------------------- corrupt / unreadable files
+@pytest.mark.parametrize("damage", [_truncate, _flip], ids=["truncated", "bit-flipped"])
+@pytest.mark.parametrize("command", [["evaluate", "--controllers", "uncontrolled,policy"], ["simulate-week"],
+                                     ["report"]])
+def test_a_damaged_checkpoint_is_one_line(tmp_path, damage, command):
+    run_path, _ = fake_run(tmp_path, sessions=2)
+    ckpt = RunDir(run_path).weights_path("global")
+    damage(ckpt)
+    r = runner.invoke(app, [command[0], str(run_path), *command[1:]], env=ENV)
+    _one_line_error(r, str(ckpt))
+
+
+def test_a_non_utf8_config_is_one_line(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_bytes(b"federation:\n  num_rounds: 3\n# caf\xe9 \xff\n")
+    for args in (["demo", "-c", str(bad)], ["train", "-c", str(bad), "--out", str(tmp_path / "o")],
+                 ["evaluate", str(tmp_path / "e"), "-c", str(bad)]):
+        r = runner.invoke(app, args, env=ENV)
+        _one_line_error(r, str(bad), "not UTF-8")
+    r = runner.invoke(app, ["--debug", "demo", "-c", str(bad)], env=ENV)
+    assert isinstance(r.exception, UnicodeDecodeError)  # --debug: the exception itself
+
+
+def test_an_unwritable_out_is_one_line(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("a regular file")  # as root chmod does not stop writes: a path under a file does
+    r = runner.invoke(app, ["train", "--out", str(blocker / "run"), "--rounds", "1"], env=ENV)
+    _one_line_error(r, str(blocker / "run"), "Not a directory")
+    r = runner.invoke(app, ["evaluate", str(blocker / "ev"), "--controllers", "uncontrolled"], env=ENV)
+    _one_line_error(r, "Not a directory")
+    r = runner.invoke(app, ["plot", "trips", "--out", str(blocker / "t.png")], env=ENV)
+    _one_line_error(r, str(blocker))  # mkdir of the parent: "File exists"
+
+
+def test_a_corrupt_run_json_is_one_line(tmp_path):
+    run_path, _ = fake_run(tmp_path, sessions=2)
+    (run_path / "run.json").write_bytes(b'{"mode": "feder')
+    r = runner.invoke(app, ["evaluate", str(run_path), "--controllers", "uncontrolled,policy"], env=ENV)
+    _one_line_error(r, "run.json")
+
+
+# ----------------------------------------------------------------------------- full disk in a run
+@pytest.mark.slow
+def test_a_full_disk_during_training_fails_cleanly(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real = np.savez
+
+    def savez(file, **kw):
+        calls["n"] += 1
+        if calls["n"] > 6:  # the initial model, then round 1's uploads and global model, then the disk is full
+            raise OSError(errno.ENOSPC, "No space left on device", str(file))
+        return real(file, **kw)
+
+    monkeypatch.setattr(np, "savez", savez)
+    cfg_path = tmp_path / "c.yaml"
+    cfg_path.write_text(tiny_cfg(num_rounds=3).to_yaml())
+    out = tmp_path / "run"
+    r = runner.invoke(app, ["train", "-c", str(cfg_path), "--out", str(out)], env=ENV)
+    assert r.exit_code == 2, r.output
+    assert "No space left on device" in r.output and "Traceback" not in r.output
+    info = RunDir(out).read_info()
+    assert info["status"] == "failed" and "No space left" in info["error"]
+    assert not list(out.rglob("*.tmp*")) and not (out / "run.lock").exists()
+
+
+# ----------------------------------------------------------------------------- resume fallback
+@pytest.mark.slow
+def test_resume_falls_back_to_the_newest_intact_round(tmp_path):
+    from fedcharge.federation.runtime import train
+
+    out = tmp_path / "run"
+    train(tiny_cfg(num_rounds=2), out, progress=False)
+    run = RunDir(out)
+    _truncate(run.weights_path("global"))
+    _truncate(run.weights_path("global", 2))
+    _flip(run.state.file(0, 2))
+    warnings: list[str] = []
+
+    class Console:
+        def print(self, msg, **kw):
+            warnings.append(str(msg))
+
+    info = train(tiny_cfg(num_rounds=3), out, resume=True, progress=False, console=Console())
+    assert info["status"] == "completed" and info["rounds_completed"] == 3
+    said = " ".join(warnings)
+    assert "continuing after round 1" in said and "global_round_0001.npz" in said, said
+    rounds = [int(r["round"]) for r in run.read_csv(run.rounds)]
+    assert rounds == [1, 2, 3]
+    run.load_weights("global")  # intact again
+
+
+# ----------------------------------------------------------------------------- signals
+def _start_train(cfg_path: Path, out: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "fedcharge.cli", "train", "-c", str(cfg_path), "--out", str(out)],
+                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_for_round(out: Path, proc: subprocess.Popen, timeout: float = 240.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+        if len(RunDir(out).read_csv(RunDir(out).rounds)) >= 1:
+            return
+        time.sleep(0.5)
+    proc.kill()
+    pytest.fail("no round completed")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_ends_training_within_seconds_and_resume_continues(tmp_path, sig):
+    cfg_path = tmp_path / "c.yaml"
+    cfg_path.write_text(tiny_cfg(num_rounds=60).to_yaml())
+    out = tmp_path / "run"
+    proc = _start_train(cfg_path, out)
+    _wait_for_round(out, proc)
+    children = descendants(proc.pid)
+    assert children  # Ray's processes
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    try:
+        output, _ = proc.communicate(timeout=25)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("the run did not end within 25 s of the signal")
+    assert time.monotonic() - t0 < 25
+    assert proc.returncode == 128 + sig, output
+    assert "Traceback" not in output, output
+    msg = [ln for ln in output.splitlines() if ln.startswith("interrupted")]
+    assert len(msg) == 1 and sig.name in msg[0] and f"fedcharge train --resume {out}" in msg[0], output
+    info = RunDir(out).read_info()
+    assert info["status"] == "interrupted" and info["rounds_completed"] >= 1, info
+    time.sleep(1.0)
+    assert not [p for p in children if alive(p)], "child processes left behind"
+    assert not (out / "run.lock").exists()
+    if sig == signal.SIGINT:
+        done = info["rounds_completed"]
+        r = subprocess.run([sys.executable, "-m", "fedcharge.cli", "train", "--resume", str(out),
+                            "--rounds", str(done + 1)], env=ENV, capture_output=True, text=True, timeout=400)
+        assert r.returncode == 0, r.stdout + r.stderr
+        info = RunDir(out).read_info()
+        assert info["status"] == "completed" and info["rounds_completed"] == done + 1
+        assert [int(x["round"]) for x in RunDir(out).read_csv(RunDir(out).rounds)] == list(range(1, done + 2))
