@@ -4,7 +4,8 @@ A run directory ``DIR`` (``fedcharge train --out DIR``; ``evaluate``, ``simulate
 ``report`` add to it)::
 
     DIR/config.yaml                          resolved config of the run
-    DIR/run.json                             mode, agents, rounds completed, wall time, failures
+    DIR/run.json                             mode, agents, rounds completed, wall time, status, failures
+    DIR/run.lock                             pid and start time of the run that owns DIR (RunLock)
     DIR/metrics.csv                          one row per agent per round (training episodes)
     DIR/eval_metrics.csv                     deterministic evaluation on evaluation days, every K rounds
     DIR/rounds.csv                           per-round wall time / client training time / failures
@@ -17,7 +18,7 @@ A run directory ``DIR`` (``fedcharge train --out DIR``; ``evaluate``, ``simulate
     DIR/eval_sessions.json                   the fixed evaluation sessions (fedcharge.evaluation.sessions)
     DIR/evaluation.csv, evaluation.json      summary of `fedcharge evaluate`
     DIR/evaluation_sessions.csv              its per-session results
-    DIR/week/                                `fedcharge simulate-week` (trace.csv, costs.csv, PNGs)
+    DIR/week/                                `fedcharge simulate-week` (trace.csv, costs.csv, PNGs, source.json)
     DIR/training.png, report.html            `fedcharge plot training`, `fedcharge report`
     DIR/superlink.log, flwr-run.log          logs of ``--runtime superlink``
 
