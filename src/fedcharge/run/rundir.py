@@ -342,8 +342,11 @@ class RunDir:
                 self.flwr_log]
 
     def holds_run(self) -> bool:
-        """Whether the directory holds (part of) a run: any of :meth:`run_files` exists."""
-        return any(p.exists() for p in self.run_files())
+        """Whether the directory holds (part of) a training run: run.json, config.yaml, its tables,
+        checkpoints, states or TensorBoard events (a folder with only an evaluation of the reference
+        controllers does not)."""
+        return any(p.exists() for p in (self.info, self.config, self.metrics, self.eval_metrics, self.rounds,
+                                        self.checkpoints, self.state.path, self.tb))
 
     def clear_run(self) -> None:
         """Remove every file and folder of an earlier run (``train --overwrite``)."""
