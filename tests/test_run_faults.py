@@ -249,15 +249,17 @@ def test_resume_falls_back_to_the_newest_intact_round(tmp_path):
 
 
 # ----------------------------------------------------------------------------- signals
-def _start_train(cfg_path: Path, out: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "fedcharge.cli", "train", "-c", str(cfg_path), "--out", str(out)],
-                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+def _start_train(cfg_path: Path, out: Path, log: Path) -> subprocess.Popen:
+    # the output goes to a file: a pipe nobody reads until the end could fill up and stall the run
+    with log.open("w") as f:
+        return subprocess.Popen([sys.executable, "-m", "fedcharge.cli", "train", "-c", str(cfg_path), "--out",
+                                 str(out)], env=ENV, stdout=f, stderr=subprocess.STDOUT)
 
 
-def _wait_for_round(out: Path, proc: subprocess.Popen, timeout: float = 240.0) -> None:
+def _wait_for_round(out: Path, proc: subprocess.Popen, log: Path, timeout: float = 300.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+        assert proc.poll() is None, log.read_text()
         if len(RunDir(out).read_csv(RunDir(out).rounds)) >= 1:
             return
         time.sleep(0.5)
@@ -271,18 +273,20 @@ def test_a_signal_ends_training_within_seconds_and_resume_continues(tmp_path, si
     cfg_path = tmp_path / "c.yaml"
     cfg_path.write_text(tiny_cfg(num_rounds=60).to_yaml())
     out = tmp_path / "run"
-    proc = _start_train(cfg_path, out)
-    _wait_for_round(out, proc)
+    log = tmp_path / "train.log"
+    proc = _start_train(cfg_path, out, log)
+    _wait_for_round(out, proc, log)
     children = descendants(proc.pid)
     assert children  # Ray's processes
     t0 = time.monotonic()
     proc.send_signal(sig)
     try:
-        output, _ = proc.communicate(timeout=25)
+        proc.wait(timeout=25)
     except subprocess.TimeoutExpired:
         proc.kill()
-        pytest.fail("the run did not end within 25 s of the signal")
+        pytest.fail("the run did not end within 25 s of the signal:\n" + log.read_text()[-3000:])
     assert time.monotonic() - t0 < 25
+    output = log.read_text()
     assert proc.returncode == 128 + sig, output
     assert "Traceback" not in output, output
     msg = [ln for ln in output.splitlines() if ln.startswith("interrupted")]
