@@ -293,7 +293,9 @@ def test_a_signal_ends_training_within_seconds_and_resume_continues(tmp_path, si
     assert len(msg) == 1 and sig.name in msg[0] and f"fedcharge train --resume {out}" in msg[0], output
     info = RunDir(out).read_info()
     assert info["status"] == "interrupted" and info["rounds_completed"] >= 1, info
-    time.sleep(1.0)
+    deadline = time.monotonic() + 10
+    while [p for p in children if alive(p)] and time.monotonic() < deadline:
+        time.sleep(0.2)
     assert not [p for p in children if alive(p)], "child processes left behind"
     assert not (out / "run.lock").exists()
     if sig == signal.SIGINT:

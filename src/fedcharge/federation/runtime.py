@@ -97,8 +97,15 @@ def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path,
             backend_name="ray",
             backend_config=backend_config,
         )
-    except BaseException:
+    except BaseException as exc:
+        if interrupt.from_ray_sigterm(exc):
+            interrupt.cancel_abort_timer()
+        if isinstance(exc, KeyboardInterrupt) or interrupt.from_ray_sigterm(exc):
+            _quiet_flower()
+        _CHILDREN.update(descendants(os.getpid()))  # before ray.shutdown reparents Ray's workers
         interrupt.stop_server_threads()  # the ServerApp thread would wait in send_and_receive for an hour
+        if interrupt.from_ray_sigterm(exc):
+            raise interrupt.RunInterrupted("SIGTERM") from None
         raise
     finally:
         try:
@@ -108,6 +115,32 @@ def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path,
                 ray.shutdown()
         except Exception:  # pragma: no cover
             pass
+
+
+def _preload() -> None:
+    """Import Flower, Ray and torch before the signal handlers are installed: an interrupt raised
+    inside an import that runs through C++ (torch's pybind11) aborts the process."""
+    # flwr, ray and torch: imported only for training (keeps the CLI's start-up fast)
+    import flwr.simulation  # noqa: F401
+    import ray  # noqa: F401
+
+    from fedcharge.federation import client_app, server_app  # noqa: F401
+
+
+@contextlib.contextmanager
+def _ray_keeps_our_sigterm() -> Any:
+    """``ray.init`` replaces the SIGTERM handler with one raising ``SystemExit`` (and Ray's C-level
+    handler aborts the process 3 s after a SIGTERM); while training, keep ours
+    (:func:`fedcharge.run.interrupt.signals_interrupt`), which cancels that abort and stops the run."""
+    # ray: installed with flwr[simulation]; only training needs it
+    import ray._private.utils as ray_utils
+
+    orig = ray_utils.set_sigterm_handler
+    ray_utils.set_sigterm_handler = lambda handler: None
+    try:
+        yield
+    finally:
+        ray_utils.set_sigterm_handler = orig
 
 
 def _wait_port(port: int, proc: subprocess.Popen, timeout: float, log: Path) -> None:
@@ -233,8 +266,10 @@ def train(
         n_nodes = num_agents(cfg)
         tmp = Path(tempfile.mkdtemp(prefix="fcray-"))  # short: Ray's socket paths must stay < 108 chars
         t0 = time.time()
+        if runtime == "simulation":
+            _preload()
         try:
-            with interrupt.signals_interrupt(), TrainingProgress(out, start, cfg.federation.num_rounds, progress,
+            with interrupt.signals_interrupt(), _ray_keeps_our_sigterm(), TrainingProgress(out, start, cfg.federation.num_rounds, progress,
                                                                  console):
                 if runtime == "simulation":
                     _run_simulation(settings, n_nodes, cfg, tmp, client_app)
@@ -243,14 +278,23 @@ def train(
                 else:
                     raise ValueError(f"runtime must be 'simulation' or 'superlink', got {runtime!r}")
         except interrupt.RunInterrupted as exc:
-            _end_children()
+            interrupt.cancel_abort_timer()
+            _quiet_flower()
+            _end_children(exc.children)
             _settle(out, "interrupted", f"interrupted by {exc.signame}", warn)
             raise
         except KeyboardInterrupt:
+            _quiet_flower()
             _end_children()
             _settle(out, "interrupted", "interrupted", warn)
             raise interrupt.RunInterrupted("SIGINT") from None
         except BaseException as exc:
+            if interrupt.from_ray_sigterm(exc):
+                interrupt.cancel_abort_timer()
+                _quiet_flower()
+                _end_children()
+                _settle(out, "interrupted", "interrupted by SIGTERM", warn)
+                raise interrupt.RunInterrupted("SIGTERM") from None
             _end_children()
             _settle(out, "failed", f"{type(exc).__name__}: {exc}", warn)
             raise
@@ -301,9 +345,20 @@ def resume_round(out: RunDir, n_agents: int, warn: Any) -> int:
     return r
 
 
-def _end_children(timeout: float = 5.0) -> None:
-    """SIGTERM, then SIGKILL, every process this one started that is still there (Ray's)."""
-    pids = descendants(os.getpid())
+_CHILDREN: set[int] = set()
+
+
+def _quiet_flower() -> None:
+    """After an interrupt: Flower's worker threads would log the actors' deaths as errors."""
+    logging.getLogger("flwr").setLevel(logging.CRITICAL + 1)
+
+
+def _end_children(extra: list[int] | None = None, timeout: float = 3.0) -> None:
+    """SIGTERM, then SIGKILL, every process this one started that is still there (Ray's), also
+    those seen earlier (``extra``, :data:`_CHILDREN`) that a shutdown has since reparented."""
+    pids = sorted(set(descendants(os.getpid())) | set(extra or []) | _CHILDREN)
+    _CHILDREN.clear()
+    pids = [p for p in pids if alive(p)]
     for sig in (signal.SIGTERM, signal.SIGKILL):
         for p in pids:
             with contextlib.suppress(ProcessLookupError, PermissionError):

@@ -9,6 +9,7 @@ The ServerApp runs in a thread of its own, blocked in the grid's ``send_and_rece
 from __future__ import annotations
 
 import ctypes
+import os
 import signal
 import threading
 import time
@@ -16,13 +17,17 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from types import FrameType
 
+from fedcharge.run.processes import descendants
+
 
 class RunInterrupted(KeyboardInterrupt):
-    """The run was ended by a signal (``signame``: SIGINT or SIGTERM)."""
+    """The run was ended by a signal (``signame``: SIGINT or SIGTERM); ``children``: the process ids
+    below this one when it arrived (before any clean-up reparents them)."""
 
-    def __init__(self, signame: str = "SIGINT") -> None:
+    def __init__(self, signame: str = "SIGINT", children: list[int] | None = None) -> None:
         super().__init__(signame)
         self.signame = signame
+        self.children = list(children or [])
 
     @property
     def exit_code(self) -> int:
@@ -63,6 +68,20 @@ def stop_server_threads(timeout: float = 10.0) -> None:
         t.join(max(0.0, deadline - time.monotonic()))
 
 
+def from_ray_sigterm(exc: BaseException) -> bool:
+    """Whether ``exc`` is Ray's answer to SIGTERM: ``ray.init`` replaces the SIGTERM handler with one
+    raising ``SystemExit(15)``, behind a C-level handler that aborts the process 3 s later unless
+    the alarm is cancelled (:func:`cancel_abort_timer`)."""
+    return isinstance(exc, SystemExit) and exc.code == signal.SIGTERM
+
+
+def cancel_abort_timer() -> None:
+    """Cancel the SIGALRM abort timer Ray's failure-signal handler arms on SIGTERM (main thread only)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, signal.SIG_IGN)
+
+
 @contextmanager
 def signals_interrupt() -> Iterator[None]:
     """While inside: SIGINT and SIGTERM raise :class:`RunInterrupted` in the main thread (once; a
@@ -76,7 +95,9 @@ def signals_interrupt() -> Iterator[None]:
         if fired:
             return
         fired.append(signum)
-        raise RunInterrupted(signal.Signals(signum).name)
+        if signum == signal.SIGTERM:
+            cancel_abort_timer()
+        raise RunInterrupted(signal.Signals(signum).name, descendants(os.getpid()))
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
