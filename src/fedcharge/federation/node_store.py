@@ -85,8 +85,15 @@ class NodeStore:
             rec = self.context.state.config_records.get(_STATE_KEY)
             if rec is not None and int(cast(int, rec["round"])) < server_round:
                 return _load(io.BytesIO(cast(bytes, rec["agent"])), sac, index, "its state in context.state")
-        elif self.files is not None and (found := self.files.latest(index, server_round)) is not None:
-            return _load(found[0], sac, index, f"its state file {found[0]}")
+        elif self.files is not None:
+            found = self.files.latest(index, server_round)  # the newest intact file (older ones if it is not)
+            if found is not None:
+                return _load(found[0], sac, index, f"its state file {found[0]}")
+            saved = self.files.saved(index, server_round)
+            if saved:  # files exist but none reads back: never a silent fresh start
+                raise StateFileError(f"agent {index}: cannot restore its state file {saved[-1]} (corrupt or "
+                                     "truncated, and no intact older one); the run does not start this agent "
+                                     "afresh: restore or remove the file")
         return None
 
     def save(self, agent: SACAgent, index: int, server_round: int) -> None:

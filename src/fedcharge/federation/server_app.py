@@ -20,6 +20,7 @@ Run configuration (``[tool.flwr.app.config]`` / ``flwr run --run-config``; empty
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable, Iterable
 from logging import ERROR, INFO, WARNING
@@ -36,7 +37,7 @@ from fedcharge.config import Config
 from fedcharge.federation.node_store import agent_of_reason
 from fedcharge.federation.task import FederationError, RunSettings, arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import set_num_threads
-from fedcharge.run import RunDir
+from fedcharge.run import RunDir, interrupt
 from fedcharge.run.agents import RunResources, num_agents
 from fedcharge.run.evaluation import RoundEvaluator
 from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
@@ -126,7 +127,7 @@ def run_server(grid: Grid, settings: RunSettings, cfg: Config | None = None) -> 
             return
         agent = run.new_agent(seed=cfg.federation.seed)
         if recorder.start_round > 0:
-            initial = out.load_weights("global")
+            initial = out.load_weights("global", recorder.start_round)
             log(INFO, "fedcharge: resuming after round %d", recorder.start_round)
         else:
             initial = agent.get_weights()
@@ -139,9 +140,11 @@ def run_server(grid: Grid, settings: RunSettings, cfg: Config | None = None) -> 
             train_config=train_config, evaluate_fn=evaluate_fn(RoundEvaluator(run, recorder)))
         recorder.close("completed")
     except BaseException as exc:
-        msg = f"{type(exc).__name__}: {exc}"
-        log(ERROR, "fedcharge: run failed: %s", msg)
-        recorder.close("interrupted" if isinstance(exc, KeyboardInterrupt) else "failed", msg)
+        stopped = isinstance(exc, (KeyboardInterrupt, interrupt.ServerStopped))
+        msg = "interrupted" if stopped else f"{type(exc).__name__}: {exc}"
+        log(INFO if stopped else ERROR, "fedcharge: run %s", msg if stopped else f"failed: {msg}")
+        with contextlib.suppress(OSError):  # a full disk: the runtime marks run.json where it can
+            recorder.close("interrupted" if stopped else "failed", msg)
         raise
 
 
@@ -153,10 +156,8 @@ def make_server_app(settings: RunSettings, cfg: Config | None = None) -> ServerA
     @bound.main()
     def _main(grid: Grid, context: Context) -> None:
         rc = dict(context.run_config or {})
-        if rc:
-            run_server(grid, RunSettings.from_run_config(rc))
-        else:
-            run_server(grid, settings, cfg)
+        with interrupt.server_thread():  # SIGINT / SIGTERM stop this thread (fedcharge.run.interrupt)
+            run_server(grid, RunSettings.from_run_config(rc)) if rc else run_server(grid, settings, cfg)
 
     return bound
 
