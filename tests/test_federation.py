@@ -370,23 +370,24 @@ def test_failures_are_recorded_for_their_agent_and_the_status_says_so(tmp_path):
 
 
 @pytest.mark.slow
-def test_resuming_over_a_corrupt_state_file_records_the_agent_and_completes_with_failures(tmp_path):
-    """Simulation runtime: agent 1's state file is truncated between a run and its resume. Its rounds
-    fail with an error naming agent 1 and the file (the resumed server has never seen its node), the
-    others train, run.json says the run completed with failures."""
+def test_resuming_over_a_corrupt_state_file_falls_back_to_the_intact_round(tmp_path, caplog):
+    """Simulation runtime: agent 1's newest state file is corrupted between a run and its resume.
+    ``--resume`` says it cannot resume from that round and continues after the newest round whose
+    files are intact (the documented fallback); the rounds after it are re-done once, nothing is lost
+    or duplicated, and no agent is silently started afresh."""
     from fedcharge.federation.runtime import train
 
     out = tmp_path / "run"
-    cfg = tiny_cfg(num_rounds=1, eval_every=0)
-    train(cfg, out, progress=False)
+    train(tiny_cfg(num_rounds=2, eval_every=0), out, progress=False)
     bad = AgentStates(out / "state").latest(1, 99)[0]
+    assert bad.name == "agent_1_r0002.pt"
     bad.write_bytes(b"not a torch file")
-    info = train(tiny_cfg(num_rounds=3, eval_every=0), out, progress=False, resume=True)
-    assert info["status"] == "completed" and info["rounds_completed"] == 3
-    assert [(f["round"], f["agent"]) for f in info["failures"]] == [(2, 1), (3, 1)], info["failures"]
-    assert all("StateFileError" in f["reason"] and str(bad) in f["reason"] for f in info["failures"])
-    assert info["status_detail"].startswith("completed with failures") and "agent 1 in 2 round(s) (2-3)" in info[
-        "status_detail"]
+    with caplog.at_level("WARNING"):
+        info = train(tiny_cfg(num_rounds=3, eval_every=0), out, progress=False, resume=True)
+    said = " ".join(r.getMessage() for r in caplog.records)
+    assert "round 2 cannot be resumed from" in said and str(bad) in said
+    assert "continuing after round 1 from" in said and "agent_1_r0001.pt" in said
+    assert info["status"] == "completed" and info["rounds_completed"] == 3 and info["failures_count"] == 0
     rows = [(r["round"], r["agent"], r["status"]) for r in _rows(out / "metrics.csv")]
-    assert rows == [("1", "0", "ok"), ("1", "1", "ok"), ("1", "2", "ok"), ("2", "0", "ok"), ("2", "1", "failed"),
-                    ("2", "2", "ok"), ("3", "0", "ok"), ("3", "1", "failed"), ("3", "2", "ok")]
+    assert rows == [(str(r), str(a), "ok") for r in (1, 2, 3) for a in (0, 1, 2)]
+    assert [int(r["round"]) for r in _rows(out / "rounds.csv")] == [1, 2, 3]
