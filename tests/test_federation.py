@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -391,3 +392,28 @@ def test_resuming_over_a_corrupt_state_file_falls_back_to_the_intact_round(tmp_p
     rows = [(r["round"], r["agent"], r["status"]) for r in _rows(out / "metrics.csv")]
     assert rows == [(str(r), str(a), "ok") for r in (1, 2, 3) for a in (0, 1, 2)]
     assert [int(r["round"]) for r in _rows(out / "rounds.csv")] == [1, 2, 3]
+
+
+def test_a_round_waits_for_its_nodes_at_most_the_round_timeout():
+    """Flower's FedAvg waits for ``min_available_nodes`` forever; the server gives up after
+    ``federation.round_timeout_s`` with an error that says what to do (a dead SuperNode ends the run
+    clearly and resumably instead of hanging it), and goes on as soon as the nodes are there."""
+    from fedcharge.federation.server_app import wait_for_nodes
+
+    class Grid:  # the one Grid call the wait makes: the connected node ids
+        def __init__(self, counts):
+            self.counts = list(counts)
+
+        def get_node_ids(self):
+            return list(range(self.counts.pop(0) if len(self.counts) > 1 else self.counts[0]))
+
+    t0 = time.monotonic()
+    with pytest.raises(task.FederationError) as exc:
+        wait_for_nodes(Grid([2]), needed=3, timeout_s=0.3, server_round=4, poll_s=0.05)
+    assert 0.3 <= time.monotonic() - t0 < 5
+    msg = str(exc.value)
+    assert msg.startswith("round 4: only 2 of the 3 nodes needed are connected after 0.3 s")
+    assert "--resume" in msg and "federation.min_available_nodes" in msg
+    grid = Grid([1, 2, 3])  # a node reconnects: the round starts
+    wait_for_nodes(grid, needed=3, timeout_s=5, server_round=5, poll_s=0.01)
+    assert grid.counts == [3]

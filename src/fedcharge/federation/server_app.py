@@ -63,6 +63,7 @@ class FedChargeAvg(FedAvg):
         """FedAvg's train messages, with the global round number (``round``) in their config."""
         self._t_round = time.perf_counter()
         config[M.ROUND] = self.offset + server_round
+        wait_for_nodes(grid, self.min_available_nodes, self.timeout, self.offset + server_round)
         self._sent = list(super().configure_train(server_round, arrays, config, grid))  # ids: set when sent
         return self._sent
 
@@ -92,6 +93,20 @@ class FedChargeAvg(FedAvg):
         self.rec.save_global(r, arrayrecord_to_weights(arrays), self.dims)
         self.rec.round_done(r)
         return arrays, metrics
+
+
+def wait_for_nodes(grid: Grid, needed: int, timeout_s: float, server_round: int, poll_s: float = 1.0) -> None:
+    """Wait until ``needed`` nodes are connected, at most ``timeout_s``: Flower's FedAvg would wait
+    for them forever (and silently, below its INFO log level). A run whose nodes do not come back
+    stops with a clear error (``--resume`` continues it) instead of hanging."""
+    deadline = time.monotonic() + timeout_s
+    while (have := len(list(grid.get_node_ids()))) < needed:
+        if time.monotonic() >= deadline:
+            raise FederationError(
+                f"round {server_round}: only {have} of the {needed} nodes needed are connected after "
+                f"{timeout_s:g} s (federation.min_available_nodes; federation.round_timeout_s): start the "
+                "missing SuperNode(s) and --resume, or lower federation.min_available_nodes to go on without them")
+        time.sleep(poll_s)
 
 
 def _agent_order(msg: Message) -> tuple[int, int]:
