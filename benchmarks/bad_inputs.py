@@ -279,6 +279,24 @@ def rows_kept(ctx: Ctx, _res: Result | None = None) -> list[str]:
     return problems
 
 
+def rows_kept_to_fallback(ctx: Ctx, res: Result | None = None) -> list[str]:
+    """A resume that said it falls back ("continuing after round R") keeps the rows of rounds <= R and
+    re-does the later ones once each; otherwise every earlier row must still be there."""
+    m = re.search(r"continuing after round (\d+)", res.text if res is not None else "")
+    if m is None:
+        return rows_kept(ctx, res)
+    fallback, run, problems = int(m.group(1)), ctx.saved["run"], []
+    for name in ("metrics", "rounds"):
+        before, now = ctx.saved[name], csv_rows(run / f"{name}.csv")
+        kept = [r for r in before[1:] if r and int(r[0]) <= fallback]
+        missing = [r for r in kept if r not in now[1:]]
+        if missing:
+            problems.append(f"{name}.csv lost {len(missing)} rows of rounds <= {fallback}")
+        if name == "rounds" and [int(r[0]) for r in now[1:] if r] != sorted({int(r[0]) for r in now[1:] if r}):
+            problems.append("rounds.csv holds a round twice")
+    return problems
+
+
 def both(*checks: Callable[[Ctx, Result], list[str]]) -> Callable[[Ctx, Result], list[str]]:
     return lambda ctx, res: [p for c in checks for p in c(ctx, res)]
 
@@ -612,13 +630,14 @@ def build_cases() -> list[Case]:
            corrupt_run("truncate"), keep=rows_kept, accept=resumed_ok(3), timeout=180))
     add(rd("--resume, agent state file corrupt", "refuse naming the file, or resume from the older state",
            ["train", "--resume", "run", "--rounds", "3"], r"agent_0_r0002|state",
-           corrupt_run("garbage", "state/agent_0_r0002.pt"), keep=rows_kept, accept=resumed_ok(3), timeout=180))
+           corrupt_run("garbage", "state/agent_0_r0002.pt"), keep=rows_kept_to_fallback, accept=resumed_ok(3),
+           timeout=180))
     add(rd("--resume, run.json truncated", "refuse naming run.json; earlier rows kept",
            ["train", "--resume", "run", "--rounds", "3"], r"run\.json",
            corrupt_run("truncate", "run.json"), keep=rows_kept, timeout=180))
     add(rd("--resume, state/ deleted", "refuse, or resume saying the agents' states are gone",
            ["train", "--resume", "run", "--rounds", "3"], r"state",
-           lambda ctx: (fresh_copy(ctx), shutil.rmtree(ctx.saved["run"] / "state")), keep=rows_kept,
+           lambda ctx: (fresh_copy(ctx), shutil.rmtree(ctx.saved["run"] / "state")), keep=rows_kept_to_fallback,
            accept=lambda ctx, res: (resumed_ok(3)(ctx, res) if re.search(r"state", res.text, re.I) else None),
            timeout=180))
     add(rd("--resume --rounds 1 (< rounds completed)", "refuse or do nothing; round 2 kept",

@@ -310,3 +310,31 @@ def test_a_signal_ends_training_within_seconds_and_resume_continues(tmp_path, si
         info = RunDir(out).read_info()
         assert info["status"] == "completed" and info["rounds_completed"] == done + 1
         assert [int(x["round"]) for x in RunDir(out).read_csv(RunDir(out).rounds)] == list(range(1, done + 2))
+
+
+def test_a_run_without_its_config_is_refused_not_evaluated_with_the_defaults(tmp_path):
+    run_path, _ = fake_run(tmp_path, sessions=2)
+    (run_path / "config.yaml").unlink()
+    for args in (["evaluate", str(run_path), "--controllers", "uncontrolled"], ["simulate-week", str(run_path)]):
+        r = runner.invoke(app, args, env=ENV)
+        _one_line_error(r, "holds a training run but no config.yaml", "--config")
+    assert not (run_path / "evaluation.json").exists()
+
+
+def test_cuda_on_a_torch_without_cuda_is_a_clear_error():
+    import torch
+
+    from fedcharge.config import SACConfig
+    from fedcharge.learner import SACAgent
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the refusal is for a torch build without it")
+    with pytest.raises(ValueError, match=r"sac.device = 'cuda', but this torch build has no usable CUDA device"):
+        SACAgent(29, -0.2, 0.2, SACConfig(device="cuda"))
+
+
+def test_prices_show_refuses_a_negative_gap_fill(tmp_path):
+    csv_path = tmp_path / "p.csv"
+    csv_path.write_text("timestamp,price\n2017-01-01T00:00:00-08:00,20\n")
+    r = runner.invoke(app, ["prices", "show", str(csv_path), "--fill-gaps", "-1"], env=ENV)
+    assert r.exit_code == 2 and "-1" in r.output and "Traceback" not in r.output

@@ -244,6 +244,9 @@ def _run_config(run_dir: Path, config: Optional[Path]):
     run_cfg = RunDir(run_dir).config
     if run_cfg.is_file():
         return _load(run_cfg)
+    if RunDir(run_dir).holds_run():  # its policy and sessions belong to its own config, not the defaults
+        _fail(f"{run_dir} holds a training run but no config.yaml ({run_cfg} is missing): give --config, "
+              "the config the run was trained with")
     console.print(f"[dim]{run_cfg} not found: using the built-in defaults (give --config to choose)[/]")
     return _load(None)
 

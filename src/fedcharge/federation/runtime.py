@@ -245,7 +245,7 @@ def train(
         if resume:
             if not out.read_info() or not out.config.is_file():
                 raise FederationError(f"--resume: {out.path} has no run.json/config.yaml of an earlier run")
-            start = resume_round(out, num_agents(cfg), warn)
+            start = resume_round(out, num_agents(cfg), warn, states_on_disk=state_store == "file")
         elif out.holds_run():
             if not overwrite:
                 prev = out.read_info() if out.info.is_file() else {}
@@ -320,14 +320,16 @@ def _warner(console: Any) -> Any:
     return warn
 
 
-def resume_round(out: RunDir, n_agents: int, warn: Any) -> int:
+def resume_round(out: RunDir, n_agents: int, warn: Any, states_on_disk: bool = True) -> int:
     """The round ``--resume`` continues after: run.json's last completed round, or the newest round
-    before it whose global checkpoint and every agent's state file (where the run keeps them) read
-    back intact; run.json is set back to it (with a warning naming the files used)."""
+    before it whose global checkpoint and every agent's state file (``states_on_disk``: the run keeps
+    them in DIR/state) read back intact; run.json is set back to it (with a warning naming the files
+    used). A missing state file counts as a damaged one: no agent silently restarts with an empty
+    replay buffer."""
     info = out.read_info()
     done = int(info.get("rounds_completed", 0))
     states = out.state
-    with_states = [i for i in range(n_agents) if any(states.path.glob(f"agent_{i}_r*.pt"))]
+    with_states = list(range(n_agents)) if states_on_disk else []
     for r in range(done, -1, -1):
         bad = [p for p in [out.weights_path("global", r)] + ([states.file(i, r) for i in with_states] if r else [])
                if not is_intact(p)]

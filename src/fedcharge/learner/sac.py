@@ -123,6 +123,9 @@ class SACAgent:
         self.cfg = cfg
         self.seed = int(seed)
         self.device = torch.device(cfg.device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"sac.device = {cfg.device!r}, but this torch build has no usable CUDA device "
+                             f"(torch {torch.__version__}): use sac.device: cpu, or install a CUDA build of torch")
         self.gamma = float(cfg.gamma)
         self.tau = float(cfg.tau)
         self.batch_size = int(cfg.batch_size)

@@ -86,7 +86,7 @@ def fit(
     region: str = typer.Option(DEFAULT_REGION, help="region / node in the file"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the fitted parameters (JSON)"),
     seed: int = typer.Option(0, help="seed of the check series generated from the fit"),
-    fill_gaps: int = typer.Option(0, help="fill gaps up to this many hours by linear interpolation (reported)"),
+    fill_gaps: int = typer.Option(0, min=0, help="fill gaps up to this many hours by linear interpolation (reported)"),
 ) -> None:
     """Fit the price model to a file and print fitted statistics against the data."""
 
@@ -119,7 +119,7 @@ def show(
     file: Path = typer.Argument(..., help="CAISO workbook .xlsx, OASIS .csv/.zip, or a series CSV"),
     region: str = typer.Option(DEFAULT_REGION, help="region / node in the file"),
     train_last_day: int = typer.Option(20, help="days 1..this of each month train"),
-    fill_gaps: int = typer.Option(0, help="fill gaps up to this many hours by linear interpolation (reported)"),
+    fill_gaps: int = typer.Option(0, min=0, help="fill gaps up to this many hours by linear interpolation (reported)"),
 ) -> None:
     """Summary of a price file: hours, range, statistics, train/eval split counts, regions."""
 
