@@ -341,7 +341,7 @@ def test_share_interval_is_a_session_bootstrap():
         df = pd.DataFrame(rows)
         return EvaluationResult(summarize(df), df)
 
-    # session 0: (0 - -10) / (10 - -10) = 0.5; session 1: (8 + 10) / 20 = 0.9; both: (4 + 10) / 20 = 0.7
+    # the first row: (0 - -10) / (10 - -10) = 0.5; the second: (8 + 10) / 20 = 0.9; both: (4 + 10) / 20 = 0.7
     res = frame([(-10.0, 10.0, 0.0), (-10.0, 10.0, 8.0)])
     assert res.share("x", "A") == pytest.approx(0.7)
     lo, hi = res.share_interval("x", "A", resamples=4000, seed=1)

@@ -452,7 +452,7 @@ def test_learns_toy_target_action():
 # ----------------------------------------------------------------------------- the real environment
 @pytest.mark.parametrize("critic", ["q", "post_decision"])
 def test_policy_charges_more_in_cheap_night_than_expensive_evening(critic):
-    """One home session 18:00 -> 08:00, evening $120/MWh, night $15/MWh: after a short budget
+    """One home plug-in from 18:00 to 08:00, evening $120/MWh, night $15/MWh: after a short budget
     the trained (deterministic) policy charges more in the cheap hours than in the expensive ones
     (the paper's critic, and the post-decision one)."""
     from fedcharge.learner.post_decision import PostDecisionModel
