@@ -45,39 +45,67 @@ def _tiny_yaml(path: Path, **fed) -> Path:
     return path
 
 
-@pytest.mark.slow
-def test_superlink_and_three_supernodes_on_loopback(tmp_path):
-    env = dict(os.environ)
-    env.update(QUIET_ENV)
-    env["FLWR_HOME"] = str(tmp_path / "flwr-home")
-    env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"
-    (tmp_path / "flwr-home").mkdir()
-    http = free_port()  # Flower 1.42: Control, Fleet and Runtime APIs share one HTTP port
-    out = tmp_path / "run"
-    cfg_path = _tiny_yaml(tmp_path / "tiny.yaml")
-    procs: list[subprocess.Popen] = []
-    logs = []
+class Loopback:
+    """A real SuperLink and three SuperNodes (``agent-index`` 0..2, each with its own ``state-dir``) on
+    free loopback ports, ``FLWR_HOME`` in ``tmp``; :meth:`close` ends every process it started
+    (process groups, then any descendant left) and says which ones would not go."""
 
-    def start(name: str, cmd: list[str]) -> subprocess.Popen:
-        f = (tmp_path / f"{name}.log").open("w")
-        logs.append(f)
-        p = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True, cwd=tmp_path)
-        procs.append(p)
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.env = dict(os.environ)
+        self.env.update(QUIET_ENV)
+        self.env["FLWR_HOME"] = str(tmp / "flwr-home")
+        self.env["PATH"] = f"{BIN}{os.pathsep}{self.env.get('PATH', '')}"
+        (tmp / "flwr-home").mkdir()
+        self.http = free_port()  # Flower 1.42: Control, Fleet and Runtime APIs share one HTTP port
+        self.procs: list[subprocess.Popen] = []
+        self.logs: list = []
+        try:
+            self._start_all()
+        except BaseException:
+            self.close()
+            raise
+
+    def _start_all(self) -> None:
+        tmp = self.tmp
+        link = self.start("superlink", [
+            str(BIN / "flower-superlink"), "--insecure", "--host", "127.0.0.1", "--port", str(self.http),
+            "--database", str(tmp / "superlink.db"), "--disable-runtime-dependency-installation"])
+        _wait_port(self.http, link, 60, tmp / "superlink.log")
+        self.nodes = [self.start(f"supernode{i}", [
+            str(BIN / "flower-supernode"), "--insecure", "--superlink", f"127.0.0.1:{self.http}",
+            "--port", str(free_port()),
+            "--node-config", f'agent-index={i} state-dir="{tmp / f"node{i}"}"']) for i in range(3)]
+        (tmp / "flwr-home" / "config.toml").write_text(
+            f'[superlink]\ndefault = "loopback"\n\n[superlink.loopback]\naddress = "127.0.0.1:{self.http}"\n'
+            "insecure = true\n")
+
+    def start(self, name: str, cmd: list[str]) -> subprocess.Popen:
+        """Start ``cmd`` in its own session, logging to ``tmp/<name>.log``."""
+        f = (self.tmp / f"{name}.log").open("w")
+        self.logs.append(f)
+        p = subprocess.Popen(cmd, env=self.env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
+                             cwd=self.tmp)
+        self.procs.append(p)
         return p
 
-    all_pids: list[int] = []
+    def close(self) -> list[int]:
+        """End every process started; the pids still alive afterwards (none expected)."""
+        pids = [p.pid for p in self.procs]
+        for p in reversed(self.procs):
+            kill_tree(p)
+        for f in self.logs:
+            f.close()
+        return [p for p in pids if alive(p)]
+
+
+@pytest.mark.slow
+def test_superlink_and_three_supernodes_on_loopback(tmp_path):
+    out = tmp_path / "run"
+    cfg_path = _tiny_yaml(tmp_path / "tiny.yaml")
+    net = Loopback(tmp_path)
+    env = net.env
     try:
-        link = start("superlink", [
-            str(BIN / "flower-superlink"), "--insecure", "--host", "127.0.0.1", "--port", str(http),
-            "--database", str(tmp_path / "superlink.db"), "--disable-runtime-dependency-installation"])
-        _wait_port(http, link, 60, tmp_path / "superlink.log")
-        for i in range(3):
-            start(f"supernode{i}", [
-                str(BIN / "flower-supernode"), "--insecure", "--superlink", f"127.0.0.1:{http}",
-                "--port", str(free_port()),
-                "--node-config", f'agent-index={i} state-dir="{tmp_path / f"node{i}"}"'])
-        (tmp_path / "flwr-home" / "config.toml").write_text(
-            f'[superlink]\ndefault = "loopback"\n\n[superlink.loopback]\naddress = "127.0.0.1:{http}"\ninsecure = true\n')
         rc = f'config-path="{cfg_path}" out-dir="{out}" num-server-rounds=2'
         res = subprocess.run([str(BIN / "flwr"), "run", str(REPO), "loopback", "--stream", "--run-config", rc],
                              env=env, cwd=tmp_path, capture_output=True, text=True, timeout=400)
@@ -94,13 +122,7 @@ def test_superlink_and_three_supernodes_on_loopback(tmp_path):
             np.testing.assert_allclose(g[k], (ups[0][k] + ups[1][k] + ups[2][k]) / 3, rtol=1e-5, atol=1e-6)
         assert not all(np.array_equal(ups[0][k], ups[1][k]) for k in g), "agents trained differently"
     finally:
-        for p in procs:
-            all_pids += [p.pid]
-        for p in reversed(procs):
-            kill_tree(p)
-        for f in logs:
-            f.close()
-    left = [p for p in all_pids if alive(p)]
+        left = net.close()
     assert not left, f"processes left running: {left}"
 
 
@@ -110,38 +132,13 @@ def test_a_dead_supernode_costs_its_replies_not_the_run(tmp_path):
     every ClientApp process): the run
     completes with agents 0 and 1, every round of agent 2 after its death is a failure recorded for
     agent 2, no row of the live agents is lost, and every round has its global checkpoint."""
-    env = dict(os.environ)
-    env.update(QUIET_ENV)
-    env["FLWR_HOME"] = str(tmp_path / "flwr-home")
-    env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"
-    (tmp_path / "flwr-home").mkdir()
-    http = free_port()
     out = tmp_path / "run"
     rounds = 3
     cfg_path = _tiny_yaml(tmp_path / "tiny.yaml", num_rounds=rounds, min_available_nodes=2, min_train_nodes=2,
                           round_timeout_s=90.0)
-    procs: list[subprocess.Popen] = []
-    logs = []
-
-    def start(name: str, cmd: list[str]) -> subprocess.Popen:
-        f = (tmp_path / f"{name}.log").open("w")
-        logs.append(f)
-        p = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True, cwd=tmp_path)
-        procs.append(p)
-        return p
-
-    all_pids: list[int] = []
+    net = Loopback(tmp_path)
+    env, nodes, procs, logs = net.env, net.nodes, net.procs, net.logs
     try:
-        link = start("superlink", [
-            str(BIN / "flower-superlink"), "--insecure", "--host", "127.0.0.1", "--port", str(http),
-            "--database", str(tmp_path / "superlink.db"), "--disable-runtime-dependency-installation"])
-        _wait_port(http, link, 60, tmp_path / "superlink.log")
-        nodes = [start(f"supernode{i}", [
-            str(BIN / "flower-supernode"), "--insecure", "--superlink", f"127.0.0.1:{http}",
-            "--port", str(free_port()),
-            "--node-config", f'agent-index={i} state-dir="{tmp_path / f"node{i}"}"']) for i in range(3)]
-        (tmp_path / "flwr-home" / "config.toml").write_text(
-            f'[superlink]\ndefault = "loopback"\n\n[superlink.loopback]\naddress = "127.0.0.1:{http}"\ninsecure = true\n')
         flwr = [str(BIN / "flwr")]
         deadline = time.monotonic() + 60  # with min 2 nodes, round 1 must not start before all three are up
         while time.monotonic() < deadline:
@@ -184,11 +181,5 @@ def test_a_dead_supernode_costs_its_replies_not_the_run(tmp_path):
         for k in g:  # the last round averages the two live agents
             np.testing.assert_allclose(g[k], (ups[0][k] + ups[1][k]) / 2, rtol=1e-5, atol=1e-6)
     finally:
-        for p in procs:
-            all_pids += [p.pid]
-        for p in reversed(procs):
-            kill_tree(p)
-        for f in logs:
-            f.close()
-    left = [p for p in all_pids if alive(p)]
+        left = net.close()
     assert not left, f"processes left running: {left}"
