@@ -269,7 +269,7 @@ def train(
         if runtime == "simulation":
             _preload()
         try:
-            with interrupt.signals_interrupt(), _ray_keeps_our_sigterm(), TrainingProgress(out, start, cfg.federation.num_rounds, progress,
+            with interrupt.signals_interrupt(on_signal=_quiet_flower), _ray_keeps_our_sigterm(), TrainingProgress(out, start, cfg.federation.num_rounds, progress,
                                                                  console):
                 if runtime == "simulation":
                     _run_simulation(settings, n_nodes, cfg, tmp, client_app)

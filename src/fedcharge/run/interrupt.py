@@ -13,7 +13,7 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import FrameType
 
@@ -83,9 +83,11 @@ def cancel_abort_timer() -> None:
 
 
 @contextmanager
-def signals_interrupt() -> Iterator[None]:
+def signals_interrupt(on_signal: Callable[[], None] | None = None) -> Iterator[None]:
     """While inside: SIGINT and SIGTERM raise :class:`RunInterrupted` in the main thread (once; a
-    second signal during the clean-up is ignored). Outside the main thread: does nothing."""
+    second signal during the clean-up is ignored). ``on_signal`` runs first, inside the handler:
+    before any ``finally`` on the way out (e.g. a runtime's clean-up, whose worker threads would
+    report the ended actors as errors). Outside the main thread: does nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -97,6 +99,8 @@ def signals_interrupt() -> Iterator[None]:
         fired.append(signum)
         if signum == signal.SIGTERM:
             cancel_abort_timer()
+        if on_signal is not None:
+            on_signal()
         raise RunInterrupted(signal.Signals(signum).name, descendants(os.getpid()))
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
