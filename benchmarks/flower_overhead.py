@@ -64,6 +64,8 @@ def run_once(rounds: int, runtime: str, state_store: str, config: str | None, la
     logging.getLogger("flwr").setLevel(logging.WARNING)
     cfg = load_config(config)
     cfg.federation.num_rounds = rounds
+    # the clients' timings are opt-in round metrics (they grow with the session length)
+    cfg.federation.share_metrics = sorted(set(cfg.federation.share_metrics) | {"train-time", "state-time"})
     with tempfile.TemporaryDirectory(prefix="fcbench-") as d:
         out = Path(d) / "run"
         t0 = time.perf_counter()
