@@ -140,16 +140,33 @@ def _worker_sb3(threads: int, updates: int, repeats: int, warmup: int, fill: int
         shutil.rmtree(logdir, ignore_errors=True)
 
 
-def _run_worker(kind: str, threads: int, args: argparse.Namespace) -> list[float]:
-    cmd = [
+def _worker_cmd(kind: str, threads: int, args: argparse.Namespace) -> list[str]:
+    return [
         sys.executable, os.path.abspath(__file__), "--_worker", kind, "--threads", str(threads),
         "--updates", str(args.updates), "--repeats", str(args.repeats), "--warmup", str(args.warmup),
         "--fill", str(args.fill),
     ]
-    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+
+
+def _run_worker(kind: str, threads: int, args: argparse.Namespace) -> list[float]:
+    res = subprocess.run(_worker_cmd(kind, threads, args), capture_output=True, text=True, check=False)
     if res.returncode != 0:
         raise RuntimeError(f"worker {kind} failed:\n{res.stderr[-3000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _run_parallel(kind: str, procs: int, args: argparse.Namespace) -> float:
+    """``procs`` single-thread workers of ``kind`` at once (one agent each, as the federation runs
+    its agents): the sum of their median agent-updates/s."""
+    running = [subprocess.Popen(_worker_cmd(kind, 1, args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+               for _ in range(procs)]
+    total = 0.0
+    for p in running:
+        out, err = p.communicate()
+        if p.returncode != 0:
+            raise RuntimeError(f"worker {kind} failed:\n{err[-3000:]}")
+        total += statistics.median(json.loads(out.strip().splitlines()[-1]))
+    return total
 
 
 def bench_learner(args: argparse.Namespace) -> dict[str, Any]:
@@ -167,6 +184,17 @@ def bench_learner(args: argparse.Namespace) -> dict[str, Any]:
         print(f"  threads={threads}  ratio fedcharge / SB3 = {row['fedcharge'] / row['sb3']:.2f}x   "
               f"(vs SB3 with flush-denormal: {row['fedcharge'] / row['sb3-ftz']:.2f}x)")
         results[f"threads={threads}"] = row
+    if args.parallel > 1:
+        row = {kind: _run_parallel(kind, args.parallel, args) for kind in ("fedcharge", "sb3", "sb3-ftz")}
+        for kind, rate in row.items():
+            print(f"  {args.parallel} agents at once, 1 thread each  {kind:<10} {rate:8.1f} agent-updates/s in all")
+        print(f"  {args.parallel} agents at once  ratio fedcharge / SB3 = {row['fedcharge'] / row['sb3']:.2f}x   "
+              f"(vs SB3 with flush-denormal: {row['fedcharge'] / row['sb3-ftz']:.2f}x)")
+        results[f"parallel={args.parallel}"] = row
+    best = max(results.values(), key=lambda r: r["fedcharge"] / r["sb3"])
+    r1 = results.get("threads=1", best)
+    print(f"  target: fedcharge >= 4x SB3 and >= 3x SB3 with flush-denormal (1 thread: "
+          f"{r1['fedcharge'] / r1['sb3']:.2f}x / {r1['fedcharge'] / r1['sb3-ftz']:.2f}x)")
     return results
 
 
@@ -193,6 +221,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--warmup", type=int, default=1500,
                    help="updates before timing (long enough for denormals to appear in Adam's moments)")
     p.add_argument("--fill", type=int, default=10_000, help="random transitions in the replay buffer")
+    p.add_argument("--parallel", type=int, default=os.cpu_count() or 1,
+                   help="also run this many single-thread agents at once, each library alike (1: skip)")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.add_argument("--_worker", choices=["fedcharge", "sb3", "sb3-ftz"], help=argparse.SUPPRESS)
     args = p.parse_args(argv)

@@ -265,3 +265,16 @@ def test_min_nodes_and_round_timeout():
         with pytest.raises(ConfigError) as exc:
             config_from_dict({"federation": data})
         assert fragment in str(exc.value), str(exc.value)
+
+
+def test_the_default_setup_is_the_paper_model_with_a_faster_learning_setup():
+    """load_config() (fedcharge train without --config) reads the packaged default set-up: the
+    paper's battery, users and reward, the quality set-up's learner and state, a smaller budget."""
+    d, paper, q = load_config(), Config(), load_config(REPO / "configs" / "quality.yaml")
+    assert (d.battery, d.users, d.reward) == (paper.battery, paper.users, paper.reward)
+    assert d.observation == q.observation and d.prices == q.prices
+    assert d.sac.critic == "post_decision" and (d.sac.batch_size, d.sac.updates_per_step) == (256, 0.5)
+    assert d.sac.actor_hidden == paper.sac.actor_hidden and d.sac.critic_hidden == paper.sac.critic_hidden
+    assert d.federation.num_rounds * d.federation.episodes_per_round < (
+        q.federation.num_rounds * q.federation.episodes_per_round)
+    assert d.evaluation.sessions_per_type == 200

@@ -7,6 +7,7 @@ and an expensive evening.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 
@@ -493,3 +494,40 @@ def test_policy_charges_more_in_cheap_night_than_expensive_evening(critic):
     cheap, dear = applied[price < 50].mean(), applied[price > 50].mean()
     assert cheap > dear + 0.05, (applied.round(3), price)
     assert math.isfinite(cheap)
+
+
+# ----------------------------------------------------------------------------- optimiser step
+def test_adam_step_equals_torch_adam_step_bit_for_bit_and_after_a_reload():
+    """AdamStep (one fused-kernel call) gives exactly torch.optim.Adam's step, also once the
+    optimiser's state was replaced by load_state_dict, and follows a changed learning rate."""
+    from fedcharge.learner.optim import AdamStep, adam
+
+    torch.manual_seed(0)
+    net_a = torch.nn.Sequential(torch.nn.Linear(5, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1))
+    net_b = copy.deepcopy(net_a)
+    opt_a, opt_b = adam(list(net_a.parameters()), 1e-2), adam(list(net_b.parameters()), 1e-2)
+    fast = AdamStep(opt_b)
+    x = torch.randn(64, 5)
+
+    def train(net, step, n):
+        for _ in range(n):
+            for p in net.parameters():
+                p.grad = None
+            net(x).square().mean().backward()
+            step()
+
+    train(net_a, opt_a.step, 20)
+    train(net_b, fast, 20)
+    for p, q in zip(net_a.parameters(), net_b.parameters()):
+        assert torch.equal(p, q)
+    assert fast._bound is not None  # the fast path ran (not opt.step every time)
+    saved = copy.deepcopy(opt_a.state_dict())
+    opt_b.load_state_dict(saved)
+    fast.rebind()
+    for g in (opt_a.param_groups[0], opt_b.param_groups[0]):
+        g["lr"] = 3e-3
+    train(net_a, opt_a.step, 10)
+    train(net_b, fast, 10)
+    for p, q in zip(net_a.parameters(), net_b.parameters()):
+        assert torch.equal(p, q)
+    assert int(opt_b.state[next(iter(net_b.parameters()))]["step"]) == 30

@@ -67,7 +67,7 @@ app.add_typer(plot_app, name="plot")
 
 console = Console()
 
-ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default: built-in paper defaults)")
+ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default: fedcharge's default set-up, fedcharge/data/default.yaml)")
 
 
 @app.callback()
@@ -234,7 +234,7 @@ ControllersOpt = typer.Option(
 
 
 def _run_config(run_dir: Path, config: Optional[Path]):
-    """--config if given, else RUN_DIR/config.yaml, else the built-in defaults; RUN_DIR must exist
+    """--config if given, else RUN_DIR/config.yaml, else the default set-up; RUN_DIR must exist
     (a mistyped name is refused, not created)."""
     if not run_dir.is_dir():
         _fail(f"no run directory {run_dir}" + (" (a file)" if run_dir.exists() else "")
@@ -247,7 +247,7 @@ def _run_config(run_dir: Path, config: Optional[Path]):
     if RunDir(run_dir).holds_run():  # its policy and sessions belong to its own config, not the defaults
         _fail(f"{run_dir} holds a training run but no config.yaml ({run_cfg} is missing): give --config, "
               "the config the run was trained with")
-    console.print(f"[dim]{run_cfg} not found: using the built-in defaults (give --config to choose)[/]")
+    console.print(f"[dim]{run_cfg} not found: using the default set-up (give --config to choose)[/]")
     return _load(None)
 
 

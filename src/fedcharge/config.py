@@ -572,38 +572,41 @@ def config_from_dict(data: dict[str, Any] | None, source: str = "<dict>") -> Con
         raise ConfigError(_format_errors(err, source)) from None
 
 
+#: fedcharge's default set-up (what ``load_config()`` and ``fedcharge train`` without --config run):
+#: the paper's model with the learning set-up that fits a few minutes on 2 cores. ``Config()``
+#: itself is the paper's set-up (configs/paper.yaml).
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "data" / "default.yaml"
+
+
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
-    """Load a YAML config (``None``: all defaults), apply nested ``overrides``, validate.
+    """Load a YAML config (``None``: :data:`DEFAULT_CONFIG`, fedcharge's default set-up), apply
+    nested ``overrides``, validate.
 
     Relative paths inside the file (``prices.path``, ``prices.model_params``) are
     resolved against the YAML file's folder.
     """
-    data: dict[str, Any] = {}
-    source = "<defaults>"
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"config file not found: {p}")
-        source = str(p)
-        try:
-            loaded = yaml.load(p.read_text(), Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{p}: not valid YAML: {exc}") from None
-        if loaded is None:
-            raise ConfigError(f"{p}: the file is empty (no configuration in it); leave out --config for the "
-                              "built-in defaults")
-        if not isinstance(loaded, dict):
-            raise ConfigError(f"{p}: top level must be a mapping, got {type(loaded).__name__}")
-        data = loaded
-        prices = data.get("prices")
-        if isinstance(prices, dict):
-            for key in ("path", "model_params"):
-                v = prices.get(key)
-                if isinstance(v, str) and v and not Path(v).is_absolute():
-                    prices[key] = str((p.parent / v).resolve())
+    p = Path(path) if path is not None else DEFAULT_CONFIG
+    if not p.is_file():
+        raise ConfigError(f"config file not found: {p}")
+    try:
+        loaded = yaml.load(p.read_text(), Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{p}: not valid YAML: {exc}") from None
+    if loaded is None:
+        raise ConfigError(f"{p}: the file is empty (no configuration in it); leave out --config for "
+                          "fedcharge's default set-up")
+    if not isinstance(loaded, dict):
+        raise ConfigError(f"{p}: top level must be a mapping, got {type(loaded).__name__}")
+    data: dict[str, Any] = loaded
+    prices = data.get("prices")
+    if isinstance(prices, dict):
+        for key in ("path", "model_params"):
+            v = prices.get(key)
+            if isinstance(v, str) and v and not Path(v).is_absolute():
+                prices[key] = str((p.parent / v).resolve())
     if overrides:
         data = _deep_merge(data, overrides)
-    return config_from_dict(data, source)
+    return config_from_dict(data, str(p))
 
 
 def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

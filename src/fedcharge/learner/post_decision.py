@@ -81,10 +81,11 @@ class PostDecisionModel:
                    price_std_usd_per_mwh=float(d["price_std_usd_per_mwh"]))
 
     def prepare(self, obs: Tensor) -> "Prepared":
-        """The action-independent part of a batch's step, obs (B, D) raw -> :class:`Prepared`
-        (every field (B, 1)); computed once per batch, reused for every action (:meth:`step`)."""
+        """The action-independent part of a batch's step, obs (..., B, D) raw -> :class:`Prepared`
+        (every field (..., B, 1)); computed once per batch (or once for a stack of batches), reused
+        for every action (:meth:`step`)."""
         lay, mdp = self.layout, self.mdp
-        col = lambda i: obs[:, i : i + 1]  # noqa: E731 - a column, kept 2-D
+        col = lambda i: obs[..., i : i + 1]  # noqa: E731 - a column, its axis kept
         soc = col(lay.soc)
         price_usd_per_mwh = col(lay.price_now) * self.price_std_usd_per_mwh + self.price_mean_usd_per_mwh
         last = ((col(lay.hours_left) * lay.time_scale_h - 1.0).abs() < 1e-3).to(obs.dtype)

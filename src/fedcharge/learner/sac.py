@@ -49,7 +49,8 @@ from torch import Tensor
 from fedcharge.config import SACConfig
 from fedcharge.learner.buffer import ReplayBuffer
 from fedcharge.learner.networks import Actor, TwinQNetwork
-from fedcharge.learner.post_decision import PostDecisionModel
+from fedcharge.learner.optim import AdamStep, adam
+from fedcharge.learner.post_decision import PostDecisionModel, Prepared
 
 ACTION_DIM = 1
 _STATE_VERSION = 1
@@ -65,14 +66,6 @@ def set_num_threads(n: int | None) -> int:
     if n is not None:
         torch.set_num_threads(int(n))
     return prev
-
-
-def _adam(params: list[Tensor], lr: float) -> torch.optim.Adam:
-    """Adam with the fused (single-kernel) implementation where available, else foreach."""
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, TypeError, ValueError):  # pragma: no cover - old torch / unsupported device
-        return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
 def _derive_seeds(seed: int, n: int) -> list[int]:
@@ -154,9 +147,12 @@ class SACAgent:
         self._actor_params: list[Tensor] = list(self.actor.parameters())
         self._critic_params: list[Tensor] = list(self.critic.parameters())
         self._target_params: list[Tensor] = list(self.critic_target.parameters())
-        self.actor_opt = _adam(self._actor_params, cfg.lr_actor)
-        self.critic_opt = _adam(self._critic_params, cfg.lr_critic)
-        self.alpha_opt = _adam([self.log_alpha], cfg.lr_alpha)
+        self.actor_opt = adam(self._actor_params, cfg.lr_actor)
+        self.critic_opt = adam(self._critic_params, cfg.lr_critic)
+        self.alpha_opt = adam([self.log_alpha], cfg.lr_alpha)
+        # their step(), as one fused-kernel call each (fedcharge.learner.optim)
+        self._actor_step, self._critic_step, self._alpha_step = (
+            AdamStep(self.actor_opt), AdamStep(self.critic_opt), AdamStep(self.alpha_opt))
 
         self.generator = torch.Generator(device=self.device).manual_seed(noise_seed)
         self.buffer = ReplayBuffer(self.obs_dim, int(cfg.buffer_size), seed=buffer_seed)
@@ -240,7 +236,8 @@ class SACAgent:
         model = self.post_decision
         if model is None:
             return net(obs_in, action)
-        assert obs is not None, "the post-decision critic reads the raw observation"
+        if prepared is None:
+            assert obs is not None, "the post-decision critic reads the raw observation"
         prep = prepared if prepared is not None else model.prepare(obs)
         reward, soc_next = model.step(prep, action)
         post_in = obs_in.clone()  # the post-decision state: SoC_t replaced by SoC_{t+1}
@@ -296,9 +293,15 @@ class SACAgent:
                 rew = rew * self.reward_scale
             # noise[i, 0]: for a' ~ pi(.|s') in the target; noise[i, 1]: for a~ ~ pi(.|s) in the actor loss
             noise = torch.randn(m, 2, self.batch_size, ACTION_DIM, generator=self.generator, device=self.device)
+            # post-decision critic: the action-independent part of every batch's step, in one go
+            model = self.post_decision
+            prep_now = model.prepare(obs) if model is not None else None
+            prep_next = model.prepare(nobs) if model is not None else None
             for i in range(m):
                 stats[start + i] = self._update_step(
-                    obs_in[i], act[i], rew[i], nobs_in[i], term[i], noise[i, 0], noise[i, 1], obs[i], nobs[i]
+                    obs_in[i], act[i], rew[i], nobs_in[i], term[i], noise[i, 0], noise[i, 1],
+                    Prepared._make(t[i] for t in prep_now) if prep_now is not None else None,
+                    Prepared._make(t[i] for t in prep_next) if prep_next is not None else None,
                 )
         self.num_updates += n
         critic_loss, actor_loss, alpha, entropy = stats.mean(dim=0).tolist()
@@ -313,14 +316,15 @@ class SACAgent:
         terminated: Tensor,
         noise_next: Tensor,
         noise_now: Tensor,
-        obs_raw: Tensor | None = None,
-        next_obs_raw: Tensor | None = None,
+        prepared: Prepared | None = None,
+        next_prepared: Prepared | None = None,
     ) -> Tensor:
         """One SAC gradient step on a batch.
 
-        Shapes: ``obs``/``next_obs`` (B, D), transformed by :meth:`_obs_in` (``obs_raw`` /
-        ``next_obs_raw``: before it, needed by the post-decision critic); ``action``, ``reward``,
-        ``terminated``, ``noise_next``, ``noise_now`` (B, 1). Returns the detached stats
+        Shapes: ``obs``/``next_obs`` (B, D), transformed by :meth:`_obs_in`; ``action``, ``reward``,
+        ``terminated``, ``noise_next``, ``noise_now`` (B, 1); the post-decision critic's
+        action-independent parts of the step from ``obs`` and ``next_obs`` (raw), ``prepared`` /
+        ``next_prepared`` (fields (B, 1)). Returns the detached stats
         ``[critic_loss, actor_loss, alpha, entropy]`` as a (4,) tensor.
         """
         alpha = self.log_alpha.detach().exp()  # ()
@@ -328,35 +332,31 @@ class SACAgent:
         # (1) critic target, no gradient
         with torch.no_grad():
             next_action, next_log_prob = self.actor(next_obs, noise_next)  # (B, 1), (B, 1)
-            q_next = self.q_values(self.critic_target, next_obs, next_obs_raw, next_action).amin(dim=0)  # min_k Qbar_k
+            q_next = self.q_values(self.critic_target, next_obs, None, next_action, next_prepared).amin(dim=0)  # min_k Qbar_k
             y = reward + self.gamma * (1.0 - terminated) * (q_next - alpha * next_log_prob)  # (B, 1)
 
         # (2) critic loss: MSE(Q1, y) + MSE(Q2, y)  (Huber instead of MSE with critic_loss=huber)
-        prepared = None
-        if self.post_decision is not None:
-            assert obs_raw is not None, "the post-decision critic reads the raw observation"
-            prepared = self.post_decision.prepare(obs_raw)
-        q = self.q_values(self.critic, obs, obs_raw, action, prepared)  # (2, B, 1)
+        q = self.q_values(self.critic, obs, None, action, prepared)  # (2, B, 1)
         critic_loss = self._regression_loss(q, y).mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
-        self.critic_opt.step()
+        self._critic_step()
 
         # (3) actor loss, gradient into the actor's parameters only
         new_action, log_prob = self.actor(obs, noise_now)  # (B, 1), (B, 1)
-        q_pi = self.q_values(self.critic, obs, obs_raw, new_action, prepared).amin(dim=0)  # (B, 1), critics just updated
+        q_pi = self.q_values(self.critic, obs, None, new_action, prepared).amin(dim=0)  # (B, 1), critics just updated
         actor_loss = (alpha * log_prob - q_pi).mean()
         grads = torch.autograd.grad(actor_loss, self._actor_params)
         for p, g in zip(self._actor_params, grads):
             p.grad = g
-        self.actor_opt.step()
+        self._actor_step()
 
         # (4) temperature
         log_prob = log_prob.detach()
         alpha_loss = -(self.log_alpha * (log_prob + self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
-        self.alpha_opt.step()
+        self._alpha_step()
 
         # (5) Polyak averaging of the target critics
         with torch.no_grad():
@@ -464,6 +464,8 @@ class SACAgent:
         self.actor_opt.load_state_dict(d["actor_opt"])
         self.critic_opt.load_state_dict(d["critic_opt"])
         self.alpha_opt.load_state_dict(d["alpha_opt"])
+        for step in (self._actor_step, self._critic_step, self._alpha_step):
+            step.rebind()
         self.generator.set_state(torch.as_tensor(d["generator"]))
         self.buffer.load_state_dict(d["buffer"])
         self.num_updates = int(d.get("num_updates", 0))
