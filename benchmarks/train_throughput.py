@@ -191,10 +191,9 @@ def bench_learner(args: argparse.Namespace) -> dict[str, Any]:
         print(f"  {args.parallel} agents at once  ratio fedcharge / SB3 = {row['fedcharge'] / row['sb3']:.2f}x   "
               f"(vs SB3 with flush-denormal: {row['fedcharge'] / row['sb3-ftz']:.2f}x)")
         results[f"parallel={args.parallel}"] = row
-    best = max(results.values(), key=lambda r: r["fedcharge"] / r["sb3"])
-    r1 = results.get("threads=1", best)
-    print(f"  target: fedcharge >= 4x SB3 and >= 3x SB3 with flush-denormal (1 thread: "
-          f"{r1['fedcharge'] / r1['sb3']:.2f}x / {r1['fedcharge'] / r1['sb3-ftz']:.2f}x)")
+    for name, r in results.items():
+        print(f"  target 1 (fedcharge >= 4x SB3, >= 3x SB3 with flush-denormal), {name}: "
+              f"{r['fedcharge'] / r['sb3']:.2f}x / {r['fedcharge'] / r['sb3-ftz']:.2f}x")
     return results
 
 

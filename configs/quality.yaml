@@ -1,12 +1,11 @@
-# The tuned set-up of fedcharge: the paper's model with a larger training budget, tuned SAC settings,
-# a different state and synthetic training days. Measurements behind every setting: docs/results.md.
+# The quality benchmark's set-up: fedcharge's default set-up (src/fedcharge/data/default.yaml),
+# scored on 1000 evaluation sessions per user type instead of 200. Measurements: docs/results.md.
 #   battery, users, reward: the paper's, unchanged (docs/model.md §2–§4).
 #   prices: the paper's data and split; training sessions on 1,000 days of the training-hours price model.
 #   observation: psi_t, a 12-hour price-model forecast and the hour of day instead of the 24-hour price window.
 #   sac: the paper's networks; critic learning rate, tau, learning starts, target entropy, Huber loss,
-#        post-decision critic and symlog observations tuned.
-#   federation: 120 rounds x 40 episodes per agent instead of 250 x 1.
-#   evaluation: 1000 evaluation sessions per user type instead of 200.
+#        post-decision critic, symlog observations, batch size and gradient steps per env step tuned.
+#   federation: 80 rounds x 40 episodes per agent instead of 250 x 1.
 # Run: python benchmarks/quality.py --config configs/quality.yaml
 battery:
   capacity_kwh: 60.0          # reporting only (kWh, kW, $)
@@ -75,14 +74,14 @@ sac:
   lr_actor: 1.0e-3
   lr_critic: 1.0e-3           # paper 1e-2
   lr_alpha: 1.0e-2
-  batch_size: 128
+  batch_size: 256             # paper 128: transitions per gradient step ...
   buffer_size: 100000
   gamma: 0.99
   tau: 0.01                   # paper 0.005: Polyak factor of the target critics
   learning_starts: 2000       # default 128: transitions in the buffer before the first update
   target_entropy: -3.0        # paper -dim(A) = -1 (normalised-action scale): a more deterministic
                               # behaviour policy
-  updates_per_step: 1.0       # as the paper: gradient steps per environment step collected
+  updates_per_step: 0.5       # paper 1: ... and gradient steps per environment step collected
   critic_loss: huber          # paper MSE. Quadratic within huber_delta of the target, linear beyond
   huber_delta: 5.0            # (reward units): a price spike moves the critics less than a squared loss
   critic: post_decision       # paper q. Q_k(s, a) = r(s, a) + W_k(post-decision state): the step's
@@ -94,8 +93,8 @@ sac:
 federation:
   mode: federated             # federated | local | centralized
   agents: [standard, early, overtime]
-  num_rounds: 120             # paper 250: Flower rounds ...
-  episodes_per_round: 40      # paper 1: ... of 40 sessions per agent each (4800 per agent in all)
+  num_rounds: 80              # paper 250: Flower rounds ...
+  episodes_per_round: 40      # paper 1: ... of 40 sessions per agent each (3200 per agent in all)
   weighting: equal            # equal (paper) | samples
   eval_every: 10
 

@@ -270,11 +270,19 @@ def test_min_nodes_and_round_timeout():
 def test_the_default_setup_is_the_paper_model_with_a_faster_learning_setup():
     """load_config() (fedcharge train without --config) reads the packaged default set-up: the
     paper's battery, users and reward, the quality set-up's learner and state, a smaller budget."""
-    d, paper, q = load_config(), Config(), load_config(REPO / "configs" / "quality.yaml")
+    d, paper = load_config(), Config()
     assert (d.battery, d.users, d.reward) == (paper.battery, paper.users, paper.reward)
-    assert d.observation == q.observation and d.prices == q.prices
+    assert d.observation.price_forecast_h == 12 and d.prices.train_synthetic_days == 1000
     assert d.sac.critic == "post_decision" and (d.sac.batch_size, d.sac.updates_per_step) == (256, 0.5)
     assert d.sac.actor_hidden == paper.sac.actor_hidden and d.sac.critic_hidden == paper.sac.critic_hidden
-    assert d.federation.num_rounds * d.federation.episodes_per_round < (
-        q.federation.num_rounds * q.federation.episodes_per_round)
+    assert d.federation.num_rounds * d.federation.episodes_per_round > (
+        10 * paper.federation.num_rounds * paper.federation.episodes_per_round)  # more sessions per agent ...
+    assert d.federation.num_rounds < paper.federation.num_rounds  # ... in fewer Flower rounds
     assert d.evaluation.sessions_per_type == 200
+
+
+def test_quality_yaml_is_the_default_setup_scored_on_1000_sessions():
+    d, q = load_config().model_dump(), load_config(REPO / "configs" / "quality.yaml").model_dump()
+    assert q["evaluation"]["sessions_per_type"] == 1000
+    q["evaluation"]["sessions_per_type"] = d["evaluation"]["sessions_per_type"]
+    assert q == d

@@ -19,7 +19,9 @@ convention; see :mod:`fedcharge.learner.networks`), so the entropy and ``target_
 
 Speed (the update is dominated by per-op dispatch overhead at batch 128 / width 128, not by
 FLOPs): the twin critics are one :class:`~fedcharge.learner.networks.TwinQNetwork` (one
-``baddbmm`` per layer for both), the Adams are ``fused`` (one kernel for all parameters), the
+``baddbmm`` per layer for both), each Adam step is one fused-kernel call
+(:class:`~fedcharge.learner.optim.AdamStep`), the post-decision critic's action-independent part
+is computed for all batches of a chunk at once, the
 actor's loss back-propagates into the actor's parameters only (``torch.autograd.grad``), all
 batch indices and all Gaussian noise of up to 256 updates are drawn in one op each,
 and the Polyak update is one ``torch._foreach_lerp_``. Nothing is converted to Python numbers
