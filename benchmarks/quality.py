@@ -9,9 +9,14 @@ evaluate both on the fixed evaluation sessions, print the share of optimal savin
     python benchmarks/quality.py --skip-train --out DIR   # re-evaluate existing runs
     python benchmarks/quality.py --skip-train --out DIR --config configs/quality.yaml --train-days 200
                                                 # + the policy on training-day sessions (memorisation check)
+    python benchmarks/quality.py --main-job         # the README's main job, timed, its policy against MPC
 
 Targets: share >= 0.80 for every user type (goal 0.90), and federated >= local-only on
-the user-type average. Training uses ``fedcharge.federation.runtime.train`` (what
+the user-type average; the quality set-up's federated training within 4 minutes on 2 cores.
+``--main-job`` runs the README's first command after the install (``fedcharge train``, ``evaluate``,
+``report`` on the embedded default, through the CLI as a user runs it) and prints its wall time
+(target: 6 minutes on 2 cores) and its policy's share against the MPC's on every user type
+(target: >= 0.9 x). Training uses ``fedcharge.federation.runtime.train`` (what
 ``fedcharge train`` runs); evaluation uses ``fedcharge.evaluation.evaluate_run``. Both runs
 get the same evaluation sessions (same config seed; each run directory saves its copy).
 Results: OUT/quality.json and the rich tables on stdout.
@@ -31,6 +36,9 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 CAISO = REPO.parent / "shared" / "data" / "CAISO_LoadSettlementPriceReport_2017_Jan01-Jun19.xlsx"
 TARGET, GOAL = 0.80, 0.90
+TRAIN_TARGET_S = 240.0  # the quality set-up's federated training, 2 cores
+MAIN_JOB_TARGET_S = 360.0  # README command 1 after the install, 2 cores
+MPC_RATIO_TARGET = 0.9  # the main job's policy share / the MPC's, every user type
 
 
 def _set(overrides: dict, dotted: str) -> None:
@@ -55,8 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", default="federated,local", help="comma-separated: federated,local,centralized")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override, e.g. sac.updates_per_step=4 (repeatable)")
-    ap.add_argument("--controllers", default="uncontrolled,threshold,optimal,policy",
-                    help="controllers to evaluate (mpc adds ~30 s per run)")
+    ap.add_argument("--controllers", default="uncontrolled,threshold,mpc,optimal,policy",
+                    help="controllers to evaluate (mpc: ~20 s per 200 sessions per type)")
+    ap.add_argument("--main-job", action="store_true",
+                    help="run the README's main job instead (embedded default, no CAISO file needed)")
     ap.add_argument("--skip-train", action="store_true", help="evaluate the runs already in --out")
     ap.add_argument("--train-days", type=int, default=0, metavar="N",
                     help="also score the policy on N fresh sessions per user type drawn on *training* days "
@@ -72,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
 
     logging.getLogger("flwr").setLevel(logging.WARNING)
     console = Console()
+    if args.main_job:
+        return _main_job(args.out / "main", console)
     if not args.caiso.is_file():
         console.print(f"[red]CAISO file not found: {args.caiso}[/]")
         return 2
@@ -151,6 +163,13 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
         print_table(res, console, title=f"{mode}: evaluation on CAISO 2017 evaluation days")
         types = [t.name for t in cfg.users.types]
         shares = {ut: res.share("policy", ut) for ut in types}
+        if t_train is not None:
+            console.print(f"{mode}: training {t_train:.0f} s end to end ({cfg.federation.num_rounds} rounds; "
+                          f"target for the quality set-up: <= {TRAIN_TARGET_S:.0f} s on 2 cores)")
+        if "mpc" in controllers:
+            console.print(f"{mode}: policy / MPC share: " + ", ".join(
+                f"{ut} {shares[ut]:.3f} / {res.share('mpc', ut):.3f} = {shares[ut] / res.share('mpc', ut):.2f}"
+                for ut in types))
         intervals = {ut: res.share_interval("policy", ut) for ut in types}
         results[mode] = {
             "run_dir": str(run_dir),
@@ -162,6 +181,7 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
             "share_policy_mean_over_types": res.mean_share_over_types("policy"),
             "share_policy_pooled": res.share("policy", "all"),
             "share_threshold": {ut: res.share("threshold", ut) for ut in types} if "threshold" in controllers else None,
+            "share_mpc": {ut: res.share("mpc", ut) for ut in types} if "mpc" in controllers else None,
             "overrides": over,
         }
         if args.train_days:
@@ -206,6 +226,44 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
     (out_dir / "quality.json").write_text(json.dumps(out, indent=2, default=str))
     console.print(f"wrote {out_dir / 'quality.json'}")
     return out
+
+
+def _main_job(out: Path, console) -> int:
+    """README command 1 after the install, as a user runs it (the CLI, embedded default), timed;
+    then its policy's share against the MPC's per user type from DIR/evaluation.json."""
+    import shutil
+    import subprocess
+
+    if out.exists():
+        shutil.rmtree(out)
+    steps = [["train", "--out", str(out)], ["evaluate", str(out)], ["report", str(out)]]
+    walls = {}
+    t_all = time.perf_counter()
+    for step in steps:
+        t0 = time.perf_counter()
+        exe = Path(sys.executable).parent / "fedcharge"  # the console script the install made
+        cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "fedcharge.cli"]
+        res = subprocess.run([*cmd, *step], cwd=REPO, check=False)
+        walls[step[0]] = time.perf_counter() - t0
+        if res.returncode != 0:
+            console.print(f"[red]fedcharge {' '.join(step)} failed (exit {res.returncode})[/]")
+            return 1
+    total = time.perf_counter() - t_all
+    ev = json.loads((out / "evaluation.json").read_text())
+    share = {(r["controller"], r["user_type"]): r["share_of_optimal_savings"] for r in ev["summary"]}
+    types = [ut for (c, ut) in share if c == "policy" and ut != "all"]
+    console.print(f"main job: {total:.0f} s in all (" + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items())
+                  + f"); target <= {MAIN_JOB_TARGET_S:.0f} s on 2 cores: "
+                  + ("[green]met[/]" if total <= MAIN_JOB_TARGET_S else "[red]not met[/]"))
+    ratios = {ut: share[("policy", ut)] / share[("mpc", ut)] for ut in types}
+    for ut in types:
+        console.print(f"  {ut:<9} policy {share[('policy', ut)]:.3f}  MPC {share[('mpc', ut)]:.3f}  "
+                      f"ratio {ratios[ut]:.3f}")
+    ok = all(r >= MPC_RATIO_TARGET for r in ratios.values())
+    console.print(f"policy >= {MPC_RATIO_TARGET} x MPC on every user type: " + ("[green]yes[/]" if ok else "[red]no[/]"))
+    (out / "main_job.json").write_text(json.dumps({"wall_s": total, "steps_s": walls, "policy_over_mpc": ratios},
+                                                  indent=2))
+    return 0
 
 
 if __name__ == "__main__":
