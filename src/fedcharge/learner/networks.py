@@ -81,7 +81,7 @@ class Actor(nn.Module):
         layers: list[nn.Module] = []
         d = obs_dim
         for h in hidden:
-            layers += [nn.Linear(d, h), nn.ReLU()]
+            layers += [nn.Linear(d, h), nn.ReLU(inplace=True)]  # in place: saves an allocation per layer
             d = h
         self.trunk = nn.Sequential(*layers)
         self.mu = nn.Linear(d, action_dim)
@@ -168,7 +168,7 @@ class TwinQNetwork(nn.Module):
         for li, (w, b) in enumerate(self._layers):
             h = torch.baddbmm(b, h, w)
             if li < last:
-                h = torch.relu(h)
+                h = torch.relu_(h)  # in place: baddbmm's backward does not need its output
         return h
 
     # ---------------------------------------------------------------- member <-> QNetwork layout
