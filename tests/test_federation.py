@@ -417,3 +417,124 @@ def test_a_round_waits_for_its_nodes_at_most_the_round_timeout():
     grid = Grid([1, 2, 3])  # a node reconnects: the round starts
     wait_for_nodes(grid, needed=3, timeout_s=5, server_round=5, poll_s=0.01)
     assert grid.counts == [3]
+
+
+# ----------------------------------------------------------------------------- Flower's polling intervals
+def test_flower_internals_are_what_the_polling_adjustment_expects():
+    """federation/latency.py shortens two polling intervals of Flower's simulation runtime; a Flower
+    whose internals changed shape fails here (and the runtime then leaves the intervals alone)."""
+    from fedcharge.federation.latency import check_flower_internals
+
+    check_flower_internals()
+
+
+def test_the_simulation_extractor_polls_every_few_ms_inside_fast_message_polling():
+    """Flower's own add_messages_to_queue, run as run_api runs it (by its module-level name): inside
+    the context it picks up a new request within milliseconds, not Flower's 0.1 s; outside it is
+    Flower's function again."""
+    import queue
+    import threading
+
+    from flwr.server.superlink.fleet.vce import vce_api
+
+    from fedcharge.federation.latency import POLL_S, fast_message_polling
+
+    orig = vce_api.add_messages_to_queue
+
+    class State:  # the one LinkState call the extractor makes
+        def __init__(self):
+            self.pending: list[str] = []
+            self.polls = 0
+
+        def get_message_ins(self, node_id, limit):
+            self.polls += 1
+            out, self.pending[:] = self.pending[:limit], self.pending[limit:]
+            return out
+
+    with fast_message_polling() as active:
+        assert active and vce_api.add_messages_to_queue is not orig
+        state, q, stop = State(), queue.Queue(), threading.Event()
+        th = threading.Thread(target=vce_api.add_messages_to_queue, args=(state, q, {7: 0}, stop))
+        th.start()
+        time.sleep(0.05)
+        t0 = time.perf_counter()
+        state.pending.append("msg")
+        assert q.get(timeout=2) == "msg"
+        latency = time.perf_counter() - t0
+        stop.set()
+        th.join(timeout=2)
+    assert not th.is_alive(), "the stop event still ends Flower's loop"
+    assert latency < 0.05 and state.polls >= 5, (latency, state.polls)
+    assert vce_api.add_messages_to_queue is orig
+    assert POLL_S <= 0.01
+
+
+def test_tune_grid_shortens_the_in_memory_grids_pull_interval_only():
+    from flwr.superlink.grid import InMemoryGrid
+
+    from fedcharge.federation.latency import POLL_S, tune_grid
+
+    class Factory:
+        def state(self):
+            return object()
+
+    grid = InMemoryGrid(state_factory=Factory())
+    assert grid.pull_interval == 0.1  # Flower's default
+    assert tune_grid(grid) and grid.pull_interval == POLL_S
+    other = type("GrpcLike", (), {"pull_interval": 3.0})()
+    assert not tune_grid(other) and other.pull_interval == 3.0
+
+
+# ----------------------------------------------------------------------------- the agent kept in memory
+def test_the_next_round_in_the_same_process_continues_the_agent_in_memory(tmp_path, monkeypatch):
+    """A process that trained agent 1 in round 2 continues that very agent in round 3 without reading
+    its state file back; the file is written all the same (--resume), and the result is the one a
+    process restoring from the file gets."""
+    from fedcharge.federation import node_store
+    from fedcharge.federation.client_app import train
+
+    cfg = tiny_cfg()
+    glob = RunResources(cfg).new_agent(0).get_weights()
+    node_store.memory.clear()
+    train(_train_message(cfg, glob, 1, tmp_path / "a"), _context(1))
+    train(_train_message(cfg, glob, 1, tmp_path / "b"), _context(1))
+    loads: list[object] = []
+    real_load = SACAgent.load.__func__
+    monkeypatch.setattr(SACAgent, "load", classmethod(lambda cls, src, config=None: (loads.append(src),
+                                                                                       real_load(cls, src, config))[1]))
+    reply_a = train(_train_message(cfg, glob, 2, tmp_path / "a"), _context(1))  # both agents are kept
+    reply_a3 = train(_train_message(cfg, glob, 3, tmp_path / "a"), _context(1))
+    assert loads == [], "rounds 2 and 3 continued the agent kept in memory"
+    train(_train_message(tiny_cfg(num_rounds=9), glob, 4, tmp_path / "a"), _context(1))
+    assert loads == [tmp_path / "a" / "agent_1_r0003.pt"], "another run config: from the file"
+    assert (tmp_path / "a" / "agent_1_r0003.pt").is_file()
+    node_store.memory.clear()  # another process: restores round 2 from its file
+    reply_b2 = train(_train_message(cfg, glob, 2, tmp_path / "b"), _context(1))
+    reply_b3 = train(_train_message(cfg, glob, 3, tmp_path / "b"), _context(1))
+    for ra, rb in ((reply_a, reply_b2), (reply_a3, reply_b3)):
+        wa, wb = (task.arrayrecord_to_weights(r.content["arrays"]) for r in (ra, rb))
+        assert all(np.array_equal(wa[k], wb[k]) for k in wa), "memory and file give the same agent"
+
+
+def test_the_agent_in_memory_is_not_used_when_its_file_changed_or_a_round_was_skipped(tmp_path, caplog):
+    """Kept only for round server_round - 1 of the same run config, and only while its state file is the
+    one it wrote: a file rewritten (here: truncated) since is read (and skipped for the intact older
+    one, as without the memory)."""
+    from fedcharge.federation import node_store
+    from fedcharge.federation.client_app import app, train
+
+    cfg = tiny_cfg()
+    glob = RunResources(cfg).new_agent(0).get_weights()
+    node_store.memory.clear()
+    train(_train_message(cfg, glob, 1, tmp_path), _context(1))
+    key = (str(tmp_path.resolve()), 1)
+    assert [k[:2] for k in node_store.memory._kept] == [key]
+    store = node_store.NodeStore(_context(1), _train_message(cfg, glob, 3, tmp_path).content["config"])
+    assert node_store.memory.take(store._key(1), 3, tmp_path / "agent_1_r0002.pt") is None  # round 2 skipped
+    assert not node_store.memory._kept, "taken or not, it leaves the memory"
+    train(_train_message(cfg, glob, 2, tmp_path), _context(1))
+    path = tmp_path / "agent_1_r0002.pt"
+    path.write_bytes(path.read_bytes()[:100])
+    reply = app(_train_message(cfg, glob, 3, tmp_path), _context(1))
+    assert not reply.has_error()
+    assert f"agent 1: state {path} is corrupt or truncated; trying an older one" in caplog.text

@@ -34,6 +34,7 @@ from flwr.serverapp.strategy import FedAvg
 
 from fedcharge import metrics as M
 from fedcharge.config import Config
+from fedcharge.federation.latency import tune_grid
 from fedcharge.federation.node_store import agent_of_reason
 from fedcharge.federation.task import FederationError, RunSettings, arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import set_num_threads
@@ -171,6 +172,7 @@ def make_server_app(settings: RunSettings, cfg: Config | None = None) -> ServerA
     @bound.main()
     def _main(grid: Grid, context: Context) -> None:
         rc = dict(context.run_config or {})
+        tune_grid(grid)  # the simulation's in-memory grid polls for replies every 5 ms (latency.py)
         with interrupt.server_thread():  # SIGINT / SIGTERM stop this thread (fedcharge.run.interrupt)
             run_server(grid, RunSettings.from_run_config(rc)) if rc else run_server(grid, settings, cfg)
 

@@ -1,0 +1,122 @@
+"""Shorter polling intervals of Flower's in-process simulation runtime (``runtime="simulation"``).
+
+Flower 1.42's simulation runtime hands messages between the ServerApp and the ClientApps by
+polling its in-memory LinkState: the ServerApp's :class:`~flwr.superlink.grid.InMemoryGrid`
+sleeps ``pull_interval`` (0.1 s) between looks for replies, and the runtime's extractor thread
+(``flwr.server.superlink.fleet.vce.vce_api.add_messages_to_queue``) waits 0.1 s between looks
+for new requests. Each round therefore waits up to 0.2 s (about 0.1 s on average) for nothing;
+with rounds of ~0.1 s of local training that is most of a round's wall time.
+
+fedcharge shortens both to :data:`POLL_S` and changes nothing else of Flower: the grid's
+``pull_interval`` is a public constructor argument, set on the grid the ServerApp receives
+(:func:`tune_grid`); the extractor is wrapped (:func:`fast_message_polling`, for the duration of
+one ``run_simulation``) so that its ``f_stop.wait(t)`` waits at most :data:`POLL_S` — the
+function itself, its loop and its stop event are Flower's. A poll costs a few microseconds per
+node (a dict look-up under a lock), so 200 polls/s cost nothing measurable.
+
+Both depend on Flower's internals; :func:`check_flower_internals` says what it expects and
+raises :class:`FlowerInternalsChanged` otherwise (tests/test_federation.py runs it). At run time
+a mismatch only logs a warning and leaves Flower's intervals as they are (slower, still correct).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import inspect
+import logging
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+POLL_S = 0.005
+"""Seconds between two polls of Flower's in-memory LinkState (Flower's default: 0.1 s)."""
+
+_EXTRACTOR = "add_messages_to_queue"
+_EXTRACTOR_PARAMS = ["state", "queue", "nodes_mapping", "f_stop"]
+
+
+class FlowerInternalsChanged(RuntimeError):
+    """Flower's simulation runtime no longer has the shape :mod:`fedcharge.federation.latency` adjusts."""
+
+
+def check_flower_internals() -> None:
+    """Raise :class:`FlowerInternalsChanged` unless Flower's simulation runtime is as this module
+    expects: ``InMemoryGrid(pull_interval=...)`` kept as the attribute ``pull_interval`` and read in
+    ``send_and_receive``; ``vce_api.add_messages_to_queue(state, queue, nodes_mapping, f_stop)``
+    that waits with ``f_stop.wait`` and is looked up by name in ``vce_api.run_api``."""
+    # flwr: only the simulation runtime needs these (keeps the CLI's start-up fast)
+    from flwr.server.superlink.fleet.vce import vce_api
+    from flwr.superlink.grid import InMemoryGrid
+
+    problems = []
+    if "pull_interval" not in inspect.signature(InMemoryGrid.__init__).parameters:
+        problems.append("InMemoryGrid.__init__ has no pull_interval parameter")
+    if "pull_interval" not in InMemoryGrid.send_and_receive.__code__.co_names:
+        problems.append("InMemoryGrid.send_and_receive no longer reads self.pull_interval")
+    fn = getattr(vce_api, _EXTRACTOR, None)
+    fn = getattr(fn, "__wrapped__", fn)
+    if not callable(fn):
+        problems.append(f"vce_api.{_EXTRACTOR} is gone")
+    else:
+        params = list(inspect.signature(fn).parameters)
+        if params != _EXTRACTOR_PARAMS:
+            problems.append(f"vce_api.{_EXTRACTOR} takes {params}, not {_EXTRACTOR_PARAMS}")
+        if not {"wait", "is_set"} <= set(fn.__code__.co_names):
+            problems.append(f"vce_api.{_EXTRACTOR} no longer polls with f_stop.wait / f_stop.is_set")
+    if _EXTRACTOR not in getattr(getattr(vce_api, "run_api", None), "__code__", compile("", "", "exec")).co_names:
+        problems.append(f"vce_api.run_api no longer starts {_EXTRACTOR} by its module-level name")
+    if problems:
+        import flwr  # flwr: for its version in the message
+
+        raise FlowerInternalsChanged(f"flwr {flwr.__version__}: " + "; ".join(problems))
+
+
+class _CappedWait:
+    """An event whose ``wait(timeout)`` waits at most ``cap`` seconds (everything else: the event's)."""
+
+    def __init__(self, event: threading.Event, cap: float) -> None:
+        self._event, self._cap = event, cap
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._event.wait(self._cap if timeout is None else min(timeout, self._cap))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._event, name)
+
+
+def tune_grid(grid: Any, poll_s: float = POLL_S) -> bool:
+    """Set the ServerApp's grid to poll for replies every ``poll_s`` seconds where it is Flower's
+    in-memory grid (the simulation runtime's); any other grid is left alone. Returns whether it did."""
+    # flwr: the ServerApp imports it anyway; kept local so this module loads without flwr
+    from flwr.superlink.grid import InMemoryGrid
+
+    if not isinstance(grid, InMemoryGrid):
+        return False
+    grid.pull_interval = min(float(grid.pull_interval), poll_s)
+    return True
+
+
+@contextlib.contextmanager
+def fast_message_polling(poll_s: float = POLL_S) -> Iterator[bool]:
+    """While inside, Flower's simulation runtime looks for new requests every ``poll_s`` seconds
+    (yields whether it does: ``False`` with a warning where Flower's internals differ)."""
+    # flwr: only the simulation runtime needs it (keeps the CLI's start-up fast)
+    from flwr.server.superlink.fleet.vce import vce_api
+
+    try:
+        check_flower_internals()
+    except FlowerInternalsChanged as exc:
+        logging.getLogger(__name__).warning("Flower's polling intervals left as they are: %s", exc)
+        yield False
+        return
+    orig = getattr(vce_api, _EXTRACTOR)
+
+    def extractor(state: Any, queue: Any, nodes_mapping: Any, f_stop: threading.Event) -> None:
+        orig(state, queue, nodes_mapping, _CappedWait(f_stop, poll_s))
+
+    extractor.__wrapped__ = orig  # type: ignore[attr-defined]  # check_flower_internals looks through it
+    setattr(vce_api, _EXTRACTOR, extractor)
+    try:
+        yield True
+    finally:
+        setattr(vce_api, _EXTRACTOR, orig)
