@@ -6,6 +6,13 @@ buffer, optimisers, targets, alpha) lives in files in ``node_config["state-dir"]
 ``state-dir`` the server sends (one machine), or in Flower's ``context.state``
 (``state-store = "context"``; pickled with every message). It never leaves the node.
 
+A process keeps the agent it trained last in memory (:class:`AgentMemory`) and uses it instead of
+reading the file back when the next round of that agent comes to the same process: only where the
+kept agent is of round ``server_round - 1`` (the round just before: no other process can have
+trained that agent since), of the same run config, and its file on disk is still the one it wrote.
+Anything else (Flower's simulation moves nodes between its Ray actors) restores from the file. The
+file is written every round all the same: it is what ``--resume`` continues from.
+
 A state that cannot be read (a truncated or corrupt file) is an error of that node's round
 (:class:`StateFileError`, naming the agent and the file), never a silent fresh start: the server
 records it as the agent's failure. Every error reply of a node names its agent
@@ -15,8 +22,11 @@ for a node that never replied before.
 
 from __future__ import annotations
 
+import hashlib
 import io
+import os
 import re
+from dataclasses import dataclass
 from logging import ERROR
 from pathlib import Path
 from typing import cast
@@ -69,6 +79,54 @@ def agent_index(context: Context) -> int:
                      "--node-config 'agent-index=<i>'")
 
 
+@dataclass
+class _Kept:
+    server_round: int
+    agent: SACAgent
+    file_id: tuple[int, int, int, int]
+
+
+def _file_id(path: Path) -> tuple[int, int, int, int] | None:
+    """Identity of a file as written (inode, size, mtime and ctime in ns); ``None``: it is gone."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
+
+
+class AgentMemory:
+    """The agents this process trained in the round before (at most one round's worth), by state
+    folder, agent index and run config (a digest of its YAML text)."""
+
+    def __init__(self) -> None:
+        self._kept: dict[tuple[str, int, str], _Kept] = {}
+
+    def take(self, key: tuple[str, int, str], server_round: int, file: Path) -> SACAgent | None:
+        """The agent kept under ``key`` if it is of round ``server_round - 1`` and ``file`` (its state
+        file of that round) is the one it wrote; it leaves the memory either way (a round that fails
+        halfway must not leave a half-trained agent behind)."""
+        kept = self._kept.pop(key, None)
+        if kept is None or kept.server_round != server_round - 1 or _file_id(file) != kept.file_id:
+            return None
+        return kept.agent
+
+    def keep(self, key: tuple[str, int, str], server_round: int, agent: SACAgent, file: Path) -> None:
+        """Keep ``agent`` as saved to ``file`` after ``server_round``; forget agents of older rounds
+        (they can never be used: their next round has passed)."""
+        fid = _file_id(file)
+        self._kept = {k: v for k, v in self._kept.items() if v.server_round >= server_round - 1 and k != key}
+        if fid is not None:
+            self._kept[key] = _Kept(server_round, agent, fid)
+
+    def clear(self) -> None:
+        self._kept.clear()
+
+
+#: this process's agents of the round before (see the module docstring)
+memory = AgentMemory()
+
+
 class NodeStore:
     """Where this node keeps its agent between rounds: files in ``state-dir`` (node config, else the
     server's), or Flower's ``context.state`` (``state-store = "context"``)."""
@@ -78,6 +136,8 @@ class NodeStore:
         self.in_context = str(conf.get("state-store", "file")) == "context"
         sd = context.node_config.get("state-dir", conf.get("state-dir", ""))
         self.files = AgentStates(Path(str(sd))) if sd and not self.in_context else None
+        text = str(conf.get("cfg-yaml", ""))
+        self._run_key = (str(Path(str(sd)).resolve()) if sd else "", hashlib.sha256(text.encode()).hexdigest())
 
     def restore(self, index: int, server_round: int, sac: SACConfig) -> SACAgent | None:
         """The agent as saved after its last round before ``server_round`` (checked against ``sac``)."""
@@ -86,6 +146,9 @@ class NodeStore:
             if rec is not None and int(cast(int, rec["round"])) < server_round:
                 return _load(io.BytesIO(cast(bytes, rec["agent"])), sac, index, "its state in context.state")
         elif self.files is not None:
+            kept = memory.take(self._key(index), server_round, self.files.file(index, server_round - 1))
+            if kept is not None:
+                return kept
             found = self.files.latest(index, server_round)  # the newest intact file (older ones if it is not)
             if found is not None:
                 return _load(found[0], sac, index, f"its state file {found[0]}")
@@ -104,7 +167,11 @@ class NodeStore:
             self.context.state.config_records[_STATE_KEY] = ConfigRecord({"agent": buf.getvalue(),
                                                                          "round": server_round})
         elif self.files is not None:
-            self.files.save(agent, index, server_round)
+            path = self.files.save(agent, index, server_round)
+            memory.keep(self._key(index), server_round, agent, path)
+
+    def _key(self, index: int) -> tuple[str, int, str]:
+        return self._run_key[0], index, self._run_key[1]
 
 
 def _load(src: Path | io.BytesIO, sac: SACConfig, index: int, what: str) -> SACAgent:
