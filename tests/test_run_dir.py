@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fedcharge import metrics as M
 from fedcharge.config import Config
-from fedcharge.run import RunDir, atomic_write, save_weights, write_text
+from fedcharge.run import RunDir, atomic_write, rundir, save_weights, write_text
 from fedcharge.run.agents import RunResources
 from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
 
@@ -213,3 +215,41 @@ def test_recorder_and_plots_cope_with_metrics_a_client_did_not_share(tmp_path):
     tags = set(EventAccumulator(str(events)).Reload().Tags()["scalars"])
     assert not any(t.endswith(("/reward_anxiety", "/reward_departure")) for t in tags)
     assert M.global_mean_tag(M.REWARD) in tags and M.agent_tag(0, "standard", M.CRITIC_LOSS) in tags
+
+
+def test_agent_states_are_flushed_every_sync_every_rounds_and_the_newest_flushed_one_is_kept(tmp_path, monkeypatch):
+    """A state file is always complete (atomic), flushed to disk every sync_every-th round only; the
+    newest flushed state stays besides the newest two, so a power cut costs at most sync_every - 1 rounds."""
+    from test_federation import tiny_cfg
+
+    from fedcharge.run import AgentStates
+
+    agent = RunResources(tiny_cfg()).new_agent(1, "standard")
+    synced: list[str] = []
+    real_fsync = rundir._fsync
+    monkeypatch.setattr(rundir, "_fsync", lambda p, directory=False: (synced.append(Path(p).name), real_fsync(p, directory))[1])
+    states = AgentStates(tmp_path, sync_every=3)
+    for r in range(1, 9):
+        states.save(agent, 0, r)
+    assert [n for n in synced if n.endswith(".pt")] == [f".agent_0_r0003.{os.getpid()}.tmp.pt",
+                                                         f".agent_0_r0006.{os.getpid()}.tmp.pt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["agent_0_r0006.pt", "agent_0_r0007.pt", "agent_0_r0008.pt"]
+    assert states.latest(0, 9)[1] == 8
+    assert AgentStates(tmp_path / "default").sync_every == 10
+
+
+def test_a_rounds_directory_flushes_happen_once_at_the_end_of_the_block(tmp_path, monkeypatch):
+    calls: list[tuple[str, bool]] = []
+    real_fsync = rundir._fsync
+    monkeypatch.setattr(rundir, "_fsync", lambda p, directory=False: (calls.append((Path(p).name, directory)),
+                                                                      real_fsync(p, directory))[1])
+    with rundir.sync_dirs_at_end():
+        rundir.write_text(tmp_path / "a.txt", "a")
+        rundir.write_text(tmp_path / "b.txt", "b")
+        assert [c for c in calls if c[1]] == [], "no directory flush inside the block"
+        assert (tmp_path / "a.txt").read_text() == "a"
+    assert [c for c in calls if c[1]] == [(tmp_path.name, True)]
+    assert [c[0] for c in calls if not c[1]] == [f".a.{os.getpid()}.tmp.txt", f".b.{os.getpid()}.tmp.txt"]
+    calls.clear()
+    rundir.write_text(tmp_path / "c.txt", "c")
+    assert calls == [(f".c.{os.getpid()}.tmp.txt", False), (tmp_path.name, True)]

@@ -42,6 +42,7 @@ from fedcharge.run import RunDir, interrupt
 from fedcharge.run.agents import RunResources, num_agents
 from fedcharge.run.evaluation import RoundEvaluator
 from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
+from fedcharge.run.rundir import sync_dirs_at_end
 
 
 class FedChargeAvg(FedAvg):
@@ -86,13 +87,14 @@ class FedChargeAvg(FedAvg):
         answered = {node(m) for m in replies}
         failures += [ClientFailure(n, f"no reply within federation.round_timeout_s = {self.timeout:g} s")
                      for n in dict.fromkeys(asked.values()) if n not in answered]
-        self.rec.record_round(r, results, failures, time.perf_counter() - self._t_round)
-        if arrays is None or len(arrays) == 0:
-            reasons = "; ".join(f.reason[-200:] for f in failures) or "no replies (timeout?)"
-            raise FederationError(f"round {r}: all {len(asked) or len(replies)} clients failed, stopping the run: "
-                                  f"{reasons}")
-        self.rec.save_global(r, arrayrecord_to_weights(arrays), self.dims)
-        self.rec.round_done(r)
+        with sync_dirs_at_end():  # the round's files: one flush of their directories, not one per file
+            self.rec.record_round(r, results, failures, time.perf_counter() - self._t_round)
+            if arrays is None or len(arrays) == 0:
+                reasons = "; ".join(f.reason[-200:] for f in failures) or "no replies (timeout?)"
+                raise FederationError(f"round {r}: all {len(asked) or len(replies)} clients failed, stopping the "
+                                      f"run: {reasons}")
+            self.rec.save_global(r, arrayrecord_to_weights(arrays), self.dims)
+            self.rec.round_done(r)
         return arrays, metrics
 
 

@@ -30,7 +30,9 @@ uploads — load ``which=<agent index>`` instead.
 Every write goes to a temporary file in the same directory, is flushed to disk (``fsync``) and is
 then ``os.replace``-d onto its name: a reader (the progress bar, a concurrent ``evaluate``), a
 crash or a power cut mid-write never sees a half-written file; the old file stays until the new
-one is complete, and a failed write (a full disk) leaves no temporary file behind.
+one is complete, and a failed write (a full disk) leaves no temporary file behind. The server
+flushes the directory entries of a round's files once per round (:func:`sync_dirs_at_end`); agent
+states (``DIR/state``) are flushed every 10th round only (:class:`AgentStates`).
 
 A run directory is owned by one training run at a time: ``DIR/run.lock`` (:class:`RunLock`) holds
 the owner's pid and start time; a lock left by a dead process is taken over with a warning.
@@ -40,6 +42,7 @@ A checkpoint or state file that does not read back (truncated, bit-flipped) rais
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -48,9 +51,10 @@ import logging
 import os
 import re
 import shutil
+import threading
 import time
 import zipfile
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -63,23 +67,54 @@ if TYPE_CHECKING:  # torch-backed; imported where used
     from fedcharge.learner.sac import SACAgent
 
 
-def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], Any]) -> Path:
+_DEFERRED = threading.local()  # .dirs: the directories whose entries a sync_dirs_at_end block flushes
+
+
+def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], Any], sync: bool = True) -> Path:
     """Call ``write(tmp)`` on a temporary path next to ``path`` (same suffix), then replace ``path``.
 
-    If ``write`` raises, the temporary file is removed and ``path`` is left as it was.
+    If ``write`` raises, the temporary file is removed and ``path`` is left as it was. ``sync``: the
+    new file is flushed to disk (``fsync``) before the rename and the directory after it (inside
+    :func:`sync_dirs_at_end`: once, at the end of the block); ``sync=False``: neither (atomic for
+    readers and against a crash of the process, not against a power cut).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:
         write(tmp)
-        _fsync(tmp)
+        if sync:
+            _fsync(tmp)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    _fsync(path.parent, directory=True)
+    if sync:
+        deferred = getattr(_DEFERRED, "dirs", None)
+        if deferred is not None:
+            deferred.add(path.parent)
+        else:
+            _fsync(path.parent, directory=True)
     return path
+
+
+@contextlib.contextmanager
+def sync_dirs_at_end() -> Iterator[None]:
+    """Within the block (this thread), :func:`atomic_write` flushes each file before its rename as
+    always, but the directories' entries (the renames) once at the end of the block, not after each
+    file: a round's files cost one directory flush instead of one each. A power cut inside the block
+    can lose some of its renames (those files then read as they were before the block)."""
+    outer = getattr(_DEFERRED, "dirs", None)
+    if outer is not None:  # nested: the outer block flushes
+        yield
+        return
+    _DEFERRED.dirs = set()
+    try:
+        yield
+    finally:
+        dirs, _DEFERRED.dirs = _DEFERRED.dirs, None
+        for d in sorted(dirs):
+            _fsync(d, directory=True)
 
 
 def _fsync(path: Path, directory: bool = False) -> None:
@@ -181,9 +216,16 @@ class AgentStates:
     """A folder of agents' full states, ``agent_<i>_rXXXX.pt`` (:meth:`SACAgent.save`), one per round.
 
     ``DIR/state`` of a run, or a node-local folder (``--node-config 'state-dir=...'``).
+
+    Every state file is written atomically (a complete file or none, also when the process is
+    killed), but flushed to disk (``fsync``) only every ``sync_every``-th round (a flush of a 2 MB
+    state costs ~10-25 ms, about what the round's training does); the newest flushed one is kept
+    until a newer one is flushed. After a power cut, ``--resume`` falls back to the newest round
+    whose files read back intact: at most ``sync_every - 1`` rounds are trained again.
     """
 
     path: Path
+    sync_every: int = 10
 
     def file(self, agent: int, server_round: int) -> Path:
         """Path of agent ``agent``'s state after round ``server_round``."""
@@ -212,10 +254,13 @@ class AgentStates:
         return None
 
     def save(self, agent_obj: "SACAgent", agent: int, server_round: int, keep: int = 2) -> Path:
-        """Atomically write the agent's full state for ``server_round``; keep the newest ``keep`` files."""
-        path = atomic_write(self.file(agent, server_round), agent_obj.save)
-        for r, p in self._rounds(agent)[:-keep]:
-            if r < server_round:
+        """Atomically write the agent's full state for ``server_round``; keep the newest ``keep`` files
+        and the newest one flushed to disk (every :attr:`sync_every`-th round is, see the class)."""
+        path = atomic_write(self.file(agent, server_round), agent_obj.save, sync=server_round % self.sync_every == 0)
+        rounds = self._rounds(agent)
+        synced = max((r for r, _ in rounds if r % self.sync_every == 0 and r <= server_round), default=None)
+        for r, p in rounds[:-keep]:
+            if r < server_round and r != synced:
                 p.unlink(missing_ok=True)
         return path
 
@@ -485,8 +530,15 @@ class RunDir:
 
     def save_global(self, server_round: int, weights: dict[str, np.ndarray], dims: dict[str, Any]) -> None:
         """The global model after ``server_round`` (0: initial), as that round's and the latest
-        checkpoint, with the networks' dimensions (:meth:`SACAgent.dims`) in policy.json."""
-        write_json(self.policy_dims, dims)
+        checkpoint, with the networks' dimensions (:meth:`SACAgent.dims`) in policy.json (written
+        where it differs: the same every round of a run)."""
+        text = json.dumps(dims, indent=2)
+        try:
+            same = self.policy_dims.read_text(encoding="utf-8") == text
+        except (OSError, UnicodeDecodeError):
+            same = False
+        if not same:
+            write_text(self.policy_dims, text)
         save_weights(self.weights_path("global", server_round), weights)
         save_weights(self.weights_path("global"), weights)
 
