@@ -4,6 +4,7 @@
     python benchmarks/train_throughput.py --only learner    # agent-updates/s: SACAgent vs SB3 SAC
     python benchmarks/train_throughput.py --only federation # Flower overhead per round + paper run wall time
     python benchmarks/train_throughput.py --only federation --rounds 20   # a shorter run
+    python benchmarks/train_throughput.py --only federation --rounds 0 --scale-rounds 30  # agent rows only
 
 Learner part: agent-updates/s (one update = one SAC gradient step on a batch of 128) of
 ``fedcharge.learner.SACAgent`` and of ``stable_baselines3.SAC`` with the same networks
@@ -17,6 +18,12 @@ fedcharge's agent turns on flush-to-zero for denormal floats (``torch.set_flush_
 without it, Adam moments of dead ReLU units decay into denormals after ~1k steps and the
 update gets several times slower. SB3 does not do this, so SB3 is shown both as shipped and with
 the flag set by hand (the fair like-for-like row).
+
+Federation part: the paper run's end-to-end wall time beside the target (<= 60 s on the 2-core
+development machine), then one short run per agent count (3, 6, 12: the paper's three user types
+repeated) to show how a round's cost grows with the number of agents: the mean wall time of the
+rounds after learning has started (rounds > ``--scale-from``; ``sac.learning_starts`` = 128
+transitions is reached at about round 12), per round and per agent.
 """
 
 from __future__ import annotations
@@ -171,15 +178,64 @@ def bench_learner(args: argparse.Namespace) -> dict[str, Any]:
 
 
 # =============================================================================== federation part
+PAPER_TARGET_S = 60.0  # end-to-end wall time of the paper run on the 2-core development machine
+
+
 def bench_federation(args: argparse.Namespace) -> dict[str, Any]:
     """Flower overhead per round and the end-to-end wall time, from ONE run of ``args.rounds``
     rounds of the paper configuration through the embedded runtime (what ``fedcharge train``
-    runs); see benchmarks/flower_overhead.py for the definitions."""
+    runs; see benchmarks/flower_overhead.py for the definitions), then the agent-count rows."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from flower_overhead import run_once
 
-    label = f"paper run: {args.rounds} rounds x 3 agents (configs/paper.yaml, simulation runtime)"
-    return run_once(args.rounds, "simulation", "file", str(REPO / "configs" / "paper.yaml"), label)
+    out: dict[str, Any] = {}
+    if args.rounds > 0:
+        label = f"paper run: {args.rounds} rounds x 3 agents (configs/paper.yaml, simulation runtime)"
+        out["paper"] = res = run_once(args.rounds, "simulation", "file", str(REPO / "configs" / "paper.yaml"), label)
+        verdict = "meets" if res["end_to_end_s"] <= PAPER_TARGET_S else "misses"
+        print(f"  paper run end to end            {res['end_to_end_s']:8.2f} s   (target <= {PAPER_TARGET_S:.0f} s "
+              f"for 250 rounds: {verdict} it{'' if args.rounds == 250 else f' at {args.rounds} rounds'})")
+    if args.scale_rounds > 0:
+        out["agents"] = bench_agent_scaling(args)
+    return out
+
+
+def bench_agent_scaling(args: argparse.Namespace) -> dict[str, Any]:
+    """Wall time per round (s) of rounds > ``args.scale_from`` for 3, 6 and 12 agents, ``args.scale_rounds``
+    rounds each (the paper config, its agents repeated); per agent and relative to 3 agents."""
+    import csv
+    import logging
+
+    from fedcharge.config import load_config
+    from fedcharge.federation.runtime import train
+
+    logging.getLogger("flwr").setLevel(logging.WARNING)
+    rows: dict[str, Any] = {}
+    for n in args.scale_agents:
+        cfg = load_config(REPO / "configs" / "paper.yaml")
+        base = list(cfg.federation.agents)
+        cfg.federation.agents = (base * (n // len(base) + 1))[:n]
+        cfg.federation.num_rounds = args.scale_rounds
+        cfg.federation.share_metrics = sorted(set(cfg.federation.share_metrics) | {"train-time", "state-time"})
+        with tempfile.TemporaryDirectory(prefix="fcbench-") as d:
+            t0 = time.perf_counter()
+            train(cfg, Path(d) / "run", progress=False)
+            total = time.perf_counter() - t0
+            with (Path(d) / "run" / "rounds.csv").open(newline="") as f:
+                later = [r for r in csv.DictReader(f) if int(r["round"]) > args.scale_from]
+        wall = statistics.mean(float(r["wall_s"]) for r in later)
+        rows[str(n)] = {"agents": n, "round_wall_s": wall, "per_agent_s": wall / n, "end_to_end_s": total,
+                        "train_time_max_s": statistics.mean(float(r["train_time_max"]) for r in later)}
+    print(f"\n== wall time per round by number of agents ({args.scale_rounds} rounds each, mean of rounds "
+          f"{args.scale_from + 1}..{args.scale_rounds}, after learning starts; configs/paper.yaml, simulation runtime)")
+    print(f"  {'agents':>6} {'s/round':>9} {'s/round/agent':>14} {'x 3 agents':>11} {'slowest client':>15} {'end to end':>11}")
+    first = next(iter(rows.values()))
+    for r in rows.values():
+        r["ratio_vs_first"] = r["round_wall_s"] / first["round_wall_s"]
+        print(f"  {r['agents']:>6} {r['round_wall_s']:>9.3f} {r['per_agent_s']:>14.4f} {r['ratio_vs_first']:>10.2f}x "
+              f"{r['train_time_max_s']:>13.3f} s {r['end_to_end_s']:>9.1f} s")
+    print(f"  (linear in the agents: 'x 3 agents' = agents / {first['agents']}; s/round/agent stays flat)")
+    return rows
 
 
 # =============================================================================== main
@@ -187,6 +243,9 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--only", choices=["learner", "federation"], default=None)
     p.add_argument("--rounds", type=int, default=250, help="rounds of the paper run (federation part)")
+    p.add_argument("--scale-rounds", type=int, default=30, help="rounds of each agent-count run (0: none)")
+    p.add_argument("--scale-from", type=int, default=15, help="agent-count runs: rounds after this one are timed")
+    p.add_argument("--scale-agents", type=int, nargs="+", default=[3, 6, 12], help="agent counts")
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts (learner)")
     p.add_argument("--updates", type=int, default=500, help="updates per timed repeat (learner)")
     p.add_argument("--repeats", type=int, default=3)
