@@ -4,6 +4,7 @@
     python benchmarks/flower_overhead.py --rounds 20          # shorter
     python benchmarks/flower_overhead.py --rounds 20 --compare-state   # file vs context.state
     python benchmarks/flower_overhead.py --runtime superlink  # `flwr run` + private local SuperLink
+    python benchmarks/flower_overhead.py --rounds 40 --client-num-cpus 0.6 1.0   # Ray actors: 3, then 2
 
 Per round (from DIR/rounds.csv written by the ServerApp): wall time of the round (configure ->
 aggregate) minus the longest local training time measured inside the clients (train_round only,
@@ -55,7 +56,8 @@ def _summary(out: Path, total_wall: float, label: str) -> dict[str, float]:
     return res
 
 
-def run_once(rounds: int, runtime: str, state_store: str, config: str | None, label: str) -> dict[str, float]:
+def run_once(rounds: int, runtime: str, state_store: str, config: str | None, label: str,
+             client_num_cpus: float | None = None) -> dict[str, float]:
     import logging
 
     from fedcharge.config import load_config
@@ -64,6 +66,8 @@ def run_once(rounds: int, runtime: str, state_store: str, config: str | None, la
     logging.getLogger("flwr").setLevel(logging.WARNING)
     cfg = load_config(config)
     cfg.federation.num_rounds = rounds
+    if client_num_cpus is not None:  # Ray actors = floor(CPUs / client_num_cpus)
+        cfg.federation.client_num_cpus = client_num_cpus
     # the clients' timings are opt-in round metrics (they grow with the session length)
     cfg.federation.share_metrics = sorted(set(cfg.federation.share_metrics) | {"train-time", "state-time"})
     with tempfile.TemporaryDirectory(prefix="fcbench-") as d:
@@ -82,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--state-store", default="file", choices=["file", "context"])
     ap.add_argument("--compare-state", action="store_true", help="run with both state stores")
     ap.add_argument("--compare-runtime", action="store_true", help="run on both runtimes")
+    ap.add_argument("--client-num-cpus", type=float, nargs="+", default=[None],
+                    help="federation.client_num_cpus, one run each (default: the config's)")
     args = ap.parse_args(argv)
     runs = [(args.runtime, args.state_store)]
     if args.compare_state:
@@ -89,8 +95,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.compare_runtime:
         runs = [("simulation", args.state_store), ("superlink", args.state_store)]
     for runtime, store in runs:
-        run_once(args.rounds, runtime, store, args.config,
-                 f"{runtime} runtime, state in {store}, 3 agents x {args.rounds} rounds")
+        for cpus in args.client_num_cpus:
+            run_once(args.rounds, runtime, store, args.config,
+                     f"{runtime} runtime, state in {store}, 3 agents x {args.rounds} rounds"
+                     + (f", client_num_cpus {cpus:g}" if cpus is not None else ""), client_num_cpus=cpus)
     return 0
 
 
