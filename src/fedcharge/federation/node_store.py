@@ -96,8 +96,9 @@ def _file_id(path: Path) -> tuple[int, int, int, int] | None:
 
 
 class AgentMemory:
-    """The agents this process trained in the round before (at most one round's worth), by state
-    folder, agent index and run config (a digest of its YAML text)."""
+    """The agents this process saved after the newest round it saw and the round before (older ones
+    are dropped), by state folder, agent index and run config (a SHA-256 of its YAML text). A kept
+    agent's unfilled replay-buffer rows are never touched, so they take no resident memory."""
 
     def __init__(self) -> None:
         self._kept: dict[tuple[str, int, str], _Kept] = {}
