@@ -216,6 +216,8 @@ def bench_agent_scaling(args: argparse.Namespace) -> dict[str, Any]:
         base = list(cfg.federation.agents)
         cfg.federation.agents = (base * (n // len(base) + 1))[:n]
         cfg.federation.num_rounds = args.scale_rounds
+        if args.client_num_cpus is not None:  # Ray actors = floor(CPUs / client_num_cpus)
+            cfg.federation.client_num_cpus = args.client_num_cpus
         cfg.federation.share_metrics = sorted(set(cfg.federation.share_metrics) | {"train-time", "state-time"})
         with tempfile.TemporaryDirectory(prefix="fcbench-") as d:
             t0 = time.perf_counter()
@@ -227,7 +229,8 @@ def bench_agent_scaling(args: argparse.Namespace) -> dict[str, Any]:
         rows[str(n)] = {"agents": n, "round_wall_s": wall, "per_agent_s": wall / n, "end_to_end_s": total,
                         "train_time_max_s": statistics.mean(float(r["train_time_max"]) for r in later)}
     print(f"\n== wall time per round by number of agents ({args.scale_rounds} rounds each, mean of rounds "
-          f"{args.scale_from + 1}..{args.scale_rounds}, after learning starts; configs/paper.yaml, simulation runtime)")
+          f"{args.scale_from + 1}..{args.scale_rounds}, after learning starts; configs/paper.yaml, simulation runtime"
+          + (f", client_num_cpus {args.client_num_cpus:g}" if args.client_num_cpus is not None else "") + ")")
     print(f"  {'agents':>6} {'s/round':>9} {'s/round/agent':>14} {'x 3 agents':>11} {'slowest client':>15} {'end to end':>11}")
     first = next(iter(rows.values()))
     for r in rows.values():
@@ -246,6 +249,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--scale-rounds", type=int, default=30, help="rounds of each agent-count run (0: none)")
     p.add_argument("--scale-from", type=int, default=15, help="agent-count runs: rounds after this one are timed")
     p.add_argument("--scale-agents", type=int, nargs="+", default=[3, 6, 12], help="agent counts")
+    p.add_argument("--client-num-cpus", type=float, default=None,
+                   help="federation.client_num_cpus of the agent-count runs (default: the config's)")
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts (learner)")
     p.add_argument("--updates", type=int, default=500, help="updates per timed repeat (learner)")
     p.add_argument("--repeats", type=int, default=3)
