@@ -34,6 +34,7 @@ from flwr.serverapp.strategy import FedAvg
 
 from fedcharge import metrics as M
 from fedcharge.config import Config
+from fedcharge.federation.latency import tune_grid
 from fedcharge.federation.node_store import agent_of_reason
 from fedcharge.federation.task import FederationError, RunSettings, arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import set_num_threads
@@ -41,6 +42,7 @@ from fedcharge.run import RunDir, interrupt
 from fedcharge.run.agents import RunResources, num_agents
 from fedcharge.run.evaluation import RoundEvaluator
 from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
+from fedcharge.run.rundir import sync_dirs_at_end
 
 
 class FedChargeAvg(FedAvg):
@@ -85,13 +87,14 @@ class FedChargeAvg(FedAvg):
         answered = {node(m) for m in replies}
         failures += [ClientFailure(n, f"no reply within federation.round_timeout_s = {self.timeout:g} s")
                      for n in dict.fromkeys(asked.values()) if n not in answered]
-        self.rec.record_round(r, results, failures, time.perf_counter() - self._t_round)
-        if arrays is None or len(arrays) == 0:
-            reasons = "; ".join(f.reason[-200:] for f in failures) or "no replies (timeout?)"
-            raise FederationError(f"round {r}: all {len(asked) or len(replies)} clients failed, stopping the run: "
-                                  f"{reasons}")
-        self.rec.save_global(r, arrayrecord_to_weights(arrays), self.dims)
-        self.rec.round_done(r)
+        with sync_dirs_at_end():  # the round's files: one flush of their directories, not one per file
+            self.rec.record_round(r, results, failures, time.perf_counter() - self._t_round)
+            if arrays is None or len(arrays) == 0:
+                reasons = "; ".join(f.reason[-200:] for f in failures) or "no replies (timeout?)"
+                raise FederationError(f"round {r}: all {len(asked) or len(replies)} clients failed, stopping the "
+                                      f"run: {reasons}")
+            self.rec.save_global(r, arrayrecord_to_weights(arrays), self.dims)
+            self.rec.round_done(r)
         return arrays, metrics
 
 
@@ -171,6 +174,7 @@ def make_server_app(settings: RunSettings, cfg: Config | None = None) -> ServerA
     @bound.main()
     def _main(grid: Grid, context: Context) -> None:
         rc = dict(context.run_config or {})
+        tune_grid(grid)  # the simulation's in-memory grid polls for replies every 5 ms (latency.py)
         with interrupt.server_thread():  # SIGINT / SIGTERM stop this thread (fedcharge.run.interrupt)
             run_server(grid, RunSettings.from_run_config(rc)) if rc else run_server(grid, settings, cfg)
 
