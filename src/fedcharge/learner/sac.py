@@ -238,9 +238,10 @@ class SACAgent:
         model = self.post_decision
         if model is None:
             return net(obs_in, action)
-        if prepared is None:
+        prep = prepared
+        if prep is None:
             assert obs is not None, "the post-decision critic reads the raw observation"
-        prep = prepared if prepared is not None else model.prepare(obs)
+            prep = model.prepare(obs)
         reward, soc_next = model.step(prep, action)
         post_in = obs_in.clone()  # the post-decision state: SoC_t replaced by SoC_{t+1}
         post_in[:, model.soc_index : model.soc_index + 1] = self._obs_in(soc_next)
