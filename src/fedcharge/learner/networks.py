@@ -84,6 +84,7 @@ class Actor(nn.Module):
             layers += [nn.Linear(d, h), nn.ReLU(inplace=True)]  # in place: saves an allocation per layer
             d = h
         self.trunk = nn.Sequential(*layers)
+        self._linears: list[nn.Linear] = [m for m in layers if isinstance(m, nn.Linear)]
         self.mu = nn.Linear(d, action_dim)
         self.log_std = nn.Linear(d, action_dim)
         self.obs_dim = obs_dim
@@ -95,8 +96,16 @@ class Actor(nn.Module):
 
     def dist_params(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """obs (B, D) -> (mu (B, A), log_std (B, A) clamped to ``log_std_bounds``)."""
-        h = self.trunk(obs)
-        return self.mu(h), self.log_std(h).clamp(self.log_std_min, self.log_std_max)
+        h = obs
+        for layer in self._linears:  # the trunk's Linear + ReLU, without nn.Module's per-call dispatch
+            h = F.linear(h, layer.weight, layer.bias).relu_()
+        return (F.linear(h, self.mu.weight, self.mu.bias),
+                F.linear(h, self.log_std.weight, self.log_std.bias).clamp(self.log_std_min, self.log_std_max))
+
+    def sample(self, obs: Tensor, noise: Tensor) -> Tensor:
+        """The action of :meth:`forward` alone (no log-probability): obs (B, D), noise (B, A) -> (B, A)."""
+        mu, log_std = self.dist_params(obs)
+        return torch.tanh(mu + log_std.exp() * noise) * self.action_scale + self.action_bias
 
     def forward(self, obs: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
         """Reparameterised sample. obs (B, D), noise eps ~ N(0, 1) (B, A).

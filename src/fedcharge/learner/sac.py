@@ -42,7 +42,7 @@ from __future__ import annotations
 import copy
 import os
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
 import torch
@@ -226,14 +226,15 @@ class SACAgent:
         return o.clamp(-self.obs_clip, self.obs_clip)
 
     def q_values(self, net: TwinQNetwork, obs_in: Tensor, obs: Tensor | None, action: Tensor,
-                 prepared: Any = None) -> Tensor:
+                 prepared: Any = None, stepped: tuple[Tensor, Tensor] | None = None) -> Tensor:
         """Q_k(s, a) of every member of ``net`` (the critic or its target), shape (K, B, 1).
 
         ``obs_in`` is the transformed observation (:meth:`_obs_in`) and ``obs`` the raw one, both
         (B, D); ``action`` (B, 1). Plain critic (``sac.critic: q``, the paper): ``net(obs_in, a)``.
         ``post_decision``: r(s, a) + (1 - last) W_k(post(s, a)), see
         :mod:`fedcharge.learner.post_decision`; ``prepared`` (``post_decision.prepare(obs)``)
-        saves recomputing the action-independent part for a second action on the same batch.
+        saves recomputing the action-independent part for a second action on the same batch, and
+        ``stepped`` (``post_decision.step(prepared, action)``: reward, SoC') the step itself.
         """
         model = self.post_decision
         if model is None:
@@ -242,7 +243,7 @@ class SACAgent:
         if prep is None:
             assert obs is not None, "the post-decision critic reads the raw observation"
             prep = model.prepare(obs)
-        reward, soc_next = model.step(prep, action)
+        reward, soc_next = stepped if stepped is not None else model.step(prep, action)
         post_in = obs_in.clone()  # the post-decision state: SoC_t replaced by SoC_{t+1}
         post_in[:, model.soc_index : model.soc_index + 1] = self._obs_in(soc_next)
         return torch.addcmul(reward.unsqueeze(0), (1.0 - prep.last).unsqueeze(0), net(post_in, action[:, :0]))
@@ -266,7 +267,7 @@ class SACAgent:
             a = self.actor.mean_action(o)
         else:
             noise = torch.randn(o.shape[0], ACTION_DIM, generator=self.generator, device=self.device)
-            a, _ = self.actor(o, noise)
+            a = self.actor.sample(o, noise)
         # tanh can round to exactly +-1 in float32; the affine map can then overshoot by an ulp
         out = a.clamp_(self.action_low, self.action_high).cpu().numpy()
         return out[0] if single else out
@@ -298,13 +299,16 @@ class SACAgent:
             noise = torch.randn(m, 2, self.batch_size, ACTION_DIM, generator=self.generator, device=self.device)
             # post-decision critic: the action-independent part of every batch's step, in one go
             model = self.post_decision
+            # (and the step of the stored actions: reward, SoC')
             prep_now = model.prepare(obs) if model is not None else None
             prep_next = model.prepare(nobs) if model is not None else None
+            stored = model.step(prep_now, act) if model is not None and prep_now is not None else None
             for i in range(m):
                 stats[start + i] = self._update_step(
                     obs_in[i], act[i], rew[i], nobs_in[i], term[i], noise[i, 0], noise[i, 1],
-                    Prepared._make(t[i] for t in prep_now) if prep_now is not None else None,
-                    Prepared._make(t[i] for t in prep_next) if prep_next is not None else None,
+                    None if prep_now is None or prep_next is None or stored is None else PostDecisionBatch(
+                        Prepared._make(t[i] for t in prep_now), Prepared._make(t[i] for t in prep_next),
+                        (stored[0][i], stored[1][i])),
                 )
         self.num_updates += n
         critic_loss, actor_loss, alpha, entropy = stats.mean(dim=0).tolist()
@@ -319,15 +323,13 @@ class SACAgent:
         terminated: Tensor,
         noise_next: Tensor,
         noise_now: Tensor,
-        prepared: Prepared | None = None,
-        next_prepared: Prepared | None = None,
+        post: "PostDecisionBatch | None" = None,
     ) -> Tensor:
         """One SAC gradient step on a batch.
 
         Shapes: ``obs``/``next_obs`` (B, D), transformed by :meth:`_obs_in`; ``action``, ``reward``,
-        ``terminated``, ``noise_next``, ``noise_now`` (B, 1); the post-decision critic's
-        action-independent parts of the step from ``obs`` and ``next_obs`` (raw), ``prepared`` /
-        ``next_prepared`` (fields (B, 1)). Returns the detached stats
+        ``terminated``, ``noise_next``, ``noise_now`` (B, 1); ``post``: the post-decision critic's
+        known part of the batch's steps (:class:`PostDecisionBatch`). Returns the detached stats
         ``[critic_loss, actor_loss, alpha, entropy]`` as a (4,) tensor.
         """
         alpha = self.log_alpha.detach().exp()  # ()
@@ -335,11 +337,12 @@ class SACAgent:
         # (1) critic target, no gradient
         with torch.no_grad():
             next_action, next_log_prob = self.actor(next_obs, noise_next)  # (B, 1), (B, 1)
-            q_next = self.q_values(self.critic_target, next_obs, None, next_action, next_prepared).amin(dim=0)  # min_k Qbar_k
+            q_next = self.q_values(self.critic_target, next_obs, None, next_action,
+                                   post and post.next).amin(dim=0)  # min_k Qbar_k
             y = reward + self.gamma * (1.0 - terminated) * (q_next - alpha * next_log_prob)  # (B, 1)
 
         # (2) critic loss: MSE(Q1, y) + MSE(Q2, y)  (Huber instead of MSE with critic_loss=huber)
-        q = self.q_values(self.critic, obs, None, action, prepared)  # (2, B, 1)
+        q = self.q_values(self.critic, obs, None, action, post and post.now, post and post.stored)  # (2, B, 1)
         critic_loss = self._regression_loss(q, y).mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -347,7 +350,7 @@ class SACAgent:
 
         # (3) actor loss, gradient into the actor's parameters only
         new_action, log_prob = self.actor(obs, noise_now)  # (B, 1), (B, 1)
-        q_pi = self.q_values(self.critic, obs, None, new_action, prepared).amin(dim=0)  # (B, 1), critics just updated
+        q_pi = self.q_values(self.critic, obs, None, new_action, post and post.now).amin(dim=0)  # (B, 1), critics just updated
         actor_loss = (alpha * log_prob - q_pi).mean()
         grads = torch.autograd.grad(actor_loss, self._actor_params)
         for p, g in zip(self._actor_params, grads):
@@ -499,6 +502,16 @@ class SACAgent:
         )
         agent.load_state_dict(d)
         return agent
+
+
+class PostDecisionBatch(NamedTuple):
+    """What the post-decision critic knows of a batch's steps before any network runs (fields (B, 1)):
+    the action-independent parts of the steps from s (``now``) and s' (``next``), and the step of
+    the stored actions (``stored``: reward, SoC'), computed for a whole chunk of batches at once."""
+
+    now: Prepared
+    next: Prepared
+    stored: tuple[Tensor, Tensor]
 
 
 class ConfigMismatchError(ValueError):
