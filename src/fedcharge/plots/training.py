@@ -82,13 +82,13 @@ def plot_training_curves(run_dir: str | os.PathLike[str], out: str | os.PathLike
             ax.plot(d["round"], _smooth(d[key], w), color=color, lw=1.8, label=name)
         ax.axhline(0.0, color="0.6", lw=0.6)
         ax.set_title(label)
-        ax.set_ylabel("episode reward")
+        ax.set_ylabel("episode reward (round mean)")
         ax.grid(alpha=0.3)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
     for ax in axes[-1]:
-        ax.set_xlabel("training episode (federated round)")
+        ax.set_xlabel("federated round")
     axes.flat[0].legend(loc="lower right", fontsize=8)
     fig.suptitle(f"Training reward per agent and global average ({Path(run_dir).name}; "
                  f"thick: moving average over {w})", fontsize=11)
