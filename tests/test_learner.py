@@ -531,3 +531,12 @@ def test_adam_step_equals_torch_adam_step_bit_for_bit_and_after_a_reload():
     for p, q in zip(net_a.parameters(), net_b.parameters()):
         assert torch.equal(p, q)
     assert int(opt_b.state[next(iter(net_b.parameters()))]["step"]) == 30
+
+
+def test_acting_samples_the_same_action_as_the_training_forward():
+    """Actor.sample (acting: no log-probability) gives exactly the action of Actor.forward."""
+    torch.manual_seed(3)
+    actor = Actor(D, LOW, HIGH, (16, 16), (-5.0, 2.0))
+    obs, noise = torch.randn(64, D), torch.randn(64, 1)
+    with torch.no_grad():
+        assert torch.equal(actor.sample(obs, noise), actor(obs, noise)[0])
