@@ -17,6 +17,7 @@ from typing import Any, NoReturn, Optional
 import click
 import typer
 from rich.console import Console
+from rich.markup import escape
 from typer.core import TyperGroup
 
 from fedcharge.config import ConfigError, config_from_dict, load_config
@@ -169,8 +170,10 @@ def train(
     if not verbose:  # Flower's INFO lines (and its run_simulation notice) would break the progress bar
         os.environ.setdefault("FLWR_LOG_LEVEL", "ERROR")
         logging.getLogger("flwr").setLevel(logging.ERROR)
+    source = ("the default set-up" if resume is None and config is None
+              else escape(str(RunDir(out).config if resume is not None else config)))
     console.print(
-        f"fedcharge train: mode [bold]{cfg.federation.mode}[/], agents {cfg.federation.agents}, "
+        f"fedcharge train: {source}, mode [bold]{cfg.federation.mode}[/], agents {cfg.federation.agents}, "
         f"{cfg.federation.num_rounds} rounds -> {out}"
     )
     if overwrite and resume is not None:
