@@ -81,9 +81,9 @@ class Actor(nn.Module):
         layers: list[nn.Module] = []
         d = obs_dim
         for h in hidden:
-            layers += [nn.Linear(d, h), nn.ReLU(inplace=True)]  # in place: saves an allocation per layer
+            layers += [nn.Linear(d, h), nn.ReLU()]
             d = h
-        self.trunk = nn.Sequential(*layers)
+        self.trunk = nn.Sequential(*layers)  # holds the layers (the weights' names); dist_params runs them
         self._linears: list[nn.Linear] = [m for m in layers if isinstance(m, nn.Linear)]
         self.mu = nn.Linear(d, action_dim)
         self.log_std = nn.Linear(d, action_dim)
@@ -97,7 +97,7 @@ class Actor(nn.Module):
     def dist_params(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """obs (B, D) -> (mu (B, A), log_std (B, A) clamped to ``log_std_bounds``)."""
         h = obs
-        for layer in self._linears:  # the trunk's Linear + ReLU, without nn.Module's per-call dispatch
+        for layer in self._linears:  # the trunk's Linear + ReLU (in place), without nn.Module's per-call dispatch
             h = F.linear(h, layer.weight, layer.bias).relu_()
         return (F.linear(h, self.mu.weight, self.mu.bias),
                 F.linear(h, self.log_std.weight, self.log_std.bias).clamp(self.log_std_min, self.log_std_max))

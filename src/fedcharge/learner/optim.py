@@ -40,25 +40,33 @@ class AdamStep:
         self.opt = opt
         self._bound: tuple[list[Tensor], list[Tensor], list[Tensor], list[Tensor], dict[str, Any]] | None = None
         # (params, exp_avgs, exp_avg_sqs, steps, the param group: lr, betas, eps read at each call)
+        self._plain = self._is_plain()
+
+    def _is_plain(self) -> bool:
+        """Whether ``opt`` is one group of plain fused Adam (the fast path's options; checked when
+        the options can change: at construction and :meth:`rebind`, not at every step)."""
+        groups = self.opt.param_groups
+        g = groups[0]
+        return bool(_FUSED and len(groups) == 1 and g.get("fused") and not g.get("amsgrad")
+                    and not g.get("maximize") and g.get("weight_decay") == 0 and not g.get("capturable")
+                    and not g.get("differentiable") and not isinstance(g["lr"], Tensor)
+                    and not g.get("decoupled_weight_decay", False))
 
     def rebind(self) -> None:
         """Forget the cached state tensors (the next call re-reads them from ``opt``)."""
         self._bound = None
+        self._plain = self._is_plain()
 
     def _bind(self) -> None:
         opt = self.opt
-        if not _FUSED or len(opt.param_groups) != 1:
+        if not self._plain:
             return
-        g = opt.param_groups[0]
-        plain = (g.get("fused") and not g.get("amsgrad") and not g.get("maximize") and g.get("weight_decay") == 0
-                 and not g.get("capturable") and not g.get("differentiable") and not isinstance(g["lr"], Tensor)
-                 and not g.get("decoupled_weight_decay", False))
-        params: list[Tensor] = list(g["params"])
-        if not plain or any(p not in opt.state or "exp_avg" not in opt.state[p] for p in params):
+        params: list[Tensor] = list(opt.param_groups[0]["params"])
+        if any(p not in opt.state or "exp_avg" not in opt.state[p] for p in params):
             return
         states = [opt.state[p] for p in params]
         self._bound = (params, [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states],
-                       [s["step"] for s in states], g)
+                       [s["step"] for s in states], opt.param_groups[0])
 
     def __call__(self) -> None:
         bound = self._bound

@@ -122,3 +122,26 @@ class Prepared(NamedTuple):
     soc_anxiety: Tensor  # SoC_x(t), 0 before t_x
     soc_departure: Tensor
     last: Tensor  # 1.0 on the step that ends at departure
+
+
+class PostDecisionBatch(NamedTuple):
+    """What the post-decision critic knows of a batch's steps before any network runs: the
+    action-independent parts of the steps from s (``now``) and s' (``next``), and the step of the
+    stored actions (``stored``: reward, SoC'). Fields (..., B, 1): built for a whole chunk of
+    batches at once (:meth:`for_batches`), one batch taken out by :meth:`batch`."""
+
+    now: Prepared
+    next: Prepared
+    stored: tuple[Tensor, Tensor]
+
+    @classmethod
+    def for_batches(cls, model: PostDecisionModel, obs: Tensor, action: Tensor, next_obs: Tensor
+                    ) -> "PostDecisionBatch":
+        """From raw ``obs`` / ``next_obs`` (..., B, D) and the stored ``action`` (..., B, 1)."""
+        now = model.prepare(obs)
+        return cls(now, model.prepare(next_obs), model.step(now, action))
+
+    def batch(self, i: int) -> "PostDecisionBatch":
+        """Batch ``i`` of a stack built by :meth:`for_batches` (fields (B, 1))."""
+        return PostDecisionBatch(Prepared._make(t[i] for t in self.now), Prepared._make(t[i] for t in self.next),
+                                 (self.stored[0][i], self.stored[1][i]))

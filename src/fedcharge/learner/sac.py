@@ -42,7 +42,7 @@ from __future__ import annotations
 import copy
 import os
 from pathlib import Path
-from typing import Any, BinaryIO, NamedTuple
+from typing import Any, BinaryIO
 
 import numpy as np
 import torch
@@ -52,7 +52,7 @@ from fedcharge.config import SACConfig
 from fedcharge.learner.buffer import ReplayBuffer
 from fedcharge.learner.networks import Actor, TwinQNetwork
 from fedcharge.learner.optim import AdamStep, adam
-from fedcharge.learner.post_decision import PostDecisionModel, Prepared
+from fedcharge.learner.post_decision import PostDecisionBatch, PostDecisionModel
 
 ACTION_DIM = 1
 _STATE_VERSION = 1
@@ -297,18 +297,13 @@ class SACAgent:
                 rew = rew * self.reward_scale
             # noise[i, 0]: for a' ~ pi(.|s') in the target; noise[i, 1]: for a~ ~ pi(.|s) in the actor loss
             noise = torch.randn(m, 2, self.batch_size, ACTION_DIM, generator=self.generator, device=self.device)
-            # post-decision critic: the action-independent part of every batch's step, in one go
-            model = self.post_decision
-            # (and the step of the stored actions: reward, SoC')
-            prep_now = model.prepare(obs) if model is not None else None
-            prep_next = model.prepare(nobs) if model is not None else None
-            stored = model.step(prep_now, act) if model is not None and prep_now is not None else None
+            # post-decision critic: the known part of every batch's steps, in one go
+            post = (PostDecisionBatch.for_batches(self.post_decision, obs, act, nobs)
+                    if self.post_decision is not None else None)
             for i in range(m):
                 stats[start + i] = self._update_step(
                     obs_in[i], act[i], rew[i], nobs_in[i], term[i], noise[i, 0], noise[i, 1],
-                    None if prep_now is None or prep_next is None or stored is None else PostDecisionBatch(
-                        Prepared._make(t[i] for t in prep_now), Prepared._make(t[i] for t in prep_next),
-                        (stored[0][i], stored[1][i])),
+                    post.batch(i) if post is not None else None,
                 )
         self.num_updates += n
         critic_loss, actor_loss, alpha, entropy = stats.mean(dim=0).tolist()
@@ -323,7 +318,7 @@ class SACAgent:
         terminated: Tensor,
         noise_next: Tensor,
         noise_now: Tensor,
-        post: "PostDecisionBatch | None" = None,
+        post: PostDecisionBatch | None = None,
     ) -> Tensor:
         """One SAC gradient step on a batch.
 
@@ -502,16 +497,6 @@ class SACAgent:
         )
         agent.load_state_dict(d)
         return agent
-
-
-class PostDecisionBatch(NamedTuple):
-    """What the post-decision critic knows of a batch's steps before any network runs (fields (B, 1)):
-    the action-independent parts of the steps from s (``now``) and s' (``next``), and the step of
-    the stored actions (``stored``: reward, SoC'), computed for a whole chunk of batches at once."""
-
-    now: Prepared
-    next: Prepared
-    stored: tuple[Tensor, Tensor]
 
 
 class ConfigMismatchError(ValueError):
