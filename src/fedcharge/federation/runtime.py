@@ -279,27 +279,21 @@ def train(
                     _run_superlink(settings, n_nodes, cfg, tmp, Path(app_dir) if app_dir else PROJECT_ROOT)
                 else:
                     raise ValueError(f"runtime must be 'simulation' or 'superlink', got {runtime!r}")
-        except interrupt.RunInterrupted as exc:
-            interrupt.cancel_abort_timer()
-            _quiet_flower()
-            _end_children(exc.children)
-            _settle(out, "interrupted", f"interrupted by {exc.signame}", warn)
-            raise
-        except KeyboardInterrupt:
-            _quiet_flower()
-            _end_children()
-            _settle(out, "interrupted", "interrupted", warn)
-            raise interrupt.RunInterrupted("SIGINT") from None
         except BaseException as exc:
-            if interrupt.from_ray_sigterm(exc):
-                interrupt.cancel_abort_timer()
-                _quiet_flower()
+            stop = _as_interrupt(exc)
+            if stop is None:
                 _end_children()
-                _settle(out, "interrupted", "interrupted by SIGTERM", warn)
-                raise interrupt.RunInterrupted("SIGTERM") from None
-            _end_children()
-            _settle(out, "failed", f"{type(exc).__name__}: {exc}", warn)
-            raise
+                _settle(out, "failed", f"{type(exc).__name__}: {exc}", warn)
+                raise
+            signame, error = stop
+            if signame == "SIGTERM" or isinstance(exc, interrupt.RunInterrupted):
+                interrupt.cancel_abort_timer()
+            _quiet_flower()
+            _end_children(exc.children if isinstance(exc, interrupt.RunInterrupted) else None)
+            _settle(out, "interrupted", error, warn)
+            if isinstance(exc, interrupt.RunInterrupted):
+                raise
+            raise interrupt.RunInterrupted(signame) from None
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -347,6 +341,19 @@ def resume_round(out: RunDir, n_agents: int, warn: Any, states_on_disk: bool = T
         info["rounds_completed"] = r
         out.write_info(info)
     return r
+
+
+def _as_interrupt(exc: BaseException) -> tuple[str, str] | None:
+    """(signal name, run.json's error) where ``exc`` ends the run as interrupted: our handler's
+    :class:`~fedcharge.run.interrupt.RunInterrupted`, a plain KeyboardInterrupt, or Ray's SystemExit
+    on SIGTERM; ``None``: a failure."""
+    if isinstance(exc, interrupt.RunInterrupted):
+        return exc.signame, f"interrupted by {exc.signame}"
+    if isinstance(exc, KeyboardInterrupt):
+        return "SIGINT", "interrupted"
+    if interrupt.from_ray_sigterm(exc):
+        return "SIGTERM", "interrupted by SIGTERM"
+    return None
 
 
 _CHILDREN: set[int] = set()
