@@ -487,13 +487,6 @@ class RunDir:
         except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
             raise CorruptFileError(path, f"not a readable checkpoint ({exc})") from None
 
-    def intact_global_round(self, up_to: int) -> int | None:
-        """The newest round ``<= up_to`` whose global checkpoint reads back intact (``None``: none does)."""
-        for r in range(up_to, -1, -1):
-            if is_intact(self.weights_path("global", r)):
-                return r
-        return None
-
     def policy_files(self) -> list[Path]:
         """The checkpoints a trained policy is loaded from (``*_latest.npz``)."""
         return sorted(self.checkpoints.glob("*_latest.npz")) if self.checkpoints.is_dir() else []
