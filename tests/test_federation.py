@@ -71,6 +71,33 @@ def test_context_state_bytes_roundtrip():
         np.testing.assert_array_equal(v, back.get_weights()[k])
 
 
+def test_arrayrecord_to_weights_equals_flowers_own_decoding():
+    """The weights read from an ArrayRecord equal Array.numpy() exactly, as writable copies, for C- and
+    Fortran-ordered, 0-d, empty, float64 and big-endian arrays (the last three through Flower's path)."""
+    from flwr.app import Array, ArrayRecord
+
+    rng = np.random.default_rng(3)
+    arrays = {
+        "w": rng.normal(size=(128, 29)).astype(np.float32),
+        "fortran": np.asfortranarray(rng.normal(size=(4, 3)).astype(np.float32)),
+        "scalar": np.array(2.5, dtype=np.float32),
+        "empty": np.zeros((0, 3), dtype=np.float32),
+        "f8": rng.normal(size=7),
+        "big_endian": rng.normal(size=5).astype(">f4"),
+    }
+    record = ArrayRecord({k: Array(v) for k, v in arrays.items()})
+    out = task.arrayrecord_to_weights(record)
+    assert list(out) == list(arrays)
+    for k, v in arrays.items():
+        want = record[k].numpy()
+        assert out[k].dtype == want.dtype and out[k].shape == want.shape, k
+        np.testing.assert_array_equal(out[k], want, err_msg=k)
+        np.testing.assert_array_equal(out[k], v, err_msg=k)
+        assert out[k].flags.writeable, k
+    out["w"][0, 0] += 1.0  # a copy: the record is untouched
+    assert record["w"].numpy()[0, 0] == arrays["w"][0, 0]
+
+
 def test_checkpoint_contract(tmp_path):
     cfg = tiny_cfg()
     run = RunDir(tmp_path)

@@ -91,7 +91,7 @@ def all_state_tensors(agent: SACAgent) -> dict[str, np.ndarray]:
         out[f"target.{n}"] = p.detach().numpy().copy()
     out["log_alpha"] = agent.log_alpha.detach().numpy().copy()
     for name, opt in (("a", agent.actor_opt), ("c", agent.critic_opt), ("t", agent.alpha_opt)):
-        for i, st in enumerate(opt.state.values()):
+        for i, st in opt.state_dict()["state"].items():
             out[f"{name}{i}.m"] = st["exp_avg"].numpy().copy()
             out[f"{name}{i}.v"] = st["exp_avg_sq"].numpy().copy()
     return out
@@ -308,7 +308,7 @@ def test_load_checks_the_state_against_the_runs_config_and_uses_it(tmp_path):
     run_cfg = SACConfig(lr_actor=3e-4, batch_size=32)  # equal, but another object
     back = SACAgent.load(path, config=run_cfg)
     assert back.cfg is run_cfg and back.batch_size == 32
-    assert back.actor_opt.param_groups[0]["lr"] == 3e-4
+    assert back.actor_opt.state_dict()["param_groups"][0]["lr"] == 3e-4
     assert_same(all_state_tensors(agent), all_state_tensors(back))
     with pytest.raises(ConfigMismatchError) as err:
         SACAgent.load(path, config=SACConfig(lr_actor=1e-3, batch_size=32, gamma=0.9))
@@ -497,40 +497,56 @@ def test_policy_charges_more_in_cheap_night_than_expensive_evening(critic):
 
 
 # ----------------------------------------------------------------------------- optimiser step
-def test_adam_step_equals_torch_adam_step_bit_for_bit_and_after_a_reload():
-    """AdamStep (one fused-kernel call) gives exactly torch.optim.Adam's step, also once the
-    optimiser's state was replaced by load_state_dict, and follows a changed learning rate."""
-    from fedcharge.learner.optim import AdamStep, adam
+def test_adam_equals_torch_optim_adam_bit_for_bit_and_their_states_interchange():
+    """fedcharge's Adam (torch's fused kernel, one call a step) gives exactly torch.optim.Adam's
+    (fused) parameters over 20 steps, also when a parameter has no gradient at some steps; each
+    loads the other's state_dict and they stay equal; and it never imports torch._dynamo."""
+    import subprocess
+    import sys
+
+    from fedcharge.learner.optim import Adam, adam
 
     torch.manual_seed(0)
     net_a = torch.nn.Sequential(torch.nn.Linear(5, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1))
     net_b = copy.deepcopy(net_a)
-    opt_a, opt_b = adam(list(net_a.parameters()), 1e-2), adam(list(net_b.parameters()), 1e-2)
-    fast = AdamStep(opt_b)
+    ref = torch.optim.Adam(list(net_a.parameters()), lr=1e-2, fused=True)
+    ours = adam(list(net_b.parameters()), 1e-2)
+    assert isinstance(ours, Adam)
     x = torch.randn(64, 5)
 
-    def train(net, step, n):
-        for _ in range(n):
-            for p in net.parameters():
-                p.grad = None
+    def train(net, opt, n, skip_last_bias_at=()):
+        for i in range(n):
+            opt.zero_grad(set_to_none=True)
             net(x).square().mean().backward()
-            step()
+            if i in skip_last_bias_at:
+                net[2].bias.grad = None  # torch.optim leaves such a parameter (and its state) alone
+            opt.step()
 
-    train(net_a, opt_a.step, 20)
-    train(net_b, fast, 20)
+    train(net_a, ref, 20, skip_last_bias_at=(3, 4))
+    train(net_b, ours, 20, skip_last_bias_at=(3, 4))
     for p, q in zip(net_a.parameters(), net_b.parameters()):
         assert torch.equal(p, q)
-    assert fast._bound is not None  # the fast path ran (not opt.step every time)
-    saved = copy.deepcopy(opt_a.state_dict())
-    opt_b.load_state_dict(saved)
-    fast.rebind()
-    for g in (opt_a.param_groups[0], opt_b.param_groups[0]):
-        g["lr"] = 3e-3
-    train(net_a, opt_a.step, 10)
-    train(net_b, fast, 10)
+    assert int(ours.state_dict()["state"][3]["step"]) == 18 and int(ours.state_dict()["state"][0]["step"]) == 20
+    # states interchange: ours -> torch.optim and torch.optim -> ours, then both train on equally
+    ref2 = torch.optim.Adam(list(net_b.parameters()), lr=1e-2, fused=True)
+    ref2.load_state_dict(copy.deepcopy(ours.state_dict()))
+    ours2 = Adam(list(net_a.parameters()), 1e-2)
+    ours2.load_state_dict(copy.deepcopy(ref.state_dict()))
+    train(net_a, ours2, 10)
+    train(net_b, ref2, 10)
     for p, q in zip(net_a.parameters(), net_b.parameters()):
         assert torch.equal(p, q)
-    assert int(opt_b.state[next(iter(net_b.parameters()))]["step"]) == 30
+    assert int(ours2.state_dict()["state"][0]["step"]) == 30
+    with pytest.raises(ValueError, match="one group of 4 parameters"):
+        Adam(list(net_a.parameters()), 1e-2).load_state_dict({"state": {}, "param_groups": [{"params": [0]}]})
+    code = ("import sys, torch; from fedcharge.config import SACConfig; from fedcharge.learner import SACAgent; "
+            "import numpy as np; a = SACAgent(4, -0.2, 0.2, SACConfig(batch_size=8)); r = np.random.default_rng(0); "
+            "a.buffer.add_batch(r.normal(size=(16, 4)).astype('f4'), r.uniform(-0.2, 0.2, (16, 1)).astype('f4'), "
+            "np.ones(16, 'f4'), r.normal(size=(16, 4)).astype('f4'), np.zeros(16, 'f4')); a.update(3); "
+            "import io; f = io.BytesIO(); a.save(f); f.seek(0); SACAgent.load(f); "
+            "print('torch._dynamo' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False", out.stdout + out.stderr
 
 
 def test_acting_samples_the_same_action_as_the_training_forward():

@@ -325,3 +325,27 @@ def test_conditional_mean_beats_the_profile_on_real_prices(model, pgae):
         h1_prof.append(abs(model.conditional_mean([], None, one)[0] - y_clip[t0 + 11]))
     assert np.mean(day_cm) < np.mean(day_prof) - 0.5   # measured 11.3 vs 12.4 $/MWh
     assert np.mean(h1_cm) < 0.85 * np.mean(h1_prof)
+
+
+def test_lfilter_is_scipys_all_pole_filter_bit_for_bit():
+    """The price model's AR recursion gives scipy.signal.lfilter's result to the last bit, for
+    the fitted model's lags (1, 2, 24), the daily AR(1) and a batch of paths along axis 1."""
+    from scipy.signal import lfilter as scipy_lfilter
+
+    from fedcharge.prices.model import lfilter
+
+    model = default_price_model()
+    a = np.zeros(max(model.ar_lags) + 1)
+    a[0] = 1.0
+    for k, c in zip(model.ar_lags, model.ar_coefs):
+        a[k] = -c
+    rng = np.random.default_rng(5)
+    x = rng.standard_normal(3000) * 12.0
+    paths = rng.standard_normal((64, 40)) * 7.0
+    daily = [1.0, -model.factor_ar]
+    assert np.array_equal(lfilter([1.0], a, x), scipy_lfilter([1.0], a, x))
+    assert np.array_equal(lfilter([1.0], a, paths, axis=1), scipy_lfilter([1.0], a, paths, axis=1))
+    assert np.array_equal(lfilter([1.0], daily, x), scipy_lfilter([1.0], daily, x))
+    assert not np.array_equal(lfilter([1.0], a, x), x)  # the recursion did something
+    with pytest.raises(ValueError, match="a\\[0\\] = 1"):
+        lfilter([1.0], [2.0, 0.5], x)

@@ -1,86 +1,132 @@
-"""Adam steps without torch.optim's per-call bookkeeping (the same arithmetic, bit for bit).
+"""Adam for the SAC learner: torch's own fused Adam kernel, without torch.optim's Python layer.
 
 The SAC update takes three Adam steps per gradient step (critics, actor, temperature) on small
-networks, where torch.optim's Python work per ``step()`` (grouping the parameters, checking their
-state, the profiler hooks) costs as much as the fused kernel itself. :class:`AdamStep` calls that
-kernel (``torch._fused_adam_``, what ``torch.optim.Adam(fused=True).step()`` calls) directly, on the
-optimiser's own state tensors, so the optimiser's ``state_dict`` / ``load_state_dict`` work
-unchanged. Where the fast path does not apply (no fused kernel in this torch, a parameter without
-its gradient, options other than plain Adam), it is ``opt.step()``.
+networks. :class:`Adam` runs each step as one call of ``torch._fused_adam_``, the kernel that
+``torch.optim.Adam(fused=True).step()`` runs, on the same state tensors it would hold, so the
+arithmetic is torch.optim's bit for bit (a test compares them over steps and a reload). What it
+leaves out is torch.optim's Python layer: per ``step()`` it groups the parameters, checks their
+state and runs the profiler hooks, which cost as much as the kernel at these sizes; and every
+``torch.optim.Optimizer`` method (``__init__``, ``step``, ``zero_grad``, ``state_dict``) imports
+the compiler stack (``torch._dynamo``, ~1 s) on first use, in each process that builds an agent:
+every training client, every ``fedcharge`` command.
+
+:meth:`Adam.state_dict` and :meth:`Adam.load_state_dict` use ``torch.optim.Adam``'s layout, so a
+state saved by either loads into the other. Where torch has no fused kernel for the parameters'
+device, :func:`adam` returns a ``torch.optim.Adam`` instead (the same interface).
 """
 
 from __future__ import annotations
 
-from typing import Any, cast
+from collections.abc import Sequence
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor
 
 _FUSED = hasattr(torch, "_fused_adam_")
+BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults, as SAC uses them
+EPS = 1e-8
 
 
-def adam(params: list[Tensor], lr: float) -> torch.optim.Adam:
-    """Adam with the fused (single-kernel) implementation where available, else foreach."""
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, TypeError, ValueError):  # pragma: no cover - old torch / unsupported device
-        return torch.optim.Adam(params, lr=lr, foreach=True)
+class Optimizer(Protocol):
+    """What the learner uses of an optimiser (:class:`Adam` and ``torch.optim.Adam`` both have it)."""
+
+    def zero_grad(self, set_to_none: bool = True) -> None: ...
+
+    def step(self) -> Any: ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None: ...
 
 
-class AdamStep:
-    """``step()`` of a one-group, fused :class:`torch.optim.Adam` (``opt``), as one kernel call.
+def adam(params: Sequence[Tensor], lr: float) -> Optimizer:
+    """Adam with learning rate ``lr`` over ``params``: :class:`Adam` (one fused-kernel call a step)
+    where torch has the fused kernel for their device, else ``torch.optim.Adam`` (foreach)."""
+    params = list(params)
+    if _FUSED and all(p.device.type in ("cpu", "cuda") for p in params):
+        return Adam(params, lr)
+    return torch.optim.Adam(params, lr=lr, foreach=True)  # pragma: no cover - old torch / other devices
 
-    The first call is ``opt.step()`` (it creates the moment and step tensors); later calls add 1
-    to the step counts and run the fused kernel on the same tensors with the group's ``lr``,
-    ``betas`` and ``eps``: the result equals ``opt.step()`` bit for bit (a test checks it). Call
-    :meth:`rebind` after ``opt.load_state_dict`` (it replaces the state tensors).
+
+class Adam:
+    """Adam (Kingma & Ba, 2015) with ``betas`` = (0.9, 0.999), ``eps`` = 1e-8, no weight decay.
+
+    ``params``: the tensors it updates (requiring grad); ``lr``: the learning rate. A parameter
+    whose ``.grad`` is ``None`` at a step is left as it is, its moments and step count too
+    (torch.optim's rule). State per parameter, created at its first step: ``step`` (a float32
+    0-d tensor), ``exp_avg`` and ``exp_avg_sq`` (shaped like it).
     """
 
-    def __init__(self, opt: torch.optim.Adam) -> None:
-        self.opt = opt
-        self._bound: tuple[list[Tensor], list[Tensor], list[Tensor], list[Tensor], dict[str, Any]] | None = None
-        # (params, exp_avgs, exp_avg_sqs, steps, the param group: lr, betas, eps read at each call)
-        self._plain = self._is_plain()
+    def __init__(self, params: Sequence[Tensor], lr: float) -> None:
+        self.params = list(params)
+        if not self.params:
+            raise ValueError("Adam needs at least one parameter")
+        if not lr >= 0.0:
+            raise ValueError(f"Adam's learning rate must be >= 0, got {lr}")
+        self.lr = float(lr)
+        self._steps: list[Tensor | None] = [None] * len(self.params)
+        self._exp_avgs: list[Tensor | None] = [None] * len(self.params)
+        self._exp_avg_sqs: list[Tensor | None] = [None] * len(self.params)
 
-    def _is_plain(self) -> bool:
-        """Whether ``opt`` is one group of plain fused Adam (the fast path's options; checked when
-        the options can change: at construction and :meth:`rebind`, not at every step)."""
-        groups = self.opt.param_groups
-        g = groups[0]
-        return bool(_FUSED and len(groups) == 1 and g.get("fused") and not g.get("amsgrad")
-                    and not g.get("maximize") and g.get("weight_decay") == 0 and not g.get("capturable")
-                    and not g.get("differentiable") and not isinstance(g["lr"], Tensor)
-                    and not g.get("decoupled_weight_decay", False))
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        """Forget the gradients (``p.grad = None``; ``set_to_none=False``: zero them in place)."""
+        for p in self.params:
+            if set_to_none:
+                p.grad = None
+            elif p.grad is not None:
+                p.grad.zero_()
 
-    def rebind(self) -> None:
-        """Forget the cached state tensors (the next call re-reads them from ``opt``)."""
-        self._bound = None
-        self._plain = self._is_plain()
-
-    def _bind(self) -> None:
-        opt = self.opt
-        if not self._plain:
+    @torch.no_grad()
+    def step(self) -> None:
+        """One Adam step of every parameter that has a gradient."""
+        idx = [i for i, p in enumerate(self.params) if p.grad is not None]
+        for i in idx:
+            if self._steps[i] is None:  # its first step: torch.optim's initial state
+                p = self.params[i]
+                self._steps[i] = torch.zeros((), dtype=torch.float32, device=p.device)
+                self._exp_avgs[i] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                self._exp_avg_sqs[i] = torch.zeros_like(p, memory_format=torch.preserve_format)
+        if not idx:
             return
-        params: list[Tensor] = list(opt.param_groups[0]["params"])
-        if any(p not in opt.state or "exp_avg" not in opt.state[p] for p in params):
-            return
-        states = [opt.state[p] for p in params]
-        self._bound = (params, [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states],
-                       [s["step"] for s in states], opt.param_groups[0])
-
-    def __call__(self) -> None:
-        bound = self._bound
-        if bound is None:
-            self.opt.step()
-            self._bind()
-            return
-        params, exp_avgs, exp_avg_sqs, steps, group = bound
-        grads = [p.grad for p in params]
-        if any(g is None for g in grads):
-            self.opt.step()  # torch.optim skips such a parameter: its own step does
-            return
-        beta1, beta2 = group["betas"]
+        params = [self.params[i] for i in idx]
+        grads: list[Tensor] = [p.grad for p in params]  # type: ignore[misc]  # not None: filtered above
+        steps: list[Tensor] = [self._steps[i] for i in idx]  # type: ignore[misc]
+        exp_avgs: list[Tensor] = [self._exp_avgs[i] for i in idx]  # type: ignore[misc]
+        exp_avg_sqs: list[Tensor] = [self._exp_avg_sqs[i] for i in idx]  # type: ignore[misc]
         torch._foreach_add_(steps, 1)
-        torch._fused_adam_(params, cast(list[Tensor], grads), exp_avgs, exp_avg_sqs, [], steps, amsgrad=False,
-                           lr=float(group["lr"]), beta1=float(beta1), beta2=float(beta2), weight_decay=0.0,
-                           eps=float(group["eps"]), maximize=False, grad_scale=None, found_inf=None)
+        torch._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=self.lr,
+                           beta1=BETAS[0], beta2=BETAS[1], weight_decay=0.0, eps=EPS, maximize=False,
+                           grad_scale=None, found_inf=None)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The state in ``torch.optim.Adam``'s layout (references, as torch.optim gives them:
+        deep-copy it to keep a snapshot)."""
+        state = {i: {"step": s, "exp_avg": m, "exp_avg_sq": v}
+                 for i, (s, m, v) in enumerate(zip(self._steps, self._exp_avgs, self._exp_avg_sqs)) if s is not None}
+        group = {"lr": self.lr, "betas": BETAS, "eps": EPS, "weight_decay": 0.0, "amsgrad": False,
+                 "maximize": False, "foreach": None, "capturable": False, "differentiable": False,
+                 "fused": True, "decoupled_weight_decay": False, "params": list(range(len(self.params)))}
+        return {"state": state, "param_groups": [group]}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Restore a state of :meth:`state_dict` or of a ``torch.optim.Adam`` over the same parameters."""
+        groups = state_dict.get("param_groups")
+        if not isinstance(groups, list) or len(groups) != 1 or len(groups[0].get("params", ())) != len(self.params):
+            raise ValueError(f"optimiser state is not one group of {len(self.params)} parameters")
+        group = groups[0]
+        if (tuple(group.get("betas", BETAS)) != BETAS or float(group.get("eps", EPS)) != EPS
+                or float(group.get("weight_decay", 0.0)) != 0.0 or group.get("amsgrad") or group.get("maximize")):
+            raise ValueError("optimiser state is for Adam options other than betas (0.9, 0.999), eps 1e-8, "
+                             "no weight decay")
+        self.lr = float(group["lr"])
+        state = state_dict.get("state", {})
+        for pos, key in enumerate(group["params"]):
+            s = state.get(key)
+            p = self.params[pos]
+            if s is None:
+                self._steps[pos] = self._exp_avgs[pos] = self._exp_avg_sqs[pos] = None
+                continue
+            self._steps[pos] = torch.as_tensor(s["step"], dtype=torch.float32).to(p.device).clone()
+            self._exp_avgs[pos] = torch.as_tensor(s["exp_avg"]).to(device=p.device, dtype=p.dtype).clone()
+            self._exp_avg_sqs[pos] = torch.as_tensor(s["exp_avg_sq"]).to(device=p.device, dtype=p.dtype).clone()

@@ -20,7 +20,7 @@ convention; see :mod:`fedcharge.learner.networks`), so the entropy and ``target_
 Speed (the update is dominated by per-op dispatch overhead at batch 128 / width 128, not by
 FLOPs): the twin critics are one :class:`~fedcharge.learner.networks.TwinQNetwork` (one
 ``baddbmm`` per layer for both), each Adam step is one fused-kernel call
-(:class:`~fedcharge.learner.optim.AdamStep`), the post-decision critic's action-independent part
+(:class:`~fedcharge.learner.optim.Adam`), the post-decision critic's action-independent part
 is computed for all batches of a chunk at once, the
 actor's loss back-propagates into the actor's parameters only (``torch.autograd.grad``), all
 batch indices and all Gaussian noise of up to 256 updates are drawn in one op each,
@@ -51,7 +51,7 @@ from torch import Tensor
 from fedcharge.config import SACConfig
 from fedcharge.learner.buffer import ReplayBuffer
 from fedcharge.learner.networks import Actor, TwinQNetwork
-from fedcharge.learner.optim import AdamStep, adam
+from fedcharge.learner.optim import adam
 from fedcharge.learner.post_decision import PostDecisionBatch, PostDecisionModel
 
 ACTION_DIM = 1
@@ -152,9 +152,6 @@ class SACAgent:
         self.actor_opt = adam(self._actor_params, cfg.lr_actor)
         self.critic_opt = adam(self._critic_params, cfg.lr_critic)
         self.alpha_opt = adam([self.log_alpha], cfg.lr_alpha)
-        # their step(), as one fused-kernel call each (fedcharge.learner.optim)
-        self._actor_step, self._critic_step, self._alpha_step = (
-            AdamStep(self.actor_opt), AdamStep(self.critic_opt), AdamStep(self.alpha_opt))
 
         self.generator = torch.Generator(device=self.device).manual_seed(noise_seed)
         self.buffer = ReplayBuffer(self.obs_dim, int(cfg.buffer_size), seed=buffer_seed)
@@ -341,7 +338,7 @@ class SACAgent:
         critic_loss = self._regression_loss(q, y).mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
-        self._critic_step()
+        self.critic_opt.step()
 
         # (3) actor loss, gradient into the actor's parameters only
         new_action, log_prob = self.actor(obs, noise_now)  # (B, 1), (B, 1)
@@ -350,14 +347,14 @@ class SACAgent:
         grads = torch.autograd.grad(actor_loss, self._actor_params)
         for p, g in zip(self._actor_params, grads):
             p.grad = g
-        self._actor_step()
+        self.actor_opt.step()
 
         # (4) temperature
         log_prob = log_prob.detach()
         alpha_loss = -(self.log_alpha * (log_prob + self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
-        self._alpha_step()
+        self.alpha_opt.step()
 
         # (5) Polyak averaging of the target critics
         with torch.no_grad():
@@ -465,8 +462,6 @@ class SACAgent:
         self.actor_opt.load_state_dict(d["actor_opt"])
         self.critic_opt.load_state_dict(d["critic_opt"])
         self.alpha_opt.load_state_dict(d["alpha_opt"])
-        for step in (self._actor_step, self._critic_step, self._alpha_step):
-            step.rebind()
         self.generator.set_state(torch.as_tensor(d["generator"]))
         self.buffer.load_state_dict(d["buffer"])
         self.num_updates = int(d.get("num_updates", 0))

@@ -50,11 +50,39 @@ from fedcharge.prices.errors import PriceDataError
 
 
 def lfilter(b: list[float], a: np.ndarray | list[float], x: np.ndarray, axis: int = -1) -> np.ndarray:
-    """scipy.signal.lfilter (an AR recursion); imported here on first use: scipy.signal takes ~0.7 s
-    to import, which every ``fedcharge`` command would otherwise pay at start-up."""
-    from scipy.signal import lfilter as _lfilter  # local: scipy.signal is slow to import (see above)
+    """The all-pole filter ``scipy.signal.lfilter([1.0], a, x, axis)`` (``a[0] = 1``), bit for bit.
 
-    return np.asarray(_lfilter(b, a, x, axis=axis))
+    y[n] = x[n] + z[n] with z[n] = (...((-a[p] y[n-p]) - a[p-1] y[n-p+1]) ...) - a[1] y[n-1], the
+    terms of zero coefficients left out: the order in which scipy's direct form II transposed adds
+    them, so the result is the same to the last bit (a test compares them). Written out because
+    ``scipy.signal`` takes ~0.7 s to import in every process that builds a price series (each
+    training client); the AR lags here are few (1, 2 and 24), so the loop is cheap: ~1 ms for
+    5,000 hours, and one vector operation per hour for a batch of paths.
+    """
+    if list(b) != [1.0]:
+        raise ValueError(f"lfilter here is the all-pole filter, b = [1.0]; got b = {list(b)}")
+    coefs = np.asarray(a, dtype=float)
+    if coefs.ndim != 1 or coefs.size == 0 or coefs[0] != 1.0:
+        raise ValueError(f"lfilter needs a[0] = 1 (a normalised AR polynomial); got a = {coefs.tolist()}")
+    terms = [(k, float(coefs[k])) for k in range(coefs.size - 1, 0, -1) if coefs[k] != 0.0]  # longest lag first
+    xs = np.moveaxis(np.asarray(x, dtype=float), axis, -1)
+    if xs.ndim == 1:
+        out = xs.tolist()  # Python floats: the same IEEE double arithmetic, without numpy's per-element cost
+        for n in range(len(out)):
+            acc = 0.0
+            for k, ak in terms:
+                if n >= k:
+                    acc = acc - ak * out[n - k]
+            out[n] = out[n] + acc
+        return np.asarray(out)
+    y = xs.copy()
+    for n in range(y.shape[-1]):
+        acc_v = np.zeros(y.shape[:-1])
+        for k, ak in terms:
+            if n >= k:
+                acc_v = acc_v - ak * y[..., n - k]
+        y[..., n] = y[..., n] + acc_v
+    return np.moveaxis(y, -1, axis)
 
 DEFAULT_PARAMS_RESOURCE = "price_model_dlap_pgae_2017.json"
 _HOUR = pd.Timedelta(hours=1)

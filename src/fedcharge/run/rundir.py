@@ -202,6 +202,18 @@ def save_weights(path: str | os.PathLike[str], weights: dict[str, np.ndarray]) -
     return atomic_write(path, lambda tmp: np.savez(tmp, **weights))  # type: ignore[arg-type]  # numpy's stub
 
 
+def link_or_copy(src: Path, dst: Path) -> Path:
+    """Atomically make ``dst`` a second name of the file ``src`` (a hard link: the same bytes, not
+    written twice), or a copy of it where the file system has no hard links. ``src`` must not be
+    rewritten in place afterwards (:func:`atomic_write` never does: it replaces the file)."""
+    def put(tmp: Path) -> None:
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copyfile(src, tmp)
+    return atomic_write(dst, put)  # its data are flushed already: the fsync costs nothing more
+
+
 def _csv_text(rows: Iterable[Sequence[Any]]) -> str:
     buf = io.StringIO()
     csv.writer(buf).writerows(rows)
@@ -532,8 +544,8 @@ class RunDir:
             same = False
         if not same:
             write_text(self.policy_dims, text)
-        save_weights(self.weights_path("global", server_round), weights)
-        save_weights(self.weights_path("global"), weights)
+        written = save_weights(self.weights_path("global", server_round), weights)
+        link_or_copy(written, self.weights_path("global"))
 
     def save_agent(self, agent: int, weights: dict[str, np.ndarray]) -> None:
         """Agent ``agent``'s own upload of its last completed round."""
