@@ -21,6 +21,29 @@ def _find_caiso() -> Path | None:
     return None
 
 
+def shared_data_file(name: str) -> Path:
+    """Path of ``name`` in ../shared/data; skips (fails under CI) where it is absent."""
+    for c in (REPO.parent / "shared" / "data" / name, REPO.parent.parent / "shared" / "data" / name):
+        if c.is_file():
+            return c
+    msg = f"real data file {name} not found in ../shared/data"
+    if os.environ.get("FEDCHARGE_REQUIRE_DATA") == "1":
+        pytest.fail(msg + " (FEDCHARGE_REQUIRE_DATA=1)")
+    pytest.skip(msg)
+
+
+@pytest.fixture(scope="session")
+def demand_forecast_csv() -> Path:
+    """The real EIA-930 CAISO demand and day-ahead demand forecast file (2015-07 .. 2019-07, UTC)."""
+    return shared_data_file("EIA930_CISO_hourly_demand_and_DA_forecast_2015-2019_UTC.csv")
+
+
+@pytest.fixture(scope="session")
+def day_ahead_price_proxy_csv() -> Path:
+    """The real 2017 day-ahead price proxy (StorageVET layout, node not stated)."""
+    return shared_data_file("StorageVET_hourly_timeseries_2017_DA_price_proxy.csv")
+
+
 @pytest.fixture(scope="session")
 def caiso_xlsx() -> Path:
     """Path of the real CAISO 2017 workbook; skips (fails under CI) where it is absent."""
