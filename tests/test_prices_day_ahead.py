@@ -3,6 +3,8 @@ series' local hours), their errors, and what is known when."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -123,3 +125,140 @@ def test_a_day_ahead_value_is_known_from_the_start_of_the_day_before():
     assert list(known_from(hours)) == want
     for h, k in zip(hours, known_from(hours)):  # a local midnight, on the calendar day before the hour's
         assert (k.hour, k.minute) == (0, 0) and (h.tz_convert(TZ).date() - k.date()).days == 1
+
+
+# ----------------------------------------------------------------------------- the conditioned price model
+@pytest.fixture(scope="module")
+def real_with_inputs(caiso_xlsx, demand_forecast_csv, day_ahead_price_proxy_csv):
+    """The real CAISO prices with both day-ahead inputs, read as a config names them."""
+    from fedcharge.config import PricesConfig
+    from fedcharge.prices import load_prices
+
+    cfg = PricesConfig(source="caiso", path=caiso_xlsx, day_ahead={
+        "demand_forecast_path": demand_forecast_csv, "price_proxy_path": day_ahead_price_proxy_csv})
+    return load_prices(cfg)
+
+
+def test_the_conditioned_model_fits_training_hours_only_and_forecasts_better(real_with_inputs):
+    """Fitted on the training hours: evaluation prices and evaluation-day inputs change nothing of
+    the fit; on the evaluation hours its 3-12 h ahead forecast errs less than the plain model's."""
+    from fedcharge.prices import PriceData
+    from fedcharge.prices.day_ahead_model import DayAheadPriceModel
+
+    prices = real_with_inputs
+    model = prices.training_model()
+    assert isinstance(model, DayAheadPriceModel) and model.columns == ("demand_forecast_mw", "price_proxy_usd_per_mwh")
+    assert np.all(model.beta[1] > 0)  # a dearer day-ahead price means a dearer hour, at every hour
+    ev = ~prices.is_train
+    moved_prices = prices.series.where(~ev, prices.series * 3 + 50)
+    moved_inputs = prices.day_ahead.mask(pd.Series(ev, index=prices.day_ahead.index), prices.day_ahead * 2, axis=0)
+    other = PriceData(moved_prices, prices.region, prices.train_last_day_of_month, moved_inputs).training_model()
+    assert np.array_equal(other.beta, model.beta) and other.base.ar_coefs == model.base.ar_coefs
+    plain = PriceData(prices.series, prices.region, prices.train_last_day_of_month).training_model()
+    p, idx = prices.prices_usd_per_mwh, prices.series.index
+    origins = np.flatnonzero(ev)[48:-13:5]
+    err = {"plain": [], "day-ahead": []}
+    for t in origins:
+        truth = np.clip(p[t + 3 : t + 13], -150, 300)
+        for name, m in (("plain", plain), ("day-ahead", model)):
+            f = m.conditional_mean(p[t - 47 : t + 1], idx[t - 47 : t + 1], idx[t + 3 : t + 13])
+            err[name].append(np.abs(np.clip(f, -150, 300) - truth).mean())
+    assert np.mean(err["day-ahead"]) < 0.95 * np.mean(err["plain"]), {k: np.mean(v) for k, v in err.items()}
+
+
+def test_no_forecast_reads_the_future(real_with_inputs):
+    """The forecast made at hour t, and the state built from it, are unchanged when every price after
+    t and every input of the days after t's next day move; an input of t's next day does move it."""
+    from fedcharge.config import load_config
+    from fedcharge.evaluation.evaluate import evaluation_env
+    from fedcharge.evaluation.sessions import draw_sessions
+
+    prices = real_with_inputs
+    model = prices.training_model()
+    p, idx = prices.prices_usd_per_mwh, prices.series.index
+    t = int(np.flatnonzero(~prices.is_train)[100])
+    day = idx[t].tz_convert(TZ).date()
+    later = np.array([ts.tz_convert(TZ).date() > day + pd.Timedelta(days=1) for ts in idx])
+    moved = model.with_inputs(_moved(prices.day_ahead, later, 1.7, 300))
+    q = np.where(np.arange(len(p)) > t, p * -2 + 40, p)
+    first, steps, horizon = t - 30, 31, 40  # origins t-30 .. t, each 40 h ahead: reaches two days on
+    a = model.rolling_conditional_mean(p, idx, first, steps, horizon)
+    b = moved.rolling_conditional_mean(q, idx, first, steps, horizon)
+    assert np.array_equal(a, b)
+    nextday = np.array([ts.tz_convert(TZ).date() == day + pd.Timedelta(days=1) for ts in idx])
+    bumped = model.with_inputs(_moved(prices.day_ahead, nextday, 1.7, 300))
+    assert not np.array_equal(a[-1], bumped.rolling_conditional_mean(p, idx, first, steps, horizon)[-1])
+    # the state: an evaluation session's observations up to step k with the future moved
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "quality.yaml")
+    session = draw_sessions(cfg, prices, "eval", 1, seed=3)["standard"][0]
+    env = evaluation_env(cfg, prices)
+    k = session.duration_h // 2
+    t_k = pd.Timestamp(session.start_time).tz_convert(TZ) + pd.Timedelta(hours=k)
+
+    def states(env, sess):
+        out = [env.reset(options={"session": sess})[0]]
+        for _ in range(k):
+            out.append(env.step(np.array([0.0]))[0])
+        return np.stack(out)
+
+    before = states(env, session)
+    fut = session.history_h + k + 1
+    shifted = dataclass_replace(session, prices_usd_per_mwh=np.concatenate(
+        [session.prices_usd_per_mwh[:fut], session.prices_usd_per_mwh[fut:] + 77.0]))
+    far = np.array([ts.tz_convert(TZ).date() > t_k.date() + pd.Timedelta(days=1) for ts in idx])
+    env.price_model = model.with_inputs(_moved(prices.day_ahead, far, 3.0, 0.0))
+    assert np.array_equal(before, states(env, shifted))
+
+
+def _moved(inputs: pd.DataFrame, where: np.ndarray, scale: float, offset: float) -> pd.DataFrame:
+    """``inputs`` with the rows at ``where`` scaled and offset."""
+    return inputs.mask(pd.Series(where, index=inputs.index), inputs * scale + offset, axis=0)
+
+
+def dataclass_replace(obj, **kw):
+    import dataclasses
+
+    return dataclasses.replace(obj, **kw)
+
+
+def test_synthetic_training_days_carry_inputs_of_training_days(real_with_inputs):
+    """Each synthetic day's inputs are one training day's (same weekday kind), never an evaluation
+    day's; its prices carry their shift; the forecast model is the real fit bound to those inputs."""
+    prices = real_with_inputs
+    syn = prices.synthetic_training_prices(60, seed=5)
+    assert syn.day_ahead is not None and syn.day_ahead.index.equals(syn.series.index)
+    assert np.all(syn.is_train)
+    real = prices.day_ahead.copy()
+    real.index = real.index.tz_convert(TZ)
+    by_day = {d.date(): rows.to_numpy() for d, rows in real.groupby(real.index.tz_localize(None).normalize())}
+    train_days = {d.date() for d in prices.days("train")}
+    local = syn.day_ahead.copy()
+    local.index = local.index.tz_convert(TZ)
+    for d, rows in local.groupby(local.index.tz_localize(None).normalize()):
+        if len(rows) != 24:
+            continue
+        match = [src for src, v in by_day.items() if v.shape == rows.shape and np.array_equal(v, rows.to_numpy())]
+        assert match and all(m in train_days for m in match), d
+        assert all((m.weekday() >= 5) == (d.day_of_week >= 5) for m in match), d
+    model, bound = prices.training_model(), syn.training_model()
+    assert np.array_equal(bound.beta, model.beta) and bound.base is model.base
+    assert prices.synthetic_training_prices(60, seed=5) is syn
+    again = type(prices)(prices.series, prices.region, prices.train_last_day_of_month, prices.day_ahead)
+    assert np.array_equal(again.synthetic_training_prices(60, seed=5).series.to_numpy(), syn.series.to_numpy())
+
+
+def test_day_ahead_config_needs_real_prices_and_an_input(tmp_path):
+    from fedcharge.config import ConfigError, PricesConfig, load_config
+
+    with pytest.raises(ValueError, match="needs prices.source: caiso"):
+        PricesConfig(day_ahead={"price_proxy_path": "x.csv"})
+    with pytest.raises(ValueError, match="needs demand_forecast_path or price_proxy_path"):
+        PricesConfig(source="caiso", path="p.xlsx", day_ahead={})
+    cfg_file = tmp_path / "sub" / "c.yaml"
+    cfg_file.parent.mkdir()
+    cfg_file.write_text("prices:\n  source: caiso\n  path: p.xlsx\n  day_ahead:\n    price_proxy_path: ../da.csv\n")
+    cfg = load_config(cfg_file)
+    assert cfg.prices.day_ahead.price_proxy_path == (tmp_path / "da.csv").resolve()
+    with pytest.raises(ConfigError):
+        cfg_file.write_text("prices:\n  source: caiso\n  path: p.xlsx\n  day_ahead:\n    proxy: da.csv\n")
+        load_config(cfg_file)

@@ -189,6 +189,27 @@ class RewardConfig(_Model):
 
 
 # --------------------------------------------------------------------------- prices
+class DayAheadConfig(_Model):
+    """Day-ahead inputs known before each operating day (docs/model.md §1; ``fedcharge.prices.day_ahead``).
+
+    Each set path adds one input. With any, the forecast of the MPC reference and of the state's
+    ``observation.price_forecast_source: model`` is the price model conditioned on them, and
+    synthetic training days carry inputs drawn from the training days.
+    """
+
+    demand_forecast_path: Path | None = Field(
+        None, description="EIA-930 CSV with CAISO's day-ahead demand forecast ('forecast demand (MW)', UTC hour ending)")
+    price_proxy_path: Path | None = Field(
+        None, description="an hourly day-ahead price series (StorageVET layout, Pacific standard time): a labelled "
+        "proxy for the day-ahead price, not the price series itself")
+
+    @model_validator(mode="after")
+    def _one_input(self) -> "DayAheadConfig":
+        if self.demand_forecast_path is None and self.price_proxy_path is None:
+            raise ValueError("prices.day_ahead needs demand_forecast_path or price_proxy_path (or leave it out)")
+        return self
+
+
 class PricesConfig(_Model):
     """Where prices come from and how they are split (docs/model.md §1).
 
@@ -224,6 +245,9 @@ class PricesConfig(_Model):
         "model_seed + 1); evaluation stays on the real evaluation days",
     )
 
+    day_ahead: DayAheadConfig | None = Field(
+        None, description="day-ahead inputs (real prices only: source caiso); None: none (the paper)")
+
     @field_validator("timezone")
     @classmethod
     def _zone(cls, v: str) -> str:
@@ -253,6 +277,9 @@ class PricesConfig(_Model):
     def _path_needed(self) -> "PricesConfig":
         if self.source == "caiso" and self.path is None:
             raise ValueError("prices.source is 'caiso' but prices.path is not set")
+        if self.day_ahead is not None and self.source != "caiso":
+            raise ValueError("prices.day_ahead needs prices.source: caiso (the inputs are real days; the price "
+                             "model's generated days have none)")
         if self.source == "model" and self.path is not None:
             raise ValueError(f"prices.path {str(self.path)!r} is set but prices.source is 'model': the file would "
                              "be ignored (set source: caiso to read it, or drop path)")
@@ -582,8 +609,8 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     """Load a YAML config (``None``: :data:`DEFAULT_CONFIG`, fedcharge's default set-up), apply
     nested ``overrides``, validate.
 
-    Relative paths inside the file (``prices.path``, ``prices.model_params``) are
-    resolved against the YAML file's folder.
+    Relative paths inside the file (``prices.path``, ``prices.model_params``, the
+    ``prices.day_ahead`` paths) are resolved against the YAML file's folder.
     """
     p = Path(path) if path is not None else DEFAULT_CONFIG
     if not p.is_file():
@@ -604,6 +631,12 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
             v = prices.get(key)
             if isinstance(v, str) and v and not Path(v).is_absolute():
                 prices[key] = str((p.parent / v).resolve())
+        day_ahead = prices.get("day_ahead")
+        if isinstance(day_ahead, dict):
+            for key in ("demand_forecast_path", "price_proxy_path"):
+                v = day_ahead.get(key)
+                if isinstance(v, str) and v and not Path(v).is_absolute():
+                    day_ahead[key] = str((p.parent / v).resolve())
     if overrides:
         data = _deep_merge(data, overrides)
     return config_from_dict(data, str(p))

@@ -28,7 +28,7 @@ from gymnasium import spaces
 
 from fedcharge.config import Config
 from fedcharge.mdp import ChargingMDP, ObservationLayout, anxiety_soc, cost_usd
-from fedcharge.prices.model import PriceModel
+from fedcharge.prices.data import Forecaster
 from fedcharge.session import Session
 
 
@@ -43,7 +43,7 @@ def normalised_price_profile(profile_usd_per_mwh: Any, mean_usd_per_mwh: float, 
     return (profile - float(mean_usd_per_mwh)) / float(std_usd_per_mwh)
 
 
-def session_model_forecast(session: Session, price_model: PriceModel, horizon_h: int, mean_usd_per_mwh: float,
+def session_model_forecast(session: Session, price_model: Forecaster, horizon_h: int, mean_usd_per_mwh: float,
                            std_usd_per_mwh: float) -> np.ndarray:
     """The ``model`` forecast features of a session, shape (T, K) float32: row k is the price model's
     conditional mean of hours t+1 .. t+K given the session's prices up to psi_t (its whole history
@@ -78,7 +78,7 @@ class EVChargingEnv(gym.Env):
         render_mode: unused (no rendering); kept for the Gymnasium signature.
         price_profile_usd_per_mwh: (2, 24) $/MWh, weekday/weekend x hour, for the ``profile``
             forecast; default: the training-day profile of ``sampler.prices``.
-        price_model: a :class:`~fedcharge.prices.model.PriceModel` for the ``model`` forecast;
+        price_model: the training-hours price model (:meth:`PriceData.training_model`) for the ``model`` forecast;
             default: the one fitted on the training hours of ``sampler.prices``.
 
     Attributes: ``mdp`` (:class:`~fedcharge.mdp.ChargingMDP`, the step's arithmetic), ``layout``
@@ -96,7 +96,7 @@ class EVChargingEnv(gym.Env):
         price_std_usd_per_mwh: float | None = None,
         render_mode: str | None = None,
         price_profile_usd_per_mwh: np.ndarray | None = None,
-        price_model: PriceModel | None = None,
+        price_model: Forecaster | None = None,
     ) -> None:
         self.config = cfg = config if config is not None else Config()
         if sampler is None:
@@ -118,7 +118,7 @@ class EVChargingEnv(gym.Env):
 
         K = layout.forecast_h
         self._profile_norm: np.ndarray | None = None
-        self.price_model: PriceModel | None = None
+        self.price_model: Forecaster | None = None
         if K and cfg.observation.price_forecast_source == "model":
             if price_model is None:
                 if prices is None:

@@ -44,18 +44,23 @@ def make_env(config: Config | None = None, user_type: str | None = None, split: 
     cfg = config if config is not None else Config()
     prices = prices if prices is not None else load_prices(cfg.prices)
     sampler = make_sampler(cfg, user_type, split, prices)
-    return EVChargingEnv(cfg, sampler, **{**state_price_inputs(cfg, prices), **env_kwargs})
+    return EVChargingEnv(cfg, sampler, **{**state_price_inputs(cfg, prices, split), **env_kwargs})
 
 
-def state_price_inputs(cfg: Config, prices: PriceData) -> dict[str, Any]:
+def state_price_inputs(cfg: Config, prices: PriceData, split: Split = "eval") -> dict[str, Any]:
     """The price-derived inputs of :class:`EVChargingEnv`, all from the training hours of ``prices``:
     the observation scaling, and the profile or the fitted price model of the state's forecast
-    (``observation.price_forecast_h`` / ``price_forecast_source``), else None."""
+    (``observation.price_forecast_h`` / ``price_forecast_source``), else None. With day-ahead inputs
+    and synthetic training days, the training split's model is that fit bound to the synthetic days'
+    own inputs (the sessions' forecasts read the inputs of the day they are on)."""
     forecast = cfg.observation.price_forecast_h > 0
     model = forecast and cfg.observation.price_forecast_source == "model"
+    source = prices
+    if model and prices.day_ahead is not None and split == "train" and cfg.prices.train_synthetic_days:
+        source = prices.synthetic_training_prices(cfg.prices.train_synthetic_days, seed=cfg.prices.model_seed + 1)
     return {
         "price_mean_usd_per_mwh": prices.train_mean_usd_per_mwh,
         "price_std_usd_per_mwh": prices.train_std_usd_per_mwh,
         "price_profile_usd_per_mwh": prices.train_profile_usd_per_mwh() if forecast and not model else None,
-        "price_model": prices.training_model() if model else None,
+        "price_model": source.training_model() if model else None,
     }

@@ -20,7 +20,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from fedcharge.config import Config
 from fedcharge.env.ev_env import normalised_price_profile, session_model_forecast
 from fedcharge.mdp import ChargingMDP, ObservationLayout, anxiety_rate_scale, anxiety_soc, cost_usd
-from fedcharge.prices.model import PriceModel
+from fedcharge.prices.data import Forecaster
 from fedcharge.session import Session
 
 
@@ -92,7 +92,7 @@ class VecEVChargingEnv(VectorEnv):
         price_std_usd_per_mwh: float = 1.0,
         copy_obs: bool = True,
         price_profile_usd_per_mwh: np.ndarray | None = None,
-        price_model: PriceModel | None = None,
+        price_model: Forecaster | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")

@@ -60,8 +60,7 @@ import pandas as pd
 from fedcharge.config import Config
 from fedcharge.evaluation.lp import LPSolution, SessionLP
 from fedcharge.mdp import ChargingMDP
-from fedcharge.prices.data import PriceData
-from fedcharge.prices.model import PriceModel
+from fedcharge.prices.data import Forecaster, PriceData
 from fedcharge.session import Session
 
 REFERENCE_CONTROLLERS = ("uncontrolled", "threshold", "mpc", "optimal")
@@ -176,7 +175,7 @@ class ThresholdController(_Base):
 
 
 # --------------------------------------------------------------------------- forecasts
-def fit_forecast_model(prices: PriceData) -> PriceModel:
+def fit_forecast_model(prices: PriceData) -> Forecaster:
     """The price model fitted on the training hours of ``prices`` only (:meth:`PriceData.training_model`)."""
     return prices.training_model()
 

@@ -9,17 +9,16 @@ prices already seen. The same fitted model generates the synthetic training days
 
 from __future__ import annotations
 
-from fedcharge.prices.data import PriceData
-from fedcharge.prices.model import PriceModel
+from fedcharge.prices.data import Forecaster, PriceData
 
 
-def fit_training_model(prices: PriceData) -> PriceModel:
+def fit_training_model(prices: PriceData) -> Forecaster:
     """A fresh fit of the price model on the training hours of ``prices`` only (see
     :meth:`PriceData.training_model`, which fits once and keeps the result)."""
-    return PriceData(prices.series, prices.region, prices.train_last_day_of_month).training_model()
+    return PriceData(prices.series, prices.region, prices.train_last_day_of_month, prices.day_ahead).training_model()
 
 
-def training_model(prices: PriceData) -> PriceModel:
+def training_model(prices: PriceData) -> Forecaster:
     """The training-hours price model of ``prices``, fitted once per ``PriceData`` object."""
     return prices.training_model()
 
