@@ -35,6 +35,8 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 CAISO = REPO.parent / "shared" / "data" / "CAISO_LoadSettlementPriceReport_2017_Jan01-Jun19.xlsx"
+DEMAND_FORECAST = REPO.parent / "shared" / "data" / "EIA930_CISO_hourly_demand_and_DA_forecast_2015-2019_UTC.csv"
+PRICE_PROXY = REPO.parent / "shared" / "data" / "StorageVET_hourly_timeseries_2017_DA_price_proxy.csv"
 TARGET, GOAL = 0.80, 0.90
 TRAIN_TARGET_S = 240.0  # the quality set-up's federated training, 2 cores
 MAIN_JOB_TARGET_S = 360.0  # README command 1 after the install, 2 cores
@@ -58,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="config YAML (repeatable: each is trained and reported, under OUT/<config name>/ when "
                          "several; default: configs/paper.yaml and configs/quality.yaml)")
     ap.add_argument("--caiso", type=Path, default=CAISO, help="the CAISO 2017 workbook")
+    ap.add_argument("--day-ahead", choices=["none", "demand", "proxy", "both"], default="none",
+                    help="day-ahead inputs from ../shared/data (prices.day_ahead): CAISO's day-ahead demand forecast, "
+                         "the day-ahead price proxy, or both; the MPC without them is shown beside (mpc_prices_only)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "quality")
     ap.add_argument("--rounds", type=int, default=None, help="federated rounds (default: the config's)")
     ap.add_argument("--modes", default="federated,local", help="comma-separated: federated,local,centralized")
@@ -88,12 +93,25 @@ def main(argv: list[str] | None = None) -> int:
         console.print(f"[red]CAISO file not found: {args.caiso}[/]")
         return 2
     overrides: dict = {"prices": {"source": "caiso", "path": str(args.caiso)}}
+    if args.day_ahead != "none":
+        da = {}
+        if args.day_ahead in ("demand", "both"):
+            da["demand_forecast_path"] = str(DEMAND_FORECAST)
+        if args.day_ahead in ("proxy", "both"):
+            da["price_proxy_path"] = str(PRICE_PROXY)
+        missing = [p for p in da.values() if not Path(p).is_file()]
+        if missing:
+            console.print(f"[red]day-ahead file not found: {missing[0]}[/]")
+            return 2
+        overrides["prices"]["day_ahead"] = da
     for s in args.set:
         _set(overrides, s)
     if args.rounds is not None:
         overrides.setdefault("federation", {})["num_rounds"] = args.rounds
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    if args.day_ahead != "none" and "mpc" in controllers and "mpc_prices_only" not in controllers:
+        controllers.insert(controllers.index("mpc") + 1, "mpc_prices_only")
     args.out.mkdir(parents=True, exist_ok=True)
     configs = args.config or [REPO / "configs" / "paper.yaml", REPO / "configs" / "quality.yaml"]
     multi = len(configs) > 1
@@ -170,6 +188,12 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
             console.print(f"{mode}: policy / MPC share: " + ", ".join(
                 f"{ut} {shares[ut]:.3f} / {res.share('mpc', ut):.3f} = {shares[ut] / res.share('mpc', ut):.2f}"
                 for ut in types))
+        differences = {}
+        for ref in ("mpc", "mpc_prices_only"):
+            if ref in controllers and "policy" in controllers:
+                differences[ref] = {ut: res.share_difference_interval("policy", ref, ut) for ut in types}
+                console.print(f"{mode}: policy - {ref} (paired 95% interval): " + ", ".join(
+                    f"{ut} {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for ut, (d, lo, hi) in differences[ref].items()))
         intervals = {ut: res.share_interval("policy", ut) for ut in types}
         results[mode] = {
             "run_dir": str(run_dir),
@@ -178,10 +202,13 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
             "eval_wall_s": t_eval,
             "share_policy": shares,
             "share_policy_interval95": intervals,  # bootstrap over the evaluation sessions
+            "policy_minus_reference": differences,  # (difference, low, high): paired bootstrap
             "share_policy_mean_over_types": res.mean_share_over_types("policy"),
             "share_policy_pooled": res.share("policy", "all"),
             "share_threshold": {ut: res.share("threshold", ut) for ut in types} if "threshold" in controllers else None,
             "share_mpc": {ut: res.share("mpc", ut) for ut in types} if "mpc" in controllers else None,
+            "share_mpc_prices_only": ({ut: res.share("mpc_prices_only", ut) for ut in types}
+                                      if "mpc_prices_only" in controllers else None),
             "overrides": over,
         }
         if args.train_days:

@@ -358,6 +358,34 @@ def test_share_interval_is_a_session_bootstrap():
         res.share_interval("mpc", "A")
 
 
+def test_share_difference_interval_is_paired():
+    """x beats y by exactly 0.1 of the gap on each session: the difference is 0.1 and, paired (both on
+    the same resampled sessions), its interval has zero width although each share varies with the
+    draw; a y that is x on one session and worse on the other gives an interval that reaches 0."""
+    from fedcharge.evaluation.evaluate import EvaluationResult
+
+    def frame(sessions):
+        rows = []
+        for i, (u, o, x, y) in enumerate(sessions):
+            for ctrl, r in (("uncontrolled", u), ("optimal", o), ("x", x), ("y", y)):
+                rows.append({"controller": ctrl, "user_type": "A", "session": i, "duration_h": 3, "reward": r,
+                             "reward_price": r, "reward_anxiety": 0.0, "reward_departure": 0.0, "cost_usd": 0.0,
+                             "energy_charged_kwh": 0.0, "energy_discharged_kwh": 0.0, "unmet_soc": 0.0,
+                             "soc_final": 0.9})
+        df = pd.DataFrame(rows)
+        return EvaluationResult(summarize(df), df)
+
+    res = frame([(-10.0, 10.0, 0.0, -2.0), (-10.0, 10.0, 8.0, 6.0), (-10.0, 10.0, 4.0, 2.0)])
+    d, lo, hi = res.share_difference_interval("x", "y", "A", resamples=3000, seed=2)
+    assert d == pytest.approx(0.1) and lo == pytest.approx(0.1) and hi == pytest.approx(0.1)
+    assert res.share_interval("x", "A", seed=2)[1] - res.share_interval("x", "A", seed=2)[0] > 0.2  # unpaired: wide
+    mixed = frame([(-10.0, 10.0, 0.0, 0.0), (-10.0, 10.0, 8.0, 4.0)])
+    d, lo, hi = mixed.share_difference_interval("x", "y", "A", resamples=4000, seed=1)
+    assert d == pytest.approx(0.1) and lo == pytest.approx(0.0) and hi == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="no results of controller 'z'"):
+        res.share_difference_interval("x", "z", "A")
+
+
 # --------------------------------------------------------------------------- sessions + run
 def test_evaluation_sessions_saved_and_reused(cfg, prices, tmp_path):
     first = evaluation_sessions(cfg, prices, tmp_path)

@@ -64,7 +64,9 @@ from fedcharge.prices.data import Forecaster, PriceData
 from fedcharge.session import Session
 
 REFERENCE_CONTROLLERS = ("uncontrolled", "threshold", "mpc", "optimal")
-OPTIONAL_CONTROLLERS = ("smpc",)  # on request only (``--controllers``): slower
+OPTIONAL_CONTROLLERS = ("smpc", "mpc_prices_only")  # on request only (``--controllers``): slower / for comparison
+#: ``mpc_prices_only``: the MPC reference with the forecast of the prices alone, where the run's prices
+#: carry day-ahead inputs (``prices.day_ahead``): what those inputs are worth to the planner
 
 
 @dataclass(frozen=True)
@@ -391,6 +393,13 @@ def make_reference_controller(name: str, config: Config, prices=None, forecast_m
         if prices is None:
             raise ValueError("the threshold controller needs the price data (training quantiles)")
         return ThresholdController.from_prices(config, prices.prices_usd_per_mwh[prices.is_train])
+    if name == "mpc_prices_only":
+        if prices is None:
+            raise ValueError("the mpc_prices_only controller needs the price data (forecast model)")
+        plain = PriceData(prices.series, prices.region, prices.train_last_day_of_month).training_model()
+        ctrl = MPCController(config, ModelForecaster(plain, persistence_weight=config.evaluation.mpc_persistence_weight))
+        ctrl.name = name
+        return ctrl
     if name in ("mpc", "smpc"):
         if forecast_model is None:
             if prices is None:

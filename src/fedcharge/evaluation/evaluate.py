@@ -197,6 +197,36 @@ class EvaluationResult:
         lo, hi = np.quantile(shares, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
         return float(lo), float(hi)
 
+    def share_difference_interval(
+        self, controller: str, reference: str, user_type: str, level: float = 0.95, resamples: int = 2000,
+        seed: int = 0,
+    ) -> tuple[float, float, float]:
+        """share(controller) - share(reference) and its paired percentile bootstrap interval.
+
+        Paired: each resample draws the sessions once and recomputes both shares on the *same*
+        drawn sessions (with uncontrolled and optimal), so what the two controllers have in
+        common (which sessions were hard) cancels. Returns (difference, low, high); the
+        interval above zero means ``controller`` captures more of the optimal savings than
+        ``reference`` beyond what the draw of sessions explains.
+        """
+        if not 0.0 < level < 1.0:
+            raise ValueError(f"level must be in (0, 1), got {level}")
+        df = self.per_session if user_type == "all" else self.per_session[self.per_session.user_type == user_type]
+        wide = df.pivot_table(index=["user_type", "session"], columns="controller", values="reward")
+        for c in (controller, reference):
+            if c not in wide or wide.empty:
+                raise ValueError(f"no results of controller {c!r} for user type {user_type!r}")
+        r = wide[[controller, reference, "uncontrolled", "optimal"]].to_numpy()  # (sessions, 4)
+        diff = self.share(controller, user_type) - self.share(reference, user_type)
+        rng = np.random.default_rng(seed)
+        m = r[rng.integers(0, len(r), size=(int(resamples), len(r)))].mean(axis=1)  # (resamples, 4)
+        gap = m[:, 3] - m[:, 2]
+        if np.any(np.abs(gap) <= ZERO_GAP):
+            return diff, float("nan"), float("nan")
+        d = (m[:, 0] - m[:, 1]) / gap
+        lo, hi = np.quantile(d, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+        return diff, float(lo), float(hi)
+
     def mean_share_over_types(self, controller: str) -> float:
         s = self.summary[(self.summary.controller == controller) & (self.summary.user_type != "all")]
         return float(s["share_of_optimal_savings"].mean())
