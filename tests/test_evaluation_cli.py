@@ -93,6 +93,26 @@ def test_evaluate_trained_run_includes_policy(tmp_path, mode):
     assert "policy" in data["controllers"]
 
 
+def test_evaluate_and_report_show_policy_minus_mpc_with_its_paired_interval(tmp_path):
+    """evaluate prints and saves share(policy) - share(mpc) per user type with its paired interval
+    (the difference is exactly that of the two shares, inside its interval); the report shows it."""
+    from fedcharge.report import build_report
+
+    run, cfg = fake_run(tmp_path, "federated")
+    r = runner.invoke(app, ["evaluate", str(run), "--controllers", "uncontrolled,optimal,mpc,policy"])
+    assert r.exit_code == 0, r.output
+    assert "policy - mpc, share of optimal savings (paired 95 % interval" in " ".join(r.output.split())
+    data = json.loads((run / "evaluation.json").read_text())
+    shares = {(row["controller"], row["user_type"]): row["share_of_optimal_savings"] for row in data["summary"]}
+    diffs = data["policy_minus_reference"]["mpc"]
+    assert set(diffs) == {"standard", "early", "overtime", "all"}
+    for ut, (d, lo, hi) in diffs.items():
+        assert d == pytest.approx(shares[("policy", ut)] - shares[("mpc", ut)], abs=1e-12)
+        assert lo <= d + 1e-12 and d <= hi + 1e-12
+    page = build_report(run, cfg, compute=False).read_text()
+    assert "policy − mpc</b>: standard " in page and f"{diffs['standard'][0]:+.3f}" in page
+
+
 def test_local_run_uses_each_agents_own_policy(tmp_path):
     from fedcharge.evaluation.evaluate import load_run_policy
 

@@ -99,6 +99,25 @@ def _headline(summary: pd.DataFrame) -> str:
             "days:<br>" + "<br>".join(parts) + "</p>")
 
 
+def _differences_html(diffs: dict) -> str:
+    """The policy's share minus each planner's, per user type, with the paired 95 % interval."""
+    lines = []
+    for ref, by in diffs.items():
+        cells = []
+        for ut, (d, lo, hi) in by.items():
+            if d is None:
+                continue
+            ci = "" if lo is None or hi is None else f" [{lo:+.3f}, {hi:+.3f}]"
+            cells.append(f"{html.escape(ut)} {d:+.3f}{ci}")
+        if cells:
+            lines.append(f"<b>policy − {html.escape(ref)}</b>: " + ", ".join(cells))
+    if not lines:
+        return ""
+    return ('<p class="headline">The learned policy against the planner (share of optimal savings; in '
+            "brackets the paired 95 % interval over the sessions: above zero, the policy is better beyond "
+            "what the draw of sessions explains):<br>" + "<br>".join(lines) + "</p>")
+
+
 def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: bool = True,
                  console=None) -> Path:
     """Write ``out`` (default ``run_dir/report.html``) and return its path."""
@@ -158,7 +177,8 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
         extra = ""
         if run.evaluation_json.is_file():
             ej = json.loads(run.evaluation_json.read_text())
-            extra = "".join(f'<p class="note">{html.escape(n)}</p>' for n in ej.get("notes", []))
+            extra = _differences_html(ej.get("policy_minus_reference") or {})
+            extra += "".join(f'<p class="note">{html.escape(n)}</p>' for n in ej.get("notes", []))
         zero = summary.drop_duplicates("user_type")[["user_type", "zero_gap_sessions"]]
         zero_txt = ", ".join(f"{r.user_type}: {r.zero_gap_sessions}" for r in zero.itertuples())
         sections.append(

@@ -227,6 +227,16 @@ class EvaluationResult:
         lo, hi = np.quantile(d, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
         return diff, float(lo), float(hi)
 
+    def policy_differences(self) -> dict[str, dict[str, tuple[float, float, float]]]:
+        """share(policy) - share(reference), with its paired 95 % interval, per user type (``all``
+        pooled), for each planner reference evaluated beside a ``policy``: ``{"mpc": {ut: (d, lo, hi)}}``."""
+        names = set(self.summary["controller"])
+        if "policy" not in names:
+            return {}
+        types = list(dict.fromkeys(self.summary["user_type"]))
+        return {ref: {ut: self.share_difference_interval("policy", ref, ut) for ut in types}
+                for ref in ("mpc", "mpc_prices_only") if ref in names}
+
     def mean_share_over_types(self, controller: str) -> float:
         s = self.summary[(self.summary.controller == controller) & (self.summary.user_type != "all")]
         return float(s["share_of_optimal_savings"].mean())
@@ -253,6 +263,9 @@ class EvaluationResult:
                 c: {u: [clean(v) for v in self.share_interval(c, u)] for u in dict.fromkeys(self.summary["user_type"])}
                 for c in controllers
             },
+            # policy - planner, paired bootstrap over the same sessions: (difference, low, high)
+            "policy_minus_reference": {ref: {u: [clean(v) for v in d] for u, d in by.items()}
+                                       for ref, by in self.policy_differences().items()},
             "seconds": self.seconds,
             "notes": self.notes,
         }
@@ -446,5 +459,8 @@ def print_table(result: EvaluationResult, console=None, title: str = "Evaluation
     zero = result.summary.drop_duplicates("user_type")[["user_type", "zero_gap_sessions"]]
     z = {r.user_type: int(r.zero_gap_sessions) for r in zero.itertuples()}
     console.print(f"sessions where optimal == uncontrolled (share undefined for them alone): {z}")
+    for ref, by in result.policy_differences().items():
+        console.print(f"policy - {ref}, share of optimal savings (paired 95 % interval over the sessions): " + ", ".join(
+            f"{ut} {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for ut, (d, lo, hi) in by.items()))
     for n in result.notes:
         console.print(f"[dim]{n}[/]")
