@@ -262,3 +262,26 @@ def test_day_ahead_config_needs_real_prices_and_an_input(tmp_path):
     with pytest.raises(ConfigError):
         cfg_file.write_text("prices:\n  source: caiso\n  path: p.xlsx\n  day_ahead:\n    proxy: da.csv\n")
         load_config(cfg_file)
+
+
+def test_the_mpc_uses_the_inputs_and_mpc_prices_only_does_not(real_with_inputs):
+    """With day-ahead inputs, ``mpc`` forecasts with the conditioned model and ``mpc_prices_only``
+    with the plain training-hours model: their plans differ on an evaluation session."""
+    from fedcharge.config import load_config
+    from fedcharge.evaluation.controllers import make_reference_controller
+    from fedcharge.evaluation.evaluate import evaluation_env, play_session
+    from fedcharge.evaluation.sessions import draw_sessions
+    from fedcharge.prices.day_ahead_model import DayAheadPriceModel
+    from fedcharge.prices.model import PriceModel
+
+    prices = real_with_inputs
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "quality.yaml")
+    mpc = make_reference_controller("mpc", cfg, prices)
+    plain = make_reference_controller("mpc_prices_only", cfg, prices)
+    assert (mpc.name, plain.name) == ("mpc", "mpc_prices_only")
+    assert isinstance(mpc.forecaster.model, DayAheadPriceModel) and type(plain.forecaster.model) is PriceModel
+    env = evaluation_env(cfg, prices)
+    sessions = draw_sessions(cfg, prices, "eval", 8, seed=4)["standard"]
+    a = [play_session(mpc, env, s)["reward"] for s in sessions]
+    b = [play_session(plain, env, s)["reward"] for s in sessions]
+    assert a != b
