@@ -3,6 +3,7 @@
     python benchmarks/learning_speed.py                                   # 3 modes x 3 seeds, quality set-up
     python benchmarks/learning_speed.py --modes federated,local --seeds 0 --every 20   # shorter
     python benchmarks/learning_speed.py --skip-train --out DIR            # re-score the runs in DIR
+    python benchmarks/learning_speed.py --reuse --out DIR                 # train only what DIR lacks
 
 Trains ``--config`` (default configs/quality.yaml) on the real CAISO 2017 file in each of the
 ``--modes`` (federated, local-only, centralized) with each ``federation.seed`` of ``--seeds``,
@@ -40,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "learning_speed")
     ap.add_argument("--rounds", type=int, default=None, help="federated rounds (default: the config's; a dry run)")
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--reuse", action="store_true", help="keep the runs in --out that completed their rounds")
     args = ap.parse_args(argv)
 
     import logging
@@ -79,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
             run_dir = args.out / f"{mode}_seed{seed}"
             snaps = run_dir / "agent_uploads"
             t0 = time.perf_counter()
-            if not args.skip_train:
+            if not args.skip_train and not (args.reuse and _complete(run_dir, mode, marks, snaps)):
                 if run_dir.exists():
                     shutil.rmtree(run_dir)
                 if mode == "local":  # each agent's upload is kept for its last round only: train in segments
@@ -131,6 +133,16 @@ def main(argv: list[str] | None = None) -> int:
     _figure(curves, marks, modes, args.seeds, args.out / "learning_speed.png")
     print(f"wrote {args.out / 'learning_speed.json'} and {args.out / 'learning_speed.png'}")
     return 0
+
+
+def _complete(run_dir: Path, mode: str, marks: list[int], snaps: Path) -> bool:
+    """Whether ``run_dir`` holds a completed run of ``marks[-1]`` rounds (local-only: with every snapshot)."""
+    try:
+        info = json.loads((run_dir / "run.json").read_text())
+    except (OSError, ValueError):
+        return False
+    done = info.get("status") == "completed" and int(info.get("rounds_completed", 0)) == marks[-1]
+    return done and (mode != "local" or all((snaps / f"round_{r:04d}").is_dir() for r in marks))
 
 
 def _local_policies(run, cfg, folder: Path) -> dict:
