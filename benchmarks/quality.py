@@ -10,6 +10,8 @@ evaluate both on the fixed evaluation sessions, print the share of optimal savin
     python benchmarks/quality.py --skip-train --out DIR --config configs/quality.yaml --train-days 200
                                                 # + the policy on training-day sessions (memorisation check)
     python benchmarks/quality.py --main-job         # the README's main job, timed, its policy against MPC
+    python benchmarks/quality.py --skip-train --out DIR --config configs/quality.yaml --eval-seed 777
+                                                # + every controller on a second, untouched draw of sessions
 
 Targets: share >= 0.80 for every user type (goal 0.90), and federated >= local-only on
 the user-type average; the quality set-up's federated training within 4 minutes on 2 cores.
@@ -73,6 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--main-job", action="store_true",
                     help="run the README's main job instead (embedded default, no CAISO file needed)")
     ap.add_argument("--skip-train", action="store_true", help="evaluate the runs already in --out")
+    ap.add_argument("--eval-seed", type=int, default=None, metavar="SEED",
+                    help="also score every controller on a second, fresh draw of evaluation sessions with this "
+                         "seed (not saved in the run): whether a result holds beyond one draw")
     ap.add_argument("--train-days", type=int, default=0, metavar="N",
                     help="also score the policy on N fresh sessions per user type drawn on *training* days "
                          "(against evaluation days: how much of the policy is memorised price days)")
@@ -157,6 +162,24 @@ def _train_day_shares(cfg, run_dir: Path, n: int) -> dict[str, float]:
     return {ut: res.share("policy", ut) for ut in sessions}
 
 
+def _second_draw(cfg, run_dir: Path, controllers, seed: int, console, print_table, mode: str) -> dict:
+    """Every controller on a fresh draw of the evaluation sessions with ``seed`` (not saved in the run)."""
+    from fedcharge.evaluation.evaluate import build_controllers, evaluate_controllers, load_run_prices
+    from fedcharge.evaluation.sessions import draw_evaluation_sessions
+
+    second = cfg.model_copy(deep=True)
+    second.evaluation.seed = seed
+    prices = load_run_prices(second)
+    res = evaluate_controllers(second, prices, draw_evaluation_sessions(second, prices),
+                               build_controllers(controllers, second, prices, run_dir))
+    print_table(res, console, title=f"{mode}: a second draw of evaluation sessions (evaluation.seed {seed})")
+    types = [t.name for t in cfg.users.types]
+    return {"seed": seed,
+            "shares": {c: {ut: res.share(c, ut) for ut in types} for c in controllers},
+            "policy_minus_reference": {ref: {ut: list(v) for ut, v in by.items()}
+                                       for ref, by in res.policy_differences().items()}}
+
+
 def _run_config(config, out_dir, args, overrides, modes, controllers, console, evaluate_run, print_table, load_config):
     """Train (unless --skip-train) and evaluate every mode of one config; print and save its verdict."""
     results: dict[str, dict] = {}
@@ -194,6 +217,8 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
                 differences[ref] = {ut: res.share_difference_interval("policy", ref, ut) for ut in types}
                 console.print(f"{mode}: policy - {ref} (paired 95% interval): " + ", ".join(
                     f"{ut} {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for ut, (d, lo, hi) in differences[ref].items()))
+        if args.eval_seed is not None:
+            results_second = _second_draw(cfg, run_dir, controllers, args.eval_seed, console, print_table, mode)
         intervals = {ut: res.share_interval("policy", ut) for ut in types}
         results[mode] = {
             "run_dir": str(run_dir),
@@ -203,6 +228,7 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
             "share_policy": shares,
             "share_policy_interval95": intervals,  # bootstrap over the evaluation sessions
             "policy_minus_reference": differences,  # (difference, low, high): paired bootstrap
+            "second_draw": results_second if args.eval_seed is not None else None,
             "share_policy_mean_over_types": res.mean_share_over_types("policy"),
             "share_policy_pooled": res.share("policy", "all"),
             "share_threshold": {ut: res.share("threshold", ut) for ut in types} if "threshold" in controllers else None,

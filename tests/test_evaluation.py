@@ -404,6 +404,10 @@ def test_evaluation_sessions_saved_and_reused(cfg, prices, tmp_path):
     other.evaluation.sessions_per_type = 5
     with pytest.raises(EvaluationSessionsError, match="sessions per type"):
         evaluation_sessions(other, prices, tmp_path)
+    reseeded = cfg.model_copy(deep=True)
+    reseeded.evaluation.seed = cfg.evaluation.seed + 1  # another seed is another draw: never the saved one
+    with pytest.raises(EvaluationSessionsError, match=f"evaluation.seed {cfg.evaluation.seed} != config"):
+        evaluation_sessions(reseeded, prices, tmp_path)
 
 
 def test_evaluate_run_without_training_writes_outputs(cfg, prices, tmp_path):
