@@ -35,7 +35,7 @@ RIDGE = 1.0  # ridge penalty on the standardised inputs' slopes (per local hour;
 CLIP_USD_PER_MWH = 100.0  # the fit's target is clipped here: spikes do not set the slopes
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays and a frame: compared by identity, never hashed by value
 class DayAheadPriceModel:
     """The fitted model bound to one set of inputs (those of the series it forecasts).
 
