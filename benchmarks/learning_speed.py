@@ -178,7 +178,7 @@ def _figure(curves, marks, modes, seeds, path: Path) -> None:
         ax.fill_between(marks, lo, hi, alpha=0.2)
     ax.set_xlabel("training round")
     ax.set_ylabel("share of optimal savings (mean over user types)")
-    ax.set_title(f"learning speed on real CAISO evaluation days ({len(seeds)} seeds, range shaded)")
+    ax.set_title(f"real CAISO evaluation days, {len(seeds)} seeds (range shaded)", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
