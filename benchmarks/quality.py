@@ -211,12 +211,7 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
             console.print(f"{mode}: policy / MPC share: " + ", ".join(
                 f"{ut} {shares[ut]:.3f} / {res.share('mpc', ut):.3f} = {shares[ut] / res.share('mpc', ut):.2f}"
                 for ut in types))
-        differences = {}
-        for ref in ("mpc", "mpc_prices_only"):
-            if ref in controllers and "policy" in controllers:
-                differences[ref] = {ut: res.share_difference_interval("policy", ref, ut) for ut in types}
-                console.print(f"{mode}: policy - {ref} (paired 95% interval): " + ", ".join(
-                    f"{ut} {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for ut, (d, lo, hi) in differences[ref].items()))
+        differences = res.policy_differences()  # print_table has printed them
         if args.eval_seed is not None:
             results_second = _second_draw(cfg, run_dir, controllers, args.eval_seed, console, print_table, mode)
         intervals = {ut: res.share_interval("policy", ut) for ut in types}

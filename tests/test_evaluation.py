@@ -324,22 +324,23 @@ def test_summarize_means_and_zero_gap_sessions():
     assert sm.loc[("x", "all"), "sessions"] == 4
 
 
+def _result(controllers, sessions):
+    """An EvaluationResult of user type "A": session i's reward of ``controllers[j]`` is ``sessions[i][j]``."""
+    from fedcharge.evaluation.evaluate import EvaluationResult
+
+    rows = [{"controller": ctrl, "user_type": "A", "session": i, "duration_h": 3, "reward": r, "reward_price": r,
+             "reward_anxiety": 0.0, "reward_departure": 0.0, "cost_usd": 0.0, "energy_charged_kwh": 0.0,
+             "energy_discharged_kwh": 0.0, "unmet_soc": 0.0, "soc_final": 0.9}
+            for i, rewards in enumerate(sessions) for ctrl, r in zip(controllers, rewards)]
+    df = pd.DataFrame(rows)
+    return EvaluationResult(summarize(df), df)
+
+
 def test_share_interval_is_a_session_bootstrap():
     """Two sessions: a resample is {0,0}, {0,1}/{1,0} or {1,1}, whose shares are 0.5, 0.7 and 0.9 (each
     worked by hand below); {0,0} and {1,1} each have probability 1/4 > 2.5 %, so the 95 % interval
     is exactly [0.5, 0.9]. Identical sessions give a zero-width interval at the point share."""
-    from fedcharge.evaluation.evaluate import EvaluationResult
-
-    def frame(sessions):
-        rows = []
-        for i, (u, o, c) in enumerate(sessions):
-            for ctrl, r in (("uncontrolled", u), ("optimal", o), ("x", c)):
-                rows.append({"controller": ctrl, "user_type": "A", "session": i, "duration_h": 3, "reward": r,
-                             "reward_price": r, "reward_anxiety": 0.0, "reward_departure": 0.0, "cost_usd": 0.0,
-                             "energy_charged_kwh": 0.0, "energy_discharged_kwh": 0.0, "unmet_soc": 0.0,
-                             "soc_final": 0.9})
-        df = pd.DataFrame(rows)
-        return EvaluationResult(summarize(df), df)
+    frame = lambda sessions: _result(("uncontrolled", "optimal", "x"), sessions)  # noqa: E731
 
     # the first row: (0 - -10) / (10 - -10) = 0.5; the second: (8 + 10) / 20 = 0.9; both: (4 + 10) / 20 = 0.7
     res = frame([(-10.0, 10.0, 0.0), (-10.0, 10.0, 8.0)])
@@ -362,18 +363,7 @@ def test_share_difference_interval_is_paired():
     """x beats y by exactly 0.1 of the gap on each session: the difference is 0.1 and, paired (both on
     the same resampled sessions), its interval has zero width although each share varies with the
     draw; a y that is x on one session and worse on the other gives an interval that reaches 0."""
-    from fedcharge.evaluation.evaluate import EvaluationResult
-
-    def frame(sessions):
-        rows = []
-        for i, (u, o, x, y) in enumerate(sessions):
-            for ctrl, r in (("uncontrolled", u), ("optimal", o), ("x", x), ("y", y)):
-                rows.append({"controller": ctrl, "user_type": "A", "session": i, "duration_h": 3, "reward": r,
-                             "reward_price": r, "reward_anxiety": 0.0, "reward_departure": 0.0, "cost_usd": 0.0,
-                             "energy_charged_kwh": 0.0, "energy_discharged_kwh": 0.0, "unmet_soc": 0.0,
-                             "soc_final": 0.9})
-        df = pd.DataFrame(rows)
-        return EvaluationResult(summarize(df), df)
+    frame = lambda sessions: _result(("uncontrolled", "optimal", "x", "y"), sessions)  # noqa: E731
 
     res = frame([(-10.0, 10.0, 0.0, -2.0), (-10.0, 10.0, 8.0, 6.0), (-10.0, 10.0, 4.0, 2.0)])
     d, lo, hi = res.share_difference_interval("x", "y", "A", resamples=3000, seed=2)

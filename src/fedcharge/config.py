@@ -627,16 +627,15 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     data: dict[str, Any] = loaded
     prices = data.get("prices")
     if isinstance(prices, dict):
-        for key in ("path", "model_params"):
-            v = prices.get(key)
-            if isinstance(v, str) and v and not Path(v).is_absolute():
-                prices[key] = str((p.parent / v).resolve())
         day_ahead = prices.get("day_ahead")
+        sections = [(prices, ("path", "model_params"))]
         if isinstance(day_ahead, dict):
-            for key in ("demand_forecast_path", "price_proxy_path"):
-                v = day_ahead.get(key)
+            sections.append((day_ahead, ("demand_forecast_path", "price_proxy_path")))
+        for section, keys in sections:
+            for key in keys:
+                v = section.get(key)
                 if isinstance(v, str) and v and not Path(v).is_absolute():
-                    day_ahead[key] = str((p.parent / v).resolve())
+                    section[key] = str((p.parent / v).resolve())
     if overrides:
         data = _deep_merge(data, overrides)
     return config_from_dict(data, str(p))

@@ -396,7 +396,7 @@ def make_reference_controller(name: str, config: Config, prices=None, forecast_m
     if name == "mpc_prices_only":
         if prices is None:
             raise ValueError("the mpc_prices_only controller needs the price data (forecast model)")
-        plain = PriceData(prices.series, prices.region, prices.train_last_day_of_month).training_model()
+        plain = prices.prices_only().training_model()
         ctrl = MPCController(config, ModelForecaster(plain, persistence_weight=config.evaluation.mpc_persistence_weight))
         ctrl.name = name
         return ctrl

@@ -170,6 +170,21 @@ class EvaluationResult:
         row = self.summary[(self.summary.controller == controller) & (self.summary.user_type == user_type)]
         return float(row["share_of_optimal_savings"].iloc[0])
 
+    def _resampled_means(self, controllers: list[str], user_type: str, level: float, resamples: int,
+                         seed: int) -> np.ndarray:
+        """Mean rewards of ``controllers``, uncontrolled and optimal (columns in that order) on each of
+        ``resamples`` bootstrap draws of the sessions of ``user_type`` (``all``: pooled), seeded."""
+        if not 0.0 < level < 1.0:
+            raise ValueError(f"level must be in (0, 1), got {level}")
+        df = self.per_session if user_type == "all" else self.per_session[self.per_session.user_type == user_type]
+        wide = df.pivot_table(index=["user_type", "session"], columns="controller", values="reward")
+        for c in controllers:
+            if c not in wide or wide.empty:
+                raise ValueError(f"no results of controller {c!r} for user type {user_type!r}")
+        r = wide[[*controllers, "uncontrolled", "optimal"]].to_numpy()  # (sessions, len(controllers) + 2)
+        rng = np.random.default_rng(seed)
+        return r[rng.integers(0, len(r), size=(int(resamples), len(r)))].mean(axis=1)
+
     def share_interval(
         self, controller: str, user_type: str, level: float = 0.95, resamples: int = 2000, seed: int = 0
     ) -> tuple[float, float]:
@@ -180,16 +195,7 @@ class EvaluationResult:
         it says how much the figure depends on which sessions were drawn. ``(nan, nan)`` where
         a resample's optimum does not beat uncontrolled.
         """
-        if not 0.0 < level < 1.0:
-            raise ValueError(f"level must be in (0, 1), got {level}")
-        df = self.per_session if user_type == "all" else self.per_session[self.per_session.user_type == user_type]
-        wide = df.pivot_table(index=["user_type", "session"], columns="controller", values="reward")
-        if controller not in wide or wide.empty:
-            raise ValueError(f"no results of controller {controller!r} for user type {user_type!r}")
-        r = wide[[controller, "uncontrolled", "optimal"]].to_numpy()  # (sessions, 3)
-        rng = np.random.default_rng(seed)
-        idx = rng.integers(0, len(r), size=(int(resamples), len(r)))
-        m = r[idx].mean(axis=1)  # (resamples, 3)
+        m = self._resampled_means([controller], user_type, level, resamples, seed)  # (resamples, 3)
         gap = m[:, 2] - m[:, 1]
         if np.any(np.abs(gap) <= ZERO_GAP):
             return float("nan"), float("nan")
@@ -209,17 +215,8 @@ class EvaluationResult:
         interval above zero means ``controller`` captures more of the optimal savings than
         ``reference`` beyond what the draw of sessions explains.
         """
-        if not 0.0 < level < 1.0:
-            raise ValueError(f"level must be in (0, 1), got {level}")
-        df = self.per_session if user_type == "all" else self.per_session[self.per_session.user_type == user_type]
-        wide = df.pivot_table(index=["user_type", "session"], columns="controller", values="reward")
-        for c in (controller, reference):
-            if c not in wide or wide.empty:
-                raise ValueError(f"no results of controller {c!r} for user type {user_type!r}")
-        r = wide[[controller, reference, "uncontrolled", "optimal"]].to_numpy()  # (sessions, 4)
+        m = self._resampled_means([controller, reference], user_type, level, resamples, seed)  # (resamples, 4)
         diff = self.share(controller, user_type) - self.share(reference, user_type)
-        rng = np.random.default_rng(seed)
-        m = r[rng.integers(0, len(r), size=(int(resamples), len(r)))].mean(axis=1)  # (resamples, 4)
         gap = m[:, 3] - m[:, 2]
         if np.any(np.abs(gap) <= ZERO_GAP):
             return diff, float("nan"), float("nan")

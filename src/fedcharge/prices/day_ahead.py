@@ -70,6 +70,18 @@ def _numbers(df: pd.DataFrame, col: str, path: Path) -> np.ndarray:
     return v.to_numpy(dtype=np.float64)
 
 
+def _hour_starts(df: pd.DataFrame, col: str, fmt: str, clock: str, tz: str, path: Path, form: str
+                 ) -> pd.DatetimeIndex:
+    """Column ``col`` of hour-*ending* times written as ``fmt`` on the clock of zone ``clock``, as the
+    hours' starts in ``tz``, checked by :func:`_hourly`; a time that is not ``fmt`` is an error."""
+    ending = pd.to_datetime(df[col], format=fmt, errors="coerce")
+    bad = np.flatnonzero(ending.isna().to_numpy())
+    if len(bad):
+        i = int(bad[0])
+        raise PriceDataError(f"{path}: line {i + 2}: {col} {df[col].iloc[i]!r} is not {form}")
+    return _hourly(pd.DatetimeIndex(ending - pd.Timedelta(hours=1)).tz_localize(clock).tz_convert(tz), path, col)
+
+
 def _hourly(times: pd.DatetimeIndex, path: Path, what: str) -> pd.DatetimeIndex:
     """``times`` (tz-aware) checked: whole hours, each at most once."""
     ns = times.as_unit("ns").asi8
@@ -90,14 +102,8 @@ def read_demand_forecast(path: str | Path, *, tz: str = "America/Los_Angeles") -
     ``EMPTY`` cells are NaN (:func:`align` refuses them where they are needed)."""
     path = _check_file(path)
     df = _read_csv(path, [DEMAND_TIME, DEMAND, DEMAND_FORECAST])
-    ending = pd.to_datetime(df[DEMAND_TIME], format="%Y-%m-%d %H:%M:%S", errors="coerce")
-    bad = np.flatnonzero(ending.isna().to_numpy())
-    if len(bad):
-        i = int(bad[0])
-        raise PriceDataError(f"{path}: line {i + 2}: {DEMAND_TIME} {df[DEMAND_TIME].iloc[i]!r} is not "
-                             "YYYY-MM-DD HH:MM:SS (UTC, hour ending)")
-    start = _hourly(pd.DatetimeIndex(ending - pd.Timedelta(hours=1)).tz_localize("UTC").tz_convert(tz),
-                    path, DEMAND_TIME)
+    start = _hour_starts(df, DEMAND_TIME, "%Y-%m-%d %H:%M:%S", "UTC", tz, path,
+                         "YYYY-MM-DD HH:MM:SS (UTC, hour ending)")
     out = pd.DataFrame({"demand_mw": _numbers(df, DEMAND, path), "forecast_mw": _numbers(df, DEMAND_FORECAST, path)},
                        index=start)
     out.index.name = "time"
@@ -109,14 +115,7 @@ def read_day_ahead_price_proxy(path: str | Path, *, tz: str = "America/Los_Angel
     (its hour-ending labels read in Pacific standard time, UTC-8, all year: see the module)."""
     path = _check_file(path)
     df = _read_csv(path, [PROXY_TIME, PROXY_PRICE])
-    ending = pd.to_datetime(df[PROXY_TIME], format="%m/%d/%Y %H:%M", errors="coerce")
-    bad = np.flatnonzero(ending.isna().to_numpy())
-    if len(bad):
-        i = int(bad[0])
-        raise PriceDataError(f"{path}: line {i + 2}: {PROXY_TIME} {df[PROXY_TIME].iloc[i]!r} is not M/D/YYYY H:MM "
-                             "(hour ending)")
-    start = _hourly(pd.DatetimeIndex(ending - pd.Timedelta(hours=1)).tz_localize(_PROXY_CLOCK).tz_convert(tz),
-                    path, PROXY_TIME)
+    start = _hour_starts(df, PROXY_TIME, "%m/%d/%Y %H:%M", _PROXY_CLOCK, tz, path, "M/D/YYYY H:MM (hour ending)")
     out = pd.Series(_numbers(df, PROXY_PRICE, path), index=start, name="day_ahead_price_usd_per_mwh")
     out.index.name = "time"
     return out.sort_index()
