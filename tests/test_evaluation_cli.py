@@ -134,3 +134,44 @@ def test_simulate_week_cli_on_trained_run(tmp_path):
     assert set(costs.controller) == {"policy", "uncontrolled", "optimal"}
     assert (run / "week" / "week.png").is_file() and (run / "week" / "trace.csv").is_file()
     assert "2017-01-23" in r.output
+
+
+def test_evaluate_writes_the_global_models_learning_curve_and_the_report_shows_it(tmp_path):
+    """The curve scores the global checkpoint of every eval_every-th round and the last on the
+    evaluation's own sessions: its last round is the evaluated policy (the same share to the last
+    digit), an earlier round's other weights give another share; the report embeds the figure; an
+    evaluation without the policy removes the old curve; a local-only run has none."""
+    from fedcharge.report import build_report
+    from fedcharge.run import RunDir
+    from fedcharge.run.agents import RunResources
+
+    run, cfg = fake_run(tmp_path, "federated")
+    rd, res = RunDir(run), RunResources(cfg)
+    for r, seed in ((10, 5), (15, 6), (20, 7)):
+        agent = res.new_agent(seed=seed)
+        rd.save_global(r, agent.get_weights(), agent.dims())
+    assert rd.global_rounds() == [1, 10, 15, 20]
+    r = runner.invoke(app, ["evaluate", str(run), "--controllers", "uncontrolled,optimal,mpc,policy"])
+    assert r.exit_code == 0, r.output
+    curve = pd.read_csv(run / "learning_curve.csv")
+    assert sorted(set(curve["round"])) == [10, 20]  # eval_every = 10, and the last round
+    assert set(curve.user_type) == {"standard", "early", "overtime", "all"}
+    assert (curve.sessions[curve.user_type != "all"] == 4).all()
+    summary = pd.read_csv(run / "evaluation.csv")
+    final = summary[summary.controller == "policy"].set_index("user_type")["share_of_optimal_savings"]
+    last = curve[curve["round"] == 20].set_index("user_type")["share_of_optimal_savings"]
+    first = curve[curve["round"] == 10].set_index("user_type")["share_of_optimal_savings"]
+    assert np.allclose(last[final.index], final, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(first[final.index], final, rtol=1e-3, atol=1e-3)
+    page = build_report(run, cfg, compute=False).read_text()
+    assert "<h3>Learning curve</h3>" in page
+    assert page.count('src="data:image/png;base64,') == 2  # the trips figure and the curve
+
+    r = runner.invoke(app, ["evaluate", str(run), "--controllers", "uncontrolled,optimal"])
+    assert r.exit_code == 0, r.output
+    assert not (run / "learning_curve.csv").exists()
+
+    run_l, _ = fake_run(tmp_path, "local")
+    r = runner.invoke(app, ["evaluate", str(run_l), "--controllers", "uncontrolled,optimal,policy"])
+    assert r.exit_code == 0, r.output
+    assert not (run_l / "learning_curve.csv").exists()

@@ -276,6 +276,11 @@ def evaluate(
     print_table(result, console, title=f"Evaluation of {run_dir} (evaluation days)")
     run = RunDir(run_dir)
     console.print(f"wrote {run.evaluation_csv}, {run.evaluation_json}")
+    if result.curve is not None:
+        pooled = result.curve[result.curve.user_type == "all"]
+        console.print("learning curve of the global model, share of optimal savings (all types) by round: "
+                      + ", ".join(f"{r} {v:.3f}" for r, v in zip(pooled["round"], pooled["share_of_optimal_savings"]))
+                      + f"; wrote {run.learning_curve}")
 
 
 @app.command("simulate-week")

@@ -118,6 +118,19 @@ def _differences_html(diffs: dict) -> str:
             "what the draw of sessions explains):<br>" + "<br>".join(lines) + "</p>")
 
 
+def _learning_curve_html(run_dir: Path) -> str:
+    """The learning curve figure (``DIR/learning_curve.csv`` of the same evaluation), embedded."""
+    from fedcharge.plots.training import plot_learning_curve
+
+    with tempfile.TemporaryDirectory(prefix="fcreport-") as tmp:
+        try:
+            img = _img(plot_learning_curve(run_dir, Path(tmp) / "curve.png"), "learning curve")
+        except (FileNotFoundError, ValueError, KeyError) as exc:
+            return f'<p class="note">learning curve unavailable: {html.escape(str(exc))}</p>'
+    return ("<h3>Learning curve</h3>" + img + '<p class="note">The global model after each scored round, on the '
+            "same evaluation sessions; dashed: the MPC reference.</p>")
+
+
 def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: bool = True,
                  console=None) -> Path:
     """Write ``out`` (default ``run_dir/report.html``) and return its path."""
@@ -179,6 +192,8 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
             ej = json.loads(run.evaluation_json.read_text())
             extra = _differences_html(ej.get("policy_minus_reference") or {})
             extra += "".join(f'<p class="note">{html.escape(n)}</p>' for n in ej.get("notes", []))
+        if run.learning_curve.is_file():
+            extra += _learning_curve_html(run_dir)
         zero = summary.drop_duplicates("user_type")[["user_type", "zero_gap_sessions"]]
         zero_txt = ", ".join(f"{r.user_type}: {r.zero_gap_sessions}" for r in zero.itertuples())
         sections.append(

@@ -165,6 +165,8 @@ class EvaluationResult:
     per_session: pd.DataFrame
     seconds: dict[str, float] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    #: the global model's share by round (:func:`learning_curve`), where the evaluation computed it
+    curve: pd.DataFrame | None = None
 
     def share(self, controller: str, user_type: str) -> float:
         row = self.summary[(self.summary.controller == controller) & (self.summary.user_type == user_type)]
@@ -376,10 +378,13 @@ def evaluate_run(
     controllers: Sequence[str] | None = None,
     prices=None,
     write: bool = True,
+    curve: bool = True,
 ) -> EvaluationResult:
     """Evaluate ``controllers`` (default: the reference ones, plus ``policy`` if the run has
     checkpoints) on the run's evaluation sessions; write evaluation.csv/.json (and the
-    per-session CSV) into ``run_dir``."""
+    per-session CSV) into ``run_dir``. With ``policy`` and ``curve``, also the global model's
+    learning curve on the same sessions (:func:`learning_curve`, at :func:`curve_rounds`):
+    ``result.curve``, DIR/learning_curve.csv."""
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -390,9 +395,48 @@ def evaluate_run(
     sessions = evaluation_sessions(cfg, prices, run_dir)
     ctrls = build_controllers(names, cfg, prices, run_dir)
     result = evaluate_controllers(cfg, prices, sessions, ctrls)
+    rounds = curve_rounds(run_dir, cfg) if "policy" in names and curve else []
+    if rounds:
+        result.curve = learning_curve(cfg, prices, sessions, result, run_dir, rounds)
     if write:
         write_result(result, run_dir, source)
     return result
+
+
+def curve_rounds(run_dir: Path, cfg: Config) -> list[int]:
+    """The rounds the learning curve scores: every ``federation.eval_every``-th (10 where it is 0) and
+    the last, where the run kept that round's global checkpoint; none for a ``local`` run (its agents
+    are never averaged: there is no global model to follow)."""
+    run = RunDir(run_dir)
+    info = run.read_info() if run.info.is_file() else {}
+    if info.get("mode", cfg.federation.mode) == "local":
+        return []
+    saved = run.global_rounds()
+    if not saved:
+        return []
+    every = cfg.federation.eval_every or 10
+    last = saved[-1]
+    return [r for r in saved if r > 0 and (r % every == 0 or r == last)]
+
+
+def learning_curve(cfg: Config, prices, sessions: Mapping[str, Sequence[Session]], result: "EvaluationResult",
+                   run_dir: Path, rounds: Sequence[int]) -> pd.DataFrame:
+    """The global model's share of optimal savings after each of ``rounds``, per user type and pooled
+    (``all``), on the evaluation's own sessions against its ``uncontrolled`` and ``optimal`` rewards.
+
+    Columns: round, user_type, sessions, reward, share_of_optimal_savings (one row per round and type)."""
+    run = RunDir(run_dir)
+    env = evaluation_env(cfg, prices)
+    refs = result.per_session[result.per_session.controller.isin(["uncontrolled", "optimal"])]
+    frames = []
+    for r in rounds:
+        policy = PolicyController(run.load_policy("global", round=r), name="policy")
+        per = pd.concat([refs, run_controller(policy, sessions, env)], ignore_index=True)
+        s = summarize(per)
+        s = s[s.controller == "policy"][["user_type", "sessions", "reward", "share_of_optimal_savings"]]
+        frames.append(s.assign(round=int(r)))
+    cols = ["round", "user_type", "sessions", "reward", "share_of_optimal_savings"]
+    return pd.concat(frames, ignore_index=True)[cols] if frames else pd.DataFrame(columns=cols)
 
 
 def evaluation_is_current(run_dir: Path) -> bool:
@@ -406,12 +450,18 @@ def write_result(result: EvaluationResult, run_dir: Path, source: dict[str, Any]
     :meth:`RunDir.policy_source`) and evaluation_sessions.csv into ``run_dir``."""
     run = RunDir(run_dir)
     data = result.to_json() | {"policy_source": run.policy_source() if source is None else source}
-    return [
+    written = [
         atomic_write(run.evaluation_csv, lambda p: result.summary.to_csv(p, index=False, float_format="%.6g")),
         write_json(run.evaluation_json, data),
         atomic_write(run.evaluation_sessions,
                      lambda p: result.per_session.to_csv(p, index=False, float_format="%.8g")),
     ]
+    curve = result.curve
+    if curve is not None:  # learning_curve.csv belongs to this evaluation, an older one goes
+        written.append(atomic_write(run.learning_curve, lambda p: curve.to_csv(p, index=False, float_format="%.6g")))
+    else:
+        run.learning_curve.unlink(missing_ok=True)
+    return written
 
 
 def print_table(result: EvaluationResult, console=None, title: str = "Evaluation") -> None:

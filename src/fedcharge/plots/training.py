@@ -97,3 +97,39 @@ def plot_training_curves(run_dir: str | os.PathLike[str], out: str | os.PathLike
     atomic_write(path, lambda p: fig.savefig(p, dpi=110))
     plt.close(fig)
     return path
+
+
+def plot_learning_curve(run_dir: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:
+    """The global model's share of optimal savings against the round, one line per user type, from
+    ``DIR/learning_curve.csv`` (``fedcharge evaluate``); each type's MPC share (``DIR/evaluation.csv``,
+    where it was evaluated) as a dashed line of the same colour. Writes ``out`` and returns its path."""
+    run = RunDir(Path(run_dir))
+    if not run.learning_curve.is_file():
+        raise FileNotFoundError(f"{run.learning_curve} not found: `fedcharge evaluate DIR` computes it")
+    rows = run.read_csv(run.learning_curve)
+    if not rows:
+        raise ValueError(f"{run.learning_curve} has no rows")
+    mpc = {}
+    if run.evaluation_csv.is_file():
+        mpc = {r["user_type"]: float(r["share_of_optimal_savings"]) for r in run.read_csv(run.evaluation_csv)
+               if r["controller"] == "mpc" and r["user_type"] != "all" and r["share_of_optimal_savings"] != ""}
+    types = list(dict.fromkeys(r["user_type"] for r in rows if r["user_type"] != "all"))
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for i, ut in enumerate(types):
+        pts = sorted((int(r["round"]), float(r["share_of_optimal_savings"])) for r in rows if r["user_type"] == ut)
+        color = f"C{i}"
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", color=color, lw=1.6, ms=4, label=f"policy, {ut}")
+        if ut in mpc:
+            ax.axhline(mpc[ut], color=color, ls="--", lw=1.0, label=f"MPC, {ut}")
+    ax.set_xlabel("federated round")
+    ax.set_ylabel("share of optimal savings")
+    ax.grid(alpha=0.3)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.legend(fontsize=8, ncol=2, loc="lower right")
+    n = rows[0]["sessions"]
+    ax.set_title(f"Learning curve of the global model ({n} evaluation sessions per type)", fontsize=10)
+    fig.tight_layout()
+    path = Path(out)
+    atomic_write(path, lambda p: fig.savefig(p, dpi=110))
+    plt.close(fig)
+    return path

@@ -18,6 +18,7 @@ A run directory ``DIR`` (``fedcharge train --out DIR``; ``evaluate``, ``simulate
     DIR/eval_sessions.json                   the fixed evaluation sessions (fedcharge.evaluation.sessions)
     DIR/evaluation.csv, evaluation.json      summary of `fedcharge evaluate`
     DIR/evaluation_sessions.csv              its per-session results
+    DIR/learning_curve.csv                   its share of optimal savings of the global model by round
     DIR/week/                                `fedcharge simulate-week` (trace.csv, costs.csv, PNGs, source.json)
     DIR/training.png, report.html            `fedcharge plot training`, `fedcharge report`
     DIR/superlink.log, flwr-run.log          logs of ``--runtime superlink``
@@ -383,6 +384,8 @@ class RunDir:
     evaluation_csv = property(lambda self: self.path / "evaluation.csv", doc="evaluation summary")
     evaluation_json = property(lambda self: self.path / "evaluation.json", doc="evaluation summary (JSON)")
     evaluation_sessions = property(lambda self: self.path / "evaluation_sessions.csv", doc="per session")
+    learning_curve = property(lambda self: self.path / "learning_curve.csv",
+                              doc="the global model's share of optimal savings by round (`fedcharge evaluate`)")
     week = property(lambda self: self.path / "week", doc="one-week simulation")
     training_png = property(lambda self: self.path / "training.png", doc="training curves (Fig. 5)")
     report = property(lambda self: self.path / "report.html", doc="the HTML report")
@@ -399,7 +402,7 @@ class RunDir:
         """Every file and folder of a run this class names (what ``--overwrite`` removes)."""
         return [self.config, self.info, self.metrics, self.eval_metrics, self.rounds, self.checkpoints,
                 self.state.path, self.tb, self.eval_sessions, self.evaluation_csv, self.evaluation_json,
-                self.evaluation_sessions, self.week, self.training_png, self.report, self.superlink_log,
+                self.evaluation_sessions, self.learning_curve, self.week, self.training_png, self.report, self.superlink_log,
                 self.flwr_log]
 
     def holds_run(self) -> bool:
@@ -554,6 +557,11 @@ class RunDir:
     def has_policy(self) -> bool:
         """Whether the run holds a trained policy (a ``*_latest.npz`` checkpoint)."""
         return self.checkpoints.is_dir() and any(self.checkpoints.glob("*_latest.npz"))
+
+    def global_rounds(self) -> list[int]:
+        """The rounds whose global checkpoint (``global_round_XXXX.npz``) is on disk, ascending (0: initial)."""
+        return sorted(int(p.stem.rsplit("_", 1)[1]) for p in self.checkpoints.glob("global_round_[0-9]*.npz")
+                      if p.stem.rsplit("_", 1)[1].isdigit())
 
     def load_policy(self, which: str | int = "global", round: int | None = None) -> "SACAgent":
         """A :class:`~fedcharge.learner.SACAgent` with a checkpoint's weights (actor + critics).
