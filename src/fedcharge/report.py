@@ -120,7 +120,7 @@ def _differences_html(diffs: dict) -> str:
 
 def _learning_curve_html(run_dir: Path) -> str:
     """The learning curve figure (``DIR/learning_curve.csv`` of the same evaluation), embedded."""
-    from fedcharge.plots.training import plot_learning_curve
+    from fedcharge.plots.training import plot_learning_curve  # matplotlib: loads only for a report with a curve
 
     with tempfile.TemporaryDirectory(prefix="fcreport-") as tmp:
         try:
