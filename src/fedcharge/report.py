@@ -27,7 +27,7 @@ from fedcharge.config import Config
 from fedcharge.evaluation.evaluate import (build_controllers, evaluate_run, evaluation_is_current, has_trained_policy,
                                           load_run_prices)
 from fedcharge.evaluation.week import simulate_week, write_week
-from fedcharge.plots.training import plot_training_curves
+from fedcharge.plots.training import plot_learning_curve, plot_training_curves
 from fedcharge.run.rundir import CorruptFileError
 from fedcharge.run import RunDir, write_text
 
@@ -120,8 +120,6 @@ def _differences_html(diffs: dict) -> str:
 
 def _learning_curve_html(run_dir: Path) -> str:
     """The learning curve figure (``DIR/learning_curve.csv`` of the same evaluation), embedded."""
-    from fedcharge.plots.training import plot_learning_curve  # matplotlib: loads only for a report with a curve
-
     with tempfile.TemporaryDirectory(prefix="fcreport-") as tmp:
         try:
             img = _img(plot_learning_curve(run_dir, Path(tmp) / "curve.png"), "learning curve")
