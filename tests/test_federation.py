@@ -49,7 +49,7 @@ def _rows(path: Path) -> list[dict[str, str]]:
 # ----------------------------------------------------------------------------- units
 def test_state_files_rotate_and_pick_latest_before_round(tmp_path):
     cfg = tiny_cfg()
-    agent = RunResources(cfg).new_agent(1, "standard")
+    agent = RunResources(cfg).new_agent(1, 0)
     states = AgentStates(tmp_path)
     for r in (1, 2, 3):
         states.save(agent, 0, r)
@@ -62,7 +62,7 @@ def test_state_files_rotate_and_pick_latest_before_round(tmp_path):
 
 def test_context_state_bytes_roundtrip():
     cfg = tiny_cfg()
-    agent = RunResources(cfg).new_agent(3, "early")
+    agent = RunResources(cfg).new_agent(3, 1)
     buf = io.BytesIO()
     agent.save(buf)
     back = SACAgent.load(io.BytesIO(buf.getvalue()), config=cfg.sac)
@@ -233,7 +233,7 @@ def test_local_mode_ignores_global_weights_federated_loads_them(tmp_path):
     zeros = {k: np.zeros_like(v) for k, v in RunResources(cfg).new_agent(0).get_weights().items()}
     reply = train(_train_message(cfg, zeros, 1, tmp_path / "local"), _context(0))
     up = task.arrayrecord_to_weights(reply.content["arrays"])
-    own = RunResources(cfg).new_agent(agent_seed(cfg, 0), "standard").get_weights()
+    own = RunResources(cfg).new_agent(agent_seed(cfg, 0), 0).get_weights()
     # local: starts from its own initialisation, never from the (zero) global model
     assert any(np.abs(up[k]).sum() > 0 for k in up)
     assert np.allclose(up["actor.log_std.bias"], own["actor.log_std.bias"], atol=1.0)

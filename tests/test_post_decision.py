@@ -142,7 +142,7 @@ def test_new_agent_builds_the_model_from_the_config():
     cfg.sac.critic = "post_decision"
     cfg.observation.price_history_h = 0
     run = RunResources(cfg)
-    agent = run.new_agent(seed=0, user_type="standard")
+    agent = run.new_agent(seed=0, index=0)
     env = run.env("standard")
     assert agent.post_decision == PostDecisionModel.for_env(env)
     assert agent.post_decision.price_index == 0 and agent.post_decision.soc_index == 3

@@ -224,7 +224,7 @@ def test_agent_states_are_flushed_every_sync_every_rounds_and_the_newest_flushed
 
     from fedcharge.run import AgentStates
 
-    agent = RunResources(tiny_cfg()).new_agent(1, "standard")
+    agent = RunResources(tiny_cfg()).new_agent(1, 0)
     synced: list[str] = []
     real_fsync = rundir._fsync
     monkeypatch.setattr(rundir, "_fsync", lambda p, directory=False: (synced.append(Path(p).name), real_fsync(p, directory))[1])

@@ -315,6 +315,11 @@ class ObservationConfig(_Model):
         "conditional mean of the price model fitted on the training hours, given the prices seen so "
         "far (the MPC reference's forecast; single env only)",
     )
+    charge_rate: Bool = Field(
+        False,
+        description="append battery.a_max, the SoC one hour of full-power charging adds (an EV's own in a "
+        "fleet with varied batteries, fleet.capacity_kwh / charger_kw): state + 1",
+    )
 
 
 # --------------------------------------------------------------------------- SAC
@@ -463,11 +468,6 @@ class FederationConfig(_Model):
 
     @model_validator(mode="after")
     def _min_nodes(self) -> "FederationConfig":
-        n = len(self.agents)
-        for name in ("min_available_nodes", "min_train_nodes"):
-            v = getattr(self, name)
-            if v is not None and v > n:
-                raise ValueError(f"{name} = {v} > the {n} agents of federation.agents")
         if (self.min_available_nodes is not None and self.min_train_nodes is not None
                 and self.min_train_nodes > self.min_available_nodes):
             raise ValueError(f"min_train_nodes = {self.min_train_nodes} > min_available_nodes = "
@@ -505,6 +505,42 @@ class EvaluationConfig(_Model):
         return self
 
 
+# --------------------------------------------------------------------------- fleet
+class FleetConfig(_Model):
+    """A fleet of EVs, one federated client each (docs/model.md §3, "A fleet"): EV i has the user type
+    ``federation.agents[i % len(agents)]`` and its own habits and battery, drawn from the distributions
+    below (seeded by ``seed`` and i). The defaults are the paper's: one EV per ``federation.agents``
+    entry, every EV exactly its user type with the ``battery`` section's battery."""
+
+    size: Int | None = Field(None, ge=1, le=100_000,
+                             description="EVs in the fleet, N (None: one per federation.agents entry)")
+    seed: Int = Field(0, description="seed of the EVs' personal variation (EV i draws from [seed, i])")
+    arrival_shift_std_h: Float = Field(
+        0.0, ge=0, le=6, description="std of an EV's shift of its user type's arrival means (every place), h")
+    departure_shift_std_h: Float = Field(
+        0.0, ge=0, le=6, description="std of an EV's shift of its user type's departure means (every place), h")
+    soc_departure_shift_std: Float = Field(
+        0.0, ge=0, le=0.2, description="std of an EV's shift of its SoC_d range (both ends, kept in [0, 1])")
+    capacity_kwh: tuple[Float, Float] | None = Field(
+        None, description="an EV's battery capacity ~ U[low, high], kWh (None: battery.capacity_kwh)")
+    charger_kw: tuple[Float, Float] | None = Field(
+        None, description="an EV's charger power ~ U[low, high], kW: a_max = kW / capacity per hour, a_min = "
+        "a_max * battery.a_min / battery.a_max (None: battery.a_max * capacity)")
+
+    @field_validator("capacity_kwh", "charger_kw")
+    @classmethod
+    def _positive_range(cls, v: tuple[float, float] | None) -> tuple[float, float] | None:
+        if v is not None and not 0 < v[0] <= v[1]:
+            raise ValueError(f"range {list(v)} must satisfy 0 < low <= high")
+        return v
+
+    @property
+    def varies(self) -> bool:
+        """Whether the EVs differ from their user types (any personal variation configured)."""
+        return bool(self.arrival_shift_std_h or self.departure_shift_std_h or self.soc_departure_shift_std
+                    or self.capacity_kwh is not None or self.charger_kw is not None)
+
+
 # --------------------------------------------------------------------------- root
 class Config(_Model):
     """The whole fedcharge configuration."""
@@ -517,6 +553,30 @@ class Config(_Model):
     sac: SACConfig = Field(default_factory=SACConfig)
     federation: FederationConfig = Field(default_factory=FederationConfig)
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
+    fleet: FleetConfig = Field(default_factory=FleetConfig)
+
+    @property
+    def fleet_size(self) -> int:
+        """N: the EVs of the fleet (``fleet.size``, default one per ``federation.agents`` entry)."""
+        return int(self.fleet.size if self.fleet.size is not None else len(self.federation.agents))
+
+    @model_validator(mode="after")
+    def _fleet_fits(self) -> "Config":
+        n, fed = self.fleet_size, self.federation
+        for name in ("min_available_nodes", "min_train_nodes"):
+            v = getattr(fed, name)
+            if v is not None and v > n:
+                raise ValueError(f"federation.{name} = {v} > the {n} agents (fleet.size, default one per "
+                                 "federation.agents entry)")
+        if fed.mode == "centralized" and self.fleet.varies:
+            raise ValueError("federation.mode 'centralized' pools the sessions of the user types; a fleet's "
+                             "personal variation (fleet.*_std, capacity_kwh, charger_kw) needs 'federated' or 'local'")
+        if self.fleet.charger_kw is not None:
+            lo_cap = self.fleet.capacity_kwh[0] if self.fleet.capacity_kwh else self.battery.capacity_kwh
+            if self.fleet.charger_kw[1] / lo_cap > 1.0:
+                raise ValueError(f"fleet.charger_kw up to {self.fleet.charger_kw[1]} kW on a {lo_cap} kWh battery "
+                                 "charges more than the whole battery in an hour (a_max > 1)")
+        return self
 
     @model_validator(mode="after")
     def _agents_known(self) -> "Config":

@@ -232,12 +232,13 @@ class ObservationLayout:
     ``[0 .. n]`` prices psi_{t-n} .. psi_t normalised (p - mean) / std; then hours until
     departure / 24, hours until the anxious time / 24 (0 once inside it), SoC_t, SoC_x(t) (0 before
     t_x), SoC_d; then sin, cos of the local hour of day (``hour_of_day``); then K price-forecast
-    values (``forecast_h = K``).
+    values (``forecast_h = K``); then a_max (``charge_rate``).
     """
 
     history_h: int  # n: the state holds psi_{t-n} .. psi_t
     hour_of_day: bool = False
     forecast_h: int = 0
+    charge_rate: bool = False  # a_max, after the forecast
     time_scale_h: float = 24.0  # hours are observed as h / time_scale_h
 
     #: offsets from psi_t (index n) of the features after the price window
@@ -254,7 +255,7 @@ class ObservationLayout:
         """The layout of the state ``cfg`` configures (window ``cfg.state_history_h``)."""
         o = cfg.observation
         return cls(history_h=int(cfg.state_history_h), hour_of_day=bool(o.hour_of_day),
-                   forecast_h=int(o.price_forecast_h))
+                   forecast_h=int(o.price_forecast_h), charge_rate=bool(o.charge_rate))
 
     @property
     def price_now(self) -> int:
@@ -292,9 +293,19 @@ class ObservationLayout:
         return self.history_h + (self.HOUR_COS + 1 if self.hour_of_day else self.HOUR_SIN)
 
     @property
+    def forecast_end(self) -> int:
+        """Index after the last forecast value."""
+        return self.forecast_start + self.forecast_h
+
+    @property
+    def charge_rate_index(self) -> int:
+        """Index of a_max (``charge_rate``)."""
+        return self.forecast_end
+
+    @property
     def dim(self) -> int:
         """Length of the observation vector."""
-        return self.forecast_start + self.forecast_h
+        return self.forecast_end + int(self.charge_rate)
 
     def hours_feature(self, hours: X) -> X:
         """An hour count as observed: hours / time_scale_h."""

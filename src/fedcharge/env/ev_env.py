@@ -169,9 +169,11 @@ class EVChargingEnv(gym.Env):
             obs[lay.price_now + lay.HOUR_COS] = math.cos(angle)
         if lay.forecast_h:
             if self.price_model is None:  # the profile of hours t+1 .. t+K
-                obs[lay.forecast_start :] = self._forecast[k + 1 : k + 1 + lay.forecast_h]
+                obs[lay.forecast_start : lay.forecast_end] = self._forecast[k + 1 : k + 1 + lay.forecast_h]
             else:  # the forecast made at t (the terminal observation repeats the last one)
-                obs[lay.forecast_start :] = self._forecast[min(k, s.duration_h - 1)]
+                obs[lay.forecast_start : lay.forecast_end] = self._forecast[min(k, s.duration_h - 1)]
+        if lay.charge_rate:
+            obs[lay.charge_rate_index] = self.mdp.a_max
 
     def _session_forecast(self, session: Session) -> np.ndarray:
         """The state's normalised price forecast for the session, float32.

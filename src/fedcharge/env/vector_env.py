@@ -197,7 +197,10 @@ class VecEVChargingEnv(VectorEnv):
             obs[rows, n + lay.HOUR_SIN] = np.sin(angle)
             obs[rows, n + lay.HOUR_COS] = np.cos(angle)
         if lay.forecast_h:
-            obs[rows, lay.forecast_start :] = self._fc_flat[(sessions * self._fc_stride)[:, None] + self._fc_offsets]
+            obs[rows, lay.forecast_start : lay.forecast_end] = self._fc_flat[(sessions * self._fc_stride)[:, None]
+                                                                             + self._fc_offsets]
+        if lay.charge_rate:
+            obs[rows, lay.charge_rate_index] = self.mdp.a_max
 
     def _anxiety_soc(self) -> np.ndarray:
         """SoC_x(t) of every EV at its current step (float64, (num_envs,)), before t_x included."""
@@ -272,7 +275,9 @@ class VecEVChargingEnv(VectorEnv):
         obs[:, n : n + tail.shape[0]] = tail.T
         if lay.forecast_h:
             idx = (self.session_index * self._fc_stride + k * self._fc_step)[:, None] + self._fc_offsets
-            obs[:, lay.forecast_start :] = self._fc_flat.take(idx)
+            obs[:, lay.forecast_start : lay.forecast_end] = self._fc_flat.take(idx)
+        if lay.charge_rate:  # the one-step shift above moved it
+            obs[:, lay.charge_rate_index] = mdp.a_max
         obs[done_rows, : n + 1] = kept_window
 
         energy_kwh = mdp.energy_kwh(a)

@@ -21,7 +21,7 @@ from fedcharge import metrics as M
 from fedcharge.federation.node_store import NodeStore, agent_error_mod, agent_index
 from fedcharge.federation.task import arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import set_num_threads, train_round
-from fedcharge.run.agents import ConfigTextCache, agent_seed, agent_user_type, episodes_per_round, round_rng
+from fedcharge.run.agents import ConfigTextCache, agent_seed, episodes_per_round, round_rng
 
 app = ClientApp(mods=[agent_error_mod])  # an error reply names the node's agent
 #: this process's parsed run config and the environments built for it
@@ -37,14 +37,13 @@ def train(msg: Message, context: Context) -> Message:
     set_num_threads(cfg.sac.num_threads)  # small networks, several agents per machine
     server_round = int(cast(int, conf["round"]))
     index = 0 if cfg.federation.mode == "centralized" else agent_index(context)
-    user_type = agent_user_type(cfg, index)
     store = NodeStore(context, conf)
 
     t0 = time.perf_counter()
     agent = store.restore(index, server_round, cfg.sac)
     fresh = agent is None
     if agent is None:
-        agent = run.new_agent(agent_seed(cfg, index), user_type)
+        agent = run.new_agent(agent_seed(cfg, index), index)
     t_restore = time.perf_counter() - t0
     if cfg.federation.mode != "local":  # the global actor + critics
         agent.set_weights(arrayrecord_to_weights(msg.content.array_records["arrays"]))
@@ -52,7 +51,7 @@ def train(msg: Message, context: Context) -> Message:
             agent.sync_targets()
 
     t1 = time.perf_counter()
-    stats = train_round(agent, run.env(user_type, "train"), episodes_per_round(cfg), round_rng(cfg, index, server_round))
+    stats = train_round(agent, run.agent_env(index, "train"), episodes_per_round(cfg), round_rng(cfg, index, server_round))
     train_time = time.perf_counter() - t1
     t2 = time.perf_counter()
     store.save(agent, index, server_round)

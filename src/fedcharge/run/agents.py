@@ -1,8 +1,9 @@
 """Who the agents of a run are, and what a process builds for them (the config, its envs, agents).
 
-Agent ``i`` is the i-th entry of ``cfg.federation.agents`` (a user type); in ``centralized``
-mode there is one agent on the pooled sessions of all types. Seeds and episode RNGs are
-functions of the config, the agent and the round only, so ``--resume`` replays them exactly.
+Agent ``i`` is EV i of the fleet (:mod:`fedcharge.fleet`; by default one per entry of
+``cfg.federation.agents``, a user type); in ``centralized`` mode there is one agent on the pooled
+sessions of all types. Seeds and episode RNGs are functions of the config, the agent and the round
+only, so ``--resume`` replays them exactly.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from gymnasium import spaces
 
 from fedcharge.config import Config, config_from_dict
 from fedcharge.env import EVChargingEnv, make_env
+from fedcharge.fleet import ev_config, ev_user_type
 from fedcharge.prices import PriceData, load_prices
 from fedcharge.users import Split
 
@@ -22,21 +24,20 @@ if TYPE_CHECKING:  # torch-backed; imported where used
     from fedcharge.learner.sac import SACAgent
 
 POOLED = "pooled"
+#: fleet EVs' envs a process keeps (~0.1 s to build one; a simulation's process serves any node)
+EV_ENVS_KEPT = 16
 
 
 def num_agents(cfg: Config) -> int:
-    """Federation nodes: one per configured agent, or one for ``centralized``."""
-    return 1 if cfg.federation.mode == "centralized" else len(cfg.federation.agents)
+    """Federation nodes: one per EV of the fleet, or one for ``centralized``."""
+    return 1 if cfg.federation.mode == "centralized" else cfg.fleet_size
 
 
 def agent_user_type(cfg: Config, index: int) -> str | None:
     """User type of agent ``index`` (``None``: pooled sessions of all types, centralised mode)."""
     if cfg.federation.mode == "centralized":
         return None
-    agents = cfg.federation.agents
-    if not 0 <= index < len(agents):
-        raise ValueError(f"agent index {index} out of range: federation.agents has {len(agents)} entries")
-    return agents[index]
+    return ev_user_type(cfg, index)
 
 
 def user_type_label(cfg: Config, index: int) -> str:
@@ -70,6 +71,7 @@ class RunResources:
         self.cfg = cfg
         self._prices: PriceData | None = None
         self._envs: dict[tuple[str | None, Split], EVChargingEnv] = {}
+        self._ev_envs: dict[tuple[int, Split], EVChargingEnv] = {}  # a fleet's own EVs, the last few used
 
     @property
     def prices(self) -> PriceData:
@@ -85,12 +87,28 @@ class RunResources:
             self._envs[key] = make_env(self.cfg, user_type=user_type, split=split, prices=self.prices)
         return self._envs[key]
 
-    def new_agent(self, seed: int, user_type: str | None = None) -> "SACAgent":
-        """A fresh :class:`SACAgent` sized for the config's environment (the first agent's type
-        where ``user_type`` is None: every type has the same observation layout)."""
+    def agent_env(self, index: int, split: Split = "train") -> EVChargingEnv:
+        """The env of agent ``index``: its EV's own (:func:`fedcharge.fleet.ev_config`) in a fleet with
+        personal variation (the last :data:`EV_ENVS_KEPT` kept), else its user type's (pooled: centralised)."""
+        cfg = self.cfg
+        if cfg.federation.mode == "centralized" or not cfg.fleet.varies:
+            return self.env(agent_user_type(cfg, index), split)
+        key = (int(index), split)
+        env = self._ev_envs.pop(key, None)
+        if env is None:
+            env = make_env(ev_config(cfg, index), user_type=ev_user_type(cfg, index), split=split, prices=self.prices)
+        self._ev_envs[key] = env  # most recently used last
+        while len(self._ev_envs) > EV_ENVS_KEPT:
+            del self._ev_envs[next(iter(self._ev_envs))]
+        return env
+
+    def new_agent(self, seed: int, index: int | None = None) -> "SACAgent":
+        """A fresh :class:`SACAgent` sized for agent ``index``'s environment (its action box and, with
+        the post-decision critic, its battery); ``None``: agent 0's (every agent has the same observation
+        layout, so the global model fits every agent)."""
         from fedcharge.learner import SACAgent  # torch: keeps the CLI's start-up fast
 
-        env = self.env(user_type if user_type is not None else self.cfg.federation.agents[0], "train")
+        env = self.agent_env(0 if index is None else index, "train")
         post_decision = None
         if self.cfg.sac.critic == "post_decision":
             from fedcharge.learner.post_decision import PostDecisionModel  # torch, as above
