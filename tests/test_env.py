@@ -297,10 +297,13 @@ def test_hour_of_day_features_optional():
         env.reset(options={"session": no_time})
 
 
-def test_vector_env_matches_single_env_with_hour_features():
+@pytest.mark.parametrize("charge_rate", [False, True])
+def test_vector_env_matches_single_env_with_hour_features(charge_rate):
     rng = np.random.default_rng(5)
     cfg = Config()
     cfg.observation.hour_of_day = True
+    cfg.observation.charge_rate = charge_rate
+    cfg.battery.a_max, cfg.battery.a_min = 0.15, -0.12  # an EV of a fleet: its own charger
     sessions = []
     for i in range(20):
         s = random_session(rng, 23)
@@ -323,6 +326,10 @@ def test_vector_env_matches_single_env_with_hour_features():
         for t in range(min(3, s.duration_h)):
             o, *_ = env.step(acts[t, i])
             np.testing.assert_allclose(o, steps[t + 1][i], atol=1e-6)
+    lay = venv.layout
+    assert o.shape == (lay.dim,) and lay.dim == 23 + 8 + int(charge_rate)
+    if charge_rate:  # the last column: a_max, at every step of every EV
+        assert all(np.all(st[:, lay.charge_rate_index] == np.float32(0.15)) for st in steps)
 
 
 def test_price_forecast_features():

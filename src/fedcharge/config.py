@@ -408,6 +408,22 @@ SharedMetric = Literal["reward_anxiety", "reward_departure", "steps", "train-tim
 OPT_IN_REWARD_PARTS = ("reward_anxiety", "reward_departure")
 
 
+class DPConfig(_Model):
+    """Differential privacy of the global model, with Flower's own mechanisms (docs/model.md §6):
+    each client clips its update (its weights minus the global ones it started from) to
+    ``clipping_norm`` (Flower's ``fixedclipping_mod``), the server adds Gaussian noise of std
+    ``noise_multiplier * clipping_norm / sampled clients`` to their mean
+    (``DifferentialPrivacyClientSideFixedClipping``), and Flower's RDP accountant adds up (epsilon, delta)
+    over the rounds (client-level, add-or-remove-one neighbours, no credit for sampling)."""
+
+    enabled: Bool = False
+    noise_multiplier: Float = Field(1.0, gt=0, description="sigma: noise std in units of clipping_norm / sampled clients")
+    clipping_norm: Float = Field(1.0, gt=0, description="L2 bound of a client's update (all actor and critic weights)")
+    delta: Float = Field(1e-5, gt=0, lt=1, description="the delta epsilon is reported at (below 1 / fleet size)")
+    max_epsilon: Float | None = Field(
+        None, gt=0, description="stop the run before a round would spend more than this epsilon (None: no limit)")
+
+
 class FederationConfig(_Model):
     """Horizontal FRL on Flower (docs/model.md §6, paper Algorithm 1)."""
 
@@ -421,11 +437,16 @@ class FederationConfig(_Model):
     episodes_per_round: Int = Field(1, ge=1)
     weighting: Literal["equal", "samples"] = "equal"
     eval_every: Int = Field(10, ge=0, description="evaluate the global model every K rounds (0: never)")
+    fraction_train: Float = Field(
+        1.0, gt=0, le=1, description="share of the connected nodes Flower's FedAvg samples to train each round "
+        "(at least min_train_nodes); 1: every node (the paper)")
+    dp: DPConfig = Field(default_factory=DPConfig)
     # Flower's FedAvg tolerance of missing nodes (docs/deployment.md "A node that fails or disappears")
     min_available_nodes: Int | None = Field(
         None, ge=1, description="nodes that must be connected before a round starts (None: all agents)")
     min_train_nodes: Int | None = Field(
-        None, ge=1, description="nodes asked to train in a round, at least (None: all agents)")
+        None, ge=1, description="nodes asked to train in a round, at least (None: all agents; 1 where "
+        "fraction_train < 1)")
     round_timeout_s: Float = Field(
         3600.0, gt=0, description="seconds a round waits for replies; a node silent that long fails the round")
     eval_sessions: Int = Field(20, ge=1, description="sessions per agent in the in-training evaluation")
@@ -568,6 +589,16 @@ class Config(_Model):
             if v is not None and v > n:
                 raise ValueError(f"federation.{name} = {v} > the {n} agents (fleet.size, default one per "
                                  "federation.agents entry)")
+        if fed.dp.enabled:
+            if fed.mode != "federated":
+                raise ValueError(f"federation.dp needs mode 'federated' (a '{fed.mode}' run averages no client "
+                                 "updates)")
+            if fed.weighting != "equal":
+                raise ValueError("federation.dp needs weighting 'equal' (Flower's accountant requires equal "
+                                 "client weights)")
+            if fed.dp.delta >= 1.0 / n:
+                raise ValueError(f"federation.dp.delta = {fed.dp.delta:g} >= 1 / {n} EVs: with delta that large "
+                                 "one user's data may leak outright; take delta below 1 / fleet size")
         if fed.mode == "centralized" and self.fleet.varies:
             raise ValueError("federation.mode 'centralized' pools the sessions of the user types; a fleet's "
                              "personal variation (fleet.*_std, capacity_kwh, charger_kw) needs 'federated' or 'local'")

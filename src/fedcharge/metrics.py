@@ -87,9 +87,11 @@ METRIC_COLUMNS = ("round", "agent", "user_type", "status", *(m.column for m in C
 #: eval_metrics.csv: one row per evaluated policy and user type per evaluation round
 EVAL_COLUMNS = ("round", "policy", "agent", "user_type", *(m.column for m in EVAL_METRICS), "sessions")
 #: rounds.csv: one row per round (seconds, client counts, mean training reward; the timings: empty
-#: unless the clients share train-time / state-time)
+#: unless the clients share train-time / state-time; aggregated: 0 where Flower released no new global
+#: model that round (DP skips a round with a failed client); epsilon: spent so far under
+#: ``federation.dp``, else empty; agents: the agents whose replies the round averaged, space-separated)
 ROUND_COLUMNS = ("round", "wall_s", "train_time_max", "train_time_mean", "state_time_mean", "ok", "failed",
-                 "mean_reward")
+                 "mean_reward", "aggregated", "epsilon", "agents")
 
 
 def agent_tag(agent: int, user_type: str, metric: Metric) -> str:

@@ -4,7 +4,8 @@ Each round: restore the agent (its node-local state of the previous round, check
 the run's config), load the global weights (not in ``local`` mode), play the round's
 episodes and update (:func:`fedcharge.learner.train_round`), save the state, reply with one
 ArrayRecord (the weights) and one MetricRecord: of :data:`fedcharge.metrics.ALLOWED_METRICS` only
-those the run shares (:func:`fedcharge.metrics.select_shared`; ``federation.share_metrics``).
+those the run shares (:func:`fedcharge.metrics.select_shared`; ``federation.share_metrics``). Under
+``federation.dp`` Flower's ``fixedclipping_mod`` clips the update in the reply (:func:`dp_clipping_mod`).
 
 Which agent a node is and where it keeps its state: :mod:`fedcharge.federation.node_store`.
 """
@@ -18,12 +19,12 @@ from flwr.app import Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
 from fedcharge import metrics as M
-from fedcharge.federation.node_store import NodeStore, agent_error_mod, agent_index
+from fedcharge.federation.node_store import NodeStore, agent_error_mod, agent_index, dp_clipping_mod
 from fedcharge.federation.task import arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import set_num_threads, train_round
 from fedcharge.run.agents import ConfigTextCache, agent_seed, episodes_per_round, round_rng
 
-app = ClientApp(mods=[agent_error_mod])  # an error reply names the node's agent
+app = ClientApp(mods=[agent_error_mod, dp_clipping_mod])  # an error reply names the node's agent
 #: this process's parsed run config and the environments built for it
 resources = ConfigTextCache()
 

@@ -31,9 +31,12 @@ from logging import ERROR
 from pathlib import Path
 from typing import cast
 
+import numpy as np
 from flwr.app import ConfigRecord, Context, Error, Message
+from flwr.clientapp.mod import fixedclipping_mod
 from flwr.clientapp.typing import ClientAppCallable
 from flwr.common.constant import ErrorCode
+from flwr.supercore.differential_privacy import KEY_CLIPPING_NORM
 from flwr.common.logger import log
 
 from fedcharge.config import SACConfig
@@ -61,6 +64,27 @@ def agent_error_mod(msg: Message, context: Context, call_next: ClientAppCallable
         log(ERROR, "fedcharge: the round failed on this node", exc_info=exc)
         return Message(Error(code=ErrorCode.CLIENT_APP_RAISED_EXCEPTION, reason=f"{tag}{type(exc).__name__}: {exc}"),
                        reply_to=msg)
+
+
+def dp_clipping_mod(msg: Message, context: Context, call_next: ClientAppCallable) -> Message:
+    """A ClientApp mod: Flower's ``fixedclipping_mod`` where the server's DP wrapper sent a clipping norm
+    (``federation.dp``), else the reply as it is (``fixedclipping_mod`` alone refuses a message without one).
+
+    A reply whose weights are exactly the global ones it started from (no gradient step yet: the agent's
+    buffer is below ``sac.learning_starts``) goes as it is: a zero update is within any norm, and Flower
+    1.42's clipping divides by the update's norm (ZeroDivisionError)."""
+    config = next(iter(msg.content.config_records.values()), None)
+    if config is None or KEY_CLIPPING_NORM not in config:
+        return call_next(msg, context)
+    reply = call_next(msg, context)
+    if reply.has_error() or len(reply.content.array_records) != 1 or len(msg.content.array_records) != 1:
+        return fixedclipping_mod(msg, context, lambda _m, _c: reply)  # Flower's own checks and errors
+    sent = next(iter(msg.content.array_records.values()))
+    back = next(iter(reply.content.array_records.values()))
+    if list(sent.keys()) == list(back.keys()) and all(
+            np.array_equal(a.numpy(), b.numpy()) for a, b in zip(sent.values(), back.values())):
+        return reply
+    return fixedclipping_mod(msg, context, lambda _m, _c: reply)
 
 
 def agent_of_reason(reason: str) -> int | None:

@@ -1,15 +1,20 @@
 """Flower ServerApp: FedAvg over the EV agents (paper Algorithm 1, the server part).
 
-Flower's :class:`flwr.serverapp.strategy.FedAvg` does the averaging: equal weights (the
-paper) weight by the constant MetricRecord key ``weight``, ``weighting: samples`` by
-``num-examples``. :class:`FedChargeAvg` only numbers the rounds globally (``--resume``),
-hands each round's replies to the :class:`~fedcharge.run.recorder.RunRecorder` and stops the
-run with a clear error when every client failed. The server evaluates the global model on
-evaluation days every ``eval_every`` rounds (``evaluate_fn``).
+Flower's :class:`flwr.serverapp.strategy.FedAvg` does the sampling and the averaging (:func:`fedavg`):
+``fraction_train`` of the connected nodes each round; equal weights (the paper) weight by the
+constant MetricRecord key ``weight``, ``weighting: samples`` by ``num-examples``. With
+``federation.dp`` Flower's ``DifferentialPrivacyClientSideFixedClipping`` wraps it, with Flower's RDP
+accountant (:func:`with_privacy`). :class:`RecordedStrategy` wraps the result: it only numbers the
+rounds globally (``--resume``), hands each round's replies and (epsilon, delta) to the
+:class:`~fedcharge.run.recorder.RunRecorder` and stops the run with a clear error when every client
+failed. The server evaluates the global model on evaluation days every ``eval_every`` rounds
+(``evaluate_fn``).
 
 Missing nodes are what Flower's FedAvg tolerates: a round starts once
-``federation.min_available_nodes`` nodes are connected and asks every connected node (at least
-``min_train_nodes``); it waits ``round_timeout_s`` for replies (default: all agents, 3600 s).
+``federation.min_available_nodes`` nodes are connected and asks ``fraction_train`` of the connected
+nodes (at least ``min_train_nodes``); it waits ``round_timeout_s`` for replies (default: all agents,
+3600 s). A failed client is left out of its round's average; under DP, Flower's wrapper skips the
+round's aggregation instead (the global model stays).
 Each failure is recorded for its agent: the node a reply answers is the one its request went to
 (the SuperLink's own "node unavailable" replies carry no node), a node that never answered is a
 failure of its round, and an agent whose node is no longer connected fails each round it misses.
@@ -29,8 +34,9 @@ from typing import Any
 
 from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord
 from flwr.common.logger import log
-from flwr.serverapp import Grid, ServerApp
-from flwr.serverapp.strategy import FedAvg
+from flwr.serverapp import GaussianPrivacyEvent, Grid, NeighboringRelation, PrivacyConfig, SamplingMethod, ServerApp
+from flwr.serverapp.exception import PrivacyBudgetExhausted
+from flwr.serverapp.strategy import DifferentialPrivacyClientSideFixedClipping, FedAvg, Strategy
 
 from fedcharge import metrics as M
 from fedcharge.config import Config
@@ -45,39 +51,81 @@ from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
 from fedcharge.run.rundir import sync_dirs_at_end
 
 
-class FedChargeAvg(FedAvg):
-    """Flower's FedAvg, recording every round (global round numbers: ``offset`` + Flower's)."""
+def fedavg(cfg: Config) -> FedAvg:
+    """Flower's FedAvg as the config sets it: ``fraction_train`` of the connected nodes each round (at
+    least ``min_train_nodes``), a round starting once ``min_available_nodes`` are connected, equal
+    weights (``weight``) or by ``num-examples``; evaluation on the server only."""
+    n, fed = num_agents(cfg), cfg.federation
+    min_train = min(fed.min_train_nodes or (n if fed.fraction_train == 1.0 else 1), n)
+    return FedAvg(fraction_train=fed.fraction_train, fraction_evaluate=0.0, min_train_nodes=min_train,
+                  min_available_nodes=min(fed.min_available_nodes or n, n),
+                  min_evaluate_nodes=0,  # evaluation runs on the server (evaluate_fn)
+                  weighted_by_key=M.NUM_EXAMPLES if fed.weighting == "samples" else M.WEIGHT)
 
-    def __init__(self, cfg: Config, recorder: RunRecorder, dims: dict[str, Any]) -> None:
-        n, fed = num_agents(cfg), cfg.federation
-        min_train = min(fed.min_train_nodes or n, n)
-        super().__init__(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=min_train,
-                         min_available_nodes=min(fed.min_available_nodes or min_train, n),
-                         min_evaluate_nodes=0,  # evaluation runs on the server (evaluate_fn)
-                         weighted_by_key=M.NUM_EXAMPLES if cfg.federation.weighting == "samples" else M.WEIGHT)
-        self.rec, self.dims, self.offset = recorder, dims, recorder.start_round
-        self.timeout = fed.round_timeout_s
+
+def sampled_per_round(cfg: Config, strategy: FedAvg) -> int:
+    """Nodes FedAvg asks each round with the whole fleet connected: max(int(N * fraction_train), min_train)."""
+    return max(int(num_agents(cfg) * strategy.fraction_train), strategy.min_train_nodes)
+
+
+def with_privacy(cfg: Config, strategy: FedAvg, releases_before: int = 0) -> Strategy:
+    """``strategy`` wrapped in Flower's client-side fixed-clipping DP with Flower's RDP accountant
+    (``federation.dp``); ``strategy`` itself where DP is off. ``releases_before``: the global models an
+    earlier part of the run released (``--resume``), composed into the accountant first."""
+    dp = cfg.federation.dp
+    if not dp.enabled:
+        return strategy
+    from flwr.serverapp import RdpAccountant  # Flower loads it (and dp-accounting) lazily: only DP runs need it
+
+    accountant = RdpAccountant(PrivacyConfig(
+        target_delta=dp.delta, population_size=num_agents(cfg), max_epsilon=dp.max_epsilon,
+        neighboring_relation=NeighboringRelation.ADD_OR_REMOVE_ONE, sampling_method=SamplingMethod.NO_AMPLIFICATION))
+    sampled = sampled_per_round(cfg, strategy)
+    if releases_before:
+        accountant.compose(GaussianPrivacyEvent(noise_multiplier=dp.noise_multiplier, sample_size=sampled,
+                                                population_size=num_agents(cfg)), count=int(releases_before))
+    return DifferentialPrivacyClientSideFixedClipping(strategy, dp.noise_multiplier, dp.clipping_norm, sampled,
+                                                      accountant=accountant)
+
+
+class RecordedStrategy(Strategy):
+    """Flower's strategy (:func:`fedavg`, DP-wrapped by :func:`with_privacy`), every round recorded: the
+    global round number (``offset`` + Flower's) in the train config, the replies in agent order (a seeded
+    run does not depend on the order they arrived in), each round's results, failures and (epsilon, delta)
+    to the :class:`~fedcharge.run.recorder.RunRecorder`, and the global model Flower released (after the DP
+    noise) checkpointed. A round Flower does not aggregate (DP skips a round with a failed client) keeps
+    the global model; a round where every client failed stops the run with a clear error."""
+
+    def __init__(self, strategy: Strategy, cfg: Config, recorder: RunRecorder, dims: dict[str, Any],
+                 min_available_nodes: int) -> None:
+        super().__init__()
+        self.strategy, self.rec, self.dims, self.offset = strategy, recorder, dims, recorder.start_round
+        self.min_available_nodes = min_available_nodes
+        self.timeout = cfg.federation.round_timeout_s
         self._t_round = time.perf_counter()
         self._sent: list[Message] = []
+        self._connected: set[int] = set()
+        self._arrays = ArrayRecord()
 
     def configure_train(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
                         ) -> Iterable[Message]:
-        """FedAvg's train messages, with the global round number (``round``) in their config."""
+        """The wrapped strategy's train messages, with the global round number (``round``) in their config."""
         self._t_round = time.perf_counter()
         config[M.ROUND] = self.offset + server_round
         wait_for_nodes(grid, self.min_available_nodes, self.timeout, self.offset + server_round)
-        self._sent = list(super().configure_train(server_round, arrays, config, grid))  # ids: set when sent
+        self._connected = set(grid.get_node_ids())
+        self._arrays = arrays
+        self._sent = list(self.strategy.configure_train(server_round, arrays, config, grid))  # ids: set when sent
         return self._sent
 
     def aggregate_train(self, server_round: int, replies: Iterable[Message]
                         ) -> tuple[ArrayRecord | None, MetricRecord | None]:
-        """FedAvg's average of the replies (taken in agent order, so that a seeded run does not depend
-        on the order they arrived in); records the round and checkpoints the global model."""
+        """The wrapped strategy's aggregate of the replies; records the round and checkpoints the global model."""
         replies = sorted(replies, key=_agent_order)
         r = self.offset + server_round
         valid = [m for m in replies if not m.has_error()]
         errors = [m for m in replies if m.has_error()]
-        arrays, metrics = super().aggregate_train(server_round, replies) if valid else (None, None)
+        arrays, metrics = self.strategy.aggregate_train(server_round, replies) if valid else (None, None)
         asked = {m.metadata.message_id: m.metadata.dst_node_id for m in self._sent}
         node = lambda m: asked.get(m.metadata.reply_to_message_id, m.metadata.src_node_id)  # noqa: E731
         results = [ClientResult(node(m), dict(m.content.metric_records["metrics"]),  # type: ignore[arg-type]
@@ -87,15 +135,38 @@ class FedChargeAvg(FedAvg):
         answered = {node(m) for m in replies}
         failures += [ClientFailure(n, f"no reply within federation.round_timeout_s = {self.timeout:g} s")
                      for n in dict.fromkeys(asked.values()) if n not in answered]
+        spent = self.privacy_spent()
         with sync_dirs_at_end():  # the round's files: one flush of their directories, not one per file
-            self.rec.record_round(r, results, failures, time.perf_counter() - self._t_round)
-            if arrays is None or len(arrays) == 0:
+            if not valid:
+                self.rec.record_round(r, results, failures, time.perf_counter() - self._t_round, self._connected)
                 reasons = "; ".join(f.reason[-200:] for f in failures) or "no replies (timeout?)"
                 raise FederationError(f"round {r}: all {len(asked) or len(replies)} clients failed, stopping the "
                                       f"run: {reasons}")
-            self.rec.save_global(r, arrayrecord_to_weights(arrays), self.dims)
+            released = arrays is not None and len(arrays) > 0
+            self.rec.record_round(r, results, failures, time.perf_counter() - self._t_round, self._connected,
+                                  aggregated=released, privacy=spent)
+            self.rec.save_global(r, arrayrecord_to_weights(arrays if released else self._arrays), self.dims)
             self.rec.round_done(r)
         return arrays, metrics
+
+    def privacy_spent(self) -> dict[str, float] | None:
+        """(epsilon, delta) spent so far and the releases counted, where the strategy is DP-accounted."""
+        spent = getattr(self.strategy, "privacy_spent", lambda: None)()
+        return None if spent is None else {"epsilon": float(spent.epsilon), "delta": float(spent.delta),
+                                           "releases": int(spent.num_releases)}
+
+    def configure_evaluate(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
+                           ) -> Iterable[Message]:
+        """No client-side evaluation (``fraction_evaluate`` 0): the server evaluates (``evaluate_fn``)."""
+        return self.strategy.configure_evaluate(server_round, arrays, config, grid)
+
+    def aggregate_evaluate(self, server_round: int, replies: Iterable[Message]) -> MetricRecord | None:
+        """The wrapped strategy's (none are asked)."""
+        return self.strategy.aggregate_evaluate(server_round, replies)
+
+    def summary(self) -> None:
+        """The wrapped strategy's summary (Flower logs it at the start)."""
+        self.strategy.summary()
 
 
 def wait_for_nodes(grid: Grid, needed: int, timeout_s: float, server_round: int, poll_s: float = 1.0) -> None:
@@ -152,10 +223,18 @@ def run_server(grid: Grid, settings: RunSettings, cfg: Config | None = None) -> 
             recorder.save_global(0, initial, agent.dims())
         train_config = ConfigRecord({"cfg-yaml": cfg.to_yaml(), "state-dir": str(out.state.path.resolve()),
                                      "state-store": settings.state_store})
-        FedChargeAvg(cfg, recorder, agent.dims()).start(
-            grid=grid, initial_arrays=weights_to_arrayrecord(initial), num_rounds=remaining,
-            timeout=cfg.federation.round_timeout_s,
-            train_config=train_config, evaluate_fn=evaluate_fn(RoundEvaluator(run, recorder)))
+        base = fedavg(cfg)
+        try:
+            strategy = with_privacy(cfg, base, int(recorder.privacy.get("releases", 0)))
+            RecordedStrategy(strategy, cfg, recorder, agent.dims(), base.min_available_nodes).start(
+                grid=grid, initial_arrays=weights_to_arrayrecord(initial), num_rounds=remaining,
+                timeout=cfg.federation.round_timeout_s,
+                train_config=train_config, evaluate_fn=evaluate_fn(RoundEvaluator(run, recorder)))
+        except PrivacyBudgetExhausted as exc:  # a planned end: the next round would spend too much
+            log(WARNING, "fedcharge: stopped after round %d: %s", recorder.rounds_completed, exc)
+            recorder.close("completed", f"stopped after round {recorder.rounds_completed}: the next round would "
+                                        f"exceed federation.dp.max_epsilon ({exc})")
+            return
         recorder.close("completed")
     except BaseException as exc:
         stopped = isinstance(exc, (KeyboardInterrupt, interrupt.ServerStopped))

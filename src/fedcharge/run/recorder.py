@@ -70,6 +70,7 @@ class RunRecorder:
         run_dir.start_csv(run_dir.eval_metrics, M.EVAL_COLUMNS, keep)
         run_dir.start_csv(run_dir.rounds, M.ROUND_COLUMNS, keep)
         self.last_eval: dict[str, Any] = dict(prev.get("last_eval", {}))
+        self.privacy: dict[str, float] = dict((prev.get("privacy") or {}).get("spent") or {})
         self.rounds_completed = self.start_round
         self.status = "running"
         self.error = ""
@@ -106,8 +107,20 @@ class RunRecorder:
             "last_eval": self.last_eval,
             "weighting": cfg.federation.weighting,
             "shared_metrics": list(M.shared_keys(cfg.federation.share_metrics)),
+            "fleet_size": cfg.fleet_size,
+            "fraction_train": cfg.federation.fraction_train,
+            "privacy": self.privacy_info(),
             "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
         })
+
+    def privacy_info(self) -> dict[str, Any] | None:
+        """run.json's ``privacy``: the DP settings and the (epsilon, delta) spent so far (None: no DP)."""
+        dp = self.cfg.federation.dp
+        if not dp.enabled:
+            return None
+        return {"mechanism": "client-side fixed clipping + Gaussian noise (Flower), RDP accountant",
+                "noise_multiplier": dp.noise_multiplier, "clipping_norm": dp.clipping_norm,
+                "target_delta": dp.delta, "max_epsilon": dp.max_epsilon, "spent": self.privacy or None}
 
     def status_detail(self) -> str:
         """The status in words: ``completed``, or ``completed with failures: ...`` naming the agents whose
@@ -125,8 +138,14 @@ class RunRecorder:
         self.dir.save_global(server_round, weights, dims)
 
     def record_round(self, server_round: int, results: Sequence[ClientResult], failures: Sequence[ClientFailure],
-                     wall_s: float) -> None:
-        """One round: a metrics.csv row per client, each upload, a rounds.csv row, TensorBoard."""
+                     wall_s: float, connected: set[int] | None = None, aggregated: bool = True,
+                     privacy: dict[str, float] | None = None) -> None:
+        """One round: a metrics.csv row per client, each upload, a rounds.csv row, TensorBoard.
+
+        ``connected``: the nodes connected when the round was sampled; an agent neither asked nor
+        connected (its node is gone) fails the round, one not sampled does not (None: every connected
+        node was asked). ``aggregated``: whether Flower released a new global model; ``privacy``:
+        (epsilon, delta, releases) spent so far (``federation.dp``)."""
         label = lambda i: user_type_label(self.cfg, i)  # noqa: E731
         rows: list[list[Any]] = []
         infos: list[dict[str, float]] = []
@@ -142,7 +161,8 @@ class RunRecorder:
             if fail.agent is not None:
                 self.node_agent[fail.node] = fail.agent
         seen = {res.metrics[M.AGENT_INDEX] for res in results} | {self.node_agent.get(f.node) for f in failures}
-        gone = {a: n for n, a in self.node_agent.items() if a not in seen}  # its node was not asked: not connected
+        gone = {a: n for n, a in self.node_agent.items()  # its node was not asked: not connected
+                if a not in seen and (connected is None or n not in connected)}
         failures += [ClientFailure(n, "its node is not connected to the SuperLink (not asked this round)", a)
                      for a, n in sorted(gone.items())]
         for fail in failures:
@@ -161,7 +181,11 @@ class RunRecorder:
                                                round(max(tt), 5) if tt else "",
                                                round(float(np.mean(tt)), 5) if tt else "",
                                                round(float(np.mean(st)), 5) if st else "",
-                                               len(results), len(failures), mean_reward]])
+                                               len(results), len(failures), mean_reward, int(aggregated),
+                                               "" if privacy is None else round(privacy["epsilon"], 6),
+                                               " ".join(str(x["agent"]) for x in infos)]])
+        if privacy is not None:
+            self.privacy = dict(privacy)
         tb = self.tb
         if tb is not None:
             for x in infos:

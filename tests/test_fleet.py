@@ -1,0 +1,201 @@
+"""A fleet of EVs: personal variation, each EV's own model, Flower's sampling and DP with its accountant."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fedcharge.config import Config, ConfigError, config_from_dict
+from fedcharge.fleet import draw_ev, ev_config, ev_user_type, fleet
+from fedcharge.run import RunDir
+from fedcharge.run.agents import RunResources, num_agents
+
+VARIED = {"size": 12, "seed": 3, "arrival_shift_std_h": 0.8, "departure_shift_std_h": 0.6,
+          "soc_departure_shift_std": 0.03, "capacity_kwh": [40.0, 90.0], "charger_kw": [7.0, 11.0]}
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_the_default_fleet_is_the_papers_three_agents_unchanged():
+    cfg = Config()
+    assert cfg.fleet_size == 3 and num_agents(cfg) == 3 and not cfg.fleet.varies
+    assert [ev_user_type(cfg, i) for i in range(3)] == ["standard", "early", "overtime"]
+    assert all(ev_config(cfg, i) is cfg for i in range(3))  # the same object: nothing changes
+    with pytest.raises(ValueError, match="EV index 3 out of range"):
+        ev_config(cfg, 3)
+
+
+def test_each_ev_differs_from_its_type_and_is_drawn_the_same_every_time():
+    cfg = config_from_dict({"fleet": VARIED})
+    evs = fleet(cfg)
+    assert [e.user_type for e in evs] == ["standard", "early", "overtime"] * 4
+    assert evs == fleet(config_from_dict({"fleet": VARIED}))  # seeded: the same in every process
+    assert fleet(config_from_dict({"fleet": VARIED | {"seed": 4}})) != evs
+    caps = np.array([e.capacity_kwh for e in evs])
+    kws = np.array([e.charger_kw for e in evs])
+    assert np.all((caps >= 40) & (caps <= 90)) and np.all((kws >= 7) & (kws <= 11))
+    assert len(set(np.round(caps, 6))) == 12  # no two alike
+    shifts = np.array([e.arrival_shift_h for e in evs])
+    assert 0.2 < shifts.std() < 2.0 and len(set(shifts)) == 12
+    # the EV's config: its type's means shifted, its battery; the other types untouched
+    base = Config()
+    for i in (0, 4):
+        e, c = draw_ev(cfg, i), ev_config(cfg, i)
+        j = [t.name for t in c.users.types].index(e.user_type)
+        for place in ("home", "office", "public"):
+            assert c.users.types[j].place(place).arrival_mean_h == pytest.approx(
+                base.users.types[j].place(place).arrival_mean_h + e.arrival_shift_h)
+            assert c.users.types[j].place(place).departure_mean_h == pytest.approx(
+                base.users.types[j].place(place).departure_mean_h + e.departure_shift_h)
+        assert [t for k, t in enumerate(c.users.types) if k != j] == [t for k, t in enumerate(base.users.types) if k != j]
+        lo, hi = c.users.types[j].soc_departure
+        b_lo, b_hi = base.users.types[j].soc_departure
+        assert (lo, hi) == pytest.approx((b_lo + e.soc_departure_shift, b_hi + e.soc_departure_shift))
+        assert c.battery.capacity_kwh == e.capacity_kwh
+        assert c.battery.a_max == pytest.approx(e.charger_kw / e.capacity_kwh)
+        assert c.battery.a_min == pytest.approx(-c.battery.a_max)  # the battery section's discharge ratio (-0.2/0.2)
+
+
+def test_an_evs_env_and_agent_are_its_own():
+    """The env's MDP, the action box and the post-decision critic's battery are the EV's; the state's
+    charge-rate feature tells the shared policy which battery it drives."""
+    data = {"fleet": VARIED, "observation": {"charge_rate": True}, "prices": {"model_days": 45},
+            "sac": {"critic": "post_decision"}}
+    run = RunResources(config_from_dict(data))
+    for i in (1, 2):
+        ev_cfg = ev_config(run.cfg, i)
+        env = run.agent_env(i)
+        assert env.mdp.a_max == pytest.approx(ev_cfg.battery.a_max) and env.config is not run.cfg
+        obs, _ = env.reset(seed=0)
+        assert obs[env.layout.charge_rate_index] == np.float32(ev_cfg.battery.a_max)
+        agent = run.new_agent(seed=0, index=i)
+        assert agent.actor.action_scale == pytest.approx(ev_cfg.battery.a_max)  # symmetric box [-a_max, a_max]
+        assert agent.post_decision.mdp.a_max == pytest.approx(ev_cfg.battery.a_max)
+        assert run.agent_env(i) is env  # kept for the next round
+
+
+@pytest.mark.parametrize("data, fragment", [
+    ({"fleet": {"size": 4}, "federation": {"min_available_nodes": 5}}, "min_available_nodes = 5 > the 4 agents"),
+    ({"fleet": {"capacity_kwh": [50, 40]}}, "0 < low <= high"),
+    ({"fleet": {"charger_kw": [7, 70]}}, "a_max > 1"),
+    ({"fleet": VARIED, "federation": {"mode": "centralized"}}, "centralized"),
+    ({"federation": {"dp": {"enabled": True}, "mode": "local"}}, "dp needs mode 'federated'"),
+    ({"federation": {"dp": {"enabled": True}, "weighting": "samples", "share_metrics": ["num-examples"]}},
+     "weighting 'equal'"),
+    ({"fleet": {"size": 10}, "federation": {"dp": {"enabled": True, "delta": 0.2}}}, "below 1 / fleet size"),
+    ({"federation": {"fraction_train": 0}}, "fraction_train"),
+])
+def test_bad_fleet_and_privacy_settings_are_refused(data, fragment):
+    with pytest.raises(ConfigError, match="") as exc:
+        config_from_dict(data)
+    assert fragment in str(exc.value), str(exc.value)
+
+
+def _fleet_cfg(rounds: int, **dp) -> Config:
+    cfg = config_from_dict({
+        "fleet": VARIED, "observation": {"charge_rate": True},
+        "prices": {"model_days": 45},
+        "sac": {"learning_starts": 8, "batch_size": 8, "buffer_size": 2000},
+        "federation": {"num_rounds": rounds, "eval_every": 0, "fraction_train": 0.25,
+                       "dp": {"enabled": bool(dp), **dp}},
+    })
+    return cfg
+
+
+@pytest.mark.slow
+def test_a_sampled_fleet_with_dp_clips_every_update_adds_the_noise_and_accounts_for_it(tmp_path):
+    """12 EVs, Flower samples 3 a round; each upload is within the clipping norm of the global model it
+    started from; the released model is their mean plus Gaussian noise of std sigma C / 3; epsilon is
+    Flower's RDP accountant's after each round (recomputed here) and lands in rounds.csv and run.json;
+    an EV not sampled is not a failure; --resume counts the earlier releases."""
+    from flwr.serverapp import (GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant,
+                                SamplingMethod)
+
+    from fedcharge.federation.runtime import train
+
+    sigma, clip = 0.5, 0.4
+    out = tmp_path / "fleet"
+    info = train(_fleet_cfg(2, noise_multiplier=sigma, clipping_norm=clip), out, progress=False)
+    assert info["status"] == "completed" and info["rounds_completed"] == 2 and info["failures_count"] == 0
+    rounds = _rows(out / "rounds.csv")
+    sampled = [set(map(int, r["agents"].split())) for r in rounds]
+    assert [len(s) for s in sampled] == [3, 3] and all(r["aggregated"] == "1" for r in rounds)
+    metrics = _rows(out / "metrics.csv")
+    assert {(int(r["round"]), int(r["agent"])) for r in metrics} == {(i + 1, a) for i, s in enumerate(sampled) for a in s}
+
+    acc = RdpAccountant(PrivacyConfig(target_delta=1e-5, population_size=12, neighboring_relation=NeighboringRelation
+                                      .ADD_OR_REMOVE_ONE, sampling_method=SamplingMethod.NO_AMPLIFICATION))
+    eps = []
+    for _ in rounds:
+        acc.compose(GaussianPrivacyEvent(noise_multiplier=sigma, sample_size=3, population_size=12))
+        eps.append(acc.get_privacy_spent().epsilon)
+    assert [float(r["epsilon"]) for r in rounds] == pytest.approx(eps, rel=1e-6) and eps[1] > eps[0] > 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["privacy"]["spent"]["epsilon"] == pytest.approx(eps[1], rel=1e-6)
+    assert run["privacy"]["spent"]["releases"] == 2 and run["fleet_size"] == 12
+
+    # round 2: the uploads of its agents (agent_<i>_latest.npz) against the global model of round 1
+    rd = RunDir(out)
+    g1, g2 = rd.load_weights("global", round=1), rd.load_weights("global", round=2)
+    ups = [rd.load_weights(a) for a in sorted(sampled[1])]
+    flat = lambda w: np.concatenate([w[k].ravel() for k in sorted(w)])  # noqa: E731
+    norms = [np.linalg.norm(flat(u) - flat(g1)) for u in ups]
+    assert max(norms) <= clip * (1 + 1e-5) and max(norms) > 0.99 * clip  # clipped, and an agent did move
+    assert all(n == 0 or n > 0.99 * clip for n in norms)  # moved and clipped, or no gradient step yet
+    noise = flat(g2) - np.mean([flat(u) for u in ups], axis=0)
+    assert noise.std() == pytest.approx(sigma * clip / 3, rel=0.03) and abs(noise.mean()) < 0.01 * sigma * clip
+
+    info = train(_fleet_cfg(3, noise_multiplier=sigma, clipping_norm=clip), out, progress=False, resume=True)
+    acc.compose(GaussianPrivacyEvent(noise_multiplier=sigma, sample_size=3, population_size=12))
+    assert info["rounds_completed"] == 3
+    assert info["privacy"]["spent"]["epsilon"] == pytest.approx(acc.get_privacy_spent().epsilon, rel=1e-6)
+
+
+def test_the_dp_mod_clips_with_flowers_mod_and_passes_a_zero_update():
+    """Under DP Flower's fixedclipping_mod clips the reply's update to the norm the server sent; a reply
+    equal to the global weights (no gradient step yet) goes unchanged instead of failing in Flower's
+    clip (a division by the update's norm); without DP the reply is untouched."""
+    import time
+
+    from flwr.app import ArrayRecord, ConfigRecord, Context, Message, Metadata, RecordDict
+    from flwr.supercore.differential_privacy import KEY_CLIPPING_NORM
+
+    from fedcharge.federation import task
+    from fedcharge.federation.node_store import dp_clipping_mod
+
+    glob = {"a": np.zeros(3, dtype=np.float32), "b": np.ones((2, 2), dtype=np.float32)}
+
+    def message(clip: float | None) -> Message:
+        conf = ConfigRecord({"round": 1} | ({KEY_CLIPPING_NORM: clip} if clip is not None else {}))
+        meta = Metadata(run_id=1, message_id="m1", src_node_id=1, dst_node_id=101, reply_to_message_id="",
+                        group_id="1", created_at=time.time(), ttl=3600.0, message_type="train")
+        return Message(content=RecordDict({"arrays": task.weights_to_arrayrecord(glob), "config": conf}),
+                       metadata=meta)
+
+    def app(update: dict[str, np.ndarray]):
+        def call(msg: Message, ctx: Context) -> Message:
+            w = {k: glob[k] + update.get(k, 0) for k in glob}
+            return Message(content=RecordDict({"arrays": task.weights_to_arrayrecord(w)}), reply_to=msg)
+        return call
+
+    ctx = Context(run_id=1, node_id=101, node_config={}, state=RecordDict(), run_config={})
+    up = {"a": np.array([3.0, 0.0, 0.0], dtype=np.float32), "b": np.full((2, 2), 2.0, dtype=np.float32)}  # norm 5
+    for clip, want in ((1.0, 1.0), (10.0, 5.0), (None, 5.0)):
+        reply = dp_clipping_mod(message(clip), ctx, app(up))
+        assert not reply.has_error()
+        w = task.arrayrecord_to_weights(next(iter(reply.content.array_records.values())))
+        diff = np.concatenate([(w[k] - glob[k]).ravel() for k in glob])
+        assert np.linalg.norm(diff) == pytest.approx(want, rel=1e-6)
+        assert np.allclose(diff / np.linalg.norm(diff), np.concatenate([up[k].ravel() for k in glob]) / 5.0)
+    reply = dp_clipping_mod(message(1.0), ctx, app({}))  # no step yet: the global weights back
+    assert not reply.has_error()
+    w = task.arrayrecord_to_weights(next(iter(reply.content.array_records.values())))
+    assert all(np.array_equal(w[k], glob[k]) for k in glob)
+    assert isinstance(next(iter(reply.content.array_records.values())), ArrayRecord)
