@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from fedcharge.config import Config, ConfigError, config_from_dict
@@ -199,3 +200,52 @@ def test_the_dp_mod_clips_with_flowers_mod_and_passes_a_zero_update():
     w = task.arrayrecord_to_weights(next(iter(reply.content.array_records.values())))
     assert all(np.array_equal(w[k], glob[k]) for k in glob)
     assert isinstance(next(iter(reply.content.array_records.values())), ArrayRecord)
+
+
+def test_a_fleet_is_evaluated_ev_by_ev_with_its_spread_in_the_table_and_the_report(tmp_path):
+    """Each EV plays sessions of its own habits with its own battery; the per-type figures pool the EVs of
+    the type; each EV's share is recomputed here from its sessions; evaluation.json and the report give
+    the best / median / worst EV."""
+    from typer.testing import CliRunner
+
+    from fedcharge.cli import app
+    from fedcharge.evaluation.fleet import ev_sessions
+    from fedcharge.report import build_report
+
+    cfg = config_from_dict({"fleet": VARIED | {"size": 6}, "observation": {"charge_rate": True},
+                            "evaluation": {"sessions_per_client": 4},
+                            "sac": {"actor_hidden": [16, 16], "critic_hidden": [16, 16]}})
+    run = tmp_path / "fleet"
+    run.mkdir()
+    rd, res = RunDir(run), RunResources(cfg)
+    rd.write_config(cfg)
+    rd.write_info({"mode": "federated", "agents": [], "status": "completed"})
+    glob = res.new_agent(seed=1)
+    rd.save_global(1, glob.get_weights(), glob.dims())
+    r = CliRunner().invoke(app, ["evaluate", str(run), "--controllers", "uncontrolled,optimal,mpc,policy"])
+    assert r.exit_code == 0, r.output
+    assert "the fleet's spread, share of optimal savings per EV (best / median / worst): mpc" in " ".join(r.output.split())
+    per = pd.read_csv(run / "evaluation_sessions.csv")
+    assert sorted(per.ev.unique()) == list(range(6)) and len(per) == 6 * 4 * 4
+    assert (per.groupby("user_type").ev.nunique() == 2).all()  # two EVs of each type, pooled
+    # an EV's sessions are its own: its habits, on evaluation days; its battery bounds the energy
+    s0 = ev_sessions(cfg, res.prices, 0, 4)
+    s3 = ev_sessions(cfg, res.prices, 3, 4)  # the same user type, another EV
+    assert [s.arrival_h for s in s0] != [s.arrival_h for s in s3]
+    opt = per[per.controller == "optimal"]
+    for ev in range(6):
+        ecfg = ev_config(cfg, ev)
+        charged = opt[opt.ev == ev].energy_charged_kwh / opt[opt.ev == ev].duration_h
+        assert (charged <= ecfg.battery.a_max * ecfg.battery.capacity_kwh * 1.0001).all()
+    shares = pd.read_csv(run / "fleet_evaluation.csv")
+    for ev in range(6):
+        mine = per[per.ev == ev].groupby("controller").reward.mean()
+        want = (mine["mpc"] - mine["uncontrolled"]) / (mine["optimal"] - mine["uncontrolled"])
+        got = shares[(shares.ev == ev) & (shares.controller == "mpc")].share_of_optimal_savings.iloc[0]
+        assert got == pytest.approx(want, rel=1e-5)
+    spread = json.loads((run / "evaluation.json").read_text())["fleet_spread"]
+    mpc = shares[shares.controller == "mpc"].share_of_optimal_savings
+    assert spread["mpc"]["best"] == pytest.approx(mpc.max()) and spread["mpc"]["worst"] == pytest.approx(mpc.min())
+    assert spread["mpc"]["median"] == pytest.approx(mpc.median()) and spread["mpc"]["evs"] == 6
+    page = build_report(run, cfg, compute=False).read_text()
+    assert "<h3>The fleet's spread</h3>" in page and f"{spread['policy']['worst']:.3f}" in page

@@ -186,11 +186,15 @@ def train(
     except KeyboardInterrupt as exc:
         _interrupted(out, exc)
     fails = info.get("failures_count", 0)
+    spent = (info.get("privacy") or {}).get("spent")
     console.print(
         f"done: {info['rounds_completed']} rounds in {info['runtime_wall_s']:.1f} s"
         + (f", [yellow]{fails} client failures[/]" if fails else "")
         + (f", last eval mean reward {info['last_eval']['mean_reward']:.2f}" if info.get("last_eval") else "")
+        + (f", privacy spent: epsilon {spent['epsilon']:.2f} at delta {spent['delta']:g}" if spent else "")
     )
+    if info.get("error") and info.get("status") == "completed":  # a planned early end (the privacy budget)
+        console.print(f"[yellow]{info['error']}[/]")
 
 
 def _interrupted(out: Path, exc: KeyboardInterrupt) -> NoReturn:

@@ -501,6 +501,9 @@ class EvaluationConfig(_Model):
     """Evaluation sessions and reference controllers (docs/model.md §8)."""
 
     sessions_per_type: Int = Field(200, ge=1)
+    sessions_per_client: Int = Field(
+        20, ge=1, description="sessions per EV of a fleet with personal variation (each EV on its own habits "
+        "and battery; the per-type figures pool the EVs of the type)")
     seed: Int = 12345
     threshold_low_quantile: Float = Field(0.3, ge=0, le=1)
     threshold_high_quantile: Float = Field(0.7, ge=0, le=1)

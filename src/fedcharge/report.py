@@ -118,6 +118,19 @@ def _differences_html(diffs: dict) -> str:
             "what the draw of sessions explains):<br>" + "<br>".join(lines) + "</p>")
 
 
+def _fleet_spread_html(spread: dict) -> str:
+    """A fleet's spread: the best, median and worst EV's share of optimal savings per controller."""
+    rows = "".join(f"<tr><td>{html.escape(c)}</td><td>{v['best']:.3f}</td><td>{v['median']:.3f}</td>"
+                   f"<td>{v['worst']:.3f}</td><td>{v['evs']}</td></tr>"
+                   for c, v in spread.items() if c not in ("uncontrolled", "optimal"))
+    if not rows:
+        return ""
+    return ("<h3>The fleet's spread</h3><table><thead><tr><th>controller</th><th>best EV</th><th>median EV</th>"
+            f"<th>worst EV</th><th>EVs</th></tr></thead><tbody>{rows}</tbody></table>"
+            '<p class="note">Share of optimal savings of each EV on its own evaluation sessions, with its own '
+            "battery (DIR/fleet_evaluation.csv).</p>")
+
+
 def _learning_curve_html(run_dir: Path) -> str:
     """The learning curve figure (``DIR/learning_curve.csv`` of the same evaluation), embedded."""
     with tempfile.TemporaryDirectory(prefix="fcreport-") as tmp:
@@ -143,9 +156,10 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
         info = {}
 
     # -- run + config
-    keys = ("mode", "agents", "rounds_completed", "status", "runtime_wall_s", "shared_metrics")
+    keys = ("mode", "agents", "fleet_size", "fraction_train", "rounds_completed", "status", "runtime_wall_s",
+            "shared_metrics", "privacy")
     run_rows = "".join(
-        f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(info[k]))}</td></tr>" for k in keys if k in info
+        f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(info[k]))}</td></tr>" for k in keys if info.get(k) is not None
     )
     sections.append("<h2>Run</h2>" + (f"<table>{run_rows}</table>" if run_rows else
                                       '<p class="note">No run.json: not a training run (reference controllers only).</p>'))
@@ -190,6 +204,7 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
             ej = json.loads(run.evaluation_json.read_text())
             extra = _differences_html(ej.get("policy_minus_reference") or {})
             extra += "".join(f'<p class="note">{html.escape(n)}</p>' for n in ej.get("notes", []))
+            extra += _fleet_spread_html(ej.get("fleet_spread") or {})
         if run.learning_curve.is_file():
             extra += _learning_curve_html(run_dir)
         zero = summary.drop_duplicates("user_type")[["user_type", "zero_gap_sessions"]]

@@ -167,6 +167,8 @@ class EvaluationResult:
     notes: list[str] = field(default_factory=list)
     #: the global model's share by round (:func:`learning_curve`), where the evaluation computed it
     curve: pd.DataFrame | None = None
+    #: each EV's share per controller (:func:`fedcharge.evaluation.fleet.ev_shares`), a fleet's evaluation
+    fleet: pd.DataFrame | None = None
 
     def share(self, controller: str, user_type: str) -> float:
         row = self.summary[(self.summary.controller == controller) & (self.summary.user_type == user_type)]
@@ -267,7 +269,13 @@ class EvaluationResult:
                                        for ref, by in self.policy_differences().items()},
             "seconds": self.seconds,
             "notes": self.notes,
-        }
+        } | ({} if self.fleet is None else {"fleet_spread": _fleet_spread(self.fleet)})
+
+
+def _fleet_spread(shares: pd.DataFrame) -> dict[str, dict[str, float]]:
+    from fedcharge.evaluation.fleet import fleet_spread  # the fleet module imports this one
+
+    return fleet_spread(shares)
 
 
 def evaluate_controllers(
@@ -392,6 +400,13 @@ def evaluate_run(
         prices = load_run_prices(cfg)
     names = list(controllers) if controllers else default_controllers(run_dir)
     source = RunDir(run_dir).policy_source()  # before loading: what this evaluation is of
+    if cfg.fleet.varies:  # no two EVs alike: each on its own sessions and battery
+        from fedcharge.evaluation.fleet import fleet_evaluation  # the fleet module imports this one
+
+        result = fleet_evaluation(cfg, prices, run_dir, names)
+        if write:
+            write_result(result, run_dir, source)
+        return result
     sessions = evaluation_sessions(cfg, prices, run_dir)
     ctrls = build_controllers(names, cfg, prices, run_dir)
     result = evaluate_controllers(cfg, prices, sessions, ctrls)
@@ -456,6 +471,11 @@ def write_result(result: EvaluationResult, run_dir: Path, source: dict[str, Any]
         atomic_write(run.evaluation_sessions,
                      lambda p: result.per_session.to_csv(p, index=False, float_format="%.8g")),
     ]
+    if result.fleet is not None:
+        fleet = result.fleet
+        written.append(atomic_write(run.fleet_evaluation, lambda p: fleet.to_csv(p, index=False, float_format="%.6g")))
+    else:
+        run.fleet_evaluation.unlink(missing_ok=True)
     curve = result.curve
     if curve is not None:  # learning_curve.csv belongs to this evaluation, an older one goes
         written.append(atomic_write(run.learning_curve, lambda p: curve.to_csv(p, index=False, float_format="%.6g")))
@@ -509,5 +529,9 @@ def print_table(result: EvaluationResult, console=None, title: str = "Evaluation
     for ref, by in result.policy_differences().items():
         console.print(f"policy - {ref}, share of optimal savings (paired 95 % interval over the sessions): " + ", ".join(
             f"{ut} {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for ut, (d, lo, hi) in by.items()))
+    if result.fleet is not None:
+        console.print("the fleet's spread, share of optimal savings per EV (best / median / worst): " + ", ".join(
+            f"{c} {v['best']:.3f} / {v['median']:.3f} / {v['worst']:.3f}"
+            for c, v in _fleet_spread(result.fleet).items() if c not in ("uncontrolled", "optimal")))
     for n in result.notes:
         console.print(f"[dim]{n}[/]")

@@ -142,10 +142,11 @@ class RecordedStrategy(Strategy):
                 reasons = "; ".join(f.reason[-200:] for f in failures) or "no replies (timeout?)"
                 raise FederationError(f"round {r}: all {len(asked) or len(replies)} clients failed, stopping the "
                                       f"run: {reasons}")
-            released = arrays is not None and len(arrays) > 0
+            released = arrays if arrays is not None and len(arrays) > 0 else None
             self.rec.record_round(r, results, failures, time.perf_counter() - self._t_round, self._connected,
-                                  aggregated=released, privacy=spent)
-            self.rec.save_global(r, arrayrecord_to_weights(arrays if released else self._arrays), self.dims)
+                                  aggregated=released is not None, privacy=spent)
+            self.rec.save_global(r, arrayrecord_to_weights(released if released is not None else self._arrays),
+                                 self.dims)
             self.rec.round_done(r)
         return arrays, metrics
 

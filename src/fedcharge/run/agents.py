@@ -67,9 +67,9 @@ class RunResources:
     (samplers are stateless, so an env serves every round). One per process: the ServerApp's, or a
     ClientApp process's."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, prices: PriceData | None = None) -> None:
         self.cfg = cfg
-        self._prices: PriceData | None = None
+        self._prices: PriceData | None = prices  # None: loaded on first use
         self._envs: dict[tuple[str | None, Split], EVChargingEnv] = {}
         self._ev_envs: dict[tuple[int, Split], EVChargingEnv] = {}  # a fleet's own EVs, the last few used
 

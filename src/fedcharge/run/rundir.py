@@ -19,6 +19,7 @@ A run directory ``DIR`` (``fedcharge train --out DIR``; ``evaluate``, ``simulate
     DIR/evaluation.csv, evaluation.json      summary of `fedcharge evaluate`
     DIR/evaluation_sessions.csv              its per-session results
     DIR/learning_curve.csv                   its share of optimal savings of the global model by round
+    DIR/fleet_evaluation.csv                 a fleet's: each EV's share per controller
     DIR/week/                                `fedcharge simulate-week` (trace.csv, costs.csv, PNGs, source.json)
     DIR/training.png, report.html            `fedcharge plot training`, `fedcharge report`
     DIR/superlink.log, flwr-run.log          logs of ``--runtime superlink``
@@ -384,6 +385,8 @@ class RunDir:
     evaluation_csv = property(lambda self: self.path / "evaluation.csv", doc="evaluation summary")
     evaluation_json = property(lambda self: self.path / "evaluation.json", doc="evaluation summary (JSON)")
     evaluation_sessions = property(lambda self: self.path / "evaluation_sessions.csv", doc="per session")
+    fleet_evaluation = property(lambda self: self.path / "fleet_evaluation.csv",
+                                doc="each EV's share of optimal savings per controller (a fleet's evaluation)")
     learning_curve = property(lambda self: self.path / "learning_curve.csv",
                               doc="the global model's share of optimal savings by round (`fedcharge evaluate`)")
     week = property(lambda self: self.path / "week", doc="one-week simulation")
@@ -402,7 +405,7 @@ class RunDir:
         """Every file and folder of a run this class names (what ``--overwrite`` removes)."""
         return [self.config, self.info, self.metrics, self.eval_metrics, self.rounds, self.checkpoints,
                 self.state.path, self.tb, self.eval_sessions, self.evaluation_csv, self.evaluation_json,
-                self.evaluation_sessions, self.learning_curve, self.week, self.training_png, self.report, self.superlink_log,
+                self.evaluation_sessions, self.learning_curve, self.fleet_evaluation, self.week, self.training_png, self.report, self.superlink_log,
                 self.flwr_log]
 
     def holds_run(self) -> bool:
