@@ -209,8 +209,8 @@ def test_share_metrics_default_keeps_trip_attributes_on_the_node():
 
     f = Config().federation
     assert f.share_metrics == []
-    assert set(M.shared_keys(f.share_metrics)) == {"reward", "reward_price", "critic_loss", "actor_loss", "alpha",
-                                                   "weight", "agent-index", "round"}
+    assert set(M.shared_keys(f.share_metrics)) == {"reward", "reward_price", "reward_degradation", "critic_loss",
+                                                   "actor_loss", "alpha", "weight", "agent-index", "round"}
     assert set(M.OPT_IN_METRICS) == {"steps", "num-examples", "reward_departure", "reward_anxiety", "train-time",
                                      "state-time"}
 

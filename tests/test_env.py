@@ -299,11 +299,16 @@ def test_hour_of_day_features_optional():
 
 @pytest.mark.parametrize("charge_rate", [False, True])
 def test_vector_env_matches_single_env_with_hour_features(charge_rate):
+    """Observations and rewards agree; the second case is an EV of a fleet (its own charger, the state's
+    charge rate) with a physical round trip and battery wear."""
     rng = np.random.default_rng(5)
     cfg = Config()
     cfg.observation.hour_of_day = True
     cfg.observation.charge_rate = charge_rate
     cfg.battery.a_max, cfg.battery.a_min = 0.15, -0.12  # an EV of a fleet: its own charger
+    if charge_rate:
+        cfg.battery.efficiency, cfg.battery.discharge_efficiency = 0.95, 0.9
+        cfg.reward.degradation_usd_per_mwh = 25.0
     sessions = []
     for i in range(20):
         s = random_session(rng, 23)
@@ -312,20 +317,25 @@ def test_vector_env_matches_single_env_with_hour_features(charge_rate):
     venv = VecEVChargingEnv(20, sessions, cfg, 25.0, 40.0)
     ov, _ = venv.reset()
     acts = rng.uniform(-0.2, 0.2, size=(3, 20, 1))
-    steps = [ov]
+    steps, rewards, wear = [ov], [], []
     for t in range(3):
-        o, _, term, _, info = venv.step(acts[t])
+        o, r, term, _, info = venv.step(acts[t])
         o = o.copy()
         if "final_obs" in info:
             o[np.flatnonzero(info["_final_obs"])] = info["final_obs"]
         steps.append(o)
+        rewards.append(r.copy())
+        wear.append(np.broadcast_to(info["reward_degradation"], r.shape).copy())
     for i, s in enumerate(sessions):
         env = EVChargingEnv(cfg, ListSampler([s]), 25.0, 40.0)
         o, _ = env.reset(options={"session": s})
         np.testing.assert_allclose(o, steps[0][i], atol=1e-6)
         for t in range(min(3, s.duration_h)):
-            o, *_ = env.step(acts[t, i])
+            o, r, _, _, info = env.step(acts[t, i])
             np.testing.assert_allclose(o, steps[t + 1][i], atol=1e-6)
+            assert r == pytest.approx(float(rewards[t][i]), abs=1e-9)
+            assert info["reward_degradation"] == pytest.approx(float(wear[t][i]), abs=1e-12)
+            assert (info["reward_degradation"] < 0) == (charge_rate and info["action_applied"] != 0)
     lay = venv.layout
     assert o.shape == (lay.dim,) and lay.dim == 23 + 8 + int(charge_rate)
     if charge_rate:  # the last column: a_max, at every step of every EV

@@ -302,7 +302,7 @@ def test_summarize_means_and_zero_gap_sessions():
 
     def add(ctrl, ut, i, r):
         rows.append({"controller": ctrl, "user_type": ut, "session": i, "duration_h": 3, "reward": r,
-                     "reward_price": r, "reward_anxiety": 0.0, "reward_departure": 0.0, "cost_usd": -r / 10,
+                     "reward_price": r, "reward_anxiety": 0.0, "reward_departure": 0.0, "reward_degradation": 0.0, "cost_usd": -r / 10,
                      "energy_charged_kwh": 1.0, "energy_discharged_kwh": 0.0, "unmet_soc": 0.0, "soc_final": 0.9})
 
     # type A: unc -10, -20 ; opt 0, -10 ; ctrl -5, -15  -> share (-10 - -15) / (-5 - -15) = 0.5
@@ -329,7 +329,7 @@ def _result(controllers, sessions):
     from fedcharge.evaluation.evaluate import EvaluationResult
 
     rows = [{"controller": ctrl, "user_type": "A", "session": i, "duration_h": 3, "reward": r, "reward_price": r,
-             "reward_anxiety": 0.0, "reward_departure": 0.0, "cost_usd": 0.0, "energy_charged_kwh": 0.0,
+             "reward_anxiety": 0.0, "reward_departure": 0.0, "reward_degradation": 0.0, "cost_usd": 0.0, "energy_charged_kwh": 0.0,
              "energy_discharged_kwh": 0.0, "unmet_soc": 0.0, "soc_final": 0.9}
             for i, rewards in enumerate(sessions) for ctrl, r in zip(controllers, rewards)]
     df = pd.DataFrame(rows)
@@ -540,3 +540,45 @@ def test_scenario_mpc_is_causal_order_free_and_below_the_optimum(cfg, prices, se
     assert res.share("smpc", "overtime") <= 1.0
     with pytest.raises(ValueError, match="smpc"):
         make_reference_controller("smpc", c, None)
+
+
+def physical_cfg() -> Config:
+    c = Config()
+    c.battery.efficiency, c.battery.discharge_efficiency = 0.95, 0.9
+    c.reward.degradation_usd_per_mwh = 20.0
+    return c
+
+
+@pytest.mark.parametrize("physical, wear", [(True, 20.0), (True, 0.0), (False, 20.0)])
+def test_the_lp_follows_a_physical_round_trip_and_wear_exactly(prices, physical, wear):
+    """With a physical round trip (a mixed-integer program: charge or discharge in a step) and / or wear,
+    the plan replayed through the env gives the optimum to solver precision, unprojected, on sessions
+    with negative prices too; the optimum beats a grid of every action pair on a two-step session."""
+    c = physical_cfg()
+    c.battery.discharge_efficiency = 0.9 if physical else None
+    c.reward.degradation_usd_per_mwh = wear
+    env, lp = evaluation_env(c, prices), SessionLP(c)
+    for s in random_sessions(40, seed=7):
+        sol = lp.solve(s)
+        total, projected = replay(env, s, sol.actions)
+        assert not projected and abs(total - sol.objective) < 1e-6, (total, sol.objective)
+        assert sol.reward.total == pytest.approx(sol.objective, abs=1e-6)
+        assert (sol.reward.degradation < 0) == (wear > 0 and bool(np.any(np.abs(sol.actions) > 1e-9)))
+    s = Session(0, 2, 1, 0.5, 0.9, 9.0, np.array([20.0] * N_HIST + [-30.0, 90.0]))
+    best = max(replay(env, s, [a0, a1])[0] for a0 in np.linspace(-0.2, 0.2, 41) for a1 in np.linspace(-0.2, 0.2, 41))
+    assert lp.solve(s).objective >= best - 1e-9
+
+
+def test_mpc_and_the_optimum_with_a_physical_round_trip(prices):
+    """The causal MPC plans with the same physics and never beats the optimum; a cycle's loss and the wear
+    make the optimum move less energy than the paper's free cycle."""
+    c = physical_cfg()
+    c.evaluation.sessions_per_type = 15
+    sessions = draw_evaluation_sessions(c, prices)
+    ctrls = [make_reference_controller(n, c, prices) for n in ("uncontrolled", "mpc", "optimal")]
+    res = evaluate_controllers(c, prices, sessions, ctrls)
+    per = res.per_session.pivot_table(index=["user_type", "session"], columns="controller", values="reward")
+    assert (per["optimal"] - per["mpc"] >= -1e-6).all() and (per["optimal"] - per["uncontrolled"] >= -1e-6).all()
+    paper = evaluate_controllers(Config(), prices, sessions, [make_reference_controller("optimal", Config(), prices)])
+    moved = lambda r: r.per_session[r.per_session.controller == "optimal"].energy_discharged_kwh.sum()  # noqa: E731
+    assert moved(res) < moved(paper)

@@ -153,7 +153,7 @@ def _context(index: int):
 
 
 #: what a reply holds by default: no steps, session length, departure shortfall or timings
-DEFAULT_REPLY = {"reward", "reward_price", "critic_loss", "actor_loss", "alpha", "weight", "agent-index", "round"}
+DEFAULT_REPLY = {"reward", "reward_price", "reward_degradation", "critic_loss", "actor_loss", "alpha", "weight", "agent-index", "round"}
 
 
 @pytest.mark.parametrize("share, want", [

@@ -45,7 +45,7 @@ def test_reward_parts_by_hand():
     # departure: 0.9 wanted, 0.8 reached -> -35 * 0.1
     assert MDP.reward_departure(0.9, 0.8) == pytest.approx(-3.5)
     assert MDP.reward_departure(0.9, 0.95) == 0.0
-    assert RewardParts(-4.0, -1.5, -3.5).total == pytest.approx(-9.0)
+    assert RewardParts(-4.0, -1.5, -3.5, -0.5).total == pytest.approx(-9.5)
     assert MDP.energy_kwh(0.1) == pytest.approx(6.0)
     assert cost_usd(50.0, 6.0) == pytest.approx(0.3)
 
@@ -55,13 +55,15 @@ def test_the_whole_step_in_the_order_of_the_equations():
     # projected to 0.1 / 0.98, SoC' = 1.0, price -8 * 5 * 0.1 / 0.98, anxiety -15 * 0.05, departure 0
     a, soc_next, parts = MDP.step(0.2, 0.9, 50.0, 0.95, 0.99, inside=True, last=True)
     assert a == pytest.approx(0.1 / 0.98) and soc_next == pytest.approx(1.0)
-    assert parts == pytest.approx((-4.0 / 0.98, -0.75, 0.0))
+    assert parts == pytest.approx((-4.0 / 0.98, -0.75, 0.0, 0.0))
     assert parts.total == pytest.approx(-4.0 / 0.98 - 0.75)
     # not the last step: no departure part even if SoC_d is missed
-    assert MDP.step(-0.2, 0.5, 50.0, 0.0, 0.99, inside=False, last=False).reward == (pytest.approx(8.0), 0.0, 0.0)
+    assert MDP.step(-0.2, 0.5, 50.0, 0.0, 0.99, inside=False, last=False).reward == (pytest.approx(8.0), 0.0, 0.0, 0.0)
     assert MDP.step(0.0, 0.5, 50.0, 0.0, 0.9, last=True).reward.departure == pytest.approx(-14.0)
-    assert REWARD_PARTS == ("reward_price", "reward_anxiety", "reward_departure")
-    assert parts.named() == {"reward_price": parts.price, "reward_anxiety": parts.anxiety, "reward_departure": 0.0}
+    assert REWARD_PARTS == ("reward_price", "reward_anxiety", "reward_departure", "reward_degradation")
+    assert parts.named() == {"reward_price": parts.price, "reward_anxiety": parts.anxiety, "reward_departure": 0.0,
+                             "reward_degradation": parts.degradation}
+    assert parts.degradation == 0.0  # no wear: the paper's reward
     # the arrays and the torch 0/1 mask give the same step
     vec = MDP.step(np.array([0.2, 0.0]), np.array([0.9, 0.5]), np.array([50.0, 50.0]), np.array([0.95, 0.0]),
                    np.array([0.99, 0.9]), inside=np.array([True, False]), last=np.array([True, True]))
@@ -128,3 +130,46 @@ def test_observation_layout_offsets_and_dimension():
     cfg.observation.hour_of_day = True
     assert ObservationLayout.from_config(cfg).dim == 31
     assert math.isclose(ObservationLayout.from_config(cfg).time_scale_h, 24.0)
+
+
+PHYS = ChargingMDP(a_min=-0.2, a_max=0.2, efficiency=0.95, capacity_kwh=60.0, sigma_p=8.0, sigma_x=15.0,
+                   sigma_d=35.0, price_scale=0.1, discharge_efficiency=0.9, degradation_usd_per_mwh=50.0)
+
+
+def test_a_physical_round_trip_and_wear_by_hand():
+    """Charging stores eta * a, discharging takes a / eta_d out of the battery, so a cycle loses energy;
+    wear costs sigma_p * (w * price_scale) per unit of |a| either way; the paper's model has neither."""
+    assert PHYS.physical and not MDP.physical
+    assert PHYS.next_soc(0.5, 0.1) == pytest.approx(0.595)  # + 0.95 * 0.1
+    assert PHYS.next_soc(0.5, -0.1) == pytest.approx(0.5 - 0.1 / 0.9)
+    assert PHYS.next_soc(PHYS.next_soc(0.5, 0.1), -0.1) < 0.5  # a cycle loses energy ...
+    assert MDP.next_soc(MDP.next_soc(0.5, 0.1), -0.1) == pytest.approx(0.5)  # ... the paper's is free
+    # what the battery can give at SoC 0.05: 0.05 of SoC is 0.045 at the charger
+    assert PHYS.battery_bounds(0.05) == pytest.approx((-0.045, 0.95 / 0.95))
+    assert PHYS.project(-0.2, 0.05) == pytest.approx(-0.045) and PHYS.next_soc(0.05, -0.045) == pytest.approx(0.0)
+    # wear: 50 $/MWh -> -8 * 5 = -40 per unit of |a|
+    assert PHYS.wear_coefficient == pytest.approx(-40.0)
+    assert PHYS.reward_degradation(0.1) == pytest.approx(-4.0) == PHYS.reward_degradation(-0.1)
+    a, soc_next, parts = PHYS.step(-0.1, 0.5, 50.0, 0.0, 0.9, inside=False, last=False)
+    assert parts == pytest.approx((4.0, 0.0, 0.0, -4.0)) and parts.total == pytest.approx(0.0)
+    assert soc_next == pytest.approx(0.5 - 0.1 / 0.9)
+    # the config builds it; the paper's config has neither (the part is -0.0: the total is unchanged)
+    cfg = Config()
+    cfg.battery.efficiency, cfg.battery.discharge_efficiency, cfg.reward.degradation_usd_per_mwh = 0.95, 0.9, 50.0
+    assert ChargingMDP.from_config(cfg) == PHYS
+    assert MDP.step(-0.1, 0.5, 50.0, 0.0, 0.9).reward.total == MDP.reward_price(50.0, -0.1)
+
+
+def test_the_physical_step_agrees_in_float_numpy_and_torch():
+    rng = np.random.default_rng(2)
+    soc, act, price = rng.uniform(0, 1, 300), rng.uniform(-0.4, 0.4, 300), rng.uniform(-50, 300, 300)
+    vec = PHYS.step(act, soc, price, np.zeros(300), np.full(300, 0.9), last=np.ones(300, dtype=bool))
+    ten = PHYS.step(torch.from_numpy(act), torch.from_numpy(soc), torch.from_numpy(price),
+                    torch.zeros(300, dtype=torch.float64), torch.full((300,), 0.9, dtype=torch.float64),
+                    last=torch.ones(300, dtype=torch.float64))
+    for i in range(300):
+        one = PHYS.step(float(act[i]), float(soc[i]), float(price[i]), 0.0, 0.9, last=True)
+        assert one.action == vec.action[i] and one.soc_next == vec.soc_next[i]
+        assert tuple(one.reward) == tuple(float(p[i]) for p in vec.reward)
+    np.testing.assert_array_equal(ten.soc_next.numpy(), vec.soc_next)
+    np.testing.assert_array_equal(ten.reward.total.numpy(), vec.reward.total)

@@ -38,10 +38,15 @@ def cfg_for(n_hist: int = 2) -> Config:
     return cfg
 
 
-def test_model_reproduces_the_env_step():
+@pytest.mark.parametrize("physical", [False, True])
+def test_model_reproduces_the_env_step(physical):
     """Reward, SoC' and 'last' computed from (obs, action) equal what EVChargingEnv.step gives,
-    including the battery projection, the anxiety penalty and the departure penalty."""
+    including the battery projection, the anxiety penalty and the departure penalty (and, with
+    ``physical``, a physical round trip and battery wear)."""
     cfg = cfg_for(2)
+    if physical:
+        cfg.battery.efficiency, cfg.battery.discharge_efficiency = 0.95, 0.9
+        cfg.reward.degradation_usd_per_mwh = 30.0
     ss = sessions(2)
     env = EVChargingEnv(cfg, ListSampler(ss), 25.0, 40.0)
     model = PostDecisionModel.for_env(env)

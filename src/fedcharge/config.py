@@ -52,6 +52,10 @@ class BatteryConfig(_Model):
     a_min: Float = Field(-0.2, lt=0, ge=-1, description="largest discharge per hour, fraction of capacity (< 0)")
     a_max: Float = Field(0.2, gt=0, le=1, description="largest charge per hour, fraction of capacity (> 0)")
     efficiency: Float = Field(0.98, gt=0, le=1, description="eta in SoC' = SoC + eta * a, in (0, 1]")
+    discharge_efficiency: Float | None = Field(
+        None, gt=0, le=1, description="eta_d: a physical round trip, charging SoC' = SoC + eta * a, discharging "
+        "SoC' = SoC + a / eta_d, so a charge-discharge cycle loses energy; None: the paper's SoC' = SoC + eta * a "
+        "both ways (a cycle is free)")
     driving_consumption_per_h: Float = Field(
         0.05, ge=0, le=1, description="SoC consumed per hour of driving (fraction of capacity)"
     )
@@ -186,6 +190,9 @@ class RewardConfig(_Model):
     sigma_x: Float = Field(15.0, ge=0, description="anxiety sensitivity")
     sigma_d: Float = Field(35.0, ge=0, description="departure-target sensitivity")
     price_scale: Float = Field(0.1, gt=0, description="$/MWh -> reward price units (0.1: ¢/kWh)")
+    degradation_usd_per_mwh: Float = Field(
+        0.0, ge=0, description="battery wear per MWh the charger moves either way, $/MWh: the reward part "
+        "-sigma_p * (cost * price_scale) * |a_t|, priced like energy; 0: the paper's reward (no wear)")
 
 
 # --------------------------------------------------------------------------- prices

@@ -16,9 +16,11 @@ of an EV at hour t, with a_t the requested action (fraction of capacity)::
     a_t       <- project(a_t, SoC_t): onto [a_min, a_max], then onto what the battery can take
     r_price    = -sigma_p * (psi_t * price_scale) * a_t      psi_t in $/MWh, psi_t * price_scale in ¢/kWh
     r_anxiety  = -sigma_x * max(SoC_x(t) - SoC_t, 0)         from the anxious time t_x on, else 0
-    SoC_{t+1}  = clip(SoC_t + eta * a_t, 0, 1)
+    SoC_{t+1}  = clip(SoC_t + eta * a_t, 0, 1)                (physical round trip: eta * a_t charging,
+                                                             a_t / eta_d discharging)
     r_depart   = -sigma_d * max(SoC_d - SoC_{t_d}, 0)        on the step that ends at departure, else 0
-    r_t        = r_price + r_anxiety + r_depart
+    r_wear     = -sigma_p * (w * price_scale) * |a_t|        w: wear, $/MWh moved (0: the paper's, no wear)
+    r_t        = r_price + r_anxiety + r_depart + r_wear
 
 This module imports only numpy and the config (no torch: a tensor is recognised by duck typing).
 """
@@ -45,6 +47,15 @@ def clip(x: X, low: Any, high: Any) -> X:
     if isinstance(x, np.ndarray):
         return np.minimum(np.maximum(x, low), high)
     return x.clamp(low, high)
+
+
+def absolute(x: X) -> X:
+    """|x| for a float, a numpy array or a torch tensor."""
+    if isinstance(x, float):
+        return abs(x)
+    if isinstance(x, np.ndarray):
+        return np.abs(x)
+    return x.abs()
 
 
 def relu(x: X) -> X:
@@ -99,6 +110,7 @@ class RewardParts(NamedTuple):
     price: Any
     anxiety: Any
     departure: Any
+    degradation: Any
 
     @property
     def total(self) -> Any:
@@ -135,6 +147,9 @@ class ChargingMDP:
         capacity_kwh: battery capacity (reporting: energy in kWh = a * capacity_kwh).
         sigma_p, sigma_x, sigma_d: sensitivities to price, range anxiety and unmet SoC at departure.
         price_scale: $/MWh -> the reward's price unit (0.1: ¢/kWh).
+        discharge_efficiency: eta_d of a physical round trip (SoC' = SoC + a / eta_d when discharging);
+            None: the paper's eta both ways.
+        degradation_usd_per_mwh: battery wear per MWh moved either way ($/MWh; 0: none).
     """
 
     a_min: float
@@ -145,6 +160,8 @@ class ChargingMDP:
     sigma_x: float
     sigma_d: float
     price_scale: float
+    discharge_efficiency: float | None = None
+    degradation_usd_per_mwh: float = 0.0
 
     @classmethod
     def from_config(cls, cfg: Config) -> "ChargingMDP":
@@ -154,9 +171,16 @@ class ChargingMDP:
             a_min=float(b.a_min), a_max=float(b.a_max), efficiency=float(b.efficiency),
             capacity_kwh=float(b.capacity_kwh), sigma_p=float(r.sigma_p), sigma_x=float(r.sigma_x),
             sigma_d=float(r.sigma_d), price_scale=float(r.price_scale),
+            discharge_efficiency=None if b.discharge_efficiency is None else float(b.discharge_efficiency),
+            degradation_usd_per_mwh=float(r.degradation_usd_per_mwh),
         )
 
     # ------------------------------------------------------------------ battery
+    @property
+    def physical(self) -> bool:
+        """Whether charging and discharging have their own efficiency (a cycle loses energy)."""
+        return self.discharge_efficiency is not None
+
     @property
     def inverse_efficiency(self) -> float:
         """1 / eta."""
@@ -165,6 +189,8 @@ class ChargingMDP:
     def battery_bounds(self, soc: X) -> tuple[X, X]:
         """(least, largest) action the battery can take at SoC ``soc``: SoC' stays in [0, 1]."""
         inv = self.inverse_efficiency
+        if self.discharge_efficiency is not None:  # discharging a lowers SoC by |a| / eta_d
+            return -soc * self.discharge_efficiency, (1.0 - soc) * inv
         return -soc * inv, (1.0 - soc) * inv
 
     def project(self, action: X, soc: Any, bounds: tuple[Any, Any] | None = None) -> X:
@@ -174,7 +200,10 @@ class ChargingMDP:
         return clip(clip(action, self.a_min, self.a_max), low, high)
 
     def next_soc(self, soc: Any, action: X) -> X:
-        """SoC_{t+1} = clip(SoC_t + eta * a_t, 0, 1) for an applied (projected) action."""
+        """SoC_{t+1} = clip(SoC_t + eta * a_t, 0, 1) for an applied (projected) action (physical round
+        trip: SoC_t + eta * max(a_t, 0) - max(-a_t, 0) / eta_d)."""
+        if self.discharge_efficiency is not None:
+            return clip(soc + relu(action) * self.efficiency - relu(-action) / self.discharge_efficiency, 0.0, 1.0)
         return clip(action * self.efficiency + soc, 0.0, 1.0)
 
     def energy_kwh(self, action: X) -> X:
@@ -202,6 +231,15 @@ class ChargingMDP:
         """r_depart = -sigma_d * max(SoC_d - SoC_{t_d}, 0) (only the step that ends at t_d has it)."""
         return -self.sigma_d * relu(soc_departure - soc_final)
 
+    @property
+    def wear_coefficient(self) -> float:
+        """-sigma_p * (w * price_scale) <= 0: the wear part of the reward per unit of |a| (priced like energy)."""
+        return -self.sigma_p * (self.degradation_usd_per_mwh * self.price_scale)
+
+    def reward_degradation(self, action: X) -> X:
+        """r_wear = -sigma_p * (w * price_scale) * |a_t| (-0.0 without wear: the total is unchanged)."""
+        return self.wear_coefficient * absolute(action)
+
     # ------------------------------------------------------------------ the whole step
     def step(self, action: X, soc: X, price_usd_per_mwh: X, soc_anxiety: X, soc_departure: X, *,
              inside: Any = None, last: Any = False, bounds: tuple[Any, Any] | None = None) -> Step:
@@ -220,6 +258,7 @@ class ChargingMDP:
             price=self.reward_price(price_usd_per_mwh, a),
             anxiety=self.reward_anxiety(soc_anxiety, soc, inside),
             departure=_gate(last, self.reward_departure(soc_departure, soc_next)),
+            degradation=self.reward_degradation(a),
         )
         return Step(a, soc_next, reward)
 

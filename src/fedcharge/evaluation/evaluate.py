@@ -496,7 +496,9 @@ def print_table(result: EvaluationResult, console=None, title: str = "Evaluation
         ("user_type", "user type", None),
         ("sessions", "n", "{:d}"),
         (M.REWARD.key, "reward", "{:.2f}"),
-        *((part.key, part.label.removesuffix(" part"), "{:.2f}") for part in M.REWARD_PARTS),
+        # a part that is 0 for every controller (wear, where the config has none) is left out
+        *((part.key, part.label.removesuffix(" part"), "{:.2f}") for part in M.REWARD_PARTS
+          if part.key in result.summary and bool((result.summary[part.key] != 0).any())),
         ("cost_usd", "cost $", "{:.3f}"),
         ("energy_charged_kwh", "kWh in", "{:.1f}"),
         ("energy_discharged_kwh", "kWh out", "{:.1f}"),

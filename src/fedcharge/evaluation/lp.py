@@ -119,33 +119,59 @@ class SessionLP:
             self._h.setOptionValue("dual_feasibility_tolerance", 1e-10)
 
     # ------------------------------------------------------------------ model
+    @property
+    def split(self) -> bool:
+        """Whether the action is split into charging a+ >= 0 and discharging a- >= 0 (a = a+ - a-): the
+        MDP has wear (a cost of |a|) or a physical round trip (eta charging, 1 / eta_d discharging)."""
+        return self.mdp.physical or self.mdp.degradation_usd_per_mwh > 0
+
     def _build(self, session: Session, k0: int, soc: float, prices: np.ndarray):
-        """Sparse LP in 'minimise c.x, row_lo <= A x <= row_hi, lo <= x <= hi' form."""
+        """Sparse LP in 'minimise c.x, row_lo <= A x <= row_hi, lo <= x <= hi' form: ``(c, lo, hi, rows,
+        cols, vals, rlo, rhi, const, integer)``, ``integer`` the columns that must be integral (a physical
+        round trip's charge / discharge switch), columns ``0 .. m-1`` the actions (split: ``a+`` there and
+        ``a-`` at ``m .. 2m-1``)."""
         T = session.duration_h
         m = T - k0
         mdp = self.mdp
         eta = mdp.efficiency
+        split, physical = self.split, mdp.physical
         inside, socx = session.anxiety_targets(np.arange(k0, T))
         anx_j = [j for j in range(1, m) if inside[j]]
-        n_a, n_s, n_u = m, m, len(anx_j)
-        ia = 0  # a_j -> ia + j
-        is_ = m  # s_{j+1} -> is_ + j   (j = 0..m-1)
-        iu = 2 * m
-        iv = 2 * m + n_u
-        n = iv + 1
+        n_a = 2 * m if split else m
+        n_s, n_u = m, len(anx_j)
+        ia = 0  # a_j -> ia + j (split: a+_j -> ia + j, a-_j -> ia + m + j)
+        is_ = n_a  # s_{j+1} -> is_ + j   (j = 0..m-1)
+        iu = is_ + m
+        iv = iu + n_u
+        iz = iv + 1  # physical: the switch z_j (1: charging) -> iz + j
+        n = iz + (m if physical else 0)
         c = np.zeros(n)
-        c[ia : ia + m] = -mdp.price_coefficient(prices)  # HiGHS minimises minus the reward
+        price = mdp.price_coefficient(prices)  # HiGHS minimises minus the reward
+        if split:
+            wear = mdp.wear_coefficient  # <= 0: the reward per unit of |a|
+            c[ia : ia + m] = -price - wear
+            c[ia + m : ia + 2 * m] = price - wear
+        else:
+            c[ia : ia + m] = -price
         c[iu : iu + n_u] = mdp.sigma_x
         c[iv] = mdp.sigma_d
-        lo = np.concatenate([np.full(n_a, mdp.a_min), np.zeros(n_s), np.zeros(n_u), [0.0]])
-        hi = np.concatenate([np.full(n_a, mdp.a_max), np.ones(n_s), np.full(n_u, np.inf), [np.inf]])
+        a_lo = [np.zeros(2 * m)] if split else [np.full(m, mdp.a_min)]
+        a_hi = [np.concatenate([np.full(m, mdp.a_max), np.full(m, -mdp.a_min)])] if split else [np.full(m, mdp.a_max)]
+        lo = np.concatenate(a_lo + [np.zeros(n_s), np.zeros(n_u), [0.0], np.zeros(n - iz)])
+        hi = np.concatenate(a_hi + [np.ones(n_s), np.full(n_u, np.inf), [np.inf], np.ones(n - iz)])
         rows, cols, vals, rlo, rhi = [], [], [], [], []
         r = 0
-        # dynamics: s_{j+1} - s_j - eta a_j = 0 (s_0 = soc constant)
+        # dynamics: s_{j+1} - s_j - eta a_j = 0 (s_0 = soc constant); split: - eta a+_j + k_d a-_j with
+        # k_d = 1 / eta_d (physical) or eta
+        k_d = (1.0 / mdp.discharge_efficiency) if mdp.discharge_efficiency is not None else eta
         for j in range(m):
             rows += [r, r]
             cols += [is_ + j, ia + j]
             vals += [1.0, -eta]
+            if split:
+                rows.append(r)
+                cols.append(ia + m + j)
+                vals.append(k_d)
             rhs = soc if j == 0 else 0.0
             if j > 0:
                 rows.append(r)
@@ -154,6 +180,15 @@ class SessionLP:
             rlo.append(rhs)
             rhi.append(rhs)
             r += 1
+        # physical round trip: charge or discharge in a step, never both: a+_j <= a_max z_j,
+        # a-_j <= -a_min (1 - z_j)
+        for j in range(m if physical else 0):
+            rows += [r, r, r + 1, r + 1]
+            cols += [ia + j, iz + j, ia + m + j, iz + j]
+            vals += [1.0, -mdp.a_max, 1.0, -mdp.a_min]
+            rlo += [-np.inf, -np.inf]
+            rhi += [0.0, -mdp.a_min]
+            r += 2
         # anxiety epigraph: u_j + s_j >= SoC_x(k0 + j)   (s_j is variable is_ + j - 1)
         for q, j in enumerate(anx_j):
             rows += [r, r]
@@ -170,7 +205,14 @@ class SessionLP:
         rhi.append(np.inf)
         r += 1
         const = mdp.reward_anxiety(float(socx[0]), soc, inside=bool(inside[0]))
-        return c, lo, hi, np.array(rows), np.array(cols), np.array(vals), np.array(rlo), np.array(rhi), const
+        integer = np.arange(iz, n)
+        return (c, lo, hi, np.array(rows), np.array(cols), np.array(vals), np.array(rlo), np.array(rhi), const,
+                integer)
+
+    def _actions(self, x: np.ndarray, m: int) -> np.ndarray:
+        """The m actions of a solution vector (split: a+ - a-), clipped to the box (solver round-off)."""
+        a = x[:m] - x[m : 2 * m] if self.split else x[:m]
+        return np.clip(a, self.mdp.a_min, self.mdp.a_max) + 0.0  # + 0.0: no negative zeros
 
     # ------------------------------------------------------------------ solve
     def solve(
@@ -198,13 +240,11 @@ class SessionLP:
         m = T - k0
         if prices.shape != (m,):
             raise ValueError(f"need {m} prices for steps {k0}..{T - 1}, got shape {prices.shape}")
-        c, lo, hi, rows, cols, vals, rlo, rhi, const = self._build(session, k0, soc, prices)
+        c, lo, hi, rows, cols, vals, rlo, rhi, const, integer = self._build(session, k0, soc, prices)
         t0 = time.perf_counter()
-        solver = self._solve_highspy if self.backend == "highspy" else self._solve_scipy
-        x, min_value = solver(c, lo, hi, rows, cols, vals, rlo, rhi)
+        x, min_value = self._solve(c, lo, hi, rows, cols, vals, rlo, rhi, integer)
         dt = time.perf_counter() - t0
-        a = np.clip(x[:m], self.mdp.a_min, self.mdp.a_max) + 0.0  # + 0.0: no negative zeros
-        return self.evaluate_plan(session, k0, soc, prices, a, dt, const - min_value)
+        return self.evaluate_plan(session, k0, soc, prices, self._actions(x, m), dt, const - min_value)
 
     def solve_scenarios(self, session: Session, k0: int, soc: float, price_paths: np.ndarray) -> tuple[float, float]:
         """Two-stage stochastic version of :meth:`solve` for scenario MPC.
@@ -222,6 +262,7 @@ class SessionLP:
         S = paths.shape[0]
         blocks = [self._build(session, k0, float(soc), p) for p in paths]
         n, nr = blocks[0][0].size, blocks[0][6].size
+        firsts = [0, m] if self.split else [0]  # the first action's columns (split: a+_0 and a-_0)
         c = np.concatenate([b[0] for b in blocks]) / S
         lo = np.concatenate([b[1] for b in blocks])
         hi = np.concatenate([b[2] for b in blocks])
@@ -230,19 +271,19 @@ class SessionLP:
         vals = [b[5] for b in blocks]
         rlo = [b[6] for b in blocks]
         rhi = [b[7] for b in blocks]
-        # a_0 of scenario i equals a_0 of scenario 0 (a_0 is column 0 of each block)
+        # a_0 of scenario i equals a_0 of scenario 0 (the first action's columns of each block)
         na = np.arange(1, S)
-        r0 = S * nr + na - 1
-        rows += [r0, r0]
-        cols += [na * n, np.zeros(S - 1, dtype=np.int64)]
-        vals += [np.ones(S - 1), -np.ones(S - 1)]
-        rlo.append(np.zeros(S - 1))
-        rhi.append(np.zeros(S - 1))
-        x, min_value = (self._solve_highspy if self.backend == "highspy" else self._solve_scipy)(
-            c, lo, hi, np.concatenate(rows), np.concatenate(cols), np.concatenate(vals),
-            np.concatenate(rlo), np.concatenate(rhi),
-        )
-        a0 = float(np.clip(x[0], self.mdp.a_min, self.mdp.a_max)) + 0.0
+        for q, col in enumerate(firsts):
+            r0 = S * nr + q * (S - 1) + na - 1
+            rows += [r0, r0]
+            cols += [na * n + col, np.full(S - 1, col, dtype=np.int64)]
+            vals += [np.ones(S - 1), -np.ones(S - 1)]
+            rlo.append(np.zeros(S - 1))
+            rhi.append(np.zeros(S - 1))
+        integer = np.concatenate([b[9] + i * n for i, b in enumerate(blocks)])
+        x, min_value = self._solve(c, lo, hi, np.concatenate(rows), np.concatenate(cols), np.concatenate(vals),
+                                   np.concatenate(rlo), np.concatenate(rhi), integer)
+        a0 = float(self._actions(x, m)[0])
         return a0, float(blocks[0][8] - min_value)
 
     def evaluate_plan(self, session: Session, k0: int, soc: float, prices: np.ndarray, a: np.ndarray,
@@ -263,7 +304,16 @@ class SessionLP:
             sums = [total + part for total, part in zip(sums, step.reward)]
         return LPSolution(applied, s, float(objective), RewardParts(*sums), solve_time_s)
 
-    def _solve_highspy(self, c, lo, hi, rows, cols, vals, rlo, rhi) -> tuple[np.ndarray, float]:
+    def _solve(self, c, lo, hi, rows, cols, vals, rlo, rhi, integer) -> tuple[np.ndarray, float]:
+        """The backend's solution and optimal value; ``integer``: columns that must be integral."""
+        if self.backend == "highspy":
+            return self._solve_highspy(c, lo, hi, rows, cols, vals, rlo, rhi, integer)
+        if len(integer):
+            raise RuntimeError("battery.discharge_efficiency (a physical round trip) needs highspy: the plan "
+                               "switches between charging and discharging (a mixed-integer program)")
+        return self._solve_scipy(c, lo, hi, rows, cols, vals, rlo, rhi)
+
+    def _solve_highspy(self, c, lo, hi, rows, cols, vals, rlo, rhi, integer=()) -> tuple[np.ndarray, float]:
         h = self._h
         assert h is not None, "the highspy backend has a Highs object"
         n, nr = c.size, rlo.size
@@ -283,6 +333,11 @@ class SessionLP:
         lp.a_matrix_.start_ = start
         lp.a_matrix_.index_ = rows.astype(np.int32)
         lp.a_matrix_.value_ = vals
+        if len(integer):
+            kinds = [highspy.HighsVarType.kContinuous] * n
+            for j in integer:
+                kinds[int(j)] = highspy.HighsVarType.kInteger
+            lp.integrality_ = kinds
         h.clearModel()
         h.passModel(lp)
         h.run()
