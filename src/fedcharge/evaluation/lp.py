@@ -24,6 +24,12 @@ sequence the environment can play is LP-feasible after projection, so
   :attr:`LPSolution.objective` (to solver precision, ~1e-9), and
 * no controller — causal or not — can score more on the session than the optimum.
 
+With battery wear or a physical round trip (:class:`~fedcharge.mdp.ChargingMDP`) the action is split into
+charging ``a+ >= 0`` and discharging ``a- >= 0`` (``a = a+ - a-``, wear on ``a+ + a-``, dynamics
+``s' = s + eta a+ - a- / eta_d``); a physical round trip adds a binary switch per step so that a step
+never does both (which would burn energy no single action can), a small mixed-integer program that
+HiGHS solves as well (docs/model.md §8).
+
 HiGHS is called through ``highspy`` (one ``Highs`` object reused across solves);
 ``scipy.optimize.linprog(method="highs")`` is the fallback where highspy is missing.
 """
