@@ -5,7 +5,9 @@
 
 Each fleet size trains in its own process (``fedcharge.federation.runtime.train`` on Flower's
 simulation runtime, what ``fedcharge train`` runs): fedcharge's default set-up (the embedded price
-model, no files needed) with ``fleet.size`` = N, ``--episodes`` sessions per sampled EV per round and,
+model, no files needed) with ``fleet.size`` = N, ``--episodes`` sessions per sampled EV per round (``sac.learning_starts``
+and ``sac.batch_size`` below one round's transitions, so that every sampled EV does its gradient
+steps in its first round) and,
 where N >= 30, Flower sampling ``--sampled`` EVs a round (``federation.fraction_train`` = sampled / N).
 The parent samples the resident memory of that process and all its children (Ray's workers
 included) every 0.2 s from /proc. After training, the global model of every round is scored on
@@ -59,7 +61,7 @@ def _child(n: int, args: argparse.Namespace, out: Path) -> None:
         "federation": {"num_rounds": args.rounds, "episodes_per_round": args.episodes, "eval_every": 0,
                        "fraction_train": sampled / n, "min_train_nodes": sampled,
                        "min_available_nodes": n},
-        "sac": {"learning_starts": 256},
+        "sac": {"learning_starts": args.learning_starts, "batch_size": args.batch},
         "evaluation": {"sessions_per_type": args.sessions},
     })
     t0 = time.perf_counter()
@@ -90,6 +92,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=20, help="sessions per sampled EV per round")
     ap.add_argument("--sessions", type=int, default=50, help="evaluation sessions per user type")
     ap.add_argument("--target", type=float, default=0.5, help="share of optimal savings to time")
+    ap.add_argument("--batch", type=int, default=64, help="sac.batch_size: below one round's transitions")
+    ap.add_argument("--learning-starts", type=int, default=64,
+                    help="sac.learning_starts: below one round's transitions, so that every sampled EV updates "
+                    "in its first round (a fleet of 3,000 samples each EV about once in 8 rounds)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "fleet_scale")
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -101,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     for n in args.sizes:
         cmd = [sys.executable, __file__, "--child", str(n), "--sampled", str(args.sampled), "--rounds", str(args.rounds),
                "--episodes", str(args.episodes), "--sessions", str(args.sessions), "--target", str(args.target),
+               "--learning-starts", str(args.learning_starts), "--batch", str(args.batch),
                "--out", str(args.out)]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         peak, stop = [0], threading.Event()

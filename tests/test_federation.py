@@ -496,6 +496,41 @@ def test_the_simulation_extractor_polls_every_few_ms_inside_fast_message_polling
     assert POLL_S <= 0.01
 
 
+def test_a_fleets_extractor_polls_less_often_the_more_nodes_it_scans():
+    """Each of Flower's polls looks at every node: 5 ms for a few nodes, longer in proportion for a
+    fleet (a scan budget per node), never longer than Flower's own 0.1 s; measured on Flower's own
+    extractor with 3,000 nodes inside fast_message_polling."""
+    import queue
+    import threading
+
+    from flwr.server.superlink.fleet.vce import vce_api
+
+    from fedcharge.federation.latency import POLL_S, extractor_interval, fast_message_polling
+
+    assert extractor_interval(3) == extractor_interval(100) == POLL_S
+    assert extractor_interval(300) == pytest.approx(0.015) and extractor_interval(3000) == 0.1
+
+    class State:
+        def __init__(self):
+            self.polls = 0
+
+        def get_message_ins(self, node_id, limit):
+            self.polls += 1
+            return []
+
+    with fast_message_polling():
+        for n, most in ((3, 3 * (0.5 / POLL_S + 2)), (3000, 3000 * (0.5 / 0.1 + 2))):
+            state, stop = State(), threading.Event()
+            th = threading.Thread(target=vce_api.add_messages_to_queue,
+                                  args=(state, queue.Queue(), dict.fromkeys(range(n), 0), stop))
+            th.start()
+            time.sleep(0.5)
+            stop.set()
+            th.join(timeout=2)
+            assert state.polls <= most, (n, state.polls)  # node looks in 0.5 s: at most this many scans
+            assert state.polls >= n  # and it did look
+
+
 def test_tune_grid_shortens_the_in_memory_grids_pull_interval_only():
     from flwr.superlink.grid import InMemoryGrid
 

@@ -249,3 +249,21 @@ def test_a_fleet_is_evaluated_ev_by_ev_with_its_spread_in_the_table_and_the_repo
     assert spread["mpc"]["median"] == pytest.approx(mpc.median()) and spread["mpc"]["evs"] == 6
     page = build_report(run, cfg, compute=False).read_text()
     assert "<h3>The fleet's spread</h3>" in page and f"{spread['policy']['worst']:.3f}" in page
+
+
+@pytest.mark.slow
+def test_the_scale_benchmark_runs_a_short_version(tmp_path):
+    """benchmarks/fleet_scale.py, shortened (3 and 30 EVs, 2 rounds): one row per fleet size, the sampled
+    count per round, a round time, the peak memory of the run's processes and a share per round."""
+    import subprocess
+    import sys
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "fleet_scale.py"
+    res = subprocess.run([sys.executable, str(bench), "--sizes", "3", "30", "--rounds", "2", "--episodes", "2",
+                          "--sessions", "3", "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    rows = json.loads((tmp_path / "fleet_scale.json").read_text())
+    assert [(r["n"], r["clients_per_round"]) for r in rows] == [(3, 3), (30, 10)]
+    for r in rows:
+        assert r["round_s"] > 0 and r["peak_rss_mib"] > 100 and set(r["shares"]) == {"1", "2"}
+    assert "| 30 | 10 |" in res.stdout

@@ -12,7 +12,9 @@ fedcharge shortens both to :data:`POLL_S` and changes nothing else of Flower: th
 (:func:`tune_grid`); the extractor is wrapped (:func:`fast_message_polling`, for the duration of
 one ``run_simulation``) so that its ``f_stop.wait(t)`` waits at most :data:`POLL_S` — the
 function itself, its loop and its stop event are Flower's. A poll costs a few microseconds per
-node (a dict look-up under a lock), so 200 polls/s cost nothing measurable.
+node (a dict look-up under a lock), so 200 polls/s of a few nodes cost nothing measurable; since each
+poll looks at every node, a fleet's interval grows with its size (:func:`extractor_interval`: 5 ms up
+to 100 nodes, Flower's 0.1 s from 2,000).
 
 Both depend on Flower's internals; :func:`check_flower_internals` says what it expects and
 raises :class:`FlowerInternalsChanged` otherwise (tests/test_federation.py runs it). At run time
@@ -30,6 +32,16 @@ from typing import Any
 
 POLL_S = 0.005
 """Seconds between two polls of Flower's in-memory LinkState (Flower's default: 0.1 s)."""
+SCAN_BUDGET_S_PER_NODE = 5e-5
+"""The extractor's poll looks at every node in turn (a few µs each): its interval grows by this much per
+node, so that a fleet's scans take about a tenth of a core (3,000 nodes: Flower's own 0.1 s)."""
+FLOWER_POLL_S = 0.1
+
+
+def extractor_interval(num_nodes: int, poll_s: float = POLL_S) -> float:
+    """Seconds between two looks for new requests with ``num_nodes`` simulated nodes: ``poll_s`` for a
+    few nodes, longer for a fleet (:data:`SCAN_BUDGET_S_PER_NODE`), never longer than Flower's 0.1 s."""
+    return min(FLOWER_POLL_S, max(poll_s, num_nodes * SCAN_BUDGET_S_PER_NODE))
 
 _EXTRACTOR = "add_messages_to_queue"
 _EXTRACTOR_PARAMS = ["state", "queue", "nodes_mapping", "f_stop"]
@@ -112,7 +124,7 @@ def fast_message_polling(poll_s: float = POLL_S) -> Iterator[bool]:
     orig = getattr(vce_api, _EXTRACTOR)
 
     def extractor(state: Any, queue: Any, nodes_mapping: Any, f_stop: threading.Event) -> None:
-        orig(state, queue, nodes_mapping, _CappedWait(f_stop, poll_s))
+        orig(state, queue, nodes_mapping, _CappedWait(f_stop, extractor_interval(len(nodes_mapping), poll_s)))
 
     extractor.__wrapped__ = orig  # type: ignore[attr-defined]  # check_flower_internals looks through it
     setattr(vce_api, _EXTRACTOR, extractor)
