@@ -286,3 +286,23 @@ def test_quality_yaml_is_the_default_setup_scored_on_1000_sessions():
     assert q["evaluation"]["sessions_per_type"] == 1000
     q["evaluation"]["sessions_per_type"] = d["evaluation"]["sessions_per_type"]
     assert q == d
+
+
+def test_fleet_yaml_is_the_default_setup_as_a_private_fleet():
+    """configs/fleet.yaml: 100 EVs with personal variation, 10 sampled a round, DP on with its budget, whose
+    80 rounds fit max_epsilon at delta (Flower's accountant); otherwise the default set-up's model."""
+    from flwr.serverapp import (GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant,
+                                SamplingMethod)
+
+    f, d = load_config(REPO / "configs" / "fleet.yaml"), load_config()
+    assert f.fleet_size == 100 and f.fleet.varies and f.observation.charge_rate
+    assert int(f.fleet_size * f.federation.fraction_train) == 10 and f.federation.min_available_nodes == 10
+    dp = f.federation.dp
+    assert dp.enabled and dp.max_epsilon is not None and dp.delta < 1 / f.fleet_size
+    acc = RdpAccountant(PrivacyConfig(target_delta=dp.delta, population_size=100, sampling_method=SamplingMethod
+                                      .NO_AMPLIFICATION, neighboring_relation=NeighboringRelation.ADD_OR_REMOVE_ONE))
+    acc.compose(GaussianPrivacyEvent(noise_multiplier=dp.noise_multiplier, sample_size=10, population_size=100),
+                count=f.federation.num_rounds)
+    assert acc.get_privacy_spent().epsilon <= dp.max_epsilon  # the whole run fits its stated budget
+    for section in ("battery", "users", "reward", "prices"):
+        assert getattr(f, section) == getattr(d, section), section
