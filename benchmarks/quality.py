@@ -70,8 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", default="federated,local", help="comma-separated: federated,local,centralized")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override, e.g. sac.updates_per_step=4 (repeatable)")
-    ap.add_argument("--controllers", default="uncontrolled,threshold,mpc,optimal,policy",
-                    help="controllers to evaluate (mpc: ~20 s per 200 sessions per type)")
+    ap.add_argument("--controllers", default="uncontrolled,threshold,mpc,smpc,optimal,policy",
+                    help="controllers to evaluate (mpc: ~20 s per 200 sessions per type; smpc, the scenario "
+                    "MPC: ~45 s)")
     ap.add_argument("--main-job", action="store_true",
                     help="run the README's main job instead (embedded default, no CAISO file needed)")
     ap.add_argument("--skip-train", action="store_true", help="evaluate the runs already in --out")
