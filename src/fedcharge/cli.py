@@ -172,10 +172,15 @@ def train(
         logging.getLogger("flwr").setLevel(logging.ERROR)
     source = ("the default set-up" if resume is None and config is None
               else escape(str(RunDir(out).config if resume is not None else config)))
-    console.print(
-        f"fedcharge train: {source}, mode [bold]{cfg.federation.mode}[/], agents {cfg.federation.agents}, "
-        f"{cfg.federation.num_rounds} rounds -> {out}"
-    )
+    fed = cfg.federation
+    if cfg.fleet.size is None and not cfg.fleet.varies:
+        who = f"agents {fed.agents}"
+    else:  # a fleet: its size and types, not a list of N names
+        who = (f"a fleet of {cfg.fleet_size} EVs ({', '.join(dict.fromkeys(fed.agents))}"
+               + (", each with its own habits and battery" if cfg.fleet.varies else "") + ")")
+    extra = (f", {fed.fraction_train:.0%} sampled a round" if fed.fraction_train < 1 else "") + (
+        f", DP (noise {fed.dp.noise_multiplier:g}, clipping {fed.dp.clipping_norm:g})" if fed.dp.enabled else "")
+    console.print(f"fedcharge train: {source}, mode [bold]{fed.mode}[/], {who}{extra}, {fed.num_rounds} rounds -> {out}")
     if overwrite and resume is not None:
         _fail("--resume continues the run in DIR; --overwrite would remove it: give one of them")
     try:
