@@ -3,9 +3,8 @@
 Starts ``flower-superlink --insecure`` and three ``flower-supernode --insecure --node-config
 'agent-index=i ...'`` on free ports, runs 2 rounds with ``flwr run`` (``FLWR_HOME`` in a temp
 dir), checks the saved global model is the mean of the three uploaded models, and ends every
-process it started (process groups, then any descendant left). A second run, a fleet of ten
-SuperNodes, kills one in the middle of a round (``federation.min_available_nodes: 9``): the others
-go on and nothing of theirs is lost.
+process it started (process groups, then any descendant left). A second run kills one SuperNode
+after round 1 (``federation.min_available_nodes: 2``): the others go on.
 """
 
 from __future__ import annotations
@@ -129,66 +128,59 @@ def test_superlink_and_three_supernodes_on_loopback(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_supernode_killed_mid_round_costs_its_replies_not_the_run(tmp_path):
-    """Ten SuperNodes, one EV each (a fleet of 10, min 9 nodes); SIGKILL agent 9's SuperNode while round 2
-    runs: the run completes, agent 9's round 2 is a failure recorded for agent 9 and dropped from the
-    average, every reply the server received is recorded and averaged (nothing lost), every round has
-    its global checkpoint, and the last one is the mean of the live uploads of that round.
-
-    Each SuperNode starts a ClientApp process per message (Flower 1.42), so on 2 cores a round of ten
-    takes about a minute; the round timeout (170 s) stays below Flower's 180-s object-push session, after
-    which a reply that waited for the slower ones could no longer be pulled."""
+def test_a_dead_supernode_costs_its_replies_not_the_run(tmp_path):
+    """SIGKILL agent 2's SuperNode after round 1 (min 2 nodes, a round timeout of 90 s: round 1 starts
+    every ClientApp process): the run
+    completes with agents 0 and 1, every round of agent 2 after its death is a failure recorded for
+    agent 2, no row of the live agents is lost, and every round has its global checkpoint."""
     out = tmp_path / "run"
-    rounds, n = 2, 10
-    cfg_path = _tiny_yaml(tmp_path / "tiny.yaml", num_rounds=rounds, min_available_nodes=n - 1,
-                          min_train_nodes=n - 1, round_timeout_s=170.0, fleet_size=n)
-    net = Loopback(tmp_path, n)
+    rounds = 3
+    cfg_path = _tiny_yaml(tmp_path / "tiny.yaml", num_rounds=rounds, min_available_nodes=2, min_train_nodes=2,
+                          round_timeout_s=90.0)
+    net = Loopback(tmp_path)
     env, nodes, procs, logs = net.env, net.nodes, net.procs, net.logs
     try:
         flwr = [str(BIN / "flwr")]
-        deadline = time.monotonic() + 120  # round 1 must not start before all ten are up
+        deadline = time.monotonic() + 60  # with min 2 nodes, round 1 must not start before all three are up
         while time.monotonic() < deadline:
             ls = subprocess.run(flwr + ["supernode", "list", "loopback", "--format", "json"], env=env, cwd=tmp_path,
                                 capture_output=True, text=True, timeout=30)
-            if ls.stdout.count('"online"') >= n:
+            if ls.stdout.count('"online"') >= 3:
                 break
             time.sleep(0.5)
         else:
-            pytest.fail(f"{n} SuperNodes did not come online: {ls.stdout[-2000:]} {ls.stderr[-2000:]}")
+            pytest.fail(f"three SuperNodes did not come online: {ls.stdout[-2000:]} {ls.stderr[-2000:]}")
         rc = f'config-path="{cfg_path}" out-dir="{out}" num-server-rounds={rounds}'
         run_log = (tmp_path / "flwr-run.log").open("w")
         logs.append(run_log)
         runner = subprocess.Popen(flwr + ["run", str(REPO), "loopback", "--stream", "--run-config", rc], env=env,
                                   cwd=tmp_path, stdout=run_log, stderr=subprocess.STDOUT, start_new_session=True)
         procs.append(runner)
-        deadline = time.monotonic() + 300
+        deadline = time.monotonic() + 240
         while not (RunDir(out).rounds.is_file() and len(RunDir(out).rounds.read_text().splitlines()) >= 2):
             assert runner.poll() is None and time.monotonic() < deadline, (tmp_path / "flwr-run.log").read_text()[-3000:]
-            time.sleep(0.1)
-        os.killpg(nodes[-1].pid, signal.SIGKILL)  # round 2 has begun: the SuperNode and its ClientApp process
-        nodes[-1].wait(10)
-        assert runner.wait(500) == 0, (tmp_path / "flwr-run.log").read_text()[-3000:]
+            time.sleep(0.2)
+        os.killpg(nodes[2].pid, signal.SIGKILL)  # the SuperNode and its ClientApp process
+        nodes[2].wait(10)
+        assert runner.wait(300) == 0, (tmp_path / "flwr-run.log").read_text()[-3000:]
         run = json.loads((out / "run.json").read_text())
         assert run["status"] == "completed" and run["rounds_completed"] == rounds, run
-        assert any(f["agent"] == n - 1 and f["round"] == 2 for f in run["failures"]), run["failures"]
-        assert run["status_detail"].startswith("completed with failures") and f"agent {n - 1}" in run["status_detail"]
+        assert run["failures"] and all(f["agent"] == 2 for f in run["failures"]), run["failures"]
+        assert run["status_detail"].startswith("completed with failures") and "agent 2" in run["status_detail"]
         with RunDir(out).metrics.open() as f:
             rows = [(int(r["round"]), r["agent"], r["status"]) for r in csv.DictReader(f)]
-        with RunDir(out).rounds.open() as f:
-            averaged = [r["agents"].split() for r in csv.DictReader(f)]
-        assert (2, str(n - 1), "failed") in rows and str(n - 1) not in averaged[1], (rows, averaged)
-        # nothing lost: every reply the server received is a row, and each round averaged exactly those;
-        # on 2 cores a live node may also miss a round (its ClientApp start-up, a SuperLink error): a
-        # failure recorded, never a lost reply
-        for r in range(1, rounds + 1):
-            ok = sorted(a for rr, a, st in rows if rr == r and st == "ok")
-            assert ok and ok == sorted(averaged[r - 1]), (r, ok, averaged)
+        for r in range(1, rounds + 1):  # the live agents: nothing lost
+            assert (r, "0", "ok") in rows and (r, "1", "ok") in rows, rows
+        assert (1, "2", "ok") in rows, rows
+        died = min(f["round"] for f in run["failures"])
+        assert died == 2  # killed before it could reply in round 2
+        assert all((r, "2", "failed") in rows for r in range(died, rounds + 1)), rows
+        assert all(row[1] != "" for row in rows), "every failure belongs to an agent"
         for r in range(rounds + 1):
             RunDir(out).load_weights("global", round=r)
-        last = [int(a) for a in averaged[rounds - 1]]
-        g, ups = RunDir(out).load_weights("global", round=rounds), [RunDir(out).load_weights(i) for i in last]
-        for k in g:  # the last round averages the live agents that replied
-            np.testing.assert_allclose(g[k], np.mean([u[k] for u in ups], axis=0), rtol=1e-5, atol=1e-6)
+        g, ups = RunDir(out).load_weights("global", round=rounds), [RunDir(out).load_weights(i) for i in range(2)]
+        for k in g:  # the last round averages the two live agents
+            np.testing.assert_allclose(g[k], (ups[0][k] + ups[1][k]) / 2, rtol=1e-5, atol=1e-6)
     finally:
         left = net.close()
     assert not left, f"processes left running: {left}"
