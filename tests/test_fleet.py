@@ -92,6 +92,12 @@ def test_an_evs_env_and_agent_are_its_own():
      "weighting 'equal'"),
     ({"fleet": {"size": 10}, "federation": {"dp": {"enabled": True, "delta": 0.2}}}, "below 1 / fleet size"),
     ({"federation": {"fraction_train": 0}}, "fraction_train"),
+    ({"federation": {"secagg": {"enabled": True}, "mode": "local"}}, "secagg needs mode 'federated'"),
+    ({"federation": {"secagg": {"enabled": True}, "weighting": "samples", "share_metrics": ["num-examples"]}},
+     "secagg needs weighting 'equal'"),
+    ({"fleet": {"size": 10}, "federation": {"secagg": {"enabled": True}, "fraction_train": 0.2}},
+     "at least 3 clients a round (this run samples 2)"),
+    ({"federation": {"secagg": {"enabled": True, "quantization_range": 16}}}, "quantization_range"),
 ])
 def test_bad_fleet_and_privacy_settings_are_refused(data, fragment):
     with pytest.raises(ConfigError, match="") as exc:

@@ -179,7 +179,8 @@ def train(
         who = (f"a fleet of {cfg.fleet_size} EVs ({', '.join(dict.fromkeys(fed.agents))}"
                + (", each with its own habits and battery" if cfg.fleet.varies else "") + ")")
     extra = (f", {fed.fraction_train:.0%} sampled a round" if fed.fraction_train < 1 else "") + (
-        f", DP (noise {fed.dp.noise_multiplier:g}, clipping {fed.dp.clipping_norm:g})" if fed.dp.enabled else "")
+        f", DP (noise {fed.dp.noise_multiplier:g}, clipping {fed.dp.clipping_norm:g})" if fed.dp.enabled else "") + (
+        ", SecAgg+" if fed.secagg.enabled else "")
     console.print(f"fedcharge train: {source}, mode [bold]{fed.mode}[/], {who}{extra}, {fed.num_rounds} rounds -> {out}")
     if overwrite and resume is not None:
         _fail("--resume continues the run in DIR; --overwrite would remove it: give one of them")

@@ -431,6 +431,21 @@ class DPConfig(_Model):
         None, gt=0, description="stop the run before a round would spend more than this epsilon (None: no limit)")
 
 
+class SecAggConfig(_Model):
+    """Secure aggregation with Flower's SecAgg+ (docs/model.md §6): each sampled client masks its
+    weights so that the server can unmask only the sum of a round's clients, never one client's.
+    Each weight is clipped to +-``clipping_range`` and quantised to ``quantization_range`` levels
+    (the mean's error is at most 2 * clipping_range / quantization_range a weight)."""
+
+    enabled: Bool = False
+    num_shares: Float = Field(
+        1.0, gt=0, le=1, description="share of the round's sampled clients each client's secret is split among")
+    reconstruction_threshold: Float = Field(
+        0.67, gt=0, le=1, description="share of those shares needed to unmask a client that dropped out")
+    clipping_range: Float = Field(8.0, gt=0, description="weights must lie within +-this (a client refuses others)")
+    quantization_range: Int = Field(2**22, ge=2**8, le=2**28, description="integer levels a weight is quantised to")
+
+
 class FederationConfig(_Model):
     """Horizontal FRL on Flower (docs/model.md §6, paper Algorithm 1)."""
 
@@ -448,6 +463,7 @@ class FederationConfig(_Model):
         1.0, gt=0, le=1, description="share of the connected nodes Flower's FedAvg samples to train each round "
         "(at least min_train_nodes); 1: every node (the paper)")
     dp: DPConfig = Field(default_factory=DPConfig)
+    secagg: SecAggConfig = Field(default_factory=SecAggConfig)
     # Flower's FedAvg tolerance of missing nodes (docs/deployment.md "A node that fails or disappears")
     min_available_nodes: Int | None = Field(
         None, ge=1, description="nodes that must be connected before a round starts (None: all agents)")
@@ -591,6 +607,19 @@ class Config(_Model):
         """N: the EVs of the fleet (``fleet.size``, default one per ``federation.agents`` entry)."""
         return int(self.fleet.size if self.fleet.size is not None else len(self.federation.agents))
 
+    @property
+    def min_train_nodes(self) -> int:
+        """Nodes Flower's FedAvg asks to train in a round at least: ``federation.min_train_nodes``, by
+        default all N where ``fraction_train`` is 1, else 1 (never more than N)."""
+        fed, n = self.federation, self.fleet_size
+        return min(fed.min_train_nodes or (n if fed.fraction_train == 1.0 else 1), n)
+
+    @property
+    def clients_per_round(self) -> int:
+        """Nodes FedAvg samples each round with the whole fleet connected: max(int(N * fraction_train),
+        :attr:`min_train_nodes`)."""
+        return min(max(int(self.fleet_size * self.federation.fraction_train), self.min_train_nodes), self.fleet_size)
+
     @model_validator(mode="after")
     def _fleet_fits(self) -> "Config":
         n, fed = self.fleet_size, self.federation
@@ -609,6 +638,16 @@ class Config(_Model):
             if fed.dp.delta >= 1.0 / n:
                 raise ValueError(f"federation.dp.delta = {fed.dp.delta:g} >= 1 / {n} EVs: with delta that large "
                                  "one user's data may leak outright; take delta below 1 / fleet size")
+        if fed.secagg.enabled:
+            if fed.mode != "federated":
+                raise ValueError(f"federation.secagg needs mode 'federated' (a '{fed.mode}' run sums no client "
+                                 "models)")
+            if fed.weighting != "equal":
+                raise ValueError("federation.secagg needs weighting 'equal' (a client's weight would be sent in "
+                                 "the clear and cost quantisation precision)")
+            if self.clients_per_round < 3:
+                raise ValueError(f"federation.secagg needs at least 3 clients a round (this run samples "
+                                 f"{self.clients_per_round}): the sum of two tells each of them the other's model")
         if fed.mode == "centralized" and self.fleet.varies:
             raise ValueError("federation.mode 'centralized' pools the sessions of the user types; a fleet's "
                              "personal variation (fleet.*_std, capacity_kwh, charger_kw) needs 'federated' or 'local'")

@@ -5,7 +5,8 @@ the run's config), load the global weights (not in ``local`` mode), play the rou
 episodes and update (:func:`fedcharge.learner.train_round`), save the state, reply with one
 ArrayRecord (the weights) and one MetricRecord: of :data:`fedcharge.metrics.ALLOWED_METRICS` only
 those the run shares (:func:`fedcharge.metrics.select_shared`; ``federation.share_metrics``). Under
-``federation.dp`` Flower's ``fixedclipping_mod`` clips the update in the reply (:func:`dp_clipping_mod`).
+``federation.dp`` Flower's ``fixedclipping_mod`` clips the update in the reply (:func:`dp_clipping_mod`); under
+``federation.secagg`` Flower's ``secaggplus_mod`` masks it (:mod:`fedcharge.federation.secagg`).
 
 Which agent a node is and where it keeps its state: :mod:`fedcharge.federation.node_store`.
 """
@@ -20,11 +21,14 @@ from flwr.clientapp import ClientApp
 
 from fedcharge import metrics as M
 from fedcharge.federation.node_store import NodeStore, agent_error_mod, agent_index, dp_clipping_mod
+from fedcharge.federation.secagg import legacy_fit_mod, secagg_mod
 from fedcharge.federation.task import arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import set_num_threads, train_round
 from fedcharge.run.agents import ConfigTextCache, agent_seed, episodes_per_round, round_rng
 
-app = ClientApp(mods=[agent_error_mod, dp_clipping_mod])  # an error reply names the node's agent
+#: an error reply names the node's agent; under federation.secagg the legacy FitIns / FitRes of Flower's
+#: SecAgg+ are translated around train (secagg.py); under federation.dp the reply is clipped first
+app = ClientApp(mods=[agent_error_mod, secagg_mod, legacy_fit_mod, dp_clipping_mod])
 #: this process's parsed run config and the environments built for it
 resources = ConfigTextCache()
 

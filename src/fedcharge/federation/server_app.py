@@ -40,15 +40,15 @@ from flwr.serverapp.strategy import DifferentialPrivacyClientSideFixedClipping, 
 
 from fedcharge import metrics as M
 from fedcharge.config import Config
+from fedcharge.federation import secagg
 from fedcharge.federation.latency import tune_grid
 from fedcharge.federation.node_store import agent_of_reason
-from fedcharge.federation.task import FederationError, RunSettings, arrayrecord_to_weights, weights_to_arrayrecord
+from fedcharge.federation.task import FederationError, RunSettings, all_failed, arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import set_num_threads
 from fedcharge.run import RunDir, interrupt
 from fedcharge.run.agents import RunResources, num_agents
 from fedcharge.run.evaluation import RoundEvaluator
 from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
-from fedcharge.run.rundir import sync_dirs_at_end
 
 
 def fedavg(cfg: Config) -> FedAvg:
@@ -56,36 +56,38 @@ def fedavg(cfg: Config) -> FedAvg:
     least ``min_train_nodes``), a round starting once ``min_available_nodes`` are connected, equal
     weights (``weight``) or by ``num-examples``; evaluation on the server only."""
     n, fed = num_agents(cfg), cfg.federation
-    min_train = min(fed.min_train_nodes or (n if fed.fraction_train == 1.0 else 1), n)
-    return FedAvg(fraction_train=fed.fraction_train, fraction_evaluate=0.0, min_train_nodes=min_train,
+    return FedAvg(fraction_train=fed.fraction_train, fraction_evaluate=0.0, min_train_nodes=cfg.min_train_nodes,
                   min_available_nodes=min(fed.min_available_nodes or n, n),
                   min_evaluate_nodes=0,  # evaluation runs on the server (evaluate_fn)
                   weighted_by_key=M.NUM_EXAMPLES if fed.weighting == "samples" else M.WEIGHT)
 
 
-def sampled_per_round(cfg: Config, strategy: FedAvg) -> int:
-    """Nodes FedAvg asks each round with the whole fleet connected: max(int(N * fraction_train), min_train)."""
-    return max(int(num_agents(cfg) * strategy.fraction_train), strategy.min_train_nodes)
+def accountant(cfg: Config, recorder: RunRecorder) -> Any:
+    """Flower's RDP accountant of a DP run (``federation.dp``; None without): client-level,
+    add-or-remove-one neighbours, no credit for sampling, with the releases of an earlier part of the run
+    (``--resume``) composed in first."""
+    dp = cfg.federation.dp
+    if not dp.enabled:
+        return None
+    from flwr.serverapp import RdpAccountant  # Flower loads it (and dp-accounting) lazily: only DP runs need it
+
+    acc = RdpAccountant(PrivacyConfig(
+        target_delta=dp.delta, population_size=num_agents(cfg), max_epsilon=dp.max_epsilon,
+        neighboring_relation=NeighboringRelation.ADD_OR_REMOVE_ONE, sampling_method=SamplingMethod.NO_AMPLIFICATION))
+    if releases := int(recorder.privacy.get("releases", 0)):
+        acc.compose(GaussianPrivacyEvent(noise_multiplier=dp.noise_multiplier, sample_size=cfg.clients_per_round,
+                                         population_size=num_agents(cfg)), count=releases)
+    return acc
 
 
-def with_privacy(cfg: Config, strategy: FedAvg, releases_before: int = 0) -> Strategy:
-    """``strategy`` wrapped in Flower's client-side fixed-clipping DP with Flower's RDP accountant
-    (``federation.dp``); ``strategy`` itself where DP is off. ``releases_before``: the global models an
-    earlier part of the run released (``--resume``), composed into the accountant first."""
+def with_privacy(cfg: Config, strategy: FedAvg, accountant: Any) -> Strategy:
+    """``strategy`` wrapped in Flower's client-side fixed-clipping DP with ``accountant`` (:func:`accountant`;
+    ``federation.dp``); ``strategy`` itself where DP is off."""
     dp = cfg.federation.dp
     if not dp.enabled:
         return strategy
-    from flwr.serverapp import RdpAccountant  # Flower loads it (and dp-accounting) lazily: only DP runs need it
-
-    accountant = RdpAccountant(PrivacyConfig(
-        target_delta=dp.delta, population_size=num_agents(cfg), max_epsilon=dp.max_epsilon,
-        neighboring_relation=NeighboringRelation.ADD_OR_REMOVE_ONE, sampling_method=SamplingMethod.NO_AMPLIFICATION))
-    sampled = sampled_per_round(cfg, strategy)
-    if releases_before:
-        accountant.compose(GaussianPrivacyEvent(noise_multiplier=dp.noise_multiplier, sample_size=sampled,
-                                                population_size=num_agents(cfg)), count=int(releases_before))
-    return DifferentialPrivacyClientSideFixedClipping(strategy, dp.noise_multiplier, dp.clipping_norm, sampled,
-                                                      accountant=accountant)
+    return DifferentialPrivacyClientSideFixedClipping(strategy, dp.noise_multiplier, dp.clipping_norm,
+                                                      cfg.clients_per_round, accountant=accountant)
 
 
 class RecordedStrategy(Strategy):
@@ -135,19 +137,11 @@ class RecordedStrategy(Strategy):
         answered = {node(m) for m in replies}
         failures += [ClientFailure(n, f"no reply within federation.round_timeout_s = {self.timeout:g} s")
                      for n in dict.fromkeys(asked.values()) if n not in answered]
-        spent = self.privacy_spent()
-        with sync_dirs_at_end():  # the round's files: one flush of their directories, not one per file
-            if not valid:
-                self.rec.record_round(r, results, failures, time.perf_counter() - self._t_round, self._connected)
-                reasons = "; ".join(f.reason[-200:] for f in failures) or "no replies (timeout?)"
-                raise FederationError(f"round {r}: all {len(asked) or len(replies)} clients failed, stopping the "
-                                      f"run: {reasons}")
-            released = arrays if arrays is not None and len(arrays) > 0 else None
-            self.rec.record_round(r, results, failures, time.perf_counter() - self._t_round, self._connected,
-                                  aggregated=released is not None, privacy=spent)
-            self.rec.save_global(r, arrayrecord_to_weights(released if released is not None else self._arrays),
-                                 self.dims)
-            self.rec.round_done(r)
+        released = arrays if arrays is not None and len(arrays) > 0 else None
+        if not self.rec.finish_round(r, results, failures, time.perf_counter() - self._t_round, self._connected,
+                                     None if released is None else arrayrecord_to_weights(released),
+                                     arrayrecord_to_weights(self._arrays), self.dims, self.privacy_spent()):
+            raise all_failed(r, len(asked) or len(replies), failures)
         return arrays, metrics
 
     def privacy_spent(self) -> dict[str, float] | None:
@@ -202,7 +196,7 @@ def evaluate_fn(evaluator: RoundEvaluator) -> Callable[[int, ArrayRecord], Metri
     return evaluate
 
 
-def run_server(grid: Grid, settings: RunSettings, cfg: Config | None = None) -> None:
+def run_server(grid: Grid, context: Context, settings: RunSettings, cfg: Config | None = None) -> None:
     """The whole server side of a run: ``cfg`` (default: resolved from ``settings``) into ``settings.out_dir``."""
     cfg = cfg if cfg is not None else settings.resolve_config()
     set_num_threads(cfg.sac.num_threads)
@@ -224,13 +218,17 @@ def run_server(grid: Grid, settings: RunSettings, cfg: Config | None = None) -> 
             recorder.save_global(0, initial, agent.dims())
         train_config = ConfigRecord({"cfg-yaml": cfg.to_yaml(), "state-dir": str(out.state.path.resolve()),
                                      "state-store": settings.state_store})
-        base = fedavg(cfg)
+        evaluator = RoundEvaluator(run, recorder)
         try:
-            strategy = with_privacy(cfg, base, int(recorder.privacy.get("releases", 0)))
-            RecordedStrategy(strategy, cfg, recorder, agent.dims(), base.min_available_nodes).start(
-                grid=grid, initial_arrays=weights_to_arrayrecord(initial), num_rounds=remaining,
-                timeout=cfg.federation.round_timeout_s,
-                train_config=train_config, evaluate_fn=evaluate_fn(RoundEvaluator(run, recorder)))
+            if cfg.federation.secagg.enabled:
+                secagg.run_secagg(grid, context, cfg, remaining, secagg.SecAggRecorded(
+                    cfg, recorder, grid, initial, agent.dims(), dict(train_config), evaluator, accountant(cfg, recorder)))
+            else:
+                base = fedavg(cfg)
+                strategy = with_privacy(cfg, base, accountant(cfg, recorder))
+                RecordedStrategy(strategy, cfg, recorder, agent.dims(), base.min_available_nodes).start(
+                    grid=grid, initial_arrays=weights_to_arrayrecord(initial), num_rounds=remaining,
+                    timeout=cfg.federation.round_timeout_s, train_config=train_config, evaluate_fn=evaluate_fn(evaluator))
         except PrivacyBudgetExhausted as exc:  # a planned end: the next round would spend too much
             log(WARNING, "fedcharge: stopped after round %d: %s", recorder.rounds_completed, exc)
             recorder.close("completed", f"stopped after round {recorder.rounds_completed}: the next round would "
@@ -256,7 +254,7 @@ def make_server_app(settings: RunSettings, cfg: Config | None = None) -> ServerA
         rc = dict(context.run_config or {})
         tune_grid(grid)  # the simulation's in-memory grid polls for replies every 5 ms (latency.py)
         with interrupt.server_thread():  # SIGINT / SIGTERM stop this thread (fedcharge.run.interrupt)
-            run_server(grid, RunSettings.from_run_config(rc)) if rc else run_server(grid, settings, cfg)
+            run_server(grid, context, RunSettings.from_run_config(rc)) if rc else run_server(grid, context, settings, cfg)
 
     return bound
 

@@ -18,11 +18,21 @@ import numpy as np
 from fedcharge.config import Config, load_config
 
 if TYPE_CHECKING:  # flwr: imported where used (keeps the CLI's start-up fast)
+    from collections.abc import Sequence
+
     from flwr.app import Array, ArrayRecord
+
+    from fedcharge.run.recorder import ClientFailure
 
 
 class FederationError(RuntimeError):
     """The federation cannot go on (e.g. every client failed in a round)."""
+
+
+def all_failed(server_round: int, asked: int, failures: "Sequence[ClientFailure]") -> FederationError:
+    """The error that stops a run whose round ``server_round`` got no valid reply from its ``asked`` clients."""
+    reasons = "; ".join(f.reason[-200:] for f in failures) or "no replies (timeout?)"
+    return FederationError(f"round {server_round}: all {asked} clients failed, stopping the run: {reasons}")
 
 
 @dataclass

@@ -21,16 +21,17 @@ import numpy as np
 from fedcharge import metrics as M
 from fedcharge.config import Config
 from fedcharge.run.agents import num_agents, user_type_label
-from fedcharge.run.rundir import RunDir
+from fedcharge.run.rundir import RunDir, sync_dirs_at_end
 
 
 @dataclass
 class ClientResult:
-    """One client's reply of a round: its node, its MetricRecord as a dict, its uploaded weights."""
+    """One client's reply of a round: its node, its MetricRecord as a dict, its uploaded weights
+    (``None`` under secure aggregation: the server never sees one client's weights)."""
 
     node: int
     metrics: dict[str, float]
-    weights: dict[str, np.ndarray]
+    weights: dict[str, np.ndarray] | None
 
 
 @dataclass
@@ -110,6 +111,7 @@ class RunRecorder:
             "fleet_size": cfg.fleet_size,
             "fraction_train": cfg.federation.fraction_train,
             "privacy": self.privacy_info(),
+            "secure_aggregation": self.secagg_info(),
             "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
         })
 
@@ -121,6 +123,16 @@ class RunRecorder:
         return {"mechanism": "client-side fixed clipping + Gaussian noise (Flower), RDP accountant",
                 "noise_multiplier": dp.noise_multiplier, "clipping_norm": dp.clipping_norm,
                 "target_delta": dp.delta, "max_epsilon": dp.max_epsilon, "spent": self.privacy or None}
+
+    def secagg_info(self) -> dict[str, Any] | None:
+        """run.json's ``secure_aggregation``: the SecAgg+ settings (None: the server saw each client's weights)."""
+        sa = self.cfg.federation.secagg
+        if not sa.enabled:
+            return None
+        return {"protocol": "SecAgg+ (Flower)", "num_shares": sa.num_shares,
+                "reconstruction_threshold": sa.reconstruction_threshold, "clipping_range": sa.clipping_range,
+                "quantization_range": sa.quantization_range,
+                "max_error_per_weight": 2 * sa.clipping_range / sa.quantization_range}
 
     def status_detail(self) -> str:
         """The status in words: ``completed``, or ``completed with failures: ...`` naming the agents whose
@@ -152,7 +164,8 @@ class RunRecorder:
         for res in results:
             i = int(res.metrics[M.AGENT_INDEX])
             self.node_agent[res.node] = i
-            self.dir.save_agent(i, res.weights)
+            if res.weights is not None:
+                self.dir.save_agent(i, res.weights)
             info = {m.key: float(res.metrics[m.key]) for m in M.CLIENT_METRICS if m.key in res.metrics}
             infos.append(info | {"agent": i})
             rows.append([server_round, i, label(i), "ok"] + [info.get(m.key, "") for m in M.CLIENT_METRICS])
@@ -212,6 +225,23 @@ class RunRecorder:
             tb.add_scalar("eval/mean_reward", mean, server_round)
             tb.flush()
         self.write_info()
+
+    def finish_round(self, server_round: int, results: Sequence[ClientResult], failures: Sequence[ClientFailure],
+                     wall_s: float, connected: set[int] | None, released: dict[str, np.ndarray] | None,
+                     previous: dict[str, np.ndarray], dims: dict[str, Any],
+                     privacy: dict[str, float] | None = None) -> bool:
+        """A round as the ServerApp ends it: :meth:`record_round`, the global model checkpointed (the one
+        Flower ``released``, else the ``previous`` one stays) and the round marked done, with one flush of
+        the files' directories. Returns False (and marks nothing done) where no client replied."""
+        with sync_dirs_at_end():
+            if not results:
+                self.record_round(server_round, results, failures, wall_s, connected)
+                return False
+            self.record_round(server_round, results, failures, wall_s, connected, aggregated=released is not None,
+                              privacy=privacy)
+            self.save_global(server_round, released if released is not None else previous, dims)
+            self.round_done(server_round)
+        return True
 
     def round_done(self, server_round: int) -> None:
         """Mark ``server_round`` completed in run.json."""
