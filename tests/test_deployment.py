@@ -41,7 +41,11 @@ def _tiny_yaml(path: Path, **fed) -> Path:
     cfg.federation.eval_every = 0
     cfg.fleet.size = fed.pop("fleet_size", None)
     for k, v in fed.items():
-        setattr(cfg.federation, k, v)
+        if isinstance(v, dict):  # a sub-section, e.g. secagg={"enabled": True}
+            for kk, vv in v.items():
+                setattr(getattr(cfg.federation, k), kk, vv)
+        else:
+            setattr(cfg.federation, k, v)
     path.write_text(cfg.to_yaml())
     return path
 
@@ -101,9 +105,14 @@ class Loopback:
 
 
 @pytest.mark.slow
-def test_superlink_and_three_supernodes_on_loopback(tmp_path):
+@pytest.mark.parametrize("secagg", [False, True], ids=["plain", "secagg"])
+def test_superlink_and_three_supernodes_on_loopback(tmp_path, secagg):
+    """Three SuperNodes, two rounds: the global model is the mean of the agents' weights. Plain: the
+    server holds each agent's upload and averages them exactly. SecAgg+: the server holds no upload,
+    and the global model is the mean of the weights the nodes kept (their own state files) within the
+    quantisation error 2 * clipping_range / quantization_range."""
     out = tmp_path / "run"
-    cfg_path = _tiny_yaml(tmp_path / "tiny.yaml")
+    cfg_path = _tiny_yaml(tmp_path / "tiny.yaml", secagg={"enabled": secagg})
     net = Loopback(tmp_path)
     env = net.env
     try:
@@ -117,10 +126,18 @@ def test_superlink_and_three_supernodes_on_loopback(tmp_path):
         for i in range(3):
             assert list((tmp_path / f"node{i}").glob(f"agent_{i}_r0002.pt"))
         g = RunDir(out).load_weights("global", round=2)
-        ups = [RunDir(out).load_weights(i) for i in range(3)]
+        if secagg:
+            from fedcharge.learner import SACAgent
+
+            assert not list(RunDir(out).checkpoints.glob("agent_*")) and run["secure_aggregation"]
+            ups = [SACAgent.load(tmp_path / f"node{i}" / f"agent_{i}_r0002.pt").get_weights() for i in range(3)]
+            rtol, atol = 0.0, 2 * 8.0 / 2**22 * 1.01
+        else:
+            ups = [RunDir(out).load_weights(i) for i in range(3)]
+            rtol, atol = 1e-5, 1e-6
         assert set(g) == set(ups[0])
         for k in g:
-            np.testing.assert_allclose(g[k], (ups[0][k] + ups[1][k] + ups[2][k]) / 3, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(g[k], (ups[0][k] + ups[1][k] + ups[2][k]) / 3, rtol=rtol, atol=atol)
         assert not all(np.array_equal(ups[0][k], ups[1][k]) for k in g), "agents trained differently"
     finally:
         left = net.close()

@@ -68,19 +68,25 @@ def test_the_server_sees_only_the_masked_sum_and_its_mean_is_the_clients_mean(tm
 
 @pytest.mark.slow
 def test_secure_aggregation_with_dp_accounts_like_dp_alone(tmp_path):
-    """SecAgg+ with client-side clipping and Flower's DP noise: the same (epsilon, delta) per round as the
-    DP run without SecAgg+ (Flower's RDP accountant), recorded in rounds.csv and run.json."""
+    """SecAgg+ with client-side clipping and Flower's DP noise: each round's (epsilon, delta) is Flower's RDP
+    accountant's for the noise and the three clients (recomputed here), in rounds.csv and run.json."""
+    from flwr.serverapp import (GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant,
+                                SamplingMethod)
+
     from fedcharge.federation.runtime import train
 
-    dp = {"enabled": True, "noise_multiplier": 0.5, "clipping_norm": 0.5}
-    a = train(_cfg(2, dp=dp), tmp_path / "sa", progress=False)
-    b = train(_cfg(2, dp=dp, secagg={"enabled": False}), tmp_path / "plain", progress=False)
-    assert a["status"] == b["status"] == "completed"
-    assert a["privacy"]["spent"]["releases"] == 2
-    assert a["privacy"]["spent"]["epsilon"] == pytest.approx(b["privacy"]["spent"]["epsilon"], rel=1e-9)
-    assert a["privacy"]["spent"]["epsilon"] > 0
-    eps = [r.split(",")[9] for r in (tmp_path / "sa" / "rounds.csv").read_text().splitlines()[1:]]
-    assert len(eps) == 2 and float(eps[1]) > float(eps[0]) > 0
+    info = train(_cfg(2, dp={"enabled": True, "noise_multiplier": 0.5, "clipping_norm": 0.5}), tmp_path / "sa",
+                 progress=False)
+    assert info["status"] == "completed" and info["privacy"]["spent"]["releases"] == 2
+    acc = RdpAccountant(PrivacyConfig(target_delta=1e-5, population_size=3, neighboring_relation=NeighboringRelation
+                                      .ADD_OR_REMOVE_ONE, sampling_method=SamplingMethod.NO_AMPLIFICATION))
+    eps = []
+    for _ in range(2):
+        acc.compose(GaussianPrivacyEvent(noise_multiplier=0.5, sample_size=3, population_size=3))
+        eps.append(acc.get_privacy_spent().epsilon)
+    with (tmp_path / "sa" / "rounds.csv").open() as f:
+        assert [float(r["epsilon"]) for r in csv.DictReader(f)] == pytest.approx(eps, rel=1e-6)
+    assert info["privacy"]["spent"]["epsilon"] == pytest.approx(eps[1], rel=1e-6) and eps[1] > eps[0] > 0
 
 
 def _fitins_message(weights: dict[str, np.ndarray], clipping_range: float = 8.0):
