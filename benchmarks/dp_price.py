@@ -7,7 +7,7 @@
 Trains ``--config`` (default configs/fleet.yaml: 100 EVs with personal variation, Flower sampling 10
 a round) on the real CAISO 2017 file once per noise multiplier of ``--noise`` (0: DP off; else
 ``federation.dp`` with that sigma and the config's clipping norm, or ``--clip``), through
-``fedcharge.federation.runtime.train`` (what ``fedcharge train`` runs), then scores each run's
+``fedcharge.launch.training.train`` (what ``fedcharge train`` runs), then scores each run's
 global model EV by EV (``fedcharge evaluate``'s fleet evaluation: each EV on
 ``evaluation.sessions_per_client`` evaluation-day sessions of its own, with its own battery) with
 the MPC reference beside it. Prints, per sigma: epsilon at the config's delta after the run (Flower's
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from fedcharge.config import load_config
     from fedcharge.evaluation.evaluate import evaluate_run
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
     from fedcharge.prices import load_prices
     from fedcharge.run import RunDir
 

@@ -3,7 +3,7 @@
     python benchmarks/fleet_scale.py                          # N = 3, 30, 300, 3000; 10 sampled where N >= 30
     python benchmarks/fleet_scale.py --sizes 3 30 --rounds 4  # shorter
 
-Each fleet size trains in its own process (``fedcharge.federation.runtime.train`` on Flower's
+Each fleet size trains in its own process (``fedcharge.launch.training.train`` on Flower's
 simulation runtime, what ``fedcharge train`` runs): fedcharge's default set-up (the embedded price
 model, no files needed) with ``fleet.size`` = N, ``--episodes`` sessions per sampled EV per round (``sac.learning_starts``
 and ``sac.batch_size`` below one round's transitions, so that every sampled EV does its gradient
@@ -50,7 +50,7 @@ def _child(n: int, args: argparse.Namespace, out: Path) -> None:
     from fedcharge.evaluation.controllers import PolicyController
     from fedcharge.evaluation.evaluate import evaluate_controllers
     from fedcharge.evaluation.sessions import draw_evaluation_sessions
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
     from fedcharge.prices import load_prices
     from fedcharge.run import RunDir
 

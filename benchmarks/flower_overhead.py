@@ -61,7 +61,7 @@ def run_once(rounds: int, runtime: str, state_store: str, config: str | None, la
     import logging
 
     from fedcharge.config import load_config
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
 
     logging.getLogger("flwr").setLevel(logging.WARNING)
     cfg = load_config(config)

@@ -7,7 +7,7 @@
 
 Trains ``--config`` (default configs/quality.yaml) on the real CAISO 2017 file in each of the
 ``--modes`` (federated, local-only, centralized) with each ``federation.seed`` of ``--seeds``,
-through ``fedcharge.federation.runtime.train`` (what ``fedcharge train`` runs). Every ``--every``
+through ``fedcharge.launch.training.train`` (what ``fedcharge train`` runs). Every ``--every``
 rounds its policy is scored on the same ``--sessions`` evaluation sessions per user type (the
 config's evaluation seed): the global model's checkpoint of that round (federated, centralized),
 or, local-only, each agent's own upload after that round (the run is trained in segments of
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     from fedcharge.evaluation.controllers import PolicyController
     from fedcharge.evaluation.evaluate import evaluate_controllers
     from fedcharge.evaluation.sessions import draw_evaluation_sessions
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
     from fedcharge.prices import load_prices
     from fedcharge.run import RunDir
 

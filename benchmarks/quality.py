@@ -18,7 +18,7 @@ the user-type average; the quality set-up's federated training within 4 minutes 
 ``--main-job`` runs the README's first command after the install (``fedcharge train``, ``evaluate``,
 ``report`` on the embedded default, through the CLI as a user runs it) and prints its wall time
 (target: 6 minutes on 2 cores) and its policy's share against the MPC's on every user type
-(target: >= 0.9 x). Training uses ``fedcharge.federation.runtime.train`` (what
+(target: >= 0.9 x). Training uses ``fedcharge.launch.training.train`` (what
 ``fedcharge train`` runs); evaluation uses ``fedcharge.evaluation.evaluate_run``. Both runs
 get the same evaluation sessions (same config seed; each run directory saves its copy).
 Results: OUT/quality.json and the rich tables on stdout.
@@ -191,7 +191,7 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
         run_dir = out_dir / mode
         t_train = None
         if not args.skip_train:
-            from fedcharge.federation.runtime import train
+            from fedcharge.launch.training import train
 
             console.rule(f"train {mode}: {cfg.federation.num_rounds} rounds, agents {cfg.federation.agents}")
             t0 = time.perf_counter()

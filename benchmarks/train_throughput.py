@@ -234,7 +234,7 @@ def bench_agent_scaling(args: argparse.Namespace) -> dict[str, Any]:
     import logging
 
     from fedcharge.config import load_config
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
 
     logging.getLogger("flwr").setLevel(logging.WARNING)
     rows: dict[str, Any] = {}

@@ -110,6 +110,11 @@ def test_layering_rules():
         if mod == "fedcharge.users" or mod.startswith("fedcharge.prices"):
             assert not any(t.startswith(("fedcharge.env", "fedcharge.learner", "fedcharge.evaluation"))
                            for t in fedcharge_imports(mod)), mod
+        if mod.startswith("fedcharge.run"):
+            assert not any(t == "flwr" or t.startswith(("flwr.", "fedcharge.federation", "fedcharge.launch"))
+                           for t in _all_imports(mod)), mod
+        if mod.startswith("fedcharge.federation"):
+            assert not any(t.startswith("fedcharge.launch") for t in fedcharge_imports(mod)), mod
 
 
 def test_every_function_local_import_says_why():

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fedcharge.federation.runtime import QUIET_ENV, _wait_port
+from fedcharge.launch.runtime import QUIET_ENV, _wait_port
 from fedcharge.run import RunDir
 from fedcharge.run.processes import alive, free_port, kill_tree
 

@@ -247,7 +247,7 @@ def test_local_mode_ignores_global_weights_federated_loads_them(tmp_path):
 # ----------------------------------------------------------------------------- end to end (simulation)
 @pytest.mark.slow
 def test_federated_run_with_a_failing_client_then_resume(tmp_path, monkeypatch):
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
 
     out = tmp_path / "run"
     cfg = tiny_cfg(num_rounds=2, share_metrics=list(M.OPT_IN_METRICS))  # every column filled
@@ -311,7 +311,7 @@ def test_federated_run_with_a_failing_client_then_resume(tmp_path, monkeypatch):
 def test_a_seeded_federated_run_is_bit_reproducible(tmp_path):
     """Two runs of the same config give the same global models bit for bit, whatever order the
     clients' replies arrive in (the server averages them in agent order)."""
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
 
     cfg = tiny_cfg(num_rounds=2)
     for name in ("a", "b"):
@@ -337,7 +337,7 @@ def test_a_seeded_federated_run_is_bit_reproducible(tmp_path):
 @pytest.mark.slow
 def test_all_clients_failing_stops_with_a_clear_error(tmp_path):
     """Centralised mode (one agent on pooled data): its only client fails in round 2."""
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
 
     out = tmp_path / "central"
     cfg = tiny_cfg(mode="centralized", num_rounds=3, eval_every=0, share_metrics=["steps"])
@@ -403,7 +403,7 @@ def test_resuming_over_a_corrupt_state_file_falls_back_to_the_intact_round(tmp_p
     ``--resume`` says it cannot resume from that round and continues after the newest round whose
     files are intact (the documented fallback); the rounds after it are re-done once, nothing is lost
     or duplicated, and no agent is silently started afresh."""
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
 
     out = tmp_path / "run"
     train(tiny_cfg(num_rounds=2, eval_every=0), out, progress=False)

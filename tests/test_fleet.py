@@ -119,7 +119,7 @@ def test_a_sampled_fleet_with_dp_clips_every_update_adds_the_noise_and_accounts_
     from flwr.serverapp import (GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant,
                                 SamplingMethod)
 
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
 
     sigma, clip = 0.5, 0.4
     out = tmp_path / "fleet"

@@ -97,7 +97,7 @@ def test_lock_refuses_a_live_owner_and_takes_over_a_dead_ones(tmp_path):
 
 
 def test_a_second_train_into_a_locked_directory_is_refused(tmp_path):
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
 
     owner = subprocess.Popen(["sleep", "60"])
     try:
@@ -229,7 +229,7 @@ def test_a_full_disk_during_training_fails_cleanly(tmp_path, monkeypatch):
 # ----------------------------------------------------------------------------- resume fallback
 @pytest.mark.slow
 def test_resume_falls_back_to_the_newest_intact_round(tmp_path):
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
 
     out = tmp_path / "run"
     train(tiny_cfg(num_rounds=2), out, progress=False)

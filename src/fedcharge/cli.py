@@ -140,8 +140,8 @@ def train(
 ) -> None:
     """Train the EV agents with federated SAC on Flower's simulation runtime (paper Algorithm 1)."""
     # Flower, Ray and torch load only for training
-    from fedcharge.federation.runtime import train as run_training
     from fedcharge.federation.task import FederationError
+    from fedcharge.launch.training import train as run_training
 
     if resume is not None:
         if out is not None and out.resolve() != resume.resolve():

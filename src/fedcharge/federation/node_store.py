@@ -6,12 +6,13 @@ buffer, optimisers, targets, alpha) lives in files in ``node_config["state-dir"]
 ``state-dir`` the server sends (one machine), or in Flower's ``context.state``
 (``state-store = "context"``; pickled with every message). It never leaves the node.
 
-A process keeps the agent it trained last in memory (:class:`AgentMemory`) and uses it instead of
-reading the file back when the next round of that agent comes to the same process: only where the
-kept agent is of round ``server_round - 1`` (the round just before: no other process can have
-trained that agent since), of the same run config, and its file on disk is still the one it wrote.
-Anything else (Flower's simulation moves nodes between its Ray actors) restores from the file. The
-file is written every round all the same: it is what ``--resume`` continues from.
+A process keeps the agent it trained last in memory (:data:`memory`, an
+:class:`~fedcharge.run.agent_memory.AgentMemory`) and uses it instead of reading the file back when
+the next round of that agent comes to the same process: only where the kept agent is of round
+``server_round - 1`` (the round just before: no other process can have trained that agent since), of
+the same run config, and its file on disk is still the one it wrote. Anything else (Flower's
+simulation moves nodes between its Ray actors) restores from the file. The file is written every
+round all the same: it is what ``--resume`` continues from.
 
 A state that cannot be read (a truncated or corrupt file) is an error of that node's round
 (:class:`StateFileError`, naming the agent and the file), never a silent fresh start: the server
@@ -24,9 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
 import re
-from dataclasses import dataclass
 from logging import ERROR
 from pathlib import Path
 from typing import cast
@@ -42,6 +41,7 @@ from flwr.common.logger import log
 from fedcharge.config import SACConfig
 from fedcharge.learner import ConfigMismatchError, SACAgent
 from fedcharge.run import AgentStates
+from fedcharge.run.agent_memory import AgentMemory
 
 _STATE_KEY = "fedcharge-agent"
 _AGENT_TAG = re.compile(r"agent-index=(\d+):")
@@ -101,51 +101,6 @@ def agent_index(context: Context) -> int:
             return int(nc[key])
     raise ValueError("node_config has neither 'agent-index' nor 'partition-id': start the SuperNode with "
                      "--node-config 'agent-index=<i>'")
-
-
-@dataclass
-class _Kept:
-    server_round: int
-    agent: SACAgent
-    file_id: tuple[int, int, int, int]
-
-
-def _file_id(path: Path) -> tuple[int, int, int, int] | None:
-    """Identity of a file as written (inode, size, mtime and ctime in ns); ``None``: it is gone."""
-    try:
-        st = os.stat(path)
-    except OSError:
-        return None
-    return st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
-
-
-class AgentMemory:
-    """The agents this process saved after the newest round it saw and the round before (older ones
-    are dropped), by state folder, agent index and run config (a SHA-256 of its YAML text). A kept
-    agent's unfilled replay-buffer rows are never touched, so they take no resident memory."""
-
-    def __init__(self) -> None:
-        self._kept: dict[tuple[str, int, str], _Kept] = {}
-
-    def take(self, key: tuple[str, int, str], server_round: int, file: Path) -> SACAgent | None:
-        """The agent kept under ``key`` if it is of round ``server_round - 1`` and ``file`` (its state
-        file of that round) is the one it wrote; it leaves the memory either way (a round that fails
-        halfway must not leave a half-trained agent behind)."""
-        kept = self._kept.pop(key, None)
-        if kept is None or kept.server_round != server_round - 1 or _file_id(file) != kept.file_id:
-            return None
-        return kept.agent
-
-    def keep(self, key: tuple[str, int, str], server_round: int, agent: SACAgent, file: Path) -> None:
-        """Keep ``agent`` as saved to ``file`` after ``server_round``; forget agents of older rounds
-        (they can never be used: their next round has passed)."""
-        fid = _file_id(file)
-        self._kept = {k: v for k, v in self._kept.items() if v.server_round >= server_round - 1 and k != key}
-        if fid is not None:
-            self._kept[key] = _Kept(server_round, agent, fid)
-
-    def clear(self) -> None:
-        self._kept.clear()
 
 
 #: this process's agents of the round before (see the module docstring)

@@ -1,0 +1,184 @@
+"""``fedcharge train``'s :func:`train`: a run directory trained with one of the runtimes of
+:mod:`fedcharge.launch.runtime`, and what happens around it.
+
+On SIGINT / SIGTERM (:mod:`fedcharge.run.interrupt`) the ServerApp's thread is stopped (it records
+the run as ``interrupted`` with its last completed round), Ray and any SuperLink are shut down,
+every child process ended, and :class:`~fedcharge.run.interrupt.RunInterrupted` raised: within
+seconds. The run directory is locked (:class:`~fedcharge.run.rundir.RunLock`) for the run's
+duration; ``--resume`` starts from the newest round whose global checkpoint and agent states read
+back intact (:func:`fedcharge.run.resume.resume_round`).
+
+Progress: :class:`fedcharge.run.progress.TrainingProgress` polls ``DIR/rounds.csv``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import shutil
+import signal
+import tempfile
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from fedcharge.config import Config
+from fedcharge.federation.task import FederationError, RunSettings
+from fedcharge.launch.runtime import (PROJECT_ROOT, _CHILDREN, _preload, _quiet_flower, _ray_keeps_our_sigterm,
+                                      _run_simulation, _run_superlink, apply_quiet_env)
+from fedcharge.run import RunDir, interrupt
+from fedcharge.run.agents import num_agents
+from fedcharge.run.processes import alive, descendants
+from fedcharge.run.progress import TrainingProgress
+from fedcharge.run.resume import resume_round
+from fedcharge.run.rundir import RunDirBusyError
+
+if TYPE_CHECKING:  # flwr: imported where used (keeps the CLI's start-up fast)
+    from flwr.clientapp import ClientApp
+
+
+def train(
+    cfg: Config,
+    out_dir: str | os.PathLike[str],
+    *,
+    resume: bool = False,
+    runtime: str = "simulation",
+    progress: bool = True,
+    console: Any = None,
+    state_store: str = "file",
+    app_dir: str | os.PathLike[str] | None = None,
+    client_app: "ClientApp | None" = None,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Train ``cfg`` (mode, agents, rounds from ``cfg.federation``) into ``out_dir``; returns run.json.
+
+    ``resume``: continue the run in ``out_dir`` from its last completed round (its config.yaml is
+    used; ``cfg.federation.num_rounds`` may extend it). ``client_app``: the ClientApp the
+    simulation runs (default :data:`fedcharge.federation.client_app.app`; ``runtime="superlink"``
+    runs the app of ``app_dir``). A directory that already holds a run is refused
+    (:class:`~fedcharge.run.rundir.RunDirBusyError`) unless ``resume`` or ``overwrite`` (which
+    removes every file of the old run first); so is one locked by a live run. Raises
+    :class:`FederationError` if the run failed (e.g. every client failed in a round) and
+    :class:`~fedcharge.run.interrupt.RunInterrupted` on SIGINT / SIGTERM.
+    """
+    apply_quiet_env()
+    out = RunDir(Path(out_dir).resolve())
+    out.path.mkdir(parents=True, exist_ok=True)
+    warn = _warner(console)
+    lock = out.lock(warn)
+    lock.acquire()
+    tmp: Path | None = None
+    try:
+        if resume:
+            if not out.read_info() or not out.config.is_file():
+                raise FederationError(f"--resume: {out.path} has no run.json/config.yaml of an earlier run")
+            start = resume_round(out, num_agents(cfg), warn, states_on_disk=state_store == "file")
+        elif out.holds_run():
+            if not overwrite:
+                prev = out.read_info() if out.info.is_file() else {}
+                what = (f"a run ({prev.get('rounds_completed', '?')} rounds, {prev.get('status', '?')})" if prev
+                        else "files of a run")
+                raise RunDirBusyError(f"{out.path} already holds {what}: give --resume to continue it or "
+                                      "--overwrite to replace it (removes all of its files)")
+            out.clear_run()
+            start = 0
+        else:
+            start = 0
+        out.write_config(cfg)
+        settings = RunSettings(config_path=str(out.config), out_dir=str(out.path),
+                               num_rounds=cfg.federation.num_rounds, mode=cfg.federation.mode, resume=resume,
+                               state_store=state_store)
+        if not resume:
+            out.clear_training()
+        n_nodes = num_agents(cfg)
+        tmp = Path(tempfile.mkdtemp(prefix="fcray-"))  # short: Ray's socket paths must stay < 108 chars
+        t0 = time.time()
+        if runtime == "simulation":
+            _preload()
+        try:
+            with interrupt.signals_interrupt(on_signal=_quiet_flower), _ray_keeps_our_sigterm(), TrainingProgress(out, start, cfg.federation.num_rounds, progress,
+                                                                 console):
+                if runtime == "simulation":
+                    _run_simulation(settings, n_nodes, cfg, tmp, client_app)
+                elif runtime == "superlink":
+                    _run_superlink(settings, n_nodes, cfg, tmp, Path(app_dir) if app_dir else PROJECT_ROOT)
+                else:
+                    raise ValueError(f"runtime must be 'simulation' or 'superlink', got {runtime!r}")
+        except BaseException as exc:
+            stop = _as_interrupt(exc)
+            if stop is None:
+                _end_children()
+                _settle(out, "failed", f"{type(exc).__name__}: {exc}", warn)
+                raise
+            signame, error = stop
+            if signame == "SIGTERM" or isinstance(exc, interrupt.RunInterrupted):
+                interrupt.cancel_abort_timer()
+            _quiet_flower()
+            _end_children(exc.children if isinstance(exc, interrupt.RunInterrupted) else None)
+            _settle(out, "interrupted", error, warn)
+            if isinstance(exc, interrupt.RunInterrupted):
+                raise
+            raise interrupt.RunInterrupted(signame) from None
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+        lock.release()
+    info = out.read_info()
+    info["runtime_wall_s"] = time.time() - t0
+    status = info.get("status")
+    if status != "completed":
+        err = info.get("error") or f"the run ended with status {status!r} (see the log above)"
+        raise FederationError(err)
+    return info
+
+
+def _warner(console: Any) -> Any:
+    def warn(msg: str) -> None:
+        if console is not None:
+            console.print(f"[yellow]warning:[/] {msg}")
+        else:
+            logging.getLogger(__name__).warning("%s", msg)
+    return warn
+
+
+def _as_interrupt(exc: BaseException) -> tuple[str, str] | None:
+    """(signal name, run.json's error) where ``exc`` ends the run as interrupted: our handler's
+    :class:`~fedcharge.run.interrupt.RunInterrupted`, a plain KeyboardInterrupt, or Ray's SystemExit
+    on SIGTERM; ``None``: a failure."""
+    if isinstance(exc, interrupt.RunInterrupted):
+        return exc.signame, f"interrupted by {exc.signame}"
+    if isinstance(exc, KeyboardInterrupt):
+        return "SIGINT", "interrupted"
+    if interrupt.from_ray_sigterm(exc):
+        return "SIGTERM", "interrupted by SIGTERM"
+    return None
+
+
+def _end_children(extra: list[int] | None = None, timeout: float = 3.0) -> None:
+    """SIGTERM, then SIGKILL, every process this one started that is still there (Ray's), also
+    those seen earlier (``extra``, :data:`_CHILDREN`) that a shutdown has since reparented."""
+    pids = sorted(set(descendants(os.getpid())) | set(extra or []) | _CHILDREN)
+    _CHILDREN.clear()
+    pids = [p for p in pids if alive(p)]
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        for p in pids:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(p, sig)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and any(alive(p) for p in pids):
+            time.sleep(0.1)
+        pids = [p for p in pids if alive(p)]
+        if not pids:
+            return
+
+
+def _settle(out: RunDir, status: str, error: str, warn: Any) -> None:
+    """Where run.json still says ``running`` (the ServerApp could not close it), set ``status``."""
+    try:
+        info = out.read_info()
+        if info and (info.get("status") == "running" or status == info.get("status") == "interrupted"):
+            info.update(status=status, error=error if status == "interrupted" else info.get("error") or error)
+            out.write_info(info)
+    except (OSError, ValueError) as exc:
+        warn(f"could not mark {out.info} {status}: {exc}")

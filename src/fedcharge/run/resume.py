@@ -1,0 +1,56 @@
+"""Where ``fedcharge train --resume`` continues a run: the newest round whose files read back intact.
+
+Pure run-directory logic (:class:`~fedcharge.run.rundir.RunDir`, no Flower): run.json's last completed
+round, its global checkpoint and the agents' state files of that round (metrics.csv says which agents
+trained in it).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fedcharge.run.rundir import CorruptFileError, RunDir, is_intact
+
+
+def resume_round(out: RunDir, n_agents: int, warn: Any, states_on_disk: bool = True) -> int:
+    """The round ``--resume`` continues after: run.json's last completed round, or the newest round
+    before it whose global checkpoint and the state file of every agent that trained in it
+    (``states_on_disk``: the run keeps them in DIR/state; every agent where metrics.csv does not say, a
+    sampled fleet's agents of that round where it does) read back intact; run.json is set back to it
+    (with a warning naming the files used). A missing state file counts as a damaged one: no agent
+    silently restarts with an empty replay buffer. An agent not sampled in a round continues from its
+    newest state of an earlier round, as it would have."""
+    info = out.read_info()
+    done = int(info.get("rounds_completed", 0))
+    states = out.state
+    trained = _agents_by_round(out) if states_on_disk else {}
+
+    def with_states(r: int) -> list[int]:
+        return [] if not states_on_disk else sorted(trained.get(r, range(n_agents)))
+
+    for r in range(done, -1, -1):
+        bad = [p for p in [out.weights_path("global", r)] + ([states.file(i, r) for i in with_states(r)] if r else [])
+               if not is_intact(p)]
+        if not bad:
+            break
+        warn(f"--resume: round {r} cannot be resumed from ({', '.join(str(p) for p in bad)} missing, truncated "
+             "or corrupt); trying the round before")
+    else:
+        raise CorruptFileError(out.checkpoints, "--resume: no intact global checkpoint to resume from")
+    if r != done:
+        used = [str(out.weights_path("global", r))] + ([str(states.file(i, r)) for i in with_states(r)] if r else [])
+        warn(f"--resume: continuing after round {r} from {', '.join(used)}")
+        info["rounds_completed"] = r
+        out.write_info(info)
+    return r
+
+
+def _agents_by_round(out: RunDir) -> dict[int, set[int]]:
+    """{round: the agents whose reply metrics.csv records as ok}: who trained (and saved a state) when."""
+    if not out.metrics.is_file():
+        return {}
+    per: dict[int, set[int]] = {}
+    for row in out.read_csv(out.metrics):
+        if row.get("status") == "ok" and str(row.get("agent", "")).isdigit():
+            per.setdefault(int(row["round"]), set()).add(int(row["agent"]))
+    return per
