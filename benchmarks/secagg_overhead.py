@@ -33,7 +33,7 @@ def _child(n: int, secagg: bool, args: argparse.Namespace, out: Path) -> None:
     import numpy as np
 
     from fedcharge.config import load_config
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
     from fedcharge.learner import SACAgent
     from fedcharge.run import RunDir
 

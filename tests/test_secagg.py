@@ -27,7 +27,7 @@ def test_the_server_sees_only_the_masked_sum_and_its_mean_is_the_clients_mean(tm
     within the quantisation error 2 * clipping_range / quantization_range, though the agents differ."""
     from flwr.superlink.grid import InMemoryGrid
 
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
     from fedcharge.learner import SACAgent
 
     seen: list = []
@@ -73,7 +73,7 @@ def test_secure_aggregation_with_dp_accounts_like_dp_alone(tmp_path):
     from flwr.serverapp import (GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant,
                                 SamplingMethod)
 
-    from fedcharge.federation.runtime import train
+    from fedcharge.launch.training import train
 
     info = train(_cfg(2, dp={"enabled": True, "noise_multiplier": 0.5, "clipping_norm": 0.5}), tmp_path / "sa",
                  progress=False)
