@@ -1,5 +1,6 @@
 # A fleet of 100 EVs, each a Flower client with its own habits and battery, 10 of them sampled per
-# round, with differential privacy (Flower's client-side clipping, server-side noise and RDP accountant).
+# round, with differential privacy (Flower's client-side clipping, server-side noise and RDP accountant)
+# and secure aggregation (Flower's SecAgg+: the server sees only the sum of a round's EVs).
 # fedcharge's default set-up (src/fedcharge/data/default.yaml) otherwise. The EVs are drawn from the
 # three user types (EV i: type i mod 3) with personal variation (the fleet section below).
 # Run: fedcharge train --config configs/fleet.yaml --out runs/fleet   (add --rounds 3 for a trial)
@@ -105,6 +106,12 @@ federation:
     delta: 1.0e-5             # epsilon is reported at this delta (below 1 / 100 EVs)
     max_epsilon: 12.5         # the budget: 80 rounds spend epsilon = 12.3 at delta 1e-5 (Flower's RDP
                               # accountant, no credit taken for the sampling); a round beyond it is refused
+  secagg:                     # Flower's SecAgg+: each EV masks its weights, the server unmasks only the sum
+    enabled: true
+    num_shares: 1.0           # an EV's secret is split among all the round's EVs ...
+    reconstruction_threshold: 0.67  # ... and 2/3 of them unmask an EV that dropped out mid-round
+    clipping_range: 8.0       # weights within +-8 (an EV with a larger one fails its round) ...
+    quantization_range: 4194304     # ... quantised to 2^22 levels: the mean is exact to 3.8e-6 a weight
 
 fleet:
   size: 100                   # EVs, one Flower client each
