@@ -1,10 +1,11 @@
-"""Deployment runtime: a real SuperLink and three SuperNodes on loopback, `flwr run`.
+"""Deployment runtime: a real SuperLink and SuperNodes on loopback, `flwr run`.
 
-Starts ``flower-superlink --insecure`` and three ``flower-supernode --insecure --node-config
-'agent-index=i ...'`` on free ports, runs 2 rounds with ``flwr run`` (``FLWR_HOME`` in a temp
-dir), checks the saved global model is the mean of the three uploaded models, and ends every
-process it started (process groups, then any descendant left). A second run kills one SuperNode
-after round 1 (``federation.min_available_nodes: 2``): the others go on.
+Starts ``flower-superlink --insecure`` and ``flower-supernode --insecure --node-config
+'agent-index=i ...'`` on free ports, runs with ``flwr run`` (``FLWR_HOME`` in a temp dir) and ends
+every process it started (process groups, then any descendant left). Three SuperNodes, 2 rounds,
+plain and under SecAgg+: the saved global model is the mean of the three agents' models. Ten
+SuperNodes, one SIGKILLed in the middle of round 2 (``federation.min_available_nodes: 9``): the
+others go on and nothing of theirs is lost.
 """
 
 from __future__ import annotations
@@ -75,7 +76,7 @@ class Loopback:
         tmp = self.tmp
         link = self.start("superlink", [
             str(BIN / "flower-superlink"), "--insecure", "--host", "127.0.0.1", "--port", str(self.http),
-            "--database", str(tmp / "superlink.db"), "--disable-runtime-dependency-installation"])
+            "--disable-runtime-dependency-installation"])  # its state in memory (Flower's default)
         _wait_port(self.http, link, 60, tmp / "superlink.log")
         self.nodes = [self.start(f"supernode{i}", [
             str(BIN / "flower-supernode"), "--insecure", "--superlink", f"127.0.0.1:{self.http}",
@@ -146,58 +147,59 @@ def test_superlink_and_three_supernodes_on_loopback(tmp_path, secagg):
 
 @pytest.mark.slow
 def test_a_dead_supernode_costs_its_replies_not_the_run(tmp_path):
-    """SIGKILL agent 2's SuperNode after round 1 (min 2 nodes, a round timeout of 90 s: round 1 starts
-    every ClientApp process): the run
-    completes with agents 0 and 1, every round of agent 2 after its death is a failure recorded for
-    agent 2, no row of the live agents is lost, and every round has its global checkpoint."""
+    """Ten SuperNodes; the last one's SuperNode is SIGKILLed in the middle of round 2 (min 9 nodes; the
+    round timeout below Flower's 180-s object-push session): the run completes with the nine others,
+    every round of the killed agent after its death is a failure recorded for it, no reply of a live
+    agent is lost, and every round has its global checkpoint, the mean of the live agents' uploads."""
+    n, rounds = 10, 3
+    dead = n - 1
     out = tmp_path / "run"
-    rounds = 3
-    cfg_path = _tiny_yaml(tmp_path / "tiny.yaml", num_rounds=rounds, min_available_nodes=2, min_train_nodes=2,
-                          round_timeout_s=90.0)
-    net = Loopback(tmp_path)
+    cfg_path = _tiny_yaml(tmp_path / "tiny.yaml", fleet_size=n, num_rounds=rounds, min_available_nodes=n - 1,
+                          min_train_nodes=n - 1, round_timeout_s=150.0)
+    net = Loopback(tmp_path, n=n)
     env, nodes, procs, logs = net.env, net.nodes, net.procs, net.logs
     try:
         flwr = [str(BIN / "flwr")]
-        deadline = time.monotonic() + 60  # with min 2 nodes, round 1 must not start before all three are up
+        deadline = time.monotonic() + 120  # with min n - 1 nodes, round 1 must not start before all are up
         while time.monotonic() < deadline:
             ls = subprocess.run(flwr + ["supernode", "list", "loopback", "--format", "json"], env=env, cwd=tmp_path,
                                 capture_output=True, text=True, timeout=30)
-            if ls.stdout.count('"online"') >= 3:
+            if ls.stdout.count('"online"') >= n:
                 break
             time.sleep(0.5)
         else:
-            pytest.fail(f"three SuperNodes did not come online: {ls.stdout[-2000:]} {ls.stderr[-2000:]}")
+            pytest.fail(f"{n} SuperNodes did not come online: {ls.stdout[-2000:]} {ls.stderr[-2000:]}")
         rc = f'config-path="{cfg_path}" out-dir="{out}" num-server-rounds={rounds}'
         run_log = (tmp_path / "flwr-run.log").open("w")
         logs.append(run_log)
         runner = subprocess.Popen(flwr + ["run", str(REPO), "loopback", "--stream", "--run-config", rc], env=env,
                                   cwd=tmp_path, stdout=run_log, stderr=subprocess.STDOUT, start_new_session=True)
         procs.append(runner)
-        deadline = time.monotonic() + 240
+        deadline = time.monotonic() + 400
         while not (RunDir(out).rounds.is_file() and len(RunDir(out).rounds.read_text().splitlines()) >= 2):
             assert runner.poll() is None and time.monotonic() < deadline, (tmp_path / "flwr-run.log").read_text()[-3000:]
             time.sleep(0.2)
-        os.killpg(nodes[2].pid, signal.SIGKILL)  # the SuperNode and its ClientApp process
-        nodes[2].wait(10)
-        assert runner.wait(300) == 0, (tmp_path / "flwr-run.log").read_text()[-3000:]
+        time.sleep(2.0)  # round 2 has started: its messages are out
+        os.killpg(nodes[dead].pid, signal.SIGKILL)  # the SuperNode and its ClientApp process
+        nodes[dead].wait(10)
+        assert runner.wait(600) == 0, (tmp_path / "flwr-run.log").read_text()[-3000:]
         run = json.loads((out / "run.json").read_text())
         assert run["status"] == "completed" and run["rounds_completed"] == rounds, run
-        assert run["failures"] and all(f["agent"] == 2 for f in run["failures"]), run["failures"]
-        assert run["status_detail"].startswith("completed with failures") and "agent 2" in run["status_detail"]
+        assert run["failures"] and all(f["agent"] == dead for f in run["failures"]), run["failures"]
+        assert run["status_detail"].startswith("completed with failures") and f"agent {dead}" in run["status_detail"]
         with RunDir(out).metrics.open() as f:
             rows = [(int(r["round"]), r["agent"], r["status"]) for r in csv.DictReader(f)]
         for r in range(1, rounds + 1):  # the live agents: nothing lost
-            assert (r, "0", "ok") in rows and (r, "1", "ok") in rows, rows
-        assert (1, "2", "ok") in rows, rows
-        died = min(f["round"] for f in run["failures"])
-        assert died == 2  # killed before it could reply in round 2
-        assert all((r, "2", "failed") in rows for r in range(died, rounds + 1)), rows
+            assert all((r, str(a), "ok") in rows for a in range(n - 1)), rows
+        assert (1, str(dead), "ok") in rows, rows
+        assert min(f["round"] for f in run["failures"]) == 2  # killed before it could reply in round 2
+        assert all((r, str(dead), "failed") in rows for r in range(2, rounds + 1)), rows
         assert all(row[1] != "" for row in rows), "every failure belongs to an agent"
         for r in range(rounds + 1):
             RunDir(out).load_weights("global", round=r)
-        g, ups = RunDir(out).load_weights("global", round=rounds), [RunDir(out).load_weights(i) for i in range(2)]
-        for k in g:  # the last round averages the two live agents
-            np.testing.assert_allclose(g[k], (ups[0][k] + ups[1][k]) / 2, rtol=1e-5, atol=1e-6)
+        g, ups = RunDir(out).load_weights("global", round=rounds), [RunDir(out).load_weights(i) for i in range(n - 1)]
+        for k in g:  # the last round averages the live agents
+            np.testing.assert_allclose(g[k], np.mean([u[k] for u in ups], axis=0), rtol=1e-5, atol=1e-6)
     finally:
         left = net.close()
     assert not left, f"processes left running: {left}"
