@@ -448,9 +448,9 @@ def test_a_round_waits_for_its_nodes_at_most_the_round_timeout():
 
 # ----------------------------------------------------------------------------- Flower's polling intervals
 def test_flower_internals_are_what_the_polling_adjustment_expects():
-    """federation/latency.py shortens two polling intervals of Flower's simulation runtime; a Flower
+    """launch/latency.py shortens two polling intervals of Flower's simulation runtime; a Flower
     whose internals changed shape fails here (and the runtime then leaves the intervals alone)."""
-    from fedcharge.federation.latency import check_flower_internals
+    from fedcharge.launch.latency import check_flower_internals
 
     check_flower_internals()
 
@@ -464,7 +464,7 @@ def test_the_simulation_extractor_polls_every_few_ms_inside_fast_message_polling
 
     from flwr.server.superlink.fleet.vce import vce_api
 
-    from fedcharge.federation.latency import POLL_S, fast_message_polling
+    from fedcharge.launch.latency import POLL_S, fast_message_polling
 
     orig = vce_api.add_messages_to_queue
 
@@ -505,7 +505,7 @@ def test_a_fleets_extractor_polls_less_often_the_more_nodes_it_scans():
 
     from flwr.server.superlink.fleet.vce import vce_api
 
-    from fedcharge.federation.latency import POLL_S, extractor_interval, fast_message_polling
+    from fedcharge.launch.latency import POLL_S, extractor_interval, fast_message_polling
 
     assert extractor_interval(3) == extractor_interval(100) == POLL_S
     assert extractor_interval(300) == pytest.approx(0.015) and extractor_interval(3000) == 0.1
@@ -534,7 +534,7 @@ def test_a_fleets_extractor_polls_less_often_the_more_nodes_it_scans():
 def test_tune_grid_shortens_the_in_memory_grids_pull_interval_only():
     from flwr.superlink.grid import InMemoryGrid
 
-    from fedcharge.federation.latency import POLL_S, tune_grid
+    from fedcharge.launch.latency import POLL_S, tune_grid
 
     class Factory:
         def state(self):

@@ -41,7 +41,6 @@ from flwr.serverapp.strategy import DifferentialPrivacyClientSideFixedClipping, 
 from fedcharge import metrics as M
 from fedcharge.config import Config
 from fedcharge.federation import secagg
-from fedcharge.federation.latency import tune_grid
 from fedcharge.federation.node_store import agent_of_reason
 from fedcharge.federation.task import FederationError, RunSettings, all_failed, arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import set_num_threads
@@ -244,15 +243,17 @@ def run_server(grid: Grid, context: Context, settings: RunSettings, cfg: Config 
         raise
 
 
-def make_server_app(settings: RunSettings, cfg: Config | None = None) -> ServerApp:
+def make_server_app(settings: RunSettings, cfg: Config | None = None,
+                    on_grid: Callable[[Grid], Any] | None = None) -> ServerApp:
     """A ServerApp bound to ``settings`` and an already parsed ``cfg`` (``run_simulation`` passes
-    no run_config; a non-empty run_config takes precedence)."""
+    no run_config; a non-empty run_config takes precedence); ``on_grid`` is called with the grid first."""
     bound = ServerApp()
 
     @bound.main()
     def _main(grid: Grid, context: Context) -> None:
         rc = dict(context.run_config or {})
-        tune_grid(grid)  # the simulation's in-memory grid polls for replies every 5 ms (latency.py)
+        if on_grid is not None:  # the embedded runtime's tuning of Flower's in-memory grid (launch/latency.py)
+            on_grid(grid)
         with interrupt.server_thread():  # SIGINT / SIGTERM stop this thread (fedcharge.run.interrupt)
             run_server(grid, context, RunSettings.from_run_config(rc)) if rc else run_server(grid, context, settings, cfg)
 

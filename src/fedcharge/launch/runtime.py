@@ -63,7 +63,7 @@ def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path,
     from flwr.simulation import run_simulation  # flwr: keeps the CLI's start-up fast
 
     from fedcharge.federation import client_app as default_client  # flwr and torch, as above
-    from fedcharge.federation.latency import fast_message_polling  # flwr, as above
+    from fedcharge.launch.latency import fast_message_polling, tune_grid  # flwr, as above
     from fedcharge.federation.server_app import make_server_app  # flwr and torch, as above
 
     ray_tmp = tmp / "ray"
@@ -82,7 +82,8 @@ def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path,
     try:
         with fast_message_polling():  # Flower polls its LinkState every 5 ms, not 0.1 s (latency.py)
             run_simulation(
-                server_app=make_server_app(settings, cfg),  # the config object: parsed once, in the CLI
+                # the config object (parsed once, in the CLI); the in-memory grid polls every 5 ms (latency.py)
+                server_app=make_server_app(settings, cfg, on_grid=tune_grid),
                 client_app=client_app if client_app is not None else default_client.app,
                 num_supernodes=n_nodes,
                 backend_name="ray",

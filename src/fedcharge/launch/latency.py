@@ -9,9 +9,10 @@ with rounds of ~0.1 s of local training that is most of a round's wall time.
 
 fedcharge shortens both to :data:`POLL_S` and changes nothing else of Flower: the grid's
 ``pull_interval`` is a public constructor argument, set on the grid the ServerApp receives
-(:func:`tune_grid`); the extractor is wrapped (:func:`fast_message_polling`, for the duration of
-one ``run_simulation``) so that its ``f_stop.wait(t)`` waits at most :data:`POLL_S` — the
-function itself, its loop and its stop event are Flower's. A poll costs a few microseconds per
+(:func:`tune_grid`, which the embedded runtime hands to ``make_server_app(on_grid=...)``); the
+extractor is wrapped (:func:`fast_message_polling`, for the duration of one ``run_simulation``) so
+that its ``f_stop.wait(t)`` waits at most :data:`POLL_S` — the function itself, its loop and its
+stop event are Flower's. A poll costs a few microseconds per
 node (a dict look-up under a lock), so 200 polls/s of a few nodes cost nothing measurable; since each
 poll looks at every node, a fleet's interval grows with its size (:func:`extractor_interval`: 5 ms up
 to 100 nodes, Flower's 0.1 s from 2,000).
@@ -48,7 +49,7 @@ _EXTRACTOR_PARAMS = ["state", "queue", "nodes_mapping", "f_stop"]
 
 
 class FlowerInternalsChanged(RuntimeError):
-    """Flower's simulation runtime no longer has the shape :mod:`fedcharge.federation.latency` adjusts."""
+    """Flower's simulation runtime no longer has the shape :mod:`fedcharge.launch.latency` adjusts."""
 
 
 def check_flower_internals() -> None:
