@@ -628,26 +628,20 @@ class Config(_Model):
             if v is not None and v > n:
                 raise ValueError(f"federation.{name} = {v} > the {n} agents (fleet.size, default one per "
                                  "federation.agents entry)")
-        if fed.dp.enabled:
-            if fed.mode != "federated":
-                raise ValueError(f"federation.dp needs mode 'federated' (a '{fed.mode}' run averages no client "
-                                 "updates)")
-            if fed.weighting != "equal":
-                raise ValueError("federation.dp needs weighting 'equal' (Flower's accountant requires equal "
-                                 "client weights)")
-            if fed.dp.delta >= 1.0 / n:
-                raise ValueError(f"federation.dp.delta = {fed.dp.delta:g} >= 1 / {n} EVs: with delta that large "
-                                 "one user's data may leak outright; take delta below 1 / fleet size")
-        if fed.secagg.enabled:
-            if fed.mode != "federated":
-                raise ValueError(f"federation.secagg needs mode 'federated' (a '{fed.mode}' run sums no client "
-                                 "models)")
-            if fed.weighting != "equal":
-                raise ValueError("federation.secagg needs weighting 'equal' (a client's weight would be sent in "
-                                 "the clear and cost quantisation precision)")
-            if self.clients_per_round < 3:
-                raise ValueError(f"federation.secagg needs at least 3 clients a round (this run samples "
-                                 f"{self.clients_per_round}): the sum of two tells each of them the other's model")
+        needs = {"dp": ("averages no client updates", "Flower's accountant requires equal client weights"),
+                 "secagg": ("sums no client models",
+                            "a client's weight would be sent in the clear and cost quantisation precision")}
+        for name, (no_sum, why_equal) in needs.items():
+            if getattr(fed, name).enabled and fed.mode != "federated":
+                raise ValueError(f"federation.{name} needs mode 'federated' (a '{fed.mode}' run {no_sum})")
+            if getattr(fed, name).enabled and fed.weighting != "equal":
+                raise ValueError(f"federation.{name} needs weighting 'equal' ({why_equal})")
+        if fed.dp.enabled and fed.dp.delta >= 1.0 / n:
+            raise ValueError(f"federation.dp.delta = {fed.dp.delta:g} >= 1 / {n} EVs: with delta that large "
+                             "one user's data may leak outright; take delta below 1 / fleet size")
+        if fed.secagg.enabled and self.clients_per_round < 3:
+            raise ValueError(f"federation.secagg needs at least 3 clients a round (this run samples "
+                             f"{self.clients_per_round}): the sum of two tells each of them the other's model")
         if fed.mode == "centralized" and self.fleet.varies:
             raise ValueError("federation.mode 'centralized' pools the sessions of the user types; a fleet's "
                              "personal variation (fleet.*_std, capacity_kwh, charger_kw) needs 'federated' or 'local'")
