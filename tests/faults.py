@@ -14,7 +14,8 @@ from flwr.clientapp import ClientApp
 from flwr.clientapp.typing import ClientAppCallable
 
 from fedcharge.federation import client_app
-from fedcharge.federation.node_store import agent_error_mod
+from fedcharge.federation.node_store import agent_error_mod, dp_clipping_mod
+from fedcharge.federation.secagg import legacy_fit_mod, secagg_mod
 
 
 class InjectedFailure(RuntimeError):
@@ -34,6 +35,7 @@ def failing_client_app(failures: Iterable[tuple[int, int | None]]) -> ClientApp:
             raise InjectedFailure(f"injected failure of agent {agent} in round {server_round}")
         return call_next(msg, context)
 
-    app = ClientApp(mods=[agent_error_mod, fail_mod])  # as the production app: errors name the agent
+    # as the production app (errors name the agent; SecAgg+ and DP as there), the failure just before train
+    app = ClientApp(mods=[agent_error_mod, secagg_mod, legacy_fit_mod, fail_mod, dp_clipping_mod])
     app.train()(client_app.train)
     return app

@@ -13,9 +13,10 @@ from fedcharge.config import config_from_dict
 from fedcharge.run import RunDir
 
 
-def _cfg(rounds: int = 2, **fed):
+def _cfg(rounds: int = 2, fleet_size: int | None = None, **fed):
     return config_from_dict({
         "prices": {"model_days": 45}, "sac": {"learning_starts": 8, "batch_size": 8, "buffer_size": 2000},
+        "fleet": {"size": fleet_size},
         "federation": {"num_rounds": rounds, "eval_every": 0, "secagg": {"enabled": True}} | fed})
 
 
@@ -68,24 +69,27 @@ def test_the_server_sees_only_the_masked_sum_and_its_mean_is_the_clients_mean(tm
 
 @pytest.mark.slow
 def test_secure_aggregation_with_dp_accounts_like_dp_alone(tmp_path):
-    """SecAgg+ with client-side clipping and Flower's DP noise: each round's (epsilon, delta) is Flower's RDP
-    accountant's for the noise and the three clients (recomputed here), in rounds.csv and run.json."""
+    """A fleet of 6 EVs, Flower sampling 3 a round, under SecAgg+ with client-side clipping and Flower's DP
+    noise: each round averages 3 sampled EVs, and its (epsilon, delta) is Flower's RDP accountant's for
+    the noise, 3 sampled and 6 EVs (recomputed here), in rounds.csv and run.json."""
     from flwr.serverapp import (GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant,
                                 SamplingMethod)
 
     from fedcharge.launch.training import train
 
-    info = train(_cfg(2, dp={"enabled": True, "noise_multiplier": 0.5, "clipping_norm": 0.5}), tmp_path / "sa",
-                 progress=False)
+    info = train(_cfg(2, fleet_size=6, fraction_train=0.5, dp={"enabled": True, "noise_multiplier": 0.5,
+                                                               "clipping_norm": 0.5}), tmp_path / "sa", progress=False)
     assert info["status"] == "completed" and info["privacy"]["spent"]["releases"] == 2
-    acc = RdpAccountant(PrivacyConfig(target_delta=1e-5, population_size=3, neighboring_relation=NeighboringRelation
+    acc = RdpAccountant(PrivacyConfig(target_delta=1e-5, population_size=6, neighboring_relation=NeighboringRelation
                                       .ADD_OR_REMOVE_ONE, sampling_method=SamplingMethod.NO_AMPLIFICATION))
     eps = []
     for _ in range(2):
-        acc.compose(GaussianPrivacyEvent(noise_multiplier=0.5, sample_size=3, population_size=3))
+        acc.compose(GaussianPrivacyEvent(noise_multiplier=0.5, sample_size=3, population_size=6))
         eps.append(acc.get_privacy_spent().epsilon)
     with (tmp_path / "sa" / "rounds.csv").open() as f:
-        assert [float(r["epsilon"]) for r in csv.DictReader(f)] == pytest.approx(eps, rel=1e-6)
+        rows = list(csv.DictReader(f))
+    assert [float(r["epsilon"]) for r in rows] == pytest.approx(eps, rel=1e-6)
+    assert [(r["ok"], r["aggregated"], len(r["agents"].split())) for r in rows] == [("3", "1", 3)] * 2
     assert info["privacy"]["spent"]["epsilon"] == pytest.approx(eps[1], rel=1e-6) and eps[1] > eps[0] > 0
 
 
@@ -154,3 +158,28 @@ def test_run_json_names_the_secagg_settings(tmp_path):
     rec = RunRecorder(RunDir(tmp_path / "b"), _cfg(secagg={"enabled": False}), resume=False)
     rec.write_info()
     assert json.loads((tmp_path / "b" / "run.json").read_text())["secure_aggregation"] is None
+
+
+@pytest.mark.slow
+def test_a_client_that_fails_mid_protocol_is_unmasked_out_of_its_round(tmp_path):
+    """Agent 2 raises in round 2 after SecAgg+'s key exchange: Flower unmasks the sum of agents 0 and 1
+    from the shares (threshold 2 of 3), the round's global model is their mean within the quantisation
+    error, the failure is recorded for agent 2 with its reason, and the run goes on."""
+    from faults import failing_client_app
+
+    from fedcharge.launch.training import train
+    from fedcharge.learner import SACAgent
+
+    out = tmp_path / "run"
+    info = train(_cfg(3), out, progress=False, client_app=failing_client_app([(2, 2)]))
+    assert info["status"] == "completed" and info["rounds_completed"] == 3, info
+    assert [(f["round"], f["agent"]) for f in info["failures"]] == [(2, 2)]
+    assert "injected failure of agent 2 in round 2" in info["failures"][0]["reason"]
+    rd = RunDir(out)
+    with rd.rounds.open() as f:
+        assert [(r["ok"], r["failed"], r["agents"]) for r in csv.DictReader(f)] == [
+            ("3", "0", "0 1 2"), ("2", "1", "0 1"), ("3", "0", "0 1 2")]
+    g = rd.load_weights("global", round=2)
+    own = [SACAgent.load(rd.state.file(i, 2)).get_weights() for i in (0, 1)]
+    err = max(float(np.max(np.abs(g[k] - (own[0][k] + own[1][k]) / 2))) for k in g)
+    assert err <= 2 * 8.0 / 2**22 * 1.01, err

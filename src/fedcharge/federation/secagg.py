@@ -107,8 +107,7 @@ class SecAggRecorded(Strategy):
         self.keys, self.dtypes = list(initial), [a.dtype for a in initial.values()]
         self.global_weights = dict(initial)
         self.offset, self.timeout, self.accountant = recorder.start_round, fed.round_timeout_s, accountant
-        self.dp = fed.dp
-        self.population = n
+        self.dp, self.population, self.sampled = fed.dp, n, cfg.clients_per_round
         self.wait = lambda r: wait_for_nodes(grid, self.base.min_available_clients, self.timeout, r)
         self.train_config = train_config | {WEIGHT_KEYS: ",".join(initial), "secagg-clipping-range":
                                             float(fed.secagg.clipping_range)}
@@ -132,6 +131,9 @@ class SecAggRecorded(Strategy):
                                          f"{spent.epsilon}, delta: {spent.delta})")
         self._connected = set(self.grid.get_node_ids())
         pairs = self.strategy.configure_fit(server_round, parameters, client_manager)
+        if self.accountant is not None and len(pairs) != self.sampled:  # as Flower's accounted DP wrapper refuses
+            raise ValueError(f"round {r}: Flower sampled {len(pairs)} clients, not the {self.sampled} the DP noise "
+                             "and accountant are sized for (is the whole fleet connected?)")
         for _, fitins in pairs:
             fitins.config.update(self.train_config | {"round": r})
         self._asked = [proxy.node_id for proxy, _ in pairs]
@@ -159,14 +161,11 @@ class SecAggRecorded(Strategy):
     def _record(self, r: int, results: list[ClientResult], errors: list[Any],
                 released: dict[str, np.ndarray] | None, why: str = "") -> None:
         answered = {res.node for res in results}
-        reasons = [str(getattr(e, "reason", e)) for e in errors]
-        tagged = {a: t for t in reasons if (a := agent_of_reason(t)) is not None}
+        tagged = {agent_of_reason(t): t for t in map(_reason, errors)}  # agent: its error reply's reason
         why = why or (f"dropped out of the round's SecAgg+ (an error or no reply within federation.round_timeout_s"
                       f" = {self.timeout:g} s)")
-        missing = [n for n in self._asked if n not in answered]
-        failures = [ClientFailure(n, why, self.rec.node_agent.get(n)) for n in missing]
-        failures = [ClientFailure(f.node, tagged.get(f.agent, f.reason) if f.agent is not None else f.reason, f.agent)
-                    for f in failures]
+        agents = {n: self.rec.node_agent.get(n) for n in self._asked if n not in answered}  # known from earlier rounds
+        failures = [ClientFailure(n, tagged.get(a, why) if a is not None else why, a) for n, a in agents.items()]
         self._recorded = r
         if not self.rec.finish_round(r, results, failures, time.perf_counter() - self._t_round, self._connected,
                                      released, self.global_weights, self.dims, self.privacy_spent()):
@@ -175,8 +174,8 @@ class SecAggRecorded(Strategy):
     def _event(self) -> Any:
         from flwr.serverapp import GaussianPrivacyEvent  # Flower loads its accountant lazily: only DP runs need it
 
-        return GaussianPrivacyEvent(noise_multiplier=self.dp.noise_multiplier, sample_size=len(self._asked) or
-                                    self.population, population_size=self.population)
+        return GaussianPrivacyEvent(noise_multiplier=self.dp.noise_multiplier, sample_size=self.sampled,
+                                    population_size=self.population)
 
     def privacy_spent(self) -> dict[str, float] | None:
         """(epsilon, delta) spent so far and the releases counted (``federation.dp``)."""
@@ -204,6 +203,12 @@ class SecAggRecorded(Strategy):
     def aggregate_evaluate(self, server_round: int, results: list[Any], failures: list[Any]
                            ) -> tuple[float | None, dict[str, Scalar]]:
         return None, {}
+
+
+def _reason(error: Any) -> str:
+    """The reason of a failure SecAgg+ hands ``aggregate_fit`` (an exception around Flower's ``Error``)."""
+    inner = error.args[0] if isinstance(error, BaseException) and error.args else error
+    return str(getattr(inner, "reason", inner))
 
 
 def run_secagg(grid: Grid, context: Context, cfg: Config, rounds: int, strategy: SecAggRecorded) -> None:
