@@ -273,3 +273,17 @@ def test_the_scale_benchmark_runs_a_short_version(tmp_path):
     for r in rows:
         assert r["round_s"] > 0 and r["peak_rss_mib"] > 100 and set(r["shares"]) == {"1", "2"}
     assert "| 30 | 10 |" in res.stdout
+
+
+def test_the_clients_a_round_follow_the_nodes_of_the_mode_and_the_sampling():
+    """Flower's FedAvg's counts: every node by default (3 agents; the one pooled node of ``centralized``);
+    with sampling max(int(N * fraction_train), min_train_nodes), at least 1."""
+    def counts(data):
+        cfg = config_from_dict(data)
+        return cfg.num_nodes, cfg.min_train_nodes, cfg.clients_per_round
+
+    assert counts({}) == (3, 3, 3)
+    assert counts({"federation": {"mode": "centralized"}}) == (1, 1, 1)
+    assert counts({"fleet": {"size": 100}, "federation": {"fraction_train": 0.1}}) == (100, 1, 10)
+    assert counts({"fleet": {"size": 100}, "federation": {"fraction_train": 0.01, "min_train_nodes": 4}}) == (100, 4, 4)
+    assert counts({"fleet": {"size": 5}, "federation": {"fraction_train": 0.5}}) == (5, 1, 2)

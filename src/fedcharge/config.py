@@ -608,17 +608,22 @@ class Config(_Model):
         return int(self.fleet.size if self.fleet.size is not None else len(self.federation.agents))
 
     @property
+    def num_nodes(self) -> int:
+        """Federation nodes: one per EV of the fleet, or one for ``centralized`` (the pooled agent)."""
+        return 1 if self.federation.mode == "centralized" else self.fleet_size
+
+    @property
     def min_train_nodes(self) -> int:
         """Nodes Flower's FedAvg asks to train in a round at least: ``federation.min_train_nodes``, by
-        default all N where ``fraction_train`` is 1, else 1 (never more than N)."""
-        fed, n = self.federation, self.fleet_size
+        default all nodes where ``fraction_train`` is 1, else 1 (never more than the nodes)."""
+        fed, n = self.federation, self.num_nodes
         return min(fed.min_train_nodes or (n if fed.fraction_train == 1.0 else 1), n)
 
     @property
     def clients_per_round(self) -> int:
-        """Nodes FedAvg samples each round with the whole fleet connected: max(int(N * fraction_train),
+        """Nodes FedAvg samples each round with every node connected: max(int(nodes * fraction_train),
         :attr:`min_train_nodes`)."""
-        return min(max(int(self.fleet_size * self.federation.fraction_train), self.min_train_nodes), self.fleet_size)
+        return min(max(int(self.num_nodes * self.federation.fraction_train), self.min_train_nodes), self.num_nodes)
 
     @model_validator(mode="after")
     def _fleet_fits(self) -> "Config":

@@ -32,9 +32,10 @@ from fedcharge.users import SessionSampler
 EV_STREAM = 10_000
 
 
-def ev_sessions(cfg: Config, prices, index: int, count: int) -> list:
-    """EV ``index``'s evaluation sessions, drawn from its own habits on evaluation days (seeded)."""
-    ecfg = ev_config(cfg, index)
+def ev_sessions(cfg: Config, prices, index: int, count: int, ecfg: Config | None = None) -> list:
+    """EV ``index``'s evaluation sessions, drawn from its own habits on evaluation days (seeded);
+    ``ecfg``: its :func:`~fedcharge.fleet.ev_config`, where already built."""
+    ecfg = ecfg if ecfg is not None else ev_config(cfg, index)
     utype = next(t for t in ecfg.users.types if t.name == ev_user_type(cfg, index))  # the EV's own habits
     sampler = SessionSampler(utype, ecfg.users, prices, split="eval", history_h=ecfg.prices.history_h)
     return sampler.sample_many(count, np.random.default_rng([cfg.evaluation.seed, EV_STREAM + index]))
@@ -55,12 +56,12 @@ def fleet_evaluation(cfg: Config, prices, run_dir: Path | None, names: Sequence[
     frames, seconds = [], dict.fromkeys(names, 0.0)
     for ev in fleet(cfg):
         ecfg = ev_config(cfg, ev.index)
-        sessions = {ev.user_type: ev_sessions(cfg, prices, ev.index, K)}
+        sessions = {ev.user_type: ev_sessions(cfg, prices, ev.index, K, ecfg)}
         env = evaluation_env(ecfg, prices)
         for name in names:
             if name == "policy":
                 assert run is not None
-                agent = resources.new_agent(seed=0, index=ev.index)  # the EV's action box and battery
+                agent = resources.new_agent(seed=0, index=ev.index, env=env)  # the EV's action box and battery
                 weights = run.load_weights(ev.index) if local or global_w is None else global_w
                 agent.set_weights(weights)
                 ctrl = PolicyController(agent)

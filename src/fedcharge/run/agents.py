@@ -30,7 +30,7 @@ EV_ENVS_KEPT = 16
 
 def num_agents(cfg: Config) -> int:
     """Federation nodes: one per EV of the fleet, or one for ``centralized``."""
-    return 1 if cfg.federation.mode == "centralized" else cfg.fleet_size
+    return cfg.num_nodes
 
 
 def agent_user_type(cfg: Config, index: int) -> str | None:
@@ -102,13 +102,14 @@ class RunResources:
             del self._ev_envs[next(iter(self._ev_envs))]
         return env
 
-    def new_agent(self, seed: int, index: int | None = None) -> "SACAgent":
+    def new_agent(self, seed: int, index: int | None = None, env: EVChargingEnv | None = None) -> "SACAgent":
         """A fresh :class:`SACAgent` sized for agent ``index``'s environment (its action box and, with
         the post-decision critic, its battery); ``None``: agent 0's (every agent has the same observation
-        layout, so the global model fits every agent)."""
+        layout, so the global model fits every agent). ``env``: an environment of that agent already
+        built (e.g. its evaluation env), used instead of building its training env."""
         from fedcharge.learner import SACAgent  # torch: keeps the CLI's start-up fast
 
-        env = self.agent_env(0 if index is None else index, "train")
+        env = env if env is not None else self.agent_env(0 if index is None else index, "train")
         post_decision = None
         if self.cfg.sac.critic == "post_decision":
             from fedcharge.learner.post_decision import PostDecisionModel  # torch, as above
