@@ -2,10 +2,11 @@
 
 Starts ``flower-superlink --insecure`` and ``flower-supernode --insecure --node-config
 'agent-index=i ...'`` on free ports, runs with ``flwr run`` (``FLWR_HOME`` in a temp dir) and ends
-every process it started (process groups, then any descendant left). Three SuperNodes, 2 rounds,
-plain and under SecAgg+: the saved global model is the mean of the three agents' models. Ten
-SuperNodes, one SIGKILLed in the middle of round 2 (``federation.min_available_nodes: 9``): the
-others go on and nothing of theirs is lost.
+every process it started (process groups, then any descendant left). Three SuperNodes, 2 rounds
+under SecAgg+: the saved global model is the mean of the three agents' models, none of which the
+server holds. Ten SuperNodes, one SIGKILLed in the middle of round 2
+(``federation.min_available_nodes: 9``): the others go on, nothing of theirs is lost, and the
+global model is the exact mean of their uploads.
 """
 
 from __future__ import annotations
@@ -106,40 +107,29 @@ class Loopback:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("secagg", [False, True], ids=["plain", "secagg"])
-def test_superlink_and_three_supernodes_on_loopback(tmp_path, secagg):
-    """Three SuperNodes, two rounds: the global model is the mean of the agents' weights. Plain: the
-    server holds each agent's upload and averages them exactly. SecAgg+: the server holds no upload,
-    and the global model is the mean of the weights the nodes kept (their own state files) within the
-    quantisation error 2 * clipping_range / quantization_range."""
+def test_superlink_and_three_supernodes_with_secagg_on_loopback(tmp_path):
+    """Three SuperNodes, two rounds under SecAgg+: the server holds no agent's upload, and the global
+    model is the mean of the weights the nodes kept (their own state files, in their node-local
+    state-dir) within the quantisation error 2 * clipping_range / quantization_range."""
+    from fedcharge.learner import SACAgent
+
     out = tmp_path / "run"
-    cfg_path = _tiny_yaml(tmp_path / "tiny.yaml", secagg={"enabled": secagg})
+    cfg_path = _tiny_yaml(tmp_path / "tiny.yaml", secagg={"enabled": True})
     net = Loopback(tmp_path)
-    env = net.env
     try:
         rc = f'config-path="{cfg_path}" out-dir="{out}" num-server-rounds=2'
         res = subprocess.run([str(BIN / "flwr"), "run", str(REPO), "loopback", "--stream", "--run-config", rc],
-                             env=env, cwd=tmp_path, capture_output=True, text=True, timeout=400)
+                             env=net.env, cwd=tmp_path, capture_output=True, text=True, timeout=400)
         assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
         run = json.loads((out / "run.json").read_text())
-        assert run["status"] == "completed" and run["rounds_completed"] == 2, run
-        # each node kept its state in its own node-local directory
-        for i in range(3):
-            assert list((tmp_path / f"node{i}").glob(f"agent_{i}_r0002.pt"))
+        assert run["status"] == "completed" and run["rounds_completed"] == 2 and run["secure_aggregation"], run
+        assert not list(RunDir(out).checkpoints.glob("agent_*")), "the server kept an agent's weights"
         g = RunDir(out).load_weights("global", round=2)
-        if secagg:
-            from fedcharge.learner import SACAgent
-
-            assert not list(RunDir(out).checkpoints.glob("agent_*")) and run["secure_aggregation"]
-            ups = [SACAgent.load(tmp_path / f"node{i}" / f"agent_{i}_r0002.pt").get_weights() for i in range(3)]
-            rtol, atol = 0.0, 2 * 8.0 / 2**22 * 1.01
-        else:
-            ups = [RunDir(out).load_weights(i) for i in range(3)]
-            rtol, atol = 1e-5, 1e-6
-        assert set(g) == set(ups[0])
+        own = [SACAgent.load(tmp_path / f"node{i}" / f"agent_{i}_r0002.pt").get_weights() for i in range(3)]
+        assert set(g) == set(own[0])
         for k in g:
-            np.testing.assert_allclose(g[k], (ups[0][k] + ups[1][k] + ups[2][k]) / 3, rtol=rtol, atol=atol)
-        assert not all(np.array_equal(ups[0][k], ups[1][k]) for k in g), "agents trained differently"
+            np.testing.assert_allclose(g[k], np.mean([w[k] for w in own], axis=0), rtol=0, atol=2 * 8.0 / 2**22 * 1.01)
+        assert not all(np.array_equal(own[0][k], own[1][k]) for k in g), "agents trained differently"
     finally:
         left = net.close()
     assert not left, f"processes left running: {left}"
@@ -197,9 +187,12 @@ def test_a_dead_supernode_costs_its_replies_not_the_run(tmp_path):
         assert all(row[1] != "" for row in rows), "every failure belongs to an agent"
         for r in range(rounds + 1):
             RunDir(out).load_weights("global", round=r)
+        for i in range(n - 1):  # each live node kept its state in its own node-local directory
+            assert (tmp_path / f"node{i}" / f"agent_{i}_r{rounds:04d}.pt").is_file()
         g, ups = RunDir(out).load_weights("global", round=rounds), [RunDir(out).load_weights(i) for i in range(n - 1)]
-        for k in g:  # the last round averages the live agents
+        for k in g:  # the last round averages the live agents' uploads
             np.testing.assert_allclose(g[k], np.mean([u[k] for u in ups], axis=0), rtol=1e-5, atol=1e-6)
+        assert not all(np.array_equal(ups[0][k], ups[1][k]) for k in g), "agents trained differently"
     finally:
         left = net.close()
     assert not left, f"processes left running: {left}"

@@ -23,7 +23,6 @@ from fedcharge import metrics as M
 from fedcharge.federation.node_store import NodeStore, agent_error_mod, agent_index, dp_clipping_mod
 from fedcharge.federation.secagg import legacy_fit_mod, secagg_mod
 from fedcharge.federation.task import arrayrecord_to_weights, weights_to_arrayrecord
-from fedcharge.learner import set_num_threads, train_round
 from fedcharge.run.agents import ConfigTextCache, agent_seed, episodes_per_round, round_rng
 
 #: an error reply names the node's agent; under federation.secagg the legacy FitIns / FitRes of Flower's
@@ -36,6 +35,9 @@ resources = ConfigTextCache()
 @app.train()
 def train(msg: Message, context: Context) -> Message:
     """One round of local training of this node's agent; replies with its weights and metrics."""
+    # torch: only training needs it; a SecAgg+ protocol message (three of its four a round) starts without it
+    from fedcharge.learner import set_num_threads, train_round
+
     conf = msg.content.config_records["config"]
     run = resources.get(str(conf["cfg-yaml"]))
     cfg = run.cfg

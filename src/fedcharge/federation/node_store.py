@@ -28,7 +28,7 @@ import io
 import re
 from logging import ERROR
 from pathlib import Path
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 from flwr.app import ConfigRecord, Context, Error, Message
@@ -39,9 +39,11 @@ from flwr.supercore.differential_privacy import KEY_CLIPPING_NORM
 from flwr.common.logger import log
 
 from fedcharge.config import SACConfig
-from fedcharge.learner import ConfigMismatchError, SACAgent
 from fedcharge.run import AgentStates
 from fedcharge.run.agent_memory import AgentMemory
+
+if TYPE_CHECKING:
+    from fedcharge.learner import SACAgent
 
 _STATE_KEY = "fedcharge-agent"
 _AGENT_TAG = re.compile(r"agent-index=(\d+):")
@@ -156,6 +158,9 @@ class NodeStore:
 
 def _load(src: Path | io.BytesIO, sac: SACConfig, index: int, what: str) -> SACAgent:
     """:meth:`SACAgent.load`; an unreadable state is a :class:`StateFileError` naming agent and file."""
+    # torch: a SecAgg+ protocol message starts the ClientApp's process without training (and without torch)
+    from fedcharge.learner import ConfigMismatchError, SACAgent
+
     try:
         return SACAgent.load(src, config=sac)
     except ConfigMismatchError:
