@@ -425,7 +425,7 @@ def test_a_round_waits_for_its_nodes_at_most_the_round_timeout():
     """Flower's FedAvg waits for ``min_available_nodes`` forever; the server gives up after
     ``federation.round_timeout_s`` with an error that says what to do (a dead SuperNode ends the run
     clearly and resumably instead of hanging it), and goes on as soon as the nodes are there."""
-    from fedcharge.federation.server_app import wait_for_nodes
+    from fedcharge.federation.strategy import wait_for_nodes
 
     class Grid:  # the one Grid call the wait makes: the connected node ids
         def __init__(self, counts):

@@ -11,7 +11,7 @@ legacy ``FitRes``. This module is the bridge to fedcharge's apps, nothing more:
   empties: only the masked vector and the MetricRecord's allowed scalars leave the node.
 * server: :func:`run_secagg` runs Flower's workflow; :class:`SecAggRecorded` (a legacy strategy
   around Flower's legacy FedAvg, and its client-side-clipping DP wrapper under ``federation.dp``)
-  records each round as :class:`~fedcharge.federation.server_app.RecordedStrategy` does: the
+  records each round as :class:`~fedcharge.federation.strategy.RecordedStrategy` does: the
   clients' metrics and the aggregate Flower hands it (a client's own weights never reach it), and
   each DP release composed into Flower's RDP accountant.
 """
@@ -37,6 +37,7 @@ from flwr.serverapp import Grid
 from flwr.serverapp.exception import PrivacyBudgetExhausted
 
 from fedcharge.federation.node_store import agent_of_reason
+from fedcharge.federation.strategy import wait_for_nodes
 from fedcharge.federation.task import all_failed, weights_to_arrayrecord
 from fedcharge.run.recorder import ClientFailure, ClientResult
 
@@ -95,8 +96,6 @@ class SecAggRecorded(Strategy):
     def __init__(self, cfg: Config, recorder: RunRecorder, grid: Grid, initial: dict[str, np.ndarray],
                  dims: dict[str, Any], train_config: dict[str, Any], evaluator: RoundEvaluator,
                  accountant: Any = None) -> None:
-        from fedcharge.federation.server_app import wait_for_nodes  # server_app imports this module
-
         fed, n = cfg.federation, cfg.fleet_size
         self.base = FedAvg(fraction_fit=fed.fraction_train, fraction_evaluate=0.0, min_fit_clients=cfg.min_train_nodes,
                            min_available_clients=min(fed.min_available_nodes or n, n), min_evaluate_clients=0,

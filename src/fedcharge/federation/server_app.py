@@ -1,23 +1,10 @@
 """Flower ServerApp: FedAvg over the EV agents (paper Algorithm 1, the server part).
 
-Flower's :class:`flwr.serverapp.strategy.FedAvg` does the sampling and the averaging (:func:`fedavg`):
-``fraction_train`` of the connected nodes each round; equal weights (the paper) weight by the
-constant MetricRecord key ``weight``, ``weighting: samples`` by ``num-examples``. With
-``federation.dp`` Flower's ``DifferentialPrivacyClientSideFixedClipping`` wraps it, with Flower's RDP
-accountant (:func:`with_privacy`). :class:`RecordedStrategy` wraps the result: it only numbers the
-rounds globally (``--resume``), hands each round's replies and (epsilon, delta) to the
-:class:`~fedcharge.run.recorder.RunRecorder` and stops the run with a clear error when every client
-failed. The server evaluates the global model on evaluation days every ``eval_every`` rounds
-(``evaluate_fn``).
-
-Missing nodes are what Flower's FedAvg tolerates: a round starts once
-``federation.min_available_nodes`` nodes are connected and asks ``fraction_train`` of the connected
-nodes (at least ``min_train_nodes``); it waits ``round_timeout_s`` for replies (default: all agents,
-3600 s). A failed client is left out of its round's average; under DP, Flower's wrapper skips the
-round's aggregation instead (the global model stays).
-Each failure is recorded for its agent: the node a reply answers is the one its request went to
-(the SuperLink's own "node unavailable" replies carry no node), a node that never answered is a
-failure of its round, and an agent whose node is no longer connected fails each round it misses.
+:func:`run_server` is the whole server side of a run: the run directory and its recorder, the initial
+(or, with ``--resume``, the last) global model, then Flower's FedAvg with the run's recording
+(:mod:`fedcharge.federation.strategy`) or, under ``federation.secagg``, Flower's SecAgg+ workflow
+(:mod:`fedcharge.federation.secagg`), until the last round, a failure, an interrupt or the privacy
+budget's end.
 
 Run configuration (``[tool.flwr.app.config]`` / ``flwr run --run-config``; empty under
 ``run_simulation``): see :class:`~fedcharge.federation.task.RunSettings`.
@@ -26,173 +13,25 @@ Run configuration (``[tool.flwr.app.config]`` / ``flwr run --run-config``; empty
 from __future__ import annotations
 
 import contextlib
-import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from logging import ERROR, INFO, WARNING
 from pathlib import Path
 from typing import Any
 
-from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord
+from flwr.app import ConfigRecord, Context
 from flwr.common.logger import log
-from flwr.serverapp import GaussianPrivacyEvent, Grid, NeighboringRelation, PrivacyConfig, SamplingMethod, ServerApp
+from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.exception import PrivacyBudgetExhausted
-from flwr.serverapp.strategy import DifferentialPrivacyClientSideFixedClipping, FedAvg, Strategy
 
-from fedcharge import metrics as M
 from fedcharge.config import Config
 from fedcharge.federation import secagg
-from fedcharge.federation.node_store import agent_of_reason
-from fedcharge.federation.task import FederationError, RunSettings, all_failed, arrayrecord_to_weights, weights_to_arrayrecord
+from fedcharge.federation.strategy import RecordedStrategy, accountant, evaluate_fn, fedavg, with_privacy
+from fedcharge.federation.task import RunSettings, weights_to_arrayrecord
 from fedcharge.learner import set_num_threads
 from fedcharge.run import RunDir, interrupt
-from fedcharge.run.agents import RunResources, num_agents
+from fedcharge.run.agents import RunResources
 from fedcharge.run.evaluation import RoundEvaluator
-from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
-
-
-def fedavg(cfg: Config) -> FedAvg:
-    """Flower's FedAvg as the config sets it: ``fraction_train`` of the connected nodes each round (at
-    least ``min_train_nodes``), a round starting once ``min_available_nodes`` are connected, equal
-    weights (``weight``) or by ``num-examples``; evaluation on the server only."""
-    n, fed = num_agents(cfg), cfg.federation
-    return FedAvg(fraction_train=fed.fraction_train, fraction_evaluate=0.0, min_train_nodes=cfg.min_train_nodes,
-                  min_available_nodes=min(fed.min_available_nodes or n, n),
-                  min_evaluate_nodes=0,  # evaluation runs on the server (evaluate_fn)
-                  weighted_by_key=M.NUM_EXAMPLES if fed.weighting == "samples" else M.WEIGHT)
-
-
-def accountant(cfg: Config, recorder: RunRecorder) -> Any:
-    """Flower's RDP accountant of a DP run (``federation.dp``; None without): client-level,
-    add-or-remove-one neighbours, no credit for sampling, with the releases of an earlier part of the run
-    (``--resume``) composed in first."""
-    dp = cfg.federation.dp
-    if not dp.enabled:
-        return None
-    from flwr.serverapp import RdpAccountant  # Flower loads it (and dp-accounting) lazily: only DP runs need it
-
-    acc = RdpAccountant(PrivacyConfig(
-        target_delta=dp.delta, population_size=num_agents(cfg), max_epsilon=dp.max_epsilon,
-        neighboring_relation=NeighboringRelation.ADD_OR_REMOVE_ONE, sampling_method=SamplingMethod.NO_AMPLIFICATION))
-    if releases := int(recorder.privacy.get("releases", 0)):
-        acc.compose(GaussianPrivacyEvent(noise_multiplier=dp.noise_multiplier, sample_size=cfg.clients_per_round,
-                                         population_size=num_agents(cfg)), count=releases)
-    return acc
-
-
-def with_privacy(cfg: Config, strategy: FedAvg, accountant: Any) -> Strategy:
-    """``strategy`` wrapped in Flower's client-side fixed-clipping DP with ``accountant`` (:func:`accountant`;
-    ``federation.dp``); ``strategy`` itself where DP is off."""
-    dp = cfg.federation.dp
-    if not dp.enabled:
-        return strategy
-    return DifferentialPrivacyClientSideFixedClipping(strategy, dp.noise_multiplier, dp.clipping_norm,
-                                                      cfg.clients_per_round, accountant=accountant)
-
-
-class RecordedStrategy(Strategy):
-    """Flower's strategy (:func:`fedavg`, DP-wrapped by :func:`with_privacy`), every round recorded: the
-    global round number (``offset`` + Flower's) in the train config, the replies in agent order (a seeded
-    run does not depend on the order they arrived in), each round's results, failures and (epsilon, delta)
-    to the :class:`~fedcharge.run.recorder.RunRecorder`, and the global model Flower released (after the DP
-    noise) checkpointed. A round Flower does not aggregate (DP skips a round with a failed client) keeps
-    the global model; a round where every client failed stops the run with a clear error."""
-
-    def __init__(self, strategy: Strategy, cfg: Config, recorder: RunRecorder, dims: dict[str, Any],
-                 min_available_nodes: int) -> None:
-        super().__init__()
-        self.strategy, self.rec, self.dims, self.offset = strategy, recorder, dims, recorder.start_round
-        self.min_available_nodes = min_available_nodes
-        self.timeout = cfg.federation.round_timeout_s
-        self._t_round = time.perf_counter()
-        self._sent: list[Message] = []
-        self._connected: set[int] = set()
-        self._arrays = ArrayRecord()
-
-    def configure_train(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
-                        ) -> Iterable[Message]:
-        """The wrapped strategy's train messages, with the global round number (``round``) in their config."""
-        self._t_round = time.perf_counter()
-        config[M.ROUND] = self.offset + server_round
-        wait_for_nodes(grid, self.min_available_nodes, self.timeout, self.offset + server_round)
-        self._connected = set(grid.get_node_ids())
-        self._arrays = arrays
-        self._sent = list(self.strategy.configure_train(server_round, arrays, config, grid))  # ids: set when sent
-        return self._sent
-
-    def aggregate_train(self, server_round: int, replies: Iterable[Message]
-                        ) -> tuple[ArrayRecord | None, MetricRecord | None]:
-        """The wrapped strategy's aggregate of the replies; records the round and checkpoints the global model."""
-        replies = sorted(replies, key=_agent_order)
-        r = self.offset + server_round
-        valid = [m for m in replies if not m.has_error()]
-        errors = [m for m in replies if m.has_error()]
-        arrays, metrics = self.strategy.aggregate_train(server_round, replies) if valid else (None, None)
-        asked = {m.metadata.message_id: m.metadata.dst_node_id for m in self._sent}
-        node = lambda m: asked.get(m.metadata.reply_to_message_id, m.metadata.src_node_id)  # noqa: E731
-        results = [ClientResult(node(m), dict(m.content.metric_records["metrics"]),  # type: ignore[arg-type]
-                                arrayrecord_to_weights(m.content.array_records["arrays"])) for m in valid]
-        failures = [ClientFailure(node(m), m.error.reason or "", agent_of_reason(m.error.reason or ""))
-                    for m in errors]
-        answered = {node(m) for m in replies}
-        failures += [ClientFailure(n, f"no reply within federation.round_timeout_s = {self.timeout:g} s")
-                     for n in dict.fromkeys(asked.values()) if n not in answered]
-        released = arrays if arrays is not None and len(arrays) > 0 else None
-        if not self.rec.finish_round(r, results, failures, time.perf_counter() - self._t_round, self._connected,
-                                     None if released is None else arrayrecord_to_weights(released),
-                                     arrayrecord_to_weights(self._arrays), self.dims, self.privacy_spent()):
-            raise all_failed(r, len(asked) or len(replies), failures)
-        return arrays, metrics
-
-    def privacy_spent(self) -> dict[str, float] | None:
-        """(epsilon, delta) spent so far and the releases counted, where the strategy is DP-accounted."""
-        spent = getattr(self.strategy, "privacy_spent", lambda: None)()
-        return None if spent is None else {"epsilon": float(spent.epsilon), "delta": float(spent.delta),
-                                           "releases": int(spent.num_releases)}
-
-    def configure_evaluate(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
-                           ) -> Iterable[Message]:
-        """No client-side evaluation (``fraction_evaluate`` 0): the server evaluates (``evaluate_fn``)."""
-        return self.strategy.configure_evaluate(server_round, arrays, config, grid)
-
-    def aggregate_evaluate(self, server_round: int, replies: Iterable[Message]) -> MetricRecord | None:
-        """The wrapped strategy's (none are asked)."""
-        return self.strategy.aggregate_evaluate(server_round, replies)
-
-    def summary(self) -> None:
-        """The wrapped strategy's summary (Flower logs it at the start)."""
-        self.strategy.summary()
-
-
-def wait_for_nodes(grid: Grid, needed: int, timeout_s: float, server_round: int, poll_s: float = 1.0) -> None:
-    """Wait until ``needed`` nodes are connected, at most ``timeout_s``: Flower's FedAvg would wait
-    for them forever (and silently, below its INFO log level). A run whose nodes do not come back
-    stops with a clear error (``--resume`` continues it) instead of hanging."""
-    deadline = time.monotonic() + timeout_s
-    while (have := len(list(grid.get_node_ids()))) < needed:
-        if time.monotonic() >= deadline:
-            raise FederationError(
-                f"round {server_round}: only {have} of the {needed} nodes needed are connected after "
-                f"{timeout_s:g} s (federation.min_available_nodes; federation.round_timeout_s): start the "
-                "missing SuperNode(s) and --resume, or lower federation.min_available_nodes to go on without them")
-        time.sleep(poll_s)
-
-
-def _agent_order(msg: Message) -> tuple[int, int]:
-    """Sort key of a reply: valid replies by agent index, then the failed ones."""
-    if msg.has_error():
-        return (1, 0)
-    return (0, int(msg.content.metric_records["metrics"][M.AGENT_INDEX]))  # type: ignore[arg-type]
-
-
-def evaluate_fn(evaluator: RoundEvaluator) -> Callable[[int, ArrayRecord], MetricRecord | None]:
-    """FedAvg's server-side ``evaluate_fn``: the global model after each round, on evaluation days."""
-    offset = evaluator.recorder.start_round
-
-    def evaluate(server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
-        mean = evaluator(offset + server_round, lambda: arrayrecord_to_weights(arrays)) if server_round else None
-        return None if mean is None else MetricRecord({"eval-mean-reward": mean})
-
-    return evaluate
+from fedcharge.run.recorder import RunRecorder
 
 
 def run_server(grid: Grid, context: Context, settings: RunSettings, cfg: Config | None = None) -> None:
