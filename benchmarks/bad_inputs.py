@@ -550,6 +550,13 @@ def build_cases() -> list[Case]:
     add(cfg_case("sac.gamma: 1.5", {"sac": {"gamma": 1.5}}, r"gamma"))
     add(cfg_case("users.types: []", {"users": {"types": []}}, r"types"))
     add(cfg_case("sac.num_threads: 0", {"sac": {"num_threads": 0}}, r"num_threads"))
+    add(cfg_case("federation.secagg in local mode", {"federation": {"secagg": {"enabled": True}, "mode": "local"}},
+                 r"secagg needs mode 'federated'"))
+    add(cfg_case("federation.secagg with 2 clients a round",
+                 {"fleet": {"size": 4}, "federation": {"secagg": {"enabled": True}, "fraction_train": 0.5}},
+                 r"at least 3 clients a round"))
+    add(cfg_case("federation.secagg.clipping_range: 0", {"federation": {"secagg": {"clipping_range": 0}}},
+                 r"clipping_range"))
     add(cfg_case("sac.device: nosuch", {"sac": {"device": "nosuch"}}, r"device"))
     add(cfg_case("sac.device: cuda (no GPU)", {"sac": {"device": "cuda"}}, r"cuda",
                  accept=lambda ctx, res: "trained on a CUDA device" if "cuda" in res.text.lower() else None))
