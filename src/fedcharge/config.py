@@ -620,6 +620,12 @@ class Config(_Model):
         return min(fed.min_train_nodes or (n if fed.fraction_train == 1.0 else 1), n)
 
     @property
+    def min_available_nodes(self) -> int:
+        """Nodes that must be connected before a round starts: ``federation.min_available_nodes``, by
+        default all nodes (never more than the nodes)."""
+        return min(self.federation.min_available_nodes or self.num_nodes, self.num_nodes)
+
+    @property
     def clients_per_round(self) -> int:
         """Nodes FedAvg samples each round with every node connected: max(int(nodes * fraction_train),
         :attr:`min_train_nodes`)."""

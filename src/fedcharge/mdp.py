@@ -186,6 +186,12 @@ class ChargingMDP:
         """1 / eta."""
         return 1.0 / self.efficiency
 
+    @property
+    def soc_per_discharge(self) -> float:
+        """SoC lost per unit of discharge |a|: 1 / eta_d with a physical round trip, else eta (the
+        discharging side of :meth:`next_soc`, as a linear coefficient: the LP's dynamics)."""
+        return 1.0 / self.discharge_efficiency if self.discharge_efficiency is not None else self.efficiency
+
     def battery_bounds(self, soc: X) -> tuple[X, X]:
         """(least, largest) action the battery can take at SoC ``soc``: SoC' stays in [0, 1]."""
         inv = self.inverse_efficiency

@@ -168,8 +168,8 @@ class SessionLP:
         rows, cols, vals, rlo, rhi = [], [], [], [], []
         r = 0
         # dynamics: s_{j+1} - s_j - eta a_j = 0 (s_0 = soc constant); split: - eta a+_j + k_d a-_j with
-        # k_d = 1 / eta_d (physical) or eta
-        k_d = (1.0 / mdp.discharge_efficiency) if mdp.discharge_efficiency is not None else eta
+        # k_d = mdp.soc_per_discharge (1 / eta_d physical, else eta)
+        k_d = mdp.soc_per_discharge
         for j in range(m):
             rows += [r, r]
             cols += [is_ + j, ia + j]

@@ -37,7 +37,7 @@ from flwr.serverapp import Grid
 from flwr.serverapp.exception import PrivacyBudgetExhausted
 
 from fedcharge.federation.node_store import agent_of_reason
-from fedcharge.federation.strategy import wait_for_nodes
+from fedcharge.federation.strategy import privacy_event, spent_record, wait_for_nodes
 from fedcharge.federation.task import all_failed, weights_to_arrayrecord
 from fedcharge.run.recorder import ClientFailure, ClientResult
 
@@ -96,9 +96,9 @@ class SecAggRecorded(Strategy):
     def __init__(self, cfg: Config, recorder: RunRecorder, grid: Grid, initial: dict[str, np.ndarray],
                  dims: dict[str, Any], train_config: dict[str, Any], evaluator: RoundEvaluator,
                  accountant: Any = None) -> None:
-        fed, n = cfg.federation, cfg.fleet_size
+        fed = cfg.federation
         self.base = FedAvg(fraction_fit=fed.fraction_train, fraction_evaluate=0.0, min_fit_clients=cfg.min_train_nodes,
-                           min_available_clients=min(fed.min_available_nodes or n, n), min_evaluate_clients=0,
+                           min_available_clients=cfg.min_available_nodes, min_evaluate_clients=0,
                            initial_parameters=ndarrays_to_parameters(list(initial.values())))
         self.strategy: Strategy = self.base if not fed.dp.enabled else DifferentialPrivacyClientSideFixedClipping(
             self.base, fed.dp.noise_multiplier, fed.dp.clipping_norm, cfg.clients_per_round)
@@ -106,7 +106,8 @@ class SecAggRecorded(Strategy):
         self.keys, self.dtypes = list(initial), [a.dtype for a in initial.values()]
         self.global_weights = dict(initial)
         self.offset, self.timeout, self.accountant = recorder.start_round, fed.round_timeout_s, accountant
-        self.dp, self.population, self.sampled = fed.dp, n, cfg.clients_per_round
+        self.dp, self.sampled = fed.dp, cfg.clients_per_round
+        self.event = privacy_event(cfg)  # one round's DP release (federation.dp)
         self.wait = lambda r: wait_for_nodes(grid, self.base.min_available_clients, self.timeout, r)
         self.train_config = train_config | {WEIGHT_KEYS: ",".join(initial), "secagg-clipping-range":
                                             float(fed.secagg.clipping_range)}
@@ -124,7 +125,7 @@ class SecAggRecorded(Strategy):
         r = self.offset + server_round
         self._t_round = time.perf_counter()
         self.wait(r)
-        if self.accountant is not None and self.dp.max_epsilon is not None and self.accountant.would_exceed(self._event()):
+        if self.accountant is not None and self.dp.max_epsilon is not None and self.accountant.would_exceed(self.event):
             spent = self.accountant.get_privacy_spent()
             raise PrivacyBudgetExhausted(f"the next private release would exceed max_epsilon (current epsilon: "
                                          f"{spent.epsilon}, delta: {spent.delta})")
@@ -149,7 +150,7 @@ class SecAggRecorded(Strategy):
         released = None if params is None else {k: a.astype(d) for k, a, d in
                                                 zip(self.keys, parameters_to_ndarrays(params), self.dtypes)}
         if released is not None and self.accountant is not None:
-            self.accountant.compose(self._event())
+            self.accountant.compose(self.event)
         self._record(r, [ClientResult(p.node_id, cast(dict[str, float], dict(res.metrics)), None)
                          for p, res in results], failures, released)
         if released is None:
@@ -170,18 +171,9 @@ class SecAggRecorded(Strategy):
                                      released, self.global_weights, self.dims, self.privacy_spent()):
             raise all_failed(r, len(self._asked), failures)
 
-    def _event(self) -> Any:
-        from flwr.serverapp import GaussianPrivacyEvent  # Flower loads its accountant lazily: only DP runs need it
-
-        return GaussianPrivacyEvent(noise_multiplier=self.dp.noise_multiplier, sample_size=self.sampled,
-                                    population_size=self.population)
-
     def privacy_spent(self) -> dict[str, float] | None:
         """(epsilon, delta) spent so far and the releases counted (``federation.dp``)."""
-        if self.accountant is None:
-            return None
-        spent = self.accountant.get_privacy_spent()
-        return {"epsilon": float(spent.epsilon), "delta": float(spent.delta), "releases": int(spent.num_releases)}
+        return None if self.accountant is None else spent_record(self.accountant.get_privacy_spent())
 
     def evaluate(self, server_round: int, parameters: Parameters) -> tuple[float, dict[str, Scalar]] | None:
         """After each round: a round SecAgg+ halted (too few clients left to unmask) stops the run; every

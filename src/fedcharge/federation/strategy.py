@@ -43,9 +43,9 @@ def fedavg(cfg: Config) -> FedAvg:
     """Flower's FedAvg as the config sets it: ``fraction_train`` of the connected nodes each round (at
     least ``min_train_nodes``), a round starting once ``min_available_nodes`` are connected, equal
     weights (``weight``) or by ``num-examples``; evaluation on the server only."""
-    n, fed = num_agents(cfg), cfg.federation
+    fed = cfg.federation
     return FedAvg(fraction_train=fed.fraction_train, fraction_evaluate=0.0, min_train_nodes=cfg.min_train_nodes,
-                  min_available_nodes=min(fed.min_available_nodes or n, n),
+                  min_available_nodes=cfg.min_available_nodes,
                   min_evaluate_nodes=0,  # evaluation runs on the server (evaluate_fn)
                   weighted_by_key=M.NUM_EXAMPLES if fed.weighting == "samples" else M.WEIGHT)
 
@@ -63,9 +63,21 @@ def accountant(cfg: Config, recorder: RunRecorder) -> Any:
         target_delta=dp.delta, population_size=num_agents(cfg), max_epsilon=dp.max_epsilon,
         neighboring_relation=NeighboringRelation.ADD_OR_REMOVE_ONE, sampling_method=SamplingMethod.NO_AMPLIFICATION))
     if releases := int(recorder.privacy.get("releases", 0)):
-        acc.compose(GaussianPrivacyEvent(noise_multiplier=dp.noise_multiplier, sample_size=cfg.clients_per_round,
-                                         population_size=num_agents(cfg)), count=releases)
+        acc.compose(privacy_event(cfg), count=releases)
     return acc
+
+
+def privacy_event(cfg: Config) -> GaussianPrivacyEvent:
+    """One DP release for Flower's accountant: noise ``federation.dp.noise_multiplier`` on the mean of the
+    :attr:`~fedcharge.config.Config.clients_per_round` sampled of the fleet's nodes."""
+    return GaussianPrivacyEvent(noise_multiplier=cfg.federation.dp.noise_multiplier,
+                                sample_size=cfg.clients_per_round, population_size=num_agents(cfg))
+
+
+def spent_record(spent: Any) -> dict[str, float] | None:
+    """Flower's privacy spent (epsilon, delta, releases) as the recorder keeps it (None: no DP)."""
+    return None if spent is None else {"epsilon": float(spent.epsilon), "delta": float(spent.delta),
+                                       "releases": int(spent.num_releases)}
 
 
 def with_privacy(cfg: Config, strategy: FedAvg, accountant: Any) -> Strategy:
@@ -134,9 +146,7 @@ class RecordedStrategy(Strategy):
 
     def privacy_spent(self) -> dict[str, float] | None:
         """(epsilon, delta) spent so far and the releases counted, where the strategy is DP-accounted."""
-        spent = getattr(self.strategy, "privacy_spent", lambda: None)()
-        return None if spent is None else {"epsilon": float(spent.epsilon), "delta": float(spent.delta),
-                                           "releases": int(spent.num_releases)}
+        return spent_record(getattr(self.strategy, "privacy_spent", lambda: None)())
 
     def configure_evaluate(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
                            ) -> Iterable[Message]:
