@@ -72,6 +72,11 @@ def find_caiso() -> Path | None:
     return None
 
 
+def gpu_maybe() -> bool:
+    """Whether this machine may have an NVIDIA GPU (cheap: no torch import)."""
+    return shutil.which("nvidia-smi") is not None or Path("/dev/nvidiactl").exists()
+
+
 def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     out = copy.deepcopy(base)
     for k, v in over.items():
@@ -177,6 +182,10 @@ class Case:
     string: ok; None: silent). ``keep(ctx, result)`` -> problems: files of an earlier run that must
     survive (any problem: lost). ``forbid(ctx, result)`` -> side effects a refusal must not have
     (e.g. a folder created; any: silent). ``runner`` replaces the single command (signal cases).
+
+    What a case needs (tests/test_bad_inputs.py runs the :attr:`fast` ones): ``needs_run``: a copy
+    of the shared tiny run; ``trains``: the command may rightly train (at least a round);
+    ``needs_caiso``: the real CAISO workbook (:func:`find_caiso`).
     """
 
     name: str
@@ -190,6 +199,14 @@ class Case:
     forbid: Callable[[Ctx, Result], list[str]] | None = None
     timeout: float = 240
     runner: Callable[[Ctx], tuple[str, str]] | None = None
+    needs_run: bool = False
+    trains: bool = False
+    needs_caiso: bool = False
+
+    @property
+    def fast(self) -> bool:
+        """No training round: no shared tiny run, no training expected of the command, no signal runner."""
+        return not (self.needs_run or self.trains or self.runner is not None)
 
 
 def first_line(res: Result) -> str:
@@ -559,7 +576,8 @@ def build_cases() -> list[Case]:
                  r"clipping_range"))
     add(cfg_case("sac.device: nosuch", {"sac": {"device": "nosuch"}}, r"device"))
     add(cfg_case("sac.device: cuda (no GPU)", {"sac": {"device": "cuda"}}, r"cuda",
-                 accept=lambda ctx, res: "trained on a CUDA device" if "cuda" in res.text.lower() else None))
+                 accept=lambda ctx, res: "trained on a CUDA device" if "cuda" in res.text.lower() else None,
+                 trains=gpu_maybe()))  # where there is a GPU, training on it is right
     add(cfg_case("prices.timezone: Mars/Phobos", {"prices": {"timezone": "Mars/Phobos"}}, r"timezone|Mars/Phobos"))
     add(cfg_case("federation.agents: unknown user type", {"federation": {"agents": ["standard", "nosuchuser"]}},
                  r"nosuchuser"))
@@ -575,11 +593,11 @@ def build_cases() -> list[Case]:
              setup=lambda ctx: ctx.saved.update(cfg=ctx.config({"prices": {
                  "source": "caiso", "path": str(ctx.caiso or "CAISO-workbook-not-found.xlsx"),
                  "region": "DLAP_NOSUCH-APND"}})),
-             args=lambda ctx: ["train", "--out", "run", "-c", ctx.saved["cfg"]], timeout=180))
+             args=lambda ctx: ["train", "--out", "run", "-c", ctx.saved["cfg"]], timeout=180, needs_caiso=True))
     add(cfg_case("prices.model_params missing", {"prices": {"model_params": "nosuch_params.json"}},
                  r"nosuch_params\.json"))
     add(raw_cfg_case("empty YAML file", "", r"empty", "refuse, or say the file is empty",
-                     args=["train", "--out", "run", "--rounds", "1"], timeout=180,
+                     args=["train", "--out", "run", "--rounds", "1"], timeout=180, trains=True,
                      accept=mentions(r"empty", "ran the defaults, saying the file is empty")))
     add(raw_cfg_case("YAML is a list", "- sac\n- batch_size\n", r"mapping|list"))
     add(raw_cfg_case("duplicate key federation.num_rounds",
@@ -622,6 +640,7 @@ def build_cases() -> list[Case]:
     # ---------------------------------------------------------------- run directories
     def rd(name: str, expected: str, args: list[str] | Callable[[Ctx], list[str]], words: str,
            setup: Callable[[Ctx], None] | None = None, **kw: Any) -> Case:
+        kw.setdefault("needs_run", True)  # the cases that need no shared run say needs_run=False
         return Case(name, "run-dir", expected, args=args, words=words, setup=setup, **kw)
 
     def fresh_copy(ctx: Ctx) -> None:
@@ -631,7 +650,7 @@ def build_cases() -> list[Case]:
            lambda ctx: ["train", "--out", "run", "-c", ctx.config(), "--rounds", "1"], r"exist|resume|already",
            fresh_copy, keep=unchanged))
     add(rd("--resume a missing dir", "refuse, naming it; not create it", ["train", "--resume", "nosuch_run"],
-           r"nosuch_run", forbid=not_created("nosuch_run")))
+           r"nosuch_run", forbid=not_created("nosuch_run"), needs_run=False))
     add(rd("--resume, latest global checkpoint truncated", "refuse naming the file, or resume from round 2's",
            ["train", "--resume", "run", "--rounds", "3"], r"global_latest|checkpoint|npz",
            corrupt_run("truncate"), keep=rows_kept, accept=resumed_ok(3), timeout=180))
@@ -656,10 +675,10 @@ def build_cases() -> list[Case]:
            r"mode", fresh_copy, keep=unchanged))
     add(rd("--out under a regular file", "refuse, naming the path",
            lambda ctx: ["train", "--out", "afile/run", "-c", ctx.config()], r"afile",
-           lambda ctx: ctx.write("afile", "I am a file\n")))
+           lambda ctx: ctx.write("afile", "I am a file\n"), needs_run=False))
     add(rd("evaluate a mistyped run dir", "refuse, naming it; not create it",
            lambda ctx: ["evaluate", "runz", "-c", ctx.config(), "--controllers", "uncontrolled"], r"runz",
-           forbid=not_created("runz")))
+           forbid=not_created("runz"), needs_run=False))
     for cmd, extra in (("evaluate", ["--controllers", "uncontrolled,policy"]), ("simulate-week", []),
                        ("report", [])):
         for how in ("truncate", "bitflip"):
@@ -684,16 +703,18 @@ def build_cases() -> list[Case]:
            r"nosuch", fresh_copy))
     add(rd("evaluate --controllers policy on a dir without checkpoints", "refuse: no trained policy",
            lambda ctx: ["evaluate", "empty", "-c", ctx.config(), "--controllers", "policy"],
-           r"checkpoint|policy", lambda ctx: (ctx.dir / "empty").mkdir()))
+           r"checkpoint|policy", lambda ctx: (ctx.dir / "empty").mkdir(), needs_run=False))
     add(rd("simulate-week --controller nosuch", "refuse, naming it", ["simulate-week", "run", "--controller", "nosuch"],
            r"nosuch", fresh_copy))
     add(rd("train --rounds -1", "refuse, naming rounds", lambda ctx: ["train", "--out", "run", "-c", ctx.config(),
                                                                      "--rounds", "-1"], r"rounds",
-           forbid=not_created("run")))
+           forbid=not_created("run"), needs_run=False))
     add(rd("train --mode nosuch", "refuse, naming the mode",
-           lambda ctx: ["train", "--out", "run", "-c", ctx.config(), "--mode", "nosuch"], r"mode.*nosuch|nosuch.*mode"))
+           lambda ctx: ["train", "--out", "run", "-c", ctx.config(), "--mode", "nosuch"], r"mode.*nosuch|nosuch.*mode",
+           needs_run=False))
     add(rd("train --runtime nosuch", "refuse, naming the runtime",
-           lambda ctx: ["train", "--out", "run", "-c", ctx.config(), "--runtime", "nosuch"], r"runtime"))
+           lambda ctx: ["train", "--out", "run", "-c", ctx.config(), "--runtime", "nosuch"], r"runtime",
+           needs_run=False))
     add(rd("train --runtime nosuch on an existing run", "refuse; the earlier run untouched",
            lambda ctx: ["train", "--out", "run", "-c", ctx.config(), "--runtime", "nosuch"], r"runtime|exist|resume",
            fresh_copy, keep=unchanged))
@@ -702,7 +723,7 @@ def build_cases() -> list[Case]:
            accept=lambda ctx, res: "folder created, report written" if (ctx.dir / "nodir/sub/r.html").is_file()
            else None))
     add(rd("plot training on a dir without metrics", "refuse, naming metrics.csv", ["plot", "training", "empty"],
-           r"metrics", lambda ctx: (ctx.dir / "empty").mkdir()))
+           r"metrics", lambda ctx: (ctx.dir / "empty").mkdir(), needs_run=False))
     add(rd("plot training: metrics.csv header only", "refuse: no rows", ["plot", "training", "run"],
            r"metrics|no (rows|data)|empty",
            lambda ctx: (fresh_copy(ctx), (ctx.saved["run"] / "metrics.csv").write_text(
@@ -723,7 +744,7 @@ def build_cases() -> list[Case]:
         truncate(dst, 0.5)
 
     add(Case("prices show: truncated workbook", "prices", "refuse, naming the file", words=r"caiso_truncated",
-             setup=truncated_workbook, args=["prices", "show", "caiso_truncated.xlsx"]))
+             setup=truncated_workbook, args=["prices", "show", "caiso_truncated.xlsx"], needs_caiso=True))
     add(Case("prices fit: a text file named .xlsx", "prices", "refuse, naming the file", words=r"notes\.xlsx",
              setup=lambda ctx: ctx.write("notes.xlsx", "these are my notes, not a workbook\n"),
              args=["prices", "fit", "notes.xlsx"]))
@@ -731,7 +752,7 @@ def build_cases() -> list[Case]:
              setup=lambda ctx: ctx.write("picture.png", _png()), args=["prices", "fit", "picture.png"]))
     add(Case("prices show --region nosuch (real workbook)", "prices", "refuse, naming the region",
              words=r"NOSUCH", args=lambda ctx: ["prices", "show", str(ctx.caiso or "missing-workbook.xlsx"),
-                                                "--region", "NOSUCH"], timeout=180))
+                                                "--region", "NOSUCH"], timeout=180, needs_caiso=True))
     add(Case("prices show --fill-gaps -1", "prices", "refuse, naming fill-gaps", words=r"fill",
              setup=lambda ctx: ctx.write("prices.csv", _series_csv(_hours(48, "%Y-%m-%dT%H:%M:%S",
                                                                           utc_offset="-08:00"), ["30"] * 48)),
@@ -740,6 +761,11 @@ def build_cases() -> list[Case]:
     add(Case("demo --controller nosuch", "prices", "refuse, naming it", words=r"nosuch",
              args=lambda ctx: ["demo", "-c", ctx.config(), "--controller", "nosuch"]))
     return cases
+
+
+def fast_cases() -> list[Case]:
+    """The cases that need no training round (:attr:`Case.fast`), in :func:`build_cases` order."""
+    return [c for c in build_cases() if c.fast]
 
 
 # --------------------------------------------------------------------------- main

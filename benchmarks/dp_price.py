@@ -46,10 +46,10 @@ def main(argv: list[str] | None = None) -> int:
     import logging
 
     from fedcharge.config import load_config
-    from fedcharge.evaluation.evaluate import evaluate_run
+    from fedcharge.evaluation.runs import evaluate_run
     from fedcharge.launch.training import train
     from fedcharge.prices import load_prices
-    from fedcharge.run import RunDir
+    from fedcharge.rundir import RunDir
 
     logging.getLogger("flwr").setLevel(logging.WARNING)
     if not args.caiso.is_file():

@@ -48,11 +48,11 @@ def _child(n: int, args: argparse.Namespace, out: Path) -> None:
 
     from fedcharge.config import load_config
     from fedcharge.evaluation.controllers import PolicyController
-    from fedcharge.evaluation.evaluate import evaluate_controllers
+    from fedcharge.evaluation.play import play_controllers
     from fedcharge.evaluation.sessions import draw_evaluation_sessions
     from fedcharge.launch.training import train
     from fedcharge.prices import load_prices
-    from fedcharge.run import RunDir
+    from fedcharge.rundir import RunDir
 
     logging.getLogger("flwr").setLevel(logging.WARNING)
     sampled = n if n < 30 else args.sampled
@@ -74,7 +74,7 @@ def _child(n: int, args: argparse.Namespace, out: Path) -> None:
     sessions = draw_evaluation_sessions(cfg, prices)
     shares = {}
     for r in range(1, args.rounds + 1):
-        res = evaluate_controllers(cfg, prices, sessions, [PolicyController(run.load_policy("global", round=r))])
+        res = play_controllers(cfg, prices, sessions, [PolicyController(run.load_policy("global", round=r))])
         shares[r] = res.share("policy", "all")
     reach = next((r for r in range(1, args.rounds + 1) if shares[r] >= args.target), None)
     print(json.dumps({"n": n, "sampled": sampled, "clients_per_round": statistics.median(counts),
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         peak, stop = [0], threading.Event()
 
         def sample(p: subprocess.Popen = proc) -> None:
-            from fedcharge.run.processes import descendants
+            from fedcharge.launch.supervisor import descendants
 
             while not stop.is_set():
                 peak[0] = max(peak[0], sum(_rss_kib(q) for q in [p.pid, *descendants(p.pid)]))

@@ -48,11 +48,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from fedcharge.config import load_config
     from fedcharge.evaluation.controllers import PolicyController
-    from fedcharge.evaluation.evaluate import evaluate_controllers
+    from fedcharge.evaluation.play import play_controllers
     from fedcharge.evaluation.sessions import draw_evaluation_sessions
     from fedcharge.launch.training import train
     from fedcharge.prices import load_prices
-    from fedcharge.run import RunDir
+    from fedcharge.rundir import RunDir
 
     logging.getLogger("flwr").setLevel(logging.WARNING)
     if not args.caiso.is_file():
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
                     policy = PolicyController(_local_policies(run, cfg, snaps / f"round_{r:04d}"))
                 else:
                     policy = PolicyController(run.load_policy("global", round=r))
-                res = evaluate_controllers(cfg, prices, sessions, [policy])
+                res = play_controllers(cfg, prices, sessions, [policy])
                 curve[r] = {ut: res.share("policy", ut) for ut in types}
                 curve[r]["mean"] = res.mean_share_over_types("policy")
             curves[mode][str(seed)] = curve

@@ -84,12 +84,13 @@ def main(argv: list[str] | None = None) -> int:
                          "(against evaluation days: how much of the policy is memorised price days)")
     args = ap.parse_args(argv)
 
+    import logging
+
     from rich.console import Console
 
     from fedcharge.config import load_config
-    from fedcharge.evaluation.evaluate import evaluate_run, print_table
-
-    import logging
+    from fedcharge.evaluation.runs import evaluate_run
+    from fedcharge.evaluation.tables import print_table
 
     logging.getLogger("flwr").setLevel(logging.WARNING)
     console = Console()
@@ -154,24 +155,26 @@ def main(argv: list[str] | None = None) -> int:
 def _train_day_shares(cfg, run_dir: Path, n: int) -> dict[str, float]:
     """Share of optimal savings of the run's policy on ``n`` sessions per user type drawn on
     training days (seeded, fresh sessions: the price days are the ones trained on)."""
-    from fedcharge.evaluation.evaluate import evaluate_controllers, load_run_policy, load_run_prices
+    from fedcharge.evaluation.play import play_controllers
+    from fedcharge.evaluation.runs import load_run_policy, load_run_prices
     from fedcharge.evaluation.sessions import draw_sessions
 
     prices = load_run_prices(cfg)
     sessions = draw_sessions(cfg, prices, "train", n, cfg.evaluation.seed, stream=1000)
-    res = evaluate_controllers(cfg, prices, sessions, [load_run_policy(run_dir, cfg)])
+    res = play_controllers(cfg, prices, sessions, [load_run_policy(run_dir, cfg)])
     return {ut: res.share("policy", ut) for ut in sessions}
 
 
 def _second_draw(cfg, run_dir: Path, controllers, seed: int, console, print_table, mode: str) -> dict:
     """Every controller on a fresh draw of the evaluation sessions with ``seed`` (not saved in the run)."""
-    from fedcharge.evaluation.evaluate import build_controllers, evaluate_controllers, load_run_prices
+    from fedcharge.evaluation.play import play_controllers
+    from fedcharge.evaluation.runs import build_controllers, load_run_prices
     from fedcharge.evaluation.sessions import draw_evaluation_sessions
 
     second = cfg.model_copy(deep=True)
     second.evaluation.seed = seed
     prices = load_run_prices(second)
-    res = evaluate_controllers(second, prices, draw_evaluation_sessions(second, prices),
+    res = play_controllers(second, prices, draw_evaluation_sessions(second, prices),
                                build_controllers(controllers, second, prices, run_dir))
     print_table(res, console, title=f"{mode}: a second draw of evaluation sessions (evaluation.seed {seed})")
     types = [t.name for t in cfg.users.types]

@@ -35,7 +35,7 @@ def _child(n: int, secagg: bool, args: argparse.Namespace, out: Path) -> None:
     from fedcharge.config import load_config
     from fedcharge.launch.training import train
     from fedcharge.learner import SACAgent
-    from fedcharge.run import RunDir
+    from fedcharge.rundir import RunDir
 
     logging.getLogger("flwr").setLevel(logging.WARNING)
     cfg = load_config(None, overrides={

@@ -291,8 +291,13 @@ def test_quality_yaml_is_the_default_setup_scored_on_1000_sessions():
 def test_fleet_yaml_is_the_default_setup_as_a_private_fleet():
     """configs/fleet.yaml: 100 EVs with personal variation, 10 sampled a round, DP on with its budget, whose
     80 rounds fit max_epsilon at delta (Flower's accountant); otherwise the default set-up's model."""
-    from flwr.serverapp import (GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant,
-                                SamplingMethod)
+    from flwr.serverapp import (
+        GaussianPrivacyEvent,
+        NeighboringRelation,
+        PrivacyConfig,
+        RdpAccountant,
+        SamplingMethod,
+    )
 
     f, d = load_config(REPO / "configs" / "fleet.yaml"), load_config()
     assert f.fleet_size == 100 and f.fleet.varies and f.observation.charge_rate

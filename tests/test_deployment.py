@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 
 from fedcharge.launch.runtime import QUIET_ENV, _wait_port
-from fedcharge.run import RunDir
-from fedcharge.run.processes import alive, free_port, kill_tree
+from fedcharge.launch.supervisor import alive, free_port, kill_tree
+from fedcharge.rundir import RunDir
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent

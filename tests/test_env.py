@@ -13,11 +13,11 @@ import pandas as pd
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from synthetic import ListSampler
+from synthetic import paper_anxiety_soc as anxiety_soc
 
 from fedcharge.config import Config
 from fedcharge.env import ENV_ID, EVChargingEnv, Session, SessionBank, VecEVChargingEnv
-from synthetic import ListSampler
-from synthetic import paper_anxiety_soc as anxiety_soc
 
 ETA = 0.98
 

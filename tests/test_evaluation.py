@@ -10,7 +10,6 @@ import pandas as pd
 import pytest
 
 from fedcharge.config import Config
-from fedcharge.session import Session
 from fedcharge.evaluation import (
     CallableController,
     OptimalController,
@@ -19,15 +18,15 @@ from fedcharge.evaluation import (
     StepContext,
     ThresholdController,
     UncontrolledController,
-    evaluate_controllers,
     evaluate_run,
     make_reference_controller,
+    play_controllers,
     play_session,
     share_of_savings,
     summarize,
 )
 from fedcharge.evaluation.controllers import ModelForecaster
-from fedcharge.evaluation.evaluate import evaluation_env
+from fedcharge.evaluation.play import evaluation_env
 from fedcharge.evaluation.sessions import (
     SESSIONS_FILE,
     EvaluationSessionsError,
@@ -35,6 +34,7 @@ from fedcharge.evaluation.sessions import (
     evaluation_sessions,
 )
 from fedcharge.prices.data import PriceData
+from fedcharge.session import Session
 
 N_HIST = 23
 
@@ -226,7 +226,7 @@ def test_no_causal_controller_beats_the_optimum(cfg, prices, sessions):
     ]
     sub = {k: v[:12] for k, v in sessions.items()}
     sub["random"] = random_sessions(20, seed=11)
-    res = evaluate_controllers(cfg, prices, sub, ctrls)
+    res = play_controllers(cfg, prices, sub, ctrls)
     ps = res.per_session.pivot_table(index=["user_type", "session"], columns="controller", values="reward")
     for name in ("uncontrolled", "threshold", "mpc", "random"):
         margin = ps["optimal"] - ps[name]
@@ -326,7 +326,7 @@ def test_summarize_means_and_zero_gap_sessions():
 
 def _result(controllers, sessions):
     """An EvaluationResult of user type "A": session i's reward of ``controllers[j]`` is ``sessions[i][j]``."""
-    from fedcharge.evaluation.evaluate import EvaluationResult
+    from fedcharge.evaluation.scoring import EvaluationResult
 
     rows = [{"controller": ctrl, "user_type": "A", "session": i, "duration_h": 3, "reward": r, "reward_price": r,
              "reward_anxiety": 0.0, "reward_departure": 0.0, "reward_degradation": 0.0, "cost_usd": 0.0, "energy_charged_kwh": 0.0,
@@ -535,7 +535,7 @@ def test_scenario_mpc_is_causal_order_free_and_below_the_optimum(cfg, prices, se
     smpc.begin(s)
     assert smpc.act(obs, StepContext(s, k, 0.4)) == a1
     few = {"overtime": sessions["overtime"][:6]}
-    res = evaluate_controllers(c, prices, few, [smpc])
+    res = play_controllers(c, prices, few, [smpc])
     assert not any("WARNING" in n for n in res.notes)  # never beats the optimum on any session
     assert res.share("smpc", "overtime") <= 1.0
     with pytest.raises(ValueError, match="smpc"):
@@ -576,9 +576,9 @@ def test_mpc_and_the_optimum_with_a_physical_round_trip(prices):
     c.evaluation.sessions_per_type = 15
     sessions = draw_evaluation_sessions(c, prices)
     ctrls = [make_reference_controller(n, c, prices) for n in ("uncontrolled", "mpc", "optimal")]
-    res = evaluate_controllers(c, prices, sessions, ctrls)
+    res = play_controllers(c, prices, sessions, ctrls)
     per = res.per_session.pivot_table(index=["user_type", "session"], columns="controller", values="reward")
     assert (per["optimal"] - per["mpc"] >= -1e-6).all() and (per["optimal"] - per["uncontrolled"] >= -1e-6).all()
-    paper = evaluate_controllers(Config(), prices, sessions, [make_reference_controller("optimal", Config(), prices)])
+    paper = play_controllers(Config(), prices, sessions, [make_reference_controller("optimal", Config(), prices)])
     moved = lambda r: r.per_session[r.per_session.controller == "optimal"].energy_discharged_kwh.sum()  # noqa: E731
     assert moved(res) < moved(paper)

@@ -27,8 +27,8 @@ def small_config(sessions: int = 4, mode: str = "federated") -> Config:
 
 def fake_run(tmp_path, mode: str = "federated", sessions: int = 4):
     """A run directory as `fedcharge train` leaves it, with randomly initialised weights."""
-    from fedcharge.run import RunDir
-    from fedcharge.run.agents import RunResources
+    from fedcharge.agent_setup import RunResources
+    from fedcharge.rundir import RunDir
 
     run = tmp_path / f"run_{mode}"
     run.mkdir()
@@ -114,7 +114,7 @@ def test_evaluate_and_report_show_policy_minus_mpc_with_its_paired_interval(tmp_
 
 
 def test_local_run_uses_each_agents_own_policy(tmp_path):
-    from fedcharge.evaluation.evaluate import load_run_policy
+    from fedcharge.evaluation.runs import load_run_policy
 
     run, cfg = fake_run(tmp_path, "local")
     ctrl = load_run_policy(run, cfg)
@@ -141,9 +141,9 @@ def test_evaluate_writes_the_global_models_learning_curve_and_the_report_shows_i
     evaluation's own sessions: its last round is the evaluated policy (the same share to the last
     digit), an earlier round's other weights give another share; the report embeds the figure; an
     evaluation without the policy removes the old curve; a local-only run has none."""
+    from fedcharge.agent_setup import RunResources
     from fedcharge.report import build_report
-    from fedcharge.run import RunDir
-    from fedcharge.run.agents import RunResources
+    from fedcharge.rundir import RunDir
 
     run, cfg = fake_run(tmp_path, "federated")
     rd, res = RunDir(run), RunResources(cfg)

@@ -18,11 +18,11 @@ import pytest
 from faults import failing_client_app
 
 from fedcharge import metrics as M
+from fedcharge.agent_setup import RunResources, agent_seed
 from fedcharge.config import Config
 from fedcharge.federation import task
 from fedcharge.learner import ConfigMismatchError, SACAgent
-from fedcharge.run import AgentStates, RunDir
-from fedcharge.run.agents import RunResources, agent_seed
+from fedcharge.rundir import AgentStates, RunDir
 
 WEIGHT_PREFIXES = ("actor.", "critic1.", "critic2.")
 
@@ -117,7 +117,7 @@ def test_checkpoint_contract(tmp_path):
 
 
 def test_config_text_is_parsed_once_per_process():
-    from fedcharge.run.agents import ConfigTextCache
+    from fedcharge.agent_setup import ConfigTextCache
 
     cache = ConfigTextCache()
     cfg = tiny_cfg()
@@ -376,7 +376,7 @@ def test_a_corrupt_state_file_is_an_error_reply_naming_the_agent_and_the_file(tm
 def test_failures_are_recorded_for_their_agent_and_the_status_says_so(tmp_path):
     """A failure names its agent from the reply (never seen before), from the node's earlier reply, or
     as an agent whose node was not asked; run.json's status says the run completed with failures."""
-    from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
+    from fedcharge.rundir.recorder import ClientFailure, ClientResult, RunRecorder
 
     cfg = tiny_cfg(num_rounds=3)
     rec = RunRecorder(RunDir(tmp_path), cfg, resume=False, warn=lambda s: None)
@@ -450,7 +450,7 @@ def test_a_round_waits_for_its_nodes_at_most_the_round_timeout():
 def test_flower_internals_are_what_the_polling_adjustment_expects():
     """launch/latency.py shortens two polling intervals of Flower's simulation runtime; a Flower
     whose internals changed shape fails here (and the runtime then leaves the intervals alone)."""
-    from fedcharge.launch.latency import check_flower_internals
+    from fedcharge.launch.patches import check_flower_internals
 
     check_flower_internals()
 
@@ -464,7 +464,7 @@ def test_the_simulation_extractor_polls_every_few_ms_inside_fast_message_polling
 
     from flwr.server.superlink.fleet.vce import vce_api
 
-    from fedcharge.launch.latency import POLL_S, fast_message_polling
+    from fedcharge.launch.patches import POLL_S, fast_message_polling
 
     orig = vce_api.add_messages_to_queue
 
@@ -505,7 +505,11 @@ def test_a_fleets_extractor_polls_less_often_the_more_nodes_it_scans():
 
     from flwr.server.superlink.fleet.vce import vce_api
 
-    from fedcharge.launch.latency import POLL_S, extractor_interval, fast_message_polling
+    from fedcharge.launch.patches import (
+        POLL_S,
+        extractor_interval,
+        fast_message_polling,
+    )
 
     assert extractor_interval(3) == extractor_interval(100) == POLL_S
     assert extractor_interval(300) == pytest.approx(0.015) and extractor_interval(3000) == 0.1
@@ -534,7 +538,7 @@ def test_a_fleets_extractor_polls_less_often_the_more_nodes_it_scans():
 def test_tune_grid_shortens_the_in_memory_grids_pull_interval_only():
     from flwr.superlink.grid import InMemoryGrid
 
-    from fedcharge.launch.latency import POLL_S, tune_grid
+    from fedcharge.launch.patches import POLL_S, tune_grid
 
     class Factory:
         def state(self):

@@ -10,10 +10,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from fedcharge.agent_setup import RunResources, num_agents
 from fedcharge.config import Config, ConfigError, config_from_dict
 from fedcharge.fleet import draw_ev, ev_config, ev_user_type, fleet
-from fedcharge.run import RunDir
-from fedcharge.run.agents import RunResources, num_agents
+from fedcharge.rundir import RunDir
 
 VARIED = {"size": 12, "seed": 3, "arrival_shift_std_h": 0.8, "departure_shift_std_h": 0.6,
           "soc_departure_shift_std": 0.03, "capacity_kwh": [40.0, 90.0], "charger_kw": [7.0, 11.0]}
@@ -122,8 +122,13 @@ def test_a_sampled_fleet_with_dp_clips_every_update_adds_the_noise_and_accounts_
     started from; the released model is their mean plus Gaussian noise of std sigma C / 3; epsilon is
     Flower's RDP accountant's after each round (recomputed here) and lands in rounds.csv and run.json;
     an EV not sampled is not a failure; --resume counts the earlier releases."""
-    from flwr.serverapp import (GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant,
-                                SamplingMethod)
+    from flwr.serverapp import (
+        GaussianPrivacyEvent,
+        NeighboringRelation,
+        PrivacyConfig,
+        RdpAccountant,
+        SamplingMethod,
+    )
 
     from fedcharge.launch.training import train
 
@@ -171,7 +176,14 @@ def test_the_dp_mod_clips_with_flowers_mod_and_passes_a_zero_update():
     clip (a division by the update's norm); without DP the reply is untouched."""
     import time
 
-    from flwr.app import ArrayRecord, ConfigRecord, Context, Message, Metadata, RecordDict
+    from flwr.app import (
+        ArrayRecord,
+        ConfigRecord,
+        Context,
+        Message,
+        Metadata,
+        RecordDict,
+    )
     from flwr.supercore.differential_privacy import KEY_CLIPPING_NORM
 
     from fedcharge.federation import task
@@ -215,7 +227,7 @@ def test_a_fleet_is_evaluated_ev_by_ev_with_its_spread_in_the_table_and_the_repo
     from typer.testing import CliRunner
 
     from fedcharge.cli import app
-    from fedcharge.evaluation.fleet import ev_sessions
+    from fedcharge.evaluation.sessions import ev_sessions
     from fedcharge.report import build_report
 
     cfg = config_from_dict({"fleet": VARIED | {"size": 6}, "observation": {"charge_rate": True},

@@ -456,10 +456,9 @@ def test_policy_charges_more_in_cheap_night_than_expensive_evening(critic):
     """One home plug-in from 18:00 to 08:00, evening $120/MWh, night $15/MWh: after a short budget
     the trained (deterministic) policy charges more in the cheap hours than in the expensive ones
     (the paper's critic, and the post-decision one)."""
-    from fedcharge.learner.post_decision import PostDecisionModel
-
     from fedcharge.config import Config
     from fedcharge.env import EVChargingEnv, Session
+    from fedcharge.learner.post_decision import PostDecisionModel
 
     cfg = Config()
     n = cfg.prices.history_h

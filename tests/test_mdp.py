@@ -7,11 +7,19 @@ import math
 import numpy as np
 import pytest
 import torch
+from synthetic import paper_anxiety_soc
 
 from fedcharge.config import Config
-from fedcharge.mdp import (REWARD_PARTS, ChargingMDP, ObservationLayout, RewardParts, anxiety_rate_scale, anxiety_soc,
-                           clip, cost_usd)
-from synthetic import paper_anxiety_soc
+from fedcharge.mdp import (
+    REWARD_PARTS,
+    ChargingMDP,
+    ObservationLayout,
+    RewardParts,
+    anxiety_rate_scale,
+    anxiety_soc,
+    clip,
+    cost_usd,
+)
 
 MDP = ChargingMDP.from_config(Config())  # a in [-0.2, 0.2], eta 0.98, sigma 8 / 15 / 35, 0.1 ¢/kWh per $/MWh
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from synthetic import ListSampler
 
 from fedcharge.config import Config, SACConfig
 from fedcharge.env import EVChargingEnv, Session
 from fedcharge.learner import SACAgent, set_num_threads, train_round
 from fedcharge.learner.post_decision import PostDecisionModel
-from synthetic import ListSampler
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -141,7 +141,7 @@ def test_post_decision_needs_the_env_model():
 
 def test_new_agent_builds_the_model_from_the_config():
     """What the Flower client builds: the model matches the config's env (state window, scaling)."""
-    from fedcharge.run.agents import RunResources
+    from fedcharge.agent_setup import RunResources
 
     cfg = Config()
     cfg.sac.critic = "post_decision"

@@ -12,8 +12,7 @@ import openpyxl
 import pandas as pd
 import pytest
 
-from fedcharge.prices import PriceData, PriceDataError, PriceRepairWarning
-from fedcharge.prices import caiso
+from fedcharge.prices import PriceData, PriceDataError, PriceRepairWarning, caiso
 from fedcharge.prices.caiso import (
     list_regions,
     load_caiso_series,

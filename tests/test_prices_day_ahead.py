@@ -10,7 +10,12 @@ import pandas as pd
 import pytest
 
 from fedcharge.prices import PriceDataError, load_caiso_series
-from fedcharge.prices.day_ahead import align, known_from, read_day_ahead_price_proxy, read_demand_forecast
+from fedcharge.prices.day_ahead import (
+    align,
+    known_from,
+    read_day_ahead_price_proxy,
+    read_demand_forecast,
+)
 
 TZ = "America/Los_Angeles"
 PGAE = "DLAP_PGAE-APND"
@@ -170,7 +175,7 @@ def test_no_forecast_reads_the_future(real_with_inputs):
     """The forecast made at hour t, and the state built from it, are unchanged when every price after
     t and every input of the days after t's next day move; an input of t's next day does move it."""
     from fedcharge.config import load_config
-    from fedcharge.evaluation.evaluate import evaluation_env
+    from fedcharge.evaluation.play import evaluation_env
     from fedcharge.evaluation.sessions import draw_sessions
 
     prices = real_with_inputs
@@ -269,7 +274,7 @@ def test_the_mpc_uses_the_inputs_and_mpc_prices_only_does_not(real_with_inputs):
     with the plain training-hours model: their plans differ on an evaluation session."""
     from fedcharge.config import load_config
     from fedcharge.evaluation.controllers import make_reference_controller
-    from fedcharge.evaluation.evaluate import evaluation_env, play_session
+    from fedcharge.evaluation.play import evaluation_env, play_session
     from fedcharge.evaluation.sessions import draw_sessions
     from fedcharge.prices.day_ahead_model import DayAheadPriceModel
     from fedcharge.prices.model import PriceModel

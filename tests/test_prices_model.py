@@ -6,7 +6,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from fedcharge.prices import PriceDataError, PriceModel, default_price_model, load_caiso_series, price_stats
+from fedcharge.prices import (
+    PriceDataError,
+    PriceModel,
+    default_price_model,
+    load_caiso_series,
+    price_stats,
+)
 
 TZ = "America/Los_Angeles"
 PGAE = "DLAP_PGAE-APND"

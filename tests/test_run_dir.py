@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from fedcharge import metrics as M
+from fedcharge.agent_setup import RunResources
 from fedcharge.config import Config
-from fedcharge.run import RunDir, atomic_write, rundir, save_weights, write_text
-from fedcharge.run.agents import RunResources
-from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
+from fedcharge.rundir import RunDir, atomic_write, rundir, save_weights, write_text
+from fedcharge.rundir.recorder import ClientFailure, ClientResult, RunRecorder
 
 
 def small_cfg() -> Config:
@@ -101,7 +101,7 @@ def test_a_policy_loads_from_its_checkpoint_without_price_data(tmp_path, monkeyp
     obs = np.random.default_rng(0).normal(size=(5, agent.obs_dim)).astype(np.float32)
     np.testing.assert_array_equal(policy.act(obs, deterministic=True), agent.act(obs, deterministic=True))
 
-    from fedcharge.evaluation.evaluate import load_run_policy
+    from fedcharge.evaluation.runs import load_run_policy
 
     ctrl = load_run_policy(tmp_path, cfg)
     np.testing.assert_array_equal(ctrl.policy_for("early").act(obs, True), agent.act(obs, True))
@@ -222,7 +222,7 @@ def test_agent_states_are_flushed_every_sync_every_rounds_and_the_newest_flushed
     newest flushed state stays besides the newest two, so a power cut costs at most sync_every - 1 rounds."""
     from test_federation import tiny_cfg
 
-    from fedcharge.run import AgentStates
+    from fedcharge.rundir import AgentStates
 
     agent = RunResources(tiny_cfg()).new_agent(1, 0)
     synced: list[str] = []

@@ -23,9 +23,8 @@ from test_federation import tiny_cfg
 from typer.testing import CliRunner
 
 from fedcharge.cli import app
-from fedcharge.run import RunDir, rundir
-from fedcharge.run.processes import alive, descendants
-from fedcharge.run.rundir import CorruptFileError, RunDirBusyError, RunLock
+from fedcharge.launch.supervisor import alive, descendants
+from fedcharge.rundir import RunDir, RunDirBusyError, RunLock, rundir
 
 runner = CliRunner()
 ENV = dict(os.environ, FLWR_TELEMETRY_ENABLED="0", FLWR_DISABLE_UPDATE_CHECK="1", COLUMNS="200")
@@ -141,9 +140,9 @@ def test_clear_run_removes_every_file_of_the_old_run(tmp_path):
 
 # ----------------------------------------------------------------------------- stale results
 def test_report_does_not_show_an_evaluation_of_older_checkpoints(tmp_path):
-    from fedcharge.evaluation.evaluate import evaluate_run, evaluation_is_current
+    from fedcharge.agent_setup import RunResources
+    from fedcharge.evaluation.runs import evaluate_run, evaluation_is_current
     from fedcharge.report import build_report
-    from fedcharge.run.agents import RunResources
 
     run_path, cfg = fake_run(tmp_path, sessions=2)
     evaluate_run(run_path, cfg, ["uncontrolled", "policy"])

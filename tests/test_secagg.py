@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from fedcharge.config import config_from_dict
-from fedcharge.run import RunDir
+from fedcharge.rundir import RunDir
 
 
 def _cfg(rounds: int = 2, fleet_size: int | None = None, **fed):
@@ -72,8 +72,13 @@ def test_secure_aggregation_with_dp_accounts_like_dp_alone(tmp_path):
     """A fleet of 6 EVs, Flower sampling 3 a round, under SecAgg+ with client-side clipping and Flower's DP
     noise: each round averages 3 sampled EVs, and its (epsilon, delta) is Flower's RDP accountant's for
     the noise, 3 sampled and 6 EVs (recomputed here), in rounds.csv and run.json."""
-    from flwr.serverapp import (GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant,
-                                SamplingMethod)
+    from flwr.serverapp import (
+        GaussianPrivacyEvent,
+        NeighboringRelation,
+        PrivacyConfig,
+        RdpAccountant,
+        SamplingMethod,
+    )
 
     from fedcharge.launch.training import train
 
@@ -149,7 +154,7 @@ def test_the_legacy_fit_mod_gives_train_its_own_message_and_refuses_weights_seca
 
 
 def test_run_json_names_the_secagg_settings(tmp_path):
-    from fedcharge.run.recorder import RunRecorder
+    from fedcharge.rundir.recorder import RunRecorder
 
     rec = RunRecorder(RunDir(tmp_path), _cfg(secagg={"enabled": True, "clipping_range": 2.0}), resume=False)
     rec.write_info()

@@ -6,6 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from scipy.stats import norm
+from synthetic import TZ, synthetic_prices  # noqa: E402
 
 from fedcharge.config import Config, PlaceTimes, UsersConfig
 from fedcharge.users import (
@@ -18,7 +19,6 @@ from fedcharge.users import (
     with_arrival_soc,
 )
 
-from synthetic import TZ, synthetic_prices  # noqa: E402
 CFG = Config()
 USERS = CFG.users
 TYPES = {t.name: t for t in USERS.types}

@@ -8,7 +8,12 @@ import pytest
 
 from fedcharge.config import Config
 from fedcharge.evaluation import CallableController, make_reference_controller
-from fedcharge.evaluation.week import choose_week_start, cost_table, simulate_week, write_week
+from fedcharge.evaluation.week import (
+    choose_week_start,
+    cost_table,
+    simulate_week,
+    write_week,
+)
 from fedcharge.prices.data import PriceData
 
 TZ = "America/Los_Angeles"

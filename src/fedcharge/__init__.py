@@ -3,7 +3,8 @@
 Importing the package registers the Gymnasium environment :data:`ENV_ID`::
 
     import gymnasium as gym, fedcharge
-    env = gym.make("fedcharge/EVCharging-v0")   # the built-in config; config=..., user_type=..., split=...
+    env = gym.make("fedcharge/EVCharging-v0")   # the default set-up (what `fedcharge train` trains on);
+                                              # config= (a Config, a YAML path or a dict), user_type=, split=
     obs, info = env.reset(seed=0)
 """
 

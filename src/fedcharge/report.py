@@ -24,12 +24,16 @@ import pandas as pd
 
 from fedcharge import metrics as M
 from fedcharge.config import Config
-from fedcharge.evaluation.evaluate import (build_controllers, evaluate_run, evaluation_is_current, has_trained_policy,
-                                          load_run_prices)
+from fedcharge.evaluation.runs import (
+    build_controllers,
+    evaluate_run,
+    evaluation_is_current,
+    has_trained_policy,
+    load_run_prices,
+)
 from fedcharge.evaluation.week import simulate_week, write_week
 from fedcharge.plots.training import plot_learning_curve, plot_training_curves
-from fedcharge.run.rundir import CorruptFileError
-from fedcharge.run import RunDir, write_text
+from fedcharge.rundir import CorruptFileError, RunDir, write_text
 
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1250px;margin:2em auto;

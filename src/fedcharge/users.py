@@ -54,8 +54,8 @@ import numpy as np
 import pandas as pd
 
 from fedcharge.config import BatteryConfig, PlaceTimes, UsersConfig, UserTypeConfig
-from fedcharge.session import Session
 from fedcharge.prices.data import PriceData
+from fedcharge.session import Session
 
 PLACES: tuple[str, str, str] = ("home", "office", "public")
 _HOME, _OFFICE, _PUBLIC = 0, 1, 2

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
 from typing import Any
 
-from fedcharge.config import Config
+from fedcharge.config import Config, ConfigError, config_from_dict, load_config
 from fedcharge.env.ev_env import EVChargingEnv
 from fedcharge.prices import PriceData, load_prices
 from fedcharge.users import MixtureSampler, SessionSampler, Split
@@ -29,9 +31,28 @@ def make_sampler(cfg: Config, user_type: str | None = None, split: Split = "trai
     )
 
 
-def make_env(config: Config | None = None, user_type: str | None = None, split: Split = "train",
-             prices: PriceData | None = None, **env_kwargs: Any) -> EVChargingEnv:
+def as_config(config: Config | str | os.PathLike[str] | Mapping[str, Any] | None) -> Config:
+    """``config`` as a :class:`Config`: a Config as it is, a YAML file's path (:func:`load_config`), a
+    nested dict of settings (an overlay onto the default, :func:`config_from_dict`), ``None``: the
+    default set-up; anything else is a :class:`ConfigError`."""
+    if config is None:
+        return Config()
+    if isinstance(config, Config):
+        return config
+    if isinstance(config, (str, os.PathLike)):
+        return load_config(config)
+    if isinstance(config, Mapping):
+        return config_from_dict(dict(config), "config=")
+    raise ConfigError(f"config= must be a fedcharge Config, a YAML file's path or a dict of settings, "
+                      f"not {type(config).__name__}")
+
+
+def make_env(config: Config | str | os.PathLike[str] | Mapping[str, Any] | None = None, user_type: str | None = None,
+             split: Split = "train", prices: PriceData | None = None, **env_kwargs: Any) -> EVChargingEnv:
     """An EVChargingEnv whose sessions come from ``user_type`` (None: pooled) on ``split`` days.
+
+    ``config``: the set-up (:func:`as_config`: a Config, a YAML path or a dict; default: fedcharge's
+    default set-up, what ``fedcharge train`` trains on).
 
     Observation scaling (and the state's price profile or forecast model) always comes from the
     training hours of the configured price series, also when the training sessions are drawn on
@@ -41,7 +62,7 @@ def make_env(config: Config | None = None, user_type: str | None = None, split: 
     ``gymnasium.make("fedcharge/EVCharging-v0", ...)``; ``env_kwargs`` (e.g. ``render_mode``) go to
     :class:`EVChargingEnv`.
     """
-    cfg = config if config is not None else Config()
+    cfg = as_config(config)
     prices = prices if prices is not None else load_prices(cfg.prices)
     sampler = make_sampler(cfg, user_type, split, prices)
     return EVChargingEnv(cfg, sampler, **{**state_price_inputs(cfg, prices, split), **env_kwargs})

@@ -19,7 +19,13 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from fedcharge.config import Config
 from fedcharge.env.ev_env import normalised_price_profile, session_model_forecast
-from fedcharge.mdp import ChargingMDP, ObservationLayout, anxiety_rate_scale, anxiety_soc, cost_usd
+from fedcharge.mdp import (
+    ChargingMDP,
+    ObservationLayout,
+    anxiety_rate_scale,
+    anxiety_soc,
+    cost_usd,
+)
 from fedcharge.prices.data import Forecaster
 from fedcharge.session import Session
 

@@ -1,36 +1,29 @@
 """Evaluation: reference controllers, the perfect-foresight LP, metrics, the one-week simulation."""
 
 from fedcharge.evaluation.controllers import (
-    REFERENCE_CONTROLLERS,
-    CallableController,
-    Controller,
-    MPCController,
     OPTIONAL_CONTROLLERS,
-    StochasticMPCController,
+    REFERENCE_CONTROLLERS,
+    Controller,
     ModelForecaster,
+    MPCController,
     OptimalController,
     PolicyController,
     StepContext,
+    StochasticMPCController,
     ThresholdController,
     UncontrolledController,
     fit_forecast_model,
     make_reference_controller,
 )
-from fedcharge.evaluation.evaluate import (
-    EvaluationResult,
-    evaluate_controllers,
-    evaluate_run,
-    play_session,
-    print_table,
-    share_of_savings,
-    summarize,
-)
 from fedcharge.evaluation.lp import LPSolution, SessionLP, solve_session
+from fedcharge.evaluation.play import play_controllers, play_session
+from fedcharge.evaluation.runs import evaluate_run
+from fedcharge.evaluation.scoring import EvaluationResult, share_of_savings, summarize
 from fedcharge.evaluation.sessions import evaluation_sessions
+from fedcharge.evaluation.tables import print_table
 
 __all__ = [
     "REFERENCE_CONTROLLERS",
-    "CallableController",
     "Controller",
     "EvaluationResult",
     "LPSolution",
@@ -44,7 +37,7 @@ __all__ = [
     "StepContext",
     "ThresholdController",
     "UncontrolledController",
-    "evaluate_controllers",
+    "play_controllers",
     "evaluate_run",
     "evaluation_sessions",
     "fit_forecast_model",

@@ -18,10 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from fedcharge.config import Config
+from fedcharge.fleet import ev_config, ev_user_type
 from fedcharge.prices.data import PriceData
+from fedcharge.rundir import RunDir, write_json
 from fedcharge.session import Session
 from fedcharge.users import SessionSampler, Split
-from fedcharge.run import RunDir, write_json
 
 SESSIONS_FILE = RunDir(Path(".")).eval_sessions.name
 FORMAT_VERSION = 1
@@ -114,3 +115,16 @@ def evaluation_sessions(cfg: Config, prices, run_dir: Path | None = None) -> dic
     if path is not None:
         save_sessions(path, sessions, cfg)
     return sessions
+
+
+#: the seed stream of EV i's evaluation sessions: [evaluation.seed, EV_STREAM + i]
+EV_STREAM = 10_000
+
+
+def ev_sessions(cfg: Config, prices, index: int, count: int, ecfg: Config | None = None) -> list:
+    """EV ``index``'s evaluation sessions, drawn from its own habits on evaluation days (seeded);
+    ``ecfg``: its :func:`~fedcharge.fleet.ev_config`, where already built."""
+    ecfg = ecfg if ecfg is not None else ev_config(cfg, index)
+    utype = next(t for t in ecfg.users.types if t.name == ev_user_type(cfg, index))  # the EV's own habits
+    sampler = SessionSampler(utype, ecfg.users, prices, split="eval", history_h=ecfg.prices.history_h)
+    return sampler.sample_many(count, np.random.default_rng([cfg.evaluation.seed, EV_STREAM + index]))

@@ -39,9 +39,9 @@ from rich.console import Console
 from rich.table import Table
 
 from fedcharge.config import Config
-from fedcharge.evaluation.evaluate import evaluation_env, play_session
+from fedcharge.evaluation.play import evaluation_env, play_session
 from fedcharge.plots.week import plot_week, plot_week_ev
-from fedcharge.run import atomic_write, write_json
+from fedcharge.rundir import atomic_write, write_json
 from fedcharge.users import week_itinerary, week_start_days, with_arrival_soc
 
 TRACE_COLUMNS = [

@@ -7,7 +7,7 @@ buffer, optimisers, targets, alpha) lives in files in ``node_config["state-dir"]
 (``state-store = "context"``; pickled with every message). It never leaves the node.
 
 A process keeps the agent it trained last in memory (:data:`memory`, an
-:class:`~fedcharge.run.agent_memory.AgentMemory`) and uses it instead of reading the file back when
+:class:`~fedcharge.federation.agent_memory.AgentMemory`) and uses it instead of reading the file back when
 the next round of that agent comes to the same process: only where the kept agent is of round
 ``server_round - 1`` (the round just before: no other process can have trained that agent since), of
 the same run config, and its file on disk is still the one it wrote. Anything else (Flower's
@@ -35,12 +35,12 @@ from flwr.app import ConfigRecord, Context, Error, Message
 from flwr.clientapp.mod import fixedclipping_mod
 from flwr.clientapp.typing import ClientAppCallable
 from flwr.common.constant import ErrorCode
-from flwr.supercore.differential_privacy import KEY_CLIPPING_NORM
 from flwr.common.logger import log
+from flwr.supercore.differential_privacy import KEY_CLIPPING_NORM
 
 from fedcharge.config import SACConfig
-from fedcharge.run import AgentStates
-from fedcharge.run.agent_memory import AgentMemory
+from fedcharge.federation.agent_memory import AgentMemory
+from fedcharge.rundir import AgentStates
 
 if TYPE_CHECKING:
     from fedcharge.learner import SACAgent

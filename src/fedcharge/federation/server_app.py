@@ -7,7 +7,7 @@
 budget's end.
 
 Run configuration (``[tool.flwr.app.config]`` / ``flwr run --run-config``; empty under
-``run_simulation``): see :class:`~fedcharge.federation.task.RunSettings`.
+``run_simulation``): see :class:`~fedcharge.federation.run_settings.RunSettings`.
 """
 
 from __future__ import annotations
@@ -23,15 +23,22 @@ from flwr.common.logger import log
 from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.exception import PrivacyBudgetExhausted
 
+from fedcharge.agent_setup import RunResources
 from fedcharge.config import Config
-from fedcharge.federation import secagg
-from fedcharge.federation.strategy import RecordedStrategy, accountant, evaluate_fn, fedavg, with_privacy
-from fedcharge.federation.task import RunSettings, weights_to_arrayrecord
+from fedcharge.federation import secagg, server_thread
+from fedcharge.federation.arrays import weights_to_arrayrecord
+from fedcharge.federation.round_evaluation import RoundEvaluator
+from fedcharge.federation.run_settings import RunSettings
+from fedcharge.federation.strategy import (
+    RecordedStrategy,
+    accountant,
+    evaluate_fn,
+    fedavg,
+    with_privacy,
+)
 from fedcharge.learner import set_num_threads
-from fedcharge.run import RunDir, interrupt
-from fedcharge.run.agents import RunResources
-from fedcharge.run.evaluation import RoundEvaluator
-from fedcharge.run.recorder import RunRecorder
+from fedcharge.rundir import RunDir
+from fedcharge.rundir.recorder import RunRecorder
 
 
 def run_server(grid: Grid, context: Context, settings: RunSettings, cfg: Config | None = None) -> None:
@@ -74,7 +81,7 @@ def run_server(grid: Grid, context: Context, settings: RunSettings, cfg: Config 
             return
         recorder.close("completed")
     except BaseException as exc:
-        stopped = isinstance(exc, (KeyboardInterrupt, interrupt.ServerStopped))
+        stopped = isinstance(exc, (KeyboardInterrupt, server_thread.ServerStopped))
         msg = "interrupted" if stopped else f"{type(exc).__name__}: {exc}"
         log(INFO if stopped else ERROR, "fedcharge: run %s", msg if stopped else f"failed: {msg}")
         with contextlib.suppress(OSError):  # a full disk: the runtime marks run.json where it can
@@ -91,9 +98,9 @@ def make_server_app(settings: RunSettings, cfg: Config | None = None,
     @bound.main()
     def _main(grid: Grid, context: Context) -> None:
         rc = dict(context.run_config or {})
-        if on_grid is not None:  # the embedded runtime's tuning of Flower's in-memory grid (launch/latency.py)
+        if on_grid is not None:  # the embedded runtime's tuning of Flower's in-memory grid (launch/patches.py)
             on_grid(grid)
-        with interrupt.server_thread():  # SIGINT / SIGTERM stop this thread (fedcharge.run.interrupt)
+        with server_thread.server_thread():  # SIGINT / SIGTERM stop this thread (fedcharge.launch.training)
             run_server(grid, context, RunSettings.from_run_config(rc)) if rc else run_server(grid, context, settings, cfg)
 
     return bound

@@ -6,7 +6,7 @@ constant MetricRecord key ``weight``, ``weighting: samples`` by ``num-examples``
 ``federation.dp`` Flower's ``DifferentialPrivacyClientSideFixedClipping`` wraps it, with Flower's RDP
 accountant (:func:`with_privacy`, :func:`accountant`). :class:`RecordedStrategy` wraps the result: it only
 numbers the rounds globally (``--resume``), hands each round's replies and (epsilon, delta) to the
-:class:`~fedcharge.run.recorder.RunRecorder` and stops the run with a clear error when every client
+:class:`~fedcharge.rundir.recorder.RunRecorder` and stops the run with a clear error when every client
 failed. The server evaluates the global model on evaluation days every ``eval_every`` rounds
 (:func:`evaluate_fn`).
 
@@ -27,16 +27,27 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord
-from flwr.serverapp import GaussianPrivacyEvent, Grid, NeighboringRelation, PrivacyConfig, SamplingMethod
-from flwr.serverapp.strategy import DifferentialPrivacyClientSideFixedClipping, FedAvg, Strategy
+from flwr.serverapp import (
+    GaussianPrivacyEvent,
+    Grid,
+    NeighboringRelation,
+    PrivacyConfig,
+    SamplingMethod,
+)
+from flwr.serverapp.strategy import (
+    DifferentialPrivacyClientSideFixedClipping,
+    FedAvg,
+    Strategy,
+)
 
 from fedcharge import metrics as M
+from fedcharge.agent_setup import num_agents
 from fedcharge.config import Config
+from fedcharge.federation.arrays import arrayrecord_to_weights
 from fedcharge.federation.node_store import agent_of_reason
-from fedcharge.federation.task import FederationError, all_failed, arrayrecord_to_weights
-from fedcharge.run.agents import num_agents
-from fedcharge.run.evaluation import RoundEvaluator
-from fedcharge.run.recorder import ClientFailure, ClientResult, RunRecorder
+from fedcharge.federation.round_evaluation import RoundEvaluator
+from fedcharge.federation.run_settings import FederationError, all_failed
+from fedcharge.rundir.recorder import ClientFailure, ClientResult, RunRecorder
 
 
 def fedavg(cfg: Config) -> FedAvg:
@@ -57,7 +68,9 @@ def accountant(cfg: Config, recorder: RunRecorder) -> Any:
     dp = cfg.federation.dp
     if not dp.enabled:
         return None
-    from flwr.serverapp import RdpAccountant  # Flower loads it (and dp-accounting) lazily: only DP runs need it
+    from flwr.serverapp import (
+        RdpAccountant,  # Flower loads it (and dp-accounting) lazily: only DP runs need it
+    )
 
     acc = RdpAccountant(PrivacyConfig(
         target_delta=dp.delta, population_size=num_agents(cfg), max_epsilon=dp.max_epsilon,
@@ -94,7 +107,7 @@ class RecordedStrategy(Strategy):
     """Flower's strategy (:func:`fedavg`, DP-wrapped by :func:`with_privacy`), every round recorded: the
     global round number (``offset`` + Flower's) in the train config, the replies in agent order (a seeded
     run does not depend on the order they arrived in), each round's results, failures and (epsilon, delta)
-    to the :class:`~fedcharge.run.recorder.RunRecorder`, and the global model Flower released (after the DP
+    to the :class:`~fedcharge.rundir.recorder.RunRecorder`, and the global model Flower released (after the DP
     noise) checkpointed. A round Flower does not aggregate (DP skips a round with a failed client) keeps
     the global model; a round where every client failed stops the run with a clear error."""
 

@@ -14,25 +14,32 @@ process it starts ended when it returns (also on Ctrl-C or an error):
   own process group, which is killed at exit.
 
 What runs them (the run directory's lock, ``--resume``, signals, run.json's final status):
-:func:`fedcharge.launch.training.train`.
+:func:`fedcharge.launch.training.train`; the processes they start belong to its
+:class:`~fedcharge.launch.supervisor.ProcessSupervisor`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
-import socket
-import subprocess
 import sys
-import time
+from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from fedcharge.config import Config
-from fedcharge.federation.task import FederationError, RunSettings
-from fedcharge.run import RunDir, interrupt
-from fedcharge.run.processes import descendants, free_port, kill_tree
+from fedcharge.federation import server_thread
+from fedcharge.federation.run_settings import FederationError, RunSettings
+from fedcharge.launch.supervisor import (
+    ProcessStartError,
+    ProcessSupervisor,
+    RunInterrupted,
+    cancel_abort_timer,
+    free_port,
+    from_ray_sigterm,
+    wait_port,
+)
+from fedcharge.rundir import RunDir
 
 if TYPE_CHECKING:  # flwr: imported where used (keeps the CLI's start-up fast)
     from flwr.clientapp import ClientApp
@@ -48,7 +55,8 @@ QUIET_ENV = {
     "RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO": "0",
 }
 
-PROJECT_ROOT = Path(__file__).resolve().parents[3]
+#: the Flower app ``flwr run`` starts (``runtime="superlink"``): its pyproject.toml, shipped with the package
+FLOWER_APP = "flower_app.toml"
 
 
 def apply_quiet_env() -> None:
@@ -58,13 +66,24 @@ def apply_quiet_env() -> None:
 
 
 # ----------------------------------------------------------------------------- runtimes
-def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, client_app: "ClientApp | None"
-                    ) -> None:
-    from flwr.simulation import run_simulation  # flwr: keeps the CLI's start-up fast
+def run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, client_app: "ClientApp | None",
+                   supervisor: ProcessSupervisor) -> None:
+    """Flower's simulation runtime in this process: the ServerApp in a thread, ``n_nodes`` ClientApps in
+    the Ray actors of a private Ray instance under ``tmp``."""
+    from flwr.simulation import (
+        run_simulation as flower_run_simulation,  # flwr: keeps the CLI's start-up fast
+    )
 
-    from fedcharge.federation import client_app as default_client  # flwr and torch, as above
-    from fedcharge.launch.latency import fast_message_polling, tune_grid  # flwr, as above
-    from fedcharge.federation.server_app import make_server_app  # flwr and torch, as above
+    from fedcharge.federation import (
+        client_app as default_client,  # flwr and torch, as above
+    )
+    from fedcharge.federation.server_app import (
+        make_server_app,  # flwr and torch, as above
+    )
+    from fedcharge.launch.patches import (  # flwr, as above
+        fast_message_polling,
+        tune_grid,
+    )
 
     ray_tmp = tmp / "ray"
     ray_tmp.mkdir()
@@ -80,9 +99,9 @@ def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path,
         },
     }
     try:
-        with fast_message_polling():  # Flower polls its LinkState every 5 ms, not 0.1 s (latency.py)
-            run_simulation(
-                # the config object (parsed once, in the CLI); the in-memory grid polls every 5 ms (latency.py)
+        with fast_message_polling():  # Flower polls its LinkState every 5 ms, not 0.1 s (patches.py)
+            flower_run_simulation(
+                # the config object (parsed once, in the CLI); the in-memory grid polls every 5 ms (patches.py)
                 server_app=make_server_app(settings, cfg, on_grid=tune_grid),
                 client_app=client_app if client_app is not None else default_client.app,
                 num_supernodes=n_nodes,
@@ -90,14 +109,14 @@ def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path,
                 backend_config=backend_config,
             )
     except BaseException as exc:
-        if interrupt.from_ray_sigterm(exc):
-            interrupt.cancel_abort_timer()
-        if isinstance(exc, KeyboardInterrupt) or interrupt.from_ray_sigterm(exc):
-            _quiet_flower()
-        _CHILDREN.update(descendants(os.getpid()))  # before ray.shutdown reparents Ray's workers
-        interrupt.stop_server_threads()  # the ServerApp thread would wait in send_and_receive for an hour
-        if interrupt.from_ray_sigterm(exc):
-            raise interrupt.RunInterrupted("SIGTERM") from None
+        if from_ray_sigterm(exc):
+            cancel_abort_timer()
+        if isinstance(exc, KeyboardInterrupt) or from_ray_sigterm(exc):
+            quiet_flower()
+        supervisor.note_children()  # before ray.shutdown reparents Ray's workers
+        server_thread.stop_server_threads()  # the ServerApp thread would wait in send_and_receive for an hour
+        if from_ray_sigterm(exc):
+            raise RunInterrupted("SIGTERM") from None
         raise
     finally:
         try:
@@ -109,7 +128,7 @@ def _run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path,
             pass
 
 
-def _preload() -> None:
+def preload() -> None:
     """Import Flower, Ray and torch before the signal handlers are installed: an interrupt raised
     inside an import that runs through C++ (torch's pybind11) aborts the process."""
     # flwr, ray and torch: imported only for training (keeps the CLI's start-up fast)
@@ -119,40 +138,25 @@ def _preload() -> None:
     from fedcharge.federation import client_app, server_app  # noqa: F401
 
 
-@contextlib.contextmanager
-def _ray_keeps_our_sigterm() -> Any:
-    """``ray.init`` replaces the SIGTERM handler with one raising ``SystemExit`` (and Ray's C-level
-    handler aborts the process 3 s after a SIGTERM); while training, keep ours
-    (:func:`fedcharge.run.interrupt.signals_interrupt`), which cancels that abort and stops the run."""
-    # ray: installed with flwr[simulation]; only training needs it
-    import ray._private.utils as ray_utils
-
-    orig = ray_utils.set_sigterm_handler
-    ray_utils.set_sigterm_handler = lambda handler: None
-    try:
-        yield
-    finally:
-        ray_utils.set_sigterm_handler = orig
-
-
-def _wait_port(port: int, proc: subprocess.Popen, timeout: float, log: Path) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise FederationError(f"flower-superlink exited with code {proc.returncode}; see {log}")
-        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return
-        time.sleep(0.1)
-    raise FederationError(f"flower-superlink did not open port {port} within {timeout:.0f}s; see {log}")
-
-
 def _bin(name: str) -> str:
     cand = Path(sys.executable).with_name(name)
     return str(cand) if cand.exists() else name
 
 
-def _run_superlink(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, app_dir: Path) -> None:
-    """``flwr run`` against a private local SuperLink (simulation mode) that we start and stop."""
+def flower_app_dir(tmp: Path) -> Path:
+    """A Flower app folder for ``flwr run`` under ``tmp``: the app's pyproject.toml, shipped with the
+    installed package (its components are the installed ``fedcharge.federation`` apps)."""
+    app_dir = tmp / "flower-app"
+    app_dir.mkdir()
+    (app_dir / "pyproject.toml").write_bytes(resources.files("fedcharge").joinpath("data", FLOWER_APP).read_bytes())
+    return app_dir
+
+
+def run_superlink(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, supervisor: ProcessSupervisor,
+                  app_dir: Path | None = None) -> None:
+    """``flwr run`` against a private local SuperLink (simulation mode) that ``supervisor`` starts and
+    stops; the app is ``app_dir`` (default: the installed package's, :func:`flower_app_dir`)."""
+    app_dir = app_dir if app_dir is not None else flower_app_dir(tmp)
     home = tmp / "flwr-home"
     home.mkdir()
     env = dict(os.environ)
@@ -165,15 +169,18 @@ def _run_superlink(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, 
     run_dir = RunDir(Path(settings.out_dir))
     log_path = run_dir.superlink_log
     link_log = log_path.open("w")
-    link = subprocess.Popen(
+    link = supervisor.start(
         [_bin("flower-superlink"), "--insecure", "--simulation", "--isolation", "subprocess",
          "--host", "127.0.0.1", "--port", str(http),
          "--disable-runtime-dependency-installation",
          "--database", str(tmp / "state.db")],
-        env=env, stdout=link_log, stderr=subprocess.STDOUT, start_new_session=True, cwd=tmp,
+        env=env, log=link_log, cwd=tmp,
     )
     try:
-        _wait_port(http, link, 60.0, log_path)
+        try:
+            wait_port(http, link, 60.0, "flower-superlink", log_path)
+        except ProcessStartError as exc:
+            raise FederationError(str(exc)) from None
         (home / "config.toml").write_text(
             "[superlink]\ndefault = \"fedcharge\"\n\n[superlink.fedcharge]\n"
             f"address = \"127.0.0.1:{http}\"\ninsecure = true\n"
@@ -186,11 +193,11 @@ def _run_superlink(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, 
         cmd = [_bin("flwr"), "run", str(app_dir), "fedcharge", "--stream", "--run-config", rc_args,
                "--federation-config", fed_conf]
         with run_dir.flwr_log.open("w") as f:
-            res = subprocess.run(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, cwd=app_dir)
-        if res.returncode != 0:
-            raise FederationError(f"`flwr run` exited with code {res.returncode}; see {run_dir.flwr_log}")
+            returncode = supervisor.run(cmd, env=env, log=f, cwd=app_dir)
+        if returncode != 0:
+            raise FederationError(f"`flwr run` exited with code {returncode}; see {run_dir.flwr_log}")
     finally:
-        kill_tree(link)
+        supervisor.stop(link)
         link_log.close()
 
 
@@ -203,10 +210,6 @@ def _toml(v: Any) -> str:
 
 
 # ----------------------------------------------------------------------------- after an interrupt
-#: processes seen before a shutdown reparented them (Ray's workers), for ``training._end_children``
-_CHILDREN: set[int] = set()
-
-
-def _quiet_flower() -> None:
+def quiet_flower() -> None:
     """After an interrupt: Flower's worker threads would log the actors' deaths as errors."""
     logging.getLogger("flwr").setLevel(logging.CRITICAL + 1)

@@ -1,38 +1,48 @@
 """``fedcharge train``'s :func:`train`: a run directory trained with one of the runtimes of
 :mod:`fedcharge.launch.runtime`, and what happens around it.
 
-On SIGINT / SIGTERM (:mod:`fedcharge.run.interrupt`) the ServerApp's thread is stopped (it records
-the run as ``interrupted`` with its last completed round), Ray and any SuperLink are shut down,
-every child process ended, and :class:`~fedcharge.run.interrupt.RunInterrupted` raised: within
-seconds. The run directory is locked (:class:`~fedcharge.run.rundir.RunLock`) for the run's
-duration; ``--resume`` starts from the newest round whose global checkpoint and agent states read
-back intact (:func:`fedcharge.run.resume.resume_round`).
+On SIGINT / SIGTERM (:meth:`~fedcharge.launch.supervisor.ProcessSupervisor.signals`) the ServerApp's
+thread is stopped (it records the run as ``interrupted`` with its last completed round), Ray and any
+SuperLink are shut down, every child process ended (the run's
+:class:`~fedcharge.launch.supervisor.ProcessSupervisor`), and
+:class:`~fedcharge.launch.supervisor.RunInterrupted` raised: within seconds. The run directory is
+locked (:class:`~fedcharge.rundir.RunLock`) for the run's duration; ``--resume`` starts from the
+newest round whose global checkpoint and agent states read back intact
+(:func:`fedcharge.rundir.resume.resume_round`).
 
-Progress: :class:`fedcharge.run.progress.TrainingProgress` polls ``DIR/rounds.csv``.
+Progress: :class:`fedcharge.launch.progress.TrainingProgress` polls ``DIR/rounds.csv``.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import shutil
-import signal
 import tempfile
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from fedcharge.agent_setup import num_agents
 from fedcharge.config import Config
-from fedcharge.federation.task import FederationError, RunSettings
-from fedcharge.launch.runtime import (PROJECT_ROOT, _CHILDREN, _preload, _quiet_flower, _ray_keeps_our_sigterm,
-                                      _run_simulation, _run_superlink, apply_quiet_env)
-from fedcharge.run import RunDir, interrupt
-from fedcharge.run.agents import num_agents
-from fedcharge.run.processes import alive, descendants
-from fedcharge.run.progress import TrainingProgress
-from fedcharge.run.resume import resume_round
-from fedcharge.run.rundir import RunDirBusyError
+from fedcharge.federation.run_settings import FederationError, RunSettings
+from fedcharge.launch.patches import ray_keeps_our_sigterm
+from fedcharge.launch.progress import TrainingProgress
+from fedcharge.launch.runtime import (
+    apply_quiet_env,
+    preload,
+    quiet_flower,
+    run_simulation,
+    run_superlink,
+)
+from fedcharge.launch.supervisor import (
+    ProcessSupervisor,
+    RunInterrupted,
+    cancel_abort_timer,
+    from_ray_sigterm,
+)
+from fedcharge.rundir import RunDir, RunDirBusyError
+from fedcharge.rundir.resume import resume_round
 
 if TYPE_CHECKING:  # flwr: imported where used (keeps the CLI's start-up fast)
     from flwr.clientapp import ClientApp
@@ -57,10 +67,10 @@ def train(
     used; ``cfg.federation.num_rounds`` may extend it). ``client_app``: the ClientApp the
     simulation runs (default :data:`fedcharge.federation.client_app.app`; ``runtime="superlink"``
     runs the app of ``app_dir``). A directory that already holds a run is refused
-    (:class:`~fedcharge.run.rundir.RunDirBusyError`) unless ``resume`` or ``overwrite`` (which
+    (:class:`~fedcharge.rundir.RunDirBusyError`) unless ``resume`` or ``overwrite`` (which
     removes every file of the old run first); so is one locked by a live run. Raises
     :class:`FederationError` if the run failed (e.g. every client failed in a round) and
-    :class:`~fedcharge.run.interrupt.RunInterrupted` on SIGINT / SIGTERM.
+    :class:`~fedcharge.launch.supervisor.RunInterrupted` on SIGINT / SIGTERM.
     """
     apply_quiet_env()
     out = RunDir(Path(out_dir).resolve())
@@ -95,31 +105,32 @@ def train(
         tmp = Path(tempfile.mkdtemp(prefix="fcray-"))  # short: Ray's socket paths must stay < 108 chars
         t0 = time.time()
         if runtime == "simulation":
-            _preload()
+            preload()
+        supervisor = ProcessSupervisor()
         try:
-            with interrupt.signals_interrupt(on_signal=_quiet_flower), _ray_keeps_our_sigterm(), TrainingProgress(out, start, cfg.federation.num_rounds, progress,
-                                                                 console):
+            with (supervisor.signals(on_signal=quiet_flower), ray_keeps_our_sigterm(),
+                  TrainingProgress(out, start, cfg.federation.num_rounds, progress, console)):
                 if runtime == "simulation":
-                    _run_simulation(settings, n_nodes, cfg, tmp, client_app)
+                    run_simulation(settings, n_nodes, cfg, tmp, client_app, supervisor)
                 elif runtime == "superlink":
-                    _run_superlink(settings, n_nodes, cfg, tmp, Path(app_dir) if app_dir else PROJECT_ROOT)
+                    run_superlink(settings, n_nodes, cfg, tmp, supervisor, Path(app_dir) if app_dir else None)
                 else:
                     raise ValueError(f"runtime must be 'simulation' or 'superlink', got {runtime!r}")
         except BaseException as exc:
             stop = _as_interrupt(exc)
             if stop is None:
-                _end_children()
+                supervisor.end_all()
                 _settle(out, "failed", f"{type(exc).__name__}: {exc}", warn)
                 raise
             signame, error = stop
-            if signame == "SIGTERM" or isinstance(exc, interrupt.RunInterrupted):
-                interrupt.cancel_abort_timer()
-            _quiet_flower()
-            _end_children(exc.children if isinstance(exc, interrupt.RunInterrupted) else None)
+            if signame == "SIGTERM" or isinstance(exc, RunInterrupted):
+                cancel_abort_timer()
+            quiet_flower()
+            supervisor.end_all(exc.children if isinstance(exc, RunInterrupted) else ())
             _settle(out, "interrupted", error, warn)
-            if isinstance(exc, interrupt.RunInterrupted):
+            if isinstance(exc, RunInterrupted):
                 raise
-            raise interrupt.RunInterrupted(signame) from None
+            raise RunInterrupted(signame) from None
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -144,33 +155,15 @@ def _warner(console: Any) -> Any:
 
 def _as_interrupt(exc: BaseException) -> tuple[str, str] | None:
     """(signal name, run.json's error) where ``exc`` ends the run as interrupted: our handler's
-    :class:`~fedcharge.run.interrupt.RunInterrupted`, a plain KeyboardInterrupt, or Ray's SystemExit
+    :class:`~fedcharge.launch.supervisor.RunInterrupted`, a plain KeyboardInterrupt, or Ray's SystemExit
     on SIGTERM; ``None``: a failure."""
-    if isinstance(exc, interrupt.RunInterrupted):
+    if isinstance(exc, RunInterrupted):
         return exc.signame, f"interrupted by {exc.signame}"
     if isinstance(exc, KeyboardInterrupt):
         return "SIGINT", "interrupted"
-    if interrupt.from_ray_sigterm(exc):
+    if from_ray_sigterm(exc):
         return "SIGTERM", "interrupted by SIGTERM"
     return None
-
-
-def _end_children(extra: list[int] | None = None, timeout: float = 3.0) -> None:
-    """SIGTERM, then SIGKILL, every process this one started that is still there (Ray's), also
-    those seen earlier (``extra``, :data:`_CHILDREN`) that a shutdown has since reparented."""
-    pids = sorted(set(descendants(os.getpid())) | set(extra or []) | _CHILDREN)
-    _CHILDREN.clear()
-    pids = [p for p in pids if alive(p)]
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        for p in pids:
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.kill(p, sig)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and any(alive(p) for p in pids):
-            time.sleep(0.1)
-        pids = [p for p in pids if alive(p)]
-        if not pids:
-            return
 
 
 def _settle(out: RunDir, status: str, error: str, warn: Any) -> None:

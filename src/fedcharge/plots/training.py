@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from fedcharge import metrics as M
-from fedcharge.run import RunDir, atomic_write
+from fedcharge.rundir import RunDir, atomic_write
 
 #: (metrics.csv column, label, colour) of each curve
 PARTS = ((M.REWARD.column, M.REWARD.label, "tab:blue"), (M.REWARD_PRICE.column, M.REWARD_PRICE.label, "tab:green"),

@@ -1,11 +1,8 @@
-"""What the ServerApp and ClientApp share: run settings, the config they run, Flower records.
+"""What the ServerApp needs to know of a run (:class:`RunSettings`: ``[tool.flwr.app.config]``), and the
+error that ends a federation.
 
-What crosses the network (docs/model.md §6): one ArrayRecord of the flat weights dict of
-:meth:`SACAgent.get_weights` (keys ``actor.*``, ``critic1.*``, ``critic2.*``) and one
-MetricRecord of the scalars in :data:`fedcharge.metrics.ALLOWED_METRICS`. Replay buffers,
-targets, alpha and optimiser states never leave a node. The server sends the run's config
-as YAML text (``cfg-yaml``) in every round's ConfigRecord; a client process parses it once
-(:class:`fedcharge.run.agents.ConfigTextCache`).
+The server sends the run's config as YAML text (``cfg-yaml``) in every round's ConfigRecord; a
+client process parses it once (:class:`fedcharge.agent_setup.ConfigTextCache`).
 """
 
 from __future__ import annotations
@@ -13,16 +10,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from fedcharge.config import Config, load_config
 
-if TYPE_CHECKING:  # flwr: imported where used (keeps the CLI's start-up fast)
+if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from flwr.app import Array, ArrayRecord
-
-    from fedcharge.run.recorder import ClientFailure
+    from fedcharge.rundir.recorder import ClientFailure
 
 
 class FederationError(RuntimeError):
@@ -78,35 +71,3 @@ class RunSettings:
         if self.num_rounds > 0:
             cfg.federation.num_rounds = self.num_rounds
         return cfg
-
-
-def weights_to_arrayrecord(weights: dict[str, np.ndarray]) -> "ArrayRecord":
-    """A flat weights dict as Flower's ArrayRecord."""
-    from flwr.app import Array, ArrayRecord  # flwr: keeps the CLI's start-up fast
-
-    return ArrayRecord({k: Array(np.ascontiguousarray(v)) for k, v in weights.items()})
-
-
-def arrayrecord_to_weights(record: "ArrayRecord") -> dict[str, np.ndarray]:
-    """An ArrayRecord as a flat weights dict of writable copies (``Array.numpy()`` is read-only)."""
-    return {k: _to_numpy(v) for k, v in record.items()}
-
-
-_NPY_MAGIC = b"\x93NUMPY"
-
-
-def _to_numpy(array: "Array") -> np.ndarray:
-    """A writable copy of ``array``'s data: ``Array.numpy()``, whose ``np.load`` parses each array's
-    .npy header with ``ast.literal_eval`` (~30 us an array, ~1 ms a model), here read directly from
-    the payload where the header says what ``Array`` already holds (a C-ordered array of its dtype
-    and shape; ``weights_to_arrayrecord`` and Flower's aggregation write such arrays), else through
-    ``Array.numpy()``."""
-    data = array.data
-    if array.stype == "numpy.ndarray" and data[:6] == _NPY_MAGIC and data[6] in (1, 2, 3):
-        size = 2 if data[6] == 1 else 4
-        start = 8 + size + int.from_bytes(data[8 : 8 + size], "little")
-        dtype, shape = np.dtype(array.dtype), tuple(int(n) for n in array.shape)
-        if (b"'fortran_order': False" in data[8 + size : start] and dtype.str.encode() in data[8 + size : start]
-                and len(data) - start == dtype.itemsize * int(np.prod(shape, dtype=np.int64))):
-            return np.frombuffer(data, dtype=dtype, offset=start).reshape(shape).copy()
-    return np.array(array.numpy(), copy=True)

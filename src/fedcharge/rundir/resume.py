@@ -1,6 +1,6 @@
 """Where ``fedcharge train --resume`` continues a run: the newest round whose files read back intact.
 
-Pure run-directory logic (:class:`~fedcharge.run.rundir.RunDir`, no Flower): run.json's last completed
+Pure run-directory logic (:class:`~fedcharge.rundir.RunDir`, no Flower): run.json's last completed
 round, its global checkpoint and the agents' state files of that round (metrics.csv says which agents
 trained in it).
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from fedcharge.run.rundir import CorruptFileError, RunDir, is_intact
+from fedcharge.rundir import CorruptFileError, RunDir, is_intact
 
 
 def resume_round(out: RunDir, n_agents: int, warn: Any, states_on_disk: bool = True) -> int:

@@ -6,7 +6,7 @@ import math
 import threading
 from typing import Any
 
-from fedcharge.run.rundir import RunDir
+from fedcharge.rundir import RunDir
 
 
 class TrainingProgress:
@@ -33,7 +33,13 @@ class TrainingProgress:
 
     def _run(self) -> None:
         from rich.progress import (  # only a run with a progress bar needs it
-            BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn)
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         cols = [TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                 TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.fields[info]}")]

@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 
 from fedcharge import metrics as M
+from fedcharge.agent_setup import num_agents, user_type_label
 from fedcharge.config import Config
-from fedcharge.run.agents import num_agents, user_type_label
-from fedcharge.run.rundir import RunDir, sync_dirs_at_end
+from fedcharge.rundir import RunDir, sync_dirs_at_end
 
 
 @dataclass
@@ -83,7 +83,9 @@ class RunRecorder:
         """The TensorBoard ``SummaryWriter`` of the run (``None`` where TensorBoard is unavailable)."""
         if self._tb is None:
             try:
-                from torch.utils.tensorboard import SummaryWriter  # torch: keeps the CLI's start-up fast
+                from torch.utils.tensorboard import (
+                    SummaryWriter,  # torch: keeps the CLI's start-up fast
+                )
 
                 self._tb = SummaryWriter(str(self.dir.tb), purge_step=self.start_round + 1)
             except Exception as exc:  # pragma: no cover - tensorboard missing

@@ -1,25 +1,32 @@
-"""Shorter polling intervals of Flower's in-process simulation runtime (``runtime="simulation"``).
+"""Every patch fedcharge makes to a third-party library's internals, in one place.
 
-Flower 1.42's simulation runtime hands messages between the ServerApp and the ClientApps by
-polling its in-memory LinkState: the ServerApp's :class:`~flwr.superlink.grid.InMemoryGrid`
-sleeps ``pull_interval`` (0.1 s) between looks for replies, and the runtime's extractor thread
-(``flwr.server.superlink.fleet.vce.vce_api.add_messages_to_queue``) waits 0.1 s between looks
-for new requests. Each round therefore waits up to 0.2 s (about 0.1 s on average) for nothing;
-with rounds of ~0.1 s of local training that is most of a round's wall time.
+Each one names the version it was written against and why it is there, and has a check that raises
+:class:`InternalsChanged` where the installed version no longer has what it patches
+(``tests/test_patches.py`` runs every check, so a new pinned Flower or Ray fails loudly there, not
+silently at run time). At run time a failed check only logs a warning and leaves the library as it is
+(slower, still correct).
 
-fedcharge shortens both to :data:`POLL_S` and changes nothing else of Flower: the grid's
-``pull_interval`` is a public constructor argument, set on the grid the ServerApp receives
-(:func:`tune_grid`, which the embedded runtime hands to ``make_server_app(on_grid=...)``); the
-extractor is wrapped (:func:`fast_message_polling`, for the duration of one ``run_simulation``) so
-that its ``f_stop.wait(t)`` waits at most :data:`POLL_S` — the function itself, its loop and its
-stop event are Flower's. A poll costs a few microseconds per
-node (a dict look-up under a lock), so 200 polls/s of a few nodes cost nothing measurable; since each
-poll looks at every node, a fleet's interval grows with its size (:func:`extractor_interval`: 5 ms up
-to 100 nodes, Flower's 0.1 s from 2,000).
-
-Both depend on Flower's internals; :func:`check_flower_internals` says what it expects and
-raises :class:`FlowerInternalsChanged` otherwise (tests/test_federation.py runs it). At run time
-a mismatch only logs a warning and leaves Flower's intervals as they are (slower, still correct).
+1. **Flower 1.42, simulation runtime: message polling** (:func:`tune_grid`, :func:`fast_message_polling`).
+   Flower's simulation runtime hands messages between the ServerApp and the ClientApps by polling its
+   in-memory LinkState: the ServerApp's :class:`~flwr.superlink.grid.InMemoryGrid` sleeps
+   ``pull_interval`` (0.1 s) between looks for replies, and the runtime's extractor thread
+   (``flwr.server.superlink.fleet.vce.vce_api.add_messages_to_queue``) waits 0.1 s between looks for
+   new requests. Each round therefore waits up to 0.2 s (about 0.1 s on average) for nothing; with
+   rounds of ~0.1 s of local training that is most of a round's wall time. fedcharge shortens both to
+   :data:`POLL_S` and changes nothing else of Flower: the grid's ``pull_interval`` is a public
+   constructor argument, set on the grid the ServerApp receives (:func:`tune_grid`, which the
+   embedded runtime hands to ``make_server_app(on_grid=...)``); the extractor is wrapped
+   (:func:`fast_message_polling`, for the duration of one ``run_simulation``) so that its
+   ``f_stop.wait(t)`` waits at most :data:`POLL_S`: the function itself, its loop and its stop event
+   are Flower's. A poll costs a few microseconds per node (a dict look-up under a lock), so 200
+   polls/s of a few nodes cost nothing measurable; since each poll looks at every node, a fleet's
+   interval grows with its size (:func:`extractor_interval`: 5 ms up to 100 nodes, Flower's 0.1 s
+   from 2,000). Check: :func:`check_flower_internals`.
+2. **Ray 2.x (as installed with flwr[simulation] 1.42): its SIGTERM handler**
+   (:func:`ray_keeps_our_sigterm`). ``ray.init`` replaces the process's SIGTERM handler (through
+   ``ray._private.utils.set_sigterm_handler``) with one raising ``SystemExit``; while training,
+   fedcharge keeps its own (:meth:`fedcharge.launch.supervisor.ProcessSupervisor.signals`), which
+   cancels Ray's abort timer and stops the run within seconds. Check: :func:`check_ray_internals`.
 """
 
 from __future__ import annotations
@@ -48,8 +55,12 @@ _EXTRACTOR = "add_messages_to_queue"
 _EXTRACTOR_PARAMS = ["state", "queue", "nodes_mapping", "f_stop"]
 
 
-class FlowerInternalsChanged(RuntimeError):
-    """Flower's simulation runtime no longer has the shape :mod:`fedcharge.launch.latency` adjusts."""
+class InternalsChanged(RuntimeError):
+    """A patched library no longer has the internals a patch of this module expects."""
+
+
+#: the name the Flower check raises (kept: the same class)
+FlowerInternalsChanged = InternalsChanged
 
 
 def check_flower_internals() -> None:
@@ -133,3 +144,45 @@ def fast_message_polling(poll_s: float = POLL_S) -> Iterator[bool]:
         yield True
     finally:
         setattr(vce_api, _EXTRACTOR, orig)
+
+
+# ----------------------------------------------------------------------------- 2. Ray's SIGTERM handler
+def check_ray_internals() -> None:
+    """Raise :class:`InternalsChanged` unless ``ray._private.utils.set_sigterm_handler(handler)`` exists
+    and ``ray.init`` (its worker module) still calls it by that module-level name."""
+    # ray: installed with flwr[simulation]; only training needs it
+    import ray
+    import ray._private.utils as ray_utils
+    import ray._private.worker as ray_worker
+
+    problems = []
+    fn = getattr(ray_utils, "set_sigterm_handler", None)
+    if not callable(fn):
+        problems.append("ray._private.utils.set_sigterm_handler is gone")
+    elif list(inspect.signature(fn).parameters) != ["sigterm_handler"]:
+        problems.append(f"set_sigterm_handler takes {list(inspect.signature(fn).parameters)}, not ['sigterm_handler']")
+    if "set_sigterm_handler" not in inspect.getsource(ray_worker):
+        problems.append("ray._private.worker no longer calls set_sigterm_handler")
+    if problems:
+        raise InternalsChanged(f"ray {ray.__version__}: " + "; ".join(problems))
+
+
+@contextlib.contextmanager
+def ray_keeps_our_sigterm() -> Iterator[None]:
+    """While inside, ``ray.init`` leaves the process's SIGTERM handler as it is (see the module's
+    patch 2); outside, Ray's own behaviour is back."""
+    # ray: installed with flwr[simulation]; only training needs it
+    import ray._private.utils as ray_utils
+
+    try:
+        check_ray_internals()
+    except InternalsChanged as exc:
+        logging.getLogger(__name__).warning("Ray's SIGTERM handler left as it is: %s", exc)
+        yield
+        return
+    orig = ray_utils.set_sigterm_handler
+    ray_utils.set_sigterm_handler = lambda sigterm_handler: None
+    try:
+        yield
+    finally:
+        ray_utils.set_sigterm_handler = orig

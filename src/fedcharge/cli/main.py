@@ -10,49 +10,21 @@ import logging
 import os
 import sys
 import threading
-import zipfile
 from pathlib import Path
-from typing import Any, NoReturn, Optional
+from typing import NoReturn, Optional
 
-import click
 import typer
-from rich.console import Console
 from rich.markup import escape
-from typer.core import TyperGroup
 
-from fedcharge.config import ConfigError, config_from_dict, load_config
-from fedcharge.prices.cli import app as prices_app
+from fedcharge.cli import common
+from fedcharge.cli.common import ConfigOpt, Commands, console, fail, load, run_config
+from fedcharge.cli.config import app as config_app
+from fedcharge.cli.plot import app as plot_app
+from fedcharge.cli.prices import app as prices_app
+from fedcharge.config import ConfigError, config_from_dict
+from fedcharge.launch.supervisor import RunInterrupted
 from fedcharge.prices.errors import PriceDataError
-from fedcharge.run import RunDir
-from fedcharge.run.interrupt import RunInterrupted
-from fedcharge.run.rundir import CorruptFileError, RunDirBusyError
-
-_DEBUG = False
-FILE_ERRORS = (OSError, UnicodeError, CorruptFileError, RunDirBusyError, zipfile.BadZipFile, EOFError)
-
-
-def describe_error(exc: BaseException) -> str:
-    """One line for a file or I/O error: the file and what is wrong with it."""
-    if isinstance(exc, OSError) and exc.filename is not None:
-        where = str(exc.filename) + (f" -> {exc.filename2}" if exc.filename2 is not None else "")
-        return f"{where}: {exc.strerror or exc}"
-    if isinstance(exc, (CorruptFileError, RunDirBusyError)):
-        return str(exc)
-    return f"{type(exc).__name__}: {exc}"
-
-
-class _Commands(TyperGroup):
-    """Every command: a file or I/O error is one red line and exit code 2 (``--debug``: the traceback)."""
-
-    def invoke(self, ctx: click.Context) -> Any:
-        try:
-            return super().invoke(ctx)
-        except FILE_ERRORS as exc:
-            if _DEBUG:
-                raise
-            console.print(f"[bold red]error:[/] {describe_error(exc)}", soft_wrap=True)
-            raise typer.Exit(code=2) from None
-
+from fedcharge.rundir import RunDir
 
 app = typer.Typer(
     name="fedcharge",
@@ -60,38 +32,16 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
-    cls=_Commands,
+    cls=Commands,
 )
-plot_app = typer.Typer(help="Figures of the paper (PNG).", no_args_is_help=True)
 app.add_typer(prices_app, name="prices")
 app.add_typer(plot_app, name="plot")
-
-console = Console()
-
-ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default: fedcharge's default set-up, fedcharge/data/default.yaml)")
-
+app.add_typer(config_app, name="config")
 
 @app.callback()
 def _options(debug: bool = typer.Option(False, "--debug", help="show the traceback of an error")) -> None:
     """Federated SAC for real-time EV charging / V2G control (Flower + PyTorch)."""
-    global _DEBUG
-    _DEBUG = debug
-
-
-def _fail(msg: str) -> NoReturn:
-    console.print(f"[bold red]error:[/] {msg}", soft_wrap=True)
-    raise typer.Exit(code=2)
-
-
-def _load(config: Optional[Path]):
-    try:
-        return load_config(config)
-    except ConfigError as exc:
-        _fail(str(exc))
-    except UnicodeDecodeError as exc:
-        if _DEBUG:
-            raise
-        _fail(f"{config}: not UTF-8 text (byte {exc.start}: {exc.reason})")
+    common.DEBUG = debug
 
 
 @app.command()
@@ -104,25 +54,11 @@ def demo(
     # the evaluation stack (HiGHS, the controllers) loads only for the commands that use it
     from fedcharge.demo import run_demo
 
-    cfg = _load(config)
+    cfg = load(config)
     try:
         run_demo(cfg, controller=controller, seed=seed, console=console)
     except (ValueError, ConfigError) as exc:
-        _fail(str(exc))
-
-
-@plot_app.command("trips")
-def plot_trips(
-    config: Optional[Path] = ConfigOpt,
-    out: Path = typer.Option(Path("trips.png"), "--out", "-o", help="PNG to write"),
-) -> None:
-    """Paper Fig. 3: arrival and departure distributions per place and user type."""
-    # matplotlib loads only for the commands that draw
-    from fedcharge.plots.trips import plot_trip_distributions
-
-    cfg = _load(config)
-    path = plot_trip_distributions(cfg, out)
-    console.print(f"wrote {path}")
+        fail(str(exc))
 
 
 @app.command()
@@ -140,23 +76,23 @@ def train(
 ) -> None:
     """Train the EV agents with federated SAC on Flower's simulation runtime (paper Algorithm 1)."""
     # Flower, Ray and torch load only for training
-    from fedcharge.federation.task import FederationError
+    from fedcharge.federation.run_settings import FederationError
     from fedcharge.launch.training import train as run_training
 
     if resume is not None:
         if out is not None and out.resolve() != resume.resolve():
-            _fail("--resume DIR continues DIR: leave out --out or give the same directory")
+            fail("--resume DIR continues DIR: leave out --out or give the same directory")
         out = resume
         run_cfg = RunDir(out).config
         if not run_cfg.is_file():
-            _fail(f"--resume: {run_cfg} not found (no earlier run in {out})")
-        cfg = _load(run_cfg)
+            fail(f"--resume: {run_cfg} not found (no earlier run in {out})")
+        cfg = load(run_cfg)
         if mode is not None and mode != cfg.federation.mode:
-            _fail(f"--resume: the run in {out} is mode {cfg.federation.mode!r}; --mode cannot change it")
+            fail(f"--resume: the run in {out} is mode {cfg.federation.mode!r}; --mode cannot change it")
     elif out is None:
-        _fail("give --out DIR (a new run) or --resume DIR (continue one)")
+        fail("give --out DIR (a new run) or --resume DIR (continue one)")
     else:
-        cfg = _load(config)
+        cfg = load(config)
     if rounds is not None or mode is not None:
         data = cfg.model_dump(mode="json")
         if rounds is not None:
@@ -166,7 +102,7 @@ def train(
         try:
             cfg = config_from_dict(data, "--rounds/--mode")
         except ConfigError as exc:
-            _fail(str(exc))
+            fail(str(exc))
     if not verbose:  # Flower's INFO lines (and its run_simulation notice) would break the progress bar
         os.environ.setdefault("FLWR_LOG_LEVEL", "ERROR")
         logging.getLogger("flwr").setLevel(logging.ERROR)
@@ -183,12 +119,12 @@ def train(
         ", SecAgg+" if fed.secagg.enabled else "")
     console.print(f"fedcharge train: {source}, mode [bold]{fed.mode}[/], {who}{extra}, {fed.num_rounds} rounds -> {out}")
     if overwrite and resume is not None:
-        _fail("--resume continues the run in DIR; --overwrite would remove it: give one of them")
+        fail("--resume continues the run in DIR; --overwrite would remove it: give one of them")
     try:
         info = run_training(cfg, out, resume=resume is not None, runtime=runtime, progress=True, console=console,
                             overwrite=overwrite)
     except (FederationError, ConfigError, ValueError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     except KeyboardInterrupt as exc:
         _interrupted(out, exc)
     fails = info.get("failures_count", 0)
@@ -221,22 +157,6 @@ def _interrupted(out: Path, exc: KeyboardInterrupt) -> NoReturn:
     raise typer.Exit(code=code)
 
 
-@plot_app.command("training")
-def plot_training(
-    run_dir: Path = typer.Argument(..., help="run directory of `fedcharge train`"),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="PNG to write (default: RUN_DIR/training.png)"),
-) -> None:
-    """Paper Fig. 5: training reward of each agent and the global average, with price and anxiety parts."""
-    # matplotlib loads only for the commands that draw
-    from fedcharge.plots.training import plot_training_curves
-
-    try:
-        path = plot_training_curves(run_dir, out)
-    except (FileNotFoundError, ValueError) as exc:
-        _fail(str(exc))
-    console.print(f"wrote {path}")
-
-
 # --------------------------------------------------------------------------- evaluation
 ControllersOpt = typer.Option(
     None,
@@ -244,24 +164,6 @@ ControllersOpt = typer.Option(
     help="comma-separated: uncontrolled,threshold,mpc,smpc,optimal,policy "
     "(default: the four reference controllers, plus policy when DIR holds checkpoints)",
 )
-
-
-def _run_config(run_dir: Path, config: Optional[Path]):
-    """--config if given, else RUN_DIR/config.yaml, else the default set-up; RUN_DIR must exist
-    (a mistyped name is refused, not created)."""
-    if not run_dir.is_dir():
-        _fail(f"no run directory {run_dir}" + (" (a file)" if run_dir.exists() else "")
-              + "; for reference controllers only, create the folder first")
-    if config is not None:
-        return _load(config)
-    run_cfg = RunDir(run_dir).config
-    if run_cfg.is_file():
-        return _load(run_cfg)
-    if RunDir(run_dir).holds_run():  # its policy and sessions belong to its own config, not the defaults
-        _fail(f"{run_dir} holds a training run but no config.yaml ({run_cfg} is missing): give --config, "
-              "the config the run was trained with")
-    console.print(f"[dim]{run_cfg} not found: using the default set-up (give --config to choose)[/]")
-    return _load(None)
 
 
 @app.command()
@@ -272,17 +174,18 @@ def evaluate(
 ) -> None:
     """Score controllers on the run's fixed evaluation sessions: table + DIR/evaluation.csv/.json."""
     # the evaluation stack (HiGHS, the controllers, torch for a policy) loads only for the commands that use it
-    from fedcharge.evaluation.evaluate import evaluate_run, print_table
+    from fedcharge.evaluation.runs import evaluate_run
     from fedcharge.evaluation.sessions import EvaluationSessionsError
+    from fedcharge.evaluation.tables import print_table
 
-    cfg = _run_config(run_dir, config)
+    cfg = run_config(run_dir, config)
     names = [n.strip() for n in controllers.split(",") if n.strip()] if controllers is not None else None
     if names == []:
-        _fail(f"--controllers {controllers!r} names no controller")
+        fail(f"--controllers {controllers!r} names no controller")
     try:
         result = evaluate_run(run_dir, cfg, names)
     except (EvaluationSessionsError, FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     print_table(result, console, title=f"Evaluation of {run_dir} (evaluation days)")
     run = RunDir(run_dir)
     console.print(f"wrote {run.evaluation_csv}, {run.evaluation_json}")
@@ -303,10 +206,14 @@ def simulate_week_cmd(
 ) -> None:
     """Paper Fig. 6: one week of trips of each EV on evaluation prices -> DIR/week/ (trace, costs, PNGs)."""
     # the evaluation stack and matplotlib load only for the commands that use them
-    from fedcharge.evaluation.evaluate import build_controllers, has_trained_policy, load_run_prices
+    from fedcharge.evaluation.runs import (
+        build_controllers,
+        has_trained_policy,
+        load_run_prices,
+    )
     from fedcharge.evaluation.week import print_week, simulate_week, write_week
 
-    cfg = _run_config(run_dir, config)
+    cfg = run_config(run_dir, config)
     main = controller or ("policy" if has_trained_policy(run_dir) else "mpc")
     names = list(dict.fromkeys([main, "uncontrolled", "optimal"]))
     try:
@@ -315,7 +222,7 @@ def simulate_week_cmd(
         result = simulate_week(cfg, prices, build_controllers(names, cfg, prices, run_dir))
         paths = write_week(result, RunDir(run_dir).week, cfg.battery.capacity_kwh, main_controller=main, source=source)
     except (FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     print_week(result, console)
     console.print(f"wrote {', '.join(str(p) for p in paths)}")
 
@@ -334,11 +241,11 @@ def report(
     from fedcharge.evaluation.sessions import EvaluationSessionsError
     from fedcharge.report import build_report
 
-    cfg = _run_config(run_dir, config)
+    cfg = run_config(run_dir, config)
     try:
         path = build_report(run_dir, cfg, out, compute=compute, console=console)
     except (EvaluationSessionsError, FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     console.print(f"wrote {path}")
 
 

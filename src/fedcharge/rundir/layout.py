@@ -1,4 +1,4 @@
-"""The layout of a run directory and atomic reads/writes of its files.
+"""The layout of a run directory: the path of each of its files, and their reads and writes.
 
 A run directory ``DIR`` (``fedcharge train --out DIR``; ``evaluate``, ``simulate-week`` and
 ``report`` add to it)::
@@ -42,184 +42,39 @@ A checkpoint or state file that does not read back (truncated, bit-flipped) rais
 :class:`CorruptFileError`; ``--resume`` falls back to the newest intact one.
 """
 
+
 from __future__ import annotations
 
-import contextlib
 import csv
-import hashlib
-import io
 import json
 import logging
-import os
 import re
 import shutil
-import threading
-import time
 import zipfile
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fedcharge.config import Config, load_config
+from fedcharge.config import Config
+from fedcharge.rundir.files import (
+    CorruptFileError,
+    atomic_write,
+    check_zip,
+    csv_text,
+    file_digest,
+    is_intact,
+    link_or_copy,
+    save_weights,
+    write_json,
+    write_text,
+)
+from fedcharge.rundir.lock import RunLock
 
 if TYPE_CHECKING:  # torch-backed; imported where used
     from fedcharge.learner.sac import SACAgent
-
-
-_DEFERRED = threading.local()  # .dirs: the directories whose entries a sync_dirs_at_end block flushes
-
-
-def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], Any], sync: bool = True) -> Path:
-    """Call ``write(tmp)`` on a temporary path next to ``path`` (same suffix), then replace ``path``.
-
-    If ``write`` raises, the temporary file is removed and ``path`` is left as it was. ``sync``: the
-    new file is flushed to disk (``fsync``) before the rename and the directory after it (inside
-    :func:`sync_dirs_at_end`: once, at the end of the block); ``sync=False``: neither (atomic for
-    readers and against a crash of the process, not against a power cut).
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
-    try:
-        write(tmp)
-        if sync:
-            _fsync(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    if sync:
-        deferred = getattr(_DEFERRED, "dirs", None)
-        if deferred is not None:
-            deferred.add(path.parent)
-        else:
-            _fsync(path.parent, directory=True)
-    return path
-
-
-@contextlib.contextmanager
-def sync_dirs_at_end() -> Iterator[None]:
-    """Within the block (this thread), :func:`atomic_write` flushes each file before its rename as
-    always, but the directories' entries (the renames) once at the end of the block, not after each
-    file: a round's files cost one directory flush instead of one each. A power cut inside the block
-    can lose some of its renames (those files then read as they were before the block)."""
-    outer = getattr(_DEFERRED, "dirs", None)
-    if outer is not None:  # nested: the outer block flushes
-        yield
-        return
-    _DEFERRED.dirs = set()
-    try:
-        yield
-    finally:
-        dirs, _DEFERRED.dirs = _DEFERRED.dirs, None
-        for d in sorted(dirs):
-            _fsync(d, directory=True)
-
-
-def _fsync(path: Path, directory: bool = False) -> None:
-    """Flush ``path`` (a file, or a directory's entries) to disk."""
-    if directory:
-        try:
-            fd = os.open(path, os.O_RDONLY)
-        except OSError:  # pragma: no cover - a platform without directory fds
-            return
-        try:
-            os.fsync(fd)
-        except OSError:  # pragma: no cover - some file systems refuse fsync on a directory
-            pass
-        finally:
-            os.close(fd)
-        return
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-class CorruptFileError(ValueError):
-    """A run file that does not read back (truncated, bit-flipped, not what it should be)."""
-
-    def __init__(self, path: str | os.PathLike[str], what: str) -> None:
-        self.path = Path(path)
-        super().__init__(f"{self.path}: {what}")
-
-
-class RunDirBusyError(RuntimeError):
-    """The run directory is owned by another live run, or holds a run and no --overwrite/--resume."""
-
-
-def check_zip(path: str | os.PathLike[str]) -> None:
-    """Raise :class:`CorruptFileError` unless ``path`` is a complete zip archive whose every member
-    passes its CRC check (``.npz`` checkpoints and torch ``.pt`` states are zip archives)."""
-    path = Path(path)
-    try:
-        with zipfile.ZipFile(path) as z:
-            bad = z.testzip()
-    except FileNotFoundError:
-        raise
-    except (zipfile.BadZipFile, EOFError, ValueError, zipfile.LargeZipFile) as exc:
-        raise CorruptFileError(path, f"unreadable, truncated or corrupt ({exc})") from None
-    except OSError as exc:
-        raise CorruptFileError(path, f"unreadable ({exc.strerror or exc})") from None
-    except Exception as exc:  # zlib.error and the like on a flipped byte
-        raise CorruptFileError(path, f"corrupt ({type(exc).__name__}: {exc})") from None
-    if bad is not None:
-        raise CorruptFileError(path, f"corrupt: member {bad} fails its CRC check")
-
-
-def is_intact(path: str | os.PathLike[str]) -> bool:
-    """Whether ``path`` passes :func:`check_zip`."""
-    try:
-        check_zip(path)
-    except (CorruptFileError, OSError):
-        return False
-    return True
-
-
-def file_digest(paths: Iterable[Path]) -> str:
-    """SHA-256 over the names and bytes of ``paths`` (what an evaluation was computed from)."""
-    h = hashlib.sha256()
-    for p in sorted(paths):
-        h.update(p.name.encode())
-        h.update(p.read_bytes())
-    return h.hexdigest()
-
-
-def write_text(path: str | os.PathLike[str], text: str) -> Path:
-    """Atomically write ``text`` (UTF-8, line endings as given) to ``path``."""
-    return atomic_write(path, lambda tmp: tmp.write_bytes(text.encode("utf-8")))
-
-
-def write_json(path: str | os.PathLike[str], data: Any, indent: int | None = 2) -> Path:
-    """Atomically write ``data`` as JSON."""
-    return write_text(path, json.dumps(data, indent=indent))
-
-
-def save_weights(path: str | os.PathLike[str], weights: dict[str, np.ndarray]) -> Path:
-    """Atomically ``np.savez`` a flat weights dict."""
-    return atomic_write(path, lambda tmp: np.savez(tmp, **weights))  # type: ignore[arg-type]  # numpy's stub
-
-
-def link_or_copy(src: Path, dst: Path) -> Path:
-    """Atomically make ``dst`` a second name of the file ``src`` (a hard link: the same bytes, not
-    written twice), or a copy of it where the file system has no hard links. ``src`` must not be
-    rewritten in place afterwards (:func:`atomic_write` never does: it replaces the file)."""
-    def put(tmp: Path) -> None:
-        try:
-            os.link(src, tmp)
-        except OSError:
-            shutil.copyfile(src, tmp)
-    return atomic_write(dst, put)  # its data are flushed already: the fsync costs nothing more
-
-
-def _csv_text(rows: Iterable[Sequence[Any]]) -> str:
-    buf = io.StringIO()
-    csv.writer(buf).writerows(rows)
-    return buf.getvalue()
 
 
 _STATE_RE = re.compile(r"^agent_(\d+)_r(\d+)\.pt$")
@@ -279,90 +134,6 @@ class AgentStates:
         return path
 
 
-def _proc_start(pid: int) -> str | None:
-    """The start time of process ``pid`` (clock ticks since boot, /proc), ``None`` if it is gone."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = stat.rsplit(")", 1)[1].split()
-    return None if fields[0] == "Z" else fields[19]
-
-
-class RunLock:
-    """``DIR/run.lock``: the one training run that owns a run directory (its pid and start time).
-
-    :meth:`acquire` creates it exclusively; a lock whose process is gone (or whose pid now belongs
-    to another process: the start times differ) is stale and taken over, ``warn`` says so; a lock
-    of a live process raises :class:`RunDirBusyError`. :meth:`release` removes it if it is ours.
-    """
-
-    def __init__(self, path: Path, warn: Callable[[str], None] | None = None) -> None:
-        self.path = Path(path)
-        self.warn = warn or logging.getLogger(__name__).warning
-        self.held = False
-
-    def owner(self) -> dict[str, Any] | None:
-        """The lock's content (``None`` where there is no lock; ``{}`` where it does not parse)."""
-        try:
-            return dict(json.loads(self.path.read_text()))
-        except FileNotFoundError:
-            return None
-        except (ValueError, UnicodeDecodeError, TypeError):
-            return {}
-
-    def owner_alive(self) -> bool:
-        """Whether the lock is held by a live process."""
-        own = self.owner()
-        if not own or "pid" not in own:
-            return False
-        start = _proc_start(int(own["pid"]))
-        return start is not None and str(own.get("proc_start")) == start
-
-    def acquire(self) -> None:
-        me = {"pid": os.getpid(), "proc_start": _proc_start(os.getpid()),
-              "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        for _ in range(3):
-            try:
-                fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-            except FileExistsError:
-                own = self.owner()
-                if own is None:
-                    continue  # released meanwhile
-                if self.owner_alive():
-                    raise RunDirBusyError(
-                        f"{self.path.parent} is in use by another fedcharge run (pid {own['pid']}, started "
-                        f"{own.get('started', '?')}); wait for it to end or choose another --out") from None
-                self.warn(f"{self.path.parent}: taking over the stale lock of a run that is gone "
-                          f"(pid {own.get('pid', '?')}, started {own.get('started', '?')})")
-                self.path.unlink(missing_ok=True)
-                continue
-            try:
-                os.write(fd, json.dumps(me).encode())
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-            self.held = True
-            return
-        raise RunDirBusyError(f"{self.path}: could not take the lock")  # pragma: no cover - a race
-
-    def release(self) -> None:
-        if self.held:
-            own = self.owner()
-            if own is not None and own.get("pid") == os.getpid():
-                self.path.unlink(missing_ok=True)
-            self.held = False
-
-    def __enter__(self) -> "RunLock":
-        self.acquire()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.release()
-
-
-@dataclass(frozen=True)
 class RunDir:
     """One run directory (see the module docstring): the path of each of its files, and their I/O."""
 
@@ -443,12 +214,6 @@ class RunDir:
         """Atomically write the resolved config as config.yaml."""
         write_text(self.config, cfg.to_yaml())
 
-    def read_config(self) -> Config:
-        """The run's config.yaml (``FileNotFoundError`` where there is none)."""
-        if not self.config.is_file():
-            raise FileNotFoundError(f"no {self.config}: not a fedcharge training run directory")
-        return load_config(self.config)
-
     # ------------------------------------------------------------------ CSV tables
     def start_csv(self, path: Path, columns: Sequence[str], keep_rounds: int | None = None) -> None:
         """Write ``path`` with just its header, or (``keep_rounds``) keep its rows of rounds <= it.
@@ -461,12 +226,12 @@ class RunDir:
                 old = list(csv.reader(f))
             if old:
                 columns, rows = old[0], [r for r in old[1:] if r and int(r[0]) <= keep_rounds]
-        write_text(path, _csv_text([list(columns), *rows]))
+        write_text(path, csv_text([list(columns), *rows]))
 
     def append_csv(self, path: Path, rows: Iterable[Sequence[Any]]) -> None:
         """Atomically rewrite ``path`` with ``rows`` appended."""
         old = path.read_bytes().decode("utf-8") if path.is_file() else ""
-        write_text(path, old + _csv_text(rows))
+        write_text(path, old + csv_text(rows))
 
     def read_csv(self, path: Path) -> list[dict[str, str]]:
         """The rows of a CSV table as dicts (``[]`` where the file does not exist)."""
@@ -572,7 +337,9 @@ class RunDir:
         Built from checkpoints/policy.json alone (no environment, no price data); targets,
         alpha and buffer are fresh — what acting with ``agent.act(obs, deterministic=True)`` needs.
         """
-        from fedcharge.learner.sac import SACAgent  # torch: keeps the CLI's start-up fast
+        from fedcharge.learner.sac import (
+            SACAgent,  # torch: keeps the CLI's start-up fast
+        )
 
         if not self.policy_dims.is_file():
             raise FileNotFoundError(f"no {self.policy_dims} (the networks' dimensions): train the run again "

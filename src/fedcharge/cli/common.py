@@ -1,0 +1,84 @@
+"""What every ``fedcharge`` command shares: the console, one red line and exit code 2 for a bad input or
+a failed file (``--debug``: the traceback), loading the config."""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+from typing import Any, NoReturn, Optional
+
+import click
+import typer
+from rich.console import Console
+from typer.core import TyperGroup
+
+from fedcharge.config import Config, ConfigError, load_config
+from fedcharge.rundir import CorruptFileError, RunDir, RunDirBusyError
+
+#: ``fedcharge --debug``: show tracebacks instead of one line
+DEBUG = False
+FILE_ERRORS = (OSError, UnicodeError, CorruptFileError, RunDirBusyError, zipfile.BadZipFile, EOFError)
+
+
+def describe_error(exc: BaseException) -> str:
+    """One line for a file or I/O error: the file and what is wrong with it."""
+    if isinstance(exc, OSError) and exc.filename is not None:
+        where = str(exc.filename) + (f" -> {exc.filename2}" if exc.filename2 is not None else "")
+        return f"{where}: {exc.strerror or exc}"
+    if isinstance(exc, (CorruptFileError, RunDirBusyError)):
+        return str(exc)
+    return f"{type(exc).__name__}: {exc}"
+
+
+class Commands(TyperGroup):
+    """Every command: a file or I/O error is one red line and exit code 2 (``--debug``: the traceback)."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except FILE_ERRORS as exc:
+            if DEBUG:
+                raise
+            console.print(f"[bold red]error:[/] {describe_error(exc)}", soft_wrap=True)
+            raise typer.Exit(code=2) from None
+
+
+console = Console()
+
+ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default: fedcharge's default set-up, fedcharge/data/default.yaml)")
+
+
+def fail(msg: str) -> NoReturn:
+    console.print(f"[bold red]error:[/] {msg}", soft_wrap=True)
+    raise typer.Exit(code=2)
+
+
+def load(config: Optional[Path]) -> Config:
+    try:
+        return load_config(config)
+    except ConfigError as exc:
+        fail(str(exc))
+    except UnicodeDecodeError as exc:
+        if DEBUG:
+            raise
+        fail(f"{config}: not UTF-8 text (byte {exc.start}: {exc.reason})")
+
+
+def run_config(run_dir: Path, config: Optional[Path]) -> Config:
+    """--config if given, else RUN_DIR/config.yaml, else the default set-up; RUN_DIR must exist
+    (a mistyped name is refused, not created)."""
+    if not run_dir.is_dir():
+        fail(f"no run directory {run_dir}" + (" (a file)" if run_dir.exists() else "")
+              + "; for reference controllers only, create the folder first")
+    if config is not None:
+        return load(config)
+    run_cfg = RunDir(run_dir).config
+    if run_cfg.is_file():
+        return load(run_cfg)
+    if RunDir(run_dir).holds_run():  # its policy and sessions belong to its own config, not the defaults
+        fail(f"{run_dir} holds a training run but no config.yaml ({run_cfg} is missing): give --config, "
+              "the config the run was trained with")
+    console.print(f"[dim]{run_cfg} not found: using the default set-up (give --config to choose)[/]")
+    return load(None)
+
+

@@ -1,0 +1,203 @@
+"""Evaluating a run directory (``fedcharge evaluate``): its prices, its trained policy, the controllers
+by name, the learning curve of its global model, and the evaluation files it writes.
+
+Playing: :mod:`fedcharge.evaluation.play`; scoring: :mod:`fedcharge.evaluation.scoring`; the table the
+command prints: :mod:`fedcharge.evaluation.tables`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from fedcharge.config import Config
+from fedcharge.evaluation.controllers import (
+    REFERENCE_CONTROLLERS,
+    PolicyController,
+    make_reference_controller,
+)
+from fedcharge.evaluation.play import (
+    evaluation_env,
+    play_controllers,
+    play_fleet,
+    run_controller,
+)
+from fedcharge.evaluation.scoring import EvaluationResult, summarize
+from fedcharge.evaluation.sessions import evaluation_sessions
+from fedcharge.rundir import RunDir, atomic_write, write_json
+from fedcharge.session import Session
+
+
+def load_run_prices(cfg: Config):
+    """The run's price data (``fedcharge.prices.load_prices``)."""
+    from fedcharge.prices import load_prices  # provided by the prices package
+
+    return load_prices(cfg.prices)
+
+
+def has_trained_policy(run_dir: Path) -> bool:
+    """Whether ``run_dir`` holds a trained policy (checkpoints of ``fedcharge train``)."""
+    return RunDir(run_dir).has_policy()
+
+
+def load_run_policy(run_dir: Path, cfg: Config, name: str = "policy") -> PolicyController:
+    """The trained controller of a run: the global model (federated, centralized), or each
+    agent's own model for its user type (local-only runs, or where no global model exists).
+
+    The networks are built from the run's checkpoints alone (:meth:`RunDir.load_policy`)."""
+    run = RunDir(run_dir)
+    info = run.read_info()
+    mode = info.get("mode", cfg.federation.mode)
+    agents = info.get("agents", cfg.federation.agents)
+    agents = [a if isinstance(a, str) else a.get("user_type", a.get("name")) for a in agents]
+    if mode != "local" and run.weights_path("global").is_file():
+        return PolicyController(run.load_policy("global"), name=name)
+    per_type: dict[str, Any] = {}
+    for i, ut in enumerate(agents):
+        if ut not in per_type and run.weights_path(i).is_file():
+            per_type[ut] = run.load_policy(i)
+    if not per_type:
+        raise FileNotFoundError(f"{run_dir}: no checkpoints (checkpoints/global_latest.npz or agent_<i>_latest.npz)")
+    return PolicyController(per_type, name=name)
+
+
+def build_controllers(names: Sequence[str], cfg: Config, prices: Any, run_dir: Path | None) -> list[Any]:
+    """The controllers named ``names`` (``policy``: the run's trained policy, see :func:`load_run_policy`)."""
+    out = []
+    for n in names:
+        if n == "policy":
+            if run_dir is None or not has_trained_policy(run_dir):
+                raise FileNotFoundError(
+                    f"controller 'policy' needs a trained run (checkpoints/ in {run_dir}); "
+                    f"train with `fedcharge train --out DIR` or pick from {', '.join(REFERENCE_CONTROLLERS)}"
+                )
+            out.append(load_run_policy(run_dir, cfg))
+        else:
+            out.append(make_reference_controller(n, cfg, prices))
+    return out
+
+
+def default_controllers(run_dir: Path | None) -> list[str]:
+    """The reference controllers, plus ``policy`` where ``run_dir`` holds checkpoints."""
+    names = list(REFERENCE_CONTROLLERS)
+    if run_dir is not None and has_trained_policy(run_dir):
+        names.append("policy")
+    return names
+
+
+def evaluate_run(
+    run_dir: Path,
+    cfg: Config,
+    controllers: Sequence[str] | None = None,
+    prices=None,
+    write: bool = True,
+    curve: bool = True,
+) -> EvaluationResult:
+    """Evaluate ``controllers`` (default: the reference ones, plus ``policy`` if the run has
+    checkpoints) on the run's evaluation sessions; write evaluation.csv/.json (and the
+    per-session CSV) into ``run_dir``. With ``policy`` and ``curve``, also the global model's
+    learning curve on the same sessions (:func:`learning_curve`, at :func:`curve_rounds`):
+    ``result.curve``, DIR/learning_curve.csv."""
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if prices is None:
+        prices = load_run_prices(cfg)
+    names = list(controllers) if controllers else default_controllers(run_dir)
+    source = RunDir(run_dir).policy_source()  # before loading: what this evaluation is of
+    if cfg.fleet.varies:  # no two EVs alike: each on its own sessions and battery
+        result = play_fleet(cfg, prices, names, fleet_policy_weights(run_dir, cfg) if "policy" in names else None)
+        if write:
+            write_result(result, run_dir, source)
+        return result
+    sessions = evaluation_sessions(cfg, prices, run_dir)
+    ctrls = build_controllers(names, cfg, prices, run_dir)
+    result = play_controllers(cfg, prices, sessions, ctrls)
+    rounds = curve_rounds(run_dir, cfg) if "policy" in names and curve else []
+    if rounds:
+        result.curve = learning_curve(cfg, prices, sessions, result, run_dir, rounds)
+    if write:
+        write_result(result, run_dir, source)
+    return result
+
+
+def curve_rounds(run_dir: Path, cfg: Config) -> list[int]:
+    """The rounds the learning curve scores: every ``federation.eval_every``-th (10 where it is 0) and
+    the last, where the run kept that round's global checkpoint; none for a ``local`` run (its agents
+    are never averaged: there is no global model to follow)."""
+    run = RunDir(run_dir)
+    info = run.read_info() if run.info.is_file() else {}
+    if info.get("mode", cfg.federation.mode) == "local":
+        return []
+    saved = run.global_rounds()
+    if not saved:
+        return []
+    every = cfg.federation.eval_every or 10
+    last = saved[-1]
+    return [r for r in saved if r > 0 and (r % every == 0 or r == last)]
+
+
+def learning_curve(cfg: Config, prices, sessions: Mapping[str, Sequence[Session]], result: "EvaluationResult",
+                   run_dir: Path, rounds: Sequence[int]) -> pd.DataFrame:
+    """The global model's share of optimal savings after each of ``rounds``, per user type and pooled
+    (``all``), on the evaluation's own sessions against its ``uncontrolled`` and ``optimal`` rewards.
+
+    Columns: round, user_type, sessions, reward, share_of_optimal_savings (one row per round and type)."""
+    run = RunDir(run_dir)
+    env = evaluation_env(cfg, prices)
+    refs = result.per_session[result.per_session.controller.isin(["uncontrolled", "optimal"])]
+    frames = []
+    for r in rounds:
+        policy = PolicyController(run.load_policy("global", round=r), name="policy")
+        per = pd.concat([refs, run_controller(policy, sessions, env)], ignore_index=True)
+        s = summarize(per)
+        s = s[s.controller == "policy"][["user_type", "sessions", "reward", "share_of_optimal_savings"]]
+        frames.append(s.assign(round=int(r)))
+    cols = ["round", "user_type", "sessions", "reward", "share_of_optimal_savings"]
+    return pd.concat(frames, ignore_index=True)[cols] if frames else pd.DataFrame(columns=cols)
+
+
+def evaluation_is_current(run_dir: Path) -> bool:
+    """Whether DIR/evaluation.json was computed from the run's current checkpoints (``policy_source``)."""
+    run = RunDir(run_dir)
+    return run.is_current(run.recorded_source(run.evaluation_json, "policy_source"))
+
+
+def write_result(result: EvaluationResult, run_dir: Path, source: dict[str, Any] | None = None) -> list[Path]:
+    """Atomically write evaluation.csv, evaluation.json (with ``source``: the checkpoints it evaluated,
+    :meth:`RunDir.policy_source`) and evaluation_sessions.csv into ``run_dir``."""
+    run = RunDir(run_dir)
+    data = result.to_json() | {"policy_source": run.policy_source() if source is None else source}
+    written = [
+        atomic_write(run.evaluation_csv, lambda p: result.summary.to_csv(p, index=False, float_format="%.6g")),
+        write_json(run.evaluation_json, data),
+        atomic_write(run.evaluation_sessions,
+                     lambda p: result.per_session.to_csv(p, index=False, float_format="%.8g")),
+    ]
+    if result.fleet is not None:
+        fleet = result.fleet
+        written.append(atomic_write(run.fleet_evaluation, lambda p: fleet.to_csv(p, index=False, float_format="%.6g")))
+    else:
+        run.fleet_evaluation.unlink(missing_ok=True)
+    curve = result.curve
+    if curve is not None:  # learning_curve.csv belongs to this evaluation, an older one goes
+        written.append(atomic_write(run.learning_curve, lambda p: curve.to_csv(p, index=False, float_format="%.6g")))
+    else:
+        run.learning_curve.unlink(missing_ok=True)
+    return written
+
+
+
+
+def fleet_policy_weights(run_dir: Path, cfg: Config) -> Any:
+    """EV i's policy weights in a fleet's run: the global model (``local`` runs: the EV's own upload)."""
+    run = RunDir(run_dir)
+    if not run.has_policy():
+        raise FileNotFoundError(f"controller 'policy' needs a trained run (checkpoints/ in {run_dir})")
+    if cfg.federation.mode == "local":
+        return lambda i: run.load_weights(i)
+    global_w = run.load_weights("global")
+    return lambda i: global_w
