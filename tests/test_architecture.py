@@ -46,10 +46,12 @@ def _imports(path: Path, *, local: bool) -> list[tuple[str, ast.stmt]]:
     return out
 
 
-def _graph() -> dict[str, set[str]]:
+def _graph(local: bool = True) -> dict[str, set[str]]:
+    """Who imports whom: every import statement of a module, at its top and inside its functions
+    (``local=False``: the top only)."""
     graph: dict[str, set[str]] = {m: set() for m in MODULES}
     for mod, path in MODULES.items():
-        for target, _ in _imports(path, local=False):
+        for target, _ in _imports(path, local=False) + (_imports(path, local=True) if local else []):
             if target in MODULES and target != mod:
                 graph[mod].add(target)
                 # importing a.b.c runs the package a.b first (unless the importer lives inside it)
@@ -60,8 +62,11 @@ def _graph() -> dict[str, set[str]]:
     return graph
 
 
-def test_the_module_level_import_graph_has_no_cycle():
-    graph = _graph()
+@pytest.mark.parametrize("local", [False, True], ids=["module-level", "with-function-local"])
+def test_the_import_graph_has_no_cycle(local):
+    """No cycle among the modules, counting the imports at a module's top and (``local``) those inside
+    its functions: a function-local import defers a heavy library, it does not hide a cycle."""
+    graph = _graph(local)
     state: dict[str, int] = {}
     stack: list[str] = []
 
@@ -110,11 +115,34 @@ def test_layering_rules():
         if mod == "fedcharge.users" or mod.startswith("fedcharge.prices"):
             assert not any(t.startswith(("fedcharge.env", "fedcharge.learner", "fedcharge.evaluation"))
                            for t in fedcharge_imports(mod)), mod
-        if mod.startswith("fedcharge.run"):
-            assert not any(t == "flwr" or t.startswith(("flwr.", "fedcharge.federation", "fedcharge.launch"))
+        if mod.startswith(("fedcharge.rundir", "fedcharge.agent_setup", "fedcharge.fleet")):
+            assert not any(t == "flwr" or t.startswith(("flwr.", "fedcharge.federation", "fedcharge.launch",
+                                                        "fedcharge.evaluation", "fedcharge.cli"))
                            for t in _all_imports(mod)), mod
         if mod.startswith("fedcharge.federation"):
-            assert not any(t.startswith("fedcharge.launch") for t in fedcharge_imports(mod)), mod
+            assert not any(t.startswith(("fedcharge.launch", "fedcharge.cli", "fedcharge.evaluation"))
+                           for t in fedcharge_imports(mod)), mod
+        if mod.startswith("fedcharge.launch"):
+            assert not any(t.startswith("fedcharge.cli") for t in fedcharge_imports(mod)), mod
+
+
+def test_no_module_imports_another_modules_private_name():
+    """``from fedcharge.a import _b`` would couple two modules through a name that is not the other's API."""
+    found = []
+    for mod, path in MODULES.items():
+        for _, stmt in _imports(path, local=False) + _imports(path, local=True):
+            if isinstance(stmt, ast.ImportFrom) and (stmt.module or "").startswith("fedcharge"):
+                found += [f"{mod}:{stmt.lineno}: {stmt.module}.{a.name}" for a in stmt.names
+                          if a.name.startswith("_") and a.name != "__version__"]
+    assert not found, "private names imported across modules:\n" + "\n".join(sorted(set(found)))
+
+
+def test_the_package_finds_nothing_by_path_arithmetic_on_its_own_file():
+    """The installed package's files are found through the package (importlib.resources or the package's
+    own folder), never by walking up from ``__file__`` to a source checkout."""
+    offenders = [f"{mod}: {line.strip()}" for mod, path in MODULES.items()
+                 for line in path.read_text().splitlines() if "__file__" in line and "parents[" in line]
+    assert not offenders, "\n".join(offenders)
 
 
 def test_every_function_local_import_says_why():

@@ -22,23 +22,108 @@ def test_defaults_are_the_model():
     assert early.soc_departure == (0.85, 0.90) and early.anxious_duration_h == (1.0, 2.0)
     assert c.users.d2_bounds == (6.0, 12.0) and c.users.initial_soc == (0.0, 0.95)
     s = c.sac
+    assert s.actor_hidden == [128] * 4 and s.critic_hidden == [128] * 3
+    assert c.federation.agents == ["standard", "early", "overtime"]
+
+
+def test_config_is_what_train_runs_without_a_config():
+    """One default: Config(), load_config() and the environment gymnasium.make builds are the same set-up."""
+    import gymnasium as gym
+
+    import fedcharge  # noqa: F401  (registers the env)
+
+    assert load_config() == Config()
+    env = gym.make("fedcharge/EVCharging-v0")
+    assert env.unwrapped.config == Config()
+    assert env.observation_space.shape == (1 + 5 + 2 + 12,)  # psi_t, the five features, hour of day, forecast
+    s = Config().sac
+    assert (s.critic, s.critic_loss, s.obs_transform, s.batch_size, s.updates_per_step) == (
+        "post_decision", "huber", "symlog", 256, 0.5)
+
+
+def test_gym_make_takes_a_config_a_path_or_a_dict():
+    import gymnasium as gym
+
+    import fedcharge  # noqa: F401
+
+    paper = load_config(REPO / "configs" / "paper.yaml")
+    for given in (paper, REPO / "configs" / "paper.yaml", str(REPO / "configs" / "paper.yaml")):
+        env = gym.make("fedcharge/EVCharging-v0", config=given)
+        assert env.unwrapped.config == paper and env.observation_space.shape == (23 + 6,)
+    env = gym.make("fedcharge/EVCharging-v0", config={"observation": {"hour_of_day": False}})
+    assert env.observation_space.shape == (1 + 5 + 12,)
+    with pytest.raises(ConfigError, match="config= must be a fedcharge Config, a YAML file's path or a dict"):
+        gym.make("fedcharge/EVCharging-v0", config=3)
+    with pytest.raises(ConfigError, match="sac.batch_size"):
+        gym.make("fedcharge/EVCharging-v0", config={"sac": {"batch_size": 0}})
+
+
+def test_paper_yaml_is_the_paper_setup():
+    """configs/paper.yaml: the paper's learning set-up (docs/model.md §5, §6) over the same model."""
+    p, d = load_config(REPO / "configs" / "paper.yaml"), Config()
+    assert (p.battery, p.users, p.reward) == (d.battery, d.users, d.reward)
+    s = p.sac
     assert (s.lr_actor, s.lr_critic, s.lr_alpha, s.batch_size, s.buffer_size, s.gamma, s.tau) == (
         1e-3, 1e-2, 1e-2, 128, 100_000, 0.99, 0.005,
     )
-    assert s.actor_hidden == [128] * 4 and s.critic_hidden == [128] * 3
-    assert c.federation.num_rounds == 250 and c.federation.agents == ["standard", "early", "overtime"]
+    assert (s.critic, s.critic_loss, s.obs_transform, s.target_entropy, s.learning_starts, s.updates_per_step) == (
+        "q", "mse", "none", None, 128, 1.0)
+    assert p.state_history_h == 23 and p.observation.price_forecast_h == 0 and not p.observation.hour_of_day
+    assert p.prices.train_synthetic_days == 0
+    assert (p.federation.num_rounds, p.federation.episodes_per_round) == (250, 1)
 
 
-def test_paper_yaml_equals_defaults():
-    assert load_config(REPO / "configs" / "paper.yaml") == Config()
+@pytest.mark.parametrize("name, max_settings", [("paper", 45), ("quality", 45), ("fleet", 45)])
+def test_shipped_configs_are_overlays_with_a_comment_per_setting(name, max_settings):
+    """A shipped config holds only what it changes from the default (every setting it names differs from
+    the default, or belongs to a section that does), each with a comment."""
+    import yaml
+
+    from fedcharge.config import changed_settings, flat_settings
+
+    path = REPO / "configs" / f"{name}.yaml"
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    settings = [ln for ln in lines if not ln.rstrip().endswith(":")]  # "key: value" lines, not section heads
+    assert len(settings) <= max_settings
+    cfg = load_config(path)
+    changed = changed_settings(cfg, Config())
+    named = flat_settings(config_from_dict(yaml.safe_load(path.read_text())))  # resolves like the file
+    data = yaml.safe_load(path.read_text())
+
+    def keys(d, prefix=""):
+        for k, v in d.items():
+            yield from (keys(v, f"{prefix}{k}.") if isinstance(v, dict) else [f"{prefix}{k}"])
+
+    given = list(keys(data))
+    assert given and set(given) <= set(named)
+    # every key the file gives changes the default (or is a sub-setting of a section the file changes)
+    sections_changed = {k.rsplit(".", 1)[0] for k in changed}
+    for k in given:
+        assert k in changed or k.rsplit(".", 1)[0] in sections_changed, f"{name}.yaml: {k} repeats the default"
+    for ln in settings:  # a comment on the line or on the line above
+        i = path.read_text().splitlines().index(ln)
+        above = path.read_text().splitlines()[i - 1].strip()
+        assert "#" in ln or above.startswith("#") or "#" in above, f"{name}.yaml: no comment on {ln.strip()!r}"
 
 
-def test_quality_yaml_keeps_the_paper_model():
-    """configs/quality.yaml validates and changes how agents learn and are scored, not the MDP."""
-    q, paper = load_config(REPO / "configs" / "quality.yaml"), Config()
-    assert (q.battery, q.users, q.reward) == (paper.battery, paper.users, paper.reward)
-    assert q.evaluation.sessions_per_type == 1000 and paper.evaluation.sessions_per_type == 200
-    assert q.evaluation.seed == paper.evaluation.seed
+def test_config_show_prints_the_resolved_config_and_its_diff():
+    from typer.testing import CliRunner
+
+    from fedcharge.cli import app
+
+    runner = CliRunner()
+    r = runner.invoke(app, ["config", "show"])
+    assert r.exit_code == 0, r.output
+    import yaml
+
+    assert config_from_dict(yaml.safe_load(r.output)) == Config()
+    r = runner.invoke(app, ["config", "show", "-c", str(REPO / "configs" / "paper.yaml")])
+    assert config_from_dict(yaml.safe_load(r.output)) == load_config(REPO / "configs" / "paper.yaml")
+    r = runner.invoke(app, ["config", "show", "-c", str(REPO / "configs" / "quality.yaml"), "--diff"])
+    assert r.exit_code == 0, r.output
+    assert "1 settings differ" in r.output and "evaluation.sessions_per_type: 1000   # default 200" in r.output
+    r = runner.invoke(app, ["config", "show", "--diff"])
+    assert "no setting differs" in r.output
 
 
 def test_yaml_roundtrip(tmp_path):
@@ -123,7 +208,7 @@ def test_relative_price_path_resolved_against_yaml(tmp_path):
 @pytest.mark.parametrize(
     "data, fragment",
     [
-        ({"sac": {"buffer_size": 64}}, "sac.buffer_size=64 < sac.batch_size=128: the buffer never holds one batch"),
+        ({"sac": {"buffer_size": 64}}, "sac.buffer_size=64 < sac.batch_size=256: the buffer never holds one batch"),
         ({"sac": {"buffer_size": 200, "batch_size": 8, "learning_starts": 500}}, "sac.learning_starts=500"),
         ({"sac": {"actor_hidden": [128, 0]}}, "sac.actor_hidden.1 = 0: Input should be greater than or equal to 1"),
         ({"sac": {"critic_hidden": [-4]}}, "sac.critic_hidden.0 = -4"),
@@ -252,7 +337,7 @@ def test_a_bad_config_is_one_clear_error_through_the_cli(tmp_path):
     assert "Traceback" not in r.output and not (tmp_path / "run").exists()
 
 def test_min_nodes_and_round_timeout():
-    fed = Config().federation  # the paper: every round needs every agent
+    fed = Config().federation  # every round needs every agent
     assert (fed.min_available_nodes, fed.min_train_nodes, fed.round_timeout_s) == (None, None, 3600.0)
     ok = config_from_dict({"federation": {"min_available_nodes": 2, "min_train_nodes": 2, "round_timeout_s": 60}})
     assert ok.federation.min_available_nodes == 2
@@ -268,9 +353,9 @@ def test_min_nodes_and_round_timeout():
 
 
 def test_the_default_setup_is_the_paper_model_with_a_faster_learning_setup():
-    """load_config() (fedcharge train without --config) reads the packaged default set-up: the
-    paper's battery, users and reward, the quality set-up's learner and state, a smaller budget."""
-    d, paper = load_config(), Config()
+    """Config() (fedcharge train without --config): the paper's battery, users and reward, the quality
+    set-up's learner and state, a smaller budget."""
+    d, paper = Config(), load_config(REPO / "configs" / "paper.yaml")
     assert (d.battery, d.users, d.reward) == (paper.battery, paper.users, paper.reward)
     assert d.observation.price_forecast_h == 12 and d.prices.train_synthetic_days == 1000
     assert d.sac.critic == "post_decision" and (d.sac.batch_size, d.sac.updates_per_step) == (256, 0.5)
@@ -291,13 +376,7 @@ def test_quality_yaml_is_the_default_setup_scored_on_1000_sessions():
 def test_fleet_yaml_is_the_default_setup_as_a_private_fleet():
     """configs/fleet.yaml: 100 EVs with personal variation, 10 sampled a round, DP on with its budget, whose
     80 rounds fit max_epsilon at delta (Flower's accountant); otherwise the default set-up's model."""
-    from flwr.serverapp import (
-        GaussianPrivacyEvent,
-        NeighboringRelation,
-        PrivacyConfig,
-        RdpAccountant,
-        SamplingMethod,
-    )
+    from flwr.serverapp import GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant, SamplingMethod
 
     f, d = load_config(REPO / "configs" / "fleet.yaml"), load_config()
     assert f.fleet_size == 100 and f.fleet.varies and f.observation.charge_rate

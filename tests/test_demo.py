@@ -5,12 +5,12 @@ from __future__ import annotations
 from typer.testing import CliRunner
 
 from fedcharge.cli import app
-from fedcharge.config import Config
 from fedcharge.demo import run_demo
+from helpers import paper_config
 
 
 def test_demo_week_costs():
-    result = run_demo(Config(), controller="threshold", seed=3)
+    result = run_demo(paper_config(), controller="threshold", seed=3)
     costs = result.costs.pivot_table(index="user_type", columns="controller", values="cost_usd")
     assert list(costs.index) == sorted(["standard", "early", "overtime"])
     assert set(costs.columns) == {"threshold", "uncontrolled", "optimal"}

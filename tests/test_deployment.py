@@ -23,18 +23,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fedcharge.launch.runtime import QUIET_ENV, _wait_port
-from fedcharge.launch.supervisor import alive, free_port, kill_tree
+from fedcharge.launch.runtime import QUIET_ENV
+from fedcharge.launch.supervisor import alive, free_port, kill_tree, wait_port
 from fedcharge.rundir import RunDir
+from helpers import paper_config
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
 
 def _tiny_yaml(path: Path, **fed) -> Path:
-    from fedcharge.config import Config
 
-    cfg = Config()
+    cfg = paper_config()
     cfg.prices.model_days = 45
     cfg.sac.learning_starts = 8
     cfg.sac.batch_size = 8
@@ -78,7 +78,7 @@ class Loopback:
         link = self.start("superlink", [
             str(BIN / "flower-superlink"), "--insecure", "--host", "127.0.0.1", "--port", str(self.http),
             "--disable-runtime-dependency-installation"])  # its state in memory (Flower's default)
-        _wait_port(self.http, link, 60, tmp / "superlink.log")
+        wait_port(self.http, link, 60, "flower-superlink", tmp / "superlink.log")
         self.nodes = [self.start(f"supernode{i}", [
             str(BIN / "flower-supernode"), "--insecure", "--superlink", f"127.0.0.1:{self.http}",
             "--port", str(free_port()),

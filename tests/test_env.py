@@ -1,4 +1,4 @@
-"""EVChargingEnv and VecEVChargingEnv: the MDP worked out by hand, projection, checks, equivalence."""
+"""EVChargingEnv: the MDP worked out by hand, projection, checks, the state's features."""
 
 from __future__ import annotations
 
@@ -13,17 +13,18 @@ import pandas as pd
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from synthetic import ListSampler
-from synthetic import paper_anxiety_soc as anxiety_soc
 
 from fedcharge.config import Config
-from fedcharge.env import ENV_ID, EVChargingEnv, Session, SessionBank, VecEVChargingEnv
+from fedcharge.env import ENV_ID, EVChargingEnv, Session
+from helpers import paper_config, paper_config_from
+from synthetic import ListSampler
+from synthetic import paper_anxiety_soc as anxiety_soc
 
 ETA = 0.98
 
 
 def small_cfg(history_h: int = 2) -> Config:
-    cfg = Config()
+    cfg = paper_config()
     cfg.prices.history_h = history_h
     return cfg
 
@@ -168,11 +169,11 @@ def test_env_checkers():
 
     rng = np.random.default_rng(1)
     sessions = [random_session(rng, 23) for _ in range(20)]
-    env = EVChargingEnv(Config(), ListSampler(sessions), 25.0, 40.0)
+    env = EVChargingEnv(paper_config(), ListSampler(sessions), 25.0, 40.0)
     gym_check(env, skip_render_check=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # SB3 advises a symmetric [-1, 1] box; ours is the paper's
-        sb3_check(EVChargingEnv(Config(), ListSampler(sessions), 25.0, 40.0), warn=True)
+        sb3_check(EVChargingEnv(paper_config(), ListSampler(sessions), 25.0, 40.0), warn=True)
 
 
 def test_import_fedcharge_registers_the_env_and_gym_make_plays_it():
@@ -183,7 +184,7 @@ def test_import_fedcharge_registers_the_env_and_gym_make_plays_it():
         "assert 'fedcharge/EVCharging-v0' in gym.registry\n"
         "e = gym.make('fedcharge/EVCharging-v0')\n"
         "o1, _ = e.reset(seed=3); o2, _ = e.reset(seed=3)\n"
-        "assert np.array_equal(o1, o2) and o1.shape == (29,)\n"
+        "assert np.array_equal(o1, o2) and o1.shape == (20,)\n"
         "o, r, term, trunc, info = e.step(np.array([0.1], dtype=np.float32))\n"
         "print(type(e.unwrapped).__name__, e.unwrapped.session.user_type in ('standard', 'early', 'overtime'), "
         "np.isfinite(r))\n"
@@ -195,7 +196,7 @@ def test_import_fedcharge_registers_the_env_and_gym_make_plays_it():
 
 
 def test_observation_and_action_spaces():
-    env = EVChargingEnv(Config(), ListSampler([random_session(np.random.default_rng(0), 23)]), 0.0, 1.0)
+    env = EVChargingEnv(paper_config(), ListSampler([random_session(np.random.default_rng(0), 23)]), 0.0, 1.0)
     assert env.observation_space.shape == (29,)  # n + 6 with n = 23
     assert env.action_space.low[0] == np.float32(-0.2) and env.action_space.high[0] == np.float32(0.2)
 
@@ -220,63 +221,6 @@ def test_property_soc_bounded_and_parts_sum(seed, actions):
             break
 
 
-def test_vector_env_matches_single_env():
-    rng = np.random.default_rng(42)
-    n, N = 23, 64
-    sessions = [random_session(rng, n) for _ in range(N + 10)]
-    cfg = Config()
-    venv = VecEVChargingEnv(N, SessionBank(sessions, n), cfg, 25.0, 40.0)
-    obs_v, _ = venv.reset()
-    T_max = max(s.duration_h for s in sessions[:N])
-    actions = rng.uniform(-0.35, 0.35, size=(T_max, N, 1))
-    traj_obs, traj_r, traj_term, traj_soc, traj_parts = [obs_v.copy()], [], [], [], []
-    for t in range(T_max):
-        o, r, term, trunc, info = venv.step(actions[t])
-        final = o.copy()
-        if "final_obs" in info:
-            final[np.flatnonzero(info["_final_obs"])] = info["final_obs"]
-        traj_obs.append(final)
-        traj_r.append(r)
-        traj_term.append(term)
-        traj_soc.append(info["soc"])
-        traj_parts.append(np.stack([info["reward_price"], info["reward_anxiety"], info["reward_departure"]]))
-
-    for i in range(N):
-        s = sessions[i]
-        env = EVChargingEnv(cfg, ListSampler([s]), 25.0, 40.0)
-        o, _ = env.reset(options={"session": s})
-        np.testing.assert_allclose(o, traj_obs[0][i], rtol=0, atol=1e-6)
-        for t in range(s.duration_h):
-            o, r, term, _, info = env.step(actions[t, i])
-            np.testing.assert_allclose(o, traj_obs[t + 1][i], rtol=0, atol=1e-6)
-            assert r == pytest.approx(traj_r[t][i], abs=1e-12, rel=0)
-            assert info["soc"] == pytest.approx(traj_soc[t][i], abs=1e-12, rel=0)
-            parts = [info["reward_price"], info["reward_anxiety"], info["reward_departure"]]
-            np.testing.assert_allclose(parts, traj_parts[t][:, i], rtol=0, atol=1e-12)
-            assert term == bool(traj_term[t][i])
-
-
-def test_vector_env_autoreset_and_bad_actions():
-    rng = np.random.default_rng(3)
-    sessions = [random_session(rng, 23) for _ in range(5)]
-    for i, T in enumerate([3, 5, 6]):
-        sessions[i] = Session(0, T, 1, 0.2, 0.9, 9.0, np.full(23 + T, 30.0))
-    venv = VecEVChargingEnv(3, sessions, Config(), 25.0, 40.0)
-    venv.reset()
-    assert list(venv.session_index) == [0, 1, 2]
-    for step in range(3):
-        obs, _, term, _, info = venv.step(np.full((3, 1), 0.1))
-    assert list(term) == [True, False, False]
-    assert list(venv.session_index) == [3, 1, 2]  # EV 0 took the next unplayed session of the bank
-    assert list(np.flatnonzero(info["_final_obs"])) == [0]
-    np.testing.assert_allclose(info["final_obs"][0, 23 + 3], 0.2 + 3 * 0.98 * 0.1, atol=1e-6)  # terminal SoC
-    np.testing.assert_allclose(obs[0, 23 + 3], sessions[3].soc_arrival, atol=1e-6)  # the new session
-    with pytest.raises(ValueError, match="finite"):
-        venv.step(np.array([[0.0], [np.nan], [0.0]]))
-    with pytest.raises(ValueError, match="shape"):
-        venv.step(np.zeros((2, 1)))
-
-
 def test_hour_of_day_features_optional():
     cfg = small_cfg(2)
     cfg.observation.hour_of_day = True
@@ -298,48 +242,34 @@ def test_hour_of_day_features_optional():
 
 
 @pytest.mark.parametrize("charge_rate", [False, True])
-def test_vector_env_matches_single_env_with_hour_features(charge_rate):
-    """Observations and rewards agree; the second case is an EV of a fleet (its own charger, the state's
-    charge rate) with a physical round trip and battery wear."""
+def test_hour_features_charge_rate_and_wear(charge_rate):
+    """The state's layout with the hour of day (and the charge rate: an EV of a fleet with its own charger),
+    a physical round trip and battery wear: the charge rate is a_max at every step, the wear part is
+    negative exactly where the battery moves."""
     rng = np.random.default_rng(5)
-    cfg = Config()
+    cfg = paper_config()
     cfg.observation.hour_of_day = True
     cfg.observation.charge_rate = charge_rate
     cfg.battery.a_max, cfg.battery.a_min = 0.15, -0.12  # an EV of a fleet: its own charger
     if charge_rate:
         cfg.battery.efficiency, cfg.battery.discharge_efficiency = 0.95, 0.9
         cfg.reward.degradation_usd_per_mwh = 25.0
-    sessions = []
     for i in range(20):
         s = random_session(rng, 23)
-        sessions.append(Session(**{**s.to_dict(), "prices_usd_per_mwh": s.prices_usd_per_mwh,
-                                   "start_time": f"2017-01-05T{i % 24:02d}:00:00-08:00"}))
-    venv = VecEVChargingEnv(20, sessions, cfg, 25.0, 40.0)
-    ov, _ = venv.reset()
-    acts = rng.uniform(-0.2, 0.2, size=(3, 20, 1))
-    steps, rewards, wear = [ov], [], []
-    for t in range(3):
-        o, r, term, _, info = venv.step(acts[t])
-        o = o.copy()
-        if "final_obs" in info:
-            o[np.flatnonzero(info["_final_obs"])] = info["final_obs"]
-        steps.append(o)
-        rewards.append(r.copy())
-        wear.append(np.broadcast_to(info["reward_degradation"], r.shape).copy())
-    for i, s in enumerate(sessions):
+        s = Session(**{**s.to_dict(), "prices_usd_per_mwh": s.prices_usd_per_mwh,
+                       "start_time": f"2017-01-05T{i % 24:02d}:00:00-08:00"})
         env = EVChargingEnv(cfg, ListSampler([s]), 25.0, 40.0)
+        lay = env.layout
         o, _ = env.reset(options={"session": s})
-        np.testing.assert_allclose(o, steps[0][i], atol=1e-6)
-        for t in range(min(3, s.duration_h)):
-            o, r, _, _, info = env.step(acts[t, i])
-            np.testing.assert_allclose(o, steps[t + 1][i], atol=1e-6)
-            assert r == pytest.approx(float(rewards[t][i]), abs=1e-9)
-            assert info["reward_degradation"] == pytest.approx(float(wear[t][i]), abs=1e-12)
+        assert o.shape == (lay.dim,) and lay.dim == 23 + 8 + int(charge_rate)
+        hour, k = i % 24, lay.price_now + lay.HOUR_SIN
+        np.testing.assert_allclose(o[k: k + 2],
+                                   [np.sin(2 * np.pi * hour / 24), np.cos(2 * np.pi * hour / 24)], atol=1e-6)
+        for _ in range(min(3, s.duration_h)):
+            if charge_rate:
+                assert o[lay.charge_rate_index] == np.float32(0.15)
+            o, r, _, _, info = env.step(rng.uniform(-0.2, 0.2, size=1))
             assert (info["reward_degradation"] < 0) == (charge_rate and info["action_applied"] != 0)
-    lay = venv.layout
-    assert o.shape == (lay.dim,) and lay.dim == 23 + 8 + int(charge_rate)
-    if charge_rate:  # the last column: a_max, at every step of every EV
-        assert all(np.all(st[:, lay.charge_rate_index] == np.float32(0.15)) for st in steps)
 
 
 def test_price_forecast_features():
@@ -362,33 +292,6 @@ def test_price_forecast_features():
     for bad, msg in [(np.zeros(24), r"shape \(2, 24\)"), (np.full((2, 24), np.nan), "NaN")]:
         with pytest.raises(ValueError, match=msg):
             EVChargingEnv(cfg, ListSampler([s]), 0.0, 10.0, price_profile_usd_per_mwh=bad)
-        with pytest.raises(ValueError, match=msg):
-            VecEVChargingEnv(1, [s], cfg, 0.0, 10.0, price_profile_usd_per_mwh=bad)
-
-    # the vectorised env gives the same observations
-    cfg2 = Config()
-    cfg2.observation.price_forecast_h = 6
-    cfg2.observation.hour_of_day = True
-    rng = np.random.default_rng(9)
-    sessions = [
-        Session(**{**random_session(rng, 23).to_dict(), "start_time": f"2017-01-0{1 + i % 7}T{(5 * i) % 24:02d}:00:00-08:00"})
-        for i in range(12)
-    ]
-    profile2 = rng.normal(30, 10, (2, 24))
-    venv = VecEVChargingEnv(12, sessions, cfg2, 25.0, 40.0, price_profile_usd_per_mwh=profile2)
-    ov, _ = venv.reset()
-    acts = rng.uniform(-0.2, 0.2, size=(2, 12, 1))
-    o1, _, term, _, info = venv.step(acts[0])
-    o1 = o1.copy()
-    if "final_obs" in info:
-        o1[np.flatnonzero(info["_final_obs"])] = info["final_obs"]
-    for i, s in enumerate(sessions):
-        env = EVChargingEnv(cfg2, ListSampler([s]), 25.0, 40.0, price_profile_usd_per_mwh=profile2)
-        o, _ = env.reset(options={"session": s})
-        np.testing.assert_allclose(o, ov[i], atol=1e-6)
-        o, *_ = env.step(acts[0, i])
-        np.testing.assert_allclose(o, o1[i], atol=1e-6)
-
 
 def test_train_profile_from_price_data():
     import pandas as pd
@@ -404,7 +307,7 @@ def test_train_profile_from_price_data():
 
 def test_state_price_window_shorter_than_session_history():
     """observation.price_history_h = m < n: the state holds psi_{t-m} .. psi_t of sessions that carry n hours."""
-    cfg = Config()
+    cfg = paper_config()
     cfg.prices.history_h = 4
     cfg.observation.price_history_h = 1
     assert cfg.state_history_h == 1
@@ -425,29 +328,10 @@ def test_state_price_window_shorter_than_session_history():
     assert term
     np.testing.assert_allclose(obs[:2], [6.0, 7.0])  # the terminal obs repeats the last window
 
-    # the vectorised env cuts the same window from the bank
-    rng = np.random.default_rng(11)
-    sessions = [random_session(rng, 4) for _ in range(8)]
-    venv = VecEVChargingEnv(8, sessions, cfg, 25.0, 40.0)
-    ov, _ = venv.reset()
-    acts = rng.uniform(-0.2, 0.2, size=(8, 1))
-    o1, *_, info = venv.step(acts)
-    o1 = o1.copy()
-    if "final_obs" in info:
-        o1[np.flatnonzero(info["_final_obs"])] = info["final_obs"]
-    for i, si in enumerate(sessions):
-        e = EVChargingEnv(cfg, ListSampler([si]), 25.0, 40.0)
-        o, _ = e.reset(options={"session": si})
-        np.testing.assert_allclose(o, ov[i], atol=1e-6)
-        o, *_ = e.step(acts[i])
-        np.testing.assert_allclose(o, o1[i], atol=1e-6)
-
-
 def test_state_price_window_longer_than_history_is_a_config_error():
-    from fedcharge.config import config_from_dict
 
     with pytest.raises(ValueError, match="observation.price_history_h=5 must be <= prices.history_h=3"):
-        config_from_dict({"prices": {"history_h": 3}, "observation": {"price_history_h": 5}})
+        paper_config_from({"prices": {"history_h": 3}, "observation": {"price_history_h": 5}})
 
 
 def test_model_price_forecast_features():
@@ -478,51 +362,8 @@ def test_model_price_forecast_features():
     # a session without a date has no forecast
     with pytest.raises(ValueError, match="start_time"):
         env.reset(options={"session": Session(0, T, T, 0.5, 0.9, 9.0, prices)})
-    with pytest.raises(ValueError, match="needs price_model"):
-        VecEVChargingEnv(1, [s], cfg, 20.0, 10.0)
     with pytest.raises(ValueError, match="needs price_model or a sampler with prices"):
         EVChargingEnv(cfg, ListSampler([s]), 20.0, 10.0)
-
-
-def test_vector_env_model_forecast_matches_the_single_env():
-    """The vectorised env's model forecast features equal EVChargingEnv's at every step of sessions of
-    different lengths (terminal observations and the autoreset onto the next bank session included)."""
-    from fedcharge.prices import default_price_model
-
-    model = default_price_model()
-    cfg = small_cfg(3)
-    cfg.observation.price_forecast_h = 4
-    cfg.observation.price_forecast_source = "model"
-    series = model.generate("2017-03-10", 4, seed=2)  # across the DST day 2017-03-12
-    x, idx = series.to_numpy(), series.index
-    rng = np.random.default_rng(4)
-    sessions = []
-    for i in range(6):
-        a, T = int(rng.integers(3, 60)), int(rng.integers(2, 7))
-        sessions.append(Session(0, T, max(T - 2, 0), float(rng.uniform(0, 0.9)), 0.9, 9.0, x[a - 3 : a + T],
-                                start_time=idx[a].isoformat()))
-    venv = VecEVChargingEnv(3, sessions, cfg, 20.0, 10.0, price_model=model)
-    obs_v, _ = venv.reset()
-    singles = [EVChargingEnv(cfg, ListSampler([s]), 20.0, 10.0, price_model=model) for s in sessions]
-    current = [0, 1, 2]  # bank session of each EV; the next free one is 3
-    for e in current:
-        np.testing.assert_allclose(obs_v[e], singles[e].reset(options={"session": sessions[e]})[0], rtol=1e-6, atol=1e-6)
-    next_free, compared = 3, 0
-    for _ in range(12):
-        acts = rng.uniform(-0.2, 0.2, size=(3, 1)).astype(np.float32)
-        obs_v, _, term, _, info = venv.step(acts)
-        for e in range(3):
-            o, _, t_s, *_ = singles[current[e]].step(acts[e])
-            assert bool(term[e]) == t_s
-            got = info["final_obs"][list(np.flatnonzero(info["_final_obs"])).index(e)] if t_s else obs_v[e]
-            np.testing.assert_allclose(got, o, rtol=1e-6, atol=1e-6)
-            compared += 1
-            if t_s:  # the EV moves on to the next bank session
-                current[e] = next_free % len(sessions)
-                next_free += 1
-                o = singles[current[e]].reset(options={"session": sessions[current[e]]})[0]
-                np.testing.assert_allclose(obs_v[e], o, rtol=1e-6, atol=1e-6)
-    assert compared == 36
 
 
 def test_synthetic_training_days():
@@ -530,9 +371,8 @@ def test_synthetic_training_days():
     the training hours; the observation scale and evaluation days stay those of the real series."""
     from fedcharge.env import make_env
     from fedcharge.prices import load_prices
-    from fedcharge.prices.forecast import synthetic_training_prices
 
-    cfg = Config()
+    cfg = paper_config()
     cfg.prices.model_days = 40
     cfg.prices.train_synthetic_days = 30
     real = load_prices(cfg.prices)
@@ -542,7 +382,7 @@ def test_synthetic_training_days():
     assert len(syn.series) == 30 * 24 and syn.is_train.all()
     assert syn.series.index[0] == real.series.index[0]
     assert not np.allclose(syn.series.to_numpy()[:48], real.series.to_numpy()[:48])
-    assert synthetic_training_prices(real, 30, seed=cfg.prices.model_seed + 1) is syn  # memoised, seeded
+    assert real.synthetic_training_prices(30, seed=cfg.prices.model_seed + 1) is syn  # memoised, seeded
     assert env.price_mean_usd_per_mwh == real.train_mean_usd_per_mwh
     assert env.price_std_usd_per_mwh == real.train_std_usd_per_mwh
     obs, info = env.reset(seed=3)
@@ -552,4 +392,4 @@ def test_synthetic_training_days():
     other = make_env(cfg, "standard", "eval").sampler.prices  # loaded anew from the config: the same series
     pd.testing.assert_series_equal(other.series, real.series)
     with pytest.raises(ValueError, match=">= 1"):
-        synthetic_training_prices(real, 0, seed=1)
+        real.synthetic_training_prices(0, seed=1)

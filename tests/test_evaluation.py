@@ -11,7 +11,6 @@ import pytest
 
 from fedcharge.config import Config
 from fedcharge.evaluation import (
-    CallableController,
     OptimalController,
     PolicyController,
     SessionLP,
@@ -35,6 +34,7 @@ from fedcharge.evaluation.sessions import (
 )
 from fedcharge.prices.data import PriceData
 from fedcharge.session import Session
+from helpers import CallableController, paper_config
 
 N_HIST = 23
 
@@ -54,7 +54,7 @@ def synthetic_prices(days: int = 120, seed: int = 0) -> PriceData:
 
 @pytest.fixture(scope="module")
 def cfg() -> Config:
-    c = Config()
+    c = paper_config()
     c.evaluation.sessions_per_type = 20
     return c
 
@@ -543,7 +543,7 @@ def test_scenario_mpc_is_causal_order_free_and_below_the_optimum(cfg, prices, se
 
 
 def physical_cfg() -> Config:
-    c = Config()
+    c = paper_config()
     c.battery.efficiency, c.battery.discharge_efficiency = 0.95, 0.9
     c.reward.degradation_usd_per_mwh = 20.0
     return c
@@ -579,6 +579,6 @@ def test_mpc_and_the_optimum_with_a_physical_round_trip(prices):
     res = play_controllers(c, prices, sessions, ctrls)
     per = res.per_session.pivot_table(index=["user_type", "session"], columns="controller", values="reward")
     assert (per["optimal"] - per["mpc"] >= -1e-6).all() and (per["optimal"] - per["uncontrolled"] >= -1e-6).all()
-    paper = play_controllers(Config(), prices, sessions, [make_reference_controller("optimal", Config(), prices)])
+    paper = play_controllers(paper_config(), prices, sessions, [make_reference_controller("optimal", paper_config(), prices)])
     moved = lambda r: r.per_session[r.per_session.controller == "optimal"].energy_discharged_kwh.sum()  # noqa: E731
     assert moved(res) < moved(paper)

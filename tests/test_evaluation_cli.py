@@ -12,12 +12,13 @@ from typer.testing import CliRunner
 
 from fedcharge.cli import app
 from fedcharge.config import Config
+from helpers import paper_config
 
 runner = CliRunner()
 
 
 def small_config(sessions: int = 4, mode: str = "federated") -> Config:
-    cfg = Config()
+    cfg = paper_config()
     cfg.evaluation.sessions_per_type = sessions
     cfg.federation.mode = mode
     cfg.sac.actor_hidden = [16, 16]

@@ -15,20 +15,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from faults import failing_client_app
 
+from faults import failing_client_app
 from fedcharge import metrics as M
 from fedcharge.agent_setup import RunResources, agent_seed
 from fedcharge.config import Config
-from fedcharge.federation import task
+from fedcharge.federation import run_settings
+from fedcharge.federation.arrays import arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import ConfigMismatchError, SACAgent
 from fedcharge.rundir import AgentStates, RunDir
+from helpers import paper_config
 
 WEIGHT_PREFIXES = ("actor.", "critic1.", "critic2.")
 
 
 def tiny_cfg(**fed) -> Config:
-    cfg = Config()
+    cfg = paper_config()
     cfg.prices.model_days = 45  # Jan 1 – Feb 14: training days 1..20 of each month, evaluation the rest
     cfg.sac.learning_starts = 8
     cfg.sac.batch_size = 8
@@ -86,7 +88,7 @@ def test_arrayrecord_to_weights_equals_flowers_own_decoding():
         "big_endian": rng.normal(size=5).astype(">f4"),
     }
     record = ArrayRecord({k: Array(v) for k, v in arrays.items()})
-    out = task.arrayrecord_to_weights(record)
+    out = arrayrecord_to_weights(record)
     assert list(out) == list(arrays)
     for k, v in arrays.items():
         want = record[k].numpy()
@@ -138,7 +140,7 @@ def _train_message(cfg: Config, weights: dict[str, np.ndarray], server_round: in
 
     conf = ConfigRecord({"cfg-yaml": cfg.to_yaml(), "round": server_round, "state-dir": str(state_dir),
                          "state-store": store})
-    content = RecordDict({"arrays": task.weights_to_arrayrecord(weights), "config": conf})
+    content = RecordDict({"arrays": weights_to_arrayrecord(weights), "config": conf})
     meta = Metadata(run_id=1, message_id=f"m{server_round}", src_node_id=1, dst_node_id=101,
                     reply_to_message_id="", group_id="1", created_at=time.time(), ttl=3600.0,
                     message_type="train")
@@ -232,7 +234,7 @@ def test_local_mode_ignores_global_weights_federated_loads_them(tmp_path):
     cfg = tiny_cfg(mode="local")
     zeros = {k: np.zeros_like(v) for k, v in RunResources(cfg).new_agent(0).get_weights().items()}
     reply = train(_train_message(cfg, zeros, 1, tmp_path / "local"), _context(0))
-    up = task.arrayrecord_to_weights(reply.content["arrays"])
+    up = arrayrecord_to_weights(reply.content["arrays"])
     own = RunResources(cfg).new_agent(agent_seed(cfg, 0), 0).get_weights()
     # local: starts from its own initialisation, never from the (zero) global model
     assert any(np.abs(up[k]).sum() > 0 for k in up)
@@ -240,7 +242,7 @@ def test_local_mode_ignores_global_weights_federated_loads_them(tmp_path):
     cfg_f = tiny_cfg(mode="federated", episodes_per_round=1)
     cfg_f.sac.buffer_size = cfg_f.sac.learning_starts = 10_000  # no update: the upload equals what was loaded
     reply = train(_train_message(cfg_f, zeros, 1, tmp_path / "fed"), _context(0))
-    up = task.arrayrecord_to_weights(reply.content["arrays"])
+    up = arrayrecord_to_weights(reply.content["arrays"])
     assert all(np.array_equal(up[k], zeros[k]) for k in up)
 
 
@@ -341,7 +343,7 @@ def test_all_clients_failing_stops_with_a_clear_error(tmp_path):
 
     out = tmp_path / "central"
     cfg = tiny_cfg(mode="centralized", num_rounds=3, eval_every=0, share_metrics=["steps"])
-    with pytest.raises(task.FederationError, match="round 2: all 1 clients failed"):
+    with pytest.raises(run_settings.FederationError, match="round 2: all 1 clients failed"):
         train(cfg, out, progress=False, client_app=failing_client_app([(0, 2)]))
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "failed" and run["rounds_completed"] == 1 and run["agents"] == ["pooled"]
@@ -435,7 +437,7 @@ def test_a_round_waits_for_its_nodes_at_most_the_round_timeout():
             return list(range(self.counts.pop(0) if len(self.counts) > 1 else self.counts[0]))
 
     t0 = time.monotonic()
-    with pytest.raises(task.FederationError) as exc:
+    with pytest.raises(run_settings.FederationError) as exc:
         wait_for_nodes(Grid([2]), needed=3, timeout_s=0.3, server_round=4, poll_s=0.05)
     assert 0.3 <= time.monotonic() - t0 < 5
     msg = str(exc.value)
@@ -505,11 +507,7 @@ def test_a_fleets_extractor_polls_less_often_the_more_nodes_it_scans():
 
     from flwr.server.superlink.fleet.vce import vce_api
 
-    from fedcharge.launch.patches import (
-        POLL_S,
-        extractor_interval,
-        fast_message_polling,
-    )
+    from fedcharge.launch.patches import POLL_S, extractor_interval, fast_message_polling
 
     assert extractor_interval(3) == extractor_interval(100) == POLL_S
     assert extractor_interval(300) == pytest.approx(0.015) and extractor_interval(3000) == 0.1
@@ -578,7 +576,7 @@ def test_the_next_round_in_the_same_process_continues_the_agent_in_memory(tmp_pa
     reply_b2 = train(_train_message(cfg, glob, 2, tmp_path / "b"), _context(1))
     reply_b3 = train(_train_message(cfg, glob, 3, tmp_path / "b"), _context(1))
     for ra, rb in ((reply_a, reply_b2), (reply_a3, reply_b3)):
-        wa, wb = (task.arrayrecord_to_weights(r.content["arrays"]) for r in (ra, rb))
+        wa, wb = (arrayrecord_to_weights(r.content["arrays"]) for r in (ra, rb))
         assert all(np.array_equal(wa[k], wb[k]) for k in wa), "memory and file give the same agent"
 
 

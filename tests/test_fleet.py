@@ -11,9 +11,10 @@ import pandas as pd
 import pytest
 
 from fedcharge.agent_setup import RunResources, num_agents
-from fedcharge.config import Config, ConfigError, config_from_dict
+from fedcharge.config import Config, ConfigError
 from fedcharge.fleet import draw_ev, ev_config, ev_user_type, fleet
 from fedcharge.rundir import RunDir
+from helpers import paper_config, paper_config_from
 
 VARIED = {"size": 12, "seed": 3, "arrival_shift_std_h": 0.8, "departure_shift_std_h": 0.6,
           "soc_departure_shift_std": 0.03, "capacity_kwh": [40.0, 90.0], "charger_kw": [7.0, 11.0]}
@@ -25,7 +26,7 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 
 def test_the_default_fleet_is_the_papers_three_agents_unchanged():
-    cfg = Config()
+    cfg = paper_config()
     assert cfg.fleet_size == 3 and num_agents(cfg) == 3 and not cfg.fleet.varies
     assert [ev_user_type(cfg, i) for i in range(3)] == ["standard", "early", "overtime"]
     assert all(ev_config(cfg, i) is cfg for i in range(3))  # the same object: nothing changes
@@ -34,11 +35,11 @@ def test_the_default_fleet_is_the_papers_three_agents_unchanged():
 
 
 def test_each_ev_differs_from_its_type_and_is_drawn_the_same_every_time():
-    cfg = config_from_dict({"fleet": VARIED})
+    cfg = paper_config_from({"fleet": VARIED})
     evs = fleet(cfg)
     assert [e.user_type for e in evs] == ["standard", "early", "overtime"] * 4
-    assert evs == fleet(config_from_dict({"fleet": VARIED}))  # seeded: the same in every process
-    assert fleet(config_from_dict({"fleet": VARIED | {"seed": 4}})) != evs
+    assert evs == fleet(paper_config_from({"fleet": VARIED}))  # seeded: the same in every process
+    assert fleet(paper_config_from({"fleet": VARIED | {"seed": 4}})) != evs
     caps = np.array([e.capacity_kwh for e in evs])
     kws = np.array([e.charger_kw for e in evs])
     assert np.all((caps >= 40) & (caps <= 90)) and np.all((kws >= 7) & (kws <= 11))
@@ -46,7 +47,7 @@ def test_each_ev_differs_from_its_type_and_is_drawn_the_same_every_time():
     shifts = np.array([e.arrival_shift_h for e in evs])
     assert 0.2 < shifts.std() < 2.0 and len(set(shifts)) == 12
     # the EV's config: its type's means shifted, its battery; the other types untouched
-    base = Config()
+    base = paper_config()
     for i in (0, 4):
         e, c = draw_ev(cfg, i), ev_config(cfg, i)
         j = [t.name for t in c.users.types].index(e.user_type)
@@ -69,7 +70,7 @@ def test_an_evs_env_and_agent_are_its_own():
     charge-rate feature tells the shared policy which battery it drives."""
     data = {"fleet": VARIED, "observation": {"charge_rate": True}, "prices": {"model_days": 45},
             "sac": {"critic": "post_decision"}}
-    run = RunResources(config_from_dict(data))
+    run = RunResources(paper_config_from(data))
     for i in (1, 2):
         ev_cfg = ev_config(run.cfg, i)
         env = run.agent_env(i)
@@ -101,12 +102,12 @@ def test_an_evs_env_and_agent_are_its_own():
 ])
 def test_bad_fleet_and_privacy_settings_are_refused(data, fragment):
     with pytest.raises(ConfigError, match="") as exc:
-        config_from_dict(data)
+        paper_config_from(data)
     assert fragment in str(exc.value), str(exc.value)
 
 
 def _fleet_cfg(rounds: int, **dp) -> Config:
-    cfg = config_from_dict({
+    cfg = paper_config_from({
         "fleet": VARIED, "observation": {"charge_rate": True},
         "prices": {"model_days": 45},
         "sac": {"learning_starts": 8, "batch_size": 8, "buffer_size": 2000},
@@ -122,13 +123,7 @@ def test_a_sampled_fleet_with_dp_clips_every_update_adds_the_noise_and_accounts_
     started from; the released model is their mean plus Gaussian noise of std sigma C / 3; epsilon is
     Flower's RDP accountant's after each round (recomputed here) and lands in rounds.csv and run.json;
     an EV not sampled is not a failure; --resume counts the earlier releases."""
-    from flwr.serverapp import (
-        GaussianPrivacyEvent,
-        NeighboringRelation,
-        PrivacyConfig,
-        RdpAccountant,
-        SamplingMethod,
-    )
+    from flwr.serverapp import GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant, SamplingMethod
 
     from fedcharge.launch.training import train
 
@@ -176,17 +171,10 @@ def test_the_dp_mod_clips_with_flowers_mod_and_passes_a_zero_update():
     clip (a division by the update's norm); without DP the reply is untouched."""
     import time
 
-    from flwr.app import (
-        ArrayRecord,
-        ConfigRecord,
-        Context,
-        Message,
-        Metadata,
-        RecordDict,
-    )
+    from flwr.app import ArrayRecord, ConfigRecord, Context, Message, Metadata, RecordDict
     from flwr.supercore.differential_privacy import KEY_CLIPPING_NORM
 
-    from fedcharge.federation import task
+    from fedcharge.federation import arrays as task
     from fedcharge.federation.node_store import dp_clipping_mod
 
     glob = {"a": np.zeros(3, dtype=np.float32), "b": np.ones((2, 2), dtype=np.float32)}
@@ -230,7 +218,7 @@ def test_a_fleet_is_evaluated_ev_by_ev_with_its_spread_in_the_table_and_the_repo
     from fedcharge.evaluation.sessions import ev_sessions
     from fedcharge.report import build_report
 
-    cfg = config_from_dict({"fleet": VARIED | {"size": 6}, "observation": {"charge_rate": True},
+    cfg = paper_config_from({"fleet": VARIED | {"size": 6}, "observation": {"charge_rate": True},
                             "evaluation": {"sessions_per_client": 4},
                             "sac": {"actor_hidden": [16, 16], "critic_hidden": [16, 16]}})
     run = tmp_path / "fleet"
@@ -291,7 +279,7 @@ def test_the_clients_a_round_follow_the_nodes_of_the_mode_and_the_sampling():
     """Flower's FedAvg's counts: every node by default (3 agents; the one pooled node of ``centralized``);
     with sampling max(int(N * fraction_train), min_train_nodes), at least 1."""
     def counts(data):
-        cfg = config_from_dict(data)
+        cfg = paper_config_from(data)
         return cfg.num_nodes, cfg.min_train_nodes, cfg.clients_per_round
 
     assert counts({}) == (3, 3, 3)

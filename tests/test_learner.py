@@ -29,6 +29,7 @@ from fedcharge.learner import (
     train_round,
 )
 from fedcharge.learner.networks import squashed_gaussian_log_prob
+from helpers import PAPER, critic, paper_config, paper_sac
 
 D = 6
 LOW, HIGH = -0.2, 0.2
@@ -78,7 +79,7 @@ def synthetic(n: int, seed: int = 0, d: int = D) -> dict[str, np.ndarray]:
 
 
 def filled_agent(seed: int = 0, n: int = 512, cfg: SACConfig | None = None, data_seed: int = 0) -> SACAgent:
-    agent = SACAgent(D, LOW, HIGH, cfg or SACConfig(), seed=seed)
+    agent = SACAgent(D, LOW, HIGH, cfg or paper_sac(), seed=seed)
     t = synthetic(n, data_seed)
     agent.buffer.add_batch(t["obs"], t["action"], t["reward"], t["next_obs"], t["terminated"])
     return agent
@@ -142,7 +143,7 @@ def test_buffer_ring_sample_and_state_roundtrip():
 # ----------------------------------------------------------------------------- networks
 def test_actions_within_bounds_including_extreme_obs():
     for low, high in ((LOW, HIGH), (-0.05, 0.3)):
-        agent = SACAgent(D, low, high, SACConfig(), seed=3)
+        agent = SACAgent(D, low, high, paper_sac(), seed=3)
         with torch.no_grad():  # make the policy extreme: huge mean, huge std
             agent.actor.mu.bias.fill_(1e3)
             agent.actor.log_std.bias.fill_(50.0)
@@ -223,7 +224,7 @@ def test_get_weights_keys_shapes_and_set_weights_leaves_local_state():
     q = QNetwork(D)
     q.load_state_dict({k[len("critic1."):]: torch.from_numpy(v) for k, v in w.items() if k.startswith("critic1.")})
     obs, act = torch.randn(8, D), torch.zeros(8, 1)
-    torch.testing.assert_close(q(obs, act), agent.critic1(obs, act), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(q(obs, act), critic(agent, 0)(obs, act), rtol=1e-5, atol=1e-6)
 
     other = filled_agent(seed=7)
     other.update(20)
@@ -269,7 +270,7 @@ def test_seeded_training_is_deterministic():
 def test_run_and_train_round_deterministic_in_env():
     out = []
     for _ in range(2):
-        agent = SACAgent(D, LOW, HIGH, SACConfig(learning_starts=10, batch_size=16), seed=2)
+        agent = SACAgent(D, LOW, HIGH, paper_sac(learning_starts=10, batch_size=16), seed=2)
         env = ToyEnv()
         rng = np.random.default_rng(11)
         rounds = [train_round(agent, env, 3, rng) for _ in range(3)]
@@ -301,24 +302,24 @@ def test_save_load_roundtrip_acts_and_continues_identically(tmp_path):
 
 def test_load_checks_the_state_against_the_runs_config_and_uses_it(tmp_path):
     """A restored agent uses the run's SAC config object; a state saved with another one is refused."""
-    cfg = SACConfig(lr_actor=3e-4, batch_size=32)
+    cfg = paper_sac(lr_actor=3e-4, batch_size=32)
     agent = filled_agent(seed=5, n=64, cfg=cfg)
     path = tmp_path / "agent.pt"
     agent.save(path)
-    run_cfg = SACConfig(lr_actor=3e-4, batch_size=32)  # equal, but another object
+    run_cfg = paper_sac(lr_actor=3e-4, batch_size=32)  # equal, but another object
     back = SACAgent.load(path, config=run_cfg)
     assert back.cfg is run_cfg and back.batch_size == 32
     assert back.actor_opt.state_dict()["param_groups"][0]["lr"] == 3e-4
     assert_same(all_state_tensors(agent), all_state_tensors(back))
     with pytest.raises(ConfigMismatchError) as err:
-        SACAgent.load(path, config=SACConfig(lr_actor=1e-3, batch_size=32, gamma=0.9))
+        SACAgent.load(path, config=paper_sac(lr_actor=1e-3, batch_size=32, gamma=0.9))
     msg = str(err.value)
     assert "sac.lr_actor: saved 0.0003, run 0.001" in msg and "sac.gamma" in msg and "batch_size" not in msg
     assert "agent.pt" in msg
 
 
 def test_dims_rebuild_the_same_networks_without_an_env():
-    agent = filled_agent(seed=6, n=16, cfg=SACConfig(actor_hidden=[32, 16], critic_hidden=[24, 24]))
+    agent = filled_agent(seed=6, n=16, cfg=paper_sac(actor_hidden=[32, 16], critic_hidden=[24, 24]))
     dims = agent.dims()
     assert dims["obs_dim"] == D and (dims["action_low"], dims["action_high"]) == (LOW, HIGH)
     assert dims["sac"]["actor_hidden"] == [32, 16] and dims["sac"]["critic"] == "q" and dims["post_decision"] is None
@@ -331,7 +332,7 @@ def test_dims_rebuild_the_same_networks_without_an_env():
 
 # ----------------------------------------------------------------------------- learning
 def test_update_is_noop_before_learning_starts():
-    cfg = SACConfig(batch_size=64, learning_starts=200)
+    cfg = paper_sac(batch_size=64, learning_starts=200)
     agent = filled_agent(n=150, cfg=cfg)
     before = agent.get_weights()
     assert agent.update(10) == {}
@@ -340,7 +341,7 @@ def test_update_is_noop_before_learning_starts():
 
 
 def test_critic_loss_falls_on_fixed_batch():
-    cfg = SACConfig(batch_size=128, buffer_size=128)
+    cfg = paper_sac(batch_size=128, buffer_size=128)
     agent = filled_agent(n=128, cfg=cfg, seed=1)  # the buffer is exactly one fixed batch
     first = agent.update(5)["critic_loss"]
     for _ in range(4):
@@ -368,7 +369,7 @@ def test_critic_loss_falls_on_fixed_batch():
 def test_critic_loss_kinds_match_hand_formula(kind, reward):
     """One terminal transition, replicated: y = r, and the reported loss (taken before the step)
     is sum_k l(Q_k(s, a) - r) with l(e) = e^2 (mse) or Huber(delta=2): e^2/2 inside, 2(|e| - 1) beyond."""
-    cfg = SACConfig(batch_size=16, learning_starts=0, critic_loss=kind, huber_delta=2.0)
+    cfg = paper_sac(batch_size=16, learning_starts=0, critic_loss=kind, huber_delta=2.0)
     agent = SACAgent(D, LOW, HIGH, cfg, seed=4)
     t = synthetic(1, seed=5)
     rep = {k: np.repeat(v, 16, axis=0) for k, v in t.items()}
@@ -376,7 +377,7 @@ def test_critic_loss_kinds_match_hand_formula(kind, reward):
     rep["terminated"][:] = 1.0
     agent.buffer.add_batch(rep["obs"], rep["action"], rep["reward"], rep["next_obs"], rep["terminated"])
     with torch.no_grad():
-        q = [float(c(torch.from_numpy(t["obs"]), torch.from_numpy(t["action"]))) for c in (agent.critic1, agent.critic2)]
+        q = [float(c(torch.from_numpy(t["obs"]), torch.from_numpy(t["action"]))) for c in (critic(agent, 0), critic(agent, 1))]
     errs = [qk - reward for qk in q]
     if kind == "mse":
         expected = sum(e * e for e in errs)
@@ -391,14 +392,14 @@ def test_critic_loss_kinds_match_hand_formula(kind, reward):
 
 def test_huber_config_validated():
     with pytest.raises(ValueError):
-        SACConfig(critic_loss="l1")
+        paper_sac(critic_loss="l1")
     with pytest.raises(ValueError):
-        SACConfig(huber_delta=0.0)
+        paper_sac(huber_delta=0.0)
 
 
 @pytest.mark.parametrize("target_entropy, direction", [(-6.0, -1), (4.0, +1)])
 def test_alpha_moves_toward_target_entropy(target_entropy, direction):
-    agent = filled_agent(cfg=SACConfig(target_entropy=target_entropy), seed=2)
+    agent = filled_agent(cfg=paper_sac(target_entropy=target_entropy), seed=2)
     stats = agent.update(1)
     entropy = stats["entropy"]
     assert (entropy - target_entropy) * direction < 0  # entropy on the other side of the target
@@ -414,7 +415,7 @@ def test_alpha_moves_toward_target_entropy(target_entropy, direction):
 
 
 def test_run_episodes_stores_sent_action_and_sums_parts():
-    agent = SACAgent(D, LOW, HIGH, SACConfig(), seed=0)
+    agent = SACAgent(D, LOW, HIGH, paper_sac(), seed=0)
     env = ToyEnv(length=5)
     stats = run_episodes(agent, env, 3, np.random.default_rng(0))
     assert len(stats) == 3 and all(s.steps == 5 and s.terminated for s in stats)
@@ -433,7 +434,7 @@ def test_run_episodes_stores_sent_action_and_sums_parts():
     run_episodes(agent, env, 2, np.random.default_rng(0), deterministic=True, store=False)
     assert len(agent.buffer) == n
 
-    r = train_round(SACAgent(D, LOW, HIGH, SACConfig(), seed=0), env, 2, np.random.default_rng(0))
+    r = train_round(SACAgent(D, LOW, HIGH, paper_sac(), seed=0), env, 2, np.random.default_rng(0))
     assert set(r) >= {"reward", "reward_price", "reward_anxiety", "reward_departure", "steps", "critic_loss",
                       "actor_loss", "alpha", "num_examples"}
     assert r["steps"] == 5 and r["num_examples"] == 10 and r["updates"] == 0  # below learning_starts
@@ -442,7 +443,7 @@ def test_run_episodes_stores_sent_action_and_sums_parts():
 
 def test_learns_toy_target_action():
     """Short training on ToyEnv (reward -1000 (a - 0.1)^2): the deterministic action approaches 0.1."""
-    agent = SACAgent(D, LOW, HIGH, SACConfig(learning_starts=64, batch_size=64), seed=0)
+    agent = SACAgent(D, LOW, HIGH, paper_sac(learning_starts=64, batch_size=64), seed=0)
     env, rng = ToyEnv(), np.random.default_rng(0)
     for _ in range(25):
         train_round(agent, env, 4, rng)
@@ -456,11 +457,10 @@ def test_policy_charges_more_in_cheap_night_than_expensive_evening(critic):
     """One home plug-in from 18:00 to 08:00, evening $120/MWh, night $15/MWh: after a short budget
     the trained (deterministic) policy charges more in the cheap hours than in the expensive ones
     (the paper's critic, and the post-decision one)."""
-    from fedcharge.config import Config
     from fedcharge.env import EVChargingEnv, Session
     from fedcharge.learner.post_decision import PostDecisionModel
 
-    cfg = Config()
+    cfg = paper_config()
     n = cfg.prices.history_h
     hours = np.arange(18 - n, 18 + 14) % 24  # history + session, hour of day
     prices = np.where((hours >= 17) & (hours < 23), 120.0, 15.0)  # expensive 17-23, cheap otherwise
@@ -539,7 +539,8 @@ def test_adam_equals_torch_optim_adam_bit_for_bit_and_their_states_interchange()
     with pytest.raises(ValueError, match="one group of 4 parameters"):
         Adam(list(net_a.parameters()), 1e-2).load_state_dict({"state": {}, "param_groups": [{"params": [0]}]})
     code = ("import sys, torch; from fedcharge.config import SACConfig; from fedcharge.learner import SACAgent; "
-            "import numpy as np; a = SACAgent(4, -0.2, 0.2, SACConfig(batch_size=8)); r = np.random.default_rng(0); "
+            f"import numpy as np; a = SACAgent(4, -0.2, 0.2, SACConfig(**{PAPER['sac'] | {'batch_size': 8}!r})); "
+            "r = np.random.default_rng(0); "
             "a.buffer.add_batch(r.normal(size=(16, 4)).astype('f4'), r.uniform(-0.2, 0.2, (16, 1)).astype('f4'), "
             "np.ones(16, 'f4'), r.normal(size=(16, 4)).astype('f4'), np.zeros(16, 'f4')); a.update(3); "
             "import io; f = io.BytesIO(); a.save(f); f.seek(0); SACAgent.load(f); "

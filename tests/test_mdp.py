@@ -7,9 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from synthetic import paper_anxiety_soc
 
-from fedcharge.config import Config
 from fedcharge.mdp import (
     REWARD_PARTS,
     ChargingMDP,
@@ -20,12 +18,14 @@ from fedcharge.mdp import (
     clip,
     cost_usd,
 )
+from helpers import paper_config
+from synthetic import paper_anxiety_soc
 
-MDP = ChargingMDP.from_config(Config())  # a in [-0.2, 0.2], eta 0.98, sigma 8 / 15 / 35, 0.1 ¢/kWh per $/MWh
+MDP = ChargingMDP.from_config(paper_config())  # a in [-0.2, 0.2], eta 0.98, sigma 8 / 15 / 35, 0.1 ¢/kWh per $/MWh
 
 
 def test_from_config_takes_every_number_of_the_config():
-    cfg = Config()
+    cfg = paper_config()
     cfg.battery.efficiency, cfg.reward.sigma_d, cfg.battery.capacity_kwh = 0.9, 50.0, 75.0
     m = ChargingMDP.from_config(cfg)
     assert (m.a_min, m.a_max, m.efficiency, m.capacity_kwh) == (-0.2, 0.2, 0.9, 75.0)
@@ -134,7 +134,7 @@ def test_observation_layout_offsets_and_dimension():
     assert ObservationLayout(history_h=5, hour_of_day=True, forecast_h=4).dim == 5 + 8 + 4
     assert ObservationLayout(history_h=5, forecast_h=4).forecast_start == 11
     assert lay.hours_feature(6) == 0.25
-    cfg = Config()
+    cfg = paper_config()
     cfg.observation.hour_of_day = True
     assert ObservationLayout.from_config(cfg).dim == 31
     assert math.isclose(ObservationLayout.from_config(cfg).time_scale_h, 24.0)
@@ -162,7 +162,7 @@ def test_a_physical_round_trip_and_wear_by_hand():
     assert parts == pytest.approx((4.0, 0.0, 0.0, -4.0)) and parts.total == pytest.approx(0.0)
     assert soc_next == pytest.approx(0.5 - 0.1 / 0.9)
     # the config builds it; the paper's config has neither (the part is -0.0: the total is unchanged)
-    cfg = Config()
+    cfg = paper_config()
     cfg.battery.efficiency, cfg.battery.discharge_efficiency, cfg.reward.degradation_usd_per_mwh = 0.95, 0.9, 50.0
     assert ChargingMDP.from_config(cfg) == PHYS
     assert MDP.step(-0.1, 0.5, 50.0, 0.0, 0.9).reward.total == MDP.reward_price(50.0, -0.1)

@@ -5,12 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from synthetic import ListSampler
 
-from fedcharge.config import Config, SACConfig
+from fedcharge.config import Config
 from fedcharge.env import EVChargingEnv, Session
 from fedcharge.learner import SACAgent, set_num_threads, train_round
 from fedcharge.learner.post_decision import PostDecisionModel
+from helpers import paper_config, paper_sac
+from synthetic import ListSampler
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -32,7 +33,7 @@ def sessions(n_hist: int) -> list[Session]:
 
 
 def cfg_for(n_hist: int = 2) -> Config:
-    cfg = Config()
+    cfg = paper_config()
     cfg.prices.history_h = n_hist
     cfg.observation.hour_of_day = False
     return cfg
@@ -75,7 +76,7 @@ def test_model_reproduces_the_env_step(physical):
 def post_agent(n_hist: int = 2, seed: int = 0) -> tuple[SACAgent, EVChargingEnv]:
     cfg = cfg_for(n_hist)
     env = EVChargingEnv(cfg, ListSampler(sessions(n_hist)), 25.0, 40.0)
-    sac = SACConfig(critic="post_decision", learning_starts=16, batch_size=16, obs_transform="symlog")
+    sac = paper_sac(critic="post_decision", learning_starts=16, batch_size=16, obs_transform="symlog")
     agent = SACAgent(env.observation_space.shape[0], -0.2, 0.2, sac, seed=seed, post_decision=PostDecisionModel.for_env(env))
     return agent, env
 
@@ -130,10 +131,10 @@ def test_post_decision_agent_trains_saves_and_loads(tmp_path):
 
 def test_post_decision_needs_the_env_model():
     with pytest.raises(ValueError, match="needs the env's PostDecisionModel"):
-        SACAgent(8, -0.2, 0.2, SACConfig(critic="post_decision"))
+        SACAgent(8, -0.2, 0.2, paper_sac(critic="post_decision"))
     agent, _ = post_agent()
     with pytest.raises(ValueError, match="reward_scale = 1"):
-        SACAgent(agent.obs_dim, -0.2, 0.2, SACConfig(critic="post_decision", reward_scale=0.1),
+        SACAgent(agent.obs_dim, -0.2, 0.2, paper_sac(critic="post_decision", reward_scale=0.1),
                  post_decision=agent.post_decision)
     with pytest.raises(TypeError, match="needs an EVChargingEnv"):
         PostDecisionModel.for_env(object())
@@ -143,7 +144,7 @@ def test_new_agent_builds_the_model_from_the_config():
     """What the Flower client builds: the model matches the config's env (state window, scaling)."""
     from fedcharge.agent_setup import RunResources
 
-    cfg = Config()
+    cfg = paper_config()
     cfg.sac.critic = "post_decision"
     cfg.observation.price_history_h = 0
     run = RunResources(cfg)

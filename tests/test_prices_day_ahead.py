@@ -10,12 +10,7 @@ import pandas as pd
 import pytest
 
 from fedcharge.prices import PriceDataError, load_caiso_series
-from fedcharge.prices.day_ahead import (
-    align,
-    known_from,
-    read_day_ahead_price_proxy,
-    read_demand_forecast,
-)
+from fedcharge.prices.day_ahead import align, known_from, read_day_ahead_price_proxy, read_demand_forecast
 
 TZ = "America/Los_Angeles"
 PGAE = "DLAP_PGAE-APND"

@@ -6,13 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from fedcharge.prices import (
-    PriceDataError,
-    PriceModel,
-    default_price_model,
-    load_caiso_series,
-    price_stats,
-)
+from fedcharge.prices import PriceDataError, PriceModel, default_price_model, load_caiso_series, price_stats
 
 TZ = "America/Los_Angeles"
 PGAE = "DLAP_PGAE-APND"
@@ -194,7 +188,7 @@ def test_training_model_sees_no_evaluation_price(model):
     """``fit_training_model`` takes every statistic from the training hours: evaluation prices
     replaced by anything give the same model, whose scales are those of the whole series."""
     from fedcharge.prices import PriceData
-    from fedcharge.prices.forecast import fit_training_model
+    from helpers import fit_training_model
 
     gen = model.generate("2017-01-01", 120, seed=8)
     data = PriceData(gen, region="gen")
@@ -247,15 +241,15 @@ def reference_conditional_mean(model, hist, history_index, horizon_index):
     filtered day by day (Gaussian prior from the previous day's AR(1)), then the AR recursion of
     the remaining residual. The oracle ``rolling_conditional_mean`` (and so ``conditional_mean``,
     one origin of it) is held to."""
-    from fedcharge.prices.model import _HOUR, _day_codes, _hour_features
+    from fedcharge.prices.model import _HOUR, _day_codes, hour_features
 
     hist = np.asarray(hist, dtype=np.float64)
     ahead = np.asarray((horizon_index - history_index[-1]) / _HOUR).astype(np.int64)
-    base = model._profile_at(horizon_index) + model.spike_share()[_hour_features(horizon_index, TZ)[0]] * model.spike_mean
+    base = model._profile_at(horizon_index) + model.spike_share()[hour_features(horizon_index, TZ)[0]] * model.spike_mean
     r = hist - model._profile_at(history_index)
     r = pd.Series(np.where(r > model.spike_threshold, np.nan, r)).ffill().fillna(0.0).to_numpy()
     lam, phi, s2 = np.asarray(model.factor_loading), model.factor_ar, model._ar_marginal_var()
-    hh, _ = _hour_features(history_index, TZ)
+    hh, _ = hour_features(history_index, TZ)
     codes = _day_codes(history_index.append(horizon_index), TZ)
     dh, dz = codes[: len(hist)], codes[len(hist):]
     f_hat, P = 0.0, 1.0
@@ -274,7 +268,7 @@ def reference_conditional_mean(model, hist, history_index, horizon_index):
     for j in range(K):
         buf[L + j] = sum(c * buf[L + j - k] for k, c in zip(model.ar_lags, model.ar_coefs))
     f_fut = f_hat * phi ** (dz - dh[-1]).astype(np.float64)
-    return base + lam[_hour_features(horizon_index, TZ)[0]] * f_fut + buf[L - 1 + ahead]
+    return base + lam[hour_features(horizon_index, TZ)[0]] * f_fut + buf[L - 1 + ahead]
 
 
 @pytest.mark.parametrize("first, steps, horizon", [(0, 4, 3), (23, 14, 12), (40, 30, 24)])

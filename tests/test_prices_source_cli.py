@@ -9,13 +9,7 @@ from typer.testing import CliRunner
 
 from fedcharge.cli import app
 from fedcharge.config import PricesConfig
-from fedcharge.prices import (
-    PriceData,
-    PriceDataError,
-    PriceModel,
-    default_price_model,
-    load_prices,
-)
+from fedcharge.prices import PriceData, PriceDataError, PriceModel, default_price_model, load_prices
 
 TZ = "America/Los_Angeles"
 runner = CliRunner()

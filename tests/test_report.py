@@ -9,8 +9,8 @@ import pytest
 from typer.testing import CliRunner
 
 from fedcharge.cli import app
-from fedcharge.config import Config
 from fedcharge.report import build_report
+from helpers import paper_config
 
 runner = CliRunner()
 
@@ -18,7 +18,7 @@ runner = CliRunner()
 def _run_dir(tmp_path, with_metrics: bool):
     run = tmp_path / "run"
     run.mkdir()
-    cfg = Config()
+    cfg = paper_config()
     cfg.evaluation.sessions_per_type = 3
     (run / "config.yaml").write_text(cfg.to_yaml())
     if with_metrics:

@@ -13,12 +13,14 @@ import pytest
 from fedcharge import metrics as M
 from fedcharge.agent_setup import RunResources
 from fedcharge.config import Config
-from fedcharge.rundir import RunDir, atomic_write, rundir, save_weights, write_text
+from fedcharge.rundir import RunDir, atomic_write, save_weights, write_text
+from fedcharge.rundir import files as rundir
 from fedcharge.rundir.recorder import ClientFailure, ClientResult, RunRecorder
+from helpers import paper_config
 
 
 def small_cfg() -> Config:
-    cfg = Config()
+    cfg = paper_config()
     cfg.prices.model_days = 45
     cfg.sac.actor_hidden = [16, 16]
     cfg.sac.critic_hidden = [16, 16]
@@ -177,7 +179,7 @@ def test_evaluation_and_the_cli_load_without_federation_flower_or_torch():
     import sys
 
     code = ("import sys, fedcharge.cli, fedcharge.evaluation, fedcharge.evaluation.week, fedcharge.report, "
-            "fedcharge.run, fedcharge.plots.training; "
+            "fedcharge.rundir, fedcharge.plots.training; "
             "print(sorted(m for m in sys.modules if m.startswith(('fedcharge.federation', 'flwr', 'torch', 'ray'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
@@ -220,9 +222,8 @@ def test_recorder_and_plots_cope_with_metrics_a_client_did_not_share(tmp_path):
 def test_agent_states_are_flushed_every_sync_every_rounds_and_the_newest_flushed_one_is_kept(tmp_path, monkeypatch):
     """A state file is always complete (atomic), flushed to disk every sync_every-th round only; the
     newest flushed state stays besides the newest two, so a power cut costs at most sync_every - 1 rounds."""
-    from test_federation import tiny_cfg
-
     from fedcharge.rundir import AgentStates
+    from test_federation import tiny_cfg
 
     agent = RunResources(tiny_cfg()).new_agent(1, 0)
     synced: list[str] = []

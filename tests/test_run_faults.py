@@ -18,13 +18,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_evaluation_cli import fake_run
-from test_federation import tiny_cfg
 from typer.testing import CliRunner
 
 from fedcharge.cli import app
 from fedcharge.launch.supervisor import alive, descendants
-from fedcharge.rundir import RunDir, RunDirBusyError, RunLock, rundir
+from fedcharge.rundir import RunDir, RunDirBusyError, RunLock, lock
+from fedcharge.rundir import files as rundir
+from helpers import paper_sac
+from test_evaluation_cli import fake_run
+from test_federation import tiny_cfg
 
 runner = CliRunner()
 ENV = dict(os.environ, FLWR_TELEMETRY_ENABLED="0", FLWR_DISABLE_UPDATE_CHECK="1", COLUMNS="200")
@@ -100,7 +102,7 @@ def test_a_second_train_into_a_locked_directory_is_refused(tmp_path):
 
     owner = subprocess.Popen(["sleep", "60"])
     try:
-        (tmp_path / "run.lock").write_text(json.dumps({"pid": owner.pid, "proc_start": rundir._proc_start(owner.pid),
+        (tmp_path / "run.lock").write_text(json.dumps({"pid": owner.pid, "proc_start": lock._proc_start(owner.pid),
                                                         "started": "now"}))
         with pytest.raises(RunDirBusyError, match=f"pid {owner.pid}"):
             train(tiny_cfg(), tmp_path, progress=False)
@@ -323,13 +325,12 @@ def test_a_run_without_its_config_is_refused_not_evaluated_with_the_defaults(tmp
 def test_cuda_on_a_torch_without_cuda_is_a_clear_error():
     import torch
 
-    from fedcharge.config import SACConfig
     from fedcharge.learner import SACAgent
 
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA: the refusal is for a torch build without it")
     with pytest.raises(ValueError, match=r"sac.device = 'cuda', but this torch build has no usable CUDA device"):
-        SACAgent(29, -0.2, 0.2, SACConfig(device="cuda"))
+        SACAgent(29, -0.2, 0.2, paper_sac(device="cuda"))
 
 
 def test_prices_show_refuses_a_negative_gap_fill(tmp_path):

@@ -9,12 +9,12 @@ import time
 import numpy as np
 import pytest
 
-from fedcharge.config import config_from_dict
 from fedcharge.rundir import RunDir
+from helpers import paper_config_from
 
 
 def _cfg(rounds: int = 2, fleet_size: int | None = None, **fed):
-    return config_from_dict({
+    return paper_config_from({
         "prices": {"model_days": 45}, "sac": {"learning_starts": 8, "batch_size": 8, "buffer_size": 2000},
         "fleet": {"size": fleet_size},
         "federation": {"num_rounds": rounds, "eval_every": 0, "secagg": {"enabled": True}} | fed})
@@ -72,13 +72,7 @@ def test_secure_aggregation_with_dp_accounts_like_dp_alone(tmp_path):
     """A fleet of 6 EVs, Flower sampling 3 a round, under SecAgg+ with client-side clipping and Flower's DP
     noise: each round averages 3 sampled EVs, and its (epsilon, delta) is Flower's RDP accountant's for
     the noise, 3 sampled and 6 EVs (recomputed here), in rounds.csv and run.json."""
-    from flwr.serverapp import (
-        GaussianPrivacyEvent,
-        NeighboringRelation,
-        PrivacyConfig,
-        RdpAccountant,
-        SamplingMethod,
-    )
+    from flwr.serverapp import GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant, SamplingMethod
 
     from fedcharge.launch.training import train
 
@@ -120,7 +114,7 @@ def test_the_legacy_fit_mod_gives_train_its_own_message_and_refuses_weights_seca
     from flwr.common import parameters_to_ndarrays
     from flwr.compat.common import recorddict_compat as compat
 
-    from fedcharge.federation import task
+    from fedcharge.federation import arrays as task
     from fedcharge.federation.secagg import legacy_fit_mod, secagg_mod
 
     glob = {"actor.w": np.full((2, 3), 0.5, dtype=np.float32), "critic1.b": np.arange(4, dtype=np.float32)}
@@ -171,7 +165,6 @@ def test_a_client_that_fails_mid_protocol_is_unmasked_out_of_its_round(tmp_path)
     from the shares (threshold 2 of 3), the round's global model is their mean within the quantisation
     error, the failure is recorded for agent 2 with its reason, and the run goes on."""
     from faults import failing_client_app
-
     from fedcharge.launch.training import train
     from fedcharge.learner import SACAgent
 

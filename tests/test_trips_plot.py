@@ -9,6 +9,7 @@ import pytest
 
 from fedcharge.config import Config, UsersConfig, default_user_types
 from fedcharge.plots.trips import plot_trip_distributions
+from helpers import paper_config
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -21,7 +22,7 @@ def png_size(path: Path) -> tuple[int, int]:
 
 
 def test_plot_writes_png_of_expected_size(tmp_path):
-    out = plot_trip_distributions(Config(), tmp_path / "sub" / "trips.png", samples=2_000)
+    out = plot_trip_distributions(paper_config(), tmp_path / "sub" / "trips.png", samples=2_000)
     assert out == tmp_path / "sub" / "trips.png"
     assert png_size(out) == (1300, 700)
     assert out.stat().st_size > 30_000  # six panels with curves and histograms, not a blank canvas

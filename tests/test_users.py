@@ -6,9 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 from scipy.stats import norm
-from synthetic import TZ, synthetic_prices  # noqa: E402
 
-from fedcharge.config import Config, PlaceTimes, UsersConfig
+from fedcharge.config import PlaceTimes, UsersConfig
 from fedcharge.users import (
     PLACES,
     MixtureSampler,
@@ -18,8 +17,10 @@ from fedcharge.users import (
     is_overnight,
     with_arrival_soc,
 )
+from helpers import paper_config
+from synthetic import TZ, synthetic_prices  # noqa: E402
 
-CFG = Config()
+CFG = paper_config()
 USERS = CFG.users
 TYPES = {t.name: t for t in USERS.types}
 

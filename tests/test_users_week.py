@@ -5,14 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+
+from fedcharge.config import BatteryConfig
+from fedcharge.prices.data import PriceData
+from fedcharge.users import WeekItinerary, week_itinerary, week_start_days
+from helpers import paper_config
 from synthetic import TZ
 from synthetic import synthetic_prices as _synthetic_prices
 
-from fedcharge.config import BatteryConfig, Config
-from fedcharge.prices.data import PriceData
-from fedcharge.users import WeekItinerary, week_itinerary, week_start_days
-
-CFG = Config()
+CFG = paper_config()
 USERS = CFG.users
 TYPES = {t.name: t for t in USERS.types}
 

@@ -7,14 +7,10 @@ import pandas as pd
 import pytest
 
 from fedcharge.config import Config
-from fedcharge.evaluation import CallableController, make_reference_controller
-from fedcharge.evaluation.week import (
-    choose_week_start,
-    cost_table,
-    simulate_week,
-    write_week,
-)
+from fedcharge.evaluation import make_reference_controller
+from fedcharge.evaluation.week import choose_week_start, cost_table, simulate_week, write_week
 from fedcharge.prices.data import PriceData
+from helpers import CallableController, paper_config
 
 TZ = "America/Los_Angeles"
 
@@ -31,7 +27,7 @@ def synthetic_prices(days: int = 170, seed: int = 0, train_last: int = 20) -> Pr
 
 @pytest.fixture(scope="module")
 def cfg() -> Config:
-    return Config()
+    return paper_config()
 
 
 @pytest.fixture(scope="module")

@@ -112,9 +112,7 @@ class RunResources:
         env = env if env is not None else self.agent_env(0 if index is None else index, "train")
         post_decision = None
         if self.cfg.sac.critic == "post_decision":
-            from fedcharge.learner.post_decision import (
-                PostDecisionModel,  # torch, as above
-            )
+            from fedcharge.learner.post_decision import PostDecisionModel  # torch, as above
 
             post_decision = PostDecisionModel.for_env(env)
         obs, act = env.observation_space, env.action_space

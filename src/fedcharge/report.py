@@ -175,7 +175,7 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
         body = ""
         if run.metrics.is_file():
             try:
-            
+
                 body = _img(plot_training_curves(run_dir, tmp / "training.png"), "training curves")
             except (ImportError, FileNotFoundError, ValueError, KeyError) as exc:
                 body = f'<p class="note">training curves unavailable: {html.escape(str(exc))}</p>'

@@ -45,7 +45,7 @@ class Commands(TyperGroup):
 
 console = Console()
 
-ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config (default: fedcharge's default set-up, fedcharge/data/default.yaml)")
+ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config: the settings it changes from the default set-up (default: none)")
 
 
 def fail(msg: str) -> NoReturn:

@@ -16,8 +16,8 @@ from typing import NoReturn, Optional
 import typer
 from rich.markup import escape
 
-from fedcharge.cli import common
-from fedcharge.cli.common import ConfigOpt, Commands, console, fail, load, run_config
+import fedcharge.cli.common as common
+from fedcharge.cli.common import Commands, ConfigOpt, console, fail, load, run_config
 from fedcharge.cli.config import app as config_app
 from fedcharge.cli.plot import app as plot_app
 from fedcharge.cli.prices import app as prices_app
@@ -206,11 +206,7 @@ def simulate_week_cmd(
 ) -> None:
     """Paper Fig. 6: one week of trips of each EV on evaluation prices -> DIR/week/ (trace, costs, PNGs)."""
     # the evaluation stack and matplotlib load only for the commands that use them
-    from fedcharge.evaluation.runs import (
-        build_controllers,
-        has_trained_policy,
-        load_run_prices,
-    )
+    from fedcharge.evaluation.runs import build_controllers, has_trained_policy, load_run_prices
     from fedcharge.evaluation.week import print_week, simulate_week, write_week
 
     cfg = run_config(run_dir, config)

@@ -34,7 +34,7 @@ from fedcharge.session import Session
 
 def normalised_price_profile(profile_usd_per_mwh: Any, mean_usd_per_mwh: float, std_usd_per_mwh: float) -> np.ndarray:
     """The price profile ``[weekend, hour]`` (shape (2, 24), $/MWh) on the observation's scale:
-    (profile - mean) / std, float64. Shared by the single and the vectorised env."""
+    (profile - mean) / std, float64."""
     profile = np.asarray(profile_usd_per_mwh, dtype=np.float64)
     if profile.shape != (2, 24):
         raise ValueError(f"price_profile_usd_per_mwh must have shape (2, 24), got {profile.shape}")

@@ -369,18 +369,6 @@ class PolicyController:
         return float(a.reshape(-1)[0])
 
 
-class CallableController(_Base):
-    """Wrap ``fn(obs, ctx) -> action`` as a causal controller (tests, quick experiments)."""
-
-    def __init__(self, config: Config, fn: Callable[[np.ndarray, StepContext], float], name: str = "callable") -> None:
-        super().__init__(config)
-        self.fn = fn
-        self.name = name
-
-    def act(self, obs: np.ndarray, ctx: StepContext) -> float:
-        return float(self.fn(obs, ctx))
-
-
 def make_reference_controller(name: str, config: Config, prices=None, forecast_model: Any = None):
     """One of :data:`REFERENCE_CONTROLLERS` or :data:`OPTIONAL_CONTROLLERS`. ``prices`` (PriceData)
     is needed by ``threshold`` (training quantiles), ``mpc`` and ``smpc`` (the price model fitted

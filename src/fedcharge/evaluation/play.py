@@ -18,11 +18,7 @@ from fedcharge.agent_setup import RunResources
 from fedcharge.config import Config
 from fedcharge.env.ev_env import EVChargingEnv
 from fedcharge.env.factory import state_price_inputs
-from fedcharge.evaluation.controllers import (
-    PolicyController,
-    StepContext,
-    make_reference_controller,
-)
+from fedcharge.evaluation.controllers import PolicyController, StepContext, make_reference_controller
 from fedcharge.evaluation.scoring import METRICS, EvaluationResult, ev_shares, summarize
 from fedcharge.evaluation.sessions import ev_sessions
 from fedcharge.fleet import ev_config, fleet

@@ -14,17 +14,8 @@ from typing import Any
 import pandas as pd
 
 from fedcharge.config import Config
-from fedcharge.evaluation.controllers import (
-    REFERENCE_CONTROLLERS,
-    PolicyController,
-    make_reference_controller,
-)
-from fedcharge.evaluation.play import (
-    evaluation_env,
-    play_controllers,
-    play_fleet,
-    run_controller,
-)
+from fedcharge.evaluation.controllers import REFERENCE_CONTROLLERS, PolicyController, make_reference_controller
+from fedcharge.evaluation.play import evaluation_env, play_controllers, play_fleet, run_controller
 from fedcharge.evaluation.scoring import EvaluationResult, summarize
 from fedcharge.evaluation.sessions import evaluation_sessions
 from fedcharge.rundir import RunDir, atomic_write, write_json

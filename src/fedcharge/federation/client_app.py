@@ -20,19 +20,9 @@ from flwr.app import Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
 from fedcharge import metrics as M
-from fedcharge.agent_setup import (
-    ConfigTextCache,
-    agent_seed,
-    episodes_per_round,
-    round_rng,
-)
+from fedcharge.agent_setup import ConfigTextCache, agent_seed, episodes_per_round, round_rng
 from fedcharge.federation.arrays import arrayrecord_to_weights, weights_to_arrayrecord
-from fedcharge.federation.node_store import (
-    NodeStore,
-    agent_error_mod,
-    agent_index,
-    dp_clipping_mod,
-)
+from fedcharge.federation.node_store import NodeStore, agent_error_mod, agent_index, dp_clipping_mod
 from fedcharge.federation.secagg import legacy_fit_mod, secagg_mod
 
 #: an error reply names the node's agent; under federation.secagg the legacy FitIns / FitRes of Flower's

@@ -37,9 +37,7 @@ class RoundEvaluator:
         over them (``None``: not due, or no policy to evaluate yet)."""
         if not self.due(server_round):
             return None
-        from fedcharge.learner import (
-            run_episodes,  # torch: keeps the CLI's start-up fast
-        )
+        from fedcharge.learner import run_episodes  # torch: keeps the CLI's start-up fast
 
         cfg = self.run.cfg
         types = list(dict.fromkeys(cfg.federation.agents))

@@ -24,26 +24,13 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 from flwr.app import ConfigRecord, Context, Message, RecordDict
 from flwr.clientapp.typing import ClientAppCallable
-from flwr.common import (
-    Code,
-    FitIns,
-    FitRes,
-    Parameters,
-    Scalar,
-    Status,
-    ndarrays_to_parameters,
-    parameters_to_ndarrays,
-)
+from flwr.common import Code, FitIns, FitRes, Parameters, Scalar, Status, ndarrays_to_parameters, parameters_to_ndarrays
 from flwr.common.secure_aggregation.secaggplus_constants import RECORD_KEY_CONFIGS
 from flwr.compat.common import recorddict_compat as compat
 from flwr.server import LegacyContext, ServerConfig
 from flwr.server.client_manager import ClientManager
 from flwr.server.client_proxy import ClientProxy
-from flwr.server.strategy import (
-    DifferentialPrivacyClientSideFixedClipping,
-    FedAvg,
-    Strategy,
-)
+from flwr.server.strategy import DifferentialPrivacyClientSideFixedClipping, FedAvg, Strategy
 from flwr.server.workflow import DefaultWorkflow, SecAggPlusWorkflow
 from flwr.serverapp import Grid
 from flwr.serverapp.exception import PrivacyBudgetExhausted
@@ -66,9 +53,7 @@ WEIGHT_KEYS = "weight-keys"  # FitIns config: the names of the legacy Parameters
 def secagg_mod(msg: Message, context: Context, call_next: ClientAppCallable) -> Message:
     """A ClientApp mod: Flower's ``secaggplus_mod`` for a message of the SecAgg+ protocol, else the
     message as it is (``secaggplus_mod`` alone refuses every train message without the protocol's record)."""
-    from flwr.client.mod import (
-        secaggplus_mod,  # flwr's legacy client API: only secure aggregation needs it
-    )
+    from flwr.client.mod import secaggplus_mod  # flwr's legacy client API: only secure aggregation needs it
 
     if RECORD_KEY_CONFIGS in msg.content.config_records:
         return secaggplus_mod(msg, context, call_next)

@@ -29,13 +29,7 @@ from fedcharge.federation import secagg, server_thread
 from fedcharge.federation.arrays import weights_to_arrayrecord
 from fedcharge.federation.round_evaluation import RoundEvaluator
 from fedcharge.federation.run_settings import RunSettings
-from fedcharge.federation.strategy import (
-    RecordedStrategy,
-    accountant,
-    evaluate_fn,
-    fedavg,
-    with_privacy,
-)
+from fedcharge.federation.strategy import RecordedStrategy, accountant, evaluate_fn, fedavg, with_privacy
 from fedcharge.learner import set_num_threads
 from fedcharge.rundir import RunDir
 from fedcharge.rundir.recorder import RunRecorder

@@ -27,18 +27,8 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord
-from flwr.serverapp import (
-    GaussianPrivacyEvent,
-    Grid,
-    NeighboringRelation,
-    PrivacyConfig,
-    SamplingMethod,
-)
-from flwr.serverapp.strategy import (
-    DifferentialPrivacyClientSideFixedClipping,
-    FedAvg,
-    Strategy,
-)
+from flwr.serverapp import GaussianPrivacyEvent, Grid, NeighboringRelation, PrivacyConfig, SamplingMethod
+from flwr.serverapp.strategy import DifferentialPrivacyClientSideFixedClipping, FedAvg, Strategy
 
 from fedcharge import metrics as M
 from fedcharge.agent_setup import num_agents
@@ -68,9 +58,7 @@ def accountant(cfg: Config, recorder: RunRecorder) -> Any:
     dp = cfg.federation.dp
     if not dp.enabled:
         return None
-    from flwr.serverapp import (
-        RdpAccountant,  # Flower loads it (and dp-accounting) lazily: only DP runs need it
-    )
+    from flwr.serverapp import RdpAccountant  # Flower loads it (and dp-accounting) lazily: only DP runs need it
 
     acc = RdpAccountant(PrivacyConfig(
         target_delta=dp.delta, population_size=num_agents(cfg), max_epsilon=dp.max_epsilon,

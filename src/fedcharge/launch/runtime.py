@@ -70,20 +70,11 @@ def run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, 
                    supervisor: ProcessSupervisor) -> None:
     """Flower's simulation runtime in this process: the ServerApp in a thread, ``n_nodes`` ClientApps in
     the Ray actors of a private Ray instance under ``tmp``."""
-    from flwr.simulation import (
-        run_simulation as flower_run_simulation,  # flwr: keeps the CLI's start-up fast
-    )
+    from flwr.simulation import run_simulation as flower_run_simulation  # flwr: keeps the CLI's start-up fast
 
-    from fedcharge.federation import (
-        client_app as default_client,  # flwr and torch, as above
-    )
-    from fedcharge.federation.server_app import (
-        make_server_app,  # flwr and torch, as above
-    )
-    from fedcharge.launch.patches import (  # flwr, as above
-        fast_message_polling,
-        tune_grid,
-    )
+    from fedcharge.federation import client_app as default_client  # flwr and torch, as above
+    from fedcharge.federation.server_app import make_server_app  # flwr and torch, as above
+    from fedcharge.launch.patches import fast_message_polling, tune_grid  # flwr, as above
 
     ray_tmp = tmp / "ray"
     ray_tmp.mkdir()

@@ -28,19 +28,8 @@ from fedcharge.config import Config
 from fedcharge.federation.run_settings import FederationError, RunSettings
 from fedcharge.launch.patches import ray_keeps_our_sigterm
 from fedcharge.launch.progress import TrainingProgress
-from fedcharge.launch.runtime import (
-    apply_quiet_env,
-    preload,
-    quiet_flower,
-    run_simulation,
-    run_superlink,
-)
-from fedcharge.launch.supervisor import (
-    ProcessSupervisor,
-    RunInterrupted,
-    cancel_abort_timer,
-    from_ray_sigterm,
-)
+from fedcharge.launch.runtime import apply_quiet_env, preload, quiet_flower, run_simulation, run_superlink
+from fedcharge.launch.supervisor import ProcessSupervisor, RunInterrupted, cancel_abort_timer, from_ray_sigterm
 from fedcharge.rundir import RunDir, RunDirBusyError
 from fedcharge.rundir.resume import resume_round
 

@@ -76,32 +76,11 @@ def _derive_seeds(seed: int, n: int) -> list[int]:
     return [int(s >> np.uint64(1)) for s in state]
 
 
-class CriticView:
-    """Live view of member k of a :class:`TwinQNetwork` as one critic (``agent.critic1`` etc.).
-
-    ``view(obs (B, D), action (B, 1)) -> Q (B, 1)``; :meth:`state_dict` gives the member in
-    :class:`~fedcharge.learner.networks.QNetwork` layout (``net.0.weight`` ...).
-    """
-
-    def __init__(self, twin: TwinQNetwork, k: int) -> None:
-        self.twin, self.k = twin, k
-
-    def __call__(self, obs: Tensor, action: Tensor) -> Tensor:
-        return self.twin(obs, action)[self.k]
-
-    def state_dict(self) -> dict[str, Tensor]:
-        return {n: t.clone() for n, t in self.twin.member_state(self.k).items()}
-
-    def load_state_dict(self, state: dict[str, Tensor]) -> None:
-        self.twin.load_member(self.k, state)
-
-
 class SACAgent:
     """SAC with twin critics, Polyak targets and automatic temperature, 1-D action in [low, high].
 
     Attributes: ``actor`` (:class:`Actor`), ``critic`` / ``critic_target`` (:class:`TwinQNetwork`,
-    both critics stacked), ``critic1``, ``critic2``, ``critic1_target``, ``critic2_target``
-    (:class:`CriticView` s of them), ``log_alpha`` (0-d tensor), ``buffer`` (:class:`ReplayBuffer`),
+    both critics stacked), ``log_alpha`` (0-d tensor), ``buffer`` (:class:`ReplayBuffer`),
     ``generator`` (policy noise), ``num_updates`` (gradient steps done so far).
     """
 
@@ -158,21 +137,9 @@ class SACAgent:
         self.num_updates = 0
 
     # ------------------------------------------------------------------ views
-    @property
-    def critic1(self) -> CriticView:
-        return CriticView(self.critic, 0)
 
-    @property
-    def critic2(self) -> CriticView:
-        return CriticView(self.critic, 1)
 
-    @property
-    def critic1_target(self) -> CriticView:
-        return CriticView(self.critic_target, 0)
 
-    @property
-    def critic2_target(self) -> CriticView:
-        return CriticView(self.critic_target, 1)
 
     @property
     def alpha(self) -> float:

@@ -1,11 +1,6 @@
 """Electricity prices: CAISO readers, the train/eval split, fetching, and the fitted price model."""
 
-from fedcharge.prices.caiso import (
-    list_regions,
-    load_caiso_series,
-    read_caiso_workbook,
-    read_oasis_lmp_csv,
-)
+from fedcharge.prices.caiso import list_regions, load_caiso_series, read_caiso_workbook, read_oasis_lmp_csv
 from fedcharge.prices.data import PriceData
 from fedcharge.prices.errors import PriceDataError, PriceRepairWarning
 from fedcharge.prices.model import PriceModel, default_price_model, price_stats

@@ -29,7 +29,7 @@ import numpy as np
 import pandas as pd
 
 from fedcharge.prices.day_ahead import known_from
-from fedcharge.prices.model import PriceModel, _hour_features
+from fedcharge.prices.model import PriceModel, hour_features
 
 RIDGE = 1.0  # ridge penalty on the standardised inputs' slopes (per local hour; ~120 training days each)
 CLIP_USD_PER_MWH = 100.0  # the fit's target is clipped here: spikes do not set the slopes
@@ -75,7 +75,7 @@ class DayAheadPriceModel:
             raise ValueError("day-ahead inputs missing at training hours (align them onto the price series first)")
         p = series.to_numpy(dtype=np.float64)
         plain = PriceModel.fit(pd.Series(np.where(usable, p, 0.0), index=idx), usable=usable)
-        hour, week = _hour_features(idx, plain.timezone)
+        hour, week = hour_features(idx, plain.timezone)
         prof = np.zeros((len(cols), 2, 24))
         for j in range(len(cols)):
             for w in (0, 1):
@@ -150,7 +150,7 @@ class DayAheadPriceModel:
         """shift_t ($/MWh) at each hour of ``index``; 0 where the inputs do not cover the hour."""
         index = pd.DatetimeIndex(index)
         x = self.inputs.reindex(index).to_numpy(dtype=np.float64).T  # (J, H), NaN where not covered
-        hour, week = _hour_features(index, self.timezone)
+        hour, week = hour_features(index, self.timezone)
         z = (x - self.input_profile[:, week, hour]) / self.input_scale[:, None]
         out = np.einsum("jh,jh->h", self.beta[:, hour], np.nan_to_num(z, nan=0.0))
         out[~np.all(np.isfinite(x), axis=0)] = 0.0

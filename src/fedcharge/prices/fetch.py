@@ -25,12 +25,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from fedcharge.prices.caiso import (
-    DEFAULT_TZ,
-    cache_dir_default,
-    parse_oasis_frame,
-    read_oasis_zip_bytes,
-)
+from fedcharge.prices.caiso import DEFAULT_TZ, cache_dir_default, parse_oasis_frame, read_oasis_zip_bytes
 from fedcharge.prices.errors import PriceDataError
 
 OASIS_BASE_URL = "https://oasis.caiso.com/oasisapi/SingleZip"

@@ -88,7 +88,7 @@ DEFAULT_PARAMS_RESOURCE = "price_model_dlap_pgae_2017.json"
 _HOUR = pd.Timedelta(hours=1)
 
 
-def _hour_features(index: pd.DatetimeIndex, tz: str) -> tuple[np.ndarray, np.ndarray]:
+def hour_features(index: pd.DatetimeIndex, tz: str) -> tuple[np.ndarray, np.ndarray]:
     idx = index.tz_convert(tz) if index.tz is not None else index.tz_localize(tz)
     return np.asarray(idx.hour, dtype=np.int64), np.asarray(idx.day_of_week >= 5, dtype=np.int64)
 
@@ -189,7 +189,7 @@ class PriceModel(BaseModel):
         if use.sum() < 48:
             raise PriceDataError(f"PriceModel.fit needs at least 48 usable hours, got {int(use.sum())}")
         tz = str(series.index.tz)
-        h, w = _hour_features(series.index, tz)
+        h, w = hour_features(series.index, tz)
         cell = w * 24 + h
 
         def cell_stat(v: np.ndarray, fn, mask: np.ndarray | None = None) -> np.ndarray:
@@ -329,7 +329,7 @@ class PriceModel(BaseModel):
 
     # ------------------------------------------------------------------ pieces
     def _profile_at(self, index: pd.DatetimeIndex) -> np.ndarray:
-        h, w = _hour_features(index, self.timezone)
+        h, w = hour_features(index, self.timezone)
         return np.asarray(self.profile, dtype=np.float64)[w, h]
 
     @property
@@ -363,7 +363,7 @@ class PriceModel(BaseModel):
         rng = np.random.default_rng(seed)
         # residual AR with burn-in; hours of the burn-in follow on in real hours
         full = pd.date_range(t0 - burn_in_h * _HOUR, periods=burn_in_h + n, freq="h")
-        hfull, _ = _hour_features(full, self.timezone)
+        hfull, _ = hour_features(full, self.timezone)
         sig = np.asarray(self.innovation_std)[hfull]
         if self.innovation_df is None:
             z = rng.standard_normal(len(full))
@@ -382,7 +382,7 @@ class PriceModel(BaseModel):
         fz = rng.standard_normal(nd + 60) * np.sqrt(1.0 - phi**2)
         fz[0] = rng.standard_normal()
         f = lfilter([1.0], [1.0, -phi], fz)[60:]
-        hloc, _ = _hour_features(index, self.timezone)
+        hloc, _ = hour_features(index, self.timezone)
         e = e + np.asarray(self.factor_loading)[hloc] * f[dcode]
         # spikes: two-state chain, lognormal jumps
         h = hfull[burn_in_h:]
@@ -440,7 +440,7 @@ class PriceModel(BaseModel):
         if len(horizon_index) == 0:
             return np.empty(0)
         if len(hist) == 0:
-            hz, _ = _hour_features(horizon_index, self.timezone)
+            hz, _ = hour_features(horizon_index, self.timezone)
             return self._profile_at(horizon_index) + self.spike_share()[hz] * self.spike_mean
         hns = history_index.as_unit("ns").asi8
         if len(hns) > 1 and np.any(np.diff(hns) != 3_600_000_000_000):
@@ -482,7 +482,7 @@ class PriceModel(BaseModel):
         idx = index[: n_hist + horizon]
         if np.any(np.diff(idx.as_unit("ns").asi8) != 3_600_000_000_000):
             raise ValueError("index must be consecutive real hours")
-        hh, _ = _hour_features(idx, self.timezone)
+        hh, _ = hour_features(idx, self.timezone)
         prof = self._profile_at(idx)
         base = prof + self.spike_share()[hh] * self.spike_mean
         codes = _day_codes(idx, self.timezone)
@@ -557,7 +557,7 @@ class PriceModel(BaseModel):
             raise ValueError(f"centre must have shape ({H},), got {mean.shape}")
         if S < 1:
             raise ValueError(f"num_paths must be >= 1, got {num_paths}")
-        hz, _ = _hour_features(horizon_index, self.timezone)
+        hz, _ = hour_features(horizon_index, self.timezone)
         sig = np.asarray(self.innovation_std)[hz]
         if self.innovation_df is None:
             z = rng.standard_normal((S, H))

@@ -23,11 +23,7 @@ import pandas as pd
 from fedcharge.config import DayAheadConfig, PricesConfig
 from fedcharge.prices.caiso import load_caiso_series
 from fedcharge.prices.data import PriceData
-from fedcharge.prices.day_ahead import (
-    align,
-    read_day_ahead_price_proxy,
-    read_demand_forecast,
-)
+from fedcharge.prices.day_ahead import align, read_day_ahead_price_proxy, read_demand_forecast
 from fedcharge.prices.errors import PriceDataError
 from fedcharge.prices.model import PriceModel, default_price_model
 

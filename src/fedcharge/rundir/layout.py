@@ -134,6 +134,7 @@ class AgentStates:
         return path
 
 
+@dataclass(frozen=True)
 class RunDir:
     """One run directory (see the module docstring): the path of each of its files, and their I/O."""
 
@@ -337,9 +338,7 @@ class RunDir:
         Built from checkpoints/policy.json alone (no environment, no price data); targets,
         alpha and buffer are fresh — what acting with ``agent.act(obs, deterministic=True)`` needs.
         """
-        from fedcharge.learner.sac import (
-            SACAgent,  # torch: keeps the CLI's start-up fast
-        )
+        from fedcharge.learner.sac import SACAgent  # torch: keeps the CLI's start-up fast
 
         if not self.policy_dims.is_file():
             raise FileNotFoundError(f"no {self.policy_dims} (the networks' dimensions): train the run again "

@@ -83,9 +83,7 @@ class RunRecorder:
         """The TensorBoard ``SummaryWriter`` of the run (``None`` where TensorBoard is unavailable)."""
         if self._tb is None:
             try:
-                from torch.utils.tensorboard import (
-                    SummaryWriter,  # torch: keeps the CLI's start-up fast
-                )
+                from torch.utils.tensorboard import SummaryWriter  # torch: keeps the CLI's start-up fast
 
                 self._tb = SummaryWriter(str(self.dir.tb), purge_step=self.start_round + 1)
             except Exception as exc:  # pragma: no cover - tensorboard missing
