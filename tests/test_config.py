@@ -390,3 +390,17 @@ def test_fleet_yaml_is_the_default_setup_as_a_private_fleet():
     assert acc.get_privacy_spent().epsilon <= dp.max_epsilon  # the whole run fits its stated budget
     for section in ("battery", "users", "reward", "prices"):
         assert getattr(f, section) == getattr(d, section), section
+
+
+def test_an_overlays_bad_value_and_unknown_key_are_refused_by_name_and_line(tmp_path):
+    p = tmp_path / "overlay.yaml"
+    p.write_text("# a comment\nsac:\n  critic: q\n  batch_size: 0\nfederation:\n  agents: [standard]\n  bogus: 3\n")
+    with pytest.raises(ConfigError) as exc:
+        load_config(p)
+    msg = str(exc.value)
+    assert msg.startswith(f"invalid configuration ({p}):")
+    assert "  line 4: sac.batch_size = 0: Input should be greater than or equal to 1 (allowed: ge 1)" in msg
+    assert "  line 7: federation.bogus = 3: unknown key" in msg
+    p.write_text("evaluation:\n  seed: 1\nsac:\n  buffer_size: 100\n")  # a rule across the section: its line
+    with pytest.raises(ConfigError, match=r"line 3: sac: sac.buffer_size=100 < sac.batch_size=256"):
+        load_config(p)

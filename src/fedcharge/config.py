@@ -723,10 +723,40 @@ _StrictLoader.add_implicit_resolver(
 )
 
 
-def _format_errors(err: ValidationError, source: str) -> str:
+def _key_lines(text: str) -> dict[tuple[str | int, ...], int]:
+    """The line (1-based) of every key and list item of a YAML text, by its path (``("sac", "batch_size")``,
+    ``("users", "types", 0)``); ``{}`` where the text does not compose."""
+    try:
+        root = yaml.compose(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.YAMLError:
+        return {}
+    out: dict[tuple[str | int, ...], int] = {}
+
+    def walk(node: yaml.Node, path: tuple[str | int, ...]) -> None:
+        if isinstance(node, yaml.MappingNode):
+            for key, value in node.value:
+                here = (*path, str(key.value))
+                out[here] = key.start_mark.line + 1
+                walk(value, here)
+        elif isinstance(node, yaml.SequenceNode):
+            for i, item in enumerate(node.value):
+                out[(*path, i)] = item.start_mark.line + 1
+                walk(item, (*path, i))
+
+    if root is not None:
+        walk(root, ())
+    return out
+
+
+def _format_errors(err: ValidationError, source: str, key_lines: dict[tuple[str | int, ...], int] | None = None
+                   ) -> str:
     lines = [f"invalid configuration ({source}):"]
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "<root>"
+        path = tuple(e["loc"])
+        while path and path not in (key_lines or {}):  # the deepest key the file itself names
+            path = path[:-1]
+        where = f"line {key_lines[path]}: " if key_lines and path else ""
         val = e.get("input")
         msg = e["msg"].removeprefix("Value error, ")
         if e["type"] == "extra_forbidden":
@@ -735,19 +765,21 @@ def _format_errors(err: ValidationError, source: str) -> str:
         bound = ", ".join(f"{k} {v}" for k, v in ctx.items() if k in ("gt", "ge", "lt", "le"))
         allowed = f" (allowed: {bound})" if bound else ""
         if isinstance(val, dict) and e["type"] == "value_error":  # a rule across the section's fields
-            lines.append(f"  {loc}: {msg}")
+            lines.append(f"  {where}{loc}: {msg}")
             continue
         shown = repr(val) if not isinstance(val, dict) else "{...}"
-        lines.append(f"  {loc} = {shown}: {msg}{allowed}")
+        lines.append(f"  {where}{loc} = {shown}: {msg}{allowed}")
     return "\n".join(lines)
 
 
-def config_from_dict(data: dict[str, Any] | None, source: str = "<dict>") -> Config:
-    """Validate a (possibly partial) nested dict into a :class:`Config`."""
+def config_from_dict(data: dict[str, Any] | None, source: str = "<dict>",
+                     key_lines: dict[tuple[str | int, ...], int] | None = None) -> Config:
+    """Validate a (possibly partial) nested dict, an overlay onto the default set-up, into a :class:`Config`.
+    ``key_lines``: where each key sits in the file it came from (an error then names its line)."""
     try:
         return Config.model_validate(data or {})
     except ValidationError as err:
-        raise ConfigError(_format_errors(err, source)) from None
+        raise ConfigError(_format_errors(err, source, key_lines)) from None
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
@@ -765,7 +797,8 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     if not p.is_file():
         raise ConfigError(f"config file not found: {p}")
     try:
-        loaded = yaml.load(p.read_text(), Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
+        text = p.read_text()
+        loaded = yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:
         raise ConfigError(f"{p}: not valid YAML: {exc}") from None
     if loaded is None:
@@ -787,7 +820,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
                     section[key] = str((p.parent / v).resolve())
     if overrides:
         data = _deep_merge(data, overrides)
-    return config_from_dict(data, str(p))
+    return config_from_dict(data, str(p), _key_lines(text))
 
 
 def flat_settings(cfg: Config) -> dict[str, Any]:
