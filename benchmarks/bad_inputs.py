@@ -500,7 +500,8 @@ def _series_csv(times: list[str], prices: list[str]) -> str:
     return "time,price_usd_per_mwh\n" + "".join(f"{t},{p}\n" for t, p in zip(times, prices))
 
 
-def _hours(n: int, fmt: str = "%Y-%m-%d %H:%M:%S", start: str = "2017-01-02 00:00:00", utc_offset: str = "") -> list[str]:
+def _hours(n: int, fmt: str = "%Y-%m-%d %H:%M:%S", start: str = "2017-01-02 00:00:00",
+           utc_offset: str = "") -> list[str]:
     import datetime as dt
 
     t0 = dt.datetime.fromisoformat(start)
@@ -554,7 +555,8 @@ def build_cases() -> list[Case]:
     add(cfg_case("sac.critic_hidden: [-4]", {"sac": {"critic_hidden": [-4]}}, r"critic_hidden"))
     add(cfg_case("federation.num_rounds: 0", {"federation": {"num_rounds": 0}}, r"num_rounds"))
     add(cfg_case("federation.num_rounds: -3", {"federation": {"num_rounds": -3}}, r"num_rounds"))
-    add(cfg_case("buffer_size 8 < batch_size 16", {"sac": {"buffer_size": 8}}, r"buffer_size.*batch_size|batch_size.*buffer_size"))
+    add(cfg_case("buffer_size 8 < batch_size 16", {"sac": {"buffer_size": 8}},
+                 r"buffer_size.*batch_size|batch_size.*buffer_size"))
     add(cfg_case("sac.log_std_bounds reversed", {"sac": {"log_std_bounds": [2.0, -20.0]}}, r"log_std_bounds"))
     add(cfg_case("battery.capacity_kwh: .inf", {"battery": {"capacity_kwh": float("inf")}}, r"capacity_kwh"))
     add(cfg_case("reward.sigma_p: .nan", {"reward": {"sigma_p": float("nan")}}, r"sigma_p"))
@@ -682,7 +684,8 @@ def build_cases() -> list[Case]:
     for cmd, extra in (("evaluate", ["--controllers", "uncontrolled,policy"]), ("simulate-week", []),
                        ("report", [])):
         for how in ("truncate", "bitflip"):
-            add(rd(f"{cmd}: global_latest.npz {'truncated' if how == 'truncate' else 'bit-flipped'}", "refuse, naming the checkpoint", [cmd, "run", *extra],
+            damaged = "truncated" if how == "truncate" else "bit-flipped"
+            add(rd(f"{cmd}: global_latest.npz {damaged}", "refuse, naming the checkpoint", [cmd, "run", *extra],
                    r"global_latest|checkpoint|npz", corrupt_run(how), keep=unchanged, timeout=180))
     add(rd("evaluate: policy.json deleted", "refuse, naming policy.json",
            ["evaluate", "run", "--controllers", "uncontrolled,policy"], r"policy\.json",
@@ -731,9 +734,11 @@ def build_cases() -> list[Case]:
 
     # ---------------------------------------------------------------- signals
     add(Case("SIGINT (Ctrl-C) during train, then --resume", "signal",
-             "exit <= 20 s, run.json not 'running', no children left, --resume completes", runner=signal_runner(signal.SIGINT)))
+             "exit <= 20 s, run.json not 'running', no children left, --resume completes",
+             runner=signal_runner(signal.SIGINT)))
     add(Case("SIGTERM during train, then --resume", "signal",
-             "exit <= 20 s, run.json not 'running', no children left, --resume completes", runner=signal_runner(signal.SIGTERM)))
+             "exit <= 20 s, run.json not 'running', no children left, --resume completes",
+             runner=signal_runner(signal.SIGTERM)))
 
     # ---------------------------------------------------------------- prices / demo commands
     def truncated_workbook(ctx: Ctx) -> None:

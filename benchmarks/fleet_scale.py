@@ -5,10 +5,10 @@
 
 Each fleet size trains in its own process (``fedcharge.launch.training.train`` on Flower's
 simulation runtime, what ``fedcharge train`` runs): fedcharge's default set-up (the embedded price
-model, no files needed) with ``fleet.size`` = N, ``--episodes`` sessions per sampled EV per round (``sac.learning_starts``
-and ``sac.batch_size`` below one round's transitions, so that every sampled EV does its gradient
-steps in its first round) and,
-where N >= 30, Flower sampling ``--sampled`` EVs a round (``federation.fraction_train`` = sampled / N).
+model, no files needed) with ``fleet.size`` = N, ``--episodes`` sessions per sampled EV per round
+(``sac.learning_starts`` and ``sac.batch_size`` below one round's transitions, so that every sampled
+EV does its gradient steps in its first round) and, where N >= 30, Flower sampling ``--sampled`` EVs a
+round (``federation.fraction_train`` = sampled / N).
 The parent samples the resident memory of that process and all its children (Ray's workers
 included) every 0.2 s from /proc. After training, the global model of every round is scored on
 ``--sessions`` evaluation sessions per user type (the MPC-free share of optimal savings: uncontrolled
@@ -105,8 +105,9 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = []
     for n in args.sizes:
-        cmd = [sys.executable, __file__, "--child", str(n), "--sampled", str(args.sampled), "--rounds", str(args.rounds),
-               "--episodes", str(args.episodes), "--sessions", str(args.sessions), "--target", str(args.target),
+        cmd = [sys.executable, __file__, "--child", str(n), "--sampled", str(args.sampled),
+               "--rounds", str(args.rounds), "--episodes", str(args.episodes), "--sessions", str(args.sessions),
+               "--target", str(args.target),
                "--learning-starts", str(args.learning_starts), "--batch", str(args.batch),
                "--out", str(args.out)]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)

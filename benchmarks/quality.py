@@ -312,7 +312,8 @@ def _main_job(out: Path, console) -> int:
         console.print(f"  {ut:<9} policy {share[('policy', ut)]:.3f}  MPC {share[('mpc', ut)]:.3f}  "
                       f"ratio {ratios[ut]:.3f}")
     ok = all(r >= MPC_RATIO_TARGET for r in ratios.values())
-    console.print(f"policy >= {MPC_RATIO_TARGET} x MPC on every user type: " + ("[green]yes[/]" if ok else "[red]no[/]"))
+    console.print(f"policy >= {MPC_RATIO_TARGET} x MPC on every user type: "
+                  + ("[green]yes[/]" if ok else "[red]no[/]"))
     (out / "main_job.json").write_text(json.dumps({"wall_s": total, "steps_s": walls, "policy_over_mpc": ratios},
                                                   indent=2))
     return 0

@@ -6,7 +6,7 @@ Two figures for one user type on the training split of the config's price series
 price model by default): sessions/s of one ``sample_many(batch)`` call (the vectorised draw), and
 sessions/s of ``single`` successive ``sample()`` calls (one session at a time, as an environment's
 ``reset`` draws them). A warm-up draw of 100 sessions comes first. Measured figures:
-docs/results.md §15.
+docs/results.md §11.
 """
 
 from __future__ import annotations

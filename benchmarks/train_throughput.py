@@ -258,7 +258,8 @@ def bench_agent_scaling(args: argparse.Namespace) -> dict[str, Any]:
     print(f"\n== wall time per round by number of agents ({args.scale_rounds} rounds each, mean of rounds "
           f"{args.scale_from + 1}..{args.scale_rounds}, after learning starts; configs/paper.yaml, simulation runtime"
           + (f", client_num_cpus {args.client_num_cpus:g}" if args.client_num_cpus is not None else "") + ")")
-    print(f"  {'agents':>6} {'s/round':>9} {'s/round/agent':>14} {'x 3 agents':>11} {'slowest client':>15} {'end to end':>11}")
+    print(f"  {'agents':>6} {'s/round':>9} {'s/round/agent':>14} {'x 3 agents':>11} "
+          f"{'slowest client':>15} {'end to end':>11}")
     first = next(iter(rows.values()))
     for r in rows.values():
         r["ratio_vs_first"] = r["round_wall_s"] / first["round_wall_s"]

@@ -18,7 +18,7 @@ federation:
   fraction_train: 0.1         # Flower's FedAvg samples 10 % of the connected EVs (10 of 100) a round
   min_available_nodes: 10     # a round starts once 10 EVs are connected
   dp:                         # at 10 EVs a round the noise outweighs the updates: the policy loses its
-                              # savings (docs/results.md §21); enabled: false trains without DP
+                              # savings (docs/results.md §6); enabled: false trains without DP
     enabled: true             # Flower's client-side fixed clipping + Gaussian noise on the mean
     clipping_norm: 0.05       # L2 bound of an EV's update (its weights minus the global ones)
     noise_multiplier: 4.0     # noise std = 4 x 0.05 / 10 sampled EVs, on every weight, each round

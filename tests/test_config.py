@@ -212,7 +212,8 @@ def test_relative_price_path_resolved_against_yaml(tmp_path):
         ({"sac": {"buffer_size": 200, "batch_size": 8, "learning_starts": 500}}, "sac.learning_starts=500"),
         ({"sac": {"actor_hidden": [128, 0]}}, "sac.actor_hidden.1 = 0: Input should be greater than or equal to 1"),
         ({"sac": {"critic_hidden": [-4]}}, "sac.critic_hidden.0 = -4"),
-        ({"sac": {"log_std_bounds": [2.0, -20.0]}}, "sac.log_std_bounds = [2.0, -20.0]: log_std_bounds [2.0, -20.0] must satisfy low < high"),
+        ({"sac": {"log_std_bounds": [2.0, -20.0]}},
+         "sac.log_std_bounds = [2.0, -20.0]: log_std_bounds [2.0, -20.0] must satisfy low < high"),
         ({"sac": {"log_std_bounds": [1.0, 1.0]}}, "low < high"),
         ({"sac": {"log_std_bounds": [-20.0]}}, "sac.log_std_bounds.1"),
         ({"battery": {"capacity_kwh": float("inf")}}, "battery.capacity_kwh = inf: Input should be a finite number"),
@@ -303,7 +304,8 @@ def test_share_metrics_default_keeps_trip_attributes_on_the_node():
 @pytest.mark.parametrize(
     "fed, fragment",
     [
-        ({"weighting": "samples"}, "federation: weighting 'samples' averages by 'num-examples', which stays on the node"),
+        ({"weighting": "samples"},
+         "federation: weighting 'samples' averages by 'num-examples', which stays on the node"),
         ({"weighting": "samples", "share_metrics": ["steps"]}, "add 'num-examples' to federation.share_metrics"),
         ({"share_metrics": ["reward_anxiety"]}, "reward_anxiety without reward_departure: reward - reward_price - "
                                                 "reward_anxiety = reward_departure"),
@@ -333,7 +335,8 @@ def test_a_bad_config_is_one_clear_error_through_the_cli(tmp_path):
     p.write_text("sac: {batch_size: 256, buffer_size: 100}\n")
     r = CliRunner().invoke(app, ["train", "-c", str(p), "--out", str(tmp_path / "run")])
     out = " ".join(r.output.split())
-    assert r.exit_code == 2 and "error: invalid configuration" in out and "sac.buffer_size=100 < sac.batch_size=256" in out
+    assert r.exit_code == 2 and "error: invalid configuration" in out
+    assert "sac.buffer_size=100 < sac.batch_size=256" in out
     assert "Traceback" not in r.output and not (tmp_path / "run").exists()
 
 def test_min_nodes_and_round_timeout():

@@ -167,7 +167,8 @@ def test_a_dead_supernode_costs_its_replies_not_the_run(tmp_path):
         procs.append(runner)
         deadline = time.monotonic() + 400
         while not (RunDir(out).rounds.is_file() and len(RunDir(out).rounds.read_text().splitlines()) >= 2):
-            assert runner.poll() is None and time.monotonic() < deadline, (tmp_path / "flwr-run.log").read_text()[-3000:]
+            assert runner.poll() is None and time.monotonic() < deadline, (
+                (tmp_path / "flwr-run.log").read_text()[-3000:])
             time.sleep(0.2)
         time.sleep(2.0)  # round 2 has started: its messages are out
         os.killpg(nodes[dead].pid, signal.SIGKILL)  # the SuperNode and its ClientApp process

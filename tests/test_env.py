@@ -352,7 +352,8 @@ def test_model_price_forecast_features():
     assert env.observation_space.shape == (n + 1 + 5 + 3,)
     obs, _ = env.reset(options={"session": s})
     for k in range(T):
-        expected = (model.conditional_mean(prices[: n + k + 1], idx[: n + k + 1], idx[n + k + 1 : n + k + 4]) - 20.0) / 10.0
+        mean = model.conditional_mean(prices[: n + k + 1], idx[: n + k + 1], idx[n + k + 1 : n + k + 4])
+        expected = (mean - 20.0) / 10.0
         np.testing.assert_allclose(obs[-3:], expected, rtol=1e-6, atol=1e-6)
         last = obs[-3:].copy()
         obs, _, term, *_ = env.step(np.array([0.1]))

@@ -302,8 +302,9 @@ def test_summarize_means_and_zero_gap_sessions():
 
     def add(ctrl, ut, i, r):
         rows.append({"controller": ctrl, "user_type": ut, "session": i, "duration_h": 3, "reward": r,
-                     "reward_price": r, "reward_anxiety": 0.0, "reward_departure": 0.0, "reward_degradation": 0.0, "cost_usd": -r / 10,
-                     "energy_charged_kwh": 1.0, "energy_discharged_kwh": 0.0, "unmet_soc": 0.0, "soc_final": 0.9})
+                     "reward_price": r, "reward_anxiety": 0.0, "reward_departure": 0.0, "reward_degradation": 0.0,
+                     "cost_usd": -r / 10, "energy_charged_kwh": 1.0, "energy_discharged_kwh": 0.0, "unmet_soc": 0.0,
+                     "soc_final": 0.9})
 
     # type A: unc -10, -20 ; opt 0, -10 ; ctrl -5, -15  -> share (-10 - -15) / (-5 - -15) = 0.5
     for i, (u, o, c) in enumerate([(-10, 0, -5), (-20, -10, -15)]):
@@ -329,8 +330,8 @@ def _result(controllers, sessions):
     from fedcharge.evaluation.scoring import EvaluationResult
 
     rows = [{"controller": ctrl, "user_type": "A", "session": i, "duration_h": 3, "reward": r, "reward_price": r,
-             "reward_anxiety": 0.0, "reward_departure": 0.0, "reward_degradation": 0.0, "cost_usd": 0.0, "energy_charged_kwh": 0.0,
-             "energy_discharged_kwh": 0.0, "unmet_soc": 0.0, "soc_final": 0.9}
+             "reward_anxiety": 0.0, "reward_departure": 0.0, "reward_degradation": 0.0, "cost_usd": 0.0,
+             "energy_charged_kwh": 0.0, "energy_discharged_kwh": 0.0, "unmet_soc": 0.0, "soc_final": 0.9}
             for i, rewards in enumerate(sessions) for ctrl, r in zip(controllers, rewards)]
     df = pd.DataFrame(rows)
     return EvaluationResult(summarize(df), df)
@@ -579,6 +580,7 @@ def test_mpc_and_the_optimum_with_a_physical_round_trip(prices):
     res = play_controllers(c, prices, sessions, ctrls)
     per = res.per_session.pivot_table(index=["user_type", "session"], columns="controller", values="reward")
     assert (per["optimal"] - per["mpc"] >= -1e-6).all() and (per["optimal"] - per["uncontrolled"] >= -1e-6).all()
-    paper = play_controllers(paper_config(), prices, sessions, [make_reference_controller("optimal", paper_config(), prices)])
+    paper = play_controllers(paper_config(), prices, sessions,
+                             [make_reference_controller("optimal", paper_config(), prices)])
     moved = lambda r: r.per_session[r.per_session.controller == "optimal"].energy_discharged_kwh.sum()  # noqa: E731
     assert moved(res) < moved(paper)

@@ -155,7 +155,8 @@ def _context(index: int):
 
 
 #: what a reply holds by default: no steps, session length, departure shortfall or timings
-DEFAULT_REPLY = {"reward", "reward_price", "reward_degradation", "critic_loss", "actor_loss", "alpha", "weight", "agent-index", "round"}
+DEFAULT_REPLY = {"reward", "reward_price", "reward_degradation", "critic_loss", "actor_loss", "alpha", "weight",
+                 "agent-index", "round"}
 
 
 @pytest.mark.parametrize("share, want", [
@@ -222,7 +223,8 @@ def test_restoring_a_state_saved_with_another_sac_config_is_refused(tmp_path):
     changed = tiny_cfg()
     changed.sac.lr_actor = 3e-4
     changed.sac.tau = 0.01
-    with pytest.raises(ConfigMismatchError, match=r"sac\.lr_actor: saved 0\.001, run 0\.0003; sac\.tau: saved 0\.005, run 0\.01\)"):
+    with pytest.raises(ConfigMismatchError,
+                       match=r"sac\.lr_actor: saved 0\.001, run 0\.0003; sac\.tau: saved 0\.005, run 0\.01\)"):
         train(_train_message(changed, glob, 2, tmp_path), _context(0))
     reply = train(_train_message(cfg, glob, 2, tmp_path), _context(0))  # the run's own config restores
     assert int(reply.content["metrics"][M.ROUND]) == 2
@@ -330,7 +332,8 @@ def test_a_seeded_federated_run_is_bit_reproducible(tmp_path):
 
     assert plot_training_curves(tmp_path / "a").is_file()  # the figure copes with the absent anxiety part
     for r in (1, 2):
-        ga, gb = RunDir(tmp_path / "a").load_weights("global", round=r), RunDir(tmp_path / "b").load_weights("global", round=r)
+        ga = RunDir(tmp_path / "a").load_weights("global", round=r)
+        gb = RunDir(tmp_path / "b").load_weights("global", round=r)
         assert ga.keys() == gb.keys()
         for k in ga:
             np.testing.assert_array_equal(ga[k], gb[k], err_msg=f"round {r} {k}")
@@ -370,7 +373,8 @@ def test_a_corrupt_state_file_is_an_error_reply_naming_the_agent_and_the_file(tm
     reply = app(_train_message(cfg, glob, 2, tmp_path), _context(1))
     assert reply.has_error()
     reason = reply.error.reason
-    assert reason.startswith("agent-index=1: StateFileError: agent 1: cannot restore its state file") and str(path) in reason
+    assert reason.startswith("agent-index=1: StateFileError: agent 1: cannot restore its state file")
+    assert str(path) in reason
     assert agent_of_reason(reason) == 1
     assert not (tmp_path / "agent_1_r0002.pt").exists(), "no fresh agent was trained over the corrupt state"
 
@@ -450,7 +454,7 @@ def test_a_round_waits_for_its_nodes_at_most_the_round_timeout():
 
 # ----------------------------------------------------------------------------- Flower's polling intervals
 def test_flower_internals_are_what_the_polling_adjustment_expects():
-    """launch/latency.py shortens two polling intervals of Flower's simulation runtime; a Flower
+    """launch/patches.py shortens two polling intervals of Flower's simulation runtime; a Flower
     whose internals changed shape fails here (and the runtime then leaves the intervals alone)."""
     from fedcharge.launch.patches import check_flower_internals
 

@@ -56,7 +56,8 @@ def test_each_ev_differs_from_its_type_and_is_drawn_the_same_every_time():
                 base.users.types[j].place(place).arrival_mean_h + e.arrival_shift_h)
             assert c.users.types[j].place(place).departure_mean_h == pytest.approx(
                 base.users.types[j].place(place).departure_mean_h + e.departure_shift_h)
-        assert [t for k, t in enumerate(c.users.types) if k != j] == [t for k, t in enumerate(base.users.types) if k != j]
+        assert ([t for k, t in enumerate(c.users.types) if k != j]
+                == [t for k, t in enumerate(base.users.types) if k != j])
         lo, hi = c.users.types[j].soc_departure
         b_lo, b_hi = base.users.types[j].soc_departure
         assert (lo, hi) == pytest.approx((b_lo + e.soc_departure_shift, b_hi + e.soc_departure_shift))
@@ -135,7 +136,8 @@ def test_a_sampled_fleet_with_dp_clips_every_update_adds_the_noise_and_accounts_
     sampled = [set(map(int, r["agents"].split())) for r in rounds]
     assert [len(s) for s in sampled] == [3, 3] and all(r["aggregated"] == "1" for r in rounds)
     metrics = _rows(out / "metrics.csv")
-    assert {(int(r["round"]), int(r["agent"])) for r in metrics} == {(i + 1, a) for i, s in enumerate(sampled) for a in s}
+    assert ({(int(r["round"]), int(r["agent"])) for r in metrics}
+            == {(i + 1, a) for i, s in enumerate(sampled) for a in s})
 
     acc = RdpAccountant(PrivacyConfig(target_delta=1e-5, population_size=12, neighboring_relation=NeighboringRelation
                                       .ADD_OR_REMOVE_ONE, sampling_method=SamplingMethod.NO_AMPLIFICATION))
@@ -230,7 +232,8 @@ def test_a_fleet_is_evaluated_ev_by_ev_with_its_spread_in_the_table_and_the_repo
     rd.save_global(1, glob.get_weights(), glob.dims())
     r = CliRunner().invoke(app, ["evaluate", str(run), "--controllers", "uncontrolled,optimal,mpc,policy"])
     assert r.exit_code == 0, r.output
-    assert "the fleet's spread, share of optimal savings per EV (best / median / worst): mpc" in " ".join(r.output.split())
+    assert ("the fleet's spread, share of optimal savings per EV (best / median / worst): mpc"
+            in " ".join(r.output.split()))
     per = pd.read_csv(run / "evaluation_sessions.csv")
     assert sorted(per.ev.unique()) == list(range(6)) and len(per) == 6 * 4 * 4
     assert (per.groupby("user_type").ev.nunique() == 2).all()  # two EVs of each type, pooled

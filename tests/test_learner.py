@@ -113,7 +113,8 @@ def test_buffer_ring_sample_and_state_roundtrip():
     sd = buf.state_dict()
     assert sd["obs"].shape == (3, 3) and sd["reward"].shape == (3,)  # only the filled part
     # batch wraps the ring: 3 + 4 = 7 > 5 -> the oldest two are overwritten
-    buf.add_batch(np.arange(12).reshape(4, 3) + 100, np.zeros((4, 1)), np.arange(4) + 10.0, np.zeros((4, 3)), np.ones(4))
+    buf.add_batch(np.arange(12).reshape(4, 3) + 100, np.zeros((4, 1)), np.arange(4) + 10.0, np.zeros((4, 3)),
+                  np.ones(4))
     assert len(buf) == 5
     sd = buf.state_dict()
     np.testing.assert_array_equal(sd["reward"], [12.0, 13.0, 2.0, 10.0, 11.0])  # storage order
@@ -377,7 +378,8 @@ def test_critic_loss_kinds_match_hand_formula(kind, reward):
     rep["terminated"][:] = 1.0
     agent.buffer.add_batch(rep["obs"], rep["action"], rep["reward"], rep["next_obs"], rep["terminated"])
     with torch.no_grad():
-        q = [float(c(torch.from_numpy(t["obs"]), torch.from_numpy(t["action"]))) for c in (critic(agent, 0), critic(agent, 1))]
+        q = [float(c(torch.from_numpy(t["obs"]), torch.from_numpy(t["action"])))
+             for c in (critic(agent, 0), critic(agent, 1))]
     errs = [qk - reward for qk in q]
     if kind == "mse":
         expected = sum(e * e for e in errs)

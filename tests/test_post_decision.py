@@ -77,7 +77,8 @@ def post_agent(n_hist: int = 2, seed: int = 0) -> tuple[SACAgent, EVChargingEnv]
     cfg = cfg_for(n_hist)
     env = EVChargingEnv(cfg, ListSampler(sessions(n_hist)), 25.0, 40.0)
     sac = paper_sac(critic="post_decision", learning_starts=16, batch_size=16, obs_transform="symlog")
-    agent = SACAgent(env.observation_space.shape[0], -0.2, 0.2, sac, seed=seed, post_decision=PostDecisionModel.for_env(env))
+    agent = SACAgent(env.observation_space.shape[0], -0.2, 0.2, sac, seed=seed,
+                     post_decision=PostDecisionModel.for_env(env))
     return agent, env
 
 

@@ -103,7 +103,8 @@ def test_real_split_counts_every_region(caiso_xlsx, real_frame):
 
 
 def test_unknown_region_lists_available(caiso_xlsx):
-    with pytest.raises(PriceDataError, match=r"prices.region = 'NOPE' is not in the file; available: DLAP_PGAE-APND, DLAP_SCE-APND"):
+    with pytest.raises(PriceDataError,
+                       match=r"prices.region = 'NOPE' is not in the file; available: DLAP_PGAE-APND, DLAP_SCE-APND"):
         load_caiso_series(caiso_xlsx, "NOPE")
 
 
@@ -168,7 +169,8 @@ def test_workbook_duplicated_hour(tmp_path):
     rows = _rows()
     rows[2] = list(rows[0])  # row 15 repeats row 13: HE1 of region A twice, HE2 missing
     path = _write_report(tmp_path / "d.xlsx", rows)
-    with pytest.raises(PriceDataError, match=r"\[A\]: duplicated hour 2017-03-11 00:00:00-08:00 \(row 13 .* and row 15"):
+    with pytest.raises(PriceDataError,
+                       match=r"\[A\]: duplicated hour 2017-03-11 00:00:00-08:00 \(row 13 .* and row 15"):
         load_caiso_series(path, "A", cache_dir=False)
     load_caiso_series(path, "B", cache_dir=False)  # the other region is fine
 

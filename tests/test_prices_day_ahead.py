@@ -56,7 +56,8 @@ def test_day_ahead_price_proxy_is_read_in_pacific_standard_time(day_ahead_price_
     assert len(proxy) == 8760
     assert proxy.index[0] == local("2017-01-01 00:00") and proxy.index[-1] == local("2017-12-31 23:00")
     assert np.all(np.diff(proxy.index.as_unit("ns").asi8) == 3_600_000_000_000)
-    raw = pd.read_csv(day_ahead_price_proxy_csv, usecols=["Datetime (he)", "DA Price ($/kWh)"]).set_index("Datetime (he)")
+    raw = pd.read_csv(day_ahead_price_proxy_csv,
+                      usecols=["Datetime (he)", "DA Price ($/kWh)"]).set_index("Datetime (he)")
     assert proxy[local("2017-03-12 03:00")] == raw.loc["3/12/2017 3:00", "DA Price ($/kWh)"]
     assert proxy[local("2017-07-01 12:00")] == raw.loc["7/1/2017 12:00", "DA Price ($/kWh)"]  # 11:00-12:00 PST
     idx = real_prices.index
@@ -83,7 +84,8 @@ def test_a_gap_a_duplicate_or_a_bad_cell_is_one_clear_error(tmp_path):
     dem = read_demand_forecast(path)
     assert dem.index[0] == local("2017-01-01 00:00") and dem["forecast_mw"].iloc[0] == 209.0
     want = pd.date_range(local("2017-01-01 00:00"), periods=12, freq="h")
-    with pytest.raises(PriceDataError, match=r"no day-ahead demand forecast for 2017-01-01 11:00:00-08:00 \(1 of the 12"):
+    with pytest.raises(PriceDataError,
+                       match=r"no day-ahead demand forecast for 2017-01-01 11:00:00-08:00 \(1 of the 12"):
         align(dem["forecast_mw"], want, source=str(path), what="day-ahead demand forecast")
     gap = rows[:4] + rows[5:]
     path.write_text("\n".join(gap) + "\n")
@@ -95,9 +97,11 @@ def test_a_gap_a_duplicate_or_a_bad_cell_is_one_clear_error(tmp_path):
         align(read_demand_forecast(path)["forecast_mw"], want[:10], source=str(path), what="day-ahead demand forecast")
     cases = {
         "dup": (rows + [rows[2]], r"lines 3 and 13 are the same hour"),
-        "nan": (rows[:2] + [rows[2].replace(",210", ",abc")] + rows[3:], r"line 3: forecast demand \(MW\) 'abc' is not a number"),
+        "nan": (rows[:2] + [rows[2].replace(",210", ",abc")] + rows[3:],
+                r"line 3: forecast demand \(MW\) 'abc' is not a number"),
         "time": (rows[:2] + ["2017-13-01 10:00:00,1,OKAY,1,1"] + rows[3:], r"line 3: date_time '2017-13-01 10:00:00'"),
-        "column": ([rows[0].replace("forecast demand (MW)", "forecast")] + rows[1:], r"missing column\(s\) \['forecast demand \(MW\)'\]"),
+        "column": ([rows[0].replace("forecast demand (MW)", "forecast")] + rows[1:],
+                   r"missing column\(s\) \['forecast demand \(MW\)'\]"),
     }
     for name, (lines, msg) in cases.items():
         p = tmp_path / f"{name}.csv"
@@ -118,7 +122,9 @@ def test_a_gap_a_duplicate_or_a_bad_cell_is_one_clear_error(tmp_path):
 def test_a_day_ahead_value_is_known_from_the_start_of_the_day_before():
     """Day D's values may be used from local midnight of D - 1: also across the DST days."""
     hours = pd.DatetimeIndex([local("2017-01-01 00:00"), local("2017-01-01 23:00"), local("2017-03-12 03:00"),
-                              local("2017-03-13 00:00"), pd.Timestamp("2017-11-05 09:00", tz="UTC").tz_convert(TZ),  # 01:00 PDT, the first of two 01:00s
+                              local("2017-03-13 00:00"),
+                              # 01:00 PDT, the first of two 01:00s
+                              pd.Timestamp("2017-11-05 09:00", tz="UTC").tz_convert(TZ),
                               local("2017-11-06 05:00")])
     want = [local("2016-12-31"), local("2016-12-31"), local("2017-03-11"), local("2017-03-12"), local("2017-11-04"),
             local("2017-11-05")]

@@ -230,7 +230,8 @@ def test_conditional_mean_structure(model):
     # a spike in the last history hour does not propagate through the AR part
     spiky = hist_base.copy()
     spiky[-1] += 800.0
-    np.testing.assert_allclose(model.conditional_mean(spiky, hist_idx, hz), model.conditional_mean(hist_base, hist_idx, hz))
+    np.testing.assert_allclose(model.conditional_mean(spiky, hist_idx, hz),
+                               model.conditional_mean(hist_base, hist_idx, hz))
     # horizon not after the history
     with pytest.raises(ValueError, match="after the last history hour"):
         model.conditional_mean(hist_base, hist_idx, hist_idx[-3:])
@@ -245,7 +246,8 @@ def reference_conditional_mean(model, hist, history_index, horizon_index):
 
     hist = np.asarray(hist, dtype=np.float64)
     ahead = np.asarray((horizon_index - history_index[-1]) / _HOUR).astype(np.int64)
-    base = model._profile_at(horizon_index) + model.spike_share()[hour_features(horizon_index, TZ)[0]] * model.spike_mean
+    base = (model._profile_at(horizon_index)
+            + model.spike_share()[hour_features(horizon_index, TZ)[0]] * model.spike_mean)
     r = hist - model._profile_at(history_index)
     r = pd.Series(np.where(r > model.spike_threshold, np.nan, r)).ffill().fillna(0.0).to_numpy()
     lam, phi, s2 = np.asarray(model.factor_loading), model.factor_ar, model._ar_marginal_var()
@@ -290,7 +292,8 @@ def test_rolling_conditional_mean_is_conditional_mean_per_origin(model, first, s
                                    expected, rtol=0, atol=1e-9)
         later = idx[t + 3 : t + 3 + horizon]  # a horizon that starts 3 hours after the last price
         np.testing.assert_allclose(model.conditional_mean(x[: t + 1], idx[: t + 1], later),
-                                   reference_conditional_mean(model, x[: t + 1], idx[: t + 1], later), rtol=0, atol=1e-9)
+                                   reference_conditional_mean(model, x[: t + 1], idx[: t + 1], later),
+                                   rtol=0, atol=1e-9)
     # causal: prices after the last origin change nothing
     y = x.copy()
     y[first + steps :] += 1e3

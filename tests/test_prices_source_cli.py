@@ -47,7 +47,8 @@ def test_load_prices_caiso(caiso_xlsx):
     assert d.series.mean() == pytest.approx(26.62, abs=0.005)
     again = load_prices(PricesConfig(source="caiso", path=caiso_xlsx, region="DLAP_SCE-APND"))  # from the cache folder
     pd.testing.assert_series_equal(again.series, d.series)
-    with pytest.raises(PriceDataError, match="prices.region = 'DLAP_XYZ' is not in the file; available: DLAP_PGAE-APND"):
+    with pytest.raises(PriceDataError,
+                       match="prices.region = 'DLAP_XYZ' is not in the file; available: DLAP_PGAE-APND"):
         load_prices(PricesConfig(source="caiso", path=caiso_xlsx, region="DLAP_XYZ"))
 
 

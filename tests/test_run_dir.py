@@ -228,7 +228,8 @@ def test_agent_states_are_flushed_every_sync_every_rounds_and_the_newest_flushed
     agent = RunResources(tiny_cfg()).new_agent(1, 0)
     synced: list[str] = []
     real_fsync = rundir._fsync
-    monkeypatch.setattr(rundir, "_fsync", lambda p, directory=False: (synced.append(Path(p).name), real_fsync(p, directory))[1])
+    monkeypatch.setattr(rundir, "_fsync",
+                        lambda p, directory=False: (synced.append(Path(p).name), real_fsync(p, directory))[1])
     states = AgentStates(tmp_path, sync_every=3)
     for r in range(1, 9):
         states.save(agent, 0, r)

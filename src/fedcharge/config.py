@@ -19,8 +19,10 @@ non-empty mapping without duplicate keys.
 from __future__ import annotations
 
 import datetime as _dt
+import os
 import re
 import zoneinfo
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -76,7 +78,7 @@ class PlaceTimes(_Model):
     departure_std_h: Float = Field(ge=0, le=12)
 
 
-def _range_validator(lo_bound: float, hi_bound: float):
+def _range_validator(lo_bound: float, hi_bound: float) -> Callable[[tuple[float, float]], tuple[float, float]]:
     def check(v: tuple[float, float]) -> tuple[float, float]:
         lo, hi = v
         if not (lo_bound <= lo <= hi <= hi_bound):
@@ -102,7 +104,8 @@ class UserTypeConfig(_Model):
     _anx = field_validator("anxious_duration_h")(_range_validator(0.0, 48.0))
 
     def place(self, name: str) -> PlaceTimes:
-        return getattr(self, name)
+        place: PlaceTimes = getattr(self, name)
+        return place
 
 
 def _pt(am: float, asd: float, dm: float, dsd: float) -> PlaceTimes:
@@ -206,7 +209,8 @@ class DayAheadConfig(_Model):
     """
 
     demand_forecast_path: Path | None = Field(
-        None, description="EIA-930 CSV with CAISO's day-ahead demand forecast ('forecast demand (MW)', UTC hour ending)")
+        None, description="EIA-930 CSV with CAISO's day-ahead demand forecast ('forecast demand (MW)', "
+        "UTC hour ending)")
     price_proxy_path: Path | None = Field(
         None, description="an hourly day-ahead price series (StorageVET layout, Pacific standard time): a labelled "
         "proxy for the day-ahead price, not the price series itself")
@@ -352,8 +356,10 @@ class SACConfig(_Model):
     target_entropy: Float | None = Field(
         -3.0, description="the temperature's entropy target on the normalised-action scale; None: -dim(A) = -1 (the "
         "paper); the default -3 makes the behaviour policy more deterministic")
-    learning_starts: Int = Field(2000, ge=0, description="transitions in the buffer before updates start (the paper: 128)")
-    updates_per_step: Float = Field(0.5, gt=0, description="gradient steps per environment step collected (the paper: 1)")
+    learning_starts: Int = Field(2000, ge=0,
+                                 description="transitions in the buffer before updates start (the paper: 128)")
+    updates_per_step: Float = Field(0.5, gt=0,
+                                    description="gradient steps per environment step collected (the paper: 1)")
     log_std_bounds: tuple[Float, Float] = Field(
         (-20.0, 2.0), description="[low, high] clamp of the actor's log sigma; low < high"
     )
@@ -430,7 +436,8 @@ class DPConfig(_Model):
     over the rounds (client-level, add-or-remove-one neighbours, no credit for sampling)."""
 
     enabled: Bool = False
-    noise_multiplier: Float = Field(1.0, gt=0, description="sigma: noise std in units of clipping_norm / sampled clients")
+    noise_multiplier: Float = Field(1.0, gt=0,
+                                    description="sigma: noise std in units of clipping_norm / sampled clients")
     clipping_norm: Float = Field(1.0, gt=0, description="L2 bound of a client's update (all actor and critic weights)")
     delta: Float = Field(1e-5, gt=0, lt=1, description="the delta epsilon is reported at (below 1 / fleet size)")
     max_epsilon: Float | None = Field(
@@ -694,10 +701,11 @@ class Config(_Model):
         return int(self.prices.history_h if m is None else m)
 
     def to_yaml(self) -> str:
-        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+        text: str = yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+        return text
 
 
-class _StrictLoader(yaml.SafeLoader):
+class _StrictLoader(yaml.SafeLoader):  # type: ignore[misc]  # PyYAML has no stubs here: SafeLoader is Any
     """``yaml.SafeLoader`` that refuses a duplicate key (safe_load keeps the last one silently) and
     reads ``1e-3`` as a float (YAML 1.2; PyYAML's 1.1 rules make it the string ``"1e-3"``)."""
 
@@ -713,7 +721,8 @@ class _StrictLoader(yaml.SafeLoader):
                 raise yaml.constructor.ConstructorError(
                     None, None, f"duplicate key {key!r} (first on line {first})", key_node.start_mark)
             seen[key] = key_node.start_mark.line + 1
-        return super().construct_mapping(node, deep=deep)
+        mapping: dict[Any, Any] = super().construct_mapping(node, deep=deep)
+        return mapping
 
 
 _StrictLoader.add_implicit_resolver(
@@ -782,7 +791,7 @@ def config_from_dict(data: dict[str, Any] | None, source: str = "<dict>",
         raise ConfigError(_format_errors(err, source, key_lines)) from None
 
 
-def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
+def load_config(path: str | os.PathLike[str] | None = None, overrides: dict[str, Any] | None = None) -> Config:
     """Load a YAML config overlay onto fedcharge's default set-up (``None``: the default itself,
     ``Config()``), apply nested ``overrides``, validate.
 

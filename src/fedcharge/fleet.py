@@ -63,7 +63,8 @@ def draw_ev(cfg: Config, index: int) -> EV:
     rng = np.random.default_rng([int(f.seed), int(index)])
     z = rng.standard_normal(3)  # always drawn, in this order: an EV does not change when a std is 0
     u = rng.random(2)
-    capacity = None if f.capacity_kwh is None else float(f.capacity_kwh[0] + u[0] * (f.capacity_kwh[1] - f.capacity_kwh[0]))
+    capacity = (None if f.capacity_kwh is None
+                else float(f.capacity_kwh[0] + u[0] * (f.capacity_kwh[1] - f.capacity_kwh[0])))
     charger = None if f.charger_kw is None else float(f.charger_kw[0] + u[1] * (f.charger_kw[1] - f.charger_kw[0]))
     return EV(index, user_type, arrival_shift_h=float(z[0] * f.arrival_shift_std_h),
               departure_shift_h=float(z[1] * f.departure_shift_std_h),
@@ -95,7 +96,8 @@ def ev_config(cfg: Config, index: int) -> Config:
             p["arrival_mean_h"] = _clip(p["arrival_mean_h"] + ev.arrival_shift_h, 0.0, 47.99)
             p["departure_mean_h"] = _clip(p["departure_mean_h"] + ev.departure_shift_h, 0.0, 47.99)
         lo, hi = t["soc_departure"]
-        t["soc_departure"] = (_clip(lo + ev.soc_departure_shift, 0.0, 1.0), _clip(hi + ev.soc_departure_shift, 0.0, 1.0))
+        t["soc_departure"] = (_clip(lo + ev.soc_departure_shift, 0.0, 1.0),
+                              _clip(hi + ev.soc_departure_shift, 0.0, 1.0))
     battery = data["battery"]
     capacity = ev.capacity_kwh if ev.capacity_kwh is not None else battery["capacity_kwh"]
     if ev.charger_kw is not None:

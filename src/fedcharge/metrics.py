@@ -66,7 +66,8 @@ OPT_IN_METRICS = tuple(k for k in ALLOWED_METRICS if k in get_args(SharedMetric)
 #: needs (the reward minus its price part is the anxiety and departure parts together, never one alone)
 DEFAULT_SHARED = tuple(k for k in ALLOWED_METRICS if k not in OPT_IN_METRICS)
 assert set(OPT_IN_METRICS) == set(get_args(SharedMetric)), "config.SharedMetric names a metric not in the schema"
-assert set(mdp.REWARD_PARTS) - set(DEFAULT_SHARED) == set(OPT_IN_REWARD_PARTS), "config.OPT_IN_REWARD_PARTS: the opt-in parts"
+assert set(mdp.REWARD_PARTS) - set(DEFAULT_SHARED) == set(OPT_IN_REWARD_PARTS), (
+    "config.OPT_IN_REWARD_PARTS: the opt-in parts")
 
 
 def shared_keys(share: Iterable[str] = ()) -> tuple[str, ...]:

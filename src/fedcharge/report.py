@@ -163,10 +163,12 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
     keys = ("mode", "agents", "fleet_size", "fraction_train", "rounds_completed", "status", "runtime_wall_s",
             "shared_metrics", "privacy")
     run_rows = "".join(
-        f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(info[k]))}</td></tr>" for k in keys if info.get(k) is not None
+        f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(info[k]))}</td></tr>"
+        for k in keys if info.get(k) is not None
     )
     sections.append("<h2>Run</h2>" + (f"<table>{run_rows}</table>" if run_rows else
-                                      '<p class="note">No run.json: not a training run (reference controllers only).</p>'))
+                                      '<p class="note">No run.json: not a training run '
+                                      '(reference controllers only).</p>'))
     sections.append(f"<h2>Configuration</h2><pre>{html.escape(cfg.to_yaml())}</pre>")
 
     with tempfile.TemporaryDirectory(prefix="fcreport-") as tmp_name:
@@ -220,7 +222,8 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
               f"revenue). Sessions where optimal == uncontrolled: {html.escape(zero_txt)}.</p>" + extra
         )
     else:
-        sections.append('<h2>Evaluation</h2><p class="note">Not evaluated yet: <code>fedcharge evaluate DIR</code>.</p>')
+        sections.append('<h2>Evaluation</h2>'
+                        '<p class="note">Not evaluated yet: <code>fedcharge evaluate DIR</code>.</p>')
 
     # -- week
     week = run.week
@@ -257,7 +260,8 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
             body += _img(p, p.stem)
         sections.append("<h2>One week on evaluation prices (Fig. 6)</h2>" + body)
     else:
-        sections.append('<h2>One week</h2><p class="note">Not simulated yet: <code>fedcharge simulate-week DIR</code>.</p>')
+        sections.append('<h2>One week</h2>'
+                        '<p class="note">Not simulated yet: <code>fedcharge simulate-week DIR</code>.</p>')
 
     now = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
     title = f"fedcharge report: {run_dir.name}"

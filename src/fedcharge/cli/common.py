@@ -45,7 +45,8 @@ class Commands(TyperGroup):
 
 console = Console()
 
-ConfigOpt = typer.Option(None, "--config", "-c", help="YAML config: the settings it changes from the default set-up (default: none)")
+ConfigOpt = typer.Option(None, "--config", "-c",
+                         help="YAML config: the settings it changes from the default set-up (default: none)")
 
 
 def fail(msg: str) -> NoReturn:

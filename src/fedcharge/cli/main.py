@@ -71,7 +71,8 @@ def train(
         None, "--resume", help="run directory to continue from its last completed round (its config.yaml is used)"
     ),
     runtime: str = typer.Option("simulation", help="simulation (in-process) | superlink (flwr run, local SuperLink)"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace the run already in --out (removes all its files)"),
+    overwrite: bool = typer.Option(False, "--overwrite",
+                                   help="replace the run already in --out (removes all its files)"),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="show Flower's log"),
 ) -> None:
     """Train the EV agents with federated SAC on Flower's simulation runtime (paper Algorithm 1)."""
@@ -117,7 +118,8 @@ def train(
     extra = (f", {fed.fraction_train:.0%} sampled a round" if fed.fraction_train < 1 else "") + (
         f", DP (noise {fed.dp.noise_multiplier:g}, clipping {fed.dp.clipping_norm:g})" if fed.dp.enabled else "") + (
         ", SecAgg+" if fed.secagg.enabled else "")
-    console.print(f"fedcharge train: {source}, mode [bold]{fed.mode}[/], {who}{extra}, {fed.num_rounds} rounds -> {out}")
+    console.print(f"fedcharge train: {source}, mode [bold]{fed.mode}[/], {who}{extra}, "
+                  f"{fed.num_rounds} rounds -> {out}")
     if overwrite and resume is not None:
         fail("--resume continues the run in DIR; --overwrite would remove it: give one of them")
     try:
@@ -168,7 +170,8 @@ ControllersOpt = typer.Option(
 
 @app.command()
 def evaluate(
-    run_dir: Path = typer.Argument(..., help="run directory of `fedcharge train`, or any folder (reference controllers)"),
+    run_dir: Path = typer.Argument(...,
+                                   help="run directory of `fedcharge train`, or any folder (reference controllers)"),
     controllers: Optional[str] = ControllersOpt,
     config: Optional[Path] = ConfigOpt,
 ) -> None:

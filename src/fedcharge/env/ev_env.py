@@ -56,7 +56,8 @@ def session_model_forecast(session: Session, price_model: Forecaster, horizon_h:
     t_a = t_a.tz_localize(tz) if t_a.tzinfo is None else t_a.tz_convert(tz)
     hours = pd.date_range(t_a - pd.Timedelta(hours=n), periods=n + T + K, freq="h")
     mean = price_model.rolling_conditional_mean(session.prices_usd_per_mwh, hours, n, T, K)
-    return ((mean - mean_usd_per_mwh) / std_usd_per_mwh).astype(np.float32)
+    forecast: np.ndarray = ((mean - mean_usd_per_mwh) / std_usd_per_mwh).astype(np.float32)
+    return forecast
 
 
 class SessionSource(Protocol):
@@ -122,13 +123,15 @@ class EVChargingEnv(gym.Env):
         if K and cfg.observation.price_forecast_source == "model":
             if price_model is None:
                 if prices is None:
-                    raise ValueError("observation.price_forecast_source 'model' needs price_model or a sampler with prices")
+                    raise ValueError("observation.price_forecast_source 'model' needs price_model or a sampler "
+                                     "with prices")
                 price_model = prices.training_model()
             self.price_model = price_model
         elif K:
             if price_profile_usd_per_mwh is None:
                 if prices is None:
-                    raise ValueError("observation.price_forecast_h needs price_profile_usd_per_mwh or a sampler with prices")
+                    raise ValueError("observation.price_forecast_h needs price_profile_usd_per_mwh or a sampler "
+                                     "with prices")
                 price_profile_usd_per_mwh = prices.train_profile_usd_per_mwh()
             self._profile_norm = normalised_price_profile(
                 price_profile_usd_per_mwh, self.price_mean_usd_per_mwh, self.price_std_usd_per_mwh
@@ -186,14 +189,16 @@ class EVChargingEnv(gym.Env):
         if self.price_model is None:
             assert self._profile_norm is not None
             return session.forecast_profile(self._profile_norm, session.duration_h + K + 1).astype(np.float32)
-        return session_model_forecast(session, self.price_model, K, self.price_mean_usd_per_mwh, self.price_std_usd_per_mwh)
+        return session_model_forecast(session, self.price_model, K, self.price_mean_usd_per_mwh,
+                                      self.price_std_usd_per_mwh)
 
     def _price_window(self, k: int) -> np.ndarray:
         """Normalised prices psi_{t-n} .. psi_t of step k, shape (n + 1,), float32."""
         s, n = self.session, self.history_h
         assert s is not None
         raw = s.prices_usd_per_mwh[self._p0 + k : self._p0 + k + n + 1]
-        return ((raw - self.price_mean_usd_per_mwh) / self.price_std_usd_per_mwh).astype(np.float32)
+        window: np.ndarray = ((raw - self.price_mean_usd_per_mwh) / self.price_std_usd_per_mwh).astype(np.float32)
+        return window
 
     def _validate_action(self, action: Any) -> float:
         arr = np.asarray(action, dtype=np.float64) if not isinstance(action, np.ndarray) else action

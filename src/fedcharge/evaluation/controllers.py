@@ -385,7 +385,8 @@ def make_reference_controller(name: str, config: Config, prices=None, forecast_m
         if prices is None:
             raise ValueError("the mpc_prices_only controller needs the price data (forecast model)")
         plain = prices.prices_only().training_model()
-        ctrl = MPCController(config, ModelForecaster(plain, persistence_weight=config.evaluation.mpc_persistence_weight))
+        ctrl = MPCController(config, ModelForecaster(plain,
+                                                     persistence_weight=config.evaluation.mpc_persistence_weight))
         ctrl.name = name
         return ctrl
     if name in ("mpc", "smpc"):

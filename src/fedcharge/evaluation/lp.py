@@ -1,9 +1,9 @@
 """The perfect-foresight optimum of one session: a linear program solved with HiGHS.
 
 The LP maximises exactly the reward of the MDP (:class:`fedcharge.mdp.ChargingMDP`, the
-arithmetic of :class:`fedcharge.env.EVChargingEnv`) over the steps ``k0 .. T-1`` of a session (``k0 = 0``: the whole session), starting from SoC
-``s`` at step ``k0``, with the prices ``psi_j`` of those steps (the real ones for the
-optimum; a forecast for MPC)::
+arithmetic of :class:`fedcharge.env.EVChargingEnv`) over the steps ``k0 .. T-1`` of a session
+(``k0 = 0``: the whole session), starting from SoC ``s`` at step ``k0``, with the prices ``psi_j`` of
+those steps (the real ones for the optimum; a forecast for MPC)::
 
     max  sum_j c(psi_j) * a_j  -  sigma_x * sum_{j in A} u_j  -  sigma_d * v
     s.t. s_{j+1} = s_j + eta * a_j                 (j = 0 .. m-1, s_0 = s fixed)
@@ -57,19 +57,23 @@ except ImportError:  # pragma: no cover
 
 _BANNER_SHOWN = False
 
+#: a sparse LP as :meth:`SessionLP._build` makes it: ``(c, lo, hi, rows, cols, vals, rlo, rhi, const, integer)``
+LPArrays = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                 float, np.ndarray]
 
-def _new_highs():
+
+def _new_highs() -> highspy.Highs:
     """A silent ``highspy.Highs``: the first one made in a process prints HiGHS's banner to
     the C-level stdout, which would land in the middle of the CLI's tables."""
     global _BANNER_SHOWN
     if _BANNER_SHOWN:
-        return highspy.Highs()
+        return highspy.Highs()  # type: ignore[no-untyped-call]  # highspy's Highs.__init__ lacks "-> None"
     sys.stdout.flush()
     saved = os.dup(1)
     try:
         with open(os.devnull, "w") as null:
             os.dup2(null.fileno(), 1)
-            h = highspy.Highs()
+            h = highspy.Highs()  # type: ignore[no-untyped-call]  # highspy's Highs.__init__ lacks "-> None"
     finally:
         os.dup2(saved, 1)
         os.close(saved)
@@ -131,7 +135,7 @@ class SessionLP:
         MDP has wear (a cost of |a|) or a physical round trip (eta charging, 1 / eta_d discharging)."""
         return self.mdp.physical or self.mdp.degradation_usd_per_mwh > 0
 
-    def _build(self, session: Session, k0: int, soc: float, prices: np.ndarray):
+    def _build(self, session: Session, k0: int, soc: float, prices: np.ndarray) -> LPArrays:
         """Sparse LP in 'minimise c.x, row_lo <= A x <= row_hi, lo <= x <= hi' form: ``(c, lo, hi, rows,
         cols, vals, rlo, rhi, const, integer)``, ``integer`` the columns that must be integral (a physical
         round trip's charge / discharge switch), columns ``0 .. m-1`` the actions (split: ``a+`` there and
@@ -218,7 +222,8 @@ class SessionLP:
     def _actions(self, x: np.ndarray, m: int) -> np.ndarray:
         """The m actions of a solution vector (split: a+ - a-), clipped to the box (solver round-off)."""
         a = x[:m] - x[m : 2 * m] if self.split else x[:m]
-        return np.clip(a, self.mdp.a_min, self.mdp.a_max) + 0.0  # + 0.0: no negative zeros
+        clipped: np.ndarray = np.clip(a, self.mdp.a_min, self.mdp.a_max) + 0.0  # + 0.0: no negative zeros
+        return clipped
 
     # ------------------------------------------------------------------ solve
     def solve(
@@ -264,7 +269,8 @@ class SessionLP:
         paths = np.atleast_2d(np.asarray(price_paths, dtype=np.float64))
         m = session.duration_h - k0
         if paths.ndim != 2 or paths.shape[1] != m or paths.shape[0] < 1:
-            raise ValueError(f"need price paths of shape (S, {m}) for steps {k0}..{session.duration_h - 1}, got {paths.shape}")
+            raise ValueError(f"need price paths of shape (S, {m}) for steps {k0}..{session.duration_h - 1}, "
+                             f"got {paths.shape}")
         S = paths.shape[0]
         blocks = [self._build(session, k0, float(soc), p) for p in paths]
         n, nr = blocks[0][0].size, blocks[0][6].size
@@ -310,7 +316,8 @@ class SessionLP:
             sums = [total + part for total, part in zip(sums, step.reward)]
         return LPSolution(applied, s, float(objective), RewardParts(*sums), solve_time_s)
 
-    def _solve(self, c, lo, hi, rows, cols, vals, rlo, rhi, integer) -> tuple[np.ndarray, float]:
+    def _solve(self, c: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+               vals: np.ndarray, rlo: np.ndarray, rhi: np.ndarray, integer: np.ndarray) -> tuple[np.ndarray, float]:
         """The backend's solution and optimal value; ``integer``: columns that must be integral."""
         if self.backend == "highspy":
             return self._solve_highspy(c, lo, hi, rows, cols, vals, rlo, rhi, integer)
@@ -319,7 +326,9 @@ class SessionLP:
                                "switches between charging and discharging (a mixed-integer program)")
         return self._solve_scipy(c, lo, hi, rows, cols, vals, rlo, rhi)
 
-    def _solve_highspy(self, c, lo, hi, rows, cols, vals, rlo, rhi, integer=()) -> tuple[np.ndarray, float]:
+    def _solve_highspy(self, c: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                       vals: np.ndarray, rlo: np.ndarray, rhi: np.ndarray, integer: np.ndarray | tuple[int, ...] = (),
+                       ) -> tuple[np.ndarray, float]:
         h = self._h
         assert h is not None, "the highspy backend has a Highs object"
         n, nr = c.size, rlo.size
@@ -353,7 +362,8 @@ class SessionLP:
         return np.asarray(h.getSolution().col_value, dtype=np.float64), float(h.getInfo().objective_function_value)
 
     @staticmethod
-    def _solve_scipy(c, lo, hi, rows, cols, vals, rlo, rhi) -> tuple[np.ndarray, float]:
+    def _solve_scipy(c: np.ndarray, lo: np.ndarray, hi: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+                     vals: np.ndarray, rlo: np.ndarray, rhi: np.ndarray) -> tuple[np.ndarray, float]:
         # local: scipy.optimize (~0.3 s to import) serves only this fallback backend
         from scipy.optimize import linprog
         from scipy.sparse import coo_matrix

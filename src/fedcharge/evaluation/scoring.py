@@ -83,7 +83,8 @@ class EvaluationResult:
     per_session: pd.DataFrame
     seconds: dict[str, float] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
-    #: the global model's share by round (:func:`fedcharge.evaluation.runs.learning_curve`), where the evaluation computed it
+    #: the global model's share by round (:func:`fedcharge.evaluation.runs.learning_curve`), where the evaluation
+    #: computed it
     curve: pd.DataFrame | None = None
     #: each EV's share per controller (:func:`ev_shares`), a fleet's evaluation
     fleet: pd.DataFrame | None = None
@@ -201,7 +202,8 @@ def ev_shares(per_session: pd.DataFrame) -> pd.DataFrame:
         unc, opt = by.loc["uncontrolled", "mean"], by.loc["optimal", "mean"]
         for ctrl, row in by.iterrows():
             rows.append({"ev": int(ev), "user_type": ut, "controller": ctrl, "sessions": int(row["size"]),
-                         "reward": float(row["mean"]), "share_of_optimal_savings": share_of_savings(row["mean"], unc, opt)})
+                         "reward": float(row["mean"]),
+                         "share_of_optimal_savings": share_of_savings(row["mean"], unc, opt)})
     return pd.DataFrame(rows)
 
 

@@ -57,8 +57,8 @@ def print_table(result: EvaluationResult, console=None, title: str = "Evaluation
     z = {r.user_type: int(r.zero_gap_sessions) for r in zero.itertuples()}
     console.print(f"sessions where optimal == uncontrolled (share undefined for them alone): {z}")
     for ref, by in result.policy_differences().items():
-        console.print(f"policy - {ref}, share of optimal savings (paired 95 % interval over the sessions): " + ", ".join(
-            f"{ut} {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for ut, (d, lo, hi) in by.items()))
+        console.print(f"policy - {ref}, share of optimal savings (paired 95 % interval over the sessions): "
+                      + ", ".join(f"{ut} {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for ut, (d, lo, hi) in by.items()))
     if result.fleet is not None:
         console.print("the fleet's spread, share of optimal savings per EV (best / median / worst): " + ", ".join(
             f"{c} {v['best']:.3f} / {v['median']:.3f} / {v['worst']:.3f}"

@@ -58,7 +58,8 @@ def train(msg: Message, context: Context) -> Message:
             agent.sync_targets()
 
     t1 = time.perf_counter()
-    stats = train_round(agent, run.agent_env(index, "train"), episodes_per_round(cfg), round_rng(cfg, index, server_round))
+    stats = train_round(agent, run.agent_env(index, "train"), episodes_per_round(cfg),
+                        round_rng(cfg, index, server_round))
     train_time = time.perf_counter() - t1
     t2 = time.perf_counter()
     store.save(agent, index, server_round)

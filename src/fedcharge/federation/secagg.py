@@ -109,7 +109,7 @@ class SecAggRecorded(Strategy):
         self.dp, self.sampled = fed.dp, cfg.clients_per_round
         self.event = privacy_event(cfg)  # one round's DP release (federation.dp)
         self.wait = lambda r: wait_for_nodes(grid, self.base.min_available_clients, self.timeout, r)
-        self.train_config = train_config | {WEIGHT_KEYS: ",".join(initial), "secagg-clipping-range":
+        self.train_config: dict[str, Scalar] = train_config | {WEIGHT_KEYS: ",".join(initial), "secagg-clipping-range":
                                             float(fed.secagg.clipping_range)}
         self._asked: list[int] = []
         self._connected: set[int] = set()

@@ -61,13 +61,15 @@ def run_server(grid: Grid, context: Context, settings: RunSettings, cfg: Config 
         try:
             if cfg.federation.secagg.enabled:
                 secagg.run_secagg(grid, context, cfg, remaining, secagg.SecAggRecorded(
-                    cfg, recorder, grid, initial, agent.dims(), dict(train_config), evaluator, accountant(cfg, recorder)))
+                    cfg, recorder, grid, initial, agent.dims(), dict(train_config), evaluator,
+                    accountant(cfg, recorder)))
             else:
                 base = fedavg(cfg)
                 strategy = with_privacy(cfg, base, accountant(cfg, recorder))
                 RecordedStrategy(strategy, cfg, recorder, agent.dims(), base.min_available_nodes).start(
                     grid=grid, initial_arrays=weights_to_arrayrecord(initial), num_rounds=remaining,
-                    timeout=cfg.federation.round_timeout_s, train_config=train_config, evaluate_fn=evaluate_fn(evaluator))
+                    timeout=cfg.federation.round_timeout_s, train_config=train_config,
+                    evaluate_fn=evaluate_fn(evaluator))
         except PrivacyBudgetExhausted as exc:  # a planned end: the next round would spend too much
             log(WARNING, "fedcharge: stopped after round %d: %s", recorder.rounds_completed, exc)
             recorder.close("completed", f"stopped after round {recorder.rounds_completed}: the next round would "
@@ -95,7 +97,10 @@ def make_server_app(settings: RunSettings, cfg: Config | None = None,
         if on_grid is not None:  # the embedded runtime's tuning of Flower's in-memory grid (launch/patches.py)
             on_grid(grid)
         with server_thread.server_thread():  # SIGINT / SIGTERM stop this thread (fedcharge.launch.training)
-            run_server(grid, context, RunSettings.from_run_config(rc)) if rc else run_server(grid, context, settings, cfg)
+            if rc:
+                run_server(grid, context, RunSettings.from_run_config(rc))
+            else:
+                run_server(grid, context, settings, cfg)
 
     return bound
 

@@ -95,7 +95,8 @@ def run_episodes(
                 term_l.append(bool(terminated))
             obs = next_obs
         if store and obs_l:
-            agent.buffer.add_batch(np.stack(obs_l), np.stack(act_l), np.asarray(rew_l), np.stack(nobs_l), np.asarray(term_l))
+            agent.buffer.add_batch(np.stack(obs_l), np.stack(act_l), np.asarray(rew_l), np.stack(nobs_l),
+                                   np.asarray(term_l))
         out.append(EpisodeStats(total, steps, bool(terminated), parts))
     return out
 
@@ -103,10 +104,10 @@ def run_episodes(
 def train_round(agent: SACAgent, env: gym.Env, episodes: int, rng: np.random.Generator) -> dict[str, float]:
     """One local round: play ``episodes`` episodes (stored), then ``round(updates_per_step * steps)`` updates.
 
-    Returns episode means of ``reward``, its parts (:data:`~fedcharge.mdp.REWARD_PARTS`) and ``steps``; the update means ``critic_loss``, ``actor_loss``,
-    ``alpha``, ``entropy``; ``updates`` (gradient steps done this round) and ``num_examples``
-    (transitions collected this round: FedAvg's sample weight). Before learning starts
-    (``updates == 0``) the losses and entropy are reported as 0.0 and ``alpha`` as the current
+    Returns episode means of ``reward``, its parts (:data:`~fedcharge.mdp.REWARD_PARTS`) and ``steps``; the
+    update means ``critic_loss``, ``actor_loss``, ``alpha``, ``entropy``; ``updates`` (gradient steps done
+    this round) and ``num_examples`` (transitions collected this round: FedAvg's sample weight). Before
+    learning starts (``updates == 0``) the losses and entropy are reported as 0.0 and ``alpha`` as the current
     temperature, so every round reports the same keys.
     """
     stats = run_episodes(agent, env, episodes, rng, deterministic=False, store=True)

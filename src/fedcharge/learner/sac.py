@@ -87,7 +87,8 @@ class SACAgent:
     def __init__(self, obs_dim: int, action_low: float, action_high: float, cfg: SACConfig, seed: int = 0,
                  post_decision: PostDecisionModel | None = None) -> None:
         if cfg.critic == "post_decision" and post_decision is None:
-            raise ValueError("sac.critic 'post_decision' needs the env's PostDecisionModel (PostDecisionModel.for_env(env))")
+            raise ValueError("sac.critic 'post_decision' needs the env's PostDecisionModel "
+                             "(PostDecisionModel.for_env(env))")
         if cfg.critic == "post_decision" and cfg.reward_scale != 1.0:
             raise ValueError("sac.critic 'post_decision' computes the reward itself: it needs sac.reward_scale = 1")
         self.post_decision = post_decision if cfg.critic == "post_decision" else None
@@ -225,7 +226,8 @@ class SACAgent:
         if single:
             o = o.unsqueeze(0)
         if o.ndim != 2 or o.shape[1] != self.obs_dim:
-            raise ValueError(f"obs must have shape ({self.obs_dim},) or (B, {self.obs_dim}), got {tuple(np.shape(obs))}")
+            raise ValueError(f"obs must have shape ({self.obs_dim},) or (B, {self.obs_dim}), "
+                             f"got {tuple(np.shape(obs))}")
         o = self._obs_in(o)
         if deterministic:
             a = self.actor.mean_action(o)
@@ -309,7 +311,8 @@ class SACAgent:
 
         # (3) actor loss, gradient into the actor's parameters only
         new_action, log_prob = self.actor(obs, noise_now)  # (B, 1), (B, 1)
-        q_pi = self.q_values(self.critic, obs, None, new_action, post and post.now).amin(dim=0)  # (B, 1), critics just updated
+        # (B, 1), critics just updated
+        q_pi = self.q_values(self.critic, obs, None, new_action, post and post.now).amin(dim=0)
         actor_loss = (alpha * log_prob - q_pi).mean()
         grads = torch.autograd.grad(actor_loss, self._actor_params)
         for p, g in zip(self._actor_params, grads):

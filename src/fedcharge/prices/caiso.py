@@ -128,7 +128,8 @@ def parse_workbook_frame(raw: pd.DataFrame, *, source: str = "<frame>", tz: str 
     if len(bad):
         i = int(bad[0])
         raise PriceDataError(f"{source}: row {rows[i]}: TRADE_DATE {raw['TRADE_DATE'].iloc[i]!r} is not a date")
-    dates = dates.dt.normalize().dt.tz_localize(None) if getattr(dates.dt, "tz", None) is not None else dates.dt.normalize()
+    dates = (dates.dt.normalize().dt.tz_localize(None) if getattr(dates.dt, "tz", None) is not None
+             else dates.dt.normalize())
 
     # hours
     hours = pd.to_numeric(raw["TRADE_HOUR"], errors="coerce").to_numpy(dtype=np.float64)
@@ -191,7 +192,8 @@ def parse_workbook_frame(raw: pd.DataFrame, *, source: str = "<frame>", tz: str 
     return out[cols].reset_index(drop=True)
 
 
-def read_caiso_workbook(path: str | Path, *, tz: str = DEFAULT_TZ, cache_dir: Path | None | bool = None) -> pd.DataFrame:
+def read_caiso_workbook(path: str | Path, *, tz: str = DEFAULT_TZ,
+                        cache_dir: Path | None | bool = None) -> pd.DataFrame:
     """All regions of a CAISO Load Settlement Price Report (``.xlsx``, or a ``.csv`` of the same columns).
 
     See :func:`parse_workbook_frame` for the columns. ``cache_dir=False`` disables the cache.
@@ -235,11 +237,13 @@ def series_from_frame(df: pd.DataFrame, region: str, *, source: str, fill_gaps_m
     """One region of a tidy frame (:func:`parse_workbook_frame`) as a checked hourly series."""
     available = sorted(df["region"].unique().tolist())
     if region not in available:
-        raise PriceDataError(f"{source}: prices.region = {region!r} is not in the file; available: {', '.join(available)}")
+        raise PriceDataError(f"{source}: prices.region = {region!r} is not in the file; "
+                             f"available: {', '.join(available)}")
     d = df[df["region"] == region]
     if fill_gaps_max_h > 0:  # a blank price is a missing hour, which the gap repair may fill
         d = d[np.isfinite(d["price"].to_numpy())]
-    labels = [f"row {r} ({pd.Timestamp(t).date()} HE{h})" for r, t, h in zip(d["row"], d["trade_date"], d["trade_hour"])]
+    labels = [f"row {r} ({pd.Timestamp(t).date()} HE{h})"
+              for r, t, h in zip(d["row"], d["trade_date"], d["trade_hour"])]
     return finalize_hourly(
         d["price"].to_numpy(), pd.DatetimeIndex(d["time"]), source=f"{source} [{region}]",
         labels=labels, fill_gaps_max_h=fill_gaps_max_h, name=region,
@@ -289,7 +293,8 @@ def read_oasis_zip_bytes(data: bytes, *, source: str) -> pd.DataFrame:
             text = zf.read(xml[0]).decode("utf-8", errors="replace")
             m = re.search(r"<(?:\w+:)?ERR_DESC>(.*?)</", text, re.S)
             code = re.search(r"<(?:\w+:)?ERR_CODE>(.*?)</", text, re.S)
-            detail = f": OASIS error {code.group(1).strip() if code else '?'}: {m.group(1).strip() if m else text[:300]}"
+            detail = (f": OASIS error {code.group(1).strip() if code else '?'}: "
+                      f"{m.group(1).strip() if m else text[:300]}")
         raise PriceDataError(f"{source}: zip holds no CSV (files: {names}){detail}")
     frames = [pd.read_csv(zf.open(n), dtype=str, keep_default_na=False, na_values=[""]) for n in sorted(csvs)]
     return pd.concat(frames, ignore_index=True)
@@ -383,7 +388,8 @@ def load_caiso_series(path: str | Path, region: str = "DLAP_PGAE-APND", *, tz: s
                       fill_gaps_max_h: int = 0, cache_dir: Path | None | bool = None) -> pd.Series:
     """One region of any CAISO price file, by suffix/content: workbook ``.xlsx`` (or its ``.csv``),
     OASIS LMP ``.csv`` / ``.zip``, or a plain series CSV (``time,price_usd_per_mwh``, as written by
-    ``fedcharge prices fetch --out``; ``region`` is then only a label). An unknown region raises :class:`PriceDataError` listing those available.
+    ``fedcharge prices fetch --out``; ``region`` is then only a label). An unknown region raises
+    :class:`PriceDataError` listing those available.
     """
     path = _check_file(Path(path))
     if _is_oasis(path):
@@ -428,7 +434,8 @@ def read_series_csv(path: str | Path, *, tz: str = DEFAULT_TZ, fill_gaps_max_h: 
     df = pd.read_csv(path, dtype=str, keep_default_na=False, na_values=[""])
     col = next((c for c in SERIES_PRICE_COLUMNS if c in df.columns), None)
     if "time" not in df.columns or col is None:
-        raise PriceDataError(f"{path}: missing column(s); need 'time' and 'price_usd_per_mwh', found {list(df.columns)}")
+        raise PriceDataError(f"{path}: missing column(s); need 'time' and 'price_usd_per_mwh', "
+                             f"found {list(df.columns)}")
     lines = np.arange(len(df)) + 2
     naive = np.flatnonzero(~df["time"].fillna("").str.strip().str.contains(_OFFSET).to_numpy())
     if len(naive):

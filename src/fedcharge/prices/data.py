@@ -125,7 +125,8 @@ class PriceData:
             train = np.asarray(self.is_train, dtype=bool)
             label = f"{self.region or 'prices'} (training hours)"
             if self.day_ahead is not None:
-                self._derived["training_model"] = DayAheadPriceModel.fit(self.series, train, self.day_ahead, label=label)
+                self._derived["training_model"] = DayAheadPriceModel.fit(self.series, train, self.day_ahead,
+                                                                         label=label)
             else:
                 x = np.where(train, self.prices_usd_per_mwh, 0.0)
                 self._derived["training_model"] = PriceModel.fit(

@@ -64,7 +64,8 @@ class DayAheadPriceModel:
 
     # ------------------------------------------------------------------ fit
     @classmethod
-    def fit(cls, series: pd.Series, usable: np.ndarray, inputs: pd.DataFrame, *, label: str = "") -> "DayAheadPriceModel":
+    def fit(cls, series: pd.Series, usable: np.ndarray, inputs: pd.DataFrame, *,
+            label: str = "") -> "DayAheadPriceModel":
         """Fit on the hours of ``series`` ($/MWh, consecutive tz-aware hours) where ``usable`` (the
         training hours); ``inputs`` holds every input at every hour of ``series`` (aligned)."""
         usable = np.asarray(usable, dtype=bool)

@@ -151,7 +151,8 @@ def fetch_oasis_lmp(
 
 
 def _has_node(df: pd.DataFrame) -> bool:
-    return ("NODE" in df.columns and df["NODE"].notna().any()) or ("NODE_ID" in df.columns and df["NODE_ID"].notna().any())
+    return (("NODE" in df.columns and df["NODE"].notna().any())
+            or ("NODE_ID" in df.columns and df["NODE_ID"].notna().any()))
 
 
 def write_series_csv(series: pd.Series, path: str | Path) -> Path:

@@ -177,8 +177,8 @@ class RunDir:
         """Every file and folder of a run this class names (what ``--overwrite`` removes)."""
         return [self.config, self.info, self.metrics, self.eval_metrics, self.rounds, self.checkpoints,
                 self.state.path, self.tb, self.eval_sessions, self.evaluation_csv, self.evaluation_json,
-                self.evaluation_sessions, self.learning_curve, self.fleet_evaluation, self.week, self.training_png, self.report, self.superlink_log,
-                self.flwr_log]
+                self.evaluation_sessions, self.learning_curve, self.fleet_evaluation, self.week, self.training_png,
+                self.report, self.superlink_log, self.flwr_log]
 
     def holds_run(self) -> bool:
         """Whether the directory holds (part of) a training run: run.json, config.yaml, its tables,

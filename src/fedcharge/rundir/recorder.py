@@ -1,7 +1,7 @@
 """What a training run leaves in its directory, round by round (no Flower here: plain values in).
 
 :class:`RunRecorder` writes run.json, metrics.csv, eval_metrics.csv, rounds.csv, the
-checkpoints and TensorBoard events of :class:`~fedcharge.run.RunDir`; the ServerApp hands it
+checkpoints and TensorBoard events of :class:`~fedcharge.rundir.RunDir`; the ServerApp hands it
 each round's client results (:class:`ClientResult`) and failures (:class:`ClientFailure`).
 Column names and TensorBoard tags come from :mod:`fedcharge.metrics`. A metric the clients do
 not share (``federation.share_metrics``, docs/model.md §6) is an empty cell in the tables and no

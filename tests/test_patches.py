@@ -1,0 +1,87 @@
+"""Every patch of a third-party internal (fedcharge.launch.patches) against the pinned Flower and Ray: the
+check of each passes on the installed version, fails loudly where the patched attribute is gone, and the
+patch is undone on leaving its context. (Flower's polling patch at work: tests/test_federation.py.)"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+import pytest
+
+from fedcharge.launch import patches
+from fedcharge.launch.patches import InternalsChanged
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("check", [patches.check_flower_internals, patches.check_ray_internals],
+                         ids=["flower-polling", "ray-sigterm"])
+def test_each_patch_matches_the_pinned_version(check):
+    check()
+
+
+def test_the_flower_check_fails_loudly_where_the_extractor_is_gone(monkeypatch):
+    from flwr.server.superlink.fleet.vce import vce_api
+
+    monkeypatch.delattr(vce_api, "add_messages_to_queue")
+    with pytest.raises(InternalsChanged, match=r"flwr 1\.42\.\d+: vce_api.add_messages_to_queue is gone"):
+        patches.check_flower_internals()
+
+
+def test_the_flower_check_fails_loudly_where_the_grid_lost_its_pull_interval(monkeypatch):
+    from flwr.superlink.grid import InMemoryGrid
+
+    def init(self, state_factory):  # an __init__ without pull_interval
+        pass
+
+    monkeypatch.setattr(InMemoryGrid, "__init__", init)
+    with pytest.raises(InternalsChanged, match="InMemoryGrid.__init__ has no pull_interval parameter"):
+        patches.check_flower_internals()
+
+
+def test_the_ray_check_fails_loudly_where_set_sigterm_handler_is_gone(monkeypatch):
+    import ray._private.utils as ray_utils
+
+    monkeypatch.delattr(ray_utils, "set_sigterm_handler")
+    with pytest.raises(InternalsChanged, match=r"ray \d+\.\d+\.\d+: ray._private.utils.set_sigterm_handler is gone"):
+        patches.check_ray_internals()
+
+
+def test_ray_keeps_our_sigterm_only_inside_its_context():
+    import signal
+
+    import ray._private.utils as ray_utils
+
+    orig = ray_utils.set_sigterm_handler
+    before = signal.getsignal(signal.SIGTERM)
+    with patches.ray_keeps_our_sigterm():
+        assert ray_utils.set_sigterm_handler is not orig
+        ray_utils.set_sigterm_handler(lambda *a: None)  # what ray.init calls: our handler stays
+        assert signal.getsignal(signal.SIGTERM) is before
+    assert ray_utils.set_sigterm_handler is orig
+
+
+def test_a_failed_check_leaves_ray_alone_with_a_warning(monkeypatch, caplog):
+    import ray._private.utils as ray_utils
+
+    orig = ray_utils.set_sigterm_handler
+
+    def changed() -> None:
+        raise InternalsChanged("ray 9.9.9: set_sigterm_handler is gone")
+
+    monkeypatch.setattr(patches, "check_ray_internals", changed)
+    with caplog.at_level("WARNING"), patches.ray_keeps_our_sigterm():
+        assert ray_utils.set_sigterm_handler is orig
+    assert "Ray's SIGTERM handler left as it is: ray 9.9.9" in caplog.text
+
+
+def test_the_shipped_flower_app_is_the_checkouts():
+    """`fedcharge train --runtime superlink` hands `flwr run` the package's own app file (no checkout
+    needed); `flwr run .` in a checkout reads pyproject.toml: the two [tool.flwr.app] are the same."""
+    shipped = tomllib.loads(resources.files("fedcharge").joinpath("data", "flower_app.toml").read_text())
+    checkout = tomllib.loads((REPO / "pyproject.toml").read_text())
+    assert shipped["tool"]["flwr"]["app"] == checkout["tool"]["flwr"]["app"]
+    assert shipped["project"]["name"] == checkout["project"]["name"]
+    assert shipped["project"]["version"] == checkout["project"]["version"]
