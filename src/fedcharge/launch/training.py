@@ -55,7 +55,8 @@ def train(
     ``resume``: continue the run in ``out_dir`` from its last completed round (its config.yaml is
     used; ``cfg.federation.num_rounds`` may extend it). ``client_app``: the ClientApp the
     simulation runs (default :data:`fedcharge.federation.client_app.app`; ``runtime="superlink"``
-    runs the app of ``app_dir``). A directory that already holds a run is refused
+    runs the Flower app of ``app_dir``, default the installed package's own,
+    :func:`~fedcharge.launch.runtime.flower_app_dir`). A directory that already holds a run is refused
     (:class:`~fedcharge.rundir.RunDirBusyError`) unless ``resume`` or ``overwrite`` (which
     removes every file of the old run first); so is one locked by a live run. Raises
     :class:`FederationError` if the run failed (e.g. every client failed in a round) and
