@@ -14,10 +14,11 @@ import numpy as np
 import yaml
 from gymnasium import spaces
 
-from fedcharge.config import Config, config_from_dict
+from fedcharge.config import Config, ConfigError, config_from_dict
 from fedcharge.env import EVChargingEnv, make_env
 from fedcharge.fleet import ev_config, ev_user_type
 from fedcharge.prices import PriceData, load_prices
+from fedcharge.prices.errors import PriceDataError
 from fedcharge.users import Split
 
 if TYPE_CHECKING:  # torch-backed; imported where used
@@ -86,6 +87,26 @@ class RunResources:
         if key not in self._envs:
             self._envs[key] = make_env(self.cfg, user_type=user_type, split=split, prices=self.prices)
         return self._envs[key]
+
+    def check_sessions(self) -> None:
+        """Refuse (:class:`ConfigError`, with the numbers that make it so) a config under which some user type of
+        the run has no valid training or evaluation session: found here, before any process starts, not in a
+        worker's traceback. Loads the prices (a bad price file is refused here too)."""
+        cfg, rng = self.cfg, np.random.default_rng(0)
+        for user_type in dict.fromkeys(agent_user_type(cfg, i) for i in range(min(num_agents(cfg), 64))):
+            for split in ("train", "eval"):
+                try:
+                    self.env(user_type, split).sampler.sample(rng)
+                except PriceDataError:
+                    raise
+                except ValueError as exc:
+                    p = cfg.prices
+                    days = f"{p.model_days} days of the price model" if p.source == "model" else f"prices.path {p.path}"
+                    raise ConfigError(
+                        f"no valid {split} session of user type {user_type or 'pooled'!r} can be drawn ({exc}); "
+                        f"it needs a plug-in window of at least users.min_session_h = {cfg.users.min_session_h} h "
+                        f"with prices.history_h = {p.history_h} h of prices before it, on {split} days ({days}, "
+                        f"days 1..{p.train_last_day_of_month} of each month train, the rest evaluate)") from None
 
     def agent_env(self, index: int, split: Split = "train") -> EVChargingEnv:
         """The env of agent ``index``: its EV's own (:func:`fedcharge.fleet.ev_config`) in a fleet with

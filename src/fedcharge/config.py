@@ -19,6 +19,8 @@ non-empty mapping without duplicate keys.
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
+import json
 import os
 import re
 import zoneinfo
@@ -257,8 +259,20 @@ class PricesConfig(_Model):
         "model_seed + 1); evaluation stays on the real evaluation days",
     )
 
+    plausible_usd_per_mwh: tuple[Float, Float] = Field(
+        (-10_000.0, 20_000.0), description="[low, high] $/MWh: a price outside is refused with its hour and "
+        "file (a unit mix-up or a corrupt cell). Wider than any market's limits (CAISO's bid cap is $1,000/MWh, "
+        "FERC Order 831 allows verified bids to $2,000/MWh, ERCOT's offer cap is $5,000/MWh)")
+
     day_ahead: DayAheadConfig | None = Field(
         None, description="day-ahead inputs (real prices only: source caiso); None: none (the paper)")
+
+    @field_validator("plausible_usd_per_mwh")
+    @classmethod
+    def _plausible(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not v[0] < v[1]:
+            raise ValueError(f"range {list(v)} must satisfy low < high")
+        return v
 
     @field_validator("timezone")
     @classmethod
@@ -846,6 +860,13 @@ def flat_settings(cfg: Config) -> dict[str, Any]:
 
     walk("", cfg.model_dump(mode="json"))
     return out
+
+
+def config_digest(cfg: Config) -> str:
+    """SHA-256 of every setting of ``cfg`` (its canonical JSON): two configs with the same settings, however
+    their files are written, have the same digest."""
+    text = json.dumps(cfg.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def changed_settings(cfg: Config, base: Config) -> dict[str, tuple[Any, Any]]:

@@ -30,6 +30,7 @@ from fedcharge.evaluation.runs import (
     evaluation_is_current,
     has_trained_policy,
     load_run_prices,
+    refuse_while_training,
 )
 from fedcharge.evaluation.week import simulate_week, write_week
 from fedcharge.plots.training import plot_learning_curve, plot_training_curves
@@ -148,16 +149,19 @@ def _learning_curve_html(run_dir: Path) -> str:
 
 def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: bool = True,
                  console=None) -> Path:
-    """Write ``out`` (default ``run_dir/report.html``) and return its path."""
+    """Write ``out`` (default ``run_dir/report.html``) and return its path (a run that is being trained is
+    refused: its records are not final)."""
     run_dir = Path(run_dir)
+    refuse_while_training(run_dir)
     run = RunDir(run_dir)
     out = Path(out) if out is not None else run.report
     notes: list[str] = []
     sections: list[str] = []
     try:
         info = run.read_info()
-    except (json.JSONDecodeError, CorruptFileError):
+    except (json.JSONDecodeError, CorruptFileError) as exc:
         info = {}
+        notes.append(f"{exc}: the run's status and rounds are not shown")
 
     # -- run + config
     keys = ("mode", "agents", "fleet_size", "fraction_train", "rounds_completed", "status", "runtime_wall_s",

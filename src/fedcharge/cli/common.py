@@ -10,6 +10,7 @@ from typing import Any, NoReturn, Optional
 import click
 import typer
 from rich.console import Console
+from rich.markup import escape
 from typer.core import TyperGroup
 
 from fedcharge.config import Config, ConfigError, load_config
@@ -39,7 +40,7 @@ class Commands(TyperGroup):
         except FILE_ERRORS as exc:
             if DEBUG:
                 raise
-            console.print(f"[bold red]error:[/] {describe_error(exc)}", soft_wrap=True)
+            console.print(f"[bold red]error:[/] {escape(describe_error(exc))}", soft_wrap=True)
             raise typer.Exit(code=2) from None
 
 
@@ -50,7 +51,8 @@ ConfigOpt = typer.Option(None, "--config", "-c",
 
 
 def fail(msg: str) -> NoReturn:
-    console.print(f"[bold red]error:[/] {msg}", soft_wrap=True)
+    """One red line (the message printed literally: a ``[...]`` of the user's text stays as it is), exit 2."""
+    console.print(f"[bold red]error:[/] {escape(msg)}", soft_wrap=True)
     raise typer.Exit(code=2)
 
 

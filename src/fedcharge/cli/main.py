@@ -129,6 +129,10 @@ def train(
         fail(str(exc))
     except KeyboardInterrupt as exc:
         _interrupted(out, exc)
+    if info.get("nothing_to_do"):
+        console.print(f"nothing to do: the run in {escape(str(out))} has completed {info['rounds_completed']} rounds "
+                      f"and {cfg.federation.num_rounds} are asked for; its files are unchanged", soft_wrap=True)
+        return
     fails = info.get("failures_count", 0)
     spent = (info.get("privacy") or {}).get("spent")
     console.print(
@@ -138,7 +142,7 @@ def train(
         + (f", privacy spent: epsilon {spent['epsilon']:.2f} at delta {spent['delta']:g}" if spent else "")
     )
     if info.get("error") and info.get("status") == "completed":  # a planned early end (the privacy budget)
-        console.print(f"[yellow]{info['error']}[/]")
+        console.print(f"[yellow]{escape(str(info['error']))}[/]")
 
 
 def _interrupted(out: Path, exc: KeyboardInterrupt) -> NoReturn:
@@ -149,7 +153,8 @@ def _interrupted(out: Path, exc: KeyboardInterrupt) -> NoReturn:
         done = RunDir(out).read_info().get("rounds_completed", "?")
     except (OSError, ValueError):
         done = "?"
-    console.print(f"[yellow]interrupted[/] ({sig}) after round {done}; continue with: fedcharge train --resume {out}",
+    console.print(f"[yellow]interrupted[/] ({sig}) after round {done}; continue with: fedcharge train --resume "
+                  f"{escape(str(out))}",
                   soft_wrap=True)
     if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
         # Flower's worker threads may still wait on Ray: the run is recorded and every child ended
@@ -174,6 +179,9 @@ def evaluate(
                                    help="run directory of `fedcharge train`, or any folder (reference controllers)"),
     controllers: Optional[str] = ControllersOpt,
     config: Optional[Path] = ConfigOpt,
+    round: Optional[int] = typer.Option(
+        None, "--round", min=0, help="score the global model of this round (default: the last completed, "
+        "the one run.json names; a run still training needs it)"),
 ) -> None:
     """Score controllers on the run's fixed evaluation sessions: table + DIR/evaluation.csv/.json."""
     # the evaluation stack (HiGHS, the controllers, torch for a policy) loads only for the commands that use it
@@ -186,10 +194,11 @@ def evaluate(
     if names == []:
         fail(f"--controllers {controllers!r} names no controller")
     try:
-        result = evaluate_run(run_dir, cfg, names)
+        result = evaluate_run(run_dir, cfg, names, round=round)
     except (EvaluationSessionsError, FileNotFoundError, PriceDataError, ConfigError, ValueError) as exc:
         fail(str(exc))
-    print_table(result, console, title=f"Evaluation of {run_dir} (evaluation days)")
+    which = "" if round is None else f", the global model of round {round}"
+    print_table(result, console, title=f"Evaluation of {escape(str(run_dir))} (evaluation days{which})")
     run = RunDir(run_dir)
     console.print(f"wrote {run.evaluation_csv}, {run.evaluation_json}")
     if result.curve is not None:
@@ -209,13 +218,15 @@ def simulate_week_cmd(
 ) -> None:
     """Paper Fig. 6: one week of trips of each EV on evaluation prices -> DIR/week/ (trace, costs, PNGs)."""
     # the evaluation stack and matplotlib load only for the commands that use them
-    from fedcharge.evaluation.runs import build_controllers, has_trained_policy, load_run_prices
+    from fedcharge.evaluation.runs import build_controllers, has_trained_policy, load_run_prices, refuse_while_training
     from fedcharge.evaluation.week import print_week, simulate_week, write_week
 
     cfg = run_config(run_dir, config)
     main = controller or ("policy" if has_trained_policy(run_dir) else "mpc")
     names = list(dict.fromkeys([main, "uncontrolled", "optimal"]))
     try:
+        if "policy" in names:
+            refuse_while_training(run_dir)
         source = RunDir(run_dir).policy_source()  # the checkpoints this week is simulated with
         prices = load_run_prices(cfg)
         result = simulate_week(cfg, prices, build_controllers(names, cfg, prices, run_dir))

@@ -7,16 +7,18 @@ message and exits with code 2, never a traceback.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import NoReturn, Optional
 
 import numpy as np
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
+from fedcharge.config import PricesConfig
 from fedcharge.prices.caiso import list_regions, load_caiso_series
 from fedcharge.prices.data import PriceData
-from fedcharge.prices.errors import PriceDataError
+from fedcharge.prices.errors import PriceDataError, check_plausible
 from fedcharge.prices.fetch import OASIS_BASE_URL, fetch_oasis_lmp, write_series_csv
 from fedcharge.prices.model import PriceModel, price_stats
 
@@ -27,14 +29,16 @@ err_console = Console(stderr=True)
 DEFAULT_REGION = "DLAP_PGAE-APND"
 
 
-def _fail(msg: str) -> None:
-    err_console.print(f"[bold red]error:[/] {msg}")
+def _fail(msg: str) -> NoReturn:
+    err_console.print(f"[bold red]error:[/] {escape(msg)}", soft_wrap=True)
     raise typer.Exit(code=2)
 
 
 def _load(file: Path, region: str, fill_gaps: int):
     try:
-        return load_caiso_series(file, region, fill_gaps_max_h=fill_gaps)
+        series = load_caiso_series(file, region, fill_gaps_max_h=fill_gaps)
+        check_plausible(series, PricesConfig().plausible_usd_per_mwh, f"{file} [{region}]")
+        return series
     except (PriceDataError, ValueError, OSError) as exc:
         _fail(str(exc))
 

@@ -76,7 +76,7 @@ class EVChargingEnv(gym.Env):
             :func:`fedcharge.env.make_env` and ``gymnasium.make`` build the config's).
         price_mean_usd_per_mwh, price_std_usd_per_mwh: observation scaling of prices;
             default: the training-set statistics of ``sampler.prices`` when it has them.
-        render_mode: unused (no rendering); kept for the Gymnasium signature.
+        render_mode: ``None`` only (the environment renders nothing; another mode is refused).
         price_profile_usd_per_mwh: (2, 24) $/MWh, weekday/weekend x hour, for the ``profile``
             forecast; default: the training-day profile of ``sampler.prices``.
         price_model: the training-hours price model (:meth:`PriceData.training_model`) for the ``model`` forecast;
@@ -138,6 +138,9 @@ class EVChargingEnv(gym.Env):
             )
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(layout.dim,), dtype=np.float32)
         self.action_space = spaces.Box(np.float32(mdp.a_min), np.float32(mdp.a_max), shape=(1,), dtype=np.float32)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode {render_mode!r}: EVChargingEnv renders nothing (render_modes: "
+                             f"{self.metadata['render_modes']}); leave render_mode out")
         self.render_mode = render_mode
         self.session: Session | None = None
         self._k = 0  # steps taken in this session: t = t_a + k
@@ -201,7 +204,13 @@ class EVChargingEnv(gym.Env):
         return window
 
     def _validate_action(self, action: Any) -> float:
-        arr = np.asarray(action, dtype=np.float64) if not isinstance(action, np.ndarray) else action
+        if action is None:
+            raise ValueError("action is None: step() takes an array of shape (1,), the charge (> 0) or discharge "
+                             "(< 0) this hour as a fraction of the battery's capacity")
+        try:
+            arr = np.asarray(action, dtype=np.float64) if not isinstance(action, np.ndarray) else action
+        except (TypeError, ValueError):
+            raise ValueError(f"action must be a number array of shape (1,), got {action!r}") from None
         if arr.shape not in ((1,), ()):
             raise ValueError(f"action must have shape (1,), got shape {arr.shape}")
         a = float(arr.reshape(()))

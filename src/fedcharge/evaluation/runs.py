@@ -18,7 +18,7 @@ from fedcharge.evaluation.controllers import REFERENCE_CONTROLLERS, PolicyContro
 from fedcharge.evaluation.play import evaluation_env, play_controllers, play_fleet, run_controller
 from fedcharge.evaluation.scoring import EvaluationResult, summarize
 from fedcharge.evaluation.sessions import evaluation_sessions
-from fedcharge.rundir import RunDir, atomic_write, write_json
+from fedcharge.rundir import RunDir, RunDirBusyError, atomic_write, write_json
 from fedcharge.session import Session
 
 
@@ -34,18 +34,35 @@ def has_trained_policy(run_dir: Path) -> bool:
     return RunDir(run_dir).has_policy()
 
 
-def load_run_policy(run_dir: Path, cfg: Config, name: str = "policy") -> PolicyController:
+def load_run_policy(run_dir: Path, cfg: Config, name: str = "policy", round: int | None = None) -> PolicyController:
     """The trained controller of a run: the global model (federated, centralized), or each
     agent's own model for its user type (local-only runs, or where no global model exists).
 
-    The networks are built from the run's checkpoints alone (:meth:`RunDir.load_policy`)."""
+    The global model is the one of the round run.json names as the last completed (``round``: that
+    round's instead); where that checkpoint is missing this refuses (``FileNotFoundError`` naming it and
+    the rounds saved) rather than score another round. The networks are built from the run's
+    checkpoints alone (:meth:`RunDir.load_policy`)."""
     run = RunDir(run_dir)
     info = run.read_info()
     mode = info.get("mode", cfg.federation.mode)
     agents = info.get("agents", cfg.federation.agents)
     agents = [a if isinstance(a, str) else a.get("user_type", a.get("name")) for a in agents]
-    if mode != "local" and run.weights_path("global").is_file():
-        return PolicyController(run.load_policy("global"), name=name)
+    saved = run.global_rounds()
+    if mode != "local" and (saved or run.weights_path("global").is_file()):
+        final = round if round is not None else info.get("rounds_completed")
+        if final is None:  # no record of the last round: the latest checkpoint
+            return PolicyController(run.load_policy("global"), name=name)
+        path = run.weights_path("global", int(final))
+        if not path.is_file():
+            what = (f"round {round} has no global checkpoint" if round is not None else
+                    f"run.json says {final} rounds completed, and that round's global model, the run's policy, is "
+                    "missing")
+            raise FileNotFoundError(f"{path}: {what} (rounds saved: {_span(saved)}); give --round R to score "
+                                    "one of those")
+        return PolicyController(run.load_policy("global", round=int(final)), name=name)
+    if round is not None:
+        raise ValueError(f"--round {round}: {run_dir} is a {mode!r} run without global checkpoints (each agent "
+                         "keeps only its last upload)")
     per_type: dict[str, Any] = {}
     for i, ut in enumerate(agents):
         if ut not in per_type and run.weights_path(i).is_file():
@@ -55,8 +72,27 @@ def load_run_policy(run_dir: Path, cfg: Config, name: str = "policy") -> PolicyC
     return PolicyController(per_type, name=name)
 
 
-def build_controllers(names: Sequence[str], cfg: Config, prices: Any, run_dir: Path | None) -> list[Any]:
-    """The controllers named ``names`` (``policy``: the run's trained policy, see :func:`load_run_policy`)."""
+def _span(rounds: Sequence[int]) -> str:
+    if not rounds:
+        return "none"
+    return ", ".join(map(str, rounds)) if len(rounds) <= 6 else f"{rounds[0]}, {rounds[1]} ... {rounds[-1]}"
+
+
+def refuse_while_training(run_dir: Path) -> None:
+    """Refuse (:class:`~fedcharge.rundir.RunDirBusyError`) to evaluate a run directory that a live
+    ``fedcharge train`` holds: its checkpoints and records are not final yet."""
+    lock = RunDir(run_dir).lock()
+    if lock.owner_alive():
+        own = lock.owner() or {}
+        raise RunDirBusyError(f"{run_dir} is being trained right now (pid {own.get('pid', '?')}, started "
+                              f"{own.get('started', '?')}): its policy is not final; evaluate it when training "
+                              "ends, or give --round R to score the global model of a round it has completed")
+
+
+def build_controllers(names: Sequence[str], cfg: Config, prices: Any, run_dir: Path | None,
+                      round: int | None = None) -> list[Any]:
+    """The controllers named ``names`` (``policy``: the run's trained policy, see :func:`load_run_policy`;
+    ``round``: the global model of that round)."""
     out = []
     for n in names:
         if n == "policy":
@@ -65,7 +101,7 @@ def build_controllers(names: Sequence[str], cfg: Config, prices: Any, run_dir: P
                     f"controller 'policy' needs a trained run (checkpoints/ in {run_dir}); "
                     f"train with `fedcharge train --out DIR` or pick from {', '.join(REFERENCE_CONTROLLERS)}"
                 )
-            out.append(load_run_policy(run_dir, cfg))
+            out.append(load_run_policy(run_dir, cfg, round=round))
         else:
             out.append(make_reference_controller(n, cfg, prices))
     return out
@@ -86,28 +122,35 @@ def evaluate_run(
     prices=None,
     write: bool = True,
     curve: bool = True,
+    round: int | None = None,
 ) -> EvaluationResult:
     """Evaluate ``controllers`` (default: the reference ones, plus ``policy`` if the run has
     checkpoints) on the run's evaluation sessions; write evaluation.csv/.json (and the
     per-session CSV) into ``run_dir``. With ``policy`` and ``curve``, also the global model's
     learning curve on the same sessions (:func:`learning_curve`, at :func:`curve_rounds`):
-    ``result.curve``, DIR/learning_curve.csv."""
+    ``result.curve``, DIR/learning_curve.csv. The policy is the global model of the round run.json names as
+    the last completed (``round``: that round's, the curve up to it); a run that is being trained is
+    refused unless ``round`` names one it has completed."""
 
     run_dir = Path(run_dir)
+    if round is None:
+        refuse_while_training(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     if prices is None:
         prices = load_run_prices(cfg)
     names = list(controllers) if controllers else default_controllers(run_dir)
-    source = RunDir(run_dir).policy_source()  # before loading: what this evaluation is of
+    source = RunDir(run_dir).policy_source(round)  # before loading: what this evaluation is of
     if cfg.fleet.varies:  # no two EVs alike: each on its own sessions and battery
-        result = play_fleet(cfg, prices, names, fleet_policy_weights(run_dir, cfg) if "policy" in names else None)
+        weights = fleet_policy_weights(run_dir, cfg, round) if "policy" in names else None
+        result = play_fleet(cfg, prices, names, weights)
         if write:
             write_result(result, run_dir, source)
         return result
     sessions = evaluation_sessions(cfg, prices, run_dir)
-    ctrls = build_controllers(names, cfg, prices, run_dir)
+    ctrls = build_controllers(names, cfg, prices, run_dir, round)
     result = play_controllers(cfg, prices, sessions, ctrls)
     rounds = curve_rounds(run_dir, cfg) if "policy" in names and curve else []
+    rounds = [r for r in rounds if round is None or r <= round]
     if rounds:
         result.curve = learning_curve(cfg, prices, sessions, result, run_dir, rounds)
     if write:
@@ -183,12 +226,16 @@ def write_result(result: EvaluationResult, run_dir: Path, source: dict[str, Any]
 
 
 
-def fleet_policy_weights(run_dir: Path, cfg: Config) -> Any:
-    """EV i's policy weights in a fleet's run: the global model (``local`` runs: the EV's own upload)."""
+def fleet_policy_weights(run_dir: Path, cfg: Config, round: int | None = None) -> Any:
+    """EV i's policy weights in a fleet's run: the global model of the last completed round (``round``:
+    that round's; ``local`` runs: the EV's own upload)."""
     run = RunDir(run_dir)
     if not run.has_policy():
         raise FileNotFoundError(f"controller 'policy' needs a trained run (checkpoints/ in {run_dir})")
     if cfg.federation.mode == "local":
+        if round is not None:
+            raise ValueError(f"--round {round}: a 'local' run keeps only each EV's last upload")
         return lambda i: run.load_weights(i)
-    global_w = run.load_weights("global")
+    final = round if round is not None else run.read_info().get("rounds_completed")
+    global_w = run.load_weights("global", None if final is None else int(final))
     return lambda i: global_w

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from fedcharge.agent_setup import num_agents
+from fedcharge.agent_setup import RunResources, num_agents
 from fedcharge.config import Config
 from fedcharge.federation.run_settings import FederationError, RunSettings
 from fedcharge.launch.patches import ray_keeps_our_sigterm
@@ -31,7 +31,7 @@ from fedcharge.launch.progress import TrainingProgress
 from fedcharge.launch.runtime import apply_quiet_env, preload, quiet_flower, run_simulation, run_superlink
 from fedcharge.launch.supervisor import ProcessSupervisor, RunInterrupted, cancel_abort_timer, from_ray_sigterm
 from fedcharge.rundir import RunDir, RunDirBusyError
-from fedcharge.rundir.resume import resume_round
+from fedcharge.rundir.resume import check_resumable, resume_round
 
 if TYPE_CHECKING:  # flwr: imported where used (keeps the CLI's start-up fast)
     from flwr.clientapp import ClientApp
@@ -63,6 +63,7 @@ def train(
     :class:`~fedcharge.launch.supervisor.RunInterrupted` on SIGINT / SIGTERM.
     """
     apply_quiet_env()
+    RunResources(cfg).check_sessions()  # a config or price file that cannot train: refused before anything starts
     out = RunDir(Path(out_dir).resolve())
     out.path.mkdir(parents=True, exist_ok=True)
     warn = _warner(console)
@@ -71,8 +72,13 @@ def train(
     tmp: Path | None = None
     try:
         if resume:
-            if not out.read_info() or not out.config.is_file():
+            info = out.read_info()
+            if not info or not out.config.is_file():
                 raise FederationError(f"--resume: {out.path} has no run.json/config.yaml of an earlier run")
+            check_resumable(out, info, cfg, warn)
+            done = int(info.get("rounds_completed", 0))
+            if cfg.federation.num_rounds <= done:  # nothing to train: the run and its files stay as they are
+                return info | {"nothing_to_do": True, "runtime_wall_s": 0.0}
             start = resume_round(out, num_agents(cfg), warn, states_on_disk=state_store == "file")
         elif out.holds_run():
             if not overwrite:
@@ -137,7 +143,9 @@ def train(
 def _warner(console: Any) -> Any:
     def warn(msg: str) -> None:
         if console is not None:
-            console.print(f"[yellow]warning:[/] {msg}")
+            from rich.markup import escape  # rich: only a run with a console prints
+
+            console.print(f"[yellow]warning:[/] {escape(msg)}", soft_wrap=True)
         else:
             logging.getLogger(__name__).warning("%s", msg)
     return warn

@@ -18,6 +18,19 @@ class PriceRepairWarning(UserWarning):
     """A documented repair (gap interpolation) was applied to a price series."""
 
 
+def check_plausible(series: pd.Series, bounds_usd_per_mwh: tuple[float, float], source: str) -> None:
+    """Refuse (:class:`PriceDataError`) a price outside ``bounds_usd_per_mwh`` ($/MWh), naming the file, the
+    hours (the first few) and their values: a unit mix-up ($/kWh, ¢/kWh) or a corrupt cell, never a price."""
+    lo, hi = bounds_usd_per_mwh
+    values = series.to_numpy(dtype=np.float64)
+    bad = np.flatnonzero((values < lo) | (values > hi))
+    if bad.size:
+        shown = ", ".join(f"{series.index[i]}: {values[i]:g}" for i in bad[:3])
+        more = f" and {bad.size - 3} more" if bad.size > 3 else ""
+        raise PriceDataError(f"{source}: {bad.size} hour(s) outside the plausible range [{lo:g}, {hi:g}] $/MWh "
+                             f"(prices.plausible_usd_per_mwh): {shown}{more}")
+
+
 def finalize_hourly(
     values: np.ndarray,
     times: pd.DatetimeIndex,

@@ -24,7 +24,7 @@ from fedcharge.config import DayAheadConfig, PricesConfig
 from fedcharge.prices.caiso import load_caiso_series
 from fedcharge.prices.data import PriceData
 from fedcharge.prices.day_ahead import align, read_day_ahead_price_proxy, read_demand_forecast
-from fedcharge.prices.errors import PriceDataError
+from fedcharge.prices.errors import PriceDataError, check_plausible
 from fedcharge.prices.model import PriceModel, default_price_model
 
 
@@ -35,11 +35,13 @@ def load_prices(cfg: PricesConfig) -> PriceData:
         if cfg.path is None:
             raise PriceDataError("prices.source is 'caiso' but prices.path is not set")
         s = load_caiso_series(cfg.path, cfg.region, tz=tz, fill_gaps_max_h=int(cfg.fill_gaps_max_h or 0))
+        check_plausible(s, cfg.plausible_usd_per_mwh, f"{cfg.path} [{cfg.region}]")
         return PriceData(series=s, region=cfg.region, train_last_day_of_month=train_last,
                          day_ahead=day_ahead_inputs(cfg.day_ahead, s.index, tz) if cfg.day_ahead else None)
     if cfg.source == "model":
         model = PriceModel.from_json(Path(cfg.model_params)) if cfg.model_params else default_price_model()
         s = model.generate(cfg.model_start, int(cfg.model_days), int(cfg.model_seed), tz)
+        check_plausible(s, cfg.plausible_usd_per_mwh, f"the price model {cfg.model_params or '(shipped)'}")
         label = f"model:{model.label or 'custom'}:seed{cfg.model_seed}"
         return PriceData(series=s, region=label, train_last_day_of_month=train_last)
     raise PriceDataError(f"prices.source must be 'caiso' or 'model', got {cfg.source!r}")

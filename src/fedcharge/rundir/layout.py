@@ -275,14 +275,18 @@ class RunDir:
         """The checkpoints a trained policy is loaded from (``*_latest.npz``)."""
         return sorted(self.checkpoints.glob("*_latest.npz")) if self.checkpoints.is_dir() else []
 
-    def policy_source(self) -> dict[str, Any]:
+    def policy_source(self, round: int | None = None) -> dict[str, Any]:
         """What a policy evaluation is computed from: the run's rounds completed and a digest of its
-        checkpoints (``{}`` where the directory holds no policy)."""
+        checkpoints (``round``: of that round's global checkpoint, recorded as ``round``; ``{}`` where the
+        directory holds no policy)."""
         files = self.policy_files()
         if not files:
             return {}
-        return {"rounds_completed": int(self.read_info().get("rounds_completed", 0)),
-                "checkpoints_sha256": file_digest(files)}
+        done = {"rounds_completed": int(self.read_info().get("rounds_completed", 0))}
+        if round is not None:
+            path = self.weights_path("global", round)
+            return done | {"round": int(round), "checkpoints_sha256": file_digest([path] if path.is_file() else [])}
+        return done | {"checkpoints_sha256": file_digest(files)}
 
     def is_current(self, recorded: dict[str, Any] | None) -> bool:
         """Whether ``recorded`` (the ``policy_source`` stored with an evaluation) matches the run now."""

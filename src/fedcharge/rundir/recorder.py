@@ -20,7 +20,7 @@ import numpy as np
 
 from fedcharge import metrics as M
 from fedcharge.agent_setup import num_agents, user_type_label
-from fedcharge.config import Config
+from fedcharge.config import Config, config_digest
 from fedcharge.rundir import RunDir, sync_dirs_at_end
 
 
@@ -92,7 +92,7 @@ class RunRecorder:
         return self._tb or None
 
     def write_info(self) -> None:
-        """(Re)write run.json: mode, agents, rounds completed, wall time (s), status, failures."""
+        """(Re)write run.json: mode, agents, rounds completed, wall time (s), status, failures, the config."""
         cfg = self.cfg
         self.dir.write_info({
             "mode": cfg.federation.mode,
@@ -112,6 +112,9 @@ class RunRecorder:
             "fraction_train": cfg.federation.fraction_train,
             "privacy": self.privacy_info(),
             "secure_aggregation": self.secagg_info(),
+            # the resolved config the run trains (config.yaml's settings): --resume refuses an edited one
+            "config_sha256": config_digest(cfg),
+            "config": cfg.model_dump(mode="json"),
             "updated": time.strftime("%Y-%m-%dT%H:%M:%S"),
         })
 

@@ -9,7 +9,34 @@ from __future__ import annotations
 
 from typing import Any
 
+from fedcharge.config import Config, ConfigError, changed_settings, config_digest, config_from_dict
 from fedcharge.rundir import CorruptFileError, RunDir, is_intact
+
+#: the settings ``--resume`` may change from what run.json records (``--rounds`` extends a run)
+RESUMABLE_CHANGES = ("federation.num_rounds",)
+
+
+def check_resumable(out: RunDir, info: dict[str, Any], cfg: Config, warn: Any) -> None:
+    """Refuse (:class:`ConfigError`, naming every setting that changed) to ``--resume`` with a config other
+    than the one run.json records the run was trained with: an edited config.yaml would have one agent's
+    learned state drive another user type, and metrics.csv mix the two. Only ``federation.num_rounds``
+    (``--rounds``) may change. A run.json of an older fedcharge that records no config is resumed with a
+    warning."""
+    recorded = info.get("config")
+    if not isinstance(recorded, dict):
+        warn(f"--resume: {out.info} records no config (an older fedcharge): {out.config} is not checked "
+             "against the config the run was trained with")
+        return
+    if info.get("config_sha256") not in (None, config_digest(config_from_dict(recorded, str(out.info)))):
+        raise CorruptFileError(out.info, "its config does not match its config_sha256 (edited by hand?)")
+    changed = {k: v for k, v in changed_settings(cfg, config_from_dict(recorded, str(out.info))).items()
+               if k not in RESUMABLE_CHANGES}
+    if changed:
+        raise ConfigError(
+            f"--resume: {out.config} differs from the config the run in {out.path} was trained with (run.json) in "
+            f"{len(changed)} setting(s): " + "; ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in changed.items())
+            + ". Only federation.num_rounds (--rounds) may change; restore the file, or train a new run "
+            "(--overwrite or another --out)")
 
 
 def resume_round(out: RunDir, n_agents: int, warn: Any, states_on_disk: bool = True) -> int:
