@@ -36,6 +36,9 @@ from fedcharge.evaluation.week import simulate_week, write_week
 from fedcharge.plots.training import plot_learning_curve, plot_training_curves
 from fedcharge.rundir import CorruptFileError, RunDir, write_text
 
+#: the mark of a page this module wrote (``fedcharge report --out`` replaces such a page, no other file)
+GENERATOR_META = '<meta name="generator" content="fedcharge report">'
+
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1250px;margin:2em auto;
      padding:0 1em;color:#222;line-height:1.45}
@@ -270,7 +273,8 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
     now = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
     title = f"fedcharge report: {run_dir.name}"
     page = (
-        f"<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>"
+        f"<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\">{GENERATOR_META}"
+        f"<title>{html.escape(title)}</title>"
         f"<style>{CSS}</style></head><body><h1>{html.escape(title)}</h1>"
         f'<p class="note">{html.escape(str(run_dir.resolve()))} — generated {now}</p>'
         + "".join(sections)

@@ -15,6 +15,7 @@ from typer.core import TyperGroup
 
 from fedcharge.config import Config, ConfigError, load_config
 from fedcharge.rundir import CorruptFileError, RunDir, RunDirBusyError
+from fedcharge.rundir.outputs import OutputRefused, check_output
 
 #: ``fedcharge --debug``: show tracebacks instead of one line
 DEBUG = False
@@ -46,8 +47,20 @@ class Commands(TyperGroup):
 
 console = Console()
 
+OverwriteOpt = typer.Option(False, "--overwrite", help="replace an existing file at --out that fedcharge did not "
+                            "write (never an input of the command or a record of a run)")
+
 ConfigOpt = typer.Option(None, "--config", "-c",
                          help="YAML config: the settings it changes from the default set-up (default: none)")
+
+
+def output(path: Path, what: str, inputs: list[Path], owned: list[Path] | None = None,
+           is_own: Any = None, overwrite: bool = False) -> Path:
+    """``path`` where the command may write (:func:`fedcharge.rundir.outputs.check_output`), else one red line."""
+    try:
+        return check_output(path, what=what, inputs=inputs, owned=owned or [], is_own=is_own, overwrite=overwrite)
+    except OutputRefused as exc:
+        fail(str(exc))
 
 
 def fail(msg: str) -> NoReturn:

@@ -17,7 +17,7 @@ import typer
 from rich.markup import escape
 
 import fedcharge.cli.common as common
-from fedcharge.cli.common import Commands, ConfigOpt, console, fail, load, run_config
+from fedcharge.cli.common import Commands, ConfigOpt, OverwriteOpt, console, fail, load, output, run_config
 from fedcharge.cli.config import app as config_app
 from fedcharge.cli.plot import app as plot_app
 from fedcharge.cli.prices import app as prices_app
@@ -245,12 +245,17 @@ def report(
         True, "--compute/--no-compute", help="evaluate / simulate the week first where DIR lacks them"
     ),
     config: Optional[Path] = ConfigOpt,
+    overwrite: bool = OverwriteOpt,
 ) -> None:
     """One self-contained HTML page: config, training curves, trips, evaluation table, the week."""
     # the report loads the evaluation stack and matplotlib only for this command
     from fedcharge.evaluation.sessions import EvaluationSessionsError
-    from fedcharge.report import build_report
+    from fedcharge.report import GENERATOR_META, build_report
+    from fedcharge.rundir.outputs import starts_with
 
+    own = RunDir(run_dir).report
+    out = output(out if out is not None else own, "HTML report", [run_dir, *([config] if config else [])],
+                 owned=[own], is_own=starts_with(GENERATOR_META.encode()), overwrite=overwrite)
     cfg = run_config(run_dir, config)
     try:
         path = build_report(run_dir, cfg, out, compute=compute, console=console)

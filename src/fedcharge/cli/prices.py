@@ -15,12 +15,14 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from fedcharge.cli.common import OverwriteOpt, output
 from fedcharge.config import PricesConfig
 from fedcharge.prices.caiso import list_regions, load_caiso_series
 from fedcharge.prices.data import PriceData
 from fedcharge.prices.errors import PriceDataError, check_plausible
-from fedcharge.prices.fetch import OASIS_BASE_URL, fetch_oasis_lmp, write_series_csv
+from fedcharge.prices.fetch import OASIS_BASE_URL, SERIES_CSV_HEADER, fetch_oasis_lmp, write_series_csv
 from fedcharge.prices.model import PriceModel, price_stats
+from fedcharge.rundir import atomic_write, write_text
 
 app = typer.Typer(help="CAISO prices: fetch, fit the offline price model.", no_args_is_help=True)
 console = Console()
@@ -32,6 +34,19 @@ DEFAULT_REGION = "DLAP_PGAE-APND"
 def _fail(msg: str) -> NoReturn:
     err_console.print(f"[bold red]error:[/] {escape(msg)}", soft_wrap=True)
     raise typer.Exit(code=2)
+
+
+def _is_price_model(path: Path) -> bool:
+    try:
+        PriceModel.from_json(path)
+        return True
+    except PriceDataError:
+        return False
+
+
+def _is_price_csv(path: Path) -> bool:
+    with path.open("rb") as f:
+        return f.readline().strip() == SERIES_CSV_HEADER.encode()
 
 
 def _load(file: Path, region: str, fill_gaps: int):
@@ -52,11 +67,13 @@ def fetch(
     cache_dir: Optional[Path] = typer.Option(None,
                                              help="cache folder (default $FEDCHARGE_CACHE or ~/.cache/fedcharge)"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the hourly series as CSV"),
+    overwrite: bool = OverwriteOpt,
     base_url: Optional[str] = typer.Option(None, help="OASIS SingleZip URL (default the public OASIS)"),
     pause_s: float = typer.Option(5.0, help="seconds between live requests (OASIS throttles)"),
 ) -> None:
     """Download hourly CAISO LMPs from OASIS for a node and date range (cached)."""
-
+    if out is not None:
+        out = output(out, "price CSV", [], is_own=_is_price_csv, overwrite=overwrite)
     try:
         s = fetch_oasis_lmp(node, start, end, market=market, cache_dir=cache_dir,
                             base_url=base_url or OASIS_BASE_URL, pause_s=pause_s)
@@ -67,7 +84,7 @@ def fetch(
         f"mean {s.mean():.2f} $/MWh, min {s.min():.2f}, max {s.max():.2f}"
     )
     if out is not None:
-        write_series_csv(s, out)
+        atomic_write(out, lambda p: write_series_csv(s, p))
         console.print(f"wrote {out}")
 
 
@@ -90,11 +107,14 @@ def fit(
     file: Path = typer.Argument(..., help="CAISO workbook .xlsx, OASIS .csv/.zip, or a series CSV"),
     region: str = typer.Option(DEFAULT_REGION, help="region / node in the file"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the fitted parameters (JSON)"),
+    overwrite: bool = OverwriteOpt,
     seed: int = typer.Option(0, help="seed of the check series generated from the fit"),
     fill_gaps: int = typer.Option(0, min=0, help="fill gaps up to this many hours by linear interpolation (reported)"),
 ) -> None:
     """Fit the price model to a file and print fitted statistics against the data."""
 
+    if out is not None:
+        out = output(out, "price-model JSON", [file], is_own=_is_price_model, overwrite=overwrite)
     s = _load(file, region, fill_gaps)
     try:
         m = PriceModel.fit(s, label=region)
@@ -115,7 +135,7 @@ def fit(
         f"continue {m.spike_continue_prob:.2f}, mean jump {m.spike_mean:.1f} $/MWh"
     )
     if out is not None:
-        m.to_json(out)
+        write_text(out, m.to_json() + "\n")
         console.print(f"wrote {out}")
 
 

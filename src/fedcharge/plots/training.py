@@ -21,6 +21,7 @@ import numpy as np  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from fedcharge import metrics as M
+from fedcharge.plots import PNG_METADATA
 from fedcharge.rundir import RunDir, atomic_write
 
 #: (metrics.csv column, label, colour) of each curve
@@ -94,7 +95,7 @@ def plot_training_curves(run_dir: str | os.PathLike[str], out: str | os.PathLike
                  f"thick: moving average over {w})", fontsize=11)
     fig.tight_layout()
     path = Path(out) if out is not None else RunDir(Path(run_dir)).training_png
-    atomic_write(path, lambda p: fig.savefig(p, dpi=110))
+    atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png", metadata=PNG_METADATA))
     plt.close(fig)
     return path
 
@@ -130,6 +131,6 @@ def plot_learning_curve(run_dir: str | os.PathLike[str], out: str | os.PathLike[
     ax.set_title(f"Learning curve of the global model ({n} evaluation sessions per type)", fontsize=10)
     fig.tight_layout()
     path = Path(out)
-    atomic_write(path, lambda p: fig.savefig(p, dpi=110))
+    atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png", metadata=PNG_METADATA))
     plt.close(fig)
     return path

@@ -11,6 +11,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fedcharge.config import Config  # noqa: E402
+from fedcharge.plots import PNG_METADATA  # noqa: E402
+from fedcharge.rundir import atomic_write  # noqa: E402
 from fedcharge.users import PLACES, draw_trip_times, is_overnight  # noqa: E402
 
 HOURS_MAX = 36.0
@@ -78,6 +80,6 @@ def plot_trip_distributions(cfg: Config, out: Path, samples: int = 20_000, seed:
         note += f"; steps: {samples} sampled sessions per type (rounded to 1 h, ≥ {cfg.users.min_session_h} h)"
     fig.suptitle("Distributions of EV trips (arrival and departure times per place)\n" + note, fontsize=11)
     fig.tight_layout()
-    fig.savefig(out, dpi=DPI)
+    atomic_write(out, lambda p: fig.savefig(p, dpi=DPI, format="png", metadata=PNG_METADATA))
     plt.close(fig)
     return out

@@ -155,6 +155,10 @@ def _has_node(df: pd.DataFrame) -> bool:
             or ("NODE_ID" in df.columns and df["NODE_ID"].notna().any()))
 
 
+#: the header row of :func:`write_series_csv`
+SERIES_CSV_HEADER = "time,price_usd_per_mwh"
+
+
 def write_series_csv(series: pd.Series, path: str | Path) -> Path:
     """Write an hourly series as CSV (``time`` ISO-8601 with offset, ``price_usd_per_mwh``)."""
     path = Path(path)
