@@ -15,7 +15,10 @@ timeout) and its outcome is classified automatically:
 A small run directory is trained once at the start (2 rounds, tiny networks) and copied for every
 case that needs one. The script always exits 0: it measures, it does not gate.
 
-    python benchmarks/bad_inputs.py [--only SUBSTR] [--keep DIR] [--json OUT]
+Each case names its class of bad input (``Case.klass``, :data:`KLASSES`); the end of the output
+counts the outcomes by class.
+
+    python benchmarks/bad_inputs.py [--only SUBSTR] [--fast] [--keep DIR] [--json OUT]
 """
 
 from __future__ import annotations
@@ -202,6 +205,10 @@ class Case:
     needs_run: bool = False
     trains: bool = False
     needs_caiso: bool = False
+    #: the class of bad input the case stands for (the table by class); "" -> ``earlier:<group>``
+    klass: str = ""
+    #: a ``python -c`` program run instead of the CLI (the env API cases; :func:`classify_py`)
+    code: str = ""
 
     @property
     def fast(self) -> bool:
@@ -223,6 +230,8 @@ def first_line(res: Result) -> str:
 
 
 def classify(case: Case, ctx: Ctx, res: Result) -> tuple[str, str]:
+    if case.code:
+        return classify_py(case, res)
     if res.timed_out:
         return "hang", f"no exit within {case.timeout:.0f} s"
     if case.keep is not None:
@@ -765,7 +774,579 @@ def build_cases() -> list[Case]:
              accept=None))
     add(Case("demo --controller nosuch", "prices", "refuse, naming it", words=r"nosuch",
              args=lambda ctx: ["demo", "-c", ctx.config(), "--controller", "nosuch"]))
+    cases += cases_by_class()
+    for c in cases:
+        c.klass = c.klass or f"earlier: {c.group}"
     return cases
+
+
+# --------------------------------------------------------------------------- the cases by class
+#: the classes of bad input (Case.klass) of the issue, in the order of the table by class
+KLASSES = ("1 config: past a bound", "1 config: at a bound", "1 config: wrong type", "1 config: impossible combination",
+           "2 price file: csv", "2 price file: xlsx", "3 outputs onto inputs", "4 env API")
+
+
+def run_py(code: str, cwd: Path, env: dict[str, str], timeout: float) -> Result:
+    """``python -c code`` in ``cwd`` (the env API cases), classified by :func:`classify_py`."""
+    t0 = time.time()
+    with tempfile.TemporaryFile() as buf:
+        p = subprocess.Popen([sys.executable, "-c", code], cwd=cwd, env=env, stdout=buf, stderr=subprocess.STDOUT,
+                             stdin=subprocess.DEVNULL, start_new_session=True)
+        try:
+            rc: int | None = p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            rc = None
+        kill_group(p.pid)
+        if rc is None:
+            p.wait()
+        buf.seek(0)
+        out = buf.read().decode("utf-8", errors="replace")
+    return Result(rc, out, time.time() - t0)
+
+
+#: what a deliberate refusal of the API raises (ConfigError is a ValueError)
+API_ERRORS = ("ValueError", "ConfigError")
+
+
+def classify_py(case: Case, res: Result) -> tuple[str, str]:
+    """A ``python -c`` case: the traceback of the user's own call is expected; its exception must be a
+    ValueError / ConfigError (not an error from deep inside: TypeError, IndexError, ...) whose message
+    names the problem (``case.words``); exit 0 (nothing raised) is silent."""
+    if res.timed_out:
+        return "hang", f"no exit within {case.timeout:.0f} s"
+    lines = [ln.strip() for ln in res.out.splitlines() if ln.strip()]
+    if res.rc == 0:
+        return "silent", "exit 0, nothing raised: " + (lines[-1][:140] if lines else "(no output)")
+    exc = [i for i, ln in enumerate(lines) if re.match(r"^[\w.]+(Error|Exception|Needed|Warning)\b:?", ln)]
+    if not exc:
+        return "silent", f"exit {res.rc}, no exception line: " + (lines[-1][:140] if lines else "(no output)")
+    i = exc[-1]
+    kind = re.match(r"^([\w.]+)", lines[i]).group(1).split(".")[-1]  # type: ignore[union-attr]
+    if kind not in API_ERRORS:
+        return "traceback", lines[i][:160]
+    message = " ".join(lines[i:])
+    if case.words and not re.search(case.words, message, re.I):
+        return "silent", f"unclear (no /{case.words}/): " + lines[i][:140]
+    return "clear", lines[i][:160]
+
+
+def class_table(results: list[dict[str, Any]]) -> Any:
+    """Outcome counts by class (Case.klass)."""
+    from rich.table import Table
+
+    order = list(KLASSES) + sorted({r["klass"] for r in results} - set(KLASSES))
+    table = Table(title="outcomes by class", show_lines=False)
+    for col in ("class", "cases", *OUTCOMES):
+        table.add_column(col, justify="left" if col == "class" else "right")
+    for k in order:
+        rs = [r for r in results if r["klass"] == k]
+        if rs:
+            n = Counter(r["outcome"] for r in rs)
+            table.add_row(k, str(len(rs)), *(str(n.get(o, 0)) if n.get(o) else "." for o in OUTCOMES))
+    return table
+
+
+def all_of(*patterns: str) -> str:
+    """A regex that matches where every one of ``patterns`` does (in any order)."""
+    return "".join(f"(?=.*?(?:{p}))" for p in patterns)
+
+
+# ---- class 1: config fields at and past their bounds (generated from the pydantic constraints)
+def _bounds(metadata: list[Any]) -> list[tuple[str, float]]:
+    out = []
+    for m in metadata:
+        for kind in ("ge", "gt", "le", "lt"):
+            v = getattr(m, kind, None)
+            if v is not None and type(m).__name__.lower() == kind:
+                out.append((kind, v))
+    return out
+
+
+def _scalar(annotation: Any) -> tuple[type | None, list[Any]]:
+    """(int or float, the type's own constraints) of a number annotation (Optional included), else None."""
+    import typing
+
+    args = [a for a in typing.get_args(annotation) if a is not type(None)] if typing.get_origin(annotation) in (
+        typing.Union, __import__("types").UnionType) else [annotation]
+    if len(args) != 1:
+        return None, []
+    a = args[0]
+    inner: list[Any] = []
+    if typing.get_origin(a) is typing.Annotated:
+        a, *extra = typing.get_args(a)
+        inner = [m for e in extra for m in (getattr(e, "metadata", None) or [e])]
+    return (a if a in (int, float) else None), inner
+
+
+def config_numbers(model: Any = None, prefix: tuple[str | int, ...] = ()) -> list[dict[str, Any]]:
+    """Every number of the config: {path, type, bounds, list} walking ``Config.model_fields``
+    recursively (nested models, and the first entry of a list of models, e.g. users.types.0.home);
+    ``list``: a list of numbers (a bound applies to each item: the case sets a one-item list)."""
+    import typing
+
+    from pydantic import BaseModel
+
+    from fedcharge.config import Config
+
+    model = model or Config
+    out: list[dict[str, Any]] = []
+    for name, f in model.model_fields.items():
+        path = (*prefix, name)
+        ann = f.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            out += config_numbers(ann, path)
+            continue
+        if typing.get_origin(ann) is list:
+            (item,) = typing.get_args(ann)
+            if isinstance(item, type) and issubclass(item, BaseModel):
+                out += config_numbers(item, (*path, 0))
+                continue
+            kind, inner = _scalar(item)
+            if kind is not None and _bounds(inner):
+                out.append({"path": path, "type": kind, "bounds": _bounds(inner), "list": True})
+            continue
+        kind, inner = _scalar(ann)
+        if kind is not None:
+            out.append({"path": path, "type": kind, "bounds": _bounds(list(f.metadata) + inner), "list": False})
+    return out
+
+
+def _past(kind: str, bound: float, typ: type) -> float:
+    if kind in ("gt", "lt"):
+        return typ(bound)
+    step = 1 if typ is int else max(abs(float(bound)), 1.0) * 1e-6
+    return typ(bound - step if kind == "ge" else bound + step)
+
+
+def _overlay(path: tuple[str | int, ...], value: Any) -> dict[str, Any]:
+    """The YAML overlay setting ``path`` (dotted; an int: an entry of a list, the others kept) to ``value``."""
+    from fedcharge.config import Config
+
+    if any(isinstance(p, int) for p in path):
+        j = next(i for i, p in enumerate(path) if isinstance(p, int))
+        owner: Any = Config()
+        for p in path[:j]:
+            owner = getattr(owner, str(p))
+        items = [x.model_dump(mode="json") for x in owner]
+        target = items[int(path[j])]
+        for p in path[j + 1:-1]:
+            target = target[p]
+        target[path[-1]] = value
+        value, path = items, path[:j]
+    over: dict[str, Any] = {str(path[-1]): value}
+    for p in reversed(path[:-1]):
+        over = {str(p): over}
+    return over
+
+
+#: settings an at-a-bound value needs beside it to pass the cross-field validators (not the bound's fault)
+AT_BOUND_FIXUPS: dict[str, dict[str, Any]] = {
+    "sac.buffer_size": {"sac": {"batch_size": 1, "learning_starts": 0}},
+}
+
+
+#: an at-a-bound case for every this-many-th inclusive bound (the past-a-bound cases: every bound)
+AT_BOUND_EVERY = 3
+#: a wrong-type case for every this-many-th number field
+TYPE_EVERY = 5
+
+
+def bound_cases() -> list[Case]:
+    """Class 1: a value just past each bound of each number field (refused, naming the dotted field) and,
+    for every AT_BOUND_EVERY-th inclusive bound, the bound itself (accepted), both tried by ``config show``
+    (the validation ``train`` runs first, without the risk of training on a value that slips through)."""
+    cases, n_at = [], 0
+    for f in config_numbers():
+        dotted = ".".join(map(str, f["path"]))
+        for kind, bound in f["bounds"]:
+            bad = _past(kind, bound, f["type"])
+            value = [bad] if f["list"] else bad
+            cases.append(Case(
+                f"bound: {dotted} = {value} (past {kind} {bound})", "config", f"refuse, naming {dotted}",
+                words=re.escape(dotted).replace(r"\.0\.", r"(\.0\.|\[0\]\.?)"),
+                setup=lambda ctx, over=_overlay(f["path"], value): ctx.saved.update(cfg=ctx.config(over)),
+                args=lambda ctx: ["config", "show", "-c", ctx.saved["cfg"]], klass=KLASSES[0]))
+            n_at += kind in ("ge", "le")
+            if kind in ("ge", "le") and n_at % AT_BOUND_EVERY == 1:  # a sample: each is a CLI start
+                at = [f["type"](bound)] if f["list"] else f["type"](bound)
+                over = deep_merge(AT_BOUND_FIXUPS.get(dotted, {}), _overlay(f["path"], at))
+                cases.append(Case(
+                    f"bound: {dotted} = {at} (at {kind} {bound})", "config", "accept (config show prints it)",
+                    setup=lambda ctx, over=over: ctx.saved.update(cfg=ctx.config(over)),
+                    args=lambda ctx: ["config", "show", "-c", ctx.saved["cfg"]],
+                    forbid=lambda ctx, res: [f"a value at its bound refused (exit {res.rc})"] if res.rc else [],
+                    accept=lambda ctx, res: "accepted", klass=KLASSES[1]))
+    return cases
+
+
+def type_cases() -> list[Case]:
+    """Class 1: wrong types (a numeric string, a boolean; a float in an int field; a list for a number) for
+    every TYPE_EVERY-th number field (generated); ``config show``."""
+    cases = []
+    nums = [f for f in config_numbers() if not f["list"]]
+    for i, f in enumerate(nums[::TYPE_EVERY]):
+        dotted = ".".join(map(str, f["path"]))
+        wrong: list[Any] = ["12", True] + ([2.5] if f["type"] is int else []) + ([[1, 2]] if i % 4 == 0 else [])
+        for value in wrong:
+            cases.append(Case(
+                f"type: {dotted} = {value!r}", "config", f"refuse, naming {dotted}",
+                words=re.escape(dotted).replace(r"\.0\.", r"(\.0\.|\[0\]\.?)"),
+                setup=lambda ctx, over=_overlay(f["path"], value): ctx.saved.update(cfg=ctx.config(over)),
+                args=lambda ctx: ["config", "show", "-c", ctx.saved["cfg"]], klass=KLASSES[2]))
+    return cases
+
+
+#: laid under the set-up of a case that must be refused before training: should it train anyway (a bug),
+#: the one short round it runs keeps the fast set fast
+QUICK: dict[str, Any] = {"federation": {"num_rounds": 1, "episodes_per_round": 1}}
+
+
+def combo_cases() -> list[Case]:
+    """Class 1: impossible combinations (the cross-field validators of config.py and the session checks
+    that ``train`` runs before its first round), tried by ``train``."""
+    k = KLASSES[3]
+    dp, sa = {"dp": {"enabled": True}}, {"secagg": {"enabled": True}}
+    combos: list[tuple[str, dict[str, Any], str]] = [
+        ("sac.buffer_size 100 < learning_starts 500", {"sac": {"buffer_size": 100, "learning_starts": 500}},
+         all_of(r"buffer_size", r"learning_starts")),
+        ("sac.log_std_bounds low == high", {"sac": {"log_std_bounds": [1.0, 1.0]}}, r"log_std_bounds"),
+        ("users.d2_mean above d2_bounds", {"users": {"d2_mean": 13.0}}, all_of(r"d2_mean", r"d2_bounds")),
+        ("users.d2_mean below d2_bounds", {"users": {"d2_mean": 5.0}}, all_of(r"d2_mean", r"d2_bounds")),
+        ("users.d2_bounds reversed", {"users": {"d2_bounds": [12.0, 6.0]}}, r"d2_bounds"),
+        ("users.d2_bounds low 0", {"users": {"d2_bounds": [0.0, 12.0], "d2_mean": 6.0}}, r"d2_bounds"),
+        ("users.initial_soc reversed", {"users": {"initial_soc": [0.9, 0.1]}}, r"initial_soc"),
+        ("users.types duplicate names",
+         {"users": {"types": [t | {"name": "standard"} for t in _default_types()[:2]]},
+          "federation": {"agents": ["standard"]}}, r"unique|duplicate"),
+        ("users.types.0.soc_departure above 1",
+         {"users": {"types": [_default_types()[0] | {"soc_departure": [0.9, 1.2]}, *_default_types()[1:]]}},
+         r"soc_departure"),
+        ("federation.dp in local mode", {"federation": {**dp, "mode": "local"}}, r"dp needs mode 'federated'"),
+        ("federation.dp in centralized mode", {"federation": {**dp, "mode": "centralized"}},
+         r"dp needs mode 'federated'"),
+        ("federation.dp with weighting samples",
+         {"federation": {**dp, "weighting": "samples", "share_metrics": ["num-examples"]}},
+         r"dp needs weighting 'equal'"),
+        ("federation.secagg with weighting samples",
+         {"fleet": {"size": 3}, "federation": {**sa, "weighting": "samples", "share_metrics": ["num-examples"]}},
+         r"secagg needs weighting 'equal'"),
+        ("federation.secagg in centralized mode", {"federation": {**sa, "mode": "centralized"}},
+         r"secagg needs mode 'federated'"),
+        ("federation.secagg with the 2 agents of the tiny run", {"federation": sa}, r"at least 3 clients"),
+        ("federation.secagg, fraction_train 0.3 of 5 EVs",
+         {"fleet": {"size": 5}, "federation": {**sa, "fraction_train": 0.3}}, r"at least 3 clients"),
+        ("federation.dp.delta >= 1 / fleet size", {"federation": {"dp": {"enabled": True, "delta": 0.6}}},
+         r"delta"),
+        ("federation.min_train_nodes > min_available_nodes",
+         {"federation": {"min_available_nodes": 1, "min_train_nodes": 2}},
+         all_of(r"min_train_nodes", r"min_available_nodes")),
+        ("federation.min_available_nodes > agents", {"federation": {"min_available_nodes": 5}},
+         r"min_available_nodes"),
+        ("federation.min_train_nodes > agents", {"federation": {"min_train_nodes": 3}}, r"min_train_nodes"),
+        ("federation.weighting samples without num-examples shared", {"federation": {"weighting": "samples"}},
+         r"num-examples"),
+        ("federation.share_metrics reward_anxiety alone", {"federation": {"share_metrics": ["reward_anxiety"]}},
+         r"reward_departure"),
+        ("federation.share_metrics duplicate", {"federation": {"share_metrics": ["steps", "steps"]}},
+         r"duplicate"),
+        ("centralized mode with fleet variation",
+         {"federation": {"mode": "centralized"}, "fleet": {"size": 2, "arrival_shift_std_h": 1.0}}, r"centralized"),
+        ("observation.price_history_h 5 > prices.history_h 3",
+         {"prices": {"history_h": 3}, "observation": {"price_history_h": 5}},
+         all_of(r"price_history_h", r"prices\.history_h")),
+        ("observation.price_history_h 24 > prices.history_h 23", {"observation": {"price_history_h": 24}},
+         all_of(r"price_history_h", r"prices\.history_h")),
+        ("fleet.charger_kw stronger than the battery", {"fleet": {"size": 2, "charger_kw": [10.0, 70.0]}},
+         r"charger_kw"),
+        ("fleet.charger_kw stronger than fleet.capacity_kwh",
+         {"fleet": {"size": 2, "capacity_kwh": [20.0, 60.0], "charger_kw": [7.0, 22.0]}}, r"charger_kw"),
+        ("fleet.capacity_kwh reversed", {"fleet": {"size": 2, "capacity_kwh": [60.0, 30.0]}}, r"capacity_kwh"),
+        ("fleet.charger_kw low 0", {"fleet": {"size": 2, "charger_kw": [0.0, 7.0]}}, r"charger_kw"),
+        ("prices.plausible_usd_per_mwh reversed", {"prices": {"plausible_usd_per_mwh": [100.0, -100.0]}},
+         r"plausible_usd_per_mwh"),
+        ("prices.source caiso without path", {"prices": {"source": "caiso"}}, r"prices\.path"),
+        ("prices.path with source model", {"prices": {"path": "prices.csv"}}, all_of(r"prices\.path", r"source")),
+        ("prices.day_ahead with source model", {"prices": {"day_ahead": {"demand_forecast_path": "d.csv"}}},
+         r"day_ahead"),
+        ("prices.day_ahead empty", {"prices": {"source": "caiso", "path": "p.csv", "day_ahead": {}}}, r"day_ahead"),
+        ("prices.model_start not a date", {"prices": {"model_start": "2017-02-30"}}, r"model_start"),
+        ("prices.region blank", {"prices": {"region": "  "}}, r"region"),
+        ("sac.device cuda:x", {"sac": {"device": "cuda:x"}}, r"device"),
+        ("users.min_session_h 47: longer than any window", {"users": {"min_session_h": 47}},
+         all_of(r"no valid train session", r"min_session_h")),
+        ("users.min_session_h 30 with prices.history_h 167", {"users": {"min_session_h": 30},
+                                                              "prices": {"history_h": 167}},
+         r"no valid (train|eval) session"),
+        ("prices.model_days 20: no evaluation days", {"prices": {"model_days": 20}}, r"no valid eval session"),
+        ("prices.model_days 2: too short for any session", {"prices": {"model_days": 2}},
+         r"no valid (train|eval) session"),
+        ("prices.train_last_day_of_month 30 with 30 model days", {"prices": {"model_days": 30,
+                                                                              "train_last_day_of_month": 30}},
+         r"no valid eval session"),
+    ]
+    return [Case(f"combo: {name}", "config", f"refuse before training, naming /{words}/", words=words,
+                 setup=lambda ctx, over=over: ctx.saved.update(cfg=ctx.config(deep_merge(QUICK, over))),
+                 args=lambda ctx: ["train", "--out", "run", "-c", ctx.saved["cfg"]],
+                 forbid=lambda ctx, res: ["a training round ran"] if (ctx.dir / "run/rounds.csv").is_file() else [],
+                 timeout=120, klass=k) for name, over, words in combos]
+
+
+def _default_types() -> list[dict[str, Any]]:
+    from fedcharge.config import default_user_types
+
+    return [t.model_dump(mode="json") for t in default_user_types()]
+
+
+# ---- class 2: damage to a price file
+PRICE_DAYS = 60  # 2017-01-02 .. 2017-03-02: training days and evaluation days for `train`
+
+
+def _good_series(n: int = 24 * PRICE_DAYS) -> list[tuple[str, str]]:
+    times = _hours(n, "%Y-%m-%dT%H:%M:%S", utc_offset="-08:00")
+    return [(t, f"{30 + 10 * ((h % 24) in range(16, 21)) + (h % 7):.2f}") for h, t in enumerate(times)]
+
+
+def _rows_csv(rows: list[tuple[str, str]], header: str = "time,price_usd_per_mwh") -> str:
+    return header + "\n" + "".join(f"{t},{p}\n" for t, p in rows)
+
+
+def _set(rows: list[tuple[str, str]], i: int, price: str) -> list[tuple[str, str]]:
+    return rows[:i] + [(rows[i][0], price)] + rows[i + 1:]
+
+
+def _csv_damages() -> list[tuple[str, Callable[[], bytes], str]]:
+    """(damage, the file's bytes, the words naming the problem) for the series CSV."""
+    import random
+
+    good = _good_series()
+    text = _rows_csv(good)
+    mid = 24 * 30 + 5  # an hour of a training day (2017-02-01 05:00)
+    line = mid + 2
+    swapped = good[:mid] + [good[mid + 1], good[mid]] + good[mid + 2:]
+    return [
+        ("empty file (0 bytes)", lambda: b"", r"empty|no (rows|data|prices|hours)|header"),
+        ("truncated mid-line", lambda: text.encode()[: text.index("\n", len(text) // 2) + 14],
+         r"line \d+|truncat|incomplete|missing|column|price"),
+        ("random bytes", lambda: random.Random(0).randbytes(6000),
+         r"utf|decode|encod|binary|not a (csv|text)|header|column"),
+        ("UTF-16 encoded", lambda: text.encode("utf-16"), r"utf|decode|encod|header|column"),
+        ("price column missing", lambda: "".join(f"{t}\n" for t, _ in [("time", "")] + good).encode(),
+         r"price_usd_per_mwh"),  # the column a series CSV lacks, not the workbook's
+        ("columns misnamed", lambda: _rows_csv(good, "timestamp,lmp").encode(), r"column|time|price_usd_per_mwh"),
+        ("extra header rows", lambda: ("CAISO price report\nGenerated 2017-03-03\n" + text).encode(),
+         r"header|column|line [123]\b|time"),
+        ("duplicate hour", lambda: _rows_csv(good[:mid + 1] + [good[mid]] + good[mid + 1:]).encode(),
+         r"duplicate|twice|repeated"),
+        ("a gap of 2 hours", lambda: _rows_csv(good[:mid] + good[mid + 2:]).encode(), r"gap|missing"),
+        ("hours out of order", lambda: _rows_csv(swapped).encode(),
+         r"order|monoton|sort|backward|before|earlier|duplicate|gap"),
+        ("naive times (no UTC offset)", lambda: _rows_csv([(t[:-6], p) for t, p in good]).encode(),
+         r"offset|time ?zone|naive"),
+        ("a NaN price", lambda: _rows_csv(_set(good, mid, "NaN")).encode(),
+         all_of(rf"line {line}\b|2017-02-01|nan|finite|not a number", r"nan|finite|not a number|missing")),
+        ("a text price", lambda: _rows_csv(_set(good, mid, "n/a")).encode(), r"n/a|not a number"),
+        ("an empty price cell", lambda: _rows_csv(_set(good, mid, "")).encode(),
+         r"empty|missing|not a number|line \d+"),
+        ("a price of 1e12", lambda: _rows_csv(_set(good, mid, "1e12")).encode(), r"plausible"),
+        ("a price of -1e12", lambda: _rows_csv(_set(good, mid, "-1e12")).encode(), r"plausible"),
+    ]
+
+
+def _price_file_case(name: str, klass: str, fname: str, make: Callable[[Ctx], None], words: str, cmd: str,
+                     needs_caiso: bool = False) -> Case:
+    named = re.escape(fname)
+    def train_args(ctx: Ctx) -> list[Any]:
+        return ["train", "--out", "run", "-c", ctx.config(deep_merge(QUICK, {"prices": {"source": "caiso",
+                                                                                      "path": fname}}))]
+
+    args: Any = train_args if cmd == "train" else ["prices", cmd, fname]
+    return Case(f"{klass.split(': ')[1]}: {name} -> {cmd}", "price-file",
+                f"refuse{' before training' if cmd == 'train' else ''}, naming {fname} and the problem",
+                words=all_of(named, words), setup=make, args=args, timeout=180 if needs_caiso else 120,
+                forbid=(lambda ctx, res: ["a training round ran"] if (ctx.dir / "run/rounds.csv").is_file() else [])
+                if cmd == "train" else None, needs_caiso=needs_caiso, klass=klass)
+
+
+def price_file_cases() -> list[Case]:
+    """Class 2: each damage of the series CSV and of the CAISO workbook's bytes, through ``prices show``,
+    ``prices fit`` and ``train`` (prices.source: caiso; refused before training)."""
+    cases = []
+    for dmg, make, words in _csv_damages():
+        for cmd in ("show", "fit", "train"):
+            cases.append(_price_file_case(dmg, KLASSES[4], "prices.csv",
+                                          lambda ctx, make=make: ctx.write("prices.csv", make()), words, cmd))
+
+    def workbook(how: str) -> Callable[[Ctx], None]:
+        def setup(ctx: Ctx) -> None:
+            if ctx.caiso is None:
+                raise RuntimeError("the CAISO workbook is not available")
+            data = ctx.caiso.read_bytes()
+            out = {"empty": b"", "truncated": data[: len(data) // 2], "tail cut": data[: len(data) - 4096],
+                   "bytes scrambled": data[:4096] + bytes(b ^ 0x5A for b in data[4096:8192]) + data[8192:]}[how]
+            ctx.write("caiso_damaged.xlsx", out)
+
+        return setup
+
+    for how in ("empty", "truncated", "tail cut", "bytes scrambled"):
+        for cmd in ("show", "fit", "train"):
+            if how == "truncated" and cmd == "show":
+                continue  # the earlier case "prices show: truncated workbook"
+            cases.append(_price_file_case(f"workbook {how}", KLASSES[5], "caiso_damaged.xlsx", workbook(how),
+                                          r"xlsx|workbook|zip|corrupt|read|empty", cmd, needs_caiso=True))
+    return cases
+
+
+# ---- class 3: every command's outputs onto its inputs
+def stand_in_run(ctx: Ctx, name: str = "run") -> Path:
+    """A run directory as files only (what ``report --no-compute`` and ``plot training`` read)."""
+    run = ctx.dir / name
+    ctx.config(name=f"{name}/config.yaml")
+    (run / "run.json").write_text(json.dumps({"mode": "federated", "agents": ["standard", "early"],
+                                              "status": "completed", "rounds_completed": 2}) + "\n")
+    header = "round,agent,user_type,reward,reward_price,reward_anxiety,reward_departure,steps\n"
+    (run / "metrics.csv").write_text(header + "".join(f"{r},{a},{t},-{r}.5,-1,-0.2,-0.3,100\n" for r in (1, 2)
+                                                      for a, t in enumerate(("standard", "early"))))
+    (run / "rounds.csv").write_text("round,wall_s,failures\n1,1.5,0\n2,1.4,0\n")
+    ctx.write(f"{name}/checkpoints/policy.json", json.dumps({"obs_dim": 20, "actor_hidden": [32, 32]}) + "\n")
+    ctx.write(f"{name}/checkpoints/global_latest.npz", b"PK\x03\x04 stand-in checkpoint bytes\n" * 4)
+    remember(ctx, run)
+    return run
+
+
+def target_kept(rel: str) -> Callable[[Ctx, Result], list[str]]:
+    """The file ``rel`` (its hash recorded at set-up) is still there, byte for byte."""
+    def check(ctx: Ctx, _res: Result) -> list[str]:
+        p = ctx.dir / rel
+        if not p.is_file():
+            return [f"{rel} gone"]
+        return [] if hashlib.sha256(p.read_bytes()).hexdigest() == ctx.saved["target"] else [f"{rel} changed"]
+
+    return check
+
+
+def _record_target(rel: str) -> Callable[[Ctx], None]:
+    return lambda ctx: ctx.saved.update(target=hashlib.sha256((ctx.dir / rel).read_bytes()).hexdigest())
+
+
+def output_cases() -> list[Case]:
+    """Class 3: each ``--out`` aimed at one of the command's inputs or at a record of the run (also with
+    ``--overwrite``, also through a symbolic or a hard link): refused naming the path, the target's bytes
+    unchanged."""
+    k, cases = KLASSES[6], []
+    refusal = r"input|record|refus|overwrite|own|same"
+
+    def case(name: str, setup: Callable[[Ctx], None], args: list[str] | Callable[[Ctx], list[str]], named: str,
+             keep: Callable[[Ctx, Result], list[str]]) -> Case:
+        return Case(f"outputs: {name}", "outputs", f"refuse, naming {named}; the target unchanged",
+                    words=all_of(re.escape(named), refusal), setup=setup, args=args, keep=keep, klass=k)
+
+    for rel in ("run.json", "config.yaml", "metrics.csv", "rounds.csv", "checkpoints/policy.json",
+                "checkpoints/global_latest.npz"):
+        for extra in ([], ["--overwrite"]):
+            tag = " --overwrite" if extra else ""
+            cases.append(case(f"report run --out run/{rel}{tag}", stand_in_run,
+                              ["report", "run", "--no-compute", "--out", f"run/{rel}", *extra], rel, unchanged))
+    for cmd, other in ((["report", "run", "--no-compute"], "training.png"),
+                       (["plot", "training", "run"], "report.html")):
+        def with_record(ctx: Ctx, other: str = other) -> None:  # another command's record: fedcharge's own mark
+            run = stand_in_run(ctx)
+            src = _png() if other.endswith(".png") else b"<!doctype html><!-- fedcharge report --><html></html>\n"
+            (run / other).write_bytes(src)
+            _record_target(f"run/{other}")(ctx)
+
+        label = "plot training" if cmd[0] == "plot" else "report"
+        cases.append(case(f"{label} run --out run/{other} --overwrite (another command's record)",
+                          with_record, [*cmd, "--out", f"run/{other}", "--overwrite"], other,
+                          both(unchanged, target_kept(f"run/{other}"))))
+    cases.append(case("report run -c cfg.yaml --out cfg.yaml --overwrite",
+                      lambda ctx: (stand_in_run(ctx), ctx.config(), _record_target("cfg.yaml")(ctx)),
+                      ["report", "run", "--no-compute", "-c", "cfg.yaml", "--out", "cfg.yaml", "--overwrite"],
+                      "cfg.yaml", both(unchanged, target_kept("cfg.yaml"))))
+    for rel in ("metrics.csv", "run.json", "rounds.csv"):
+        for extra in ([], ["--overwrite"]):
+            tag = " --overwrite" if extra else ""
+            cases.append(case(f"plot training run --out run/{rel}{tag}", stand_in_run,
+                              ["plot", "training", "run", "--out", f"run/{rel}", *extra], rel, unchanged))
+
+    def cfg_and_links(ctx: Ctx) -> None:
+        ctx.config()
+        (ctx.dir / "cfg_link.yaml").symlink_to("cfg.yaml")
+        os.link(ctx.dir / "cfg.yaml", ctx.dir / "cfg_hard.yaml")
+        _record_target("cfg.yaml")(ctx)
+
+    for out, extra in (("cfg.yaml", []), ("cfg.yaml", ["--overwrite"]), ("cfg_link.yaml", ["--overwrite"]),
+                       ("cfg_hard.yaml", ["--overwrite"]), ("./sub/../cfg.yaml", ["--overwrite"])):
+        tag = " --overwrite" if extra else ""
+        named = "cfg_link.yaml|cfg.yaml" if "link" in out else ("cfg_hard.yaml|cfg.yaml" if "hard" in out
+                                                                else "cfg.yaml")
+        cases.append(Case(f"outputs: plot trips -c cfg.yaml --out {out}{tag}", "outputs",
+                          "refuse, naming the path; the config unchanged", words=all_of(named, refusal),
+                          setup=lambda ctx: (cfg_and_links(ctx), (ctx.dir / "sub").mkdir()),
+                          args=["plot", "trips", "-c", "cfg.yaml", "--out", out, *extra],
+                          keep=target_kept("cfg.yaml"), klass=k))
+
+    def prices_and_links(ctx: Ctx) -> None:
+        ctx.write("prices.csv", _rows_csv(_good_series()))
+        (ctx.dir / "prices_link.csv").symlink_to("prices.csv")
+        os.link(ctx.dir / "prices.csv", ctx.dir / "prices_hard.csv")
+        _record_target("prices.csv")(ctx)
+
+    for out, extra in (("prices.csv", []), ("prices.csv", ["--overwrite"]), ("prices_link.csv", ["--overwrite"]),
+                       ("prices_hard.csv", ["--overwrite"])):
+        tag = " --overwrite" if extra else ""
+        cases.append(Case(f"outputs: prices fit prices.csv --out {out}{tag}", "outputs",
+                          "refuse, naming the path; the price file unchanged",
+                          words=all_of(re.escape(out) + "|prices\\.csv", refusal), setup=prices_and_links,
+                          args=["prices", "fit", "prices.csv", "--out", out, *extra],
+                          keep=target_kept("prices.csv"), klass=k))
+    cases.append(Case("outputs: prices fit --out a record of a run (run/run.json) --overwrite", "outputs",
+                      "refuse, naming run.json; the run unchanged", words=all_of(r"run\.json", refusal),
+                      setup=lambda ctx: (stand_in_run(ctx), ctx.write("prices.csv", _rows_csv(_good_series()))),
+                      args=["prices", "fit", "prices.csv", "--out", "run/run.json", "--overwrite"],
+                      keep=unchanged, klass=k))
+    cases.append(Case("outputs: plot trips --out a folder (run/)", "outputs",
+                      "refuse, naming the folder; the run unchanged", words=all_of(r"run", r"folder|director"),
+                      setup=stand_in_run, args=["plot", "trips", "--out", "run"], keep=unchanged, klass=k))
+    return cases
+
+
+# ---- class 4: the env API (python -c)
+ENV_OK = "{'prices': {'model_days': 45, 'train_synthetic_days': 0}}"
+
+
+def env_api_cases() -> list[Case]:
+    """Class 4: ``gymnasium.make("fedcharge/EVCharging-v0", ...)`` and ``step`` on bad arguments: a
+    ValueError / ConfigError naming the problem (:func:`classify_py`)."""
+    k = KLASSES[7]
+    pre = "import gymnasium, fedcharge; "
+    make = pre + "env = gymnasium.make('fedcharge/EVCharging-v0', config={cfg}{kw}); "
+    stepping = make.format(cfg=ENV_OK, kw="") + "env.reset(seed=0); env.step(ACTION)"
+    specs: list[tuple[str, str, str]] = [
+        ("make: config sac.gamma 2", make.format(cfg="{'sac': {'gamma': 2.0}}", kw=""), r"sac\.gamma"),
+        ("make: config unknown key", make.format(cfg="{'sac': {'batchsize': 16}}", kw=""), r"batchsize"),
+        ("make: config reward.sigma_p 'big'", make.format(cfg="{'reward': {'sigma_p': 'big'}}", kw=""),
+         r"sigma_p"),
+        ("make: config a missing YAML file", make.format(cfg="'nosuch.yaml'", kw=""), r"nosuch\.yaml"),
+        ("make: config=5", make.format(cfg="5", kw=""), r"config"),
+        ("make: config users.d2_mean outside d2_bounds", make.format(cfg="{'users': {'d2_mean': 20.0}}", kw=""),
+         r"d2_mean"),
+        ("make: user_type nosuch", make.format(cfg=ENV_OK, kw=", user_type='nosuch'"), r"nosuch"),
+        ("make: split nosuch", make.format(cfg=ENV_OK, kw=", split='nosuch'"), r"split|nosuch"),
+        ("make: render_mode human", make.format(cfg=ENV_OK, kw=", render_mode='human'"), r"render_mode|human"),
+        ("make: render_mode nosuch", make.format(cfg=ENV_OK, kw=", render_mode='nosuch'"), r"render_mode|nosuch"),
+        ("step(None)", stepping.replace("ACTION", "None"), r"action|None"),
+        ("step('x')", stepping.replace("ACTION", "'x'"), r"action|'x'"),
+        ("step([1, 2])", stepping.replace("ACTION", "[1, 2]"), r"action|shape|2"),
+        ("step(float('nan'))", stepping.replace("ACTION", "float('nan')"), r"action|nan|finite"),
+        ("step([[0.1]] * 3)", stepping.replace("ACTION", "[[0.1]] * 3"), r"action|shape"),
+    ]
+    return [Case(f"env API: {name}", "env-api", f"a one-line ValueError/ConfigError naming /{words}/",
+                 words=words, code=code, timeout=120, klass=k) for name, code, words in specs]
+
+
+def cases_by_class() -> list[Case]:
+    """The cases written from the classes of bad input (the issue's classes 1-4)."""
+    return bound_cases() + type_cases() + combo_cases() + price_file_cases() + output_cases() + env_api_cases()
 
 
 def fast_cases() -> list[Case]:
@@ -795,21 +1376,25 @@ def run_case(case: Case, root: Path, i: int, base_run: Path | None, caiso: Path 
         else:
             if case.setup:
                 case.setup(ctx)
-            args = case.args(ctx) if callable(case.args) else case.args
-            res = ctx.cli([str(a) for a in args], timeout=case.timeout)
+            if case.code:
+                res = run_py(case.code, d, env, case.timeout)
+            else:
+                args = case.args(ctx) if callable(case.args) else case.args
+                res = ctx.cli([str(a) for a in args], timeout=case.timeout)
             (d / "output.txt").write_text(res.out)
             outcome, msg = classify(case, ctx, res)
     except Exception as exc:  # the benchmark's own failure: never stops the other cases
         outcome, msg = "error", f"{type(exc).__name__}: {exc}"
     if ctx.notes:
         msg = f"{msg} [{'; '.join(ctx.notes)}]"
-    return {"case": case.name, "group": case.group, "expected": case.expected, "outcome": outcome,
+    return {"case": case.name, "group": case.group, "klass": case.klass, "expected": case.expected, "outcome": outcome,
             "message": msg, "wall_s": round(time.time() - t0, 1)}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", help="run only the cases whose name or group contains this (case-insensitive)")
+    ap.add_argument("--fast", action="store_true", help="run only the fast cases (tests/test_bad_inputs.py's)")
     ap.add_argument("--keep", type=Path, help="keep every case's folder under this directory")
     ap.add_argument("--json", type=Path, help="write the outcomes as JSON")
     ap.add_argument("--jobs", type=int, default=2, help="cases run side by side (the signal cases run alone)")
@@ -819,9 +1404,9 @@ def main() -> int:
     from rich.table import Table
 
     console = Console(width=None if sys.stdout.isatty() else 200)
-    cases = build_cases()
+    cases = fast_cases() if opts.fast else build_cases()
     if opts.only:
-        cases = [c for c in cases if opts.only.lower() in f"{c.name} {c.group}".lower()]
+        cases = [c for c in cases if opts.only.lower() in f"{c.name} {c.group} {c.klass}".lower()]
     if opts.keep:
         opts.keep.mkdir(parents=True, exist_ok=True)
         root = Path(tempfile.mkdtemp(prefix="bad_inputs-", dir=opts.keep))
@@ -835,7 +1420,7 @@ def main() -> int:
     results: list[dict[str, Any]] = []
     wall = 0.0
     try:
-        needs_run = any(c.group in ("run-dir",) for c in cases)
+        needs_run = any(c.needs_run for c in cases)
         base_run, note = make_base_run(root, env) if needs_run else (None, "not needed")
         console.print(f"[dim]{len(cases)} cases; shared tiny run: {note}; CAISO workbook: {caiso or 'not found'}[/]")
         done = 0
@@ -871,6 +1456,7 @@ def main() -> int:
     console.print("  ".join(f"{o}: {counts.get(o, 0)}" for o in OUTCOMES)
                   + f"   | passing (ok + clear): {sum(counts.get(o, 0) for o in PASSING)}/{len(results)}"
                   + f"   | wall {wall:.0f} s")
+    console.print(class_table(results))
     if opts.keep:
         console.print(f"case folders kept in {root}")
     if opts.json:

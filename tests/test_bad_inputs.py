@@ -23,7 +23,7 @@ from typing import Any
 
 import pytest
 
-pytestmark = pytest.mark.slow  # ~60 cases of ~1-17 s each: over a minute on two cores
+pytestmark = pytest.mark.slow  # ~110 cases of ~1-5 s each: about a minute on two cores
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -39,7 +39,23 @@ def _load_benchmark() -> ModuleType:
 
 
 bad_inputs = _load_benchmark()
-CASES = bad_inputs.fast_cases()
+#: up to this many cases of each class written from the classes (spread evenly over the class) run here
+PER_CLASS = 6
+
+
+def suite_cases(fast: list[Any]) -> list[Any]:
+    """The fast cases the suite runs: every earlier case, and up to :data:`PER_CLASS` of each class of the
+    generated list, evenly spread (the whole list: ``python benchmarks/bad_inputs.py --fast``)."""
+    out = [c for c in fast if not c.klass.startswith(bad_inputs.KLASSES)]
+    for k in bad_inputs.KLASSES:
+        block = [c for c in fast if c.klass == k]
+        step = max(1, -(-len(block) // PER_CLASS))
+        out += block[::step]
+    return out
+
+
+ALL_FAST = bad_inputs.fast_cases()
+CASES = suite_cases(ALL_FAST)
 
 #: fast cases that fail today, by name -> why (strict: a fix makes them fail until taken off here)
 KNOWN_FAILURES: dict[str, str] = {}
@@ -62,10 +78,26 @@ def test_fast_cases_selected() -> None:
     names = [c.name for c in CASES]
     assert len(set(names)) == len(names) == len({_case_id(n) for n in names})
     assert set(KNOWN_FAILURES) <= set(names), set(KNOWN_FAILURES) - set(names)
-    assert all(c.runner is None and not c.needs_run and not c.trains for c in CASES)
-    assert {c.group for c in CASES} == {"config", "price-csv", "run-dir", "prices"}
+    assert all(c.runner is None and not c.needs_run and not c.trains for c in ALL_FAST)
+    assert {c.klass for c in CASES} == {c.klass for c in ALL_FAST}  # every class is represented here
+    assert {c.group for c in CASES} == {"config", "price-csv", "run-dir", "prices", "price-file", "outputs", "env-api"}
     slow = [c.name for c in bad_inputs.build_cases() if not c.fast]
     assert "empty YAML file" in slow and "train --out on an existing run (no --resume)" in slow
+
+
+def test_cases_by_class() -> None:
+    """Every case names its class; each class of the issue has cases; one past-a-bound case per bound of
+    each number field of the config (generated from the pydantic constraints, not listed by hand)."""
+    cases = bad_inputs.build_cases()
+    assert all(c.klass for c in cases)
+    by_class = {k: [c for c in cases if c.klass == k] for k in bad_inputs.KLASSES}
+    assert all(by_class.values()), [k for k, v in by_class.items() if not v]
+    assert sum(map(len, by_class.values())) >= 160
+    n_bounds = sum(len(f["bounds"]) for f in bad_inputs.config_numbers())
+    assert len(by_class["1 config: past a bound"]) == n_bounds > 80
+    assert {"sac.gamma", "users.types.0.home.arrival_mean_h", "federation.secagg.quantization_range"} <= {
+        ".".join(map(str, f["path"])) for f in bad_inputs.config_numbers()}
+    assert not [c.name for c in cases if c.klass.startswith(("1 ", "2 ", "3 ", "4 ")) and not c.fast]
 
 
 @pytest.fixture(scope="module")

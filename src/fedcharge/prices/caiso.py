@@ -70,6 +70,8 @@ def _check_file(path: Path) -> Path:
     path = Path(path)
     if not path.is_file():
         raise PriceDataError(f"{path}: no such file")
+    if path.stat().st_size == 0:
+        raise PriceDataError(f"{path}: the file is empty (0 bytes)")
     return path
 
 
@@ -420,7 +422,7 @@ _OFFSET = r"(?:[zZ]|[+-]\d\d(?::?\d\d)?)$"
 def _is_series_csv(path: Path) -> bool:
     with open(path, encoding="utf-8-sig", errors="replace") as f:
         head = [c.strip() for c in f.readline().strip().split(",")]
-    return "time" in head and any(c in head for c in SERIES_PRICE_COLUMNS)
+    return "time" in head  # a series CSV (read_series_csv names a missing price column); a workbook has none
 
 
 def read_series_csv(path: str | Path, *, tz: str = DEFAULT_TZ, fill_gaps_max_h: int = 0, name: str = "") -> pd.Series:
@@ -449,6 +451,11 @@ def read_series_csv(path: str | Path, *, tz: str = DEFAULT_TZ, fill_gaps_max_h: 
     if len(bad):
         i = int(bad[0])
         raise PriceDataError(f"{path}: line {lines[i]}: time {df['time'].iloc[i]!r} is not a time with offset")
+    back = np.flatnonzero(np.diff(pd.DatetimeIndex(t).asi8) < 0)
+    if len(back):  # a series CSV is written in time order: rows out of order are a damaged file
+        i = int(back[0]) + 1
+        raise PriceDataError(f"{path}: line {lines[i]}: time {df['time'].iloc[i]!r} is before the line above "
+                             f"({df['time'].iloc[i - 1]!r}): the rows must be in time order")
     p = pd.to_numeric(df[col], errors="coerce")
     bad = np.flatnonzero(p.isna().to_numpy() & df[col].notna().to_numpy())
     if len(bad):
