@@ -694,8 +694,10 @@ def build_cases() -> list[Case]:
                        ("report", [])):
         for how in ("truncate", "bitflip"):
             damaged = "truncated" if how == "truncate" else "bit-flipped"
-            add(rd(f"{cmd}: global_latest.npz {damaged}", "refuse, naming the checkpoint", [cmd, "run", *extra],
-                   r"global_latest|checkpoint|npz", corrupt_run(how), keep=unchanged, timeout=180))
+            final = f"checkpoints/global_round_{TINY['federation']['num_rounds']:04d}.npz"  # what is scored
+            add(rd(f"{cmd}: the final round's checkpoint {damaged}", "refuse, naming the checkpoint",
+                   [cmd, "run", *extra], r"global_round|checkpoint|npz", corrupt_run(how, final), keep=unchanged,
+                   timeout=180))
     add(rd("evaluate: policy.json deleted", "refuse, naming policy.json",
            ["evaluate", "run", "--controllers", "uncontrolled,policy"], r"policy\.json",
            corrupt_run("delete", "checkpoints/policy.json")))

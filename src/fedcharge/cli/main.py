@@ -48,7 +48,7 @@ def _options(debug: bool = typer.Option(False, "--debug", help="show the traceba
 def demo(
     config: Optional[Path] = ConfigOpt,
     controller: str = typer.Option("threshold", help="uncontrolled | threshold | mpc"),
-    seed: int = typer.Option(0, help="seed of the week's itineraries"),
+    seed: int = typer.Option(0, min=0, help="seed of the week's itineraries"),
 ) -> None:
     """Play one evaluation week per user type with a simple controller; print the week's costs."""
     # the evaluation stack (HiGHS, the controllers) loads only for the commands that use it

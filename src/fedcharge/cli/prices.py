@@ -108,7 +108,7 @@ def fit(
     region: str = typer.Option(DEFAULT_REGION, help="region / node in the file"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="write the fitted parameters (JSON)"),
     overwrite: bool = OverwriteOpt,
-    seed: int = typer.Option(0, help="seed of the check series generated from the fit"),
+    seed: int = typer.Option(0, min=0, help="seed of the check series generated from the fit"),
     fill_gaps: int = typer.Option(0, min=0, help="fill gaps up to this many hours by linear interpolation (reported)"),
 ) -> None:
     """Fit the price model to a file and print fitted statistics against the data."""
