@@ -92,6 +92,16 @@ def _range_validator(lo_bound: float, hi_bound: float) -> Callable[[tuple[float,
     return check
 
 
+def _increasing_validator(label: str) -> Callable[[tuple[float, float]], tuple[float, float]]:
+    """A ``[low, high]`` pair's check: ``low < high`` (the message names the pair as ``label``)."""
+    def check(v: tuple[float, float]) -> tuple[float, float]:
+        if not v[0] < v[1]:
+            raise ValueError(f"{label} {list(v)} must satisfy low < high")
+        return v
+
+    return check
+
+
 class UserTypeConfig(_Model):
     """One EV user type (docs/model.md §3 table)."""
 
@@ -267,12 +277,7 @@ class PricesConfig(_Model):
     day_ahead: DayAheadConfig | None = Field(
         None, description="day-ahead inputs (real prices only: source caiso); None: none (the paper)")
 
-    @field_validator("plausible_usd_per_mwh")
-    @classmethod
-    def _plausible(cls, v: tuple[float, float]) -> tuple[float, float]:
-        if not v[0] < v[1]:
-            raise ValueError(f"range {list(v)} must satisfy low < high")
-        return v
+    _plausible = field_validator("plausible_usd_per_mwh")(_increasing_validator("range"))
 
     @field_validator("timezone")
     @classmethod
@@ -410,12 +415,7 @@ class SACConfig(_Model):
             raise ValueError(f"unknown torch device {v!r}: use cpu, cuda, cuda:N or mps")
         return v
 
-    @field_validator("log_std_bounds")
-    @classmethod
-    def _log_std(cls, v: tuple[float, float]) -> tuple[float, float]:
-        if not v[0] < v[1]:
-            raise ValueError(f"log_std_bounds {list(v)} must satisfy low < high")
-        return v
+    _log_std = field_validator("log_std_bounds")(_increasing_validator("log_std_bounds"))
 
     @model_validator(mode="after")
     def _buffer_fits(self) -> "SACConfig":
