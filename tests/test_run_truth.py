@@ -95,7 +95,7 @@ def test_evaluate_scores_the_round_run_json_names_and_refuses_where_it_is_missin
     r = runner.invoke(app, ["evaluate", str(run), "--controllers", "uncontrolled,optimal,policy"])
     out = " ".join(r.output.split())
     assert r.exit_code == 2 and "global_round_0003.npz: run.json says 3 rounds completed" in out, r.output
-    assert "rounds saved: 0, 1, 2" in out and "--round R" in out and not (run / "evaluation.csv").exists()
+    assert "rounds saved: 0-2" in out and "--round R" in out and not (run / "evaluation.csv").exists()
     r = runner.invoke(app, ["evaluate", str(run), "--controllers", "uncontrolled,optimal,policy", "--round", "2"])
     assert r.exit_code == 0, r.output
     assert "the global model of round 2" in " ".join(r.output.split())

@@ -19,6 +19,7 @@ from fedcharge.evaluation.play import evaluation_env, play_controllers, play_fle
 from fedcharge.evaluation.scoring import EvaluationResult, summarize
 from fedcharge.evaluation.sessions import evaluation_sessions
 from fedcharge.rundir import RunDir, RunDirBusyError, atomic_write, write_json
+from fedcharge.rundir.recorder import round_span
 from fedcharge.session import Session
 
 
@@ -57,8 +58,8 @@ def load_run_policy(run_dir: Path, cfg: Config, name: str = "policy", round: int
             what = (f"round {round} has no global checkpoint" if round is not None else
                     f"run.json says {final} rounds completed, and that round's global model, the run's policy, is "
                     "missing")
-            raise FileNotFoundError(f"{path}: {what} (rounds saved: {_span(saved)}); give --round R to score "
-                                    "one of those")
+            raise FileNotFoundError(f"{path}: {what} (rounds saved: {round_span(saved) or 'none'}); give --round R "
+                                    "to score one of those")
         return PolicyController(run.load_policy("global", round=int(final)), name=name)
     if round is not None:
         raise ValueError(f"--round {round}: {run_dir} is a {mode!r} run without global checkpoints (each agent "
@@ -70,12 +71,6 @@ def load_run_policy(run_dir: Path, cfg: Config, name: str = "policy", round: int
     if not per_type:
         raise FileNotFoundError(f"{run_dir}: no checkpoints (checkpoints/global_latest.npz or agent_<i>_latest.npz)")
     return PolicyController(per_type, name=name)
-
-
-def _span(rounds: Sequence[int]) -> str:
-    if not rounds:
-        return "none"
-    return ", ".join(map(str, rounds)) if len(rounds) <= 6 else f"{rounds[0]}, {rounds[1]} ... {rounds[-1]}"
 
 
 def refuse_while_training(run_dir: Path) -> None:

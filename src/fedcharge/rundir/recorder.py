@@ -145,7 +145,7 @@ class RunRecorder:
         per: dict[str, list[int]] = {}
         for f in self.failures:
             per.setdefault("unknown agent" if f.get("agent") is None else f"agent {f['agent']}", []).append(f["round"])
-        parts = [f"{who} in {len(rs)} round(s) ({_span(rs)})" for who, rs in sorted(per.items())]
+        parts = [f"{who} in {len(rs)} round(s) ({round_span(rs)})" for who, rs in sorted(per.items())]
         return f"completed with failures: {len(self.failures)} failed client replies: " + ", ".join(parts)
 
     def save_global(self, server_round: int, weights: dict[str, np.ndarray], dims: dict[str, Any]) -> None:
@@ -267,7 +267,7 @@ def _mean(infos: Sequence[dict[str, float]], key: str) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def _span(rounds: list[int]) -> str:
+def round_span(rounds: Sequence[int]) -> str:
     """Rounds as ``1-3, 5``."""
     rs, out = sorted(set(rounds)), []
     i = 0

@@ -27,10 +27,10 @@ def check_resumable(out: RunDir, info: dict[str, Any], cfg: Config, warn: Any) -
         warn(f"--resume: {out.info} records no config (an older fedcharge): {out.config} is not checked "
              "against the config the run was trained with")
         return
-    if info.get("config_sha256") not in (None, config_digest(config_from_dict(recorded, str(out.info)))):
+    trained = config_from_dict(recorded, str(out.info))
+    if info.get("config_sha256") not in (None, config_digest(trained)):
         raise CorruptFileError(out.info, "its config does not match its config_sha256 (edited by hand?)")
-    changed = {k: v for k, v in changed_settings(cfg, config_from_dict(recorded, str(out.info))).items()
-               if k not in RESUMABLE_CHANGES}
+    changed = {k: v for k, v in changed_settings(cfg, trained).items() if k not in RESUMABLE_CHANGES}
     if changed:
         raise ConfigError(
             f"--resume: {out.config} differs from the config the run in {out.path} was trained with (run.json) in "
