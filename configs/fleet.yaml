@@ -4,8 +4,10 @@
 # fedcharge's default set-up otherwise (`fedcharge config show -c configs/fleet.yaml --diff`). The EVs
 # are drawn from the three user types (EV i: type i mod 3) with personal variation (the fleet section).
 # Run: fedcharge train --config configs/fleet.yaml --out runs/fleet   (add --rounds 3 for a trial)
-# Measured (80 rounds, 100 EVs x 20 sessions of their own, docs/results.md): with DP at sigma 4 the
-# policy loses the savings (pooled share -3.72 against the MPC's 0.852); epsilon 12.3 at delta 1e-5.
+# Measured (80 rounds, 100 EVs x 20 sessions of their own, docs/results.md §6, before the plumbing
+# refactor, which left seeded figures bit for bit the same): with DP at sigma 4 the policy loses the
+# savings (pooled share -3.72 against the MPC's 0.852); epsilon 12.3 at delta 1e-5 (Flower's accountant,
+# recomputed by tests/test_config.py).
 
 observation:
   charge_rate: true           # appends the EV's a_max: the shared policy knows which battery it drives
