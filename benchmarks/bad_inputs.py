@@ -137,6 +137,54 @@ def run_cli(args: list[str], cwd: Path, env: dict[str, str], timeout: float) -> 
     return Result(rc, out, time.time() - t0)
 
 
+def run_cli_in_process(args: list[str], cwd: Path) -> Result:
+    """The same command run inside this process by typer's ``CliRunner`` (``--in-process``): the ``fedcharge``
+    app as ``python -m fedcharge.cli`` runs it, without the interpreter start and the imports each case's
+    subprocess pays. An exception that escapes the app is written out as Python would print it."""
+    import traceback
+
+    from typer.testing import CliRunner
+
+    from fedcharge.cli.main import app
+
+    t0 = time.time()
+    old = Path.cwd()
+    os.chdir(cwd)
+    try:
+        res = CliRunner().invoke(app, args, catch_exceptions=True)
+    finally:
+        os.chdir(old)
+    out, rc = res.output, res.exit_code
+    if res.exception is not None and not isinstance(res.exception, SystemExit):
+        out += f"\n{TRACEBACK}\n" + "".join(traceback.format_exception(res.exception))
+        rc = rc or 1
+    return Result(rc, out, time.time() - t0)
+
+
+def run_py_in_process(code: str, cwd: Path) -> Result:
+    """``code`` run by ``exec`` in this process (``--in-process``), its output and an escaping exception's
+    traceback as ``python -c`` would print them: exit 1 on an exception, else 0."""
+    import contextlib
+    import io
+    import traceback
+
+    t0 = time.time()
+    buf = io.StringIO()
+    old = Path.cwd()
+    os.chdir(cwd)
+    rc = 0
+    try:
+        with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+            try:
+                exec(compile(code, "<string>", "exec"), {"__name__": "__main__"})
+            except Exception as exc:
+                buf.write(f"{TRACEBACK}\n" + "".join(traceback.format_exception(exc)))
+                rc = 1
+    finally:
+        os.chdir(old)
+    return Result(rc, buf.getvalue(), time.time() - t0)
+
+
 # --------------------------------------------------------------------------- one case
 @dataclass
 class Ctx:
@@ -148,6 +196,8 @@ class Ctx:
     env: dict[str, str]
     notes: list[str] = field(default_factory=list)
     saved: dict[str, Any] = field(default_factory=dict)
+    #: run the command inside this process (:func:`run_cli_in_process`), not as a subprocess
+    in_process: bool = False
 
     def write(self, name: str, data: str | bytes) -> Path:
         p = self.dir / name
@@ -171,6 +221,8 @@ class Ctx:
         return dst
 
     def cli(self, args: list[str], timeout: float = 120) -> Result:
+        if self.in_process:
+            return run_cli_in_process(args, self.dir)
         return run_cli(args, self.dir, self.env, timeout)
 
 
@@ -413,89 +465,6 @@ def alive(pids: set[int], pgid: int) -> dict[int, str]:
         if not stat.startswith("Z") and (int(pid) in pids or int(pg) == pgid):
             found[int(pid)] = comm
     return found
-
-
-def signal_runner(sig: signal.Signals, rounds: int = 60) -> Callable[[Ctx], tuple[str, str]]:
-    def run(ctx: Ctx) -> tuple[str, str]:
-        cfg = ctx.config({"federation": {"num_rounds": rounds}})
-        run_dir = ctx.dir / "run"
-        log = (ctx.dir / "train.log").open("wb")
-        p = subprocess.Popen([sys.executable, "-m", "fedcharge.cli", "train", "--out", "run", "-c", str(cfg)],
-                             cwd=ctx.dir, env=ctx.env, stdout=log, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL, start_new_session=True)
-        try:
-            t0 = time.time()
-            while time.time() - t0 < 180 and p.poll() is None:
-                if len(csv_rows(run_dir / "rounds.csv")) >= 2:
-                    break
-                time.sleep(0.2)
-            if p.poll() is not None:
-                return "error", f"train ended (rc {p.returncode}) before its first round was seen"
-            if len(csv_rows(run_dir / "rounds.csv")) < 2:
-                return "error", "no round completed within 180 s"
-            kids = descendants(p.pid)
-            remember(ctx, run_dir)
-            if sig == signal.SIGINT:
-                os.killpg(p.pid, sig)  # Ctrl-C: the terminal signals the whole foreground group
-            else:
-                os.kill(p.pid, sig)  # kill / a job scheduler: the main process only
-            t_sig = time.time()
-            try:
-                rc = p.wait(20)
-            except subprocess.TimeoutExpired:
-                try:
-                    p.wait(40)
-                    late = f"exited (rc {p.returncode}) {time.time() - t_sig:.0f} s after it"
-                except subprocess.TimeoutExpired:
-                    late = "still running 60 s after it"
-                info = run_info(run_dir)
-                return "hang", f"not gone 20 s after {sig.name}: {late}; run.json status {info.get('status')!r}"
-            exit_s = time.time() - t_sig
-            time.sleep(2)
-            left = alive(kids, p.pid)
-        finally:
-            if p.poll() is None:
-                kill_group(p.pid)
-                p.wait()
-            log.close()
-        for pid in left:  # processes this case started, by id
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-        out = (ctx.dir / "train.log").read_text(errors="replace")
-        info = run_info(run_dir)
-        done_before = int(info.get("rounds_completed", 0))  # rows of a round cut short may be redone
-        for name in ("metrics", "rounds"):
-            rows = ctx.saved[name]
-            ctx.saved[name] = rows[:1] + [r for r in rows[1:] if r and r[0].isdigit() and int(r[0]) <= done_before]
-        notes = [f"rc {rc} after {exit_s:.1f} s", f"run.json status {info.get('status')!r}"]
-        if left:
-            names = Counter(left.values())
-            return "hang", f"{len(left)} child processes left ({', '.join(f'{n}x{k}' for k, n in names.items())}); " \
-                           + "; ".join(notes)
-        lost = rows_kept(ctx)
-        if info.get("status") == "running" or not info:
-            lost.append(f"run.json says {info.get('status')!r} after the process ended")
-        res = ctx.cli(["train", "--resume", "run"], timeout=240)
-        if res.timed_out:
-            return "hang", "the --resume did not finish in 240 s; " + "; ".join(notes)
-        info2 = run_info(run_dir)
-        if res.rc != 0 or info2.get("status") != "completed" or int(info2.get("rounds_completed", -1)) != rounds:
-            lost.append(f"--resume rc {res.rc}, status {info2.get('status')!r}, "
-                        f"rounds {info2.get('rounds_completed')}: {first_line(res)}")
-        lost += rows_kept(ctx)
-        if lost:
-            return "lost", "; ".join(lost + notes)[:240]
-        if TRACEBACK in out:
-            return "traceback", "interrupt printed a traceback; " + "; ".join(notes)
-        if rc == 0:
-            return "silent", "exit 0 on an interrupted run; " + "; ".join(notes)
-        if not re.search(r"interrupt|resume", out, re.I):
-            return "silent", "no word on the interruption; " + "; ".join(notes)
-        return "clear", "; ".join(notes) + f"; resumed to round {rounds}"
-
-    return run
 
 
 # --------------------------------------------------------------------------- the cases
@@ -743,14 +712,6 @@ def build_cases() -> list[Case]:
            lambda ctx: (fresh_copy(ctx), (ctx.saved["run"] / "metrics.csv").write_text(
                ctx.saved["metrics"][0] and ",".join(ctx.saved["metrics"][0]) + "\n"))))
 
-    # ---------------------------------------------------------------- signals
-    add(Case("SIGINT (Ctrl-C) during train, then --resume", "signal",
-             "exit <= 20 s, run.json not 'running', no children left, --resume completes",
-             runner=signal_runner(signal.SIGINT)))
-    add(Case("SIGTERM during train, then --resume", "signal",
-             "exit <= 20 s, run.json not 'running', no children left, --resume completes",
-             runner=signal_runner(signal.SIGTERM)))
-
     # ---------------------------------------------------------------- prices / demo commands
     def truncated_workbook(ctx: Ctx) -> None:
         if ctx.caiso is None:
@@ -785,7 +746,10 @@ def build_cases() -> list[Case]:
 # --------------------------------------------------------------------------- the cases by class
 #: the classes of bad input (Case.klass) of the issue, in the order of the table by class
 KLASSES = ("1 config: past a bound", "1 config: at a bound", "1 config: wrong type", "1 config: impossible combination",
-           "2 price file: csv", "2 price file: xlsx", "3 outputs onto inputs", "4 env API")
+           "2 price file: csv", "2 price file: xlsx", "3 outputs onto inputs", "4 env API",
+           "5 run file: missing, truncated, garbled", "6 signals at each stage", "7 two commands at once")
+#: the classes whose cases need no training round (tests/test_bad_inputs.py runs them); 6 and 7 train
+FAST_KLASSES = KLASSES[:9]
 
 
 def run_py(code: str, cwd: Path, env: dict[str, str], timeout: float) -> Result:
@@ -1200,11 +1164,16 @@ def price_file_cases() -> list[Case]:
 
 # ---- class 3: every command's outputs onto its inputs
 def stand_in_run(ctx: Ctx, name: str = "run") -> Path:
-    """A run directory as files only (what ``report --no-compute`` and ``plot training`` read)."""
+    """A run directory as files only (what ``report --no-compute`` and ``plot training`` read); run.json
+    records the resolved config and its hash, as ``train`` records them."""
+    from fedcharge.config import config_digest, load_config  # the recorded config, as train records it
+
     run = ctx.dir / name
-    ctx.config(name=f"{name}/config.yaml")
+    cfg = load_config(ctx.config(name=f"{name}/config.yaml"))
     (run / "run.json").write_text(json.dumps({"mode": "federated", "agents": ["standard", "early"],
-                                              "status": "completed", "rounds_completed": 2}) + "\n")
+                                              "num_rounds": 2, "status": "completed", "rounds_completed": 2,
+                                              "config_sha256": config_digest(cfg),
+                                              "config": cfg.model_dump(mode="json")}) + "\n")
     header = "round,agent,user_type,reward,reward_price,reward_anxiety,reward_departure,steps\n"
     (run / "metrics.csv").write_text(header + "".join(f"{r},{a},{t},-{r}.5,-1,-0.2,-0.3,100\n" for r in (1, 2)
                                                       for a, t in enumerate(("standard", "early"))))
@@ -1312,6 +1281,100 @@ def output_cases() -> list[Case]:
     return cases
 
 
+# ---- class 5: each file of a run directory missing, truncated or garbled, for each command that reads it
+DAMAGES = ("missing", "truncated", "garbled")
+FINAL_CHECKPOINT = f"checkpoints/global_round_{TINY['federation']['num_rounds']:04d}.npz"
+
+
+def damage(path: Path, how: str) -> None:
+    """``missing``: deleted; ``truncated``: its first half kept; ``garbled``: every byte XOR 0x5A (same size)."""
+    if how == "missing":
+        path.unlink()
+    elif how == "truncated":
+        truncate(path, 0.5)
+    else:
+        path.write_bytes(bytes(b ^ 0x5A for b in path.read_bytes()))
+
+
+def checkpoint_run(ctx: Ctx, name: str = "run") -> Path:
+    """A run directory as ``train`` leaves a completed 2-round run, written without a training round: the
+    records of :func:`stand_in_run`, run.json with the resolved config and its hash, and the untrained global
+    model of the tiny config as each round's checkpoint (what evaluate, simulate-week and report read)."""
+    # fedcharge's own API writes the checkpoints (torch: loaded by the cases that need it only)
+    from fedcharge.agent_setup import RunResources
+    from fedcharge.config import load_config
+    from fedcharge.rundir import RunDir
+
+    run = stand_in_run(ctx, name)
+    agent = RunResources(load_config(run / "config.yaml")).new_agent(seed=0)
+    rd = RunDir(run)
+    for r in range(TINY["federation"]["num_rounds"] + 1):
+        rd.save_global(r, agent.get_weights(), agent.dims())
+    remember(ctx, run)
+    return run
+
+
+def evaluated_run(ctx: Ctx) -> Path:
+    """:func:`checkpoint_run`, evaluated (``evaluate``, in this case's own way of running commands)."""
+    run = checkpoint_run(ctx)
+    res = ctx.cli(["evaluate", "run", "--controllers", "uncontrolled,policy"], timeout=180)
+    if res.rc != 0:
+        raise RuntimeError(f"evaluate of the stand-in run failed: {first_line(res)}")
+    remember(ctx, run)
+    return run
+
+
+#: command -> (its arguments, the run files it reads, the run it reads them from)
+RUN_READERS: dict[str, tuple[list[str], tuple[str, ...], Callable[[Ctx], Path]]] = {
+    "evaluate": (["evaluate", "run", "--controllers", "uncontrolled,policy"],
+                 ("run.json", "config.yaml", "checkpoints/policy.json", FINAL_CHECKPOINT), checkpoint_run),
+    "simulate-week": (["simulate-week", "run"], ("run.json", "config.yaml", "checkpoints/policy.json",
+                                                 FINAL_CHECKPOINT), checkpoint_run),
+    "report --no-compute": (["report", "run", "--no-compute"], ("run.json", "config.yaml", "metrics.csv"),
+                            stand_in_run),
+    "report --no-compute (evaluated)": (["report", "run", "--no-compute"], ("evaluation.csv", "evaluation.json"),
+                                        evaluated_run),
+    "plot training": (["plot", "training", "run"], ("metrics.csv",), stand_in_run),
+}
+
+
+def others_kept(ctx: Ctx, _res: Result | None = None) -> list[str]:
+    """Every record of the run but the damaged file still there, byte for byte."""
+    run, before, hit = ctx.saved["run"], ctx.saved["hashes"], ctx.saved["damaged"]
+    now = file_hashes(run)
+    bad = [k for k in before if k not in hit and now.get(k) != before[k]]
+    return [f"changed or gone: {', '.join(bad[:4])}"] if bad else []
+
+
+def names_it(rel: str) -> Callable[[Ctx, Result], str | None]:
+    """Exit 0 is right only where the command went on saying the file is missing or damaged."""
+    name = Path(rel).name
+    return lambda ctx, res: f"went on, naming {name}" if name in res.text else None
+
+
+def run_file_cases() -> list[Case]:
+    """Class 5: each file a command reads, missing / truncated / garbled: refused with a line naming the
+    file, or gone on saying so; the run's other records unchanged. On a run written without training
+    (:func:`checkpoint_run`, :func:`stand_in_run`): these need no training round."""
+    k, cases = KLASSES[8], []
+    for cmd, (args, files, make_run) in RUN_READERS.items():
+        for rel in files:
+            for how in DAMAGES:
+                def setup(ctx: Ctx, rel: str = rel, how: str = how, make_run: Callable[[Ctx], Path] = make_run) -> None:
+                    run = make_run(ctx)
+                    inode = (run / rel).stat().st_ino  # a hard link (global_latest.npz) is the same file
+                    ctx.saved["damaged"] = {p.relative_to(run).as_posix() for p in run.rglob("*")
+                                            if p.is_file() and p.stat().st_ino == inode}
+                    damage(run / rel, how)
+
+                name = Path(rel).name
+                cases.append(Case(f"run file: {cmd}, {rel} {how}", "run-file",
+                                  f"refuse naming {name}, or go on naming it; the other records unchanged",
+                                  args=args, words=re.escape(name), setup=setup, keep=others_kept,
+                                  accept=names_it(rel), timeout=180, klass=k))
+    return cases
+
+
 # ---- class 4: the env API (python -c)
 ENV_OK = "{'prices': {'model_days': 45, 'train_synthetic_days': 0}}"
 
@@ -1346,9 +1409,289 @@ def env_api_cases() -> list[Case]:
                  words=words, code=code, timeout=120, klass=k) for name, code, words in specs]
 
 
+# ---- class 6: SIGINT, SIGTERM and SIGKILL at each stage, then resume, evaluate and report
+#: rounds of the run a signal case trains (the stages below need three)
+SIGNAL_ROUNDS = 3
+
+
+def send(p: subprocess.Popen[bytes], sig: signal.Signals) -> None:
+    """SIGINT as Ctrl-C sends it (the terminal's whole foreground group), SIGKILL as ``kill -9`` of a job
+    (every process of it: one killed alone cannot clean up, by definition), SIGTERM to the main process
+    (``kill``, a job scheduler's notice)."""
+    if sig == signal.SIGTERM:
+        os.kill(p.pid, sig)
+    else:
+        os.killpg(p.pid, sig)
+
+
+def start_cli(ctx: Ctx, args: list[str], log_name: str) -> tuple[subprocess.Popen[bytes], Any]:
+    log = (ctx.dir / log_name).open("wb")
+    p = subprocess.Popen([sys.executable, "-m", "fedcharge.cli", *map(str, args)], cwd=ctx.dir, env=ctx.env,
+                         stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+    return p, log
+
+
+def wait_until(p: subprocess.Popen[bytes], cond: Callable[[], bool], limit: float) -> bool:
+    """Poll ``cond`` every 0.1 s while ``p`` runs; True once it holds (False: ``p`` ended or ``limit`` passed)."""
+    t0 = time.time()
+    while time.time() - t0 < limit and p.poll() is None:
+        if cond():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def interrupt(ctx: Ctx, p: subprocess.Popen[bytes], log: Any, sig: signal.Signals) -> tuple[str | None, list[str]]:
+    """Send ``sig`` to ``p``; wait for it to go (20 s) and for its processes to go (2 s more). Returns
+    (a hang message or None, notes)."""
+    kids = descendants(p.pid)
+    send(p, sig)
+    t_sig = time.time()
+    try:
+        try:
+            rc = p.wait(20)
+        except subprocess.TimeoutExpired:
+            return f"not gone 20 s after {sig.name}", []
+        exit_s = time.time() - t_sig
+        time.sleep(2)
+        left = alive(kids, p.pid)
+    finally:
+        if p.poll() is None:
+            kill_group(p.pid)
+            p.wait()
+        log.close()
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+    notes = [f"{sig.name}: rc {rc} after {exit_s:.1f} s"]
+    if left:
+        names = Counter(left.values())
+        return f"{len(left)} processes left ({', '.join(f'{n}x{k}' for k, n in names.items())})", notes
+    return None, notes
+
+
+def interrupted_output(ctx: Ctx, log_name: str, sig: signal.Signals, rc_expected: bool = True) -> str | None:
+    """What a signalled command printed: a traceback (or, for SIGINT/SIGTERM, no word on the interruption)
+    is a finding; SIGKILL leaves no word to check."""
+    out = (ctx.dir / log_name).read_text(errors="replace")
+    if TRACEBACK in out:
+        return "traceback: the interrupted command printed one"
+    if sig != signal.SIGKILL and rc_expected and not re.search(r"interrupt|resume|abort", out, re.I):
+        return "silent: no word on the interruption"
+    return None
+
+
+def evaluation_problem_of(run: Path) -> str | None:
+    # fedcharge's own check of a run's evaluation files (evaluation.json's digests, its checkpoints)
+    from fedcharge.evaluation.runs import evaluation_problem
+
+    return evaluation_problem(run)
+
+
+def then_resume_evaluate_report(ctx: Ctx, run: Path, rounds: int) -> list[str]:
+    """After an interruption: ``train --resume`` completes the run, then ``evaluate`` and ``report`` run on
+    it; problems found (each a line)."""
+    problems = []
+    res = ctx.cli(["train", "--resume", "run", "--rounds", str(rounds)], timeout=300)
+    info = run_info(run)
+    if res.timed_out or res.rc != 0 or info.get("status") != "completed" or info.get("rounds_completed") != rounds:
+        problems.append(f"--resume: rc {res.rc}, status {info.get('status')!r}, rounds {info.get('rounds_completed')}"
+                        f": {first_line(res)}")
+    for args in (["evaluate", "run", "--controllers", "uncontrolled,policy"], ["report", "run"]):
+        res = ctx.cli(args, timeout=300)
+        if res.rc != 0 or TRACEBACK in res.out:
+            problems.append(f"{args[0]} afterwards: rc {res.rc}: {first_line(res)}")
+    if not problems and (why := evaluation_problem_of(run)):
+        problems.append(f"after evaluate: {why}")
+    return problems
+
+
+TRAIN_STAGES: dict[str, Callable[[Path], bool]] = {
+    # pre-checks, imports, Flower and Ray starting: run.json is written, no round has ended
+    "starting": lambda run: (run / "run.json").is_file(),
+    # round 1 recorded, round 2 running
+    "mid-run": lambda run: len(csv_rows(run / "rounds.csv")) >= 2,
+    # every round but the last recorded: the last round, then the final records
+    "last round": lambda run: len(csv_rows(run / "rounds.csv")) >= SIGNAL_ROUNDS,
+}
+
+
+def train_signal_runner(sig: signal.Signals, stage: str) -> Callable[[Ctx], tuple[str, str]]:
+    """``train`` of a 3-round run, ``sig`` at ``stage``: gone within 20 s with its processes, no traceback,
+    a word on it (not SIGKILL); then --resume completes the run, the earlier rounds' rows kept, and evaluate
+    and report work."""
+    def run(ctx: Ctx) -> tuple[str, str]:
+        cfg = ctx.config({"federation": {"num_rounds": SIGNAL_ROUNDS}})
+        run_dir = ctx.dir / "run"
+        p, log = start_cli(ctx, ["train", "--out", "run", "-c", cfg], "train.log")
+        if not wait_until(p, lambda: TRAIN_STAGES[stage](run_dir), 240):
+            if p.poll() is None:
+                kill_group(p.pid)
+            p.wait()
+            log.close()
+            return "error", f"train ended (rc {p.returncode}) or took too long before stage {stage!r}"
+        remember(ctx, run_dir)
+        hang, notes = interrupt(ctx, p, log, sig)
+        if hang:
+            return "hang", f"{hang}; " + "; ".join(notes)
+        info = run_info(run_dir)
+        notes.append(f"run.json status {info.get('status')!r}, {info.get('rounds_completed')} rounds")
+        done = int(info.get("rounds_completed", 0) or 0)
+        for name in ("metrics", "rounds"):  # rows of a round cut short may be redone
+            rows = ctx.saved[name]
+            ctx.saved[name] = rows[:1] + [r for r in rows[1:] if r and r[0].isdigit() and int(r[0]) <= done]
+        lost = rows_kept(ctx)
+        if sig != signal.SIGKILL and info.get("status") == "running":
+            lost.append("run.json says 'running' after the process ended")
+        finding = interrupted_output(ctx, "train.log", sig)
+        lost += then_resume_evaluate_report(ctx, run_dir, SIGNAL_ROUNDS)
+        lost += rows_kept(ctx)
+        if lost:
+            return "lost", "; ".join(lost + notes)[:300]
+        if finding:
+            return finding.split(":")[0], finding + "; " + "; ".join(notes)
+        return "clear", "; ".join(notes) + f"; resumed to round {SIGNAL_ROUNDS}, evaluated, reported"
+
+    return run
+
+
+def command_signal_runner(sig: signal.Signals, args: list[str], after_s: float) -> Callable[[Ctx], tuple[str, str]]:
+    """``args`` on a copy of the tiny run, ``sig`` ``after_s`` seconds in (while it evaluates / simulates):
+    gone within 20 s, no traceback, the run's records unchanged, no half-written evaluation; the same
+    command run again, then evaluate and report, work."""
+    def run(ctx: Ctx) -> tuple[str, str]:
+        run_dir = ctx.run_copy()
+        remember(ctx, run_dir)
+        p, log = start_cli(ctx, args, "cmd.log")
+        if wait_until(p, lambda: False, after_s) or p.poll() is not None:
+            log.close()
+            return "error", f"{args[0]} ended (rc {p.returncode}) before the signal at {after_s} s"
+        hang, notes = interrupt(ctx, p, log, sig)
+        if hang:
+            return "hang", f"{hang}; " + "; ".join(notes)
+        lost = unchanged(ctx)
+        why = evaluation_problem_of(run_dir)
+        if why and "is missing" not in why:
+            lost.append(f"evaluation files after the signal: {why}")
+        finding = interrupted_output(ctx, "cmd.log", sig, rc_expected=False)
+        for again in (args, ["evaluate", "run", "--controllers", "uncontrolled,policy"], ["report", "run"]):
+            res = ctx.cli(again, timeout=300)
+            if res.rc != 0 or TRACEBACK in res.out:
+                lost.append(f"{' '.join(again[:2])} afterwards: rc {res.rc}: {first_line(res)}")
+        if not lost and (why := evaluation_problem_of(run_dir)):
+            lost.append(f"after evaluate: {why}")
+        if lost:
+            return "lost", "; ".join(lost + notes)[:300]
+        if finding:
+            return finding.split(":")[0], finding + "; " + "; ".join(notes)
+        return "clear", "; ".join(notes) + "; run again, evaluated, reported"
+
+    return run
+
+
+def signal_cases() -> list[Case]:
+    """Class 6: each signal at each stage of ``train``, and during ``evaluate`` and ``report``."""
+    k, cases = KLASSES[9], []
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        for stage in TRAIN_STAGES:
+            cases.append(Case(f"signal: {sig.name} during train ({stage}), then resume, evaluate, report", "signal",
+                              "gone <= 20 s with its processes; --resume completes; evaluate + report work",
+                              runner=train_signal_runner(sig, stage), klass=k))
+        for args, after in ((["evaluate", "run", "--controllers", "uncontrolled,mpc,optimal,policy"], 4.0),
+                            (["report", "run"], 5.0)):
+            cases.append(Case(f"signal: {sig.name} during {args[0]}, then {args[0]} again, evaluate, report",
+                              "signal", "gone <= 20 s; records unchanged, no half-written evaluation; runs again",
+                              runner=command_signal_runner(sig, args, after), needs_run=True, klass=k))
+    return cases
+
+
+# ---- class 7: two commands at once on one run directory
+def concurrent_runner(a: list[str], b: list[str], fresh: bool = False,
+                      one_must_refuse: bool = False) -> Callable[[Ctx], tuple[str, str]]:
+    """``a``, then ``b`` once ``a`` holds the run directory (its lock, or 1.5 s), on a copy of the tiny run
+    (``fresh``: on a new directory): each ends with exit 0 or a one-line refusal saying the directory is
+    busy; at least one succeeds (``one_must_refuse``: exactly one); the run's records intact afterwards
+    (rows kept, evaluation files consistent) and evaluate works on it."""
+    def run(ctx: Ctx) -> tuple[str, str]:
+        cfg = ctx.config()
+        run_dir = ctx.dir / "run"
+        if not fresh:
+            ctx.run_copy()
+            remember(ctx, run_dir)
+        subst = {"CFG": str(cfg)}
+        pa, la = start_cli(ctx, [subst.get(x, x) for x in a], "a.log")
+        wait_until(pa, lambda: (run_dir / ".lock").is_file() or (run_dir / "run.lock").is_file(), 1.5)
+        pb, lb = start_cli(ctx, [subst.get(x, x) for x in b], "b.log")
+        rcs = []
+        for p, log in ((pa, la), (pb, lb)):
+            try:
+                rcs.append(p.wait(400))
+            except subprocess.TimeoutExpired:
+                kill_group(p.pid)
+                p.wait()
+                rcs.append(None)
+            finally:
+                log.close()
+        outs = [(ctx.dir / n).read_text(errors="replace") for n in ("a.log", "b.log")]
+        if None in rcs:
+            return "hang", f"rc {rcs}"
+        if any(TRACEBACK in o for o in outs):
+            which = "a" if TRACEBACK in outs[0] else "b"
+            return "traceback", f"{which}: " + first_line(Result(1, outs[0 if which == 'a' else 1], 0))
+        ok = [rc == 0 for rc in rcs]
+        busy = r"being trained|busy|lock|in use|running|another"
+        unclear = [i for i, (good, o) in enumerate(zip(ok, outs)) if not good
+                   and not re.search(busy, re.sub(r"\s+", " ", o), re.I)]
+        problems = []
+        if not fresh:
+            problems += rows_kept(ctx)
+        if not any(ok):
+            problems.append(f"neither succeeded: rc {rcs}")
+        why = evaluation_problem_of(run_dir) if (run_dir / "evaluation.json").is_file() else None
+        if why:
+            problems.append(f"evaluation files: {why}")
+        res = ctx.cli(["evaluate", "run", "--controllers", "uncontrolled,policy"], timeout=300)
+        if res.rc != 0:
+            problems.append(f"evaluate afterwards: rc {res.rc}: {first_line(res)}")
+        if problems:
+            return "lost", "; ".join(problems)[:300]
+        if one_must_refuse and all(ok):
+            return "silent", "both succeeded where one should have been refused"
+        if unclear:
+            return "silent", f"{'ab'[unclear[0]]} failed (rc {rcs[unclear[0]]}) without saying why: " + \
+                first_line(Result(1, outs[unclear[0]], 0))
+        return ("clear" if not all(ok) else "ok"), f"rc {rcs}"
+
+    return run
+
+
+def concurrency_cases() -> list[Case]:
+    """Class 7: two commands at once on one run directory."""
+    k = KLASSES[10]
+    resume = ["train", "--resume", "run", "--rounds", "3"]
+    ev = ["evaluate", "run", "--controllers", "uncontrolled,policy"]
+    specs: list[tuple[str, list[str], list[str], bool, bool]] = [
+        ("train --out run twice (a new directory)", ["train", "--out", "run", "-c", "CFG"],
+         ["train", "--out", "run", "-c", "CFG"], True, True),
+        ("train --resume twice", resume, resume, False, True),
+        ("train --resume + evaluate", resume, ev, False, True),
+        ("train --resume + report", resume, ["report", "run"], False, True),
+        ("train --resume + simulate-week", resume, ["simulate-week", "run"], False, True),
+        ("evaluate twice", ev, ev, False, False),
+        ("evaluate + report", ev, ["report", "run"], False, False),
+    ]
+    return [Case(f"concurrent: {name}", "concurrent",
+                 "each exit 0 or refused as busy" + ("; exactly one runs" if one else "") + "; the run intact",
+                 runner=concurrent_runner(a, b, fresh, one), needs_run=not fresh, klass=k)
+            for name, a, b, fresh, one in specs]
+
+
 def cases_by_class() -> list[Case]:
-    """The cases written from the classes of bad input (the issue's classes 1-4)."""
-    return bound_cases() + type_cases() + combo_cases() + price_file_cases() + output_cases() + env_api_cases()
+    """The cases written from the classes of bad input (:data:`KLASSES`)."""
+    return (bound_cases() + type_cases() + combo_cases() + price_file_cases() + output_cases() + env_api_cases()
+            + run_file_cases() + signal_cases() + concurrency_cases())
 
 
 def fast_cases() -> list[Case]:
@@ -1367,10 +1710,14 @@ def make_base_run(root: Path, env: dict[str, str]) -> tuple[Path | None, str]:
 
 
 def run_case(case: Case, root: Path, i: int, base_run: Path | None, caiso: Path | None,
-             env: dict[str, str]) -> dict[str, Any]:
+             env: dict[str, str], in_process: bool = False) -> dict[str, Any]:
+    """Set ``case`` up in ``root/case<i>`` and run it; ``in_process``: the command in this process (a fast
+    case only, run one at a time; the process's environment must be ``env``: ``main`` sees to both)."""
+    if in_process and not case.fast:
+        raise ValueError(f"{case.name}: only a fast case runs in-process")
     d = root / f"case{i:02d}"
     d.mkdir()
-    ctx = Ctx(d, base_run, caiso, env)
+    ctx = Ctx(d, base_run, caiso, env, in_process=in_process)
     t0 = time.time()
     try:
         if case.runner is not None:
@@ -1379,7 +1726,7 @@ def run_case(case: Case, root: Path, i: int, base_run: Path | None, caiso: Path 
             if case.setup:
                 case.setup(ctx)
             if case.code:
-                res = run_py(case.code, d, env, case.timeout)
+                res = run_py_in_process(case.code, d) if in_process else run_py(case.code, d, env, case.timeout)
             else:
                 args = case.args(ctx) if callable(case.args) else case.args
                 res = ctx.cli([str(a) for a in args], timeout=case.timeout)
@@ -1390,7 +1737,7 @@ def run_case(case: Case, root: Path, i: int, base_run: Path | None, caiso: Path 
     if ctx.notes:
         msg = f"{msg} [{'; '.join(ctx.notes)}]"
     return {"case": case.name, "group": case.group, "klass": case.klass, "expected": case.expected, "outcome": outcome,
-            "message": msg, "wall_s": round(time.time() - t0, 1)}
+            "message": msg, "wall_s": round(time.time() - t0, 1), "dir": str(d)}
 
 
 def main() -> int:
@@ -1400,15 +1747,30 @@ def main() -> int:
     ap.add_argument("--keep", type=Path, help="keep every case's folder under this directory")
     ap.add_argument("--json", type=Path, help="write the outcomes as JSON")
     ap.add_argument("--jobs", type=int, default=2, help="cases run side by side (the signal cases run alone)")
+    ap.add_argument("--in-process", action="store_true",
+                    help="run the fast cases' commands inside this process, one after another (no interpreter "
+                         "start per case; tests/test_bad_inputs.py runs every fast case so)")
+    ap.add_argument("--shard", default="0/1", help="K/N: run only every N-th case from the K-th (0-based)")
+    ap.add_argument("--names", type=Path, help="run only the cases named in this file (one name a line)")
     opts = ap.parse_args()
+    try:
+        shard, n_shards = map(int, opts.shard.split("/"))
+        if not 0 <= shard < n_shards:
+            raise ValueError
+    except ValueError:
+        ap.error(f"--shard {opts.shard!r}: expected K/N with 0 <= K < N")
 
     from rich.console import Console
     from rich.table import Table
 
     console = Console(width=None if sys.stdout.isatty() else 200)
-    cases = fast_cases() if opts.fast else build_cases()
+    cases = fast_cases() if opts.fast or opts.in_process else build_cases()
     if opts.only:
         cases = [c for c in cases if opts.only.lower() in f"{c.name} {c.group} {c.klass}".lower()]
+    if opts.names:
+        wanted = set(opts.names.read_text().splitlines())
+        cases = [c for c in cases if c.name in wanted]
+    cases = cases[shard::n_shards]
     if opts.keep:
         opts.keep.mkdir(parents=True, exist_ok=True)
         root = Path(tempfile.mkdtemp(prefix="bad_inputs-", dir=opts.keep))
@@ -1417,6 +1779,10 @@ def main() -> int:
     cache = root / "cache"
     cache.mkdir()
     env = cli_env(cache)
+    if opts.in_process:
+        os.environ.clear()
+        os.environ.update(env)
+        opts.jobs = 1  # one working directory per process
     caiso = find_caiso()
     t0 = time.time()
     results: list[dict[str, Any]] = []
@@ -1429,7 +1795,7 @@ def main() -> int:
 
         def one(i: int) -> dict[str, Any]:
             nonlocal done
-            r = run_case(cases[i], root, i, base_run, caiso, env)
+            r = run_case(cases[i], root, i, base_run, caiso, env, in_process=opts.in_process)
             done += 1
             console.print(f"[dim]{done:>2}/{len(cases)} {r['outcome']:<9} {r['wall_s']:>6.1f} s  {cases[i].name}[/]")
             return r

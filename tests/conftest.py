@@ -54,3 +54,15 @@ def caiso_xlsx() -> Path:
             pytest.fail(msg + " (FEDCHARGE_REQUIRE_DATA=1)")
         pytest.skip(msg)
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A completed 2-round federated run of ``helpers.tiny_cfg(eval_every=0)``, trained once a session:
+    copy it (``shutil.copytree``) before changing it."""
+    from fedcharge.launch.training import train
+    from helpers import tiny_cfg
+
+    out = tmp_path_factory.mktemp("tiny_run") / "run"
+    train(tiny_cfg(num_rounds=2, eval_every=0), out, progress=False)
+    return out

@@ -67,3 +67,19 @@ def paper_config_from(data: dict[str, Any] | None, source: str = "<dict>") -> Co
         return out
 
     return config_from_dict(merge(PAPER, data or {}), source)
+
+
+def tiny_cfg(**fed: Any) -> Config:
+    """The paper set-up made tiny for federation tests (45 price days, batch 8, 2 rounds, an evaluation each
+    round of 2 sessions); ``fed``: federation settings over it."""
+    cfg = paper_config()
+    cfg.prices.model_days = 45  # Jan 1 – Feb 14: training days 1..20 of each month, evaluation the rest
+    cfg.sac.learning_starts = 8
+    cfg.sac.batch_size = 8
+    cfg.sac.buffer_size = 2000
+    cfg.federation.num_rounds = 2
+    cfg.federation.eval_every = 1
+    cfg.federation.eval_sessions = 2
+    for k, v in fed.items():
+        setattr(cfg.federation, k, v)
+    return cfg

@@ -37,7 +37,7 @@ def fake_run(tmp_path, mode: str = "federated", sessions: int = 4):
     rd, res = RunDir(run), RunResources(cfg)
     rd.write_config(cfg)
     agents = cfg.federation.agents
-    rd.write_info({"mode": mode, "agents": agents, "status": "completed"})
+    rd.write_info({"mode": mode, "agents": agents, "status": "completed", "num_rounds": 1, "rounds_completed": 1})
     for i in range(len(agents)):
         rd.save_agent(i, res.new_agent(seed=i).get_weights())
     glob = res.new_agent(seed=99)
@@ -152,6 +152,7 @@ def test_evaluate_writes_the_global_models_learning_curve_and_the_report_shows_i
         agent = res.new_agent(seed=seed)
         rd.save_global(r, agent.get_weights(), agent.dims())
     assert rd.global_rounds() == [1, 10, 15, 20]
+    rd.write_info(rd.read_info() | {"num_rounds": 20, "rounds_completed": 20})
     r = runner.invoke(app, ["evaluate", str(run), "--controllers", "uncontrolled,optimal,mpc,policy"])
     assert r.exit_code == 0, r.output
     curve = pd.read_csv(run / "learning_curve.csv")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -24,23 +25,9 @@ from fedcharge.federation import run_settings
 from fedcharge.federation.arrays import arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.learner import ConfigMismatchError, SACAgent
 from fedcharge.rundir import AgentStates, RunDir
-from helpers import paper_config
+from helpers import tiny_cfg
 
 WEIGHT_PREFIXES = ("actor.", "critic1.", "critic2.")
-
-
-def tiny_cfg(**fed) -> Config:
-    cfg = paper_config()
-    cfg.prices.model_days = 45  # Jan 1 – Feb 14: training days 1..20 of each month, evaluation the rest
-    cfg.sac.learning_starts = 8
-    cfg.sac.batch_size = 8
-    cfg.sac.buffer_size = 2000
-    cfg.federation.num_rounds = 2
-    cfg.federation.eval_every = 1
-    cfg.federation.eval_sessions = 2
-    for k, v in fed.items():
-        setattr(cfg.federation, k, v)
-    return cfg
 
 
 def _rows(path: Path) -> list[dict[str, str]]:
@@ -404,7 +391,7 @@ def test_failures_are_recorded_for_their_agent_and_the_status_says_so(tmp_path):
 
 
 @pytest.mark.slow
-def test_resuming_over_a_corrupt_state_file_falls_back_to_the_intact_round(tmp_path, caplog):
+def test_resuming_over_a_corrupt_state_file_falls_back_to_the_intact_round(tmp_path, caplog, tiny_run):
     """Simulation runtime: agent 1's newest state file is corrupted between a run and its resume.
     ``--resume`` says it cannot resume from that round and continues after the newest round whose
     files are intact (the documented fallback); the rounds after it are re-done once, nothing is lost
@@ -412,7 +399,7 @@ def test_resuming_over_a_corrupt_state_file_falls_back_to_the_intact_round(tmp_p
     from fedcharge.launch.training import train
 
     out = tmp_path / "run"
-    train(tiny_cfg(num_rounds=2, eval_every=0), out, progress=False)
+    shutil.copytree(tiny_run, out)  # train(tiny_cfg(num_rounds=2, eval_every=0), out)
     bad = AgentStates(out / "state").latest(1, 99)[0]
     assert bad.name == "agent_1_r0002.pt"
     bad.write_bytes(b"not a torch file")

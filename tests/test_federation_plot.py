@@ -14,8 +14,9 @@ def test_plot_training_writes_png_with_agents_and_global(tmp_path):
         w.writerow(METRIC_COLUMNS)
         for r in range(1, 31):
             for a, t in enumerate(("standard", "early", "overtime")):
-                w.writerow([r, a, t, "ok", -10 + r * 0.1 - a, -3, -4, -3 + r * 0.1 - a, 10, 1, 1, 0.5, 0.1, 0.01])
-        w.writerow([31, 1, "early", "failed"] + [""] * 10)
+                row = [r, a, t, "ok", -10 + r * 0.1 - a, -3, -4, -3 + r * 0.1 - a, 10, 1, 1, 0.5, 0.1, 0.01]
+                w.writerow(row + [""] * (len(METRIC_COLUMNS) - len(row)))  # every column, as the recorder writes
+        w.writerow([31, 1, "early", "failed"] + [""] * (len(METRIC_COLUMNS) - 4))
     data = read_training_metrics(tmp_path)
     assert list(data) == ["agent 0 (standard)", "agent 1 (early)", "agent 2 (overtime)", "global average"]
     assert len(data["global average"]["round"]) == 30

@@ -227,7 +227,7 @@ def test_a_fleet_is_evaluated_ev_by_ev_with_its_spread_in_the_table_and_the_repo
     run.mkdir()
     rd, res = RunDir(run), RunResources(cfg)
     rd.write_config(cfg)
-    rd.write_info({"mode": "federated", "agents": [], "status": "completed"})
+    rd.write_info({"mode": "federated", "agents": [], "status": "completed", "rounds_completed": 1})
     glob = res.new_agent(seed=1)
     rd.save_global(1, glob.get_weights(), glob.dims())
     r = CliRunner().invoke(app, ["evaluate", str(run), "--controllers", "uncontrolled,optimal,mpc,policy"])

@@ -13,7 +13,7 @@ import pytest
 from fedcharge import metrics as M
 from fedcharge.agent_setup import RunResources
 from fedcharge.config import Config
-from fedcharge.rundir import RunDir, atomic_write, save_weights, write_text
+from fedcharge.rundir import CorruptFileError, RunDir, atomic_write, save_weights, write_text
 from fedcharge.rundir import files as rundir
 from fedcharge.rundir.recorder import ClientFailure, ClientResult, RunRecorder
 from helpers import paper_config
@@ -71,12 +71,22 @@ def test_a_checkpoint_interrupted_mid_save_keeps_the_previous_weights(tmp_path, 
 def test_csv_tables_append_and_truncate_like_csv_writer(tmp_path):
     run = RunDir(tmp_path)
     run.start_csv(run.rounds, M.ROUND_COLUMNS)
-    run.append_csv(run.rounds, [[1, 0.5, 0.1, 0.1, 0.0, 3, 0, -1.5]])
-    run.append_csv(run.rounds, [[2, 0.25, 0.1, 0.1, 0.0, 2, 1, float("nan")], [3, 0.2, 0.1, 0.1, 0.0, 3, 0, -2.0]])
-    assert run.rounds.read_bytes() == (",".join(M.ROUND_COLUMNS) + "\r\n1,0.5,0.1,0.1,0.0,3,0,-1.5\r\n"
-                                       "2,0.25,0.1,0.1,0.0,2,1,nan\r\n3,0.2,0.1,0.1,0.0,3,0,-2.0\r\n").encode()
+    run.append_csv(run.rounds, [[1, 0.5, 0.1, 0.1, 0.0, 3, 0, -1.5, 1, "", "0 1 2"]])
+    run.append_csv(run.rounds, [[2, 0.25, 0.1, 0.1, 0.0, 2, 1, float("nan"), 1, "", "0 1 2"],
+                                [3, 0.2, 0.1, 0.1, 0.0, 3, 0, -2.0, 1, "", "0 1 2"]])
+    assert run.rounds.read_bytes() == (",".join(M.ROUND_COLUMNS) + "\r\n1,0.5,0.1,0.1,0.0,3,0,-1.5,1,,0 1 2\r\n"
+                                       "2,0.25,0.1,0.1,0.0,2,1,nan,1,,0 1 2\r\n3,0.2,0.1,0.1,0.0,3,0,-2.0,1,,0 1 2\r\n"
+                                       ).encode()
     run.start_csv(run.rounds, M.ROUND_COLUMNS, keep_rounds=2)  # a run resumed after round 2
     assert [r["round"] for r in run.read_csv(run.rounds)] == ["1", "2"]
+    run.append_csv(run.rounds, [[3, 0.2, 0.1]])  # a row cut short: refused naming the file and line, not dropped
+    with pytest.raises(CorruptFileError, match=r"rounds\.csv: line 4 has 3 of the header's 11 fields"):
+        run.read_csv(run.rounds)
+    with pytest.raises(CorruptFileError, match=r"rounds\.csv: line 4"):
+        run.start_csv(run.rounds, M.ROUND_COLUMNS, keep_rounds=2)
+    run.rounds.write_bytes(bytes(b ^ 0x5A for b in run.rounds.read_bytes()))  # garbled
+    with pytest.raises(CorruptFileError, match=r"rounds\.csv: not UTF-8 text|its header lacks"):
+        run.read_csv(run.rounds, ("round",))
     assert _no_temp_files(tmp_path)
 
 
@@ -87,7 +97,7 @@ def test_a_policy_loads_from_its_checkpoint_without_price_data(tmp_path, monkeyp
     agent = RunResources(cfg).new_agent(seed=3)  # training builds the env (and loads prices) once
     run = RunDir(tmp_path)
     run.write_config(cfg)
-    run.write_info({"mode": "federated", "agents": cfg.federation.agents})
+    run.write_info({"mode": "federated", "agents": cfg.federation.agents, "rounds_completed": 1})
     run.save_global(1, agent.get_weights(), agent.dims())
 
     from fedcharge.prices.data import PriceData
@@ -223,7 +233,7 @@ def test_agent_states_are_flushed_every_sync_every_rounds_and_the_newest_flushed
     """A state file is always complete (atomic), flushed to disk every sync_every-th round only; the
     newest flushed state stays besides the newest two, so a power cut costs at most sync_every - 1 rounds."""
     from fedcharge.rundir import AgentStates
-    from test_federation import tiny_cfg
+    from helpers import tiny_cfg
 
     agent = RunResources(tiny_cfg()).new_agent(1, 0)
     synced: list[str] = []

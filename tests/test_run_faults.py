@@ -10,6 +10,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -24,9 +25,8 @@ from fedcharge.cli import app
 from fedcharge.launch.supervisor import alive, descendants
 from fedcharge.rundir import RunDir, RunDirBusyError, RunLock, lock
 from fedcharge.rundir import files as rundir
-from helpers import paper_sac
+from helpers import paper_sac, tiny_cfg
 from test_evaluation_cli import fake_run
-from test_federation import tiny_cfg
 
 runner = CliRunner()
 ENV = dict(os.environ, FLWR_TELEMETRY_ENABLED="0", FLWR_DISABLE_UPDATE_CHECK="1", COLUMNS="200")
@@ -164,7 +164,7 @@ def test_report_does_not_show_an_evaluation_of_older_checkpoints(tmp_path):
                                      ["report"]])
 def test_a_damaged_checkpoint_is_one_line(tmp_path, damage, command):
     run_path, _ = fake_run(tmp_path, sessions=2)
-    ckpt = RunDir(run_path).weights_path("global")
+    ckpt = RunDir(run_path).weights_path("global", 1)  # the final round's: the policy each command uses
     damage(ckpt)
     r = runner.invoke(app, [command[0], str(run_path), *command[1:]], env=ENV)
     _one_line_error(r, str(ckpt))
@@ -229,11 +229,11 @@ def test_a_full_disk_during_training_fails_cleanly(tmp_path, monkeypatch):
 
 # ----------------------------------------------------------------------------- resume fallback
 @pytest.mark.slow
-def test_resume_falls_back_to_the_newest_intact_round(tmp_path):
+def test_resume_falls_back_to_the_newest_intact_round(tmp_path, tiny_run):
     from fedcharge.launch.training import train
 
     out = tmp_path / "run"
-    train(tiny_cfg(num_rounds=2), out, progress=False)
+    shutil.copytree(tiny_run, out)  # train(tiny_cfg(num_rounds=2, eval_every=0), out)
     run = RunDir(out)
     _truncate(run.weights_path("global"))
     _truncate(run.weights_path("global", 2))
@@ -244,7 +244,7 @@ def test_resume_falls_back_to_the_newest_intact_round(tmp_path):
         def print(self, msg, **kw):
             warnings.append(str(msg))
 
-    info = train(tiny_cfg(num_rounds=3), out, resume=True, progress=False, console=Console())
+    info = train(tiny_cfg(num_rounds=3, eval_every=0), out, resume=True, progress=False, console=Console())
     assert info["status"] == "completed" and info["rounds_completed"] == 3
     said = " ".join(warnings)
     assert "continuing after round 1" in said and "global_round_0001.npz" in said, said

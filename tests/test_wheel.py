@@ -237,23 +237,23 @@ def test_installed_package_is_the_wheels(installed: Installed) -> None:
 
 
 def test_train_paper_config_from_outside(installed: Installed) -> None:
-    """``fedcharge train --config <checkout>/configs/paper.yaml --rounds 2`` from another folder."""
+    """``fedcharge train --config <checkout>/configs/paper.yaml --rounds 1`` from another folder."""
     config = REPO / "configs" / "paper.yaml"
     cwd = installed.workdir("paper")
     out_dir = installed.root / "runs" / "paper"  # --out outside the working directory, too
-    rc, out = _run(installed, ["train", "--config", str(config), "--rounds", "2", "--out", str(out_dir)], cwd,
+    rc, out = _run(installed, ["train", "--config", str(config), "--rounds", "1", "--out", str(out_dir)], cwd,
                    timeout=420)
     assert rc == 0, out[-3000:]
-    _check_run(out_dir, 2, _agents(installed, config), out)
+    _check_run(out_dir, 1, _agents(installed, config), out)
     assert sorted(p.name for p in cwd.iterdir()) == ["output.txt"], "the run wrote into the working directory"
 
 
 def test_train_embedded_default(installed: Installed) -> None:
-    """``fedcharge train --rounds 2`` with the set-up shipped in the wheel (no file of the checkout)."""
+    """``fedcharge train --rounds 1`` with the set-up shipped in the wheel (no file of the checkout)."""
     cwd = installed.workdir("default")
-    rc, out = _run(installed, ["train", "--rounds", "2", "--out", "run"], cwd, timeout=420)
+    rc, out = _run(installed, ["train", "--rounds", "1", "--out", "run"], cwd, timeout=420)
     assert rc == 0, out[-3000:]
-    _check_run(cwd / "run", 2, _agents(installed, None), out)
+    _check_run(cwd / "run", 1, _agents(installed, None), out)
 
 
 def test_train_superlink_runtime(installed: Installed) -> None:

@@ -27,7 +27,7 @@ from fedcharge.config import Config
 from fedcharge.evaluation.runs import (
     build_controllers,
     evaluate_run,
-    evaluation_is_current,
+    evaluation_problem,
     has_trained_policy,
     load_run_prices,
     refuse_while_training,
@@ -150,6 +150,22 @@ def _learning_curve_html(run_dir: Path) -> str:
             "same evaluation sessions; dashed: the MPC reference.</p>")
 
 
+def _read_table(path: Path, columns: tuple[str, ...], notes: list[str]) -> pd.DataFrame | None:
+    """The CSV table ``path`` (``None`` where it is absent, or damaged: then a note names it)."""
+    if not path.is_file():
+        return None
+    try:
+        table = pd.read_csv(path)
+    except (ValueError, UnicodeDecodeError) as exc:  # pandas' ParserError / EmptyDataError are ValueErrors
+        notes.append(f"{path}: not a readable CSV table ({str(exc).strip() or type(exc).__name__}): not shown")
+        return None
+    missing = [c for c in columns if c not in table.columns]
+    if missing:
+        notes.append(f"{path}: lacks the column(s) {', '.join(missing)} (damaged?): not shown")
+        return None
+    return table
+
+
 def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: bool = True,
                  console=None) -> Path:
     """Write ``out`` (default ``run_dir/report.html``) and return its path (a run that is being trained is
@@ -165,6 +181,8 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
     except (json.JSONDecodeError, CorruptFileError) as exc:
         info = {}
         notes.append(f"{exc}: the run's status and rounds are not shown")
+    if not info and not run.info.is_file() and run.holds_run():
+        notes.append(f"{run.info} is missing: the run's status and rounds are not shown")
 
     # -- run + config
     keys = ("mode", "agents", "fleet_size", "fraction_train", "rounds_completed", "status", "runtime_wall_s",
@@ -184,12 +202,15 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
         body = ""
         if run.metrics.is_file():
             try:
-
                 body = _img(plot_training_curves(run_dir, tmp / "training.png"), "training curves")
             except (ImportError, FileNotFoundError, ValueError, KeyError) as exc:
                 body = f'<p class="note">training curves unavailable: {html.escape(str(exc))}</p>'
+                notes.append(f"training curves not shown: {exc}")
         else:
             body = '<p class="note">No metrics.csv (train with <code>fedcharge train --out DIR</code>).</p>'
+            if info.get("rounds_completed"):
+                notes.append(f"{run.metrics} is missing, though run.json says {info['rounds_completed']} rounds "
+                             "completed: no training curves")
         sections.append("<h2>Training (Fig. 5)</h2>" + body)
 
         # -- trips (Fig. 3)
@@ -200,18 +221,18 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
 
     # -- evaluation
     eval_csv = run.evaluation_csv
-    stale_eval = eval_csv.is_file() and not evaluation_is_current(run_dir)
-    if (not eval_csv.is_file() or stale_eval) and compute:
+    problem = evaluation_problem(run_dir) if eval_csv.is_file() or run.evaluation_json.is_file() else None
+    if (not eval_csv.is_file() or problem) and compute:
         if console is not None:
-            console.print("report: " + ("evaluation.csv is older than the run's checkpoints, evaluating again ..."
-                                        if stale_eval else "no evaluation.csv, evaluating first ..."))
+            console.print("report: " + (f"{problem}: evaluating again ..." if problem
+                                        else "no evaluation.csv, evaluating first ..."), markup=False)
         evaluate_run(run_dir, cfg)
-        stale_eval = False
-    if stale_eval:
-        sections.append('<h2>Evaluation</h2><p class="note">evaluation.csv was computed from older checkpoints '
-                        'than the run holds now: <code>fedcharge evaluate DIR</code> again.</p>')
-    elif eval_csv.is_file():
-        summary = pd.read_csv(eval_csv)
+        problem = None
+    if problem:
+        notes.append(f"{problem}: the evaluation is not shown (fedcharge evaluate DIR again)")
+        sections.append(f'<h2>Evaluation</h2><p class="note">{html.escape(problem)}: '
+                        '<code>fedcharge evaluate DIR</code> again.</p>')
+    elif (summary := _read_table(eval_csv, ("user_type", "zero_gap_sessions"), notes)) is not None:
         extra = ""
         if run.evaluation_json.is_file():
             ej = json.loads(run.evaluation_json.read_text())
@@ -252,8 +273,8 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
                         'holds now: <code>fedcharge simulate-week DIR</code> again.</p>')
     elif (week / "week.png").is_file():
         body = _img(week / "week.png", "one week")
-        if (week / "costs.csv").is_file():
-            costs = pd.read_csv(week / "costs.csv")
+        costs = _read_table(week / "costs.csv", ("ev", "user_type", "controller", "cost_usd"), notes)
+        if costs is not None:
             t = costs.pivot_table(index=["ev", "user_type"], columns="controller", values="cost_usd", sort=False)
             head = "".join(f"<th>{html.escape(str(c))} $</th>" for c in t.columns)
             rows = "".join(
@@ -270,6 +291,9 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
         sections.append('<h2>One week</h2>'
                         '<p class="note">Not simulated yet: <code>fedcharge simulate-week DIR</code>.</p>')
 
+    if console is not None:
+        for n in notes:
+            console.print(f"report: {n}", markup=False)
     now = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
     title = f"fedcharge report: {run_dir.name}"
     page = (

@@ -13,7 +13,7 @@ from rich.console import Console
 from rich.markup import escape
 from typer.core import TyperGroup
 
-from fedcharge.config import Config, ConfigError, load_config
+from fedcharge.config import Config, ConfigError, changed_settings, load_config
 from fedcharge.rundir import CorruptFileError, RunDir, RunDirBusyError
 from fedcharge.rundir.outputs import OutputRefused, check_output
 
@@ -90,7 +90,17 @@ def run_config(run_dir: Path, config: Optional[Path]) -> Config:
         return load(config)
     run_cfg = RunDir(run_dir).config
     if run_cfg.is_file():
-        return load(run_cfg)
+        cfg = load(run_cfg)
+        try:
+            trained = RunDir(run_dir).trained_config()
+        except ValueError as exc:  # run.json unreadable, or its config edited
+            fail(str(exc))
+        changed = {} if trained is None else changed_settings(cfg, trained)
+        if changed:  # a damaged or edited config.yaml: the run's policy and sessions belong to the recorded one
+            fail(f"{run_cfg} differs from the config the run was trained with (run.json) in {len(changed)} "
+                 "setting(s): " + "; ".join(f"{k}: {old!r} -> {new!r}" for k, (old, new) in list(changed.items())[:6])
+                 + ("; ..." if len(changed) > 6 else "") + ". Restore it, or give --config to use another")
+        return cfg
     if RunDir(run_dir).holds_run():  # its policy and sessions belong to its own config, not the defaults
         fail(f"{run_dir} holds a training run but no config.yaml ({run_cfg} is missing): give --config, "
               "the config the run was trained with")

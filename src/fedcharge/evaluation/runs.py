@@ -7,6 +7,7 @@ command prints: :mod:`fedcharge.evaluation.tables`.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -18,8 +19,7 @@ from fedcharge.evaluation.controllers import REFERENCE_CONTROLLERS, PolicyContro
 from fedcharge.evaluation.play import evaluation_env, play_controllers, play_fleet, run_controller
 from fedcharge.evaluation.scoring import EvaluationResult, summarize
 from fedcharge.evaluation.sessions import evaluation_sessions
-from fedcharge.rundir import RunDir, RunDirBusyError, atomic_write, write_json
-from fedcharge.rundir.recorder import round_span
+from fedcharge.rundir import RunDir, RunDirBusyError, atomic_write, file_digest, write_json
 from fedcharge.session import Session
 
 
@@ -48,19 +48,9 @@ def load_run_policy(run_dir: Path, cfg: Config, name: str = "policy", round: int
     mode = info.get("mode", cfg.federation.mode)
     agents = info.get("agents", cfg.federation.agents)
     agents = [a if isinstance(a, str) else a.get("user_type", a.get("name")) for a in agents]
-    saved = run.global_rounds()
-    if mode != "local" and (saved or run.weights_path("global").is_file()):
-        final = round if round is not None else info.get("rounds_completed")
-        if final is None:  # no record of the last round: the latest checkpoint
-            return PolicyController(run.load_policy("global"), name=name)
-        path = run.weights_path("global", int(final))
-        if not path.is_file():
-            what = (f"round {round} has no global checkpoint" if round is not None else
-                    f"run.json says {final} rounds completed, and that round's global model, the run's policy, is "
-                    "missing")
-            raise FileNotFoundError(f"{path}: {what} (rounds saved: {round_span(saved) or 'none'}); give --round R "
-                                    "to score one of those")
-        return PolicyController(run.load_policy("global", round=int(final)), name=name)
+    if mode != "local" and (run.global_rounds() or run.weights_path("global").is_file()):
+        final = run.final_round(round)
+        return PolicyController(run.load_policy("global", round=final), name=name)
     if round is not None:
         raise ValueError(f"--round {round}: {run_dir} is a {mode!r} run without global checkpoints (each agent "
                          "keeps only its last upload)")
@@ -189,20 +179,43 @@ def learning_curve(cfg: Config, prices, sessions: Mapping[str, Sequence[Session]
     return pd.concat(frames, ignore_index=True)[cols] if frames else pd.DataFrame(columns=cols)
 
 
-def evaluation_is_current(run_dir: Path) -> bool:
-    """Whether DIR/evaluation.json was computed from the run's current checkpoints (``policy_source``)."""
+def evaluation_problem(run_dir: Path) -> str | None:
+    """Why DIR's evaluation files cannot be shown as the evaluation of the run's current checkpoints
+    (``None``: they can): evaluation.json missing or unreadable, one of the files it lists missing or not
+    matching its recorded digest (damaged, cut short or edited), or computed from other checkpoints
+    (``policy_source``)."""
     run = RunDir(run_dir)
-    return run.is_current(run.recorded_source(run.evaluation_json, "policy_source"))
+    if not run.evaluation_json.is_file():
+        return f"{run.evaluation_json} is missing: what the evaluation files are of is unknown"
+    try:
+        data = json.loads(run.evaluation_json.read_text(encoding="utf-8"))
+        recorded, source = dict(data.get("files") or {}), data.get("policy_source")
+    except (ValueError, UnicodeDecodeError, AttributeError, TypeError) as exc:
+        return f"{run.evaluation_json}: not a valid evaluation record ({exc})"
+    for name, digest in recorded.items():
+        path = run.path / name
+        if not path.is_file():
+            return f"{path} is missing (evaluation.json lists it)"
+        if file_digest([path]) != digest:
+            return f"{path} does not match the digest evaluation.json records for it (damaged, cut short or edited)"
+    if not run.is_current(source if isinstance(source, dict) else None):
+        return "the evaluation was computed from older checkpoints than the run holds now"
+    return None
+
+
+def evaluation_is_current(run_dir: Path) -> bool:
+    """Whether DIR's evaluation files are intact and of the run's current checkpoints (:func:`evaluation_problem`)."""
+    return evaluation_problem(run_dir) is None
 
 
 def write_result(result: EvaluationResult, run_dir: Path, source: dict[str, Any] | None = None) -> list[Path]:
-    """Atomically write evaluation.csv, evaluation.json (with ``source``: the checkpoints it evaluated,
-    :meth:`RunDir.policy_source`) and evaluation_sessions.csv into ``run_dir``."""
+    """Atomically write evaluation.csv, evaluation_sessions.csv (fleet_evaluation.csv, learning_curve.csv
+    where the result has them) and, last, evaluation.json: the result, ``source`` (the checkpoints it
+    evaluated, :meth:`RunDir.policy_source`) and the digest of each file written before it."""
     run = RunDir(run_dir)
-    data = result.to_json() | {"policy_source": run.policy_source() if source is None else source}
+    source = run.policy_source() if source is None else source
     written = [
         atomic_write(run.evaluation_csv, lambda p: result.summary.to_csv(p, index=False, float_format="%.6g")),
-        write_json(run.evaluation_json, data),
         atomic_write(run.evaluation_sessions,
                      lambda p: result.per_session.to_csv(p, index=False, float_format="%.8g")),
     ]
@@ -216,9 +229,9 @@ def write_result(result: EvaluationResult, run_dir: Path, source: dict[str, Any]
         written.append(atomic_write(run.learning_curve, lambda p: curve.to_csv(p, index=False, float_format="%.6g")))
     else:
         run.learning_curve.unlink(missing_ok=True)
-    return written
-
-
+    files = {p.name: file_digest([p]) for p in written}
+    data = result.to_json() | {"policy_source": source, "files": files}
+    return [*written, write_json(run.evaluation_json, data)]
 
 
 def fleet_policy_weights(run_dir: Path, cfg: Config, round: int | None = None) -> Any:
@@ -231,6 +244,5 @@ def fleet_policy_weights(run_dir: Path, cfg: Config, round: int | None = None) -
         if round is not None:
             raise ValueError(f"--round {round}: a 'local' run keeps only each EV's last upload")
         return lambda i: run.load_weights(i)
-    final = round if round is not None else run.read_info().get("rounds_completed")
-    global_w = run.load_weights("global", None if final is None else int(final))
+    global_w = run.load_weights("global", run.final_round(round))
     return lambda i: global_w

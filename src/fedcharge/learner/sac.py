@@ -48,7 +48,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fedcharge.config import SACConfig
+from fedcharge.config import ConfigError, SACConfig
 from fedcharge.learner.buffer import ReplayBuffer
 from fedcharge.learner.networks import Actor, TwinQNetwork
 from fedcharge.learner.optim import adam
@@ -76,6 +76,22 @@ def _derive_seeds(seed: int, n: int) -> list[int]:
     return [int(s >> np.uint64(1)) for s in state]
 
 
+
+def check_device(name: str) -> torch.device:
+    """The torch device ``name`` (``sac.device``), refused (:class:`ConfigError`) where this torch build
+    cannot use it: a CUDA device without a CUDA build or GPU, an index past the GPUs, MPS off a Mac."""
+    device = torch.device(name)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"sac.device = {name!r}, but this torch build has no usable CUDA device "
+                              f"(torch {torch.__version__}): use sac.device: cpu, or install a CUDA build of torch")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ConfigError(f"sac.device = {name!r}, but this machine has {torch.cuda.device_count()} CUDA "
+                              f"device(s) (cuda:0..cuda:{torch.cuda.device_count() - 1})")
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"sac.device = {name!r}, but MPS is not available here (torch {torch.__version__})")
+    return device
+
 class SACAgent:
     """SAC with twin critics, Polyak targets and automatic temperature, 1-D action in [low, high].
 
@@ -97,10 +113,7 @@ class SACAgent:
         self.action_high = float(action_high)
         self.cfg = cfg
         self.seed = int(seed)
-        self.device = torch.device(cfg.device)
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError(f"sac.device = {cfg.device!r}, but this torch build has no usable CUDA device "
-                             f"(torch {torch.__version__}): use sac.device: cpu, or install a CUDA build of torch")
+        self.device = check_device(cfg.device)
         self.gamma = float(cfg.gamma)
         self.tau = float(cfg.tau)
         self.batch_size = int(cfg.batch_size)

@@ -22,7 +22,7 @@ from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from fedcharge import metrics as M
 from fedcharge.plots import PNG_METADATA
-from fedcharge.rundir import RunDir, atomic_write
+from fedcharge.rundir import CorruptFileError, RunDir, atomic_write
 
 #: (metrics.csv column, label, colour) of each curve
 PARTS = ((M.REWARD.column, M.REWARD.label, "tab:blue"), (M.REWARD_PRICE.column, M.REWARD_PRICE.label, "tab:green"),
@@ -36,10 +36,27 @@ def read_training_metrics(run_dir: str | os.PathLike[str]) -> dict[str, dict[str
     path = run.metrics
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: not a `fedcharge train` run directory")
-    rows = [r for r in run.read_csv(path) if r.get("status", "ok") == "ok" and r.get(M.REWARD.column) not in (None, "")]
+    rows = [r for r in run.read_csv(path, ("round", "agent", "user_type"))
+            if r.get("status", "ok") == "ok" and r.get(M.REWARD.column) not in (None, "")]
     if not rows:
         raise ValueError(f"{path} has no completed rounds yet")
     keys = [k for k, _, _ in PARTS if all(r.get(k) not in (None, "") for r in rows)]
+    try:  # a damaged row is refused, naming the file; never skipped
+        last = max(int(r["round"]) for r in rows)
+        for r in rows:
+            int(r["agent"])
+            for k in keys:
+                float(r[k])
+    except ValueError as exc:
+        raise CorruptFileError(path, f"a row does not parse ({exc}): damaged?") from None
+    try:
+        info = run.read_info()
+    except CorruptFileError:  # the curves need metrics.csv alone; only the check below needs run.json
+        info = {}
+    done = info.get("rounds_completed")
+    if info.get("status") != "running" and isinstance(done, int) and last < done:
+        raise CorruptFileError(path, f"holds rounds up to {last}, but run.json says {done} rounds completed (cut "
+                                     "short?)")
     per: dict[str, dict[int, dict[str, float]]] = {}
     for r in rows:
         label = f"agent {r['agent']} ({r['user_type']})"

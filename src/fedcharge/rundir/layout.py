@@ -58,7 +58,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fedcharge.config import Config
+from fedcharge.config import Config, config_digest, config_from_dict
 from fedcharge.rundir.files import (
     CorruptFileError,
     atomic_write,
@@ -207,6 +207,18 @@ class RunDir:
         except (ValueError, UnicodeDecodeError, TypeError) as exc:
             raise CorruptFileError(self.info, f"not a valid run.json ({exc})") from None
 
+    def trained_config(self) -> Config | None:
+        """The config run.json records the run was trained with (``None``: no run.json, or one of an older
+        fedcharge that records none); :class:`CorruptFileError` where run.json does not parse or its config
+        does not match its ``config_sha256`` (edited by hand)."""
+        recorded = self.read_info().get("config")
+        if not isinstance(recorded, dict):
+            return None
+        trained = config_from_dict(recorded, str(self.info))
+        if self.read_info().get("config_sha256") not in (None, config_digest(trained)):
+            raise CorruptFileError(self.info, "its config does not match its config_sha256 (edited by hand?)")
+        return trained
+
     def write_info(self, info: dict[str, Any]) -> None:
         """Atomically (re)write run.json."""
         write_json(self.info, info)
@@ -219,14 +231,15 @@ class RunDir:
     def start_csv(self, path: Path, columns: Sequence[str], keep_rounds: int | None = None) -> None:
         """Write ``path`` with just its header, or (``keep_rounds``) keep its rows of rounds <= it.
 
-        A resumed run keeps the rows of the rounds it had completed and re-does the others.
+        A resumed run keeps the rows of the rounds it had completed and re-does the others (a damaged
+        table is refused, :meth:`read_csv`, not cut to what still parses).
         """
         rows: list[list[str]] = []
         if keep_rounds is not None and path.is_file():
-            with path.open(newline="") as f:
-                old = list(csv.reader(f))
+            old = self._csv_rows(path, ("round",))
             if old:
-                columns, rows = old[0], [r for r in old[1:] if r and int(r[0]) <= keep_rounds]
+                columns = old[0]
+                rows = [r for n, r in old[1:] if self._round_of(path, n, r) <= keep_rounds]
         write_text(path, csv_text([list(columns), *rows]))
 
     def append_csv(self, path: Path, rows: Iterable[Sequence[Any]]) -> None:
@@ -234,12 +247,49 @@ class RunDir:
         old = path.read_bytes().decode("utf-8") if path.is_file() else ""
         write_text(path, old + csv_text(rows))
 
-    def read_csv(self, path: Path) -> list[dict[str, str]]:
-        """The rows of a CSV table as dicts (``[]`` where the file does not exist)."""
+    def read_csv(self, path: Path, columns: Sequence[str] = ()) -> list[dict[str, str]]:
+        """The rows of a CSV table as dicts (``[]`` where the file does not exist or is empty).
+
+        :class:`CorruptFileError`, naming the file and the line, where it is not UTF-8 text, where its
+        header lacks one of ``columns``, or where a row has another number of fields than the header (a
+        file cut short or damaged): never the rows that still parse, silently."""
+        rows = self._csv_rows(path, columns)
+        return [dict(zip(rows[0], r)) for _, r in rows[1:]] if rows else []
+
+    @staticmethod
+    def _csv_rows(path: Path, columns: Sequence[str] = ()) -> list[Any]:
+        """[header, (line, row), ...] of ``path`` ([]: no file or an empty one), checked as :meth:`read_csv` says."""
         if not path.is_file():
             return []
-        with path.open(newline="") as f:
-            return list(csv.DictReader(f))
+        try:
+            text = path.read_bytes().decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise CorruptFileError(path, f"not UTF-8 text (byte {exc.start}): damaged?") from None
+        try:
+            parsed = list(csv.reader(text.splitlines()))
+        except csv.Error as exc:
+            raise CorruptFileError(path, f"not a CSV table ({exc})") from None
+        if not parsed:
+            return []
+        header = parsed[0]
+        missing = [c for c in columns if c not in header]
+        if missing:
+            raise CorruptFileError(path, f"its header lacks the column(s) {', '.join(missing)}: damaged?")
+        out: list[Any] = [header]
+        for n, row in enumerate(parsed[1:], start=2):
+            if row and len(row) != len(header):
+                raise CorruptFileError(path, f"line {n} has {len(row)} of the header's {len(header)} fields "
+                                             "(cut short or damaged)")
+            if row:
+                out.append((n, row))
+        return out
+
+    @staticmethod
+    def _round_of(path: Path, line: int, row: Sequence[str]) -> int:
+        try:
+            return int(row[0])
+        except ValueError:
+            raise CorruptFileError(path, f"line {line}: round {row[0]!r} is not a number (damaged?)") from None
 
     def clear_training(self) -> None:
         """Remove what an earlier training run left (tables, run.json, agent states) before a new one."""
@@ -331,6 +381,30 @@ class RunDir:
         """Whether the run holds a trained policy (a ``*_latest.npz`` checkpoint)."""
         return self.checkpoints.is_dir() and any(self.checkpoints.glob("*_latest.npz"))
 
+    def final_round(self, round: int | None = None) -> int:
+        """The round whose global model is the run's policy: ``round`` where given, else the last completed
+        round run.json names. Refuses (``FileNotFoundError`` naming the file and the rounds on disk) where
+        run.json is missing or names no round (a newer checkpoint may be of a round cut short) and where that
+        round's global checkpoint is missing (an older round is never scored instead);
+        :class:`CorruptFileError` where run.json does not parse."""
+        saved = round_span(self.global_rounds()) or "none"
+        explicit = round is not None
+        if round is None:
+            done = self.read_info().get("rounds_completed")
+            if not isinstance(done, int) or isinstance(done, bool):
+                what = "is missing" if not self.info.is_file() else "names no completed round (rounds_completed)"
+                raise FileNotFoundError(f"{self.info} {what}: which round's global model is the run's policy is "
+                                        f"unknown (global checkpoints on disk: rounds {saved}); restore it, or name "
+                                        "a round (evaluate --round R)")
+            round = done
+        path = self.weights_path("global", round)
+        if not path.is_file():
+            what = (f"round {round} has no global checkpoint" if explicit else
+                    f"run.json says {round} rounds completed, and that round's global model, the run's policy, is "
+                    "missing")
+            raise FileNotFoundError(f"{path}: {what} (rounds saved: {saved}); give --round R to score one of those")
+        return round
+
     def global_rounds(self) -> list[int]:
         """The rounds whose global checkpoint (``global_round_XXXX.npz``) is on disk, ascending (0: initial)."""
         return sorted(int(p.stem.rsplit("_", 1)[1]) for p in self.checkpoints.glob("global_round_[0-9]*.npz")
@@ -355,3 +429,16 @@ class RunDir:
         agent = SACAgent.from_dims(dims)
         agent.set_weights(weights)
         return agent
+
+
+def round_span(rounds: Sequence[int]) -> str:
+    """Rounds as ``1-3, 5``."""
+    rs, out = sorted(set(rounds)), []
+    i = 0
+    while i < len(rs):
+        j = i
+        while j + 1 < len(rs) and rs[j + 1] == rs[j] + 1:
+            j += 1
+        out.append(str(rs[i]) if i == j else f"{rs[i]}-{rs[j]}")
+        i = j + 1
+    return ", ".join(out)

@@ -22,6 +22,7 @@ from fedcharge import metrics as M
 from fedcharge.agent_setup import num_agents, user_type_label
 from fedcharge.config import Config, config_digest
 from fedcharge.rundir import RunDir, sync_dirs_at_end
+from fedcharge.rundir.layout import round_span
 
 
 @dataclass
@@ -265,16 +266,3 @@ def _mean(infos: Sequence[dict[str, float]], key: str) -> float:
     """The mean of ``key`` over the clients' metrics (NaN where none shared it)."""
     vals = [x[key] for x in infos if key in x]
     return float(np.mean(vals)) if vals else float("nan")
-
-
-def round_span(rounds: Sequence[int]) -> str:
-    """Rounds as ``1-3, 5``."""
-    rs, out = sorted(set(rounds)), []
-    i = 0
-    while i < len(rs):
-        j = i
-        while j + 1 < len(rs) and rs[j + 1] == rs[j] + 1:
-            j += 1
-        out.append(str(rs[i]) if i == j else f"{rs[i]}-{rs[j]}")
-        i = j + 1
-    return ", ".join(out)

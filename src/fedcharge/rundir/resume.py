@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from fedcharge.config import Config, ConfigError, changed_settings, config_digest, config_from_dict
+from fedcharge.config import Config, ConfigError, changed_settings
 from fedcharge.rundir import CorruptFileError, RunDir, is_intact
 
 #: the settings ``--resume`` may change from what run.json records (``--rounds`` extends a run)
@@ -22,14 +22,11 @@ def check_resumable(out: RunDir, info: dict[str, Any], cfg: Config, warn: Any) -
     learned state drive another user type, and metrics.csv mix the two. Only ``federation.num_rounds``
     (``--rounds``) may change. A run.json of an older fedcharge that records no config is resumed with a
     warning."""
-    recorded = info.get("config")
-    if not isinstance(recorded, dict):
+    trained = out.trained_config()
+    if trained is None:
         warn(f"--resume: {out.info} records no config (an older fedcharge): {out.config} is not checked "
              "against the config the run was trained with")
         return
-    trained = config_from_dict(recorded, str(out.info))
-    if info.get("config_sha256") not in (None, config_digest(trained)):
-        raise CorruptFileError(out.info, "its config does not match its config_sha256 (edited by hand?)")
     changed = {k: v for k, v in changed_settings(cfg, trained).items() if k not in RESUMABLE_CHANGES}
     if changed:
         raise ConfigError(
