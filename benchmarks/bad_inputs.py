@@ -16,9 +16,13 @@ A small run directory is trained once at the start (2 rounds, tiny networks) and
 case that needs one. The script always exits 0: it measures, it does not gate.
 
 Each case names its class of bad input (``Case.klass``, :data:`KLASSES`); the end of the output
-counts the outcomes by class.
+counts the outcomes by class. Classes 1-5 need no training round (a run directory they read is
+written without one: :func:`checkpoint_run`); classes 6 (SIGINT, SIGTERM, SIGKILL at each stage,
+then resume, evaluate and report) and 7 (two commands at once on one run directory) train.
+``--in-process`` runs the fast cases' commands inside this process through typer's ``CliRunner``
+(tests/test_bad_inputs.py runs every fast case so, and a sample of them as subprocesses too).
 
-    python benchmarks/bad_inputs.py [--only SUBSTR] [--fast] [--keep DIR] [--json OUT]
+    python benchmarks/bad_inputs.py [--only SUBSTR] [--fast | --slow] [--in-process] [--keep DIR] [--json OUT]
 """
 
 from __future__ import annotations
@@ -748,7 +752,8 @@ def build_cases() -> list[Case]:
 KLASSES = ("1 config: past a bound", "1 config: at a bound", "1 config: wrong type", "1 config: impossible combination",
            "2 price file: csv", "2 price file: xlsx", "3 outputs onto inputs", "4 env API",
            "5 run file: missing, truncated, garbled", "6 signals at each stage", "7 two commands at once")
-#: the classes whose cases need no training round (tests/test_bad_inputs.py runs them); 6 and 7 train
+#: the classes whose cases need no training round (tests/test_bad_inputs.py runs them), but class 5's
+#: ``train --resume`` cases; 6 and 7 train
 FAST_KLASSES = KLASSES[:9]
 
 
@@ -1352,6 +1357,49 @@ def names_it(rel: str) -> Callable[[Ctx, Result], str | None]:
     return lambda ctx, res: f"went on, naming {name}" if name in res.text else None
 
 
+#: the run files ``train --resume`` reads (class 5 on the shared tiny run: these cases train)
+RESUME_READS = ("run.json", "config.yaml", "metrics.csv", "rounds.csv", FINAL_CHECKPOINT,
+                f"state/agent_0_r{TINY['federation']['num_rounds']:04d}.pt")
+
+
+def resume_kept(ctx: Ctx, res: Result) -> list[str]:
+    """A refused --resume touched nothing but the damaged file; one that went on kept every earlier row of
+    the tables it did not find damaged (up to the round it says it continued after)."""
+    if res.rc != 0:
+        return others_kept(ctx, res)
+    hit = ctx.saved["damaged"]
+    for name in ("metrics", "rounds"):
+        if f"{name}.csv" in hit:
+            ctx.saved[name] = []  # the damaged table itself: its rows are not the resume's to keep
+    return rows_kept_to_fallback(ctx, res)
+
+
+def resume_cases() -> list[Case]:
+    """Class 5 for ``train --resume``: each file it reads, missing / truncated / garbled, on a copy of the
+    shared tiny run: refused naming the file, or resumed to round 3 saying which file it did without."""
+    k, cases = KLASSES[8], []
+    rounds = TINY["federation"]["num_rounds"] + 1
+    for rel in RESUME_READS:
+        for how in DAMAGES:
+            def setup(ctx: Ctx, rel: str = rel, how: str = how) -> None:
+                run = ctx.run_copy()
+                remember(ctx, run)
+                inode = (run / rel).stat().st_ino
+                ctx.saved["damaged"] = {p.relative_to(run).as_posix() for p in run.rglob("*")
+                                        if p.is_file() and p.stat().st_ino == inode}
+                damage(run / rel, how)
+
+            name = Path(rel).name
+            cases.append(Case(f"run file: train --resume, {rel} {how}", "run-file",
+                              f"refuse naming {name}, or resume to round {rounds} naming it; rows kept",
+                              args=["train", "--resume", "run", "--rounds", str(rounds)], words=re.escape(name),
+                              setup=setup, keep=resume_kept,
+                              accept=lambda ctx, res, name=name: (f"resumed, naming {name}" if name in res.text
+                                                                  and resumed_ok(rounds)(ctx, res) else None),
+                              needs_run=True, timeout=240, klass=k))
+    return cases
+
+
 def run_file_cases() -> list[Case]:
     """Class 5: each file a command reads, missing / truncated / garbled: refused with a line naming the
     file, or gone on saying so; the run's other records unchanged. On a run written without training
@@ -1691,7 +1739,7 @@ def concurrency_cases() -> list[Case]:
 def cases_by_class() -> list[Case]:
     """The cases written from the classes of bad input (:data:`KLASSES`)."""
     return (bound_cases() + type_cases() + combo_cases() + price_file_cases() + output_cases() + env_api_cases()
-            + run_file_cases() + signal_cases() + concurrency_cases())
+            + run_file_cases() + resume_cases() + signal_cases() + concurrency_cases())
 
 
 def fast_cases() -> list[Case]:
@@ -1744,6 +1792,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", help="run only the cases whose name or group contains this (case-insensitive)")
     ap.add_argument("--fast", action="store_true", help="run only the fast cases (tests/test_bad_inputs.py's)")
+    ap.add_argument("--slow", action="store_true", help="run only the cases that need a training round")
     ap.add_argument("--keep", type=Path, help="keep every case's folder under this directory")
     ap.add_argument("--json", type=Path, help="write the outcomes as JSON")
     ap.add_argument("--jobs", type=int, default=2, help="cases run side by side (the signal cases run alone)")
@@ -1765,6 +1814,8 @@ def main() -> int:
 
     console = Console(width=None if sys.stdout.isatty() else 200)
     cases = fast_cases() if opts.fast or opts.in_process else build_cases()
+    if opts.slow:
+        cases = [c for c in cases if not c.fast]
     if opts.only:
         cases = [c for c in cases if opts.only.lower() in f"{c.name} {c.group} {c.klass}".lower()]
     if opts.names:

@@ -94,9 +94,10 @@ def test_cases_by_class() -> None:
     assert len(by_class["1 config: past a bound"]) == n_bounds > 80
     assert {"sac.gamma", "users.types.0.home.arrival_mean_h", "federation.secagg.quantization_range"} <= {
         ".".join(map(str, f["path"])) for f in bad_inputs.config_numbers()}
-    n_reads = sum(len(files) for _, files, _ in bad_inputs.RUN_READERS.values())
-    assert len(by_class["5 run file: missing, truncated, garbled"]) == n_reads * len(bad_inputs.DAMAGES) >= 40
-    assert [c.name for c in cases if c.klass in bad_inputs.FAST_KLASSES and not c.fast] == []
+    n_reads = sum(len(files) for _, files, _ in bad_inputs.RUN_READERS.values()) + len(bad_inputs.RESUME_READS)
+    assert len(by_class["5 run file: missing, truncated, garbled"]) == n_reads * len(bad_inputs.DAMAGES) >= 50
+    assert [c.name for c in cases if c.klass in bad_inputs.FAST_KLASSES and not c.fast
+            and not c.name.startswith("run file: train --resume")] == []  # resuming trains: the benchmark's
     assert [c.name for c in cases if c.klass not in bad_inputs.FAST_KLASSES and c.klass in bad_inputs.KLASSES
             and c.fast] == []  # signals and concurrency train: the benchmark's
 

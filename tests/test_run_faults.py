@@ -228,6 +228,23 @@ def test_a_full_disk_during_training_fails_cleanly(tmp_path, monkeypatch):
 
 
 # ----------------------------------------------------------------------------- resume fallback
+def test_a_run_stopped_before_its_first_round_resumes_from_the_start(tmp_path):
+    """A signal while Flower starts leaves run.json with 0 rounds and no checkpoint: --resume starts the
+    run from its initial model (federation.seed), as a new run would, instead of refusing; a run whose
+    every round is damaged falls back to the same start, saying so."""
+    from fedcharge.rundir.resume import resume_round
+
+    run = RunDir(tmp_path)
+    run.write_info({"mode": "federated", "status": "interrupted", "rounds_completed": 0})
+    said: list[str] = []
+    assert resume_round(run, 2, said.append) == 0 and said == []
+    run.write_info({"mode": "federated", "status": "interrupted", "rounds_completed": 2})
+    assert resume_round(run, 2, said.append) == 0
+    assert "round 2 cannot be resumed from" in said[0] and "round 1 cannot be resumed from" in said[1]
+    assert "continuing after round 0 from the initial model (federation.seed)" in said[2]
+    assert run.read_info()["rounds_completed"] == 0
+
+
 @pytest.mark.slow
 def test_resume_falls_back_to_the_newest_intact_round(tmp_path, tiny_run):
     from fedcharge.launch.training import train

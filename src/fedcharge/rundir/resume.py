@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 from fedcharge.config import Config, ConfigError, changed_settings
-from fedcharge.rundir import CorruptFileError, RunDir, is_intact
+from fedcharge.rundir import RunDir, is_intact
 
 #: the settings ``--resume`` may change from what run.json records (``--rounds`` extends a run)
 RESUMABLE_CHANGES = ("federation.num_rounds",)
@@ -41,7 +41,8 @@ def resume_round(out: RunDir, n_agents: int, warn: Any, states_on_disk: bool = T
     before it whose global checkpoint and the state file of every agent that trained in it
     (``states_on_disk``: the run keeps them in DIR/state; every agent where metrics.csv does not say, a
     sampled fleet's agents of that round where it does) read back intact; run.json is set back to it
-    (with a warning naming the files used). A missing state file counts as a damaged one: no agent
+    (with a warning naming the files used; after round 0, nothing trained yet, the run starts anew from
+    the initial model of ``federation.seed``). A missing state file counts as a damaged one: no agent
     silently restarts with an empty replay buffer. An agent not sampled in a round continues from its
     newest state of an earlier round, as it would have."""
     info = out.read_info()
@@ -52,17 +53,18 @@ def resume_round(out: RunDir, n_agents: int, warn: Any, states_on_disk: bool = T
     def with_states(r: int) -> list[int]:
         return [] if not states_on_disk else sorted(trained.get(r, range(n_agents)))
 
-    for r in range(done, -1, -1):
-        bad = [p for p in [out.weights_path("global", r)] + ([states.file(i, r) for i in with_states(r)] if r else [])
+    for r in range(done, 0, -1):
+        bad = [p for p in [out.weights_path("global", r)] + [states.file(i, r) for i in with_states(r)]
                if not is_intact(p)]
         if not bad:
             break
         warn(f"--resume: round {r} cannot be resumed from ({', '.join(str(p) for p in bad)} missing, truncated "
              "or corrupt); trying the round before")
-    else:
-        raise CorruptFileError(out.checkpoints, "--resume: no intact global checkpoint to resume from")
+    else:  # round 0: nothing trained yet; the initial model is rebuilt from federation.seed, as a new run's
+        r = 0
     if r != done:
-        used = [str(out.weights_path("global", r))] + ([str(states.file(i, r)) for i in with_states(r)] if r else [])
+        used = ([str(out.weights_path("global", r))] + [str(states.file(i, r)) for i in with_states(r)] if r else
+                ["the initial model (federation.seed), as a new run starts"])
         warn(f"--resume: continuing after round {r} from {', '.join(used)}")
         info["rounds_completed"] = r
         out.write_info(info)
