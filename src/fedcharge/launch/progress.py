@@ -47,14 +47,17 @@ class TrainingProgress:
             task = prog.add_task("rounds", total=self.total, completed=self.start, info="starting Flower...")
             while True:
                 stop = self._stop.wait(0.3)
-                rows = [r for r in self.out_dir.read_csv(self.out_dir.rounds) if r.get("round")]
-                if rows:
-                    last = rows[-1]
-                    done = int(last["round"])
-                    mr = float(last["mean_reward"]) if last["mean_reward"] not in ("", "nan") else math.nan
-                    info = f"mean reward {mr:8.2f}"
-                    if int(last["failed"] or 0):
-                        info += f"  [yellow]{last['failed']} failed[/]"
-                    prog.update(task, completed=done, info=info)
+                try:
+                    rows = [r for r in self.out_dir.read_csv(self.out_dir.rounds) if r.get("round")]
+                    if rows:
+                        last = rows[-1]
+                        done = int(last["round"])
+                        mr = float(last["mean_reward"]) if last["mean_reward"] not in ("", "nan") else math.nan
+                        info = f"mean reward {mr:8.2f}"
+                        if int(last["failed"] or 0):
+                            info += f"  [yellow]{last['failed']} failed[/]"
+                        prog.update(task, completed=done, info=info)
+                except (OSError, ValueError, KeyError):  # the bar only: the run's own checks name a damaged file
+                    pass
                 if stop:
                     break

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from fedcharge import metrics as M
 from fedcharge.agent_setup import RunResources, num_agents
 from fedcharge.config import Config
 from fedcharge.federation.run_settings import FederationError, RunSettings
@@ -81,6 +82,14 @@ def train(
             if not info or not out.config.is_file():
                 raise FederationError(f"--resume: {out.path} has no run.json/config.yaml of an earlier run")
             check_resumable(out, info, cfg, warn)
+            tables = ((out.metrics, M.METRIC_COLUMNS), (out.rounds, M.ROUND_COLUMNS),
+                      (out.eval_metrics, M.EVAL_COLUMNS))
+            for table, columns in tables:  # a damaged table is refused before any file is written
+                if table.is_file():
+                    out.read_csv(table, columns)
+                elif table != out.eval_metrics:  # eval_metrics.csv: only where federation.eval_every > 0
+                    warn(f"--resume: {table} is missing: the rows of the rounds before are gone; the resumed "
+                         "rounds start a new one")
             done = int(info.get("rounds_completed", 0))
             if cfg.federation.num_rounds <= done:  # nothing to train: the run and its files stay as they are
                 return info | {"nothing_to_do": True, "runtime_wall_s": 0.0}
