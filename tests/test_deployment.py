@@ -108,7 +108,7 @@ class Loopback:
 
 @pytest.mark.slow
 def test_superlink_and_three_supernodes_with_secagg_on_loopback(tmp_path):
-    """Three SuperNodes, a round under SecAgg+: the server holds no agent's upload, and the global
+    """Three SuperNodes, two rounds under SecAgg+: the server holds no agent's upload, and the global
     model is the mean of the weights the nodes kept (their own state files, in their node-local
     state-dir) within the quantisation error 2 * clipping_range / quantization_range."""
     from fedcharge.learner import SACAgent
@@ -117,15 +117,15 @@ def test_superlink_and_three_supernodes_with_secagg_on_loopback(tmp_path):
     cfg_path = _tiny_yaml(tmp_path / "tiny.yaml", secagg={"enabled": True})
     net = Loopback(tmp_path)
     try:
-        rc = f'config-path="{cfg_path}" out-dir="{out}" num-server-rounds=1'
+        rc = f'config-path="{cfg_path}" out-dir="{out}" num-server-rounds=2'
         res = subprocess.run([str(BIN / "flwr"), "run", str(REPO), "loopback", "--stream", "--run-config", rc],
                              env=net.env, cwd=tmp_path, capture_output=True, text=True, timeout=400)
         assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
         run = json.loads((out / "run.json").read_text())
-        assert run["status"] == "completed" and run["rounds_completed"] == 1 and run["secure_aggregation"], run
+        assert run["status"] == "completed" and run["rounds_completed"] == 2 and run["secure_aggregation"], run
         assert not list(RunDir(out).checkpoints.glob("agent_*")), "the server kept an agent's weights"
-        g = RunDir(out).load_weights("global", round=1)
-        own = [SACAgent.load(tmp_path / f"node{i}" / f"agent_{i}_r0001.pt").get_weights() for i in range(3)]
+        g = RunDir(out).load_weights("global", round=2)
+        own = [SACAgent.load(tmp_path / f"node{i}" / f"agent_{i}_r0002.pt").get_weights() for i in range(3)]
         assert set(g) == set(own[0])
         for k in g:
             np.testing.assert_allclose(g[k], np.mean([w[k] for w in own], axis=0), rtol=0, atol=2 * 8.0 / 2**22 * 1.01)
