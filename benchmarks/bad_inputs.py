@@ -1647,7 +1647,7 @@ def signal_cases() -> list[Case]:
             cases.append(Case(f"signal: {sig.name} during train ({stage}), then resume, evaluate, report", "signal",
                               "gone <= 20 s with its processes; --resume completes; evaluate + report work",
                               runner=train_signal_runner(sig, stage), klass=k))
-        for args, after in ((["evaluate", "run", "--controllers", "uncontrolled,mpc,optimal,policy"], 4.0),
+        for args, after in ((["evaluate", "run", "--controllers", "uncontrolled,mpc,optimal,policy"], 3.0),
                             (["report", "run"], 5.0)):
             cases.append(Case(f"signal: {sig.name} during {args[0]}, then {args[0]} again, evaluate, report",
                               "signal", "gone <= 20 s; records unchanged, no half-written evaluation; runs again",
