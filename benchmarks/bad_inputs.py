@@ -1301,6 +1301,16 @@ def damage(path: Path, how: str) -> None:
         path.write_bytes(bytes(b ^ 0x5A for b in path.read_bytes()))
 
 
+def damage_run_file(ctx: Ctx, run: Path, rel: str, how: str) -> None:
+    """:func:`damage` ``run/rel``; ``ctx.saved["damaged"]``: the run's files that are that file (a hard link,
+    such as global_latest.npz of the final round's checkpoint, is the same file), exempt from the
+    records-kept checks."""
+    inode = (run / rel).stat().st_ino
+    ctx.saved["damaged"] = {p.relative_to(run).as_posix() for p in run.rglob("*")
+                            if p.is_file() and p.stat().st_ino == inode}
+    damage(run / rel, how)
+
+
 def checkpoint_run(ctx: Ctx, name: str = "run") -> Path:
     """A run directory as ``train`` leaves a completed 2-round run, written without a training round: the
     records of :func:`stand_in_run`, run.json with the resolved config and its hash, and the untrained global
@@ -1384,10 +1394,7 @@ def resume_cases() -> list[Case]:
             def setup(ctx: Ctx, rel: str = rel, how: str = how) -> None:
                 run = ctx.run_copy()
                 remember(ctx, run)
-                inode = (run / rel).stat().st_ino
-                ctx.saved["damaged"] = {p.relative_to(run).as_posix() for p in run.rglob("*")
-                                        if p.is_file() and p.stat().st_ino == inode}
-                damage(run / rel, how)
+                damage_run_file(ctx, run, rel, how)
 
             name = Path(rel).name
             cases.append(Case(f"run file: train --resume, {rel} {how}", "run-file",
@@ -1409,11 +1416,7 @@ def run_file_cases() -> list[Case]:
         for rel in files:
             for how in DAMAGES:
                 def setup(ctx: Ctx, rel: str = rel, how: str = how, make_run: Callable[[Ctx], Path] = make_run) -> None:
-                    run = make_run(ctx)
-                    inode = (run / rel).stat().st_ino  # a hard link (global_latest.npz) is the same file
-                    ctx.saved["damaged"] = {p.relative_to(run).as_posix() for p in run.rglob("*")
-                                            if p.is_file() and p.stat().st_ino == inode}
-                    damage(run / rel, how)
+                    damage_run_file(ctx, make_run(ctx), rel, how)
 
                 name = Path(rel).name
                 cases.append(Case(f"run file: {cmd}, {rel} {how}", "run-file",
