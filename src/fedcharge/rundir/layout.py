@@ -211,11 +211,12 @@ class RunDir:
         """The config run.json records the run was trained with (``None``: no run.json, or one of an older
         fedcharge that records none); :class:`CorruptFileError` where run.json does not parse or its config
         does not match its ``config_sha256`` (edited by hand)."""
-        recorded = self.read_info().get("config")
+        info = self.read_info()
+        recorded = info.get("config")
         if not isinstance(recorded, dict):
             return None
         trained = config_from_dict(recorded, str(self.info))
-        if self.read_info().get("config_sha256") not in (None, config_digest(trained)):
+        if info.get("config_sha256") not in (None, config_digest(trained)):
             raise CorruptFileError(self.info, "its config does not match its config_sha256 (edited by hand?)")
         return trained
 
