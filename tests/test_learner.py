@@ -7,29 +7,31 @@ and an expensive evening.
 
 from __future__ import annotations
 
-import copy
+import io
 import json
 import math
+import zipfile
 
 import gymnasium as gym
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
-import torch
+from scipy.stats import norm
 
 from fedcharge.config import SACConfig
-from fedcharge.learner import (
-    Actor,
-    ConfigMismatchError,
-    QNetwork,
-    ReplayBuffer,
-    SACAgent,
-    TwinQNetwork,
-    run_episodes,
-    set_num_threads,
-    train_round,
+from fedcharge.learner import ConfigMismatchError, LegacyStateError, ReplayBuffer, SACAgent, run_episodes, train_round
+from fedcharge.learner.networks import (
+    ActorSpec,
+    actor_sample,
+    critic_member_to_flat,
+    init_actor,
+    init_twin_critic,
+    squashed_gaussian_log_prob,
+    twin_critic,
 )
-from fedcharge.learner.networks import squashed_gaussian_log_prob
-from helpers import PAPER, critic, paper_config, paper_sac
+from fedcharge.learner.update import act_sample
+from helpers import paper_config, paper_sac
 
 D = 6
 LOW, HIGH = -0.2, 0.2
@@ -59,14 +61,6 @@ class ToyEnv(gym.Env):
         return obs, r_price + r_dep, self.k == self.length, False, info
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: small networks are fastest (and least disturbed by other jobs) so."""
-    prev = set_num_threads(1)
-    yield
-    set_num_threads(prev)
-
-
 def synthetic(n: int, seed: int = 0, d: int = D) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     return {
@@ -86,16 +80,22 @@ def filled_agent(seed: int = 0, n: int = 512, cfg: SACConfig | None = None, data
 
 
 def all_state_tensors(agent: SACAgent) -> dict[str, np.ndarray]:
-    """Every learnable/learned number: weights, targets, alpha, optimiser moments."""
-    out = {k: v for k, v in agent.get_weights().items()}
-    for n, p in agent.critic_target.named_parameters():
-        out[f"target.{n}"] = p.detach().numpy().copy()
-    out["log_alpha"] = agent.log_alpha.detach().numpy().copy()
-    for name, opt in (("a", agent.actor_opt), ("c", agent.critic_opt), ("t", agent.alpha_opt)):
-        for i, st in opt.state_dict()["state"].items():
-            out[f"{name}{i}.m"] = st["exp_avg"].numpy().copy()
-            out[f"{name}{i}.v"] = st["exp_avg_sq"].numpy().copy()
+    """Every learnable/learned number of the agent's state, by its path in the pytree: weights,
+    targets, log_alpha, the Adam moments and step counts, the update key; and the acting key."""
+    out = {jax.tree_util.keystr(path): np.asarray(leaf)
+           for path, leaf in jax.tree_util.tree_leaves_with_path(agent.state)}
+    out["act_key"] = np.asarray(agent.act_key)
     return out
+
+
+def mlp_numpy(flat: dict[str, np.ndarray], x: np.ndarray) -> np.ndarray:
+    """One critic in the exchanged (PyTorch) layout, evaluated with numpy: net.0 ... net.2L, ReLU between."""
+    n = len([k for k in flat if k.endswith(".weight")])
+    for li in range(n):
+        x = x @ flat[f"net.{2 * li}.weight"].T + flat[f"net.{2 * li}.bias"]
+        if li < n - 1:
+            x = np.maximum(x, 0.0)
+    return x
 
 
 def assert_same(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
@@ -106,7 +106,7 @@ def assert_same(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
 
 # ----------------------------------------------------------------------------- buffer
 def test_buffer_ring_sample_and_state_roundtrip():
-    buf = ReplayBuffer(obs_dim=3, capacity=5, seed=1)
+    buf = ReplayBuffer(obs_dim=3, capacity=5)
     for i in range(3):
         buf.add(np.full(3, i), [i / 10], float(i), np.full(3, i + 0.5), i == 2)
     assert len(buf) == 3
@@ -121,33 +121,36 @@ def test_buffer_ring_sample_and_state_roundtrip():
     assert sd["pos"] == 2
     np.testing.assert_array_equal(np.roll(sd["reward"], -sd["pos"]), [2.0, 10.0, 11.0, 12.0, 13.0])  # oldest first
     np.testing.assert_array_equal(sd["terminated"], [1, 1, 1, 1, 1])
-    b = buf.sample(64)
+    b = buf.sample(64, np.random.default_rng(0))
     assert b["obs"].shape == (64, 3) and b["action"].shape == (64, 1) and b["reward"].shape == (64, 1)
     assert b["next_obs"].shape == (64, 3) and b["terminated"].shape == (64, 1)
-    assert all(t.dtype == torch.float32 for t in b.values())
-    assert set(b["reward"].flatten().tolist()) <= {2.0, 10.0, 11.0, 12.0, 13.0}
+    assert all(t.dtype == np.float32 for t in b.values())
+    assert set(b["reward"].flatten().tolist()) == {2.0, 10.0, 11.0, 12.0, 13.0}
     # rows stay consistent: obs of reward 10 is [100, 101, 102]
-    rows = b["reward"][:, 0] == 10.0
-    if rows.any():
-        np.testing.assert_array_equal(b["obs"][rows][0].numpy(), [100, 101, 102])
-    other = ReplayBuffer(obs_dim=3, capacity=5, seed=99)
+    np.testing.assert_array_equal(b["obs"][b["reward"][:, 0] == 10.0][0], [100, 101, 102])
+    # what the compiled update indexes: the whole storage, rows in storage order
+    rows = np.asarray(buf.device_rows())
+    assert rows.shape == (5, 3 + 1 + 1 + 3 + 1)
+    np.testing.assert_array_equal(rows[:, 4], [12.0, 13.0, 2.0, 10.0, 11.0])
+    other = ReplayBuffer(obs_dim=3, capacity=5)
     other.load_state_dict(buf.state_dict())
     assert len(other) == 5
     other.add(np.zeros(3), [0.0], 99.0, np.zeros(3), False)  # overwrites the oldest (reward 2)
     buf.add(np.zeros(3), [0.0], 99.0, np.zeros(3), False)
     np.testing.assert_array_equal(np.roll(other.state_dict()["reward"], -3), [10.0, 11.0, 12.0, 13.0, 99.0])
-    np.testing.assert_array_equal(other.sample(32)["obs"].numpy(), buf.sample(32)["obs"].numpy())
+    np.testing.assert_array_equal(np.asarray(other.device_rows()), np.asarray(buf.device_rows()))
     with pytest.raises(ValueError):
-        ReplayBuffer(obs_dim=4, capacity=5, seed=0).load_state_dict(sd)
+        ReplayBuffer(obs_dim=4, capacity=5).load_state_dict(sd)
 
 
 # ----------------------------------------------------------------------------- networks
 def test_actions_within_bounds_including_extreme_obs():
     for low, high in ((LOW, HIGH), (-0.05, 0.3)):
         agent = SACAgent(D, low, high, paper_sac(), seed=3)
-        with torch.no_grad():  # make the policy extreme: huge mean, huge std
-            agent.actor.mu.bias.fill_(1e3)
-            agent.actor.log_std.bias.fill_(50.0)
+        actor = agent.state.actor  # make the policy extreme: huge mean, huge std
+        actor = {**actor, "mu": {**actor["mu"], "b": jnp.full((1,), 1e3)},
+                 "log_std": {**actor["log_std"], "b": jnp.full((1,), 50.0)}}
+        agent.state = agent.state._replace(actor=actor)
         obs = np.concatenate([
             np.zeros((1, D)), np.full((1, D), 1e30), np.full((1, D), -1e30),
             np.random.default_rng(0).normal(scale=1e4, size=(500, D)),
@@ -161,48 +164,48 @@ def test_actions_within_bounds_including_extreme_obs():
 
 
 def test_log_prob_correction_matches_closed_form_and_integrates_to_one():
-    torch.manual_seed(0)
     low, high = -0.05, 0.3
-    actor = Actor(D, low, high).double()
-    obs = torch.randn(256, D, dtype=torch.float64)
-    noise = torch.randn(256, 1, dtype=torch.float64).clamp(-2.5, 2.5)
-    action, log_prob = actor.action_log_prob(obs, noise)
-    _, log_prob_norm = actor(obs, noise)  # what SAC uses: density of the normalised action in (-1, 1)
-    torch.testing.assert_close(log_prob_norm - math.log((high - low) / 2), log_prob)
-    mu, log_std = actor.dist_params(obs)
-    scale, bias = (high - low) / 2, (high + low) / 2
-    y = (action - bias) / scale
-    u = torch.atanh(y)
-    # change of variables a = scale * tanh(u) + bias: p_a(a) = N(u; mu, std) / (scale * (1 - y^2))
-    expected = torch.distributions.Normal(mu, log_std.exp()).log_prob(u) - torch.log(scale * (1 - y.square()))
-    torch.testing.assert_close(log_prob, expected, rtol=0, atol=1e-6)
-    # numerically: the density over [low, high] integrates to 1
+    spec = ActorSpec.of(low, high, (-20.0, 2.0))
+    scale, bias = spec.action_scale, spec.action_bias
+    actor = jax.tree.map(jnp.asarray, init_actor(np.random.default_rng(0), D, (128, 128)))
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.normal(size=(256, D)), jnp.float32)
+    noise = jnp.asarray(np.clip(rng.normal(size=(256, 1)), -2.5, 2.5), jnp.float32)
+    action, log_prob_norm = actor_sample(actor, obs, noise, spec)  # the density of the normalised action
+    from fedcharge.learner.networks import actor_dist
+
+    mu, log_std = (np.asarray(x, np.float64) for x in actor_dist(actor, obs, spec))
+    y = (np.asarray(action, np.float64) - bias) / scale
+    u = mu + np.exp(log_std) * np.asarray(noise, np.float64)
+    # change of variables y = tanh(u): p_y(y) = N(u; mu, std) / (1 - y^2)
+    expected = norm.logpdf(u, mu, np.exp(log_std)) - np.log(1 - np.tanh(u) ** 2)
+    np.testing.assert_allclose(np.asarray(log_prob_norm), expected, rtol=0, atol=2e-4)
+    np.testing.assert_allclose(y, np.tanh(u), atol=2e-6)
+    # numerically: the density of a = scale * tanh(u) + bias over [low, high] integrates to 1
     for m, s in ((0.0, 0.0), (1.0, -0.7), (-0.3, 0.2)):  # little mass beyond |u| > 6
-        a = torch.linspace(low, high, 200_001, dtype=torch.float64)[1:-1].unsqueeze(1)
-        uu = torch.atanh((a - bias) / scale)
-        lp = squashed_gaussian_log_prob(uu, torch.full_like(uu, m), torch.full_like(uu, s), scale)
-        integral = torch.trapezoid(lp.exp().squeeze(1), a.squeeze(1)).item()
+        a = np.linspace(low, high, 200_001)[1:-1, None]
+        uu = jnp.asarray(np.arctanh((a - bias) / scale), jnp.float32)
+        lp = squashed_gaussian_log_prob(uu, jnp.full_like(uu, m), jnp.full_like(uu, s), scale)
+        integral = float(np.trapezoid(np.exp(np.asarray(lp, np.float64))[:, 0], a[:, 0]))
         assert integral == pytest.approx(1.0, abs=2e-3), (m, s, integral)
 
 
-def test_twin_critic_is_two_independent_qnetworks():
-    """Member k of the stacked critic equals a plain QNetwork, in values and in gradients."""
-    torch.manual_seed(0)
-    twin = TwinQNetwork(D)
-    q = [QNetwork(D), QNetwork(D)]
-    for k in (0, 1):
-        q[k].load_state_dict({n: t.clone() for n, t in twin.member_state(k).items()})
-    obs, act, y = torch.randn(64, D), torch.rand(64, 1) * 0.4 - 0.2, torch.randn(64, 1)
-    out = twin(obs, act)
+def test_twin_critic_is_two_independent_networks():
+    """Member k of the stacked critic equals a plain network of its exchanged weights, in values,
+    and the gradient of member k's loss never reaches the other member."""
+    twin = jax.tree.map(jnp.asarray, init_twin_critic(np.random.default_rng(0), D + 1, (128, 128, 128)))
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(64, D + 1)).astype(np.float32)
+    y = rng.normal(size=(64, 1)).astype(np.float32)
+    out = np.asarray(twin_critic(twin, jnp.asarray(x)))
     assert out.shape == (2, 64, 1)
     for k in (0, 1):
-        torch.testing.assert_close(out[k], q[k](obs, act), rtol=1e-5, atol=1e-6)
-    (out - y).square().mean(dim=(1, 2)).sum().backward()
-    for k in (0, 1):
-        ((q[k](obs, act) - y) ** 2).mean().backward()
-        for li in range(4):
-            w = getattr(twin, f"w{li}").grad[k]
-            torch.testing.assert_close(w.t(), q[k].net[2 * li].weight.grad, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(out[k], mlp_numpy(critic_member_to_flat(twin, k), x), rtol=1e-4, atol=1e-5)
+    assert not np.allclose(out[0], out[1])  # initialised independently
+    grads = jax.grad(lambda p: jnp.mean(jnp.square(twin_critic(p, jnp.asarray(x))[0] - y)))(twin)
+    for layer in grads:
+        assert np.any(np.asarray(layer["w"][0]) != 0) and np.all(np.asarray(layer["w"][1]) == 0)
+        assert np.all(np.asarray(layer["b"][1]) == 0)
 
 
 # ----------------------------------------------------------------------------- federation weights
@@ -221,11 +224,12 @@ def test_get_weights_keys_shapes_and_set_weights_leaves_local_state():
     w["actor.mu.bias"][:] = 123.0
     assert agent.get_weights()["actor.mu.bias"][0] != 123.0
 
-    # the exported critic1 is exactly what agent.critic1 computes
-    q = QNetwork(D)
-    q.load_state_dict({k[len("critic1."):]: torch.from_numpy(v) for k, v in w.items() if k.startswith("critic1.")})
-    obs, act = torch.randn(8, D), torch.zeros(8, 1)
-    torch.testing.assert_close(q(obs, act), critic(agent, 0)(obs, act), rtol=1e-5, atol=1e-6)
+    # the exported critic1 is exactly what the agent's first critic computes
+    rng = np.random.default_rng(0)
+    obs, act = rng.normal(size=(8, D)).astype(np.float32), np.zeros((8, 1), np.float32)
+    flat1 = {k[len("critic1."):]: v for k, v in w.items() if k.startswith("critic1.")}
+    np.testing.assert_allclose(mlp_numpy(flat1, np.concatenate([obs, act], 1)), agent.q_values(obs, act)[0],
+                               rtol=1e-4, atol=1e-5)
 
     other = filled_agent(seed=7)
     other.update(20)
@@ -233,17 +237,19 @@ def test_get_weights_keys_shapes_and_set_weights_leaves_local_state():
     src = agent.get_weights()
     other.set_weights(src)
     after = all_state_tensors(other)
+    exchanged = [k for k in after if k.startswith((".actor[", ".critic["))]
+    assert len(exchanged) == 12 + 8  # the actor's 12 arrays; the twin critic's 4 layers hold both members
     for k in after:
-        if k.startswith(("actor.", "critic1.", "critic2.")):
-            np.testing.assert_array_equal(after[k], src[k], err_msg=k)
-        else:  # targets, log_alpha, optimiser moments: untouched
+        if k not in exchanged:  # targets, log_alpha, optimiser moments, keys: untouched
             np.testing.assert_array_equal(after[k], before[k], err_msg=k)
+    np.testing.assert_array_equal(other.get_weights()["critic2.net.4.weight"], src["critic2.net.4.weight"])
+    for k, v in other.get_weights().items():
+        np.testing.assert_array_equal(v, src[k], err_msg=k)
     obs_np = np.random.default_rng(1).normal(size=(10, D)).astype(np.float32)
     np.testing.assert_array_equal(other.act(obs_np, True), agent.act(obs_np, True))
     other.sync_targets()
-    for k in (0, 1):
-        for n, t in other.critic_target.member_state(k).items():
-            np.testing.assert_array_equal(t.numpy(), src[f"critic{k + 1}.{n}"])
+    act_np = obs_np[:, :1]
+    np.testing.assert_array_equal(other.q_values(obs_np, act_np, target=True), other.q_values(obs_np, act_np))
     other.set_weights(src)  # set_weights itself never touches the (now synced) targets: still equal
 
     bad = dict(src)
@@ -283,8 +289,8 @@ def test_run_and_train_round_deterministic_in_env():
 def test_save_load_roundtrip_acts_and_continues_identically(tmp_path):
     agent = filled_agent(seed=4, n=300)
     agent.update(40)
-    agent.act(np.zeros(D, np.float32))  # advance the noise generator
-    path = tmp_path / "agent.pt"
+    agent.act(np.zeros(D, np.float32))  # advance the acting key
+    path = tmp_path / "agent.npz"
     agent.save(path)
     loaded = SACAgent.load(path)
     assert len(loaded.buffer) == 300 and loaded.num_updates == 40
@@ -305,18 +311,18 @@ def test_load_checks_the_state_against_the_runs_config_and_uses_it(tmp_path):
     """A restored agent uses the run's SAC config object; a state saved with another one is refused."""
     cfg = paper_sac(lr_actor=3e-4, batch_size=32)
     agent = filled_agent(seed=5, n=64, cfg=cfg)
-    path = tmp_path / "agent.pt"
+    path = tmp_path / "agent.npz"
     agent.save(path)
     run_cfg = paper_sac(lr_actor=3e-4, batch_size=32)  # equal, but another object
     back = SACAgent.load(path, config=run_cfg)
     assert back.cfg is run_cfg and back.batch_size == 32
-    assert back.actor_opt.state_dict()["param_groups"][0]["lr"] == 3e-4
+    assert float(back.hyper.lr_actor) == pytest.approx(3e-4)
     assert_same(all_state_tensors(agent), all_state_tensors(back))
     with pytest.raises(ConfigMismatchError) as err:
         SACAgent.load(path, config=paper_sac(lr_actor=1e-3, batch_size=32, gamma=0.9))
     msg = str(err.value)
     assert "sac.lr_actor: saved 0.0003, run 0.001" in msg and "sac.gamma" in msg and "batch_size" not in msg
-    assert "agent.pt" in msg
+    assert "agent.npz" in msg
 
 
 def test_dims_rebuild_the_same_networks_without_an_env():
@@ -354,12 +360,10 @@ def test_critic_loss_falls_on_fixed_batch():
     t["terminated"][:] = 1.0
     agent = SACAgent(D, LOW, HIGH, cfg, seed=1)
     agent.buffer.add_batch(t["obs"], t["action"], t["reward"], t["next_obs"], t["terminated"])
-    obs, act = torch.from_numpy(t["obs"]), torch.from_numpy(t["action"])
-    rew = torch.from_numpy(t["reward"]).unsqueeze(1)
+    rew = t["reward"][None, :, None]
 
     def mse() -> float:
-        with torch.no_grad():
-            return float((agent.critic(obs, act) - rew).square().mean())
+        return float(np.mean(np.square(agent.q_values(t["obs"], t["action"]) - rew)))
 
     start = mse()
     agent.update(200)
@@ -377,9 +381,7 @@ def test_critic_loss_kinds_match_hand_formula(kind, reward):
     rep["reward"][:] = reward
     rep["terminated"][:] = 1.0
     agent.buffer.add_batch(rep["obs"], rep["action"], rep["reward"], rep["next_obs"], rep["terminated"])
-    with torch.no_grad():
-        q = [float(c(torch.from_numpy(t["obs"]), torch.from_numpy(t["action"])))
-             for c in (critic(agent, 0), critic(agent, 1))]
+    q = agent.q_values(t["obs"], t["action"])[:, 0, 0].tolist()
     errs = [qk - reward for qk in q]
     if kind == "mse":
         expected = sum(e * e for e in errs)
@@ -497,64 +499,37 @@ def test_policy_charges_more_in_cheap_night_than_expensive_evening(critic):
     assert math.isfinite(cheap)
 
 
-# ----------------------------------------------------------------------------- optimiser step
-def test_adam_equals_torch_optim_adam_bit_for_bit_and_their_states_interchange():
-    """fedcharge's Adam (torch's fused kernel, one call a step) gives exactly torch.optim.Adam's
-    (fused) parameters over 20 steps, also when a parameter has no gradient at some steps; each
-    loads the other's state_dict and they stay equal; and it never imports torch._dynamo."""
-    import subprocess
-    import sys
-
-    from fedcharge.learner.optim import Adam, adam
-
-    torch.manual_seed(0)
-    net_a = torch.nn.Sequential(torch.nn.Linear(5, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1))
-    net_b = copy.deepcopy(net_a)
-    ref = torch.optim.Adam(list(net_a.parameters()), lr=1e-2, fused=True)
-    ours = adam(list(net_b.parameters()), 1e-2)
-    assert isinstance(ours, Adam)
-    x = torch.randn(64, 5)
-
-    def train(net, opt, n, skip_last_bias_at=()):
-        for i in range(n):
-            opt.zero_grad(set_to_none=True)
-            net(x).square().mean().backward()
-            if i in skip_last_bias_at:
-                net[2].bias.grad = None  # torch.optim leaves such a parameter (and its state) alone
-            opt.step()
-
-    train(net_a, ref, 20, skip_last_bias_at=(3, 4))
-    train(net_b, ours, 20, skip_last_bias_at=(3, 4))
-    for p, q in zip(net_a.parameters(), net_b.parameters()):
-        assert torch.equal(p, q)
-    assert int(ours.state_dict()["state"][3]["step"]) == 18 and int(ours.state_dict()["state"][0]["step"]) == 20
-    # states interchange: ours -> torch.optim and torch.optim -> ours, then both train on equally
-    ref2 = torch.optim.Adam(list(net_b.parameters()), lr=1e-2, fused=True)
-    ref2.load_state_dict(copy.deepcopy(ours.state_dict()))
-    ours2 = Adam(list(net_a.parameters()), 1e-2)
-    ours2.load_state_dict(copy.deepcopy(ref.state_dict()))
-    train(net_a, ours2, 10)
-    train(net_b, ref2, 10)
-    for p, q in zip(net_a.parameters(), net_b.parameters()):
-        assert torch.equal(p, q)
-    assert int(ours2.state_dict()["state"][0]["step"]) == 30
-    with pytest.raises(ValueError, match="one group of 4 parameters"):
-        Adam(list(net_a.parameters()), 1e-2).load_state_dict({"state": {}, "param_groups": [{"params": [0]}]})
-    code = ("import sys, torch; from fedcharge.config import SACConfig; from fedcharge.learner import SACAgent; "
-            f"import numpy as np; a = SACAgent(4, -0.2, 0.2, SACConfig(**{PAPER['sac'] | {'batch_size': 8}!r})); "
-            "r = np.random.default_rng(0); "
-            "a.buffer.add_batch(r.normal(size=(16, 4)).astype('f4'), r.uniform(-0.2, 0.2, (16, 1)).astype('f4'), "
-            "np.ones(16, 'f4'), r.normal(size=(16, 4)).astype('f4'), np.zeros(16, 'f4')); a.update(3); "
-            "import io; f = io.BytesIO(); a.save(f); f.seek(0); SACAgent.load(f); "
-            "print('torch._dynamo' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False", out.stdout + out.stderr
+# ----------------------------------------------------------------------------- the compiled update
+def test_steps_split_between_calls_equal_one_call():
+    """The update's key is part of the state: 30 + 20 gradient steps give exactly the 50 of one call."""
+    a, b = filled_agent(seed=8), filled_agent(seed=8)
+    a.update(30)
+    a.update(20)
+    b.update(50)
+    assert a.num_updates == b.num_updates == 50
+    assert_same(all_state_tensors(a), all_state_tensors(b))
 
 
 def test_acting_samples_the_same_action_as_the_training_forward():
-    """Actor.sample (acting: no log-probability) gives exactly the action of Actor.forward."""
-    torch.manual_seed(3)
-    actor = Actor(D, LOW, HIGH, (16, 16), (-5.0, 2.0))
-    obs, noise = torch.randn(64, D), torch.randn(64, 1)
-    with torch.no_grad():
-        assert torch.equal(actor.sample(obs, noise), actor(obs, noise)[0])
+    """The acting program (no log-probability) gives the action of the update's forward for the same noise."""
+    agent = SACAgent(D, LOW, HIGH, paper_sac(actor_hidden=[16, 16]), seed=3)
+    obs = np.random.default_rng(3).normal(size=(64, D)).astype(np.float32)
+    hp = agent.hyper
+    key = agent.act_key
+    sent, _ = act_sample(agent.state.actor, key, obs, hp.actor, agent.spec.obs_transform, hp.obs_clip)
+    noise = jax.random.normal(jax.random.split(key)[1], (64, 1))
+    forward, _ = actor_sample(agent.state.actor, jnp.asarray(obs), noise, hp.actor)
+    np.testing.assert_allclose(np.asarray(sent), np.asarray(forward), rtol=0, atol=1e-7)
+    np.testing.assert_allclose(agent.act(obs), np.clip(np.asarray(forward), LOW, HIGH), rtol=0, atol=1e-7)
+
+
+def test_a_state_of_the_pytorch_learner_is_one_clear_error(tmp_path):
+    """fedcharge 0.1 saved agents with torch.save (a zip holding data.pkl): refused, saying what wrote it."""
+    old = tmp_path / "agent_0_r0003.pt"
+    with zipfile.ZipFile(old, "w") as z:
+        z.writestr("agent_0_r0003/data.pkl", b"\x80\x02}q\x00.")
+        z.writestr("agent_0_r0003/version", b"3\n")
+    with pytest.raises(LegacyStateError, match="fedcharge 0.1's PyTorch learner"):
+        SACAgent.load(old)
+    with pytest.raises(ValueError, match="not a fedcharge agent state"):
+        SACAgent.load(io.BytesIO(b"not a zip"))

@@ -12,7 +12,7 @@ from gymnasium.envs.registration import register, registry
 
 from fedcharge.config import Config, ConfigError, load_config
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 #: the Gymnasium id of :class:`fedcharge.env.EVChargingEnv` (built by :func:`fedcharge.env.make_env`)
 ENV_ID = "fedcharge/EVCharging-v0"

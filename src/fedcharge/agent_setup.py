@@ -21,7 +21,7 @@ from fedcharge.prices import PriceData, load_prices
 from fedcharge.prices.errors import PriceDataError
 from fedcharge.users import Split
 
-if TYPE_CHECKING:  # torch-backed; imported where used
+if TYPE_CHECKING:  # jax-backed; imported where used
     from fedcharge.learner.sac import SACAgent
 
 POOLED = "pooled"
@@ -128,12 +128,12 @@ class RunResources:
         the post-decision critic, its battery); ``None``: agent 0's (every agent has the same observation
         layout, so the global model fits every agent). ``env``: an environment of that agent already
         built (e.g. its evaluation env), used instead of building its training env."""
-        from fedcharge.learner import SACAgent  # torch: keeps the CLI's start-up fast
+        from fedcharge.learner import SACAgent  # jax: keeps the CLI's start-up fast
 
         env = env if env is not None else self.agent_env(0 if index is None else index, "train")
         post_decision = None
         if self.cfg.sac.critic == "post_decision":
-            from fedcharge.learner.post_decision import PostDecisionModel  # torch, as above
+            from fedcharge.learner.post_decision import PostDecisionModel  # jax, as above
 
             post_decision = PostDecisionModel.for_env(env)
         obs, act = env.observation_space, env.action_space

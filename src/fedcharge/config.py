@@ -403,16 +403,22 @@ class SACConfig(_Model):
         "state), the step's reward and SoC' computed exactly from the observation and the battery "
         "(fedcharge.learner.post_decision), the networks learning only what follows",
     )
-    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:N or mps")
+    device: str = Field("cpu", description="JAX device: cpu, cuda or cuda:N (cuda needs jax[cuda12])")
     num_threads: Int | None = Field(
-        1, ge=1, description="torch intra-op threads per agent (None: torch's default); 1 is fastest on small CPUs"
+        1, ge=1, description="XLA CPU compute threads per training process (None: one per core); 1 is fastest "
+        "with one agent per core"
+    )
+    compile_cache: str = Field(
+        "user", min_length=1,
+        description="JAX's persistent compilation cache: user (~/.cache/fedcharge/jax), run (DIR/jax-cache), "
+        "off, or a folder; a process that finds the update compiled there does not compile it again",
     )
 
     @field_validator("device")
     @classmethod
     def _device(cls, v: str) -> str:
-        if not re.fullmatch(r"cpu|cuda(:\d+)?|mps", v):
-            raise ValueError(f"unknown torch device {v!r}: use cpu, cuda, cuda:N or mps")
+        if not re.fullmatch(r"cpu|cuda(:\d+)?", v):
+            raise ValueError(f"unknown device {v!r}: use cpu, cuda or cuda:N")
         return v
 
     _log_std = field_validator("log_std_bounds")(_increasing_validator("log_std_bounds"))

@@ -8,10 +8,11 @@ Every form of the model takes its arithmetic from here (docs/model.md §2, §4):
 * the session LP (:mod:`fedcharge.evaluation.lp`) takes its objective coefficients and replays
   its plans with it, the controllers their battery limits,
 * the post-decision critic (:mod:`fedcharge.learner.post_decision`) computes the step's reward
-  with torch tensors.
+  with jax arrays, inside the compiled update.
 
-Each formula is written once; :func:`clip` and :func:`relu` pick the float / numpy / torch
-operation, so the four forms give the same numbers in the same floating-point order. One step
+Each formula is written once; :func:`clip`, :func:`relu` and :func:`absolute` take a python float
+or an array of any array-API namespace (numpy, ``jax.numpy``: ``x.__array_namespace__()``), so the
+four forms give the same numbers in the same floating-point order. One step
 of an EV at hour t, with a_t the requested action (fraction of capacity)::
 
     a_t       <- project(a_t, SoC_t): onto [a_min, a_max], then onto what the battery can take
@@ -23,7 +24,7 @@ of an EV at hour t, with a_t the requested action (fraction of capacity)::
     r_wear     = -sigma_p * (w * price_scale) * |a_t|        w: wear, $/MWh moved (0: the paper's, no wear)
     r_t        = r_price + r_anxiety + r_depart + r_wear
 
-This module imports only numpy and the config (no torch: a tensor is recognised by duck typing).
+This module imports only numpy and the config (a jax array brings its own namespace).
 """
 
 from __future__ import annotations
@@ -36,36 +37,37 @@ import numpy as np
 
 from fedcharge.config import Config
 
-#: a python float, a numpy array or a torch tensor: every formula below takes any of them
+#: a python float, a numpy array or a jax array: every formula below takes any of them
 X = Any
 
 
 # --------------------------------------------------------------------------- elementwise ops
+def _xp(x: X) -> Any:
+    """The array namespace of ``x`` (numpy for a numpy array or scalar, ``jax.numpy`` for a jax
+    array): the array API standard's ``x.__array_namespace__()``."""
+    return x.__array_namespace__()
+
+
 def clip(x: X, low: Any, high: Any) -> X:
-    """min(max(x, low), high) for a float, a numpy array or a torch tensor (bounds scalars or alike)."""
+    """min(max(x, low), high) for a float or an array (bounds scalars or alike)."""
     if isinstance(x, float):
         return min(max(x, low), high)
-    if isinstance(x, np.ndarray):
-        return np.minimum(np.maximum(x, low), high)
-    return x.clamp(low, high)
+    xp = _xp(x)
+    return xp.minimum(xp.maximum(x, low), high)
 
 
 def absolute(x: X) -> X:
-    """|x| for a float, a numpy array or a torch tensor."""
+    """|x| for a float or an array."""
     if isinstance(x, float):
         return abs(x)
-    if isinstance(x, np.ndarray):
-        return np.abs(x)
-    return x.abs()
+    return _xp(x).abs(x)
 
 
 def relu(x: X) -> X:
-    """max(x, 0) for a float, a numpy array or a torch tensor."""
+    """max(x, 0) for a float or an array."""
     if isinstance(x, float):
         return max(x, 0.0)
-    if isinstance(x, np.ndarray):
-        return np.maximum(x, 0.0)
-    return x.clamp(min=0.0)
+    return _xp(x).maximum(x, 0.0)
 
 
 # --------------------------------------------------------------------------- anxiety curve
@@ -91,13 +93,11 @@ def cost_usd(price_usd_per_mwh: X, energy_kwh: Any) -> X:
 
 
 def _gate(mask: Any, x: Any) -> Any:
-    """x where ``mask`` else 0: a python conditional for a bool, np.where for a numpy mask, a product
-    for a torch 0/1 mask."""
+    """x where ``mask`` else 0: a python conditional for a bool, ``where`` of the mask's array
+    namespace for an array mask (boolean, or 0/1)."""
     if isinstance(mask, (bool, np.bool_)):
         return x if mask else 0.0
-    if isinstance(mask, np.ndarray):
-        return np.where(mask, x, 0.0)
-    return x * mask
+    return _xp(mask).where(mask, x, 0.0)
 
 
 # --------------------------------------------------------------------------- the step

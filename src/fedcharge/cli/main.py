@@ -1,7 +1,7 @@
 """The ``fedcharge`` command line (typer + rich).
 
 Each command is thin: it loads the validated config and calls the library.
-Heavy imports (torch, flwr) happen inside the commands that need them.
+Heavy imports (jax, flwr) happen inside the commands that need them.
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ def train(
     verbose: bool = typer.Option(False, "--verbose", "-v", help="show Flower's log"),
 ) -> None:
     """Train the EV agents with federated SAC on Flower's simulation runtime (paper Algorithm 1)."""
-    # Flower, Ray and torch load only for training
+    # Flower, Ray and JAX load only for training
     from fedcharge.federation.run_settings import FederationError
     from fedcharge.launch.training import train as run_training
 
@@ -184,7 +184,7 @@ def evaluate(
         "the one run.json names; a run still training needs it)"),
 ) -> None:
     """Score controllers on the run's fixed evaluation sessions: table + DIR/evaluation.csv/.json."""
-    # the evaluation stack (HiGHS, the controllers, torch for a policy) loads only for the commands that use it
+    # the evaluation stack (HiGHS, the controllers, JAX for a policy) loads only for the commands that use it
     from fedcharge.evaluation.runs import evaluate_run
     from fedcharge.evaluation.sessions import EvaluationSessionsError
     from fedcharge.evaluation.tables import print_table

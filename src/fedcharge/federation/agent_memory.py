@@ -5,7 +5,7 @@ last and uses it instead of reading its state file back when the next round of t
 the same process: only where the kept agent is of round ``server_round - 1`` (the round just before:
 no other process can have trained that agent since), of the same run config, and its file on disk is
 still the one it wrote (:func:`_file_id`). Anything else restores from the file. Pure Python: no
-Flower, no torch.
+Flower, no jax.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:  # torch-backed; the agents come in from the caller
+if TYPE_CHECKING:  # jax-backed; the agents come in from the caller
     from fedcharge.learner import SACAgent
 
 

@@ -35,16 +35,18 @@ resources = ConfigTextCache()
 @app.train()
 def train(msg: Message, context: Context) -> Message:
     """One round of local training of this node's agent; replies with its weights and metrics."""
-    # torch: only training needs it; a SecAgg+ protocol message (three of its four a round) starts without it
-    from fedcharge.learner import set_num_threads, train_round
+    # jax: only training needs it; a SecAgg+ protocol message (three of its four a round) starts without it
+    from fedcharge.learner import train_round
+    from fedcharge.learner.runtime import configure
 
     conf = msg.content.config_records["config"]
     run = resources.get(str(conf["cfg-yaml"]))
     cfg = run.cfg
-    set_num_threads(cfg.sac.num_threads)  # small networks, several agents per machine
+    store = NodeStore(context, conf)
+    # before the process's first JAX computation: XLA's threads (several agents per machine), the compile cache
+    configure(cfg.sac.num_threads, cfg.sac.compile_cache, store.run_dir)
     server_round = int(cast(int, conf["round"]))
     index = 0 if cfg.federation.mode == "centralized" else agent_index(context)
-    store = NodeStore(context, conf)
 
     t0 = time.perf_counter()
     agent = store.restore(index, server_round, cfg.sac)

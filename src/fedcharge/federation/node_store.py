@@ -41,6 +41,7 @@ from flwr.supercore.differential_privacy import KEY_CLIPPING_NORM
 from fedcharge.config import SACConfig
 from fedcharge.federation.agent_memory import AgentMemory
 from fedcharge.rundir import AgentStates
+from fedcharge.rundir.layout import LegacyStatesError
 
 if TYPE_CHECKING:
     from fedcharge.learner import SACAgent
@@ -118,6 +119,8 @@ class NodeStore:
         self.in_context = str(conf.get("state-store", "file")) == "context"
         sd = context.node_config.get("state-dir", conf.get("state-dir", ""))
         self.files = AgentStates(Path(str(sd))) if sd and not self.in_context else None
+        #: the run directory of the state folder (``sac.compile_cache: run`` keeps the compiled update there)
+        self.run_dir = Path(str(sd)).parent if sd else None
         text = str(conf.get("cfg-yaml", ""))
         self._run_key = (str(Path(str(sd)).resolve()) if sd else "", hashlib.sha256(text.encode()).hexdigest())
 
@@ -128,6 +131,10 @@ class NodeStore:
             if rec is not None and int(cast(int, rec["round"])) < server_round:
                 return _load(io.BytesIO(cast(bytes, rec["agent"])), sac, index, "its state in context.state")
         elif self.files is not None:
+            try:
+                self.files.check_not_legacy()
+            except LegacyStatesError as exc:
+                raise StateFileError(f"agent {index}: {exc}") from None
             kept = memory.take(self._key(index), server_round, self.files.file(index, server_round - 1))
             if kept is not None:
                 return kept
@@ -158,7 +165,7 @@ class NodeStore:
 
 def _load(src: Path | io.BytesIO, sac: SACConfig, index: int, what: str) -> SACAgent:
     """:meth:`SACAgent.load`; an unreadable state is a :class:`StateFileError` naming agent and file."""
-    # torch: a SecAgg+ protocol message starts the ClientApp's process without training (and without torch)
+    # jax: a SecAgg+ protocol message starts the ClientApp's process without training (and without jax)
     from fedcharge.learner import ConfigMismatchError, SACAgent
 
     try:
@@ -166,6 +173,6 @@ def _load(src: Path | io.BytesIO, sac: SACConfig, index: int, what: str) -> SACA
     except ConfigMismatchError:
         raise  # readable, but saved with another SAC config: already a clear error
     except Exception as exc:
-        detail = " ".join(str(exc).split())[:160]  # torch's unpickling errors run to pages
+        detail = " ".join(str(exc).split())[:240]  # a zip or JSON error can run to pages
         raise StateFileError(f"agent {index}: cannot restore {what} ({type(exc).__name__}: {detail}); "
                              "the run does not start this agent afresh: restore or remove the file") from exc

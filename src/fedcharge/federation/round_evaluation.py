@@ -16,7 +16,7 @@ from fedcharge import metrics as M
 from fedcharge.agent_setup import RunResources, num_agents, user_type_label
 from fedcharge.rundir.recorder import RunRecorder
 
-if TYPE_CHECKING:  # torch-backed; imported where used
+if TYPE_CHECKING:  # jax-backed; imported where used
     from fedcharge.learner.sac import SACAgent
 
 
@@ -37,7 +37,7 @@ class RoundEvaluator:
         over them (``None``: not due, or no policy to evaluate yet)."""
         if not self.due(server_round):
             return None
-        from fedcharge.learner import run_episodes  # torch: keeps the CLI's start-up fast
+        from fedcharge.learner import run_episodes  # jax: keeps the CLI's start-up fast
 
         cfg = self.run.cfg
         types = list(dict.fromkeys(cfg.federation.agents))

@@ -30,7 +30,7 @@ from fedcharge.federation.arrays import weights_to_arrayrecord
 from fedcharge.federation.round_evaluation import RoundEvaluator
 from fedcharge.federation.run_settings import RunSettings
 from fedcharge.federation.strategy import RecordedStrategy, accountant, evaluate_fn, fedavg, with_privacy
-from fedcharge.learner import set_num_threads
+from fedcharge.learner.runtime import configure
 from fedcharge.rundir import RunDir
 from fedcharge.rundir.recorder import RunRecorder
 
@@ -38,8 +38,8 @@ from fedcharge.rundir.recorder import RunRecorder
 def run_server(grid: Grid, context: Context, settings: RunSettings, cfg: Config | None = None) -> None:
     """The whole server side of a run: ``cfg`` (default: resolved from ``settings``) into ``settings.out_dir``."""
     cfg = cfg if cfg is not None else settings.resolve_config()
-    set_num_threads(cfg.sac.num_threads)
     run, out = RunResources(cfg), RunDir(Path(settings.out_dir))
+    configure(cfg.sac.num_threads, cfg.sac.compile_cache, out.path)
     out.path.mkdir(parents=True, exist_ok=True)
     recorder = RunRecorder(out, cfg, resume=settings.resume, warn=lambda s: log(WARNING, "%s", s))
     try:

@@ -72,8 +72,8 @@ def run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, 
     the Ray actors of a private Ray instance under ``tmp``."""
     from flwr.simulation import run_simulation as flower_run_simulation  # flwr: keeps the CLI's start-up fast
 
-    from fedcharge.federation import client_app as default_client  # flwr and torch, as above
-    from fedcharge.federation.server_app import make_server_app  # flwr and torch, as above
+    from fedcharge.federation import client_app as default_client  # flwr and jax, as above
+    from fedcharge.federation.server_app import make_server_app  # flwr and jax, as above
     from fedcharge.launch.patches import fast_message_polling, tune_grid  # flwr, as above
 
     ray_tmp = tmp / "ray"
@@ -120,13 +120,14 @@ def run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, 
 
 
 def preload() -> None:
-    """Import Flower, Ray and torch before the signal handlers are installed: an interrupt raised
-    inside an import that runs through C++ (torch's pybind11) aborts the process."""
-    # flwr, ray and torch: imported only for training (keeps the CLI's start-up fast)
+    """Import Flower, Ray and JAX before the signal handlers are installed: an interrupt raised
+    inside an import that runs through C++ (jaxlib's and grpc's extension modules) aborts the process."""
+    # flwr, ray and jax: imported only for training (keeps the CLI's start-up fast)
     import flwr.simulation  # noqa: F401
     import ray  # noqa: F401
 
     from fedcharge.federation import client_app, server_app  # noqa: F401
+    from fedcharge.learner import sac  # noqa: F401
 
 
 def _bin(name: str) -> str:

@@ -66,8 +66,8 @@ def train(
     apply_quiet_env()
     RunResources(cfg).check_sessions()  # a config or price file that cannot train: refused before anything starts
     if cfg.sac.device != "cpu":
-        # torch only to check a device other than the CPU, before any process starts (the CPU needs no check)
-        from fedcharge.learner.sac import check_device
+        # jax only to check a device other than the CPU, before any process starts (the CPU needs no check)
+        from fedcharge.learner.runtime import check_device
 
         check_device(cfg.sac.device)
     out = RunDir(Path(out_dir).resolve())

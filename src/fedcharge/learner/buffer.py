@@ -5,9 +5,10 @@ transition laid out as::
 
     [ obs (D) | action (1) | reward (1) | next_obs (D) | terminated (1) ]     W = 2*D + 3
 
-so that sampling a batch is a single row gather (one op, not five), and the torch view of the
-storage (``torch.from_numpy``, shared memory) is made once. The buffer is a ring: once full,
-the oldest transition is overwritten.
+so that sampling a batch is a single row gather (one op, not five). The buffer is a ring: once
+full, the oldest transition is overwritten. The compiled update (:mod:`fedcharge.learner.update`)
+draws its batch indices itself and gathers the rows from :meth:`ReplayBuffer.device_rows`, the
+storage as a ``jax.Array`` (on the CPU a view of the same memory, no copy).
 
 Only *terminated* (a true end of the MDP: the EV departs) is stored, not *truncated*: the
 critic target bootstraps through a time-limit truncation (``done`` in the target is
@@ -18,8 +19,9 @@ from __future__ import annotations
 
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
-import torch
 
 ArrayLike = Any
 
@@ -33,13 +35,11 @@ class ReplayBuffer:
         D, the length of an observation.
     capacity:
         Number of transitions kept (``cfg.buffer_size``).
-    seed:
-        Seed of the buffer's own ``torch.Generator`` used to draw sample indices.
     """
 
     ACTION_DIM = 1
 
-    def __init__(self, obs_dim: int, capacity: int, seed: int) -> None:
+    def __init__(self, obs_dim: int, capacity: int) -> None:
         if obs_dim < 1:
             raise ValueError(f"obs_dim must be >= 1, got {obs_dim}")
         if capacity < 1:
@@ -55,10 +55,8 @@ class ReplayBuffer:
         self._t = 2 * d + 2
         self.width = 2 * d + 3
         self._data = np.zeros((self.capacity, self.width), dtype=np.float32)
-        self._tdata = torch.from_numpy(self._data)  # shares memory with _data
         self._pos = 0  # next row written
         self._size = 0
-        self.generator = torch.Generator().manual_seed(int(seed))
 
     # ------------------------------------------------------------------ writing
     def __len__(self) -> int:
@@ -109,8 +107,13 @@ class ReplayBuffer:
         self._size = min(self._size + n, self.capacity)
 
     # ------------------------------------------------------------------ reading
-    def split(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Views of a (..., W) tensor of rows as the transition fields.
+    @property
+    def size(self) -> int:
+        """Transitions held (``len(buffer)``)."""
+        return self._size
+
+    def split(self, rows: Any) -> dict[str, Any]:
+        """Views of a (..., W) array of rows (numpy or jax) as the transition fields.
 
         Returns ``obs`` (..., D), ``action`` (..., 1), ``reward`` (..., 1),
         ``next_obs`` (..., D), ``terminated`` (..., 1).
@@ -124,31 +127,35 @@ class ReplayBuffer:
             "terminated": rows[..., t : t + 1],
         }
 
-    def sample_rows(self, num_batches: int, batch_size: int) -> torch.Tensor:
-        """``num_batches`` batches drawn uniformly with replacement in one gather: (num_batches, batch_size, W)."""
+    def device_rows(self, device: jax.Device | None = None) -> jax.Array:
+        """The whole storage, (capacity, W), as a ``jax.Array`` for the compiled update to index
+        (rows past ``len(buffer)`` are zeros and never drawn).
+
+        On the CPU this is a view of the numpy storage (JAX aliases an aligned numpy array): the
+        caller must finish every computation that reads it (block on its results) before the
+        buffer is written again, as :meth:`SACAgent.update` does. On another device it is a copy.
+        """
+        return jnp.asarray(self._data) if device is None else jax.device_put(self._data, device)
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """A batch of ``batch_size`` transitions (uniform, with replacement) as float32 numpy copies.
+
+        Keys and shapes as :meth:`split`. (The update draws its own batches inside the compiled loop;
+        this is for inspection and tests.)
+        """
         if self._size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        idx = torch.randint(0, self._size, (num_batches * batch_size,), generator=self.generator)
-        return self._tdata.index_select(0, idx).view(num_batches, batch_size, self.width)
-
-    def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
-        """A batch of ``batch_size`` transitions (uniform, with replacement) as float32 tensors.
-
-        Keys and shapes: ``obs`` (B, D), ``action`` (B, 1), ``reward`` (B, 1), ``next_obs`` (B, D),
-        ``terminated`` (B, 1). The tensors are copies: later writes to the buffer do not change them.
-        """
-        return self.split(self.sample_rows(1, batch_size)[0])
+        return self.split(self._data[rng.integers(0, self._size, batch_size)])
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, Any]:
         """The filled part only, so persisting it costs what was collected, not the capacity.
 
         Rows are in storage order (``rows[:len]``) together with ``pos``, the next row written,
-        so a restored buffer samples exactly the same transitions for the same generator state;
+        so a restored buffer samples exactly the same transitions for the same batch indices;
         oldest first is ``np.roll(rows, -pos, axis=0)`` (and ``pos == len`` until the ring is full).
         Keys: ``obs`` (n, D), ``action`` (n, 1), ``reward`` (n,), ``next_obs`` (n, D),
-        ``terminated`` (n,) float32 numpy copies; ``obs_dim``, ``capacity``, ``pos``;
-        ``generator`` (the sampling RNG state, a uint8 torch tensor).
+        ``terminated`` (n,) float32 numpy copies; ``obs_dim``, ``capacity``, ``pos``.
         """
         rows = self._data[: self._size]
         return {
@@ -160,7 +167,6 @@ class ReplayBuffer:
             "reward": rows[:, self._r].copy(),
             "next_obs": rows[:, self._no].copy(),
             "terminated": rows[:, self._t].copy(),
-            "generator": self.generator.get_state(),
         }
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
@@ -178,5 +184,3 @@ class ReplayBuffer:
         if n:
             self.add_batch(d["obs"], d["action"], d["reward"], d["next_obs"], d["terminated"])
         self._pos = int(d.get("pos", n)) % self.capacity
-        if "generator" in d:
-            self.generator.set_state(d["generator"])

@@ -21,11 +21,11 @@ Measured effect: docs/results.md.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Any, NamedTuple
 
-import torch
-from torch import Tensor
+import jax
+import jax.numpy as jnp
 
 from fedcharge.mdp import ChargingMDP, ObservationLayout
 
@@ -34,7 +34,7 @@ from fedcharge.mdp import ChargingMDP, ObservationLayout
 class PostDecisionModel:
     """Reward and post-decision state of one step, from the observation (see the module docstring).
 
-    The arithmetic is the MDP's (:class:`~fedcharge.mdp.ChargingMDP`, torch form); the columns are
+    The arithmetic is the MDP's (:class:`~fedcharge.mdp.ChargingMDP`, on jax arrays); the columns are
     read at the env's :class:`~fedcharge.mdp.ObservationLayout`, in the *raw* observation (before the
     learner's ``obs_transform``), where prices are normalised as (p - mean) / std in $/MWh.
     """
@@ -80,7 +80,7 @@ class PostDecisionModel:
                    price_mean_usd_per_mwh=float(d["price_mean_usd_per_mwh"]),
                    price_std_usd_per_mwh=float(d["price_std_usd_per_mwh"]))
 
-    def prepare(self, obs: Tensor) -> "Prepared":
+    def prepare(self, obs: jax.Array) -> "Prepared":
         """The action-independent part of a batch's step, obs (..., B, D) raw -> :class:`Prepared`
         (every field (..., B, 1)); computed once per batch (or once for a stack of batches), reused
         for every action (:meth:`step`)."""
@@ -88,19 +88,19 @@ class PostDecisionModel:
         col = lambda i: obs[..., i : i + 1]  # noqa: E731 - a column, its axis kept
         soc = col(lay.soc)
         price_usd_per_mwh = col(lay.price_now) * self.price_std_usd_per_mwh + self.price_mean_usd_per_mwh
-        last = ((col(lay.hours_left) * lay.time_scale_h - 1.0).abs() < 1e-3).to(obs.dtype)
+        last = (jnp.abs(col(lay.hours_left) * lay.time_scale_h - 1.0) < 1e-3).astype(obs.dtype)
         low, high = mdp.battery_bounds(soc)
         return Prepared(soc=soc, low=low, high=high, price_usd_per_mwh=price_usd_per_mwh,
                         soc_anxiety=col(lay.soc_anxiety),  # 0 before t_x in the state: no gate needed
                         soc_departure=col(lay.soc_departure), last=last)
 
-    def step(self, prep: "Prepared", action: Tensor) -> tuple[Tensor, Tensor]:
+    def step(self, prep: "Prepared", action: jax.Array) -> tuple[jax.Array, jax.Array]:
         """action (B, 1) as sent -> reward (B, 1) and SoC_{t+1} (B, 1), projected as the env does."""
         _, soc_next, parts = self.mdp.step(action, prep.soc, prep.price_usd_per_mwh, prep.soc_anxiety,
                                            prep.soc_departure, last=prep.last, bounds=(prep.low, prep.high))
         return parts.total, soc_next
 
-    def __call__(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def __call__(self, obs: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """obs (B, D) raw, action (B, 1) as sent -> reward (B, 1), post-decision obs (B, D), last (B, 1).
 
         ``last`` is 1.0 on the step that ends at departure (the departure penalty is in its reward).
@@ -108,20 +108,27 @@ class PostDecisionModel:
         prep = self.prepare(obs)
         reward, soc_next = self.step(prep, action)
         i = self.soc_index
-        post = torch.cat([obs[:, :i], soc_next, obs[:, i + 1 :]], dim=1)
+        post = jnp.concatenate([obs[:, :i], soc_next, obs[:, i + 1 :]], axis=1)
         return reward, post, prep.last
+
+
+# The model is a pytree of its numbers (the layout, ints, is its static part): an argument of the
+# compiled update, so agents with other batteries or prices share one compiled program.
+jax.tree_util.register_dataclass(ChargingMDP, data_fields=[f.name for f in fields(ChargingMDP)], meta_fields=[])
+jax.tree_util.register_dataclass(PostDecisionModel, data_fields=["mdp", "price_mean_usd_per_mwh",
+                                                                 "price_std_usd_per_mwh"], meta_fields=["layout"])
 
 
 class Prepared(NamedTuple):
     """Action-independent quantities of a batch (each (B, 1)), see :meth:`PostDecisionModel.prepare`."""
 
-    soc: Tensor
-    low: Tensor  # least action the battery can take: -SoC / eta
-    high: Tensor  # largest action the battery can take: (1 - SoC) / eta
-    price_usd_per_mwh: Tensor  # psi_t, de-normalised
-    soc_anxiety: Tensor  # SoC_x(t), 0 before t_x
-    soc_departure: Tensor
-    last: Tensor  # 1.0 on the step that ends at departure
+    soc: jax.Array
+    low: jax.Array  # least action the battery can take: -SoC / eta
+    high: jax.Array  # largest action the battery can take: (1 - SoC) / eta
+    price_usd_per_mwh: jax.Array  # psi_t, de-normalised
+    soc_anxiety: jax.Array  # SoC_x(t), 0 before t_x
+    soc_departure: jax.Array
+    last: jax.Array  # 1.0 on the step that ends at departure
 
 
 class PostDecisionBatch(NamedTuple):
@@ -132,16 +139,16 @@ class PostDecisionBatch(NamedTuple):
 
     now: Prepared
     next: Prepared
-    stored: tuple[Tensor, Tensor]
+    stored: tuple[jax.Array, jax.Array]
 
     @classmethod
-    def for_batches(cls, model: PostDecisionModel, obs: Tensor, action: Tensor, next_obs: Tensor
+    def for_batches(cls, model: PostDecisionModel, obs: jax.Array, action: jax.Array, next_obs: jax.Array
                     ) -> "PostDecisionBatch":
         """From raw ``obs`` / ``next_obs`` (..., B, D) and the stored ``action`` (..., B, 1)."""
         now = model.prepare(obs)
         return cls(now, model.prepare(next_obs), model.step(now, action))
 
-    def batch(self, i: int) -> "PostDecisionBatch":
+    def batch(self, i: int | jax.Array) -> "PostDecisionBatch":
         """Batch ``i`` of a stack built by :meth:`for_batches` (fields (B, 1))."""
         return PostDecisionBatch(Prepared._make(t[i] for t in self.now), Prepared._make(t[i] for t in self.next),
                                  (self.stored[0][i], self.stored[1][i]))

@@ -1,103 +1,124 @@
 """Soft Actor-Critic agent of one EV user (docs/model.md §5), the local learner of paper Algorithm 1.
 
-One gradient step (:meth:`SACAgent._update_step`) reads top to bottom in CleanRL's order (the
-paper's Algorithm 1 lists the temperature and the actor before the critics; docs/model.md §5):
-
-1. critic target  y = r + gamma (1 - done) (min_k Qbar_k(s', a') - alpha log pi(a'|s')),  a' ~ pi(.|s')
-2. critic loss    sum_k MSE(Q_k(s, a), y)  (or Huber, ``critic_loss: huber``) -> critic Adam step
-3. actor loss     mean(alpha log pi(a~|s) - min_k Q_k(s, a~)),  a~ ~ pi(.|s) -> actor Adam step
-4. temperature    -mean(log_alpha (log pi(a~|s) + target_entropy).detach()) -> alpha Adam step
-5. Polyak         Qbar <- (1 - tau) Qbar + tau Q
-
-With ``sac.critic: post_decision`` every Q_k above is r(s, a) + (1 - last) W_k(post(s, a)): the
-step's reward and post-decision state are computed exactly (:mod:`fedcharge.learner.post_decision`)
-and the networks W_k learn only what follows; the five steps are the same.
+:class:`SACAgent` holds one user's learner: the networks, their targets, the temperature, the three
+Adam states and the PRNG keys (a :class:`~fedcharge.learner.update.TrainState`), and the replay
+buffer. Its gradient steps are :func:`fedcharge.learner.update.update_many`: the whole update
+(critic target, critic loss and step, actor loss and step, temperature, Polyak; the update module
+reads in that order), many steps a call, compiled once by XLA.
 
 log pi is the log-density of the normalised action tanh(u) in (-1, 1) (Stable-Baselines3's
 convention; see :mod:`fedcharge.learner.networks`), so the entropy and ``target_entropy``
 (default -dim(A)) are on that scale whatever [a_min, a_max] is.
 
-Speed (the update is dominated by per-op dispatch overhead at batch 128 / width 128, not by
-FLOPs): the twin critics are one :class:`~fedcharge.learner.networks.TwinQNetwork` (one
-``baddbmm`` per layer for both), each Adam step is one fused-kernel call
-(:class:`~fedcharge.learner.optim.Adam`), the post-decision critic's action-independent part
-is computed for all batches of a chunk at once, the
-actor's loss back-propagates into the actor's parameters only (``torch.autograd.grad``), all
-batch indices and all Gaussian noise of up to 256 updates are drawn in one op each,
-and the Polyak update is one ``torch._foreach_lerp_``. Nothing is converted to Python numbers
-inside the loop. :meth:`SACAgent.update` turns on flush-to-zero of denormal floats
-(``torch.set_flush_denormal(True)``, a CPU flag of the calling thread, left on): Adam's moments
-of dead ReLU units decay geometrically into the denormal range after ~1k steps, and denormal
-arithmetic made the Adam step ~7x and a critic step ~1.7x slower (measured on a 2-core machine).
-Values below 1.2e-38 become 0.
+Randomness: the agent's seed gives three independent PRNG keys (initialisation, update, acting):
+the update key draws every batch's indices and policy noise inside the compiled loop, the acting
+key the behaviour policy's noise. A seeded agent fed the same transitions is bit-for-bit
+reproducible on the same machine, and :meth:`save` / :meth:`load` carry the whole state (keys and
+buffer included), so a reloaded agent continues exactly as the original would.
 
-Randomness: network initialisation uses ``seed`` under a forked global RNG (the caller's global
-torch RNG is untouched); policy noise comes from the agent's own ``torch.Generator`` and batch
-indices from the buffer's, so a seeded agent fed the same transitions is bit-for-bit reproducible
-(on the same machine and thread count), and :meth:`state_dict` carries both generator states.
+State files (:meth:`save`): a NumPy ``.npz`` (a zip of arrays; read without pickle) holding the
+state's arrays and a JSON header (format, constructor arguments, update count).
 """
 
 from __future__ import annotations
 
-import copy
+import io
+import json
 import os
+import zipfile
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import jax
+import jax.numpy as jnp
 import numpy as np
-import torch
-from torch import Tensor
 
-from fedcharge.config import ConfigError, SACConfig
+from fedcharge.config import SACConfig
 from fedcharge.learner.buffer import ReplayBuffer
-from fedcharge.learner.networks import Actor, TwinQNetwork
-from fedcharge.learner.optim import adam
-from fedcharge.learner.post_decision import PostDecisionBatch, PostDecisionModel
+from fedcharge.learner.networks import (
+    ActorSpec,
+    Params,
+    actor_from_flat,
+    actor_to_flat,
+    critic_from_flat,
+    critic_member_to_flat,
+    flat_shapes,
+    init_actor,
+    init_twin_critic,
+)
+from fedcharge.learner.post_decision import PostDecisionModel, Prepared
+from fedcharge.learner.runtime import check_device, set_num_threads
+from fedcharge.learner.update import (
+    Hyper,
+    TrainState,
+    UpdateSpec,
+    act_mean,
+    act_sample,
+    init_opt_states,
+    obs_in,
+    q_values,
+    update_many,
+)
 
 ACTION_DIM = 1
-_STATE_VERSION = 1
-_CHUNK = 256  # updates whose batches are drawn at once (bounds the memory of one draw)
+STATE_FORMAT = "fedcharge-sac-jax/1"  #: the header's ``format`` of a state file this learner writes
+_NUM_CRITICS = 2
 
-
-def set_num_threads(n: int | None) -> int:
-    """Set torch's intra-op thread count (``None``: leave it); returns the previous count.
-
-    One thread is usually fastest for these small networks when several agents share a machine.
-    """
-    prev = torch.get_num_threads()
-    if n is not None:
-        torch.set_num_threads(int(n))
-    return prev
+__all__ = ["ACTION_DIM", "ConfigMismatchError", "LegacyStateError", "SACAgent", "check_device",
+           "check_same_config", "set_num_threads"]
 
 
 def _derive_seeds(seed: int, n: int) -> list[int]:
-    """``n`` independent 63-bit seeds from one integer seed."""
-    state = np.random.SeedSequence(int(seed)).generate_state(n, dtype=np.uint64)
-    return [int(s >> np.uint64(1)) for s in state]
+    """``n`` independent 32-bit seeds from one integer seed (the i-th does not depend on ``n``)."""
+    state = np.random.SeedSequence(int(seed)).generate_state(n, dtype=np.uint32)
+    return [int(s) for s in state]
 
 
+def update_spec(obs_dim: int, cfg: SACConfig, post_decision: PostDecisionModel | None) -> UpdateSpec:
+    """What shapes the compiled update for these networks and settings."""
+    return UpdateSpec(obs_dim=int(obs_dim), batch_size=int(cfg.batch_size), obs_transform=str(cfg.obs_transform),
+                      critic_loss=str(cfg.critic_loss),
+                      soc_index=post_decision.soc_index if post_decision is not None else None)
 
-def check_device(name: str) -> torch.device:
-    """The torch device ``name`` (``sac.device``), refused (:class:`ConfigError`) where this torch build
-    cannot use it: a CUDA device without a CUDA build or GPU, an index past the GPUs, MPS off a Mac."""
-    device = torch.device(name)
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ConfigError(f"sac.device = {name!r}, but this torch build has no usable CUDA device "
-                              f"(torch {torch.__version__}): use sac.device: cpu, or install a CUDA build of torch")
-        if device.index is not None and device.index >= torch.cuda.device_count():
-            raise ConfigError(f"sac.device = {name!r}, but this machine has {torch.cuda.device_count()} CUDA "
-                              f"device(s) (cuda:0..cuda:{torch.cuda.device_count() - 1})")
-    if device.type == "mps" and not torch.backends.mps.is_available():
-        raise ConfigError(f"sac.device = {name!r}, but MPS is not available here (torch {torch.__version__})")
-    return device
+
+def hyper(action_low: float, action_high: float, cfg: SACConfig, post_decision: PostDecisionModel | None) -> Hyper:
+    """The update's numbers for this agent."""
+    return Hyper(
+        actor=ActorSpec.of(action_low, action_high, cfg.log_std_bounds), gamma=float(cfg.gamma), tau=float(cfg.tau),
+        target_entropy=float(cfg.target_entropy) if cfg.target_entropy is not None else -float(ACTION_DIM),
+        lr_actor=float(cfg.lr_actor), lr_critic=float(cfg.lr_critic), lr_alpha=float(cfg.lr_alpha),
+        reward_scale=float(cfg.reward_scale), obs_clip=float(cfg.obs_clip), huber_delta=float(cfg.huber_delta),
+        post_decision=post_decision)
+
+
+def _raw_key(seed: int) -> np.ndarray:
+    """``jax.random.PRNGKey(seed)`` of a 32-bit seed, (2,) uint32, made without a JAX computation."""
+    return np.array([0, seed], dtype=np.uint32)
+
+
+def initial_state(seed: int, obs_dim: int, cfg: SACConfig, post_decision: bool, device: Any) -> TrainState:
+    """A fresh :class:`TrainState` from the agent's seed: networks drawn on the host (numpy, PyTorch's
+    default init), targets equal to the critics, log_alpha = log(initial_alpha), zero Adam states."""
+    init_seed, update_seed = _derive_seeds(seed, 2)
+    rng = np.random.default_rng(init_seed)
+    actor = init_actor(rng, obs_dim, cfg.actor_hidden, ACTION_DIM)
+    # post_decision: the networks are W_k(post-decision state), no action input
+    critic = init_twin_critic(rng, obs_dim + (0 if post_decision else ACTION_DIM), cfg.critic_hidden, _NUM_CRITICS)
+    with jax.default_device(device):
+        actor_j, critic_j, target_j = (jax.tree.map(jnp.array, t) for t in (actor, critic, critic))
+        log_alpha = jnp.array(np.log(cfg.initial_alpha), dtype=jnp.float32)
+        opts = init_opt_states(actor_j, critic_j, log_alpha)
+        return TrainState(actor_j, critic_j, target_j, log_alpha, *opts, jnp.array(_raw_key(update_seed)))
+
 
 class SACAgent:
     """SAC with twin critics, Polyak targets and automatic temperature, 1-D action in [low, high].
 
-    Attributes: ``actor`` (:class:`Actor`), ``critic`` / ``critic_target`` (:class:`TwinQNetwork`,
-    both critics stacked), ``log_alpha`` (0-d tensor), ``buffer`` (:class:`ReplayBuffer`),
-    ``generator`` (policy noise), ``num_updates`` (gradient steps done so far).
+    Attributes: ``state`` (:class:`~fedcharge.learner.update.TrainState`: ``actor``, ``critic``,
+    ``critic_target``, ``log_alpha``, the Adam states, the update key), ``act_key`` (the behaviour
+    policy's noise), ``buffer`` (:class:`ReplayBuffer`), ``num_updates`` (gradient steps done so far),
+    ``spec`` / ``hyper`` (what shapes the compiled update / its numbers), ``device`` (the
+    ``jax.Device`` it computes on).
     """
 
     def __init__(self, obs_dim: int, action_low: float, action_high: float, cfg: SACConfig, seed: int = 0,
@@ -114,51 +135,28 @@ class SACAgent:
         self.cfg = cfg
         self.seed = int(seed)
         self.device = check_device(cfg.device)
-        self.gamma = float(cfg.gamma)
-        self.tau = float(cfg.tau)
         self.batch_size = int(cfg.batch_size)
-        self.target_entropy = float(cfg.target_entropy) if cfg.target_entropy is not None else -float(ACTION_DIM)
-        # learner-side options (defaults: the paper's plain SAC)
-        self.reward_scale = float(getattr(cfg, "reward_scale", 1.0))
-        self.obs_transform = str(getattr(cfg, "obs_transform", "none"))
-        self.obs_clip = float(getattr(cfg, "obs_clip", 5.0))
-        self.critic_loss_kind = str(getattr(cfg, "critic_loss", "mse"))
-        self.huber_delta = float(getattr(cfg, "huber_delta", 1.0))
-
-        init_seed, noise_seed, buffer_seed = _derive_seeds(self.seed, 3)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(init_seed)
-            self.actor = Actor(
-                self.obs_dim, self.action_low, self.action_high, cfg.actor_hidden,
-                (float(cfg.log_std_bounds[0]), float(cfg.log_std_bounds[1])),
-            ).to(self.device)
-            # post_decision: the networks are W_k(post-decision state), no action input
-            critic_action_dim = 0 if self.post_decision is not None else ACTION_DIM
-            self.critic = TwinQNetwork(self.obs_dim, cfg.critic_hidden, critic_action_dim).to(self.device)
-        self.critic_target = copy.deepcopy(self.critic)
-        self.critic_target.requires_grad_(False)
-        self.log_alpha = torch.tensor(float(np.log(cfg.initial_alpha)), device=self.device, requires_grad=True)
-
-        self._actor_params: list[Tensor] = list(self.actor.parameters())
-        self._critic_params: list[Tensor] = list(self.critic.parameters())
-        self._target_params: list[Tensor] = list(self.critic_target.parameters())
-        self.actor_opt = adam(self._actor_params, cfg.lr_actor)
-        self.critic_opt = adam(self._critic_params, cfg.lr_critic)
-        self.alpha_opt = adam([self.log_alpha], cfg.lr_alpha)
-
-        self.generator = torch.Generator(device=self.device).manual_seed(noise_seed)
-        self.buffer = ReplayBuffer(self.obs_dim, int(cfg.buffer_size), seed=buffer_seed)
+        self.spec = update_spec(self.obs_dim, cfg, self.post_decision)
+        with jax.default_device(self.device):  # float32 device scalars: passed to every call without conversion
+            self.hyper = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32),
+                                      hyper(self.action_low, self.action_high, cfg, self.post_decision))
+        self.state: TrainState = initial_state(self.seed, self.obs_dim, cfg, self.post_decision is not None,
+                                               self.device)
+        with jax.default_device(self.device):
+            self.act_key = jnp.array(_raw_key(_derive_seeds(self.seed, 3)[2]))
+        self.buffer = ReplayBuffer(self.obs_dim, int(cfg.buffer_size))
         self.num_updates = 0
 
     # ------------------------------------------------------------------ views
-
-
-
-
     @property
     def alpha(self) -> float:
         """Current temperature exp(log_alpha)."""
-        return float(self.log_alpha.detach().exp())
+        return float(np.exp(np.asarray(self.state.log_alpha)))
+
+    @property
+    def actor(self) -> Params:
+        """The actor's parameters (a pytree of jax arrays, :mod:`fedcharge.learner.networks`)."""
+        return self.state.actor
 
     def _init_args(self) -> dict[str, Any]:
         return {
@@ -189,71 +187,42 @@ class SACAgent:
                    SACConfig.model_validate(dims["sac"]), seed=seed,
                    post_decision=PostDecisionModel.from_dict(pd) if pd else None)
 
-    # ------------------------------------------------------------------ input transforms
-    def _obs_in(self, o: Tensor) -> Tensor:
-        """The observation the networks see (``cfg.obs_transform``; identity for the paper's "none").
+    def q_values(self, obs: np.ndarray, action: np.ndarray, target: bool = False) -> np.ndarray:
+        """Q_k(s, a) of both critics (or their targets), obs (B, D) raw, action (B, 1) -> (2, B, 1).
 
-        Stateless, so an agent rebuilt from the config (evaluation, federation) applies the same
-        transform; the buffer keeps raw observations.
-        """
-        mode = self.obs_transform
-        if mode == "none":
-            return o
-        if mode == "symlog":
-            return torch.sign(o) * torch.log1p(o.abs())
-        return o.clamp(-self.obs_clip, self.obs_clip)
-
-    def q_values(self, net: TwinQNetwork, obs_in: Tensor, obs: Tensor | None, action: Tensor,
-                 prepared: Any = None, stepped: tuple[Tensor, Tensor] | None = None) -> Tensor:
-        """Q_k(s, a) of every member of ``net`` (the critic or its target), shape (K, B, 1).
-
-        ``obs_in`` is the transformed observation (:meth:`_obs_in`) and ``obs`` the raw one, both
-        (B, D); ``action`` (B, 1). Plain critic (``sac.critic: q``, the paper): ``net(obs_in, a)``.
-        ``post_decision``: r(s, a) + (1 - last) W_k(post(s, a)), see
-        :mod:`fedcharge.learner.post_decision`; ``prepared`` (``post_decision.prepare(obs)``)
-        saves recomputing the action-independent part for a second action on the same batch, and
-        ``stepped`` (``post_decision.step(prepared, action)``: reward, SoC') the step itself.
-        """
-        model = self.post_decision
-        if model is None:
-            return net(obs_in, action)
-        prep = prepared
-        if prep is None:
-            assert obs is not None, "the post-decision critic reads the raw observation"
-            prep = model.prepare(obs)
-        reward, soc_next = stepped if stepped is not None else model.step(prep, action)
-        post_in = obs_in.clone()  # the post-decision state: SoC_t replaced by SoC_{t+1}
-        post_in[:, model.soc_index : model.soc_index + 1] = self._obs_in(soc_next)
-        return torch.addcmul(reward.unsqueeze(0), (1.0 - prep.last).unsqueeze(0), net(post_in, action[:, :0]))
+        Post-decision critic: r(s, a) + (1 - last) W_k(post(s, a)) (:mod:`fedcharge.learner.post_decision`)."""
+        o = jnp.asarray(np.asarray(obs, dtype=np.float32))
+        a = jnp.asarray(np.asarray(action, dtype=np.float32))
+        prep: Prepared | None = self.post_decision.prepare(o) if self.post_decision is not None else None
+        net = self.state.critic_target if target else self.state.critic
+        return np.asarray(q_values(net, obs_in(o, self.spec, self.hyper), a, self.spec, self.hyper, prep))
 
     # ------------------------------------------------------------------ acting
-    @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         """Action(s) for observation(s): obs (D,) -> (1,), or (B, D) -> (B, 1), float32 in [low, high].
 
-        Stochastic: a reparameterised sample (noise from the agent's generator);
+        Stochastic: a reparameterised sample (noise from the agent's acting key);
         deterministic: the squashed mean ``scale * tanh(mu) + bias``.
         """
-        o = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        o = np.asarray(obs, dtype=np.float32)
         single = o.ndim == 1
         if single:
-            o = o.unsqueeze(0)
+            o = o[None, :]
         if o.ndim != 2 or o.shape[1] != self.obs_dim:
             raise ValueError(f"obs must have shape ({self.obs_dim},) or (B, {self.obs_dim}), "
                              f"got {tuple(np.shape(obs))}")
-        o = self._obs_in(o)
+        hp, transform = self.hyper, self.spec.obs_transform
         if deterministic:
-            a = self.actor.mean_action(o)
+            a = act_mean(self.state.actor, o, hp.actor, transform, hp.obs_clip)
         else:
-            noise = torch.randn(o.shape[0], ACTION_DIM, generator=self.generator, device=self.device)
-            a = self.actor.sample(o, noise)
+            a, self.act_key = act_sample(self.state.actor, self.act_key, o, hp.actor, transform, hp.obs_clip)
         # tanh can round to exactly +-1 in float32; the affine map can then overshoot by an ulp
-        out = a.clamp_(self.action_low, self.action_high).cpu().numpy()
+        out = np.clip(np.asarray(a), self.action_low, self.action_high).astype(np.float32)
         return out[0] if single else out
 
     # ------------------------------------------------------------------ learning
     def update(self, num_updates: int) -> dict[str, float]:
-        """Do ``num_updates`` gradient steps on batches from the buffer.
+        """Do ``num_updates`` gradient steps on batches from the buffer (one compiled call).
 
         Returns the means over the steps of ``critic_loss``, ``actor_loss``, ``alpha`` (the
         temperature used in the step) and ``entropy`` (-mean log pi of the batch's fresh actions,
@@ -261,125 +230,39 @@ class SACAgent:
         ``{}`` (no-op) when ``num_updates <= 0`` or ``len(buffer) < max(batch_size, learning_starts)``.
         """
         n = int(num_updates)
-        torch.set_flush_denormal(True)  # see module docstring: denormal Adam moments are ~5x slower
         if n <= 0 or len(self.buffer) < max(self.batch_size, int(self.cfg.learning_starts)):
             return {}
-        stats = torch.empty(n, 4, device=self.device)
-        for start in range(0, n, _CHUNK):
-            m = min(_CHUNK, n - start)
-            # all batches and all noise of the chunk in one op each
-            rows = self.buffer.sample_rows(m, self.batch_size).to(self.device)  # (m, B, W)
-            f = self.buffer.split(rows)
-            obs, act, rew, nobs, term = f["obs"], f["action"], f["reward"], f["next_obs"], f["terminated"]
-            obs_in, nobs_in = self._obs_in(obs), self._obs_in(nobs)
-            if self.reward_scale != 1.0:
-                rew = rew * self.reward_scale
-            # noise[i, 0]: for a' ~ pi(.|s') in the target; noise[i, 1]: for a~ ~ pi(.|s) in the actor loss
-            noise = torch.randn(m, 2, self.batch_size, ACTION_DIM, generator=self.generator, device=self.device)
-            # post-decision critic: the known part of every batch's steps, in one go
-            post = (PostDecisionBatch.for_batches(self.post_decision, obs, act, nobs)
-                    if self.post_decision is not None else None)
-            for i in range(m):
-                stats[start + i] = self._update_step(
-                    obs_in[i], act[i], rew[i], nobs_in[i], term[i], noise[i, 0], noise[i, 1],
-                    post.batch(i) if post is not None else None,
-                )
+        data = self.buffer.device_rows(None if self.device.platform == "cpu" else self.device)
+        self.state, sums = update_many(self.state, self.hyper, data, np.int32(len(self.buffer)), np.int32(n),
+                                       self.spec)
+        # blocks until the steps are done: the buffer's storage (aliased on the CPU) may be written after this
+        critic_loss, actor_loss, alpha, entropy = (np.asarray(sums, dtype=np.float64) / n).tolist()
         self.num_updates += n
-        critic_loss, actor_loss, alpha, entropy = stats.mean(dim=0).tolist()
         return {"critic_loss": critic_loss, "actor_loss": actor_loss, "alpha": alpha, "entropy": entropy}
-
-    def _update_step(
-        self,
-        obs: Tensor,
-        action: Tensor,
-        reward: Tensor,
-        next_obs: Tensor,
-        terminated: Tensor,
-        noise_next: Tensor,
-        noise_now: Tensor,
-        post: PostDecisionBatch | None = None,
-    ) -> Tensor:
-        """One SAC gradient step on a batch.
-
-        Shapes: ``obs``/``next_obs`` (B, D), transformed by :meth:`_obs_in`; ``action``, ``reward``,
-        ``terminated``, ``noise_next``, ``noise_now`` (B, 1); ``post``: the post-decision critic's
-        known part of the batch's steps (:class:`PostDecisionBatch`). Returns the detached stats
-        ``[critic_loss, actor_loss, alpha, entropy]`` as a (4,) tensor.
-        """
-        alpha = self.log_alpha.detach().exp()  # ()
-
-        # (1) critic target, no gradient
-        with torch.no_grad():
-            next_action, next_log_prob = self.actor(next_obs, noise_next)  # (B, 1), (B, 1)
-            q_next = self.q_values(self.critic_target, next_obs, None, next_action,
-                                   post and post.next).amin(dim=0)  # min_k Qbar_k
-            y = reward + self.gamma * (1.0 - terminated) * (q_next - alpha * next_log_prob)  # (B, 1)
-
-        # (2) critic loss: MSE(Q1, y) + MSE(Q2, y)  (Huber instead of MSE with critic_loss=huber)
-        q = self.q_values(self.critic, obs, None, action, post and post.now, post and post.stored)  # (2, B, 1)
-        critic_loss = self._regression_loss(q, y).mean(dim=(1, 2)).sum()
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
-
-        # (3) actor loss, gradient into the actor's parameters only
-        new_action, log_prob = self.actor(obs, noise_now)  # (B, 1), (B, 1)
-        # (B, 1), critics just updated
-        q_pi = self.q_values(self.critic, obs, None, new_action, post and post.now).amin(dim=0)
-        actor_loss = (alpha * log_prob - q_pi).mean()
-        grads = torch.autograd.grad(actor_loss, self._actor_params)
-        for p, g in zip(self._actor_params, grads):
-            p.grad = g
-        self.actor_opt.step()
-
-        # (4) temperature
-        log_prob = log_prob.detach()
-        alpha_loss = -(self.log_alpha * (log_prob + self.target_entropy)).mean()
-        self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
-        self.alpha_opt.step()
-
-        # (5) Polyak averaging of the target critics
-        with torch.no_grad():
-            torch._foreach_lerp_(self._target_params, self._critic_params, self.tau)
-
-        return torch.stack([critic_loss.detach(), actor_loss.detach(), alpha, -log_prob.mean()])
-
-    def _regression_loss(self, q: Tensor, y: Tensor) -> Tensor:
-        """Elementwise critic loss, q (2, B, 1) against y (B, 1): (q - y)^2 (mse), or Huber with
-        delta d of e = q - y: e^2 / 2 for |e| <= d, d (|e| - d / 2) beyond (torch's ``huber_loss``)."""
-        if self.critic_loss_kind == "huber":
-            return torch.nn.functional.huber_loss(q, y.expand_as(q), reduction="none", delta=self.huber_delta)
-        return (q - y).square()
 
     def sync_targets(self) -> None:
         """Hard copy critics -> target critics (e.g. a fresh agent that has just loaded global weights)."""
-        with torch.no_grad():
-            torch._foreach_copy_(self._target_params, self._critic_params)
+        self.state = self.state._replace(critic_target=jax.tree.map(jnp.copy, self.state.critic))
 
     # ------------------------------------------------------------------ federation weights
     def weight_shapes(self) -> dict[str, tuple[int, ...]]:
         """Keys and shapes of :meth:`get_weights`."""
-        shapes = {f"actor.{n}": tuple(p.shape) for n, p in self.actor.named_parameters()}
-        member = self.critic.member_shapes()
-        for k in (1, 2):
-            shapes.update({f"critic{k}.{n}": s for n, s in member.items()})
+        shapes = flat_shapes(self.state.actor, "actor.")
+        for k in range(1, _NUM_CRITICS + 1):
+            shapes.update(flat_shapes(self.state.critic, f"critic{k}."))
         return shapes
 
     def get_weights(self) -> dict[str, np.ndarray]:
-        """What is exchanged in federation: ONE flat dict of float32 numpy copies.
+        """What is exchanged in federation: ONE flat dict of float32 numpy copies, in PyTorch's layout.
 
-        Keys ``actor.<param>`` (``actor.trunk.0.weight`` ... ``actor.mu.bias``, ``actor.log_std.bias``)
-        and ``critic1.<param>``, ``critic2.<param>`` in :class:`QNetwork` layout
-        (``critic1.net.0.weight`` (128, D+1) ... ``critic1.net.6.bias`` (1,)).
+        Keys ``actor.<param>`` (``actor.trunk.0.weight`` (128, D) ... ``actor.mu.bias``,
+        ``actor.log_std.bias``) and ``critic1.<param>``, ``critic2.<param>`` (``critic1.net.0.weight``
+        (128, D+1) ... ``critic1.net.6.bias`` (1,)), in that order.
         Targets, alpha, optimiser states and the buffer are not included (docs/model.md §6).
         """
-        out: dict[str, np.ndarray] = {}
-        for n, p in self.actor.named_parameters():
-            out[f"actor.{n}"] = np.array(p.detach().cpu().numpy(), dtype=np.float32, copy=True)
-        for k in (0, 1):
-            for n, t in self.critic.member_state(k).items():
-                out[f"critic{k + 1}.{n}"] = np.ascontiguousarray(t.cpu().numpy(), dtype=np.float32).copy()
+        out = {f"actor.{n}": a for n, a in actor_to_flat(self.state.actor).items()}
+        for k in range(_NUM_CRITICS):
+            out.update({f"critic{k + 1}.{n}": a for n, a in critic_member_to_flat(self.state.critic, k).items()})
         return out
 
     def set_weights(self, weights: dict[str, np.ndarray]) -> None:
@@ -399,60 +282,61 @@ class SACAgent:
             if a.shape != shape:
                 raise ValueError(f"set_weights: {key} has shape {a.shape}, expected {shape}")
             arrays[key] = a
-        with torch.no_grad():
-            for n, p in self.actor.named_parameters():
-                p.copy_(torch.from_numpy(arrays[f"actor.{n}"]))
-            for k in (0, 1):
-                prefix = f"critic{k + 1}."
-                self.critic.load_member(
-                    k, {n[len(prefix):]: torch.from_numpy(a) for n, a in arrays.items() if n.startswith(prefix)}
-                )
+        strip = lambda prefix: {n[len(prefix):]: a for n, a in arrays.items() if n.startswith(prefix)}  # noqa: E731
+        with jax.default_device(self.device):
+            actor = actor_from_flat(strip("actor."), self.state.actor)
+            critic = critic_from_flat([strip(f"critic{k + 1}.") for k in range(_NUM_CRITICS)], self.state.critic)
+        self.state = self.state._replace(actor=actor, critic=critic)
 
     # ------------------------------------------------------------------ full state
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to resume identically (copies; later training does not change it).
+        """Everything needed to resume identically, as numpy copies (later training does not change it).
 
-        Networks, targets, the three optimisers, log_alpha, the buffer's filled part, both RNG
-        states (policy noise and batch sampling), the update counter and the constructor arguments.
+        ``init`` (constructor arguments), ``num_updates``, ``state`` (the leaves of the
+        :class:`TrainState` pytree, in its order: networks, targets, log_alpha, the three Adam
+        states, the update key), ``act_key`` and ``buffer`` (:meth:`ReplayBuffer.state_dict`).
         """
-        state = {
-            "version": _STATE_VERSION,
+        return {
+            "format": STATE_FORMAT,
             "init": self._init_args(),
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
-            "log_alpha": self.log_alpha.detach(),
-            "actor_opt": self.actor_opt.state_dict(),
-            "critic_opt": self.critic_opt.state_dict(),
-            "alpha_opt": self.alpha_opt.state_dict(),
-            "generator": self.generator.get_state(),
             "num_updates": self.num_updates,
+            "state": [np.array(leaf) for leaf in jax.tree.leaves(self.state)],
+            "act_key": np.array(self.act_key),
+            "buffer": self.buffer.state_dict(),
         }
-        state = copy.deepcopy(state)
-        state["buffer"] = self.buffer.state_dict()  # already copies
-        return state
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
         """Restore from :meth:`state_dict` (an agent built with the same obs_dim / config)."""
         init = d.get("init", {})
         if init and int(init["obs_dim"]) != self.obs_dim:
             raise ValueError(f"state is for obs_dim={init['obs_dim']}, this agent has {self.obs_dim}")
-        self.actor.load_state_dict(d["actor"])
-        self.critic.load_state_dict(d["critic"])
-        self.critic_target.load_state_dict(d["critic_target"])
-        with torch.no_grad():
-            self.log_alpha.copy_(torch.as_tensor(d["log_alpha"]))
-        self.actor_opt.load_state_dict(d["actor_opt"])
-        self.critic_opt.load_state_dict(d["critic_opt"])
-        self.alpha_opt.load_state_dict(d["alpha_opt"])
-        self.generator.set_state(torch.as_tensor(d["generator"]))
+        leaves, treedef = jax.tree.flatten(self.state)
+        saved = list(d["state"])
+        if len(saved) != len(leaves):
+            raise ValueError(f"state holds {len(saved)} arrays, this agent's has {len(leaves)}")
+        for i, (a, ref) in enumerate(zip(saved, leaves)):
+            if tuple(np.shape(a)) != tuple(ref.shape) or np.asarray(a).dtype != ref.dtype:
+                raise ValueError(f"state array {i} is {np.asarray(a).dtype}{tuple(np.shape(a))}, "
+                                 f"this agent's is {ref.dtype}{tuple(ref.shape)}")
+        with jax.default_device(self.device):
+            self.state = jax.tree.unflatten(treedef, [jnp.array(a) for a in saved])
+            self.act_key = jnp.array(np.asarray(d["act_key"], dtype=np.uint32))
         self.buffer.load_state_dict(d["buffer"])
         self.num_updates = int(d.get("num_updates", 0))
 
     def save(self, path: str | os.PathLike[str] | BinaryIO) -> None:
-        """``torch.save`` of :meth:`state_dict` to a path or a binary file object (numpy arrays
-        stored as tensors, so loading needs no pickle)."""
-        torch.save(_to_torch(self.state_dict()), path if hasattr(path, "write") else Path(path))
+        """Write :meth:`state_dict` as a NumPy ``.npz`` to a path or a binary file object."""
+        d = self.state_dict()
+        header = {"format": d["format"], "init": d["init"], "num_updates": d["num_updates"],
+                  "buffer": {k: d["buffer"][k] for k in ("obs_dim", "capacity", "pos")}}
+        arrays = {"header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8), "act_key": d["act_key"]}
+        arrays |= {f"state_{i:03d}": a for i, a in enumerate(d["state"])}
+        arrays |= {f"buffer_{k}": d["buffer"][k] for k in ("obs", "action", "reward", "next_obs", "terminated")}
+        if hasattr(path, "write"):
+            np.savez(path, **arrays)
+        else:
+            with open(path, "wb") as f:
+                np.savez(f, **arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str] | BinaryIO, config: SACConfig | None = None) -> "SACAgent":
@@ -461,13 +345,15 @@ class SACAgent:
         ``config``: the run's SAC config. The state must have been saved with an equal one
         (else :class:`ConfigMismatchError` names the differing fields), and the agent then
         uses ``config`` itself, not the copy in the file. ``None``: the file's copy.
+        A state of another learner (fedcharge 0.1's PyTorch ``torch.save`` file) raises
+        :class:`LegacyStateError`.
         """
-        src = path if hasattr(path, "read") else Path(path)
-        d = _to_numpy_buffer(torch.load(src, map_location="cpu", weights_only=True))
+        name = getattr(path, "name", path)
+        d = read_state(path)
         init = d["init"]
         saved = SACConfig.model_validate(init["cfg"])
         if config is not None:
-            check_same_config(saved, config, f"agent state {getattr(src, 'name', src)}")
+            check_same_config(saved, config, f"agent state {name}")
         pd = init.get("post_decision")
         agent = cls(
             init["obs_dim"], init["action_low"], init["action_high"], config if config is not None else saved,
@@ -481,25 +367,49 @@ class ConfigMismatchError(ValueError):
     """An agent's saved state was made with a SAC config other than the run's."""
 
 
+class LegacyStateError(ValueError):
+    """A state file written by another learner than this one (fedcharge 0.1's PyTorch learner)."""
+
+
+#: SAC settings that say where and how the learner runs, not what it learns: a state saved under one
+#: value resumes under another
+RUNTIME_SETTINGS = ("device", "num_threads", "compile_cache")
+
+
 def check_same_config(saved: SACConfig, run: SACConfig, what: str = "agent state") -> None:
-    """Raise :class:`ConfigMismatchError` naming every field where ``saved`` and ``run`` differ."""
+    """Raise :class:`ConfigMismatchError` naming every field where ``saved`` and ``run`` differ
+    (the :data:`RUNTIME_SETTINGS` aside)."""
     a, b = saved.model_dump(mode="json"), run.model_dump(mode="json")
-    diff = [k for k in b if a.get(k) != b[k]]
+    diff = [k for k in b if a.get(k) != b[k] and k not in RUNTIME_SETTINGS]
     if diff:
         fields = "; ".join(f"sac.{k}: saved {a.get(k)!r}, run {b[k]!r}" for k in diff)
         raise ConfigMismatchError(f"{what} was saved with another SAC config than the run's ({fields})")
 
 
-def _to_torch(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(obj))
-    if isinstance(obj, dict):
-        return {k: _to_torch(v) for k, v in obj.items()}
-    return obj
+def read_state(path: str | os.PathLike[str] | BinaryIO) -> dict[str, Any]:
+    """The :meth:`SACAgent.state_dict` stored in a state file (without building an agent).
 
-
-def _to_numpy_buffer(d: dict[str, Any]) -> dict[str, Any]:
-    buf = d.get("buffer")
-    if isinstance(buf, dict):
-        d["buffer"] = {k: (v.numpy() if isinstance(v, Tensor) and k != "generator" else v) for k, v in buf.items()}
-    return d
+    Raises :class:`LegacyStateError` for fedcharge 0.1's PyTorch state (a ``torch.save`` zip), and
+    ``ValueError`` for a file that is neither.
+    """
+    src: Any = path if hasattr(path, "read") else Path(path)
+    raw = src.read() if hasattr(src, "read") else src.read_bytes()
+    try:
+        names = zipfile.ZipFile(io.BytesIO(raw)).namelist()
+    except zipfile.BadZipFile as exc:
+        raise ValueError("not a fedcharge agent state (not a zip archive)") from exc
+    if any(n.endswith("data.pkl") for n in names):
+        raise LegacyStateError(
+            "written by fedcharge 0.1's PyTorch learner (a torch.save file); this fedcharge learns with JAX and "
+            "cannot continue it: train the run again, or finish it with fedcharge 0.1")
+    with np.load(io.BytesIO(raw), allow_pickle=False) as z:
+        if "header" not in z.files:
+            raise ValueError("not a fedcharge agent state (no header)")
+        header = json.loads(bytes(z["header"]).decode())
+        if header.get("format") != STATE_FORMAT:
+            raise ValueError(f"agent state of format {header.get('format')!r}, this learner reads {STATE_FORMAT!r}")
+        n = sum(1 for k in z.files if k.startswith("state_"))
+        buffer = dict(header["buffer"]) | {k: z[f"buffer_{k}"] for k in
+                                           ("obs", "action", "reward", "next_obs", "terminated")}
+        return {"format": header["format"], "init": header["init"], "num_updates": header["num_updates"],
+                "state": [z[f"state_{i:03d}"] for i in range(n)], "act_key": z["act_key"], "buffer": buffer}

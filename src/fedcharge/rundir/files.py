@@ -107,7 +107,7 @@ class CorruptFileError(ValueError):
 
 def check_zip(path: str | os.PathLike[str]) -> None:
     """Raise :class:`CorruptFileError` unless ``path`` is a complete zip archive whose every member
-    passes its CRC check (``.npz`` checkpoints and torch ``.pt`` states are zip archives)."""
+    passes its CRC check (``.npz`` checkpoints and agent states are zip archives)."""
     path = Path(path)
     try:
         with zipfile.ZipFile(path) as z:

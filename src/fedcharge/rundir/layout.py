@@ -13,7 +13,7 @@ A run directory ``DIR`` (``fedcharge train --out DIR``; ``evaluate``, ``simulate
     DIR/checkpoints/global_latest.npz
     DIR/checkpoints/agent_<i>_latest.npz     agent i's own upload of its last completed round
     DIR/checkpoints/policy.json              the networks' dimensions (SACAgent.dims) of every .npz
-    DIR/state/agent_<i>_rXXXX.pt             agent i's full state (buffer, optimisers, ...) for --resume
+    DIR/state/agent_<i>_rXXXX.npz            agent i's full state (buffer, optimisers, ...) for --resume
     DIR/tb/                                  TensorBoard events
     DIR/eval_sessions.json                   the fixed evaluation sessions (fedcharge.evaluation.sessions)
     DIR/evaluation.csv, evaluation.json      summary of `fedcharge evaluate`
@@ -73,16 +73,22 @@ from fedcharge.rundir.files import (
 )
 from fedcharge.rundir.lock import RunLock
 
-if TYPE_CHECKING:  # torch-backed; imported where used
+if TYPE_CHECKING:  # jax-backed; imported where used
     from fedcharge.learner.sac import SACAgent
 
 
-_STATE_RE = re.compile(r"^agent_(\d+)_r(\d+)\.pt$")
+_STATE_RE = re.compile(r"^agent_(\d+)_r(\d+)\.npz$")
+#: agent states of fedcharge 0.1 (its PyTorch learner's torch.save files), which this learner cannot continue
+_LEGACY_STATE_RE = re.compile(r"^agent_(\d+)_r(\d+)\.pt$")
+
+
+class LegacyStatesError(ValueError):
+    """A folder of agent states holds fedcharge 0.1's PyTorch states (``agent_<i>_rXXXX.pt``)."""
 
 
 @dataclass(frozen=True)
 class AgentStates:
-    """A folder of agents' full states, ``agent_<i>_rXXXX.pt`` (:meth:`SACAgent.save`), one per round.
+    """A folder of agents' full states, ``agent_<i>_rXXXX.npz`` (:meth:`SACAgent.save`), one per round.
 
     ``DIR/state`` of a run, or a node-local folder (``--node-config 'state-dir=...'``).
 
@@ -98,7 +104,18 @@ class AgentStates:
 
     def file(self, agent: int, server_round: int) -> Path:
         """Path of agent ``agent``'s state after round ``server_round``."""
-        return Path(self.path) / f"agent_{agent}_r{server_round:04d}.pt"
+        return Path(self.path) / f"agent_{agent}_r{server_round:04d}.npz"
+
+    def check_not_legacy(self) -> None:
+        """Raise :class:`LegacyStatesError` where the folder holds fedcharge 0.1's PyTorch agent states
+        (``agent_<i>_rXXXX.pt``), which this learner (JAX) cannot continue: never a silent fresh start."""
+        d = Path(self.path)
+        old = sorted(p.name for p in d.iterdir() if _LEGACY_STATE_RE.match(p.name)) if d.is_dir() else []
+        if old:
+            raise LegacyStatesError(
+                f"{d} holds agent states of fedcharge 0.1's PyTorch learner ({old[-1]}, {len(old)} file(s)); "
+                "this fedcharge learns with JAX and cannot continue them: train the run again (--overwrite or "
+                "another --out), or finish it with fedcharge 0.1")
 
     def _rounds(self, agent: int) -> list[tuple[int, Path]]:
         d = Path(self.path)
@@ -417,7 +434,7 @@ class RunDir:
         Built from checkpoints/policy.json alone (no environment, no price data); targets,
         alpha and buffer are fresh — what acting with ``agent.act(obs, deterministic=True)`` needs.
         """
-        from fedcharge.learner.sac import SACAgent  # torch: keeps the CLI's start-up fast
+        from fedcharge.learner.sac import SACAgent  # jax: keeps the CLI's start-up fast
 
         if not self.policy_dims.is_file():
             raise FileNotFoundError(f"no {self.policy_dims} (the networks' dimensions): train the run again "

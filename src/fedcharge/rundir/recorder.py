@@ -81,12 +81,13 @@ class RunRecorder:
 
     @property
     def tb(self) -> Any:
-        """The TensorBoard ``SummaryWriter`` of the run (``None`` where TensorBoard is unavailable)."""
+        """The TensorBoard writer of the run (:class:`~fedcharge.rundir.tensorboard.ScalarWriter`; ``None``
+        where TensorBoard is unavailable)."""
         if self._tb is None:
             try:
-                from torch.utils.tensorboard import SummaryWriter  # torch: keeps the CLI's start-up fast
+                from fedcharge.rundir.tensorboard import ScalarWriter  # tensorboard: keeps the CLI's start-up fast
 
-                self._tb = SummaryWriter(str(self.dir.tb), purge_step=self.start_round + 1)
+                self._tb = ScalarWriter(self.dir.tb, purge_step=self.start_round + 1)
             except Exception as exc:  # pragma: no cover - tensorboard missing
                 self.warn(f"TensorBoard disabled: {exc}")
                 self._tb = False

@@ -11,6 +11,7 @@ from typing import Any
 
 from fedcharge.config import Config, ConfigError, changed_settings
 from fedcharge.rundir import RunDir, is_intact
+from fedcharge.rundir.layout import LegacyStatesError
 
 #: the settings ``--resume`` may change from what run.json records (``--rounds`` extends a run)
 RESUMABLE_CHANGES = ("federation.num_rounds",)
@@ -21,7 +22,11 @@ def check_resumable(out: RunDir, info: dict[str, Any], cfg: Config, warn: Any) -
     than the one run.json records the run was trained with: an edited config.yaml would have one agent's
     learned state drive another user type, and metrics.csv mix the two. Only ``federation.num_rounds``
     (``--rounds``) may change. A run.json of an older fedcharge that records no config is resumed with a
-    warning."""
+    warning. A run whose agent states fedcharge 0.1's PyTorch learner wrote is refused, naming them."""
+    try:
+        out.state.check_not_legacy()
+    except LegacyStatesError as exc:
+        raise ConfigError(f"--resume: {exc}") from None
     trained = out.trained_config()
     if trained is None:
         warn(f"--resume: {out.info} records no config (an older fedcharge): {out.config} is not checked "
