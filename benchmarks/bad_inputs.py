@@ -80,7 +80,7 @@ def find_caiso() -> Path | None:
 
 
 def gpu_maybe() -> bool:
-    """Whether this machine may have an NVIDIA GPU (cheap: no torch import)."""
+    """Whether this machine may have an NVIDIA GPU (cheap: no jax import)."""
     return shutil.which("nvidia-smi") is not None or Path("/dev/nvidiactl").exists()
 
 
@@ -640,7 +640,7 @@ def build_cases() -> list[Case]:
            corrupt_run("truncate"), keep=rows_kept, accept=resumed_ok(3), timeout=180))
     add(rd("--resume, agent state file corrupt", "refuse naming the file, or resume from the older state",
            ["train", "--resume", "run", "--rounds", "3"], r"agent_0_r0002|state",
-           corrupt_run("garbage", "state/agent_0_r0002.pt"), keep=rows_kept_to_fallback, accept=resumed_ok(3),
+           corrupt_run("garbage", "state/agent_0_r0002.npz"), keep=rows_kept_to_fallback, accept=resumed_ok(3),
            timeout=180))
     add(rd("--resume, run.json truncated", "refuse naming run.json; earlier rows kept",
            ["train", "--resume", "run", "--rounds", "3"], r"run\.json",
@@ -1315,7 +1315,7 @@ def checkpoint_run(ctx: Ctx, name: str = "run") -> Path:
     """A run directory as ``train`` leaves a completed 2-round run, written without a training round: the
     records of :func:`stand_in_run`, run.json with the resolved config and its hash, and the untrained global
     model of the tiny config as each round's checkpoint (what evaluate, simulate-week and report read)."""
-    # fedcharge's own API writes the checkpoints (torch: loaded by the cases that need it only)
+    # fedcharge's own API writes the checkpoints (jax: loaded by the cases that need it only)
     from fedcharge.agent_setup import RunResources
     from fedcharge.config import load_config
     from fedcharge.rundir import RunDir
@@ -1369,7 +1369,7 @@ def names_it(rel: str) -> Callable[[Ctx, Result], str | None]:
 
 #: the run files ``train --resume`` reads (class 5 on the shared tiny run: these cases train)
 RESUME_READS = ("run.json", "config.yaml", "metrics.csv", "rounds.csv", FINAL_CHECKPOINT,
-                f"state/agent_0_r{TINY['federation']['num_rounds']:04d}.pt")
+                f"state/agent_0_r{TINY['federation']['num_rounds']:04d}.npz")
 
 
 def resume_kept(ctx: Ctx, res: Result) -> list[str]:

@@ -1,23 +1,28 @@
 """Training throughput figures of fedcharge. Prints figures; not a test.
 
     python benchmarks/train_throughput.py                   # everything
-    python benchmarks/train_throughput.py --only learner    # agent-updates/s: SACAgent vs SB3 SAC
+    python benchmarks/train_throughput.py --only learner    # agent-updates/s: SACAgent vs SB3 and SBX SAC
+    python benchmarks/train_throughput.py --only learner --threads 1 --updates 500 --repeats 3 --alternations 3
     python benchmarks/train_throughput.py --only federation # Flower overhead per round + paper run wall time
     python benchmarks/train_throughput.py --only federation --rounds 20   # a shorter run
     python benchmarks/train_throughput.py --only federation --rounds 0 --scale-rounds 30  # agent rows only
 
 Learner part: agent-updates/s (one update = one SAC gradient step on a batch of 128) of
-``fedcharge.learner.SACAgent`` and of ``stable_baselines3.SAC`` with the same networks
-(actor 4x128, critics 3x128, ReLU), batch, learning rates, gamma, tau and automatic entropy, timed
-on gradient steps only over a replay buffer pre-filled with random transitions (SB3:
-``model.train(gradient_steps=N, batch_size=128)``). Every measurement runs in its own
-subprocess (thread count and the flush-denormal CPU flag are per process), after a warm-up;
-the median of the repeats is reported.
+``fedcharge.learner.SACAgent``, of ``stable_baselines3.SAC`` (PyTorch) and of ``sbx.SAC`` (SBX, the
+JAX port of Stable-Baselines3) with the same networks (actor 4x128, critics 3x128, ReLU), batch,
+gamma, tau and automatic entropy (configs/paper.yaml's SAC: the plain critic Q(s, a), MSE, no
+observation transform), timed on gradient steps only over a replay buffer pre-filled with random
+transitions (SB3 and SBX: ``model.train(gradient_steps=N, batch_size=128)``; fedcharge:
+``agent.update(N)``, one compiled call). Every measurement runs in its own subprocess (thread
+counts and CPU flags are per process), after a warm-up (which also pays each library's
+compilation; fedcharge's is printed); the kinds alternate ``--alternations`` times so that a slow
+spell of a shared machine hits each alike, and the median of all repeats is reported. SB3 and SBX
+come from the ``bench`` extra: ``pip install torch==2.13.0 -e ".[bench]"``.
 
-fedcharge's agent turns on flush-to-zero for denormal floats (``torch.set_flush_denormal``);
-without it, Adam moments of dead ReLU units decay into denormals after ~1k steps and the
-update gets several times slower. SB3 does not do this, so SB3 is shown both as shipped and with
-the flag set by hand (the fair like-for-like row).
+Denormal floats: Adam moments of dead ReLU units decay into the denormal range after ~1k steps,
+which made a PyTorch update several times slower. XLA's CPU code flushes denormals to zero (so
+fedcharge and SBX never see them); SB3 does not, so SB3 is shown both as shipped and with
+``torch.set_flush_denormal(True)`` set by hand (the fair like-for-like row).
 
 Federation part: the paper run's end-to-end wall time beside the target (<= 60 s on the 2-core
 development machine), then one short run per agent count (3, 6, 12: the paper's three user types
@@ -60,16 +65,24 @@ def _fill(n: int, seed: int = 0) -> dict[str, Any]:
     }
 
 
-def _worker_fedcharge(threads: int, updates: int, repeats: int, warmup: int, fill: int) -> list[float]:
-    import torch
+#: the SAC of every library alike: configs/paper.yaml's (batch 128, the plain critic, MSE, no transform)
+BENCH_SAC = {"batch_size": 128, "critic": "q", "critic_loss": "mse", "obs_transform": "none", "lr_critic": 1e-2,
+             "tau": 0.005, "learning_starts": 128, "target_entropy": None}
 
+
+def _worker_fedcharge(threads: int, updates: int, repeats: int, warmup: int, fill: int) -> list[float]:
+    from fedcharge.learner.runtime import configure
+
+    configure(threads, "off")  # what every training process does first (no compilation cache: timed below)
     from fedcharge.config import SACConfig
     from fedcharge.learner import SACAgent
 
-    torch.set_num_threads(threads)
-    agent = SACAgent(OBS_DIM, A_LOW, A_HIGH, SACConfig(), seed=0)
+    agent = SACAgent(OBS_DIM, A_LOW, A_HIGH, SACConfig(**BENCH_SAC), seed=0)
     d = _fill(fill)
     agent.buffer.add_batch(d["obs"], d["action"], d["reward"], d["next_obs"], d["terminated"])
+    t0 = time.perf_counter()
+    agent.update(1)
+    print(f"compile_s {time.perf_counter() - t0:.3f}", file=sys.stderr)
     agent.update(warmup)
     rates = []
     for _ in range(repeats):
@@ -79,12 +92,65 @@ def _worker_fedcharge(threads: int, updates: int, repeats: int, warmup: int, fil
     return rates
 
 
+def _dummy_env() -> Any:
+    import gymnasium as gym
+    import numpy as np
+
+    class _Dummy(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+        action_space = gym.spaces.Box(A_LOW, A_HIGH, (1,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            return np.zeros(OBS_DIM, np.float32), {}
+
+        def step(self, action):
+            return np.zeros(OBS_DIM, np.float32), 0.0, False, False, {}
+
+    return _Dummy()
+
+
+def _fill_sb3_buffer(rb: Any, fill: int) -> None:
+    d = _fill(fill)
+    rb.observations[:fill, 0] = d["obs"]
+    rb.next_observations[:fill, 0] = d["next_obs"]
+    rb.actions[:fill, 0] = d["action"]
+    rb.rewards[:fill, 0] = d["reward"]
+    rb.dones[:fill, 0] = d["terminated"]
+    rb.pos = fill
+
+
+def _worker_sbx(threads: int, updates: int, repeats: int, warmup: int, fill: int) -> list[float]:
+    from fedcharge.learner.runtime import set_num_threads
+
+    set_num_threads(threads)  # XLA's CPU threads, as for fedcharge (before JAX starts)
+    from sbx import SAC
+    from stable_baselines3.common.logger import Logger
+
+    from fedcharge.config import SACConfig
+
+    cfg = SACConfig(**BENCH_SAC)
+    model = SAC("MlpPolicy", _dummy_env(), learning_rate=cfg.lr_actor, qf_learning_rate=cfg.lr_critic,
+                buffer_size=int(cfg.buffer_size), batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma,
+                ent_coef=f"auto_{cfg.initial_alpha}", target_entropy="auto",
+                policy_kwargs={"net_arch": {"pi": list(cfg.actor_hidden), "qf": list(cfg.critic_hidden)}},
+                seed=0, verbose=0)
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    _fill_sb3_buffer(model.replay_buffer, fill)
+    model.train(gradient_steps=warmup, batch_size=cfg.batch_size)
+    # SBX compiles one program per number of gradient steps: the timed count once, untimed
+    model.train(gradient_steps=updates, batch_size=cfg.batch_size)
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        model.train(gradient_steps=updates, batch_size=cfg.batch_size)
+        rates.append(updates / (time.perf_counter() - t0))
+    return rates
+
+
 def _worker_sb3(threads: int, updates: int, repeats: int, warmup: int, fill: int, ftz: bool) -> list[float]:
     logdir = tempfile.mkdtemp(prefix="fedcharge-bench-sb3-")
     os.environ["SB3_LOGDIR"] = logdir  # SB3 otherwise leaves /tmp/SB3-<date> folders behind
     try:
-        import gymnasium as gym
-        import numpy as np
         import torch
         from stable_baselines3 import SAC
         from stable_baselines3.common.logger import Logger
@@ -94,21 +160,10 @@ def _worker_sb3(threads: int, updates: int, repeats: int, warmup: int, fill: int
         torch.set_num_threads(threads)
         if ftz:
             torch.set_flush_denormal(True)
-        cfg = SACConfig()
-
-        class _Dummy(gym.Env):
-            observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
-            action_space = gym.spaces.Box(A_LOW, A_HIGH, (1,), np.float32)
-
-            def reset(self, *, seed=None, options=None):
-                return np.zeros(OBS_DIM, np.float32), {}
-
-            def step(self, action):
-                return np.zeros(OBS_DIM, np.float32), 0.0, False, False, {}
-
+        cfg = SACConfig(**BENCH_SAC)
         model = SAC(
             "MlpPolicy",
-            _Dummy(),
+            _dummy_env(),
             learning_rate=cfg.lr_actor,
             buffer_size=int(cfg.buffer_size),
             batch_size=cfg.batch_size,
@@ -128,14 +183,7 @@ def _worker_sb3(threads: int, updates: int, repeats: int, warmup: int, fill: int
                 g["lr"] = lr
         model._update_learning_rate = lambda optimizers: None  # type: ignore[method-assign]
         model.set_logger(Logger(folder=None, output_formats=[]))
-        d = _fill(fill)
-        rb = model.replay_buffer
-        rb.observations[:fill, 0] = d["obs"]
-        rb.next_observations[:fill, 0] = d["next_obs"]
-        rb.actions[:fill, 0] = d["action"]
-        rb.rewards[:fill, 0] = d["reward"]
-        rb.dones[:fill, 0] = d["terminated"]
-        rb.pos = fill
+        _fill_sb3_buffer(model.replay_buffer, fill)
         model.train(gradient_steps=warmup, batch_size=cfg.batch_size)
         rates = []
         for _ in range(repeats):
@@ -159,6 +207,9 @@ def _run_worker(kind: str, threads: int, args: argparse.Namespace) -> list[float
     res = subprocess.run(_worker_cmd(kind, threads, args), capture_output=True, text=True, check=False)
     if res.returncode != 0:
         raise RuntimeError(f"worker {kind} failed:\n{res.stderr[-3000:]}")
+    for line in res.stderr.splitlines():
+        if line.startswith("compile_s "):
+            print(f"    ({kind}: first update, compilation included, {float(line.split()[1]):.2f} s)")
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
@@ -176,31 +227,40 @@ def _run_parallel(kind: str, procs: int, args: argparse.Namespace) -> float:
     return total
 
 
+KINDS = ("fedcharge", "sb3", "sb3-ftz", "sbx")
+
+
 def bench_learner(args: argparse.Namespace) -> dict[str, Any]:
-    """agent-updates/s of SACAgent and SB3 SAC, 1 and 2 threads; prints a table and the ratios."""
+    """agent-updates/s of SACAgent, SB3 SAC (as shipped and with flush-denormal) and SBX SAC, per thread
+    count; prints a table and the ratios."""
     print(f"== learner: agent-updates/s (batch 128, obs {OBS_DIM}, actor 4x128, critics 3x128; "
-          f"{args.warmup} warm-up, median of {args.repeats} x {args.updates} updates) ==")
+          f"{args.warmup} warm-up, median of {args.alternations} x {args.repeats} x {args.updates} updates) ==")
     results: dict[str, Any] = {}
     for threads in args.threads:
-        row = {}
-        for kind in ("fedcharge", "sb3", "sb3-ftz"):
-            rates = _run_worker(kind, threads, args)
-            row[kind] = statistics.median(rates)
+        rates: dict[str, list[float]] = {kind: [] for kind in KINDS}
+        for _ in range(args.alternations):
+            for kind in KINDS:
+                rates[kind] += _run_worker(kind, threads, args)
+        row = {kind: statistics.median(r) for kind, r in rates.items()}
+        for kind in KINDS:
             print(f"  threads={threads}  {kind:<10} {row[kind]:8.1f} updates/s   "
-                  f"(repeats: {', '.join(f'{r:.0f}' for r in rates)})")
+                  f"(repeats: {', '.join(f'{r:.0f}' for r in rates[kind])})")
         print(f"  threads={threads}  ratio fedcharge / SB3 = {row['fedcharge'] / row['sb3']:.2f}x   "
               f"(vs SB3 with flush-denormal: {row['fedcharge'] / row['sb3-ftz']:.2f}x)")
+        print(f"  threads={threads}  ratio fedcharge / SBX = {row['fedcharge'] / row['sbx']:.2f}x")
         results[f"threads={threads}"] = row
     if args.parallel > 1:
-        row = {kind: _run_parallel(kind, args.parallel, args) for kind in ("fedcharge", "sb3", "sb3-ftz")}
+        row = {kind: _run_parallel(kind, args.parallel, args) for kind in KINDS}
         for kind, rate in row.items():
             print(f"  {args.parallel} agents at once, 1 thread each  {kind:<10} {rate:8.1f} agent-updates/s in all")
         print(f"  {args.parallel} agents at once  ratio fedcharge / SB3 = {row['fedcharge'] / row['sb3']:.2f}x   "
               f"(vs SB3 with flush-denormal: {row['fedcharge'] / row['sb3-ftz']:.2f}x)")
+        print(f"  {args.parallel} agents at once  ratio fedcharge / SBX = {row['fedcharge'] / row['sbx']:.2f}x")
         results[f"parallel={args.parallel}"] = row
     for name, r in results.items():
-        print(f"  target 1 (fedcharge >= 4x SB3, >= 3x SB3 with flush-denormal), {name}: "
-              f"{r['fedcharge'] / r['sb3']:.2f}x / {r['fedcharge'] / r['sb3-ftz']:.2f}x")
+        print(f"  target (fedcharge >= 4x SB3, >= 3x SB3 with flush-denormal, >= 1.0x SBX), {name}: "
+              f"{r['fedcharge'] / r['sb3']:.2f}x / {r['fedcharge'] / r['sb3-ftz']:.2f}x / "
+              f"{r['fedcharge'] / r['sbx']:.2f}x")
     return results
 
 
@@ -279,21 +339,26 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--scale-agents", type=int, nargs="+", default=[3, 6, 12], help="agent counts")
     p.add_argument("--client-num-cpus", type=float, default=None,
                    help="federation.client_num_cpus of the agent-count runs (default: the config's)")
-    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts (learner)")
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2],
+                   help="thread counts per process (learner: XLA's CPU threads; torch's for SB3)")
     p.add_argument("--updates", type=int, default=500, help="updates per timed repeat (learner)")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=3, help="timed repeats per worker process")
+    p.add_argument("--alternations", type=int, default=3,
+                   help="worker processes per library, the libraries taking turns (learner)")
     p.add_argument("--warmup", type=int, default=1500,
                    help="updates before timing (long enough for denormals to appear in Adam's moments)")
     p.add_argument("--fill", type=int, default=10_000, help="random transitions in the replay buffer")
     p.add_argument("--parallel", type=int, default=os.cpu_count() or 1,
                    help="also run this many single-thread agents at once, each library alike (1: skip)")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
-    p.add_argument("--_worker", choices=["fedcharge", "sb3", "sb3-ftz"], help=argparse.SUPPRESS)
+    p.add_argument("--_worker", choices=list(KINDS), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args._worker:
         t = args.threads[0]
         if args._worker == "fedcharge":
             rates = _worker_fedcharge(t, args.updates, args.repeats, args.warmup, args.fill)
+        elif args._worker == "sbx":
+            rates = _worker_sbx(t, args.updates, args.repeats, args.warmup, args.fill)
         else:
             rates = _worker_sb3(t, args.updates, args.repeats, args.warmup, args.fill, ftz=args._worker == "sb3-ftz")
         print(json.dumps(rates))

@@ -146,7 +146,7 @@ def test_the_package_finds_nothing_by_path_arithmetic_on_its_own_file():
 
 
 def test_every_function_local_import_says_why():
-    """A function-local import is there to keep start-up fast (torch, flwr, ...): a comment on the line
+    """A function-local import is there to keep start-up fast (jax, flwr, ...): a comment on the line
     before it (or on its own line) says so."""
     missing = []
     for mod, path in MODULES.items():

@@ -227,8 +227,9 @@ def test_relative_price_path_resolved_against_yaml(tmp_path):
         ({"federation": {"num_rounds": True}}, "federation.num_rounds = True"),
         ({"observation": {"hour_of_day": 1}}, "observation.hour_of_day = 1: Input should be a valid boolean"),
         ({"observation": {"hour_of_day": "yes"}}, "observation.hour_of_day = 'yes'"),
-        ({"sac": {"device": "gpu"}}, "sac.device = 'gpu': unknown torch device 'gpu': use cpu, cuda, cuda:N or mps"),
-        ({"sac": {"device": "cuda:x"}}, "unknown torch device 'cuda:x'"),
+        ({"sac": {"device": "gpu"}}, "sac.device = 'gpu': unknown device 'gpu': use cpu, cuda or cuda:N"),
+        ({"sac": {"device": "cuda:x"}}, "unknown device 'cuda:x'"),
+        ({"sac": {"device": "mps"}}, "unknown device 'mps'"),
         ({"prices": {"timezone": "America/Los_Angles"}}, "prices.timezone = 'America/Los_Angles': unknown time zone"),
         ({"prices": {"timezone": ""}}, "unknown time zone ''"),
         ({"prices": {"model_start": "2017-13-01"}}, "model_start '2017-13-01' is not a date YYYY-MM-DD"),
@@ -245,7 +246,7 @@ def test_configurations_that_would_train_wrong_are_refused(data, fragment):
     assert msg.startswith("invalid configuration (x.yaml):") and fragment in msg, msg
 
 
-@pytest.mark.parametrize("device", ["cpu", "cuda", "cuda:0", "cuda:12", "mps"])
+@pytest.mark.parametrize("device", ["cpu", "cuda", "cuda:0", "cuda:12"])
 def test_known_devices_pass(device):
     assert config_from_dict({"sac": {"device": device}}).sac.device == device
 

@@ -125,7 +125,7 @@ def test_superlink_and_three_supernodes_with_secagg_on_loopback(tmp_path):
         assert run["status"] == "completed" and run["rounds_completed"] == 2 and run["secure_aggregation"], run
         assert not list(RunDir(out).checkpoints.glob("agent_*")), "the server kept an agent's weights"
         g = RunDir(out).load_weights("global", round=2)
-        own = [SACAgent.load(tmp_path / f"node{i}" / f"agent_{i}_r0002.pt").get_weights() for i in range(3)]
+        own = [SACAgent.load(tmp_path / f"node{i}" / f"agent_{i}_r0002.npz").get_weights() for i in range(3)]
         assert set(g) == set(own[0])
         for k in g:
             np.testing.assert_allclose(g[k], np.mean([w[k] for w in own], axis=0), rtol=0, atol=2 * 8.0 / 2**22 * 1.01)
@@ -189,7 +189,7 @@ def test_a_dead_supernode_costs_its_replies_not_the_run(tmp_path):
         for r in range(rounds + 1):
             RunDir(out).load_weights("global", round=r)
         for i in range(n - 1):  # each live node kept its state in its own node-local directory
-            assert (tmp_path / f"node{i}" / f"agent_{i}_r{rounds:04d}.pt").is_file()
+            assert (tmp_path / f"node{i}" / f"agent_{i}_r{rounds:04d}.npz").is_file()
         g, ups = RunDir(out).load_weights("global", round=rounds), [RunDir(out).load_weights(i) for i in range(n - 1)]
         for k in g:  # the last round averages the live agents' uploads
             np.testing.assert_allclose(g[k], np.mean([u[k] for u in ups], axis=0), rtol=1e-5, atol=1e-6)

@@ -43,7 +43,7 @@ def test_state_files_rotate_and_pick_latest_before_round(tmp_path):
     for r in (1, 2, 3):
         states.save(agent, 0, r)
     names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == ["agent_0_r0002.pt", "agent_0_r0003.pt"]
+    assert names == ["agent_0_r0002.npz", "agent_0_r0003.npz"]
     assert states.latest(0, 4)[1] == 3
     assert states.latest(0, 3)[1] == 2  # a resumed round 3 restarts from round 2's state
     assert states.latest(1, 4) is None
@@ -206,7 +206,7 @@ def test_restoring_a_state_saved_with_another_sac_config_is_refused(tmp_path):
 
     cfg = tiny_cfg()
     glob = RunResources(cfg).new_agent(0).get_weights()
-    train(_train_message(cfg, glob, 1, tmp_path), _context(0))  # leaves agent_0_r0001.pt
+    train(_train_message(cfg, glob, 1, tmp_path), _context(0))  # leaves agent_0_r0001.npz
     changed = tiny_cfg()
     changed.sac.lr_actor = 3e-4
     changed.sac.tau = 0.01
@@ -355,7 +355,7 @@ def test_a_corrupt_state_file_is_an_error_reply_naming_the_agent_and_the_file(tm
     cfg = tiny_cfg()
     glob = RunResources(cfg).new_agent(0).get_weights()
     train(_train_message(cfg, glob, 1, tmp_path), _context(1))
-    path = tmp_path / "agent_1_r0001.pt"
+    path = tmp_path / "agent_1_r0001.npz"
     path.write_bytes(path.read_bytes()[:100])  # truncated
     reply = app(_train_message(cfg, glob, 2, tmp_path), _context(1))
     assert reply.has_error()
@@ -363,7 +363,7 @@ def test_a_corrupt_state_file_is_an_error_reply_naming_the_agent_and_the_file(tm
     assert reason.startswith("agent-index=1: StateFileError: agent 1: cannot restore its state file")
     assert str(path) in reason
     assert agent_of_reason(reason) == 1
-    assert not (tmp_path / "agent_1_r0002.pt").exists(), "no fresh agent was trained over the corrupt state"
+    assert not (tmp_path / "agent_1_r0002.npz").exists(), "no fresh agent was trained over the corrupt state"
 
 
 def test_failures_are_recorded_for_their_agent_and_the_status_says_so(tmp_path):
@@ -401,13 +401,13 @@ def test_resuming_over_a_corrupt_state_file_falls_back_to_the_intact_round(tmp_p
     out = tmp_path / "run"
     shutil.copytree(tiny_run, out)  # train(tiny_cfg(num_rounds=2, eval_every=0), out)
     bad = AgentStates(out / "state").latest(1, 99)[0]
-    assert bad.name == "agent_1_r0002.pt"
-    bad.write_bytes(b"not a torch file")
+    assert bad.name == "agent_1_r0002.npz"
+    bad.write_bytes(b"not an agent state")
     with caplog.at_level("WARNING"):
         info = train(tiny_cfg(num_rounds=3, eval_every=0), out, progress=False, resume=True)
     said = " ".join(r.getMessage() for r in caplog.records)
     assert "round 2 cannot be resumed from" in said and str(bad) in said
-    assert "continuing after round 1 from" in said and "agent_1_r0001.pt" in said
+    assert "continuing after round 1 from" in said and "agent_1_r0001.npz" in said
     assert info["status"] == "completed" and info["rounds_completed"] == 3 and info["failures_count"] == 0
     rows = [(r["round"], r["agent"], r["status"]) for r in _rows(out / "metrics.csv")]
     assert rows == [(str(r), str(a), "ok") for r in (1, 2, 3) for a in (0, 1, 2)]
@@ -561,8 +561,8 @@ def test_the_next_round_in_the_same_process_continues_the_agent_in_memory(tmp_pa
     reply_a3 = train(_train_message(cfg, glob, 3, tmp_path / "a"), _context(1))
     assert loads == [], "rounds 2 and 3 continued the agent kept in memory"
     train(_train_message(tiny_cfg(num_rounds=9), glob, 4, tmp_path / "a"), _context(1))
-    assert loads == [tmp_path / "a" / "agent_1_r0003.pt"], "another run config: from the file"
-    assert (tmp_path / "a" / "agent_1_r0003.pt").is_file()
+    assert loads == [tmp_path / "a" / "agent_1_r0003.npz"], "another run config: from the file"
+    assert (tmp_path / "a" / "agent_1_r0003.npz").is_file()
     node_store.memory.clear()  # another process: restores round 2 from its file
     reply_b2 = train(_train_message(cfg, glob, 2, tmp_path / "b"), _context(1))
     reply_b3 = train(_train_message(cfg, glob, 3, tmp_path / "b"), _context(1))
@@ -585,10 +585,10 @@ def test_the_agent_in_memory_is_not_used_when_its_file_changed_or_a_round_was_sk
     key = (str(tmp_path.resolve()), 1)
     assert [k[:2] for k in node_store.memory._kept] == [key]
     store = node_store.NodeStore(_context(1), _train_message(cfg, glob, 3, tmp_path).content["config"])
-    assert node_store.memory.take(store._key(1), 3, tmp_path / "agent_1_r0002.pt") is None  # round 2 skipped
+    assert node_store.memory.take(store._key(1), 3, tmp_path / "agent_1_r0002.npz") is None  # round 2 skipped
     assert not node_store.memory._kept, "taken or not, it leaves the memory"
     train(_train_message(cfg, glob, 2, tmp_path), _context(1))
-    path = tmp_path / "agent_1_r0002.pt"
+    path = tmp_path / "agent_1_r0002.npz"
     path.write_bytes(path.read_bytes()[:100])
     reply = app(_train_message(cfg, glob, 3, tmp_path), _context(1))
     assert not reply.has_error()

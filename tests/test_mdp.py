@@ -1,4 +1,4 @@
-"""fedcharge.mdp: the one model of the step, worked out by hand, and its float / numpy / torch forms agreeing."""
+"""fedcharge.mdp: the one model of the step, worked out by hand, and its float / numpy / jax forms agreeing."""
 
 from __future__ import annotations
 
@@ -6,7 +6,8 @@ import math
 
 import numpy as np
 import pytest
-import torch
+import jax
+import jax.numpy as jnp
 
 from fedcharge.mdp import (
     REWARD_PARTS,
@@ -72,14 +73,15 @@ def test_the_whole_step_in_the_order_of_the_equations():
     assert parts.named() == {"reward_price": parts.price, "reward_anxiety": parts.anxiety, "reward_departure": 0.0,
                              "reward_degradation": parts.degradation}
     assert parts.degradation == 0.0  # no wear: the paper's reward
-    # the arrays and the torch 0/1 mask give the same step
+    # the arrays and jax arrays with a 0/1 mask (the post-decision critic's) give the same step
     vec = MDP.step(np.array([0.2, 0.0]), np.array([0.9, 0.5]), np.array([50.0, 50.0]), np.array([0.95, 0.0]),
                    np.array([0.99, 0.9]), inside=np.array([True, False]), last=np.array([True, True]))
     assert vec.reward.departure[1] == pytest.approx(-14.0) and vec.reward.anxiety[0] == pytest.approx(-0.75)
-    ten = MDP.step(torch.tensor([0.2, 0.0], dtype=torch.float64), torch.tensor([0.9, 0.5], dtype=torch.float64),
-                   torch.tensor([50.0, 50.0], dtype=torch.float64), torch.tensor([0.95, 0.0], dtype=torch.float64),
-                   torch.tensor([0.99, 0.9], dtype=torch.float64), last=torch.tensor([1.0, 1.0], dtype=torch.float64))
-    assert torch.equal(ten.reward.total, torch.from_numpy(vec.reward.total))
+    with jax.enable_x64(True):
+        j = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
+        ten = MDP.step(j([0.2, 0.0]), j([0.9, 0.5]), j([50.0, 50.0]), j([0.95, 0.0]), j([0.99, 0.9]), last=j([1.0, 1.0]))
+        assert isinstance(ten.reward.total, jax.Array)
+        np.testing.assert_array_equal(np.asarray(ten.reward.total), vec.reward.total)
 
 
 def test_anxiety_curve_is_paper_eq3():
@@ -94,7 +96,7 @@ def test_anxiety_curve_is_paper_eq3():
     assert anxiety_soc(np.array([3, 2]), rates, scales)[1] == anxiety_soc(2, *anxiety_rate_scale(0.85, 6.0, 5))
 
 
-def test_float_numpy_and_torch_forms_agree_on_a_grid():
+def test_float_numpy_and_jax_forms_agree_on_a_grid():
     """One formula, three number types: the same values (float64 exactly; float32 to rounding)."""
     rng = np.random.default_rng(0)
     soc = rng.uniform(0, 1, 500)
@@ -111,19 +113,22 @@ def test_float_numpy_and_torch_forms_agree_on_a_grid():
         assert MDP.reward_price(float(price[i]), a) == parts_vec[0][i]
         assert MDP.reward_anxiety(float(socx[i]), float(soc[i]), bool(inside[i])) == parts_vec[1][i]
         assert MDP.reward_departure(0.9, MDP.next_soc(float(soc[i]), a)) == parts_vec[2][i]
-    t = lambda x: torch.tensor(x, dtype=torch.float64)  # noqa: E731
-    a_t = MDP.project(t(act), t(soc))
-    assert torch.equal(a_t, t(a_vec))
-    assert torch.equal(MDP.reward_price(t(price), a_t), t(parts_vec[0]))
-    assert torch.equal(MDP.reward_anxiety(t(socx) * t(inside), t(soc)),
-                       t(MDP.reward_anxiety(socx * inside, soc)))
-    assert torch.equal(MDP.next_soc(t(soc), a_t), t(MDP.next_soc(soc, a_vec)))
+    with jax.enable_x64(True):  # float64, as the numpy arrays: equal to the last bit
+        t = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
+        same = np.testing.assert_array_equal
+        a_t = MDP.project(t(act), t(soc))
+        same(np.asarray(a_t), a_vec)
+        same(np.asarray(MDP.reward_price(t(price), a_t)), parts_vec[0])
+        same(np.asarray(MDP.reward_anxiety(t(socx), t(soc), t(inside))), MDP.reward_anxiety(socx, soc, inside))
+        same(np.asarray(MDP.next_soc(t(soc), a_t)), MDP.next_soc(soc, a_vec))
+        same(np.asarray(MDP.reward_degradation(a_t)), MDP.reward_degradation(a_vec))
 
 
 def test_clip_keeps_the_number_type():
     assert isinstance(clip(0.5, 0.0, 0.2), float)
     assert isinstance(clip(np.array([0.5]), 0.0, 0.2), np.ndarray)
-    assert isinstance(clip(torch.tensor([0.5]), 0.0, 0.2), torch.Tensor)
+    assert isinstance(clip(jnp.asarray([0.5]), 0.0, 0.2), jax.Array)
+    assert isinstance(clip(np.float32(0.5), 0.0, 0.2), np.float32)
 
 
 def test_observation_layout_offsets_and_dimension():
@@ -168,16 +173,17 @@ def test_a_physical_round_trip_and_wear_by_hand():
     assert MDP.step(-0.1, 0.5, 50.0, 0.0, 0.9).reward.total == MDP.reward_price(50.0, -0.1)
 
 
-def test_the_physical_step_agrees_in_float_numpy_and_torch():
+def test_the_physical_step_agrees_in_float_numpy_and_jax():
     rng = np.random.default_rng(2)
     soc, act, price = rng.uniform(0, 1, 300), rng.uniform(-0.4, 0.4, 300), rng.uniform(-50, 300, 300)
     vec = PHYS.step(act, soc, price, np.zeros(300), np.full(300, 0.9), last=np.ones(300, dtype=bool))
-    ten = PHYS.step(torch.from_numpy(act), torch.from_numpy(soc), torch.from_numpy(price),
-                    torch.zeros(300, dtype=torch.float64), torch.full((300,), 0.9, dtype=torch.float64),
-                    last=torch.ones(300, dtype=torch.float64))
+    with jax.enable_x64(True):
+        ten = PHYS.step(jnp.asarray(act), jnp.asarray(soc), jnp.asarray(price), jnp.zeros(300, jnp.float64),
+                        jnp.full((300,), 0.9, jnp.float64), last=jnp.ones(300, jnp.float64))
+        ten = jax.tree.map(np.asarray, ten)
     for i in range(300):
         one = PHYS.step(float(act[i]), float(soc[i]), float(price[i]), 0.0, 0.9, last=True)
         assert one.action == vec.action[i] and one.soc_next == vec.soc_next[i]
         assert tuple(one.reward) == tuple(float(p[i]) for p in vec.reward)
-    np.testing.assert_array_equal(ten.soc_next.numpy(), vec.soc_next)
-    np.testing.assert_array_equal(ten.reward.total.numpy(), vec.reward.total)
+    np.testing.assert_array_equal(ten.soc_next, vec.soc_next)
+    np.testing.assert_array_equal(ten.reward.total, vec.reward.total)

@@ -19,7 +19,7 @@ runner = CliRunner()
 RECORDS = ["run.json", "config.yaml", "metrics.csv", "rounds.csv", "eval_metrics.csv", "eval_sessions.json",
            "evaluation.csv", "evaluation.json", "evaluation_sessions.csv", "learning_curve.csv",
            "fleet_evaluation.csv", "checkpoints/global_latest.npz", "checkpoints/policy.json",
-           "state/agent_0_r0001.pt", "week/trace.csv", "tb/events.out", "training.png", "report.html",
+           "state/agent_0_r0001.npz", "week/trace.csv", "tb/events.out", "training.png", "report.html",
            "run.lock"]
 
 

@@ -2,23 +2,16 @@
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
-import torch
 
 from fedcharge.config import Config
 from fedcharge.env import EVChargingEnv, Session
-from fedcharge.learner import SACAgent, set_num_threads, train_round
+from fedcharge.learner import SACAgent, train_round
 from fedcharge.learner.post_decision import PostDecisionModel
 from helpers import paper_config, paper_sac
 from synthetic import ListSampler
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    prev = set_num_threads(1)
-    yield
-    set_num_threads(prev)
 
 
 def sessions(n_hist: int) -> list[Session]:
@@ -59,12 +52,12 @@ def test_model_reproduces_the_env_step(physical):
         done = False
         while not done:
             a = np.array([rng.choice([-0.3, -0.2, 0.05, 0.2, 0.25])], dtype=np.float32)
-            r, post, last = model(torch.as_tensor(obs[None]), torch.as_tensor(a[None]))
+            r, post, last = model(jnp.asarray(obs[None]), jnp.asarray(a[None]))
             nobs, reward, done, _, info = env.step(a)
-            assert float(r) == pytest.approx(reward, abs=1e-4)
+            assert float(r[0, 0]) == pytest.approx(reward, abs=1e-4)
             assert float(post[0, model.soc_index]) == pytest.approx(info["soc"], abs=1e-6)
-            np.testing.assert_array_equal(np.delete(post[0].numpy(), model.soc_index), np.delete(obs, model.soc_index))
-            assert bool(last) == done
+            np.testing.assert_array_equal(np.delete(np.asarray(post[0]), model.soc_index), np.delete(obs, model.soc_index))
+            assert bool(last[0, 0]) == done
             checked += 1
             projected += info["action_projected"] and abs(a[0]) <= 0.2
             anxious += info["reward_anxiety"] < 0
@@ -92,25 +85,26 @@ def test_q_is_reward_plus_w_of_the_post_decision_state_and_w_is_masked_at_depart
         while not done:
             obs.append(o)
             o, _, done, _, _ = env.step(np.array([0.0], dtype=np.float32))
-    obs_t = torch.as_tensor(np.stack(obs))
-    act = torch.full((len(obs), 1), 0.1)
-    with torch.no_grad():
-        q = agent.q_values(agent.critic, agent._obs_in(obs_t), obs_t, act)
-        r, post, last = model(obs_t, act)
-        w = agent.critic(agent._obs_in(post), act[:, :0])
+    from fedcharge.learner.networks import twin_critic
+    from fedcharge.learner.update import obs_in
+
+    obs_np = np.stack(obs).astype(np.float32)
+    act = np.full((len(obs), 1), 0.1, np.float32)
+    q = agent.q_values(obs_np, act)
+    r, post, last = (np.asarray(x) for x in model(jnp.asarray(obs_np), jnp.asarray(act)))
+    w = np.asarray(twin_critic(agent.state.critic, obs_in(jnp.asarray(post), agent.spec, agent.hyper)))
     assert q.shape == (2, len(obs), 1)
     is_last = last[:, 0] == 1.0
     assert int(is_last.sum()) == 4  # one departure step per session
-    torch.testing.assert_close(q[:, is_last], r[is_last].unsqueeze(0).expand(2, -1, -1))  # nothing follows t_d
-    torch.testing.assert_close(q[:, ~is_last], (r + w)[:, ~is_last])
-    assert not torch.allclose(w[0], w[1])  # two critics
+    np.testing.assert_allclose(q[:, is_last], np.broadcast_to(r[is_last], (2, 4, 1)), rtol=1e-6)  # nothing follows t_d
+    np.testing.assert_allclose(q[:, ~is_last], (r + w)[:, ~is_last], rtol=1e-5, atol=1e-6)
+    assert not np.allclose(w[0], w[1])  # two critics
     # the networks see no action: actions the battery projects to the same one have the same Q
-    full = obs_t[:1].clone()
+    full = obs_np[:1].copy()
     full[0, model.soc_index] = 0.97
-    with torch.no_grad():
-        q1 = agent.q_values(agent.critic, agent._obs_in(full), full, torch.tensor([[0.1]]))
-        q2 = agent.q_values(agent.critic, agent._obs_in(full), full, torch.tensor([[0.2]]))
-    torch.testing.assert_close(q1, q2)  # (1 - 0.97) / 0.98 < 0.1: both charge to SoC 1
+    q1 = agent.q_values(full, np.array([[0.1]], np.float32))
+    q2 = agent.q_values(full, np.array([[0.2]], np.float32))
+    np.testing.assert_array_equal(q1, q2)  # (1 - 0.97) / 0.98 < 0.1: both charge to SoC 1
 
 
 def test_post_decision_agent_trains_saves_and_loads(tmp_path):
@@ -120,14 +114,12 @@ def test_post_decision_agent_trains_saves_and_loads(tmp_path):
     assert stats[-1]["updates"] > 0 and np.isfinite(stats[-1]["critic_loss"])
     w = agent.get_weights()
     assert w["critic1.net.0.weight"].shape == (128, agent.obs_dim)  # W_k: the post-decision state only
-    agent.save(tmp_path / "a.pt")
-    back = SACAgent.load(tmp_path / "a.pt")
+    agent.save(tmp_path / "a.npz")
+    back = SACAgent.load(tmp_path / "a.npz")
     assert back.post_decision == agent.post_decision
     obs, _ = env.reset(options={"session": sessions(2)[0]})
-    o = torch.as_tensor(obs[None])
-    with torch.no_grad():
-        torch.testing.assert_close(back.q_values(back.critic, back._obs_in(o), o, torch.tensor([[0.05]])),
-                                   agent.q_values(agent.critic, agent._obs_in(o), o, torch.tensor([[0.05]])))
+    a = np.array([[0.05]], np.float32)
+    np.testing.assert_array_equal(back.q_values(obs[None], a), agent.q_values(obs[None], a))
 
 
 def test_post_decision_needs_the_env_model():

@@ -184,13 +184,13 @@ def test_client_metrics_are_what_the_learner_reports():
     assert len(set(M.METRIC_COLUMNS)) == len(M.METRIC_COLUMNS)
 
 
-def test_evaluation_and_the_cli_load_without_federation_flower_or_torch():
+def test_evaluation_and_the_cli_load_without_federation_flower_or_jax():
     import subprocess
     import sys
 
     code = ("import sys, fedcharge.cli, fedcharge.evaluation, fedcharge.evaluation.week, fedcharge.report, "
             "fedcharge.rundir, fedcharge.plots.training; "
-            "print(sorted(m for m in sys.modules if m.startswith(('fedcharge.federation', 'flwr', 'torch', 'ray'))))")
+            "print(sorted(m for m in sys.modules if m.startswith(('fedcharge.federation', 'flwr', 'jax', 'torch', 'ray'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 
@@ -243,9 +243,9 @@ def test_agent_states_are_flushed_every_sync_every_rounds_and_the_newest_flushed
     states = AgentStates(tmp_path, sync_every=3)
     for r in range(1, 9):
         states.save(agent, 0, r)
-    assert [n for n in synced if n.endswith(".pt")] == [f".agent_0_r0003.{os.getpid()}.tmp.pt",
-                                                         f".agent_0_r0006.{os.getpid()}.tmp.pt"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["agent_0_r0006.pt", "agent_0_r0007.pt", "agent_0_r0008.pt"]
+    assert [n for n in synced if n.endswith(".npz")] == [f".agent_0_r0003.{os.getpid()}.tmp.npz",
+                                                         f".agent_0_r0006.{os.getpid()}.tmp.npz"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["agent_0_r0006.npz", "agent_0_r0007.npz", "agent_0_r0008.npz"]
     assert states.latest(0, 9)[1] == 8
     assert AgentStates(tmp_path / "default").sync_every == 10
 

@@ -339,14 +339,18 @@ def test_a_run_without_its_config_is_refused_not_evaluated_with_the_defaults(tmp
     assert not (run_path / "evaluation.json").exists()
 
 
-def test_cuda_on_a_torch_without_cuda_is_a_clear_error():
-    import torch
+def test_cuda_on_a_jaxlib_without_cuda_is_a_clear_error():
+    import jax
 
     from fedcharge.learner import SACAgent
 
-    if torch.cuda.is_available():
-        pytest.skip("this machine has CUDA: the refusal is for a torch build without it")
-    with pytest.raises(ValueError, match=r"sac.device = 'cuda', but this torch build has no usable CUDA device"):
+    try:
+        has_gpu = bool(jax.devices("gpu"))
+    except RuntimeError:
+        has_gpu = False
+    if has_gpu:
+        pytest.skip("this machine has CUDA: the refusal is for a jaxlib without it")
+    with pytest.raises(ValueError, match=r"sac.device = 'cuda', but this jaxlib has no usable CUDA device"):
         SACAgent(29, -0.2, 0.2, paper_sac(device="cuda"))
 
 

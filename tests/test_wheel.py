@@ -3,7 +3,7 @@
 The checkout is built into a wheel (``pip wheel``), the wheel installed with ``pip install --target``
 into a fresh folder, and the installed ``fedcharge`` command run from another working directory, in
 an environment where the checkout's ``src`` cannot be imported: ``fedcharge`` must come from the
-wheel, its dependencies (numpy, torch, flwr, ...) from this environment's site-packages.
+wheel, its dependencies (numpy, jax, flwr, ...) from this environment's site-packages.
 
 How the checkout is kept out: PYTHONPATH = SHIM:TARGET, where SHIM holds a ``sitecustomize.py``
 that (after site-packages' ``.pth`` files ran) puts TARGET first on ``sys.path`` and drops the
@@ -227,8 +227,8 @@ def test_wheel_holds_every_file_of_the_package(installed: Installed) -> None:
 
 
 def test_installed_package_is_the_wheels(installed: Installed) -> None:
-    out = _python(installed, "import fedcharge, numpy, torch, flwr\n"
-                             "print(fedcharge.__file__); print(numpy.__file__); print(torch.__file__)\n"
+    out = _python(installed, "import fedcharge, numpy, jax, flwr\n"
+                             "print(fedcharge.__file__); print(numpy.__file__); print(jax.__file__)\n"
                              "print(flwr.__file__)")
     fed, *deps = [Path(x) for x in out.split()]
     assert fed.resolve().is_relative_to(installed.target.resolve()), fed

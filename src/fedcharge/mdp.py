@@ -209,8 +209,9 @@ class ChargingMDP:
     def next_soc(self, soc: Any, action: X) -> X:
         """SoC_{t+1} = clip(SoC_t + eta * a_t, 0, 1) for an applied (projected) action (physical round
         trip: SoC_t + eta * max(a_t, 0) - max(-a_t, 0) / eta_d)."""
-        if self.discharge_efficiency is not None:
-            return clip(soc + relu(action) * self.efficiency - relu(-action) / self.discharge_efficiency, 0.0, 1.0)
+        if self.discharge_efficiency is not None:  # times 1 / eta_d, the LP's coefficient (a division by a
+            # constant is a multiplication by its reciprocal in XLA: so every form rounds alike)
+            return clip(soc + relu(action) * self.efficiency - relu(-action) * self.soc_per_discharge, 0.0, 1.0)
         return clip(action * self.efficiency + soc, 0.0, 1.0)
 
     def energy_kwh(self, action: X) -> X:

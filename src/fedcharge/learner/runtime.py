@@ -6,7 +6,11 @@
   one compute thread per agent, so N training clients on N cores do not oversubscribe them); it
   must run before the first JAX computation of the process (every training client and the server
   call it first thing), and later calls cannot change the count (they return it). JAX's own
-  compilation uses other threads, once per process at most (below).
+  compilation uses other threads, once per process at most (below). CPU computations run in the
+  calling thread (``jax_cpu_enable_async_dispatch`` off): the learner waits for each result anyway
+  (an action, an update's losses), and handing a small computation to a pool thread and back cost
+  more than the computation (an action: 0.08-0.15 ms in the caller against 0.14-0.57 ms handed over,
+  measured on a shared 2-core machine).
 * **Compilation** (``sac.compile_cache``): the update, acting and initialisation are each compiled
   once per process (per set of networks and settings); with the persistent compilation cache
   (JAX's ``jax_compilation_cache_dir``) a second process (the next round's clients, a resumed run,
@@ -88,9 +92,20 @@ def enable_compile_cache(folder: Path | None) -> None:
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)  # bounded: reads and writes locked
 
 
+def run_in_caller_thread() -> None:
+    """Run CPU computations in the calling thread (no asynchronous dispatch; before JAX's backend starts)."""
+    if _backend_started():
+        return
+    import jax  # jax: configured here, imported where the learner is
+
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+
+
 def configure(num_threads: int | None, compile_cache: str, run_dir: Path | None = None) -> None:
-    """:func:`set_num_threads` and :func:`enable_compile_cache` of a process's SAC settings."""
+    """:func:`set_num_threads`, :func:`run_in_caller_thread` and :func:`enable_compile_cache` of a
+    process's SAC settings: the first thing a process that learns does."""
     set_num_threads(num_threads)
+    run_in_caller_thread()
     try:
         enable_compile_cache(cache_dir(compile_cache, run_dir))
     except OSError as exc:
