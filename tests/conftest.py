@@ -8,6 +8,28 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The suite's JAX compilation cache (``sac.compile_cache: user`` resolves under $XDG_CACHE_HOME):
+    one folder for the whole run, shared by its training subprocesses, never the user's own."""
+    if "FEDCHARGE_TEST_CACHE_HOME" not in os.environ:
+        import tempfile
+
+        os.environ["FEDCHARGE_TEST_CACHE_HOME"] = _made_cache[0] = tempfile.mkdtemp(prefix="fedcharge-test-cache-")
+    os.environ["XDG_CACHE_HOME"] = os.environ["FEDCHARGE_TEST_CACHE_HOME"]
+
+
+_made_cache: list[str] = [""]
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if _made_cache[0]:
+        import shutil
+
+        shutil.rmtree(_made_cache[0], ignore_errors=True)
+
+
 _CAISO_NAME = "CAISO_LoadSettlementPriceReport_2017_Jan01-Jun19.xlsx"
 
 

@@ -434,7 +434,8 @@ class RunDir:
         Built from checkpoints/policy.json alone (no environment, no price data); targets,
         alpha and buffer are fresh — what acting with ``agent.act(obs, deterministic=True)`` needs.
         """
-        from fedcharge.learner.sac import SACAgent  # jax: keeps the CLI's start-up fast
+        from fedcharge.learner.runtime import configure  # jax: keeps the CLI's start-up fast
+        from fedcharge.learner.sac import SACAgent
 
         if not self.policy_dims.is_file():
             raise FileNotFoundError(f"no {self.policy_dims} (the networks' dimensions): train the run again "
@@ -444,6 +445,9 @@ class RunDir:
             dims = json.loads(self.policy_dims.read_text(encoding="utf-8"))
         except (ValueError, UnicodeDecodeError) as exc:
             raise CorruptFileError(self.policy_dims, f"not valid JSON ({exc})") from None
+        sac = dims.get("sac") if isinstance(dims, dict) else None
+        if isinstance(sac, dict):  # the process's XLA threads and compilation cache, as training's
+            configure(sac.get("num_threads", 1), str(sac.get("compile_cache", "user")), self.path)
         agent = SACAgent.from_dims(dims)
         agent.set_weights(weights)
         return agent
