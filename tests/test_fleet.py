@@ -79,7 +79,8 @@ def test_an_evs_env_and_agent_are_its_own():
         obs, _ = env.reset(seed=0)
         assert obs[env.layout.charge_rate_index] == np.float32(ev_cfg.battery.a_max)
         agent = run.new_agent(seed=0, index=i)
-        assert float(agent.hyper.actor.action_scale) == pytest.approx(ev_cfg.battery.a_max)  # symmetric box [-a_max, a_max]
+        # a symmetric box [-a_max, a_max]
+        assert float(agent.hyper.actor.action_scale) == pytest.approx(ev_cfg.battery.a_max)
         assert agent.post_decision.mdp.a_max == pytest.approx(ev_cfg.battery.a_max)
         assert run.agent_env(i) is env  # kept for the next round
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-import pytest
 import jax
 import jax.numpy as jnp
+import numpy as np
+import pytest
 
 from fedcharge.mdp import (
     REWARD_PARTS,
@@ -79,7 +79,8 @@ def test_the_whole_step_in_the_order_of_the_equations():
     assert vec.reward.departure[1] == pytest.approx(-14.0) and vec.reward.anxiety[0] == pytest.approx(-0.75)
     with jax.enable_x64(True):
         j = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
-        ten = MDP.step(j([0.2, 0.0]), j([0.9, 0.5]), j([50.0, 50.0]), j([0.95, 0.0]), j([0.99, 0.9]), last=j([1.0, 1.0]))
+        ten = MDP.step(j([0.2, 0.0]), j([0.9, 0.5]), j([50.0, 50.0]), j([0.95, 0.0]), j([0.99, 0.9]),
+                       last=j([1.0, 1.0]))
         assert isinstance(ten.reward.total, jax.Array)
         np.testing.assert_array_equal(np.asarray(ten.reward.total), vec.reward.total)
 

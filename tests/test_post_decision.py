@@ -96,7 +96,8 @@ def test_q_is_reward_plus_w_of_the_post_decision_state_and_w_is_masked_at_depart
     assert q.shape == (2, len(obs), 1)
     is_last = last[:, 0] == 1.0
     assert int(is_last.sum()) == 4  # one departure step per session
-    np.testing.assert_allclose(q[:, is_last], np.broadcast_to(r[is_last], (2, 4, 1)), rtol=1e-6)  # nothing follows t_d
+    # nothing follows t_d
+    np.testing.assert_allclose(q[:, is_last], np.broadcast_to(r[is_last], (2, 4, 1)), rtol=1e-6)
     np.testing.assert_allclose(q[:, ~is_last], (r + w)[:, ~is_last], rtol=1e-5, atol=1e-6)
     assert not np.allclose(w[0], w[1])  # two critics
     # the networks see no action: actions the battery projects to the same one have the same Q

@@ -190,7 +190,8 @@ def test_evaluation_and_the_cli_load_without_federation_flower_or_jax():
 
     code = ("import sys, fedcharge.cli, fedcharge.evaluation, fedcharge.evaluation.week, fedcharge.report, "
             "fedcharge.rundir, fedcharge.plots.training; "
-            "print(sorted(m for m in sys.modules if m.startswith(('fedcharge.federation', 'flwr', 'jax', 'torch', 'ray'))))")
+            "print(sorted(m for m in sys.modules\n"
+            "             if m.startswith(('fedcharge.federation', 'flwr', 'jax', 'torch', 'ray'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 

@@ -107,8 +107,9 @@ def initial_state(seed: int, obs_dim: int, cfg: SACConfig, post_decision: bool, 
     with jax.default_device(device):
         actor_j, critic_j, target_j = (jax.tree.map(jnp.array, t) for t in (actor, critic, critic))
         log_alpha = jnp.array(np.log(cfg.initial_alpha), dtype=jnp.float32)
-        opts = init_opt_states(actor_j, critic_j, log_alpha)
-        return TrainState(actor_j, critic_j, target_j, log_alpha, *opts, jnp.array(_raw_key(update_seed)))
+        actor_opt, critic_opt, alpha_opt = init_opt_states(actor_j, critic_j, log_alpha)
+        return TrainState(actor_j, critic_j, target_j, log_alpha, actor_opt, critic_opt, alpha_opt,
+                          jnp.array(_raw_key(update_seed)))
 
 
 class SACAgent:
