@@ -56,7 +56,8 @@ def test_model_reproduces_the_env_step(physical):
             nobs, reward, done, _, info = env.step(a)
             assert float(r[0, 0]) == pytest.approx(reward, abs=1e-4)
             assert float(post[0, model.soc_index]) == pytest.approx(info["soc"], abs=1e-6)
-            np.testing.assert_array_equal(np.delete(np.asarray(post[0]), model.soc_index), np.delete(obs, model.soc_index))
+            np.testing.assert_array_equal(np.delete(np.asarray(post[0]), model.soc_index),
+                                          np.delete(obs, model.soc_index))
             assert bool(last[0, 0]) == done
             checked += 1
             projected += info["action_projected"] and abs(a[0]) <= 0.2
