@@ -8,6 +8,7 @@ and an expensive evening.
 from __future__ import annotations
 
 import io
+import os
 import json
 import math
 import zipfile
@@ -203,9 +204,9 @@ def test_twin_critic_is_two_independent_networks():
         np.testing.assert_allclose(out[k], mlp_numpy(critic_member_to_flat(twin, k), x), rtol=1e-4, atol=1e-5)
     assert not np.allclose(out[0], out[1])  # initialised independently
     grads = jax.grad(lambda p: jnp.mean(jnp.square(twin_critic(p, jnp.asarray(x))[0] - y)))(twin)
-    for layer in grads:
-        assert np.any(np.asarray(layer["w"][0]) != 0) and np.all(np.asarray(layer["w"][1]) == 0)
-        assert np.all(np.asarray(layer["b"][1]) == 0)
+    for layer0, layer1 in zip(*grads):
+        assert np.any(np.asarray(layer0["w"]) != 0) and np.all(np.asarray(layer1["w"]) == 0)
+        assert np.all(np.asarray(layer1["b"]) == 0)
 
 
 # ----------------------------------------------------------------------------- federation weights
@@ -238,7 +239,7 @@ def test_get_weights_keys_shapes_and_set_weights_leaves_local_state():
     other.set_weights(src)
     after = all_state_tensors(other)
     exchanged = [k for k in after if k.startswith((".actor[", ".critic["))]
-    assert len(exchanged) == 12 + 8  # the actor's 12 arrays; the twin critic's 4 layers hold both members
+    assert len(exchanged) == 12 + 16  # the actor's 12 arrays, each critic's 8
     for k in after:
         if k not in exchanged:  # targets, log_alpha, optimiser moments, keys: untouched
             np.testing.assert_array_equal(after[k], before[k], err_msg=k)
@@ -533,3 +534,21 @@ def test_a_state_of_the_pytorch_learner_is_one_clear_error(tmp_path):
         SACAgent.load(old)
     with pytest.raises(ValueError, match="not a fedcharge agent state"):
         SACAgent.load(io.BytesIO(b"not a zip"))
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux and two CPUs to tell one compute thread from several")
+def test_one_compute_thread_per_process_as_num_threads_says():
+    """``sac.num_threads: 1``: XLA's CPU pool of a fresh process has one compute thread (None: one per CPU),
+    and the process may still run on every CPU it had."""
+    import subprocess
+    import sys
+
+    code = ("import os, sys; from fedcharge.learner.runtime import start, compute_threads; "
+            "start(None if sys.argv[1] == 'none' else int(sys.argv[1])); import jax.numpy as jnp; "
+            "(jnp.ones((64, 64)) @ jnp.ones((64, 64))).block_until_ready(); "
+            "print(compute_threads(), len(os.sched_getaffinity(0)))")
+    cpus = len(os.sched_getaffinity(0))
+    for n, want in (("1", 1), ("none", cpus)):
+        out = subprocess.run([sys.executable, "-c", code, n], capture_output=True, text=True, check=True).stdout
+        assert out.split() == [str(want), str(cpus)], (n, out)

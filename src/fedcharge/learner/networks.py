@@ -10,9 +10,9 @@
   entropy scale. With the paper's a in [-0.2, 0.2] the a-space maximum entropy is log(0.4) = -0.92,
   just above -dim(A) = -1: measured in a-space, the default target would demand a nearly uniform
   policy and alpha ran away (1 -> ~10 in 60 short rounds).
-* The **twin critic**: K (= 2) critics (s || a) (B, D + 1) -> 128 -> 128 -> 128 -> 1, ReLU, held
-  as stacked weights (layer l: ``w`` (K, in, out), ``b`` (K, 1, out)) and evaluated in one batched
-  pass; mathematically K independent networks (the batched product is block-diagonal).
+* The **twin critic**: K (= 2) independent critics (s || a) (B, D + 1) -> 128 -> 128 -> 128 -> 1,
+  ReLU, a list of K networks evaluated one after the other inside the compiled update (measured
+  8-12 % faster per update than one batched product over stacked weights on a 2-core machine).
 
 Parameters are dicts of ``jax.Array`` (pytrees); a dense layer is ``{"w": (in, out), "b": (out,)}``
 and computes ``x @ w + b``. Initialisation is PyTorch's ``nn.Linear`` default (weights and biases
@@ -37,6 +37,7 @@ _LOG2 = math.log(2.0)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 Params = dict[str, Any]  #: a pytree of jax arrays
+Critics = list[list[Params]]  #: K critics, each a list of dense layers
 
 
 class ActorSpec(NamedTuple):
@@ -76,13 +77,11 @@ def init_actor(rng: np.random.Generator, obs_dim: int, hidden: Sequence[int], ac
 
 
 def init_twin_critic(rng: np.random.Generator, in_dim: int, hidden: Sequence[int], num_critics: int = 2
-                     ) -> list[Params]:
-    """The K critics' layers stacked: ``[{"w": (K, in, out), "b": (K, 1, out)}, ...]``; member k is
-    an independently initialised network (initialised one after the other)."""
+                     ) -> Critics:
+    """K independently initialised critics (one after the other), each a list of dense layers
+    ``in_dim -> hidden... -> 1``."""
     dims = [in_dim, *hidden, 1]
-    members = [[init_dense(rng, i, o) for i, o in zip(dims[:-1], dims[1:])] for _ in range(num_critics)]
-    return [{"w": np.stack([m[li]["w"] for m in members]), "b": np.stack([m[li]["b"][None, :] for m in members])}
-            for li in range(len(dims) - 1)]
+    return [[init_dense(rng, i, o) for i, o in zip(dims[:-1], dims[1:])] for _ in range(num_critics)]
 
 
 # ---------------------------------------------------------------------------- the actor
@@ -124,12 +123,17 @@ def actor_mean_action(params: Params, obs: jax.Array, spec: ActorSpec) -> jax.Ar
 
 
 # ---------------------------------------------------------------------------- the twin critic
-def twin_critic(params: list[Params], x: jax.Array) -> jax.Array:
-    """x (B, in) -> the value of every member, (K, B, 1)."""
-    h = jnp.einsum("bi,kio->kbo", x, params[0]["w"]) + params[0]["b"]
-    for layer in params[1:]:
-        h = jnp.einsum("kbi,kio->kbo", jax.nn.relu(h), layer["w"]) + layer["b"]
+def critic_net(layers: list[Params], x: jax.Array) -> jax.Array:
+    """One critic: x (B, in) -> (B, 1), ReLU between the dense layers."""
+    h = x @ layers[0]["w"] + layers[0]["b"]
+    for layer in layers[1:]:
+        h = jax.nn.relu(h) @ layer["w"] + layer["b"]
     return h
+
+
+def twin_critic(params: Critics, x: jax.Array) -> jax.Array:
+    """x (B, in) -> the value of every member, (K, B, 1)."""
+    return jnp.stack([critic_net(member, x) for member in params])
 
 
 # ---------------------------------------------------------------------------- exchange layout
@@ -153,23 +157,22 @@ def actor_from_flat(flat: dict[str, np.ndarray], like: Params) -> Params:
             "mu": dense("mu"), "log_std": dense("log_std")}
 
 
-def critic_member_to_flat(params: list[Params], k: int) -> dict[str, np.ndarray]:
+def critic_member_to_flat(params: Critics, k: int) -> dict[str, np.ndarray]:
     """Member ``k`` as one critic network ``{"net.0.weight": (out, in), "net.0.bias": (out,), ...}``."""
     out: dict[str, np.ndarray] = {}
-    for li, layer in enumerate(params):
-        out[f"net.{2 * li}.weight"] = np.array(layer["w"][k], dtype=np.float32).T.copy()
-        out[f"net.{2 * li}.bias"] = np.array(layer["b"][k, 0], dtype=np.float32)
+    for li, layer in enumerate(params[k]):
+        out[f"net.{2 * li}.weight"] = np.array(layer["w"], dtype=np.float32).T.copy()
+        out[f"net.{2 * li}.bias"] = np.array(layer["b"], dtype=np.float32)
     return out
 
 
-def critic_from_flat(members: Sequence[dict[str, np.ndarray]], like: list[Params]) -> list[Params]:
+def critic_from_flat(members: Sequence[dict[str, np.ndarray]], like: Critics) -> Critics:
     """The twin critic from one :func:`critic_member_to_flat` dict per member."""
-    return [{"w": jnp.array(np.stack([m[f"net.{2 * li}.weight"].T for m in members])),
-             "b": jnp.array(np.stack([m[f"net.{2 * li}.bias"][None, :] for m in members]))}
-            for li in range(len(like))]
+    return [[{"w": jnp.array(m[f"net.{2 * li}.weight"].T), "b": jnp.array(m[f"net.{2 * li}.bias"])}
+             for li in range(len(like[0]))] for m in members]
 
 
-def flat_shapes(params: Params | list[Params], prefix: str) -> dict[str, tuple[int, ...]]:
+def flat_shapes(params: Params | Critics, prefix: str) -> dict[str, tuple[int, ...]]:
     """Keys and shapes of :func:`actor_to_flat` (``prefix="actor."``) or of one critic member
     (:func:`critic_member_to_flat`, ``prefix="critic1."``), without copying anything."""
     if isinstance(params, dict):
@@ -181,6 +184,6 @@ def flat_shapes(params: Params | list[Params], prefix: str) -> dict[str, tuple[i
             shapes[f"{prefix}{head}.weight"] = tuple(params[head]["w"].shape[::-1])
             shapes[f"{prefix}{head}.bias"] = tuple(params[head]["b"].shape)
         return shapes
-    return {key: s for li, layer in enumerate(params)
-            for key, s in ((f"{prefix}net.{2 * li}.weight", (layer["w"].shape[2], layer["w"].shape[1])),
-                           (f"{prefix}net.{2 * li}.bias", (layer["w"].shape[2],)))}
+    return {key: s for li, layer in enumerate(params[0])
+            for key, s in ((f"{prefix}net.{2 * li}.weight", tuple(layer["w"].shape[::-1])),
+                           (f"{prefix}net.{2 * li}.bias", tuple(layer["b"].shape)))}

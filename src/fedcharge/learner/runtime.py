@@ -1,16 +1,19 @@
 """How JAX runs in a process of fedcharge: the device, XLA's CPU threads, the persistent compilation cache.
 
-* **Threads** (``sac.num_threads``): XLA's CPU client sizes its thread pools when JAX first
-  initialises its backend, from the ``XLA_FLAGS`` environment variable. :func:`set_num_threads`
-  writes ``--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=N`` there (``N = 1``:
-  one compute thread per agent, so N training clients on N cores do not oversubscribe them); it
-  must run before the first JAX computation of the process (every training client and the server
-  call it first thing), and later calls cannot change the count (they return it). JAX's own
+* **Threads** (``sac.num_threads``): XLA's CPU client sizes its compute thread pool when JAX
+  starts its backend, from the CPUs the process may run on (its affinity mask); the
+  ``intra_op_parallelism_threads`` of ``XLA_FLAGS`` no longer reaches that pool (measured with
+  jaxlib 0.10: two busy ``tf_XLAEigen`` threads on a 2-core machine with it set to 1).
+  :func:`start` therefore starts the backend with the process restricted to ``N`` of its CPUs, then
+  gives every thread the whole mask back: the pool has ``N`` threads (``N = 1``: one compute
+  thread per agent, so N training clients on N cores do not oversubscribe them), free to run on
+  any core. It must run before the process's first JAX computation (every training client, the
+  server and ``fedcharge evaluate`` call it first thing); later calls change nothing. JAX's own
   compilation uses other threads, once per process at most (below). CPU computations run in the
-  calling thread (``jax_cpu_enable_async_dispatch`` off): the learner waits for each result anyway
-  (an action, an update's losses), and handing a small computation to a pool thread and back cost
-  more than the computation (an action: 0.08-0.15 ms in the caller against 0.14-0.57 ms handed over,
-  measured on a shared 2-core machine).
+  calling thread's turn (``jax_cpu_enable_async_dispatch`` off): the learner waits for each result
+  anyway (an action, an update's losses), and a small computation handed to the pool and back
+  cost more than the computation (an action: 0.08-0.15 ms against 0.14-0.57 ms, measured on a
+  shared 2-core machine).
 * **Compilation** (``sac.compile_cache``): the update, acting and initialisation are each compiled
   once per process (per set of networks and settings); with the persistent compilation cache
   (JAX's ``jax_compilation_cache_dir``) a second process (the next round's clients, a resumed run,
@@ -26,13 +29,11 @@
 from __future__ import annotations
 
 import os
-import re
 from pathlib import Path
 from typing import Any
 
 from fedcharge.config import ConfigError
 
-_THREAD_FLAGS = re.compile(r"--xla_cpu_multi_thread_eigen=\S+|intra_op_parallelism_threads=\S+")
 _threads: int | None = None
 CACHE_MAX_BYTES = 2 * 1024**3  #: the persistent compilation cache's bound (a set of networks: ~1 MB)
 
@@ -46,23 +47,52 @@ def _backend_started() -> bool:
         return False
 
 
-def set_num_threads(n: int | None) -> int | None:
-    """Limit XLA's CPU compute threads of this process to ``n`` (``None``: leave XLA's default, one
-    per core). Returns the count in force before the call (``None``: XLA's default).
+def compute_threads() -> int | None:
+    """XLA's CPU compute threads in this process (``tf_XLAEigen`` threads; None off Linux)."""
+    tasks = Path("/proc/self/task")
+    if not tasks.is_dir():  # pragma: no cover - not Linux
+        return None
+    names = []
+    for t in tasks.iterdir():
+        try:
+            names.append((t / "comm").read_text().strip())
+        except OSError:  # the thread ended meanwhile
+            pass
+    return sum(n.startswith("tf_XLAEigen") for n in names)
 
-    Effective only before JAX's backend starts (the first JAX computation of the process); after
-    it, the count stays what it was and the call changes nothing.
-    """
+
+def start(num_threads: int | None) -> int | None:
+    """Start JAX's backend with ``num_threads`` CPU compute threads (None: one per CPU of the process),
+    computations in the caller's turn; a no-op once the backend runs. Returns the thread count in force
+    before the call (None: not set by this module)."""
     global _threads
     prev = _threads
-    if n is None or _backend_started():
+    if _backend_started():
         return prev
-    flags = _THREAD_FLAGS.sub("", os.environ.get("XLA_FLAGS", "")).split()
-    multi = "true" if int(n) > 1 else "false"
-    os.environ["XLA_FLAGS"] = " ".join([*flags, f"--xla_cpu_multi_thread_eigen={multi}",
-                                        f"intra_op_parallelism_threads={int(n)}"])
-    _threads = int(n)
+    import jax  # jax: started here, imported where the learner is
+
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    mask = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    if num_threads is None or mask is None or int(num_threads) >= len(mask):
+        jax.devices("cpu")
+        _threads = None if num_threads is None else int(num_threads)
+        return prev
+    os.sched_setaffinity(0, set(sorted(mask)[: int(num_threads)]))
+    try:
+        jax.devices("cpu")  # the pool's threads are made now, as many as the CPUs allowed
+    finally:
+        for t in Path("/proc/self/task").iterdir():  # every thread, the pool's included, gets the mask back
+            try:
+                os.sched_setaffinity(int(t.name), mask)
+            except OSError:  # the thread ended meanwhile
+                pass
+    _threads = int(num_threads)
     return prev
+
+
+def set_num_threads(n: int | None) -> int | None:
+    """:func:`start` with ``n`` compute threads (kept for callers of the old learner's API)."""
+    return start(n)
 
 
 def cache_dir(setting: str, run_dir: Path | None = None) -> Path | None:
@@ -92,25 +122,15 @@ def enable_compile_cache(folder: Path | None) -> None:
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)  # bounded: reads and writes locked
 
 
-def run_in_caller_thread() -> None:
-    """Run CPU computations in the calling thread (no asynchronous dispatch; before JAX's backend starts)."""
-    if _backend_started():
-        return
-    import jax  # jax: configured here, imported where the learner is
-
-    jax.config.update("jax_cpu_enable_async_dispatch", False)
-
-
 def configure(num_threads: int | None, compile_cache: str, run_dir: Path | None = None) -> None:
-    """:func:`set_num_threads`, :func:`run_in_caller_thread` and :func:`enable_compile_cache` of a
-    process's SAC settings: the first thing a process that learns does."""
-    set_num_threads(num_threads)
-    run_in_caller_thread()
+    """:func:`enable_compile_cache`, then :func:`start`, of a process's SAC settings: the first thing a
+    process that learns or acts does."""
     try:
         enable_compile_cache(cache_dir(compile_cache, run_dir))
     except OSError as exc:
         raise ConfigError(f"sac.compile_cache = {compile_cache!r}: cannot use the folder "
                           f"({exc.strerror or exc})") from exc
+    start(num_threads)
 
 
 def check_device(name: str) -> Any:

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from fedcharge.learner.networks import ActorSpec, Params, actor_mean_action, actor_sample, twin_critic
+from fedcharge.learner.networks import ActorSpec, Critics, Params, actor_mean_action, actor_sample, twin_critic
 from fedcharge.learner.post_decision import PostDecisionBatch, PostDecisionModel, Prepared
 
 ADAM_BETAS = (0.9, 0.999)
@@ -71,8 +71,8 @@ class TrainState(NamedTuple):
     """Everything the update changes: a pytree of jax arrays."""
 
     actor: Params
-    critic: list[Params]
-    critic_target: list[Params]
+    critic: Critics
+    critic_target: Critics
     log_alpha: jax.Array  #: () float32
     actor_opt: Any  #: optax Adam state of the actor
     critic_opt: Any
@@ -96,7 +96,7 @@ def adam(lr: float) -> optax.GradientTransformation:
 
 
 @jax.jit
-def init_opt_states(actor: Params, critic: list[Params], log_alpha: jax.Array) -> tuple[Any, Any, Any]:
+def init_opt_states(actor: Params, critic: Critics, log_alpha: jax.Array) -> tuple[Any, Any, Any]:
     """Fresh Adam states of the actor, the critics and the temperature (zero moments and counts:
     the learning rate is not part of a state)."""
     return adam(0.0).init(actor), adam(0.0).init(critic), adam(0.0).init(log_alpha)
@@ -119,7 +119,7 @@ def obs_in(obs: jax.Array, spec: UpdateSpec, hp: Hyper) -> jax.Array:
     return transform_obs(obs, spec.obs_transform, hp.obs_clip)
 
 
-def q_values(critic: list[Params], o_in: jax.Array, action: jax.Array, spec: UpdateSpec, hp: Hyper,
+def q_values(critic: Critics, o_in: jax.Array, action: jax.Array, spec: UpdateSpec, hp: Hyper,
              prepared: Prepared | None = None, stepped: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
     """Q_k(s, a) of every critic member, (K, B, 1); ``o_in`` (B, D) is the transformed observation
     (:func:`obs_in`), ``action`` (B, 1).
@@ -167,7 +167,7 @@ def sac_step(state: TrainState, batch: Batch, noise_next: jax.Array, noise_now: 
     y = jax.lax.stop_gradient(reward + hp.gamma * (1.0 - batch.terminated) * (q_next - alpha * next_log_prob))
 
     # (2) critic loss: MSE(Q1, y) + MSE(Q2, y)  (Huber instead of MSE with critic_loss=huber)
-    def critic_loss_fn(critic: list[Params]) -> jax.Array:
+    def critic_loss_fn(critic: Critics) -> jax.Array:
         q = q_values(critic, o, batch.action, spec, hp, now, stored)  # (K, B, 1)
         return jnp.sum(jnp.mean(regression_loss(q, y, spec, hp), axis=(1, 2)))
 
