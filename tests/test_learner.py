@@ -8,9 +8,9 @@ and an expensive evening.
 from __future__ import annotations
 
 import io
-import os
 import json
 import math
+import os
 import zipfile
 
 import gymnasium as gym
