@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import warnings
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -122,6 +123,9 @@ def run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, 
 def preload() -> None:
     """Import Flower, Ray and JAX before the signal handlers are installed: an interrupt raised
     inside an import that runs through C++ (jaxlib's and grpc's extension modules) aborts the process."""
+    # JAX warns at every fork once its backend runs; the run's forks (Ray's workers, `flwr`, the SuperLink)
+    # exec a new program at once, which is safe
+    warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
     # flwr, ray and jax: imported only for training (keeps the CLI's start-up fast)
     import flwr.simulation  # noqa: F401
     import ray  # noqa: F401

@@ -22,6 +22,7 @@ state's arrays and a JSON header (format, constructor arguments, update count).
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import os
@@ -112,6 +113,15 @@ def initial_state(seed: int, obs_dim: int, cfg: SACConfig, post_decision: bool, 
                           jnp.array(_raw_key(update_seed)))
 
 
+@functools.lru_cache(maxsize=16)
+def _template(obs_dim: int, actor_hidden: tuple[int, ...], critic_hidden: tuple[int, ...], post_decision: bool
+              ) -> TrainState:
+    """A :class:`TrainState` of these networks (its structure, shapes and dtypes: what a loaded state must
+    have), made once per process and layout; never trained (its arrays are shared)."""
+    cfg = SACConfig(actor_hidden=list(actor_hidden), critic_hidden=list(critic_hidden))
+    return initial_state(0, obs_dim, cfg, post_decision, jax.devices("cpu")[0])
+
+
 class SACAgent:
     """SAC with twin critics, Polyak targets and automatic temperature, 1-D action in [low, high].
 
@@ -123,7 +133,8 @@ class SACAgent:
     """
 
     def __init__(self, obs_dim: int, action_low: float, action_high: float, cfg: SACConfig, seed: int = 0,
-                 post_decision: PostDecisionModel | None = None) -> None:
+                 post_decision: PostDecisionModel | None = None, *, initialise: bool = True) -> None:
+        """``initialise=False``: no initial networks (the caller loads a state next, :meth:`load`)."""
         if cfg.critic == "post_decision" and post_decision is None:
             raise ValueError("sac.critic 'post_decision' needs the env's PostDecisionModel "
                              "(PostDecisionModel.for_env(env))")
@@ -141,8 +152,10 @@ class SACAgent:
         with jax.default_device(self.device):  # float32 device scalars: passed to every call without conversion
             self.hyper = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32),
                                       hyper(self.action_low, self.action_high, cfg, self.post_decision))
-        self.state: TrainState = initial_state(self.seed, self.obs_dim, cfg, self.post_decision is not None,
-                                               self.device)
+        self._layout = (self.obs_dim, tuple(cfg.actor_hidden), tuple(cfg.critic_hidden),
+                        self.post_decision is not None)
+        self.state: TrainState = (initial_state(self.seed, self.obs_dim, cfg, self.post_decision is not None,
+                                                self.device) if initialise else _template(*self._layout))
         with jax.default_device(self.device):
             self.act_key = jnp.array(_raw_key(_derive_seeds(self.seed, 3)[2]))
         self.buffer = ReplayBuffer(self.obs_dim, int(cfg.buffer_size))
@@ -311,7 +324,7 @@ class SACAgent:
         init = d.get("init", {})
         if init and int(init["obs_dim"]) != self.obs_dim:
             raise ValueError(f"state is for obs_dim={init['obs_dim']}, this agent has {self.obs_dim}")
-        leaves, treedef = jax.tree.flatten(self.state)
+        leaves, treedef = jax.tree.flatten(_template(*self._layout))
         saved = list(d["state"])
         if len(saved) != len(leaves):
             raise ValueError(f"state holds {len(saved)} arrays, this agent's has {len(leaves)}")
@@ -358,7 +371,7 @@ class SACAgent:
         pd = init.get("post_decision")
         agent = cls(
             init["obs_dim"], init["action_low"], init["action_high"], config if config is not None else saved,
-            init["seed"], post_decision=PostDecisionModel.from_dict(pd) if pd else None,
+            init["seed"], post_decision=PostDecisionModel.from_dict(pd) if pd else None, initialise=False,
         )
         agent.load_state_dict(d)
         return agent
