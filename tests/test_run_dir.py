@@ -266,3 +266,25 @@ def test_a_rounds_directory_flushes_happen_once_at_the_end_of_the_block(tmp_path
     calls.clear()
     rundir.write_text(tmp_path / "c.txt", "c")
     assert calls == [(f".c.{os.getpid()}.tmp.txt", False), (tmp_path.name, True)]
+
+
+def test_resuming_a_run_of_the_pytorch_learner_is_one_clear_error(tmp_path):
+    """fedcharge 0.1 kept its agents' states as torch.save files (agent_<i>_rXXXX.pt): --resume and a node
+    that finds them say which fedcharge wrote them and what to do, never start the agents afresh."""
+    from fedcharge.config import ConfigError
+    from fedcharge.rundir.layout import LegacyStatesError
+    from fedcharge.rundir.resume import check_resumable
+
+    out = RunDir(tmp_path / "run")
+    out.state.path.mkdir(parents=True)
+    for r in (9, 10):
+        (out.state.path / f"agent_0_r{r:04d}.pt").write_bytes(b"PK\x03\x04 a torch.save zip")
+    with pytest.raises(ConfigError, match=r"--resume: .*state holds agent states of fedcharge 0\.1's PyTorch learner "
+                                          r"\(agent_0_r0010\.pt, 2 file\(s\)\).*train the run again \(--overwrite"):
+        check_resumable(out, {}, paper_config(), warn=lambda s: None)
+    with pytest.raises(LegacyStatesError, match="cannot continue them"):
+        out.state.check_not_legacy()
+    assert out.state.latest(0, 11) is None  # the .pt files are not states of this learner
+    (out.state.path / "agent_0_r0009.pt").unlink()
+    (out.state.path / "agent_0_r0010.pt").unlink()
+    out.state.check_not_legacy()  # nothing left: no error
