@@ -301,7 +301,8 @@ def test_federated_run_with_a_failing_client_then_resume(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_a_seeded_federated_run_is_bit_reproducible(tmp_path):
     """Two runs of the same config give the same global models bit for bit, whatever order the
-    clients' replies arrive in (the server averages them in agent order)."""
+    clients' replies arrive in (the server averages them in agent order); so does a run stopped after
+    its first round and resumed."""
     from fedcharge.launch.training import train
 
     cfg = tiny_cfg(num_rounds=2)
@@ -318,12 +319,17 @@ def test_a_seeded_federated_run_is_bit_reproducible(tmp_path):
     from fedcharge.plots.training import plot_training_curves
 
     assert plot_training_curves(tmp_path / "a").is_file()  # the figure copes with the absent anxiety part
+    # a run stopped after round 1 and resumed continues exactly as the uninterrupted one: the agents' whole
+    # states (networks, Adam, PRNG keys, replay buffer) come back from their files
+    train(tiny_cfg(num_rounds=1), tmp_path / "c", progress=False)
+    train(cfg, tmp_path / "c", progress=False, resume=True)
     for r in (1, 2):
         ga = RunDir(tmp_path / "a").load_weights("global", round=r)
-        gb = RunDir(tmp_path / "b").load_weights("global", round=r)
-        assert ga.keys() == gb.keys()
-        for k in ga:
-            np.testing.assert_array_equal(ga[k], gb[k], err_msg=f"round {r} {k}")
+        for other in ("b", "c"):
+            gb = RunDir(tmp_path / other).load_weights("global", round=r)
+            assert ga.keys() == gb.keys()
+            for k in ga:
+                np.testing.assert_array_equal(ga[k], gb[k], err_msg=f"run {other}, round {r} {k}")
 
 
 @pytest.mark.slow

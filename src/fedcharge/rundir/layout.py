@@ -434,7 +434,8 @@ class RunDir:
         Built from checkpoints/policy.json alone (no environment, no price data); targets,
         alpha and buffer are fresh — what acting with ``agent.act(obs, deterministic=True)`` needs.
         """
-        from fedcharge.learner.runtime import configure  # jax: keeps the CLI's start-up fast
+        # jax: keeps the CLI's start-up fast
+        from fedcharge.learner.runtime import configure
         from fedcharge.learner.sac import SACAgent
 
         if not self.policy_dims.is_file():
