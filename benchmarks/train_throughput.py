@@ -124,7 +124,6 @@ def _worker_sbx(threads: int, updates: int, repeats: int, warmup: int, fill: int
 
     set_num_threads(threads)  # XLA's CPU threads, as for fedcharge (before JAX starts)
     from sbx import SAC
-    from stable_baselines3.common.logger import Logger
 
     from fedcharge.config import SACConfig
 
@@ -134,15 +133,23 @@ def _worker_sbx(threads: int, updates: int, repeats: int, warmup: int, fill: int
                 ent_coef=f"auto_{cfg.initial_alpha}", target_entropy="auto",
                 policy_kwargs={"net_arch": {"pi": list(cfg.actor_hidden), "qf": list(cfg.critic_hidden)}},
                 seed=0, verbose=0)
+    # SBX compiles one program per number of gradient steps: the timed count once more, untimed
+    return _time_sb3_model(model, fill, updates, repeats, [warmup, updates])
+
+
+def _time_sb3_model(model: Any, fill: int, updates: int, repeats: int, warmups: list[int]) -> list[float]:
+    """Updates/s of an SB3-API model (SB3 or SBX): its buffer filled, the warm-up trains untimed, then
+    ``repeats`` timed calls of ``model.train(updates)``."""
+    from stable_baselines3.common.logger import Logger
+
     model.set_logger(Logger(folder=None, output_formats=[]))
     _fill_sb3_buffer(model.replay_buffer, fill)
-    model.train(gradient_steps=warmup, batch_size=cfg.batch_size)
-    # SBX compiles one program per number of gradient steps: the timed count once, untimed
-    model.train(gradient_steps=updates, batch_size=cfg.batch_size)
+    for n in warmups:
+        model.train(gradient_steps=n, batch_size=model.batch_size)
     rates = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        model.train(gradient_steps=updates, batch_size=cfg.batch_size)
+        model.train(gradient_steps=updates, batch_size=model.batch_size)
         rates.append(updates / (time.perf_counter() - t0))
     return rates
 
@@ -153,7 +160,6 @@ def _worker_sb3(threads: int, updates: int, repeats: int, warmup: int, fill: int
     try:
         import torch
         from stable_baselines3 import SAC
-        from stable_baselines3.common.logger import Logger
 
         from fedcharge.config import SACConfig
 
@@ -182,15 +188,7 @@ def _worker_sb3(threads: int, updates: int, repeats: int, warmup: int, fill: int
             for g in opt.param_groups:
                 g["lr"] = lr
         model._update_learning_rate = lambda optimizers: None  # type: ignore[method-assign]
-        model.set_logger(Logger(folder=None, output_formats=[]))
-        _fill_sb3_buffer(model.replay_buffer, fill)
-        model.train(gradient_steps=warmup, batch_size=cfg.batch_size)
-        rates = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            model.train(gradient_steps=updates, batch_size=cfg.batch_size)
-            rates.append(updates / (time.perf_counter() - t0))
-        return rates
+        return _time_sb3_model(model, fill, updates, repeats, [warmup])
     finally:
         shutil.rmtree(logdir, ignore_errors=True)
 
