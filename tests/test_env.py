@@ -163,17 +163,22 @@ def test_session_roundtrip_dict():
     assert Session.from_dict(HAND.to_dict()).to_dict() == HAND.to_dict()
 
 
-def test_env_checkers():
+def test_env_checker():
     from gymnasium.utils.env_checker import check_env as gym_check
-    from stable_baselines3.common.env_checker import check_env as sb3_check
 
     rng = np.random.default_rng(1)
+    gym_check(EVChargingEnv(paper_config(), ListSampler([random_session(rng, 23) for _ in range(20)]), 25.0, 40.0),
+              skip_render_check=True)
+
+
+def test_stable_baselines3_env_checker():
+    """Stable-Baselines3's checker, where the ``bench`` extra installed it."""
+    sb3 = pytest.importorskip("stable_baselines3.common.env_checker", reason="SB3 is in the bench extra")
+    rng = np.random.default_rng(1)
     sessions = [random_session(rng, 23) for _ in range(20)]
-    env = EVChargingEnv(paper_config(), ListSampler(sessions), 25.0, 40.0)
-    gym_check(env, skip_render_check=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # SB3 advises a symmetric [-1, 1] box; ours is the paper's
-        sb3_check(EVChargingEnv(paper_config(), ListSampler(sessions), 25.0, 40.0), warn=True)
+        sb3.check_env(EVChargingEnv(paper_config(), ListSampler(sessions), 25.0, 40.0), warn=True)
 
 
 def test_import_fedcharge_registers_the_env_and_gym_make_plays_it():
