@@ -120,9 +120,9 @@ def _fill_sb3_buffer(rb: Any, fill: int) -> None:
 
 
 def _worker_sbx(threads: int, updates: int, repeats: int, warmup: int, fill: int) -> list[float]:
-    from fedcharge.learner.runtime import set_num_threads
+    from fedcharge.learner.runtime import start
 
-    set_num_threads(threads)  # XLA's CPU threads, as for fedcharge (before JAX starts)
+    start(threads)  # XLA's CPU threads, as for fedcharge (before JAX starts)
     from sbx import SAC
 
     from fedcharge.config import SACConfig

@@ -2,7 +2,6 @@
 
 from fedcharge.learner.buffer import ReplayBuffer
 from fedcharge.learner.rollout import EpisodeStats, run_episodes, train_round
-from fedcharge.learner.runtime import set_num_threads
 from fedcharge.learner.sac import ConfigMismatchError, LegacyStateError, SACAgent
 
 __all__ = [
@@ -12,6 +11,5 @@ __all__ = [
     "ReplayBuffer",
     "SACAgent",
     "run_episodes",
-    "set_num_threads",
     "train_round",
 ]

@@ -90,11 +90,6 @@ def start(num_threads: int | None) -> int | None:
     return prev
 
 
-def set_num_threads(n: int | None) -> int | None:
-    """:func:`start` with ``n`` compute threads (kept for callers of the old learner's API)."""
-    return start(n)
-
-
 def cache_dir(setting: str, run_dir: Path | None = None) -> Path | None:
     """The folder of the persistent compilation cache that ``sac.compile_cache`` names (None: off)."""
     if setting == "off":

@@ -23,11 +23,9 @@ state's arrays and a JSON header (format, constructor arguments, update count).
 from __future__ import annotations
 
 import functools
-import io
 import json
 import os
 import zipfile
-from pathlib import Path
 from typing import Any, BinaryIO
 
 import jax
@@ -48,7 +46,7 @@ from fedcharge.learner.networks import (
     init_twin_critic,
 )
 from fedcharge.learner.post_decision import PostDecisionModel, Prepared
-from fedcharge.learner.runtime import check_device, set_num_threads
+from fedcharge.learner.runtime import check_device
 from fedcharge.learner.update import (
     Hyper,
     TrainState,
@@ -66,7 +64,7 @@ STATE_FORMAT = "fedcharge-sac-jax/1"  #: the header's ``format`` of a state file
 _NUM_CRITICS = 2
 
 __all__ = ["ACTION_DIM", "ConfigMismatchError", "LegacyStateError", "SACAgent", "check_device",
-           "check_same_config", "set_num_threads"]
+           "check_same_config"]
 
 
 def _derive_seeds(seed: int, n: int) -> list[int]:
@@ -406,24 +404,36 @@ def read_state(path: str | os.PathLike[str] | BinaryIO) -> dict[str, Any]:
     Raises :class:`LegacyStateError` for fedcharge 0.1's PyTorch state (a ``torch.save`` zip), and
     ``ValueError`` for a file that is neither.
     """
-    src: Any = path if hasattr(path, "read") else Path(path)
-    raw = src.read() if hasattr(src, "read") else src.read_bytes()
+    f: Any = path if hasattr(path, "read") else open(path, "rb")
     try:
-        names = zipfile.ZipFile(io.BytesIO(raw)).namelist()
-    except zipfile.BadZipFile as exc:
-        raise ValueError("not a fedcharge agent state (not a zip archive)") from exc
-    if any(n.endswith("data.pkl") for n in names):
+        start = f.tell()
+        if f.read(4) != b"PK\x03\x04":
+            raise ValueError("not a fedcharge agent state (not a zip archive)")
+        f.seek(start)
+        try:
+            z = np.load(f, allow_pickle=False)  # the zip's directory, read once
+        except zipfile.BadZipFile as exc:
+            raise ValueError(f"not a fedcharge agent state (a damaged zip archive: {exc})") from exc
+        with z:
+            return _state_from_npz(z)
+    finally:
+        if f is not path:
+            f.close()
+
+
+def _state_from_npz(z: Any) -> dict[str, Any]:
+    """:func:`read_state`'s content of an opened ``.npz``."""
+    if any(n.endswith("data.pkl") for n in z.files):
         raise LegacyStateError(
             "written by fedcharge 0.1's PyTorch learner (a torch.save file); this fedcharge learns with JAX and "
             "cannot continue it: train the run again, or finish it with fedcharge 0.1")
-    with np.load(io.BytesIO(raw), allow_pickle=False) as z:
-        if "header" not in z.files:
-            raise ValueError("not a fedcharge agent state (no header)")
-        header = json.loads(bytes(z["header"]).decode())
-        if header.get("format") != STATE_FORMAT:
-            raise ValueError(f"agent state of format {header.get('format')!r}, this learner reads {STATE_FORMAT!r}")
-        n = sum(1 for k in z.files if k.startswith("state_"))
-        buffer = dict(header["buffer"]) | {k: z[f"buffer_{k}"] for k in
-                                           ("obs", "action", "reward", "next_obs", "terminated")}
-        return {"format": header["format"], "init": header["init"], "num_updates": header["num_updates"],
-                "state": [z[f"state_{i:03d}"] for i in range(n)], "act_key": z["act_key"], "buffer": buffer}
+    if "header" not in z.files:
+        raise ValueError("not a fedcharge agent state (no header)")
+    header = json.loads(bytes(z["header"]).decode())
+    if header.get("format") != STATE_FORMAT:
+        raise ValueError(f"agent state of format {header.get('format')!r}, this learner reads {STATE_FORMAT!r}")
+    n = sum(1 for k in z.files if k.startswith("state_"))
+    buffer = dict(header["buffer"]) | {k: z[f"buffer_{k}"] for k in
+                                       ("obs", "action", "reward", "next_obs", "terminated")}
+    return {"format": header["format"], "init": header["init"], "num_updates": header["num_updates"],
+            "state": [z[f"state_{i:03d}"] for i in range(n)], "act_key": z["act_key"], "buffer": buffer}
