@@ -16,8 +16,9 @@ from fedcharge.launch.patches import InternalsChanged
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("check", [patches.check_flower_internals, patches.check_ray_internals],
-                         ids=["flower-polling", "ray-sigterm"])
+@pytest.mark.parametrize("check", [patches.check_flower_internals, patches.check_ray_internals,
+                                   patches.check_actor_pool_internals],
+                         ids=["flower-polling", "ray-sigterm", "flower-actor-pool"])
 def test_each_patch_matches_the_pinned_version(check):
     check()
 
@@ -85,3 +86,53 @@ def test_the_shipped_flower_app_is_the_checkouts():
     assert shipped["tool"]["flwr"]["app"] == checkout["tool"]["flwr"]["app"]
     assert shipped["project"]["name"] == checkout["project"]["name"]
     assert shipped["project"]["version"] == checkout["project"]["version"]
+
+
+def _pool_of(actors):
+    """Flower's BasicActorPool over stand-in actors (its constructor asks a running Ray for the cluster's size)."""
+    from flwr.simulation.ray_transport.ray_actor import BasicActorPool
+
+    pool = BasicActorPool.__new__(BasicActorPool)
+    pool.pool, pool.num_actors, pool._future_to_actor = list(actors), len(actors), {}
+    return pool
+
+
+def _runs(pool, cids):
+    """Submit one job per node (in this order) to Flower's pool, then let them all finish; which actor ran each."""
+    futures = {cid: pool.submit(lambda actor, *_job: object(), (None, None, cid, None)) for cid in cids}
+    ran = {cid: pool._future_to_actor[f] for cid, f in futures.items()}
+    for f in futures.values():
+        pool.add_actor_back_to_pool(f)
+    return ran
+
+
+def test_a_node_runs_on_the_actor_that_ran_it_last_only_inside_the_context():
+    """Flower's own pool (a stack of idle actors) moves nodes between actors as the arrival order changes;
+    inside node_affine_actors each node keeps its actor; outside, Flower's choice is back."""
+    from flwr.simulation.ray_transport.ray_actor import BasicActorPool
+
+    orders = [["0", "1", "2"], ["2", "0", "1"], ["1", "2", "0"], ["0", "2", "1"]]
+    pool = _pool_of(["actor-1", "actor-2", "actor-3"])
+    flower = [_runs(pool, order) for order in orders]
+    assert any(flower[k] != flower[0] for k in range(1, len(orders)))  # Flower's pool moves them
+    with patches.node_affine_actors() as on:
+        assert on
+        affine = [_runs(pool, order) for order in orders]
+    assert all(a == affine[0] for a in affine) and sorted(affine[0].values()) == ["actor-1", "actor-2", "actor-3"]
+    assert BasicActorPool.submit is getattr(BasicActorPool.submit, "__wrapped__", BasicActorPool.submit)
+    fresh = _pool_of(["actor-1", "actor-2", "actor-3"])
+    assert [_runs(fresh, order) for order in orders] == flower  # unpatched again: Flower's choices
+
+
+def test_the_actor_pool_check_fails_loudly_and_leaves_flower_alone(monkeypatch, caplog):
+    from flwr.simulation.ray_transport.ray_actor import BasicActorPool
+
+    def submit(self, fn, value):  # another signature
+        return None
+
+    monkeypatch.setattr(BasicActorPool, "submit", submit)
+    with pytest.raises(InternalsChanged, match=r"flwr 1\.42\.\d+: BasicActorPool.submit takes"):
+        patches.check_actor_pool_internals()
+    with caplog.at_level("WARNING"), patches.node_affine_actors() as on:
+        assert not on and BasicActorPool.submit is submit
+    assert "Flower's actor pool left as it is" in caplog.text

@@ -27,6 +27,15 @@ silently at run time). At run time a failed check only logs a warning and leaves
    ``ray._private.utils.set_sigterm_handler``) with one raising ``SystemExit``; while training,
    fedcharge keeps its own (:meth:`fedcharge.launch.supervisor.ProcessSupervisor.signals`), which
    cancels Ray's abort timer and stops the run within seconds. Check: :func:`check_ray_internals`.
+3. **Flower 1.42, simulation runtime: which Ray actor runs a node** (:func:`node_affine_actors`).
+   Flower's ``BasicActorPool.submit`` hands a node's message to the idle actor it pushed back last (a
+   stack), so with N nodes on N actors a node lands on the actor that ran it the round before about
+   1 in N times. A ClientApp process keeps the agent it trained last in memory and reads its state
+   file back only where another process trained it since
+   (:class:`~fedcharge.federation.node_store.NodeStore`): every move costs a read of the agent's
+   state. While inside :func:`node_affine_actors`, ``submit`` takes the actor that ran the node last
+   where that one is idle, else Flower's choice; what runs, and where the reply goes, are Flower's.
+   Check: :func:`check_actor_pool_internals`.
 """
 
 from __future__ import annotations
@@ -186,3 +195,66 @@ def ray_keeps_our_sigterm() -> Iterator[None]:
         yield
     finally:
         ray_utils.set_sigterm_handler = orig
+
+
+# ----------------------------------------------------------------------------- 3. node-affine actors
+_SUBMIT_PARAMS = ["self", "actor_fn", "job"]
+
+
+def check_actor_pool_internals() -> None:
+    """Raise :class:`InternalsChanged` unless Flower's ``BasicActorPool.submit(self, actor_fn, job)`` takes
+    its actor with ``self.pool.pop()`` from the idle actors' list ``pool`` and ``job`` is
+    ``(app_fn, message, cid, context)``."""
+    # flwr: only the simulation runtime needs it (keeps the CLI's start-up fast)
+    from flwr.simulation.ray_transport.ray_actor import BasicActorPool
+
+    problems = []
+    fn = getattr(BasicActorPool.submit, "__wrapped__", BasicActorPool.submit)
+    params = list(inspect.signature(fn).parameters)
+    if params != _SUBMIT_PARAMS:
+        problems.append(f"BasicActorPool.submit takes {params}, not {_SUBMIT_PARAMS}")
+    src = inspect.getsource(fn)
+    if "self.pool.pop()" not in src or "app_fn, mssg, cid, context = job" not in src:
+        problems.append("BasicActorPool.submit no longer pops an idle actor from self.pool for a "
+                        "(app_fn, message, cid, context) job")
+    if problems:
+        import flwr  # flwr: for its version in the message
+
+        raise InternalsChanged(f"flwr {flwr.__version__}: " + "; ".join(problems))
+
+
+@contextlib.contextmanager
+def node_affine_actors() -> Iterator[bool]:
+    """While inside, Flower's actor pool gives a node's message to the actor that ran that node last
+    where it is idle (see the module's patch 3; yields whether it does: ``False`` with a warning where
+    Flower's internals differ)."""
+    # flwr: only the simulation runtime needs it (keeps the CLI's start-up fast)
+    from flwr.simulation.ray_transport.ray_actor import BasicActorPool
+
+    try:
+        check_actor_pool_internals()
+    except InternalsChanged as exc:
+        logging.getLogger(__name__).warning("Flower's actor pool left as it is: %s", exc)
+        yield False
+        return
+    orig = BasicActorPool.submit
+    lock = threading.Lock()
+    last: dict[tuple[int, str], Any] = {}  # (pool, node's cid) -> the actor that ran it last
+
+    def submit(self: Any, actor_fn: Any, job: tuple[Any, Any, str, Any]) -> Any:
+        key = (id(self), str(job[2]))
+        with lock:  # Flower's worker threads submit concurrently
+            prev = last.get(key)
+            at = next((i for i, a in enumerate(self.pool) if a is prev), None)
+            if at is not None:  # move it to the top of the stack: Flower's own pop takes it
+                self.pool.append(self.pool.pop(at))
+            future = orig(self, actor_fn, job)
+            last[key] = self._future_to_actor[future]
+        return future
+
+    submit.__wrapped__ = orig  # type: ignore[attr-defined]  # check_actor_pool_internals looks through it
+    BasicActorPool.submit = submit  # type: ignore[method-assign]
+    try:
+        yield True
+    finally:
+        BasicActorPool.submit = orig  # type: ignore[method-assign]

@@ -75,7 +75,7 @@ def run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, 
 
     from fedcharge.federation import client_app as default_client  # flwr and jax, as above
     from fedcharge.federation.server_app import make_server_app  # flwr and jax, as above
-    from fedcharge.launch.patches import fast_message_polling, tune_grid  # flwr, as above
+    from fedcharge.launch.patches import fast_message_polling, node_affine_actors, tune_grid  # flwr, as above
 
     ray_tmp = tmp / "ray"
     ray_tmp.mkdir()
@@ -91,7 +91,8 @@ def run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, 
         },
     }
     try:
-        with fast_message_polling():  # Flower polls its LinkState every 5 ms, not 0.1 s (patches.py)
+        # Flower polls its LinkState every 5 ms, not 0.1 s; a node runs on the actor that ran it last (patches.py)
+        with fast_message_polling(), node_affine_actors():
             flower_run_simulation(
                 # the config object (parsed once, in the CLI); the in-memory grid polls every 5 ms (patches.py)
                 server_app=make_server_app(settings, cfg, on_grid=tune_grid),

@@ -16,14 +16,18 @@ key the behaviour policy's noise. A seeded agent fed the same transitions is bit
 reproducible on the same machine, and :meth:`save` / :meth:`load` carry the whole state (keys and
 buffer included), so a reloaded agent continues exactly as the original would.
 
-State files (:meth:`save`): a NumPy ``.npz`` (a zip of arrays; read without pickle) holding the
-state's arrays and a JSON header (format, constructor arguments, update count).
+State files (:meth:`save`): a NumPy ``.npz`` (a zip of arrays; read without pickle) holding a JSON
+header (format, constructor arguments, update count, the state's leaves: dtype and shape of each),
+the state's leaves packed into one flat array per dtype, the acting key and the buffer's filled rows:
+a handful of members whatever the networks' depth, so a round's save and restore cost about what
+their bytes do.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import math
 import os
 import zipfile
 from typing import Any, BinaryIO
@@ -60,7 +64,7 @@ from fedcharge.learner.update import (
 )
 
 ACTION_DIM = 1
-STATE_FORMAT = "fedcharge-sac-jax/1"  #: the header's ``format`` of a state file this learner writes
+STATE_FORMAT = "fedcharge-sac-jax/2"  #: the header's ``format`` of a state file this learner writes
 _NUM_CRITICS = 2
 
 __all__ = ["ACTION_DIM", "ConfigMismatchError", "LegacyStateError", "SACAgent", "check_device",
@@ -118,6 +122,36 @@ def _template(obs_dim: int, actor_hidden: tuple[int, ...], critic_hidden: tuple[
     have), made once per process and layout; never trained (its arrays are shared)."""
     cfg = SACConfig(actor_hidden=list(actor_hidden), critic_hidden=list(critic_hidden))
     return initial_state(0, obs_dim, cfg, post_decision, jax.devices("cpu")[0])
+
+
+#: a state's leaves as a state file lists them: (dtype name, shape) of each, in the TrainState's order
+LeafLayout = tuple[tuple[str, tuple[int, ...]], ...]
+
+
+def pack_leaves(leaves: list[np.ndarray]) -> tuple[dict[str, np.ndarray], LeafLayout]:
+    """The leaves concatenated into one flat array per dtype (in order of first appearance), and their layout."""
+    arrays = [np.asarray(a) for a in leaves]
+    layout = tuple((a.dtype.name, a.shape) for a in arrays)
+    flats = {dt: np.concatenate([a.reshape(-1) for a, (d, _) in zip(arrays, layout) if d == dt])
+             for dt in dict.fromkeys(d for d, _ in layout)}
+    return flats, layout
+
+
+def unpack_leaves(flats: dict[str, np.ndarray], layout: LeafLayout) -> list[np.ndarray]:
+    """:func:`pack_leaves` inverted: views of ``flats`` (numpy), one per leaf of ``layout``."""
+    pos = dict.fromkeys(flats, 0)
+    out = []
+    for dt, shape in layout:
+        n = math.prod(shape)
+        out.append(flats[dt][pos[dt]:pos[dt] + n].reshape(shape))
+        pos[dt] += n
+    return out
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _unpack_on_device(flats: dict[str, jax.Array], layout: LeafLayout) -> list[jax.Array]:
+    """:func:`unpack_leaves` as one compiled call (fresh buffers): one transfer per dtype, not one per leaf."""
+    return unpack_leaves(flats, layout)  # type: ignore[arg-type,return-value]  # the same slicing on jax arrays
 
 
 class SACAgent:
@@ -244,10 +278,10 @@ class SACAgent:
         n = int(num_updates)
         if n <= 0 or len(self.buffer) < max(self.batch_size, int(self.cfg.learning_starts)):
             return {}
-        data = self.buffer.device_rows(None if self.device.platform == "cpu" else self.device)
+        data = self.buffer.device_rows(self.device)
         self.state, sums = update_many(self.state, self.hyper, data, np.int32(len(self.buffer)), np.int32(n),
                                        self.spec)
-        # blocks until the steps are done: the buffer's storage (aliased on the CPU) may be written after this
+        # blocks until the steps are done (the next device_rows writes into data's memory)
         critic_loss, actor_loss, alpha, entropy = (np.asarray(sums, dtype=np.float64) / n).tolist()
         self.num_updates += n
         return {"critic_loss": critic_loss, "actor_loss": actor_loss, "alpha": alpha, "entropy": entropy}
@@ -330,8 +364,9 @@ class SACAgent:
             if tuple(np.shape(a)) != tuple(ref.shape) or np.asarray(a).dtype != ref.dtype:
                 raise ValueError(f"state array {i} is {np.asarray(a).dtype}{tuple(np.shape(a))}, "
                                  f"this agent's is {ref.dtype}{tuple(ref.shape)}")
+        flats, layout = pack_leaves(saved)
         with jax.default_device(self.device):
-            self.state = jax.tree.unflatten(treedef, [jnp.array(a) for a in saved])
+            self.state = jax.tree.unflatten(treedef, _unpack_on_device(jax.device_put(flats, self.device), layout))
             self.act_key = jnp.array(np.asarray(d["act_key"], dtype=np.uint32))
         self.buffer.load_state_dict(d["buffer"])
         self.num_updates = int(d.get("num_updates", 0))
@@ -339,10 +374,12 @@ class SACAgent:
     def save(self, path: str | os.PathLike[str] | BinaryIO) -> None:
         """Write :meth:`state_dict` as a NumPy ``.npz`` to a path or a binary file object."""
         d = self.state_dict()
+        flats, layout = pack_leaves(d["state"])
         header = {"format": d["format"], "init": d["init"], "num_updates": d["num_updates"],
-                  "buffer": {k: d["buffer"][k] for k in ("obs_dim", "capacity", "pos")}}
+                  "buffer": {k: d["buffer"][k] for k in ("obs_dim", "capacity", "pos")},
+                  "state_layout": [[dt, list(shape)] for dt, shape in layout]}
         arrays = {"header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8), "act_key": d["act_key"]}
-        arrays |= {f"state_{i:03d}": a for i, a in enumerate(d["state"])}
+        arrays |= {f"state_{dt}": a for dt, a in flats.items()}
         arrays |= {f"buffer_{k}": d["buffer"][k] for k in ("obs", "action", "reward", "next_obs", "terminated")}
         if hasattr(path, "write"):
             np.savez(path, **arrays)
@@ -432,8 +469,12 @@ def _state_from_npz(z: Any) -> dict[str, Any]:
     header = json.loads(bytes(z["header"]).decode())
     if header.get("format") != STATE_FORMAT:
         raise ValueError(f"agent state of format {header.get('format')!r}, this learner reads {STATE_FORMAT!r}")
-    n = sum(1 for k in z.files if k.startswith("state_"))
+    layout: LeafLayout = tuple((str(dt), tuple(int(n) for n in shape)) for dt, shape in header["state_layout"])
+    flats = {dt: z[f"state_{dt}"] for dt in dict.fromkeys(dt for dt, _ in layout)}
+    for dt, a in flats.items():
+        if a.dtype.name != dt or a.size != sum(math.prod(s) for d, s in layout if d == dt):
+            raise ValueError(f"agent state's {dt} leaves: {a.dtype.name}{a.shape}, its header lists other ones")
     buffer = dict(header["buffer"]) | {k: z[f"buffer_{k}"] for k in
                                        ("obs", "action", "reward", "next_obs", "terminated")}
     return {"format": header["format"], "init": header["init"], "num_updates": header["num_updates"],
-            "state": [z[f"state_{i:03d}"] for i in range(n)], "act_key": z["act_key"], "buffer": buffer}
+            "state": unpack_leaves(flats, layout), "act_key": z["act_key"], "buffer": buffer}
