@@ -144,6 +144,37 @@ def test_buffer_ring_sample_and_state_roundtrip():
         ReplayBuffer(obs_dim=4, capacity=5).load_state_dict(sd)
 
 
+def test_the_device_copy_of_the_buffer_follows_every_write():
+    """device_rows keeps its copy up to date block by block: after writes of any size, across the ring's
+    wrap, a reload and a full overwrite, it equals the storage; a later copy of 10 new rows moves the
+    blocks they fall in only."""
+    from fedcharge.learner import buffer as B
+
+    rng = np.random.default_rng(5)
+    cap = 3 * B.SYNC_BLOCK_ROWS + 40  # a last block shorter than the others
+    buf = ReplayBuffer(obs_dim=3, capacity=cap)
+    writes = [1, 17, 300, 255, 256, 90, 1, 500, cap + 7]  # past the capacity: wraps, then overwrites it all
+    for n in writes:
+        o = rng.normal(size=(n, 3)).astype(np.float32)
+        buf.add_batch(o, rng.normal(size=(n, 1)), rng.normal(size=n), o + 1, rng.random(n) < 0.1)
+        np.testing.assert_array_equal(np.asarray(buf.device_rows()), buf._data)
+    buf.add(np.ones(3), [0.5], 1.0, np.ones(3), True)
+    other = ReplayBuffer(obs_dim=3, capacity=cap)
+    other.device_rows()
+    other.load_state_dict(buf.state_dict())
+    np.testing.assert_array_equal(np.asarray(other.device_rows())[: len(other)], buf._data[: len(buf)])
+    calls = []
+    spanned = len({((buf._pos + i) % cap) // B.SYNC_BLOCK_ROWS for i in range(10)})
+    real = B._write_block
+    B._write_block = lambda *a: calls.append(a[2]) or real(*a)  # type: ignore[assignment]
+    try:
+        buf.add_batch(np.zeros((10, 3)), np.zeros((10, 1)), np.zeros(10), np.zeros((10, 3)), np.zeros(10))
+        np.testing.assert_array_equal(np.asarray(buf.device_rows()), buf._data)
+    finally:
+        B._write_block = real
+    assert len(calls) == spanned <= 2
+
+
 # ----------------------------------------------------------------------------- networks
 def test_actions_within_bounds_including_extreme_obs():
     for low, high in ((LOW, HIGH), (-0.05, 0.3)):
@@ -306,6 +337,32 @@ def test_save_load_roundtrip_acts_and_continues_identically(tmp_path):
     # state_dict holds the buffer's filled part only, not its capacity
     sd = agent.state_dict()
     assert sd["buffer"]["obs"].shape == (300, D)
+
+
+def test_a_state_file_packs_the_leaves_one_array_per_dtype(tmp_path):
+    """Deeper networks add leaves, not members: a state file holds header, acting key, one array per dtype
+    of the state's leaves and the buffer's five fields; a header whose layout disagrees with them is refused."""
+    members, leaves = [], []
+    for hidden in ([8], [8, 8, 8, 8]):
+        agent = filled_agent(seed=7, n=40, cfg=paper_sac(actor_hidden=hidden, critic_hidden=hidden))
+        path = tmp_path / f"agent_{len(hidden)}.npz"
+        agent.save(path)
+        with zipfile.ZipFile(path) as z:
+            members.append(sorted(z.namelist()))
+        leaves.append(len(jax.tree.leaves(agent.state)))
+        assert_same(all_state_tensors(agent), all_state_tensors(SACAgent.load(path)))
+    assert leaves[1] > leaves[0] + 20 and members[0] == members[1]
+    assert {"header.npy", "act_key.npy", "state_float32.npy", "buffer_obs.npy"} <= set(members[0])
+    assert len(members[0]) <= 10
+    # a header listing one leaf fewer than the file holds
+    with np.load(tmp_path / "agent_1.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    header = json.loads(bytes(arrays["header"]).decode())
+    header["state_layout"] = header["state_layout"][1:]
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    np.savez(tmp_path / "lying.npz", **arrays)
+    with pytest.raises(ValueError, match="float32 leaves"):
+        SACAgent.load(tmp_path / "lying.npz")
 
 
 def test_load_checks_the_state_against_the_runs_config_and_uses_it(tmp_path):

@@ -7,8 +7,9 @@ transition laid out as::
 
 so that sampling a batch is a single row gather (one op, not five). The buffer is a ring: once
 full, the oldest transition is overwritten. The compiled update (:mod:`fedcharge.learner.update`)
-draws its batch indices itself and gathers the rows from :meth:`ReplayBuffer.device_rows`, the
-storage as a ``jax.Array`` (on the CPU a view of the same memory, no copy).
+draws its batch indices itself and gathers the rows from :meth:`ReplayBuffer.device_rows`, a copy
+of the storage on the learner's device kept up to date block by block: a round that added 20
+transitions moves one block of :data:`SYNC_BLOCK_ROWS` rows to it, not the whole capacity.
 
 Only *terminated* (a true end of the MDP: the EV departs) is stored, not *truncated*: the
 critic target bootstraps through a time-limit truncation (``done`` in the target is
@@ -17,6 +18,7 @@ critic target bootstraps through a time-limit truncation (``done`` in the target
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -24,6 +26,16 @@ import jax.numpy as jnp
 import numpy as np
 
 ArrayLike = Any
+
+SYNC_BLOCK_ROWS = 256
+"""Rows per block of the device copy (:meth:`ReplayBuffer.device_rows`): a block written since the last
+update is copied whole (one shape, one compiled program)."""
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def _write_block(copy: jax.Array, rows: jax.Array, start: jax.Array) -> jax.Array:
+    """``copy`` (donated: written in place) with ``rows`` written from row ``start`` on."""
+    return jax.lax.dynamic_update_slice(copy, rows, (start, jnp.zeros((), start.dtype)))
 
 
 class ReplayBuffer:
@@ -57,6 +69,14 @@ class ReplayBuffer:
         self._data = np.zeros((self.capacity, self.width), dtype=np.float32)
         self._pos = 0  # next row written
         self._size = 0
+        self._copy: jax.Array | None = None  # device_rows' copy of _data, and the device it is on
+        self._copy_device: jax.Device | None = None
+        self._dirty: set[int] = set()  # blocks of rows written since the copy was last brought up to date
+
+    def _written(self, start: int, stop: int) -> None:
+        """Rows ``start:stop`` of the storage have changed (the device copy's blocks of them are stale)."""
+        if stop > start:
+            self._dirty.update(range(start // SYNC_BLOCK_ROWS, (stop - 1) // SYNC_BLOCK_ROWS + 1))
 
     # ------------------------------------------------------------------ writing
     def __len__(self) -> int:
@@ -70,6 +90,7 @@ class ReplayBuffer:
         row[self._r] = reward
         row[self._no] = next_obs
         row[self._t] = float(terminated)
+        self._written(self._pos, self._pos + 1)
         self._pos = (self._pos + 1) % self.capacity
         self._size = min(self._size + 1, self.capacity)
 
@@ -93,16 +114,20 @@ class ReplayBuffer:
         if n >= self.capacity:  # only the newest `capacity` survive
             rows = rows[-self.capacity :]
             self._data[:] = rows
+            self._written(0, self.capacity)
             self._pos = 0
             self._size = self.capacity
             return
         end = self._pos + n
         if end <= self.capacity:
             self._data[self._pos : end] = rows
+            self._written(self._pos, end)
         else:
             k = self.capacity - self._pos
             self._data[self._pos :] = rows[:k]
             self._data[: n - k] = rows[k:]
+            self._written(self._pos, self.capacity)
+            self._written(0, n - k)
         self._pos = end % self.capacity
         self._size = min(self._size + n, self.capacity)
 
@@ -128,14 +153,26 @@ class ReplayBuffer:
         }
 
     def device_rows(self, device: jax.Device | None = None) -> jax.Array:
-        """The whole storage, (capacity, W), as a ``jax.Array`` for the compiled update to index
-        (rows past ``len(buffer)`` are zeros and never drawn).
+        """The whole storage, (capacity, W), as a ``jax.Array`` on ``device`` (default: JAX's default
+        device) for the compiled update to index (rows past ``len(buffer)`` are never drawn).
 
-        On the CPU this is a view of the numpy storage (JAX aliases an aligned numpy array): the
-        caller must finish every computation that reads it (block on its results) before the
-        buffer is written again, as :meth:`SACAgent.update` does. On another device it is a copy.
+        A copy, equal to the storage when returned, kept between calls: the first call (and one on
+        another device) copies the whole storage; a later one copies only the blocks of
+        :data:`SYNC_BLOCK_ROWS` rows written since. The previous call's array is invalid afterwards
+        (its memory is reused): pass each one to one computation.
         """
-        return jnp.asarray(self._data) if device is None else jax.device_put(self._data, device)
+        device = device if device is not None else jax.devices()[0]
+        block = SYNC_BLOCK_ROWS
+        # copies of the host rows: a device array may alias the numpy memory it was made from
+        if self._copy is None or self._copy_device != device or self.capacity < block:
+            self._copy, self._copy_device = jax.device_put(self._data.copy(), device), device
+        else:
+            for k in sorted(self._dirty):
+                start = min(k * block, self.capacity - block)
+                rows = jax.device_put(self._data[start:start + block].copy(), device)
+                self._copy = _write_block(self._copy, rows, jax.device_put(np.int32(start), device))
+        self._dirty.clear()
+        return self._copy
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """A batch of ``batch_size`` transitions (uniform, with replacement) as float32 numpy copies.
@@ -181,6 +218,8 @@ class ReplayBuffer:
             raise ValueError(f"buffer state holds {n} transitions > capacity {self.capacity}")
         self._pos = 0
         self._size = 0
+        self._copy = None  # device_rows copies the whole storage next
+        self._dirty.clear()
         if n:
             self.add_batch(d["obs"], d["action"], d["reward"], d["next_obs"], d["terminated"])
         self._pos = int(d.get("pos", n)) % self.capacity
