@@ -3,8 +3,8 @@
 # both; each setting below is a place where the paper differs from the default, with what the
 # default buys instead. `fedcharge config show -c configs/paper.yaml` prints the whole resolved config.
 # Run: fedcharge train -c configs/paper.yaml --out runs/paper   (3 agents x 250 rounds x 1 session, ~70 s)
-# Measured (200 evaluation sessions per type, price-model days): share of optimal savings 0.56 / 0.49 /
-# 0.35 (standard / early / overtime) against the default's 0.80 / 0.86 / 0.72 (docs/results.md §1).
+# Measured (200 evaluation sessions per type, price-model days): share of optimal savings 0.59 / 0.47 /
+# 0.38 (standard / early / overtime) against the default's 0.81 / 0.86 / 0.73 (docs/results.md §1).
 
 prices:
   train_synthetic_days: 0     # training sessions on the series' own training days; the default trains on

@@ -40,12 +40,12 @@ def test_state_files_rotate_and_pick_latest_before_round(tmp_path):
     cfg = tiny_cfg()
     agent = RunResources(cfg).new_agent(1, 0)
     states = AgentStates(tmp_path)
-    for r in (1, 2, 3):
+    for r in (1, 2, 3, 4):
         states.save(agent, 0, r)
     names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == ["agent_0_r0002.npz", "agent_0_r0003.npz"]
-    assert states.latest(0, 4)[1] == 3
-    assert states.latest(0, 3)[1] == 2  # a resumed round 3 restarts from round 2's state
+    assert names == ["agent_0_r0002.npz", "agent_0_r0003.npz", "agent_0_r0004.npz"]
+    assert states.latest(0, 5)[1] == 4
+    assert states.latest(0, 3)[1] == 2  # run.json one round behind: a resumed round 3 restarts from round 2's
     assert states.latest(1, 4) is None
 
 

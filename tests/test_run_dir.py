@@ -232,7 +232,8 @@ def test_recorder_and_plots_cope_with_metrics_a_client_did_not_share(tmp_path):
 
 def test_agent_states_are_flushed_every_sync_every_rounds_and_the_newest_flushed_one_is_kept(tmp_path, monkeypatch):
     """A state file is always complete (atomic), flushed to disk every sync_every-th round only; the
-    newest flushed state stays besides the newest two, so a power cut costs at most sync_every - 1 rounds."""
+    newest flushed state stays besides the newest three, so a power cut costs at most sync_every - 1 rounds
+    (three: the server may have recorded only the round before the one just trained, rundir.background)."""
     from fedcharge.rundir import AgentStates
     from helpers import tiny_cfg
 
@@ -241,12 +242,12 @@ def test_agent_states_are_flushed_every_sync_every_rounds_and_the_newest_flushed
     real_fsync = rundir._fsync
     monkeypatch.setattr(rundir, "_fsync",
                         lambda p, directory=False: (synced.append(Path(p).name), real_fsync(p, directory))[1])
-    states = AgentStates(tmp_path, sync_every=3)
+    states = AgentStates(tmp_path, sync_every=5)
     for r in range(1, 9):
         states.save(agent, 0, r)
-    assert [n for n in synced if n.endswith(".npz")] == [f".agent_0_r0003.{os.getpid()}.tmp.npz",
-                                                         f".agent_0_r0006.{os.getpid()}.tmp.npz"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["agent_0_r0006.npz", "agent_0_r0007.npz", "agent_0_r0008.npz"]
+    assert [n for n in synced if n.endswith(".npz")] == [f".agent_0_r0005.{os.getpid()}.tmp.npz"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["agent_0_r0005.npz", "agent_0_r0006.npz", "agent_0_r0007.npz",
+                                                          "agent_0_r0008.npz"]
     assert states.latest(0, 9)[1] == 8
     assert AgentStates(tmp_path / "default").sync_every == 10
 
@@ -288,3 +289,49 @@ def test_resuming_a_run_of_the_pytorch_learner_is_one_clear_error(tmp_path):
     (out.state.path / "agent_0_r0009.pt").unlink()
     (out.state.path / "agent_0_r0010.pt").unlink()
     out.state.check_not_legacy()  # nothing left: no error
+
+
+def test_background_jobs_run_in_order_and_a_failure_reaches_the_caller():
+    """The recorder's thread runs jobs one after the other in submission order; a job that raises stops the
+    queue (later jobs do not run) and its exception is raised by the caller's next wait or submit."""
+    import threading
+
+    from fedcharge.rundir.background import Background
+
+    bg, ran, gate = Background(), [], threading.Event()
+    bg.submit(gate.wait)  # holds the queue until released: the caller goes on meanwhile
+    for i in range(5):
+        bg.submit(ran.append, i)
+    assert ran == []
+    gate.set()
+    bg.wait()
+    assert ran == [0, 1, 2, 3, 4]
+    bg.submit(lambda: 1 / 0)
+    bg.submit(ran.append, 99)
+    with pytest.raises(ZeroDivisionError):
+        bg.wait()
+    with pytest.raises(ZeroDivisionError):
+        bg.submit(ran.append, 100)
+    assert ran == [0, 1, 2, 3, 4] and isinstance(bg.close(), ZeroDivisionError)
+    with pytest.raises(ZeroDivisionError):
+        bg.submit(ran.append, 101)
+    ok = Background()
+    ok.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        ok.submit(ran.append, 102)
+
+
+def test_a_recorders_submitted_rounds_are_written_by_close(tmp_path):
+    """finish_round handed to the recorder's thread: close() waits for it, so run.json and the tables hold
+    every submitted round."""
+    cfg = paper_config()
+    rec = RunRecorder(RunDir(tmp_path / "run"), cfg, resume=False)
+    w = {"actor.x": np.zeros(2, np.float32)}
+    for r in (1, 2, 3):
+        res = [ClientResult(node=10 + i, metrics={M.AGENT_INDEX: i, M.REWARD.key: -1.0 * r}, weights=w)
+               for i in range(3)]
+        rec.submit(rec.finish_round, r, res, [], 0.1, None, w, w, {"obs_dim": 2})
+    rec.close("completed")
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert info["rounds_completed"] == 3 and info["status"] == "completed"
+    assert [r["round"] for r in RunDir(tmp_path / "run").read_csv(RunDir(tmp_path / "run").rounds)] == ["1", "2", "3"]

@@ -71,10 +71,12 @@ def run_server(grid: Grid, context: Context, settings: RunSettings, cfg: Config 
                     timeout=cfg.federation.round_timeout_s, train_config=train_config,
                     evaluate_fn=evaluate_fn(evaluator))
         except PrivacyBudgetExhausted as exc:  # a planned end: the next round would spend too much
+            recorder.flush()
             log(WARNING, "fedcharge: stopped after round %d: %s", recorder.rounds_completed, exc)
             recorder.close("completed", f"stopped after round {recorder.rounds_completed}: the next round would "
                                         f"exceed federation.dp.max_epsilon ({exc})")
             return
+        recorder.flush()  # the last round's files (a failure to write them fails the run)
         recorder.close("completed")
     except BaseException as exc:
         stopped = isinstance(exc, (KeyboardInterrupt, server_thread.ServerStopped))

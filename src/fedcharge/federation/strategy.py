@@ -123,7 +123,9 @@ class RecordedStrategy(Strategy):
 
     def aggregate_train(self, server_round: int, replies: Iterable[Message]
                         ) -> tuple[ArrayRecord | None, MetricRecord | None]:
-        """The wrapped strategy's aggregate of the replies; records the round and checkpoints the global model."""
+        """The wrapped strategy's aggregate of the replies; the round's recording and checkpoint go to the
+        recorder's thread (:meth:`RunRecorder.submit`), once the round before's are written."""
+        self.rec.flush()  # the run directory is at most one round behind Flower
         replies = sorted(replies, key=_agent_order)
         r = self.offset + server_round
         valid = [m for m in replies if not m.has_error()]
@@ -139,10 +141,13 @@ class RecordedStrategy(Strategy):
         failures += [ClientFailure(n, f"no reply within federation.round_timeout_s = {self.timeout:g} s")
                      for n in dict.fromkeys(asked.values()) if n not in answered]
         released = arrays if arrays is not None and len(arrays) > 0 else None
-        if not self.rec.finish_round(r, results, failures, time.perf_counter() - self._t_round, self._connected,
-                                     None if released is None else arrayrecord_to_weights(released),
-                                     arrayrecord_to_weights(self._arrays), self.dims, self.privacy_spent()):
+        record = (r, results, failures, time.perf_counter() - self._t_round, self._connected,
+                  None if released is None else arrayrecord_to_weights(released),
+                  arrayrecord_to_weights(self._arrays), self.dims, self.privacy_spent())
+        if not results:  # recorded at once: the run stops here
+            self.rec.finish_round(*record)
             raise all_failed(r, len(asked) or len(replies), failures)
+        self.rec.submit(self.rec.finish_round, *record)
         return arrays, metrics
 
     def privacy_spent(self) -> dict[str, float] | None:
@@ -185,11 +190,15 @@ def _agent_order(msg: Message) -> tuple[int, int]:
 
 
 def evaluate_fn(evaluator: RoundEvaluator) -> Callable[[int, ArrayRecord], MetricRecord | None]:
-    """FedAvg's server-side ``evaluate_fn``: the global model after each round, on evaluation days."""
+    """FedAvg's server-side ``evaluate_fn``: the global model after each round, on evaluation days, on the
+    recorder's thread after the round's recording (:meth:`RunRecorder.submit`; eval_metrics.csv, run.json's
+    ``last_eval``); Flower's own log of it stays empty."""
     offset = evaluator.recorder.start_round
 
     def evaluate(server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
-        mean = evaluator(offset + server_round, lambda: arrayrecord_to_weights(arrays)) if server_round else None
-        return None if mean is None else MetricRecord({"eval-mean-reward": mean})
+        if server_round and evaluator.due(offset + server_round):
+            weights = arrayrecord_to_weights(arrays)  # now: Flower owns the record
+            evaluator.recorder.submit(evaluator, offset + server_round, lambda: weights)
+        return None
 
     return evaluate

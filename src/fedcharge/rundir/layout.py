@@ -139,9 +139,13 @@ class AgentStates:
                                                 agent, p)
         return None
 
-    def save(self, agent_obj: "SACAgent", agent: int, server_round: int, keep: int = 2) -> Path:
+    def save(self, agent_obj: "SACAgent", agent: int, server_round: int, keep: int = 3) -> Path:
         """Atomically write the agent's full state for ``server_round``; keep the newest ``keep`` files
-        and the newest one flushed to disk (every :attr:`sync_every`-th round is, see the class)."""
+        and the newest one flushed to disk (every :attr:`sync_every`-th round is, see the class).
+
+        Three: the server records a round while the agents train the next
+        (:mod:`fedcharge.rundir.background`), so a run stopped during round r + 1 may have marked only
+        round r - 1 completed, and ``--resume`` continues from the agents' states of round r - 1."""
         path = atomic_write(self.file(agent, server_round), agent_obj.save, sync=server_round % self.sync_every == 0)
         rounds = self._rounds(agent)
         synced = max((r for r, _ in rounds if r % self.sync_every == 0 and r <= server_round), default=None)

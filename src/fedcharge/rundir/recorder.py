@@ -22,6 +22,7 @@ from fedcharge import metrics as M
 from fedcharge.agent_setup import num_agents, user_type_label
 from fedcharge.config import Config, config_digest
 from fedcharge.rundir import RunDir, sync_dirs_at_end
+from fedcharge.rundir.background import Background
 from fedcharge.rundir.layout import round_span
 
 
@@ -77,7 +78,22 @@ class RunRecorder:
         self.status = "running"
         self.error = ""
         self._tb: Any = None
+        self._background: Background | None = None
         self.write_info()
+
+    # ------------------------------------------------------------------ off the critical path
+    def submit(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Run ``fn(*args)`` (a round's :meth:`finish_round`, its evaluation) on the recorder's thread, after
+        the jobs submitted before (:mod:`fedcharge.rundir.background`); raises a failed job's exception."""
+        if self._background is None:
+            self._background = Background()
+        self._background.submit(fn, *args)
+
+    def flush(self) -> None:
+        """Wait until every submitted job has run (the run directory is up to date); raise a failed one's
+        exception."""
+        if self._background is not None:
+            self._background.wait()
 
     @property
     def tb(self) -> Any:
@@ -254,7 +270,10 @@ class RunRecorder:
         self.write_info()
 
     def close(self, status: str, error: str = "") -> None:
-        """Final run.json (``completed`` | ``failed`` | ``interrupted``) and close TensorBoard."""
+        """Final run.json (``completed`` | ``failed`` | ``interrupted``) and close TensorBoard, once the
+        submitted jobs have run (a failed one's exception: :meth:`flush` raises it, this does not)."""
+        if self._background is not None:
+            self._background.close()
         self.status, self.error = status, error
         self.write_info()
         if status == "completed" and self.failures:
