@@ -2,7 +2,7 @@
 # The model itself (battery, users, reward, prices and their split, the networks) is the paper's in
 # both; each setting below is a place where the paper differs from the default, with what the
 # default buys instead. `fedcharge config show -c configs/paper.yaml` prints the whole resolved config.
-# Run: fedcharge train -c configs/paper.yaml --out runs/paper   (3 agents x 250 rounds x 1 session, ~70 s)
+# Run: fedcharge train -c configs/paper.yaml --out runs/paper   (3 agents x 250 rounds x 1 session, ~1 min)
 # Measured (200 evaluation sessions per type, price-model days): share of optimal savings 0.59 / 0.47 /
 # 0.38 (standard / early / overtime) against the default's 0.81 / 0.86 / 0.73 (docs/results.md §1).
 

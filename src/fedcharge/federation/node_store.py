@@ -11,7 +11,8 @@ A process keeps the agent it trained last in memory (:data:`memory`, an
 the next round of that agent comes to the same process: only where the kept agent is of round
 ``server_round - 1`` (the round just before: no other process can have trained that agent since), of
 the same run config, and its file on disk is still the one it wrote. Anything else (Flower's
-simulation moves nodes between its Ray actors) restores from the file. The file is written every
+simulation moving a node to another of its Ray actors, which ``fedcharge train`` avoids where it can:
+:func:`fedcharge.launch.patches.node_affine_actors`) restores from the file. The file is written every
 round all the same: it is what ``--resume`` continues from.
 
 A state that cannot be read (a truncated or corrupt file) is an error of that node's round
