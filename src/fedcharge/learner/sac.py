@@ -71,10 +71,10 @@ __all__ = ["ACTION_DIM", "ConfigMismatchError", "LegacyStateError", "SACAgent", 
            "check_same_config"]
 
 
-def _derive_seeds(seed: int, n: int) -> list[int]:
-    """``n`` independent 32-bit seeds from one integer seed (the i-th does not depend on ``n``)."""
-    state = np.random.SeedSequence(int(seed)).generate_state(n, dtype=np.uint32)
-    return [int(s) for s in state]
+def agent_seeds(seed: int) -> tuple[int, int, int]:
+    """The agent's three independent 32-bit seeds from its one integer seed: initialisation, update, acting."""
+    init_seed, update_seed, act_seed = np.random.SeedSequence(int(seed)).generate_state(3, dtype=np.uint32)
+    return int(init_seed), int(update_seed), int(act_seed)
 
 
 def update_spec(obs_dim: int, cfg: SACConfig, post_decision: PostDecisionModel | None) -> UpdateSpec:
@@ -102,7 +102,7 @@ def _raw_key(seed: int) -> np.ndarray:
 def initial_state(seed: int, obs_dim: int, cfg: SACConfig, post_decision: bool, device: Any) -> TrainState:
     """A fresh :class:`TrainState` from the agent's seed: networks drawn on the host (numpy, PyTorch's
     default init), targets equal to the critics, log_alpha = log(initial_alpha), zero Adam states."""
-    init_seed, update_seed = _derive_seeds(seed, 2)
+    init_seed, update_seed, _ = agent_seeds(seed)
     rng = np.random.default_rng(init_seed)
     actor = init_actor(rng, obs_dim, cfg.actor_hidden, ACTION_DIM)
     # post_decision: the networks are W_k(post-decision state), no action input
@@ -189,7 +189,7 @@ class SACAgent:
         self.state: TrainState = (initial_state(self.seed, self.obs_dim, cfg, self.post_decision is not None,
                                                 self.device) if initialise else _template(*self._layout))
         with jax.default_device(self.device):
-            self.act_key = jnp.array(_raw_key(_derive_seeds(self.seed, 3)[2]))
+            self.act_key = jnp.array(_raw_key(agent_seeds(self.seed)[2]))
         self.buffer = ReplayBuffer(self.obs_dim, int(cfg.buffer_size))
         self.num_updates = 0
 
