@@ -72,6 +72,24 @@ class InternalsChanged(RuntimeError):
 FlowerInternalsChanged = InternalsChanged
 
 
+def _patchable(check: Any, left_alone: str) -> bool:
+    """Whether ``check()`` passes; where it raises :class:`InternalsChanged`, log ``left_alone: <why>``."""
+    try:
+        check()
+    except InternalsChanged as exc:
+        logging.getLogger(__name__).warning("%s: %s", left_alone, exc)
+        return False
+    return True
+
+
+def _raise_if_flower_changed(problems: list[str]) -> None:
+    """Raise :class:`InternalsChanged` naming the installed Flower and ``problems`` (none: return)."""
+    if problems:
+        import flwr  # flwr: for its version in the message
+
+        raise InternalsChanged(f"flwr {flwr.__version__}: " + "; ".join(problems))
+
+
 def check_flower_internals() -> None:
     """Raise :class:`FlowerInternalsChanged` unless Flower's simulation runtime is as this module
     expects: ``InMemoryGrid(pull_interval=...)`` kept as the attribute ``pull_interval`` and read in
@@ -98,10 +116,7 @@ def check_flower_internals() -> None:
             problems.append(f"vce_api.{_EXTRACTOR} no longer polls with f_stop.wait / f_stop.is_set")
     if _EXTRACTOR not in getattr(getattr(vce_api, "run_api", None), "__code__", compile("", "", "exec")).co_names:
         problems.append(f"vce_api.run_api no longer starts {_EXTRACTOR} by its module-level name")
-    if problems:
-        import flwr  # flwr: for its version in the message
-
-        raise FlowerInternalsChanged(f"flwr {flwr.__version__}: " + "; ".join(problems))
+    _raise_if_flower_changed(problems)
 
 
 class _CappedWait:
@@ -136,10 +151,7 @@ def fast_message_polling(poll_s: float = POLL_S) -> Iterator[bool]:
     # flwr: only the simulation runtime needs it (keeps the CLI's start-up fast)
     from flwr.server.superlink.fleet.vce import vce_api
 
-    try:
-        check_flower_internals()
-    except FlowerInternalsChanged as exc:
-        logging.getLogger(__name__).warning("Flower's polling intervals left as they are: %s", exc)
+    if not _patchable(check_flower_internals, "Flower's polling intervals left as they are"):
         yield False
         return
     orig = getattr(vce_api, _EXTRACTOR)
@@ -183,10 +195,7 @@ def ray_keeps_our_sigterm() -> Iterator[None]:
     # ray: installed with flwr[simulation]; only training needs it
     import ray._private.utils as ray_utils
 
-    try:
-        check_ray_internals()
-    except InternalsChanged as exc:
-        logging.getLogger(__name__).warning("Ray's SIGTERM handler left as it is: %s", exc)
+    if not _patchable(check_ray_internals, "Ray's SIGTERM handler left as it is"):
         yield
         return
     orig = ray_utils.set_sigterm_handler
@@ -217,10 +226,7 @@ def check_actor_pool_internals() -> None:
     if "self.pool.pop()" not in src or "app_fn, mssg, cid, context = job" not in src:
         problems.append("BasicActorPool.submit no longer pops an idle actor from self.pool for a "
                         "(app_fn, message, cid, context) job")
-    if problems:
-        import flwr  # flwr: for its version in the message
-
-        raise InternalsChanged(f"flwr {flwr.__version__}: " + "; ".join(problems))
+    _raise_if_flower_changed(problems)
 
 
 @contextlib.contextmanager
@@ -231,10 +237,7 @@ def node_affine_actors() -> Iterator[bool]:
     # flwr: only the simulation runtime needs it (keeps the CLI's start-up fast)
     from flwr.simulation.ray_transport.ray_actor import BasicActorPool
 
-    try:
-        check_actor_pool_internals()
-    except InternalsChanged as exc:
-        logging.getLogger(__name__).warning("Flower's actor pool left as it is: %s", exc)
+    if not _patchable(check_actor_pool_internals, "Flower's actor pool left as it is"):
         yield False
         return
     orig = BasicActorPool.submit
