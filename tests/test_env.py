@@ -277,6 +277,27 @@ def test_hour_features_charge_rate_and_wear(charge_rate):
             assert (info["reward_degradation"] < 0) == (charge_rate and info["action_applied"] != 0)
 
 
+def test_full_power_hours_feature():
+    """observation.full_power_hours: the hours of charging at a_max still needed to reach SoC_d, / 24, after
+    a_max; 0 once SoC_d is reached. An EV with a 7.2 kW charger on a 90 kWh battery (a_max 0.08 an hour)."""
+    cfg = paper_config()
+    cfg.observation.hour_of_day = False
+    cfg.observation.charge_rate = True
+    cfg.observation.full_power_hours = True
+    cfg.battery.a_max, cfg.battery.a_min = 0.08, -0.08
+    s = Session(0, 10, 5, 0.3, 0.9, 9.0, np.full(23 + 10, 30.0))
+    env = EVChargingEnv(cfg, ListSampler([s]), 25.0, 40.0)
+    lay = env.layout
+    assert lay.dim == 23 + 6 + 2 and lay.full_power_hours_index == lay.charge_rate_index + 1 == lay.dim - 1
+    o, _ = env.reset(options={"session": s})
+    assert o[lay.full_power_hours_index] == pytest.approx((0.9 - 0.3) / (0.98 * 0.08) / 24, rel=1e-6)  # 7.65 h
+    o, *_ = env.step(np.array([0.08], dtype=np.float32))  # an hour at full power: 1 h less
+    assert o[lay.full_power_hours_index] == pytest.approx((0.9 - 0.3 - 0.98 * 0.08) / (0.98 * 0.08) / 24, rel=1e-5)
+    for _ in range(8):  # at full power SoC passes 0.9 after 8 h: nothing left to charge
+        o, *_ = env.step(np.array([0.08], dtype=np.float32))
+    assert o[lay.soc] > 0.9 and o[lay.full_power_hours_index] == 0.0
+
+
 def test_price_forecast_features():
     cfg = small_cfg(2)
     cfg.observation.price_forecast_h = 3

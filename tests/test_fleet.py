@@ -231,12 +231,12 @@ def test_a_fleet_is_evaluated_ev_by_ev_with_its_spread_in_the_table_and_the_repo
     rd.write_info({"mode": "federated", "agents": [], "status": "completed", "rounds_completed": 1})
     glob = res.new_agent(seed=1)
     rd.save_global(1, glob.get_weights(), glob.dims())
-    r = CliRunner().invoke(app, ["evaluate", str(run), "--controllers", "uncontrolled,optimal,mpc,policy"])
+    r = CliRunner().invoke(app, ["evaluate", str(run), "--controllers", "uncontrolled,optimal,mpc,threshold,policy"])
     assert r.exit_code == 0, r.output
     assert ("the fleet's spread, share of optimal savings per EV (best / median / worst): mpc"
             in " ".join(r.output.split()))
     per = pd.read_csv(run / "evaluation_sessions.csv")
-    assert sorted(per.ev.unique()) == list(range(6)) and len(per) == 6 * 4 * 4
+    assert sorted(per.ev.unique()) == list(range(6)) and len(per) == 6 * 4 * 5
     assert (per.groupby("user_type").ev.nunique() == 2).all()  # two EVs of each type, pooled
     # an EV's sessions are its own: its habits, on evaluation days; its battery bounds the energy
     s0 = ev_sessions(cfg, res.prices, 0, 4)
@@ -257,8 +257,26 @@ def test_a_fleet_is_evaluated_ev_by_ev_with_its_spread_in_the_table_and_the_repo
     mpc = shares[shares.controller == "mpc"].share_of_optimal_savings
     assert spread["mpc"]["best"] == pytest.approx(mpc.max()) and spread["mpc"]["worst"] == pytest.approx(mpc.min())
     assert spread["mpc"]["median"] == pytest.approx(mpc.median()) and spread["mpc"]["evs"] == 6
+    # each EV's battery in the table; every EV the (untrained) policy leaves worse off than uncontrolled charging
+    # or the threshold rule is named, by id, in the console, evaluation.json and the report
+    for ev in range(6):
+        b, row = ev_config(cfg, ev).battery, shares[shares.ev == ev].iloc[0]
+        assert (row.capacity_kwh, row.a_max) == pytest.approx((b.capacity_kwh, b.a_max), rel=1e-5)
+        assert row.charger_kw == pytest.approx(b.a_max * b.capacity_kwh, rel=1e-5)
+    by = shares.pivot_table(index="ev", columns="controller", values="share_of_optimal_savings")
+    want = sorted((ev for ev in range(6) if by.policy[ev] < 0 or by.policy[ev] < by.threshold[ev]),
+                  key=lambda ev: by.policy[ev])
+    losing = json.loads((run / "evaluation.json").read_text())["losing_evs"]
+    assert want and [x["ev"] for x in losing] == want
+    for x in losing:
+        assert x["below"] == ("uncontrolled" if by.policy[x["ev"]] < 0 else "threshold")
+        assert x["share"] == pytest.approx(by.policy[x["ev"]], rel=1e-5) and x["capacity_kwh"] > 0
+    out = " ".join(r.output.split())
+    assert f"{len(want)} EV(s) where the policy does worse than uncontrolled charging or the threshold rule" in out
+    assert all(f"EV {ev} (" in out for ev in want)
     page = build_report(run, cfg, compute=False).read_text()
     assert "<h3>The fleet's spread</h3>" in page and f"{spread['policy']['worst']:.3f}" in page
+    assert "<h3>The fleet EV by EV</h3><img" in page and f"{len(want)} EV(s) the policy leaves worse off" in page
 
 
 @pytest.mark.slow

@@ -33,18 +33,23 @@ def cfg_for(n_hist: int = 2) -> Config:
 
 
 @pytest.mark.parametrize("physical", [False, True])
-def test_model_reproduces_the_env_step(physical):
+@pytest.mark.parametrize("full_power_hours", [False, True])
+def test_model_reproduces_the_env_step(physical, full_power_hours):
     """Reward, SoC' and 'last' computed from (obs, action) equal what EVChargingEnv.step gives,
     including the battery projection, the anxiety penalty and the departure penalty (and, with
-    ``physical``, a physical round trip and battery wear)."""
+    ``physical``, a physical round trip and battery wear). With ``observation.full_power_hours`` the
+    post-decision state carries that feature at SoC' too: what the env observes at SoC' in the next step."""
     cfg = cfg_for(2)
     if physical:
         cfg.battery.efficiency, cfg.battery.discharge_efficiency = 0.95, 0.9
         cfg.reward.degradation_usd_per_mwh = 30.0
+    cfg.observation.full_power_hours = full_power_hours
     ss = sessions(2)
     env = EVChargingEnv(cfg, ListSampler(ss), 25.0, 40.0)
     model = PostDecisionModel.for_env(env)
     assert (model.price_index, model.soc_index) == (2, 5)
+    changed = [model.soc_index] + ([env.layout.full_power_hours_index] if full_power_hours else [])
+    assert env.layout.dim == 8 + int(full_power_hours)
     rng = np.random.default_rng(0)
     checked = projected = anxious = departed = 0
     for s in ss:
@@ -56,8 +61,10 @@ def test_model_reproduces_the_env_step(physical):
             nobs, reward, done, _, info = env.step(a)
             assert float(r[0, 0]) == pytest.approx(reward, abs=1e-4)
             assert float(post[0, model.soc_index]) == pytest.approx(info["soc"], abs=1e-6)
-            np.testing.assert_array_equal(np.delete(np.asarray(post[0]), model.soc_index),
-                                          np.delete(obs, model.soc_index))
+            np.testing.assert_array_equal(np.delete(np.asarray(post[0]), changed), np.delete(obs, changed))
+            if full_power_hours:  # the next observation's, at the same SoC'
+                j = env.layout.full_power_hours_index
+                assert float(post[0, j]) == pytest.approx(float(nobs[j]), abs=1e-5)
             assert bool(last[0, 0]) == done
             checked += 1
             projected += info["action_projected"] and abs(a[0]) <= 0.2

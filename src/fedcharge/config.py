@@ -354,6 +354,12 @@ class ObservationConfig(_Model):
         description="append battery.a_max, the SoC one hour of full-power charging adds (an EV's own in a "
         "fleet with varied batteries, fleet.capacity_kwh / charger_kw): state + 1",
     )
+    full_power_hours: Bool = Field(
+        False,
+        description="append the hours of charging at a_max still needed to reach SoC_d, max(SoC_d - SoC_t, 0) / "
+        "(efficiency * a_max), / 24 like the other hours: against the hours until departure, the session's "
+        "slack in the EV's own terms whatever its battery and charger: state + 1",
+    )
 
 
 # --------------------------------------------------------------------------- SAC
@@ -495,6 +501,11 @@ class FederationConfig(_Model):
     fraction_train: Float = Field(
         1.0, gt=0, le=1, description="share of the connected nodes Flower's FedAvg samples to train each round "
         "(at least min_train_nodes); 1: every node (the paper)")
+    initial_model: Path | None = Field(
+        None, description="the global model round 1 starts from: a run directory (the global model of its last "
+        "completed round) or a checkpoint .npz (checkpoints/global_round_XXXX.npz); a relative path is "
+        "taken from the current directory. Its networks must have this run's shapes (the same state "
+        "features and widths). None: fresh networks (seeded by federation.seed)")
     dp: DPConfig = Field(default_factory=DPConfig)
     secagg: SecAggConfig = Field(default_factory=SecAggConfig)
     # Flower's FedAvg tolerance of missing nodes (docs/deployment.md "A node that fails or disappears")
@@ -621,6 +632,21 @@ class FleetConfig(_Model):
                     or self.capacity_kwh is not None or self.charger_kw is not None)
 
 
+# --------------------------------------------------------------------------- pretraining
+class PretrainConfig(_Model):
+    """A policy learned first on simulated EVs, then fine-tuned by the run's own federation (docs/model.md §6):
+    ``evs`` EVs drawn from the fleet's distributions (its user types and ``fleet.*`` variation) with another
+    seed, so no EV of the fleet contributes; each is a client trained every round, without DP. The run's
+    round 1 starts from the pretraining's last global model (kept in RUN_DIR/pretrain)."""
+
+    rounds: Int = Field(0, ge=0, description="rounds of pretraining (0: none, the run starts from fresh networks)")
+    evs: Int = Field(10, ge=1, le=1000, description="simulated EVs, each a client trained every round")
+    fleet_seed: Int = Field(1_000_003, ge=0, description="their variation is drawn from [fleet_seed, i] (must differ "
+                            "from fleet.seed: the fleet's own EVs)")
+    episodes_per_round: Int | None = Field(None, ge=1, description="sessions each simulated EV trains on per round "
+                                           "(None: federation.episodes_per_round)")
+
+
 # --------------------------------------------------------------------------- root
 class Config(_Model):
     """The whole fedcharge configuration."""
@@ -634,6 +660,7 @@ class Config(_Model):
     federation: FederationConfig = Field(default_factory=FederationConfig)
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
     fleet: FleetConfig = Field(default_factory=FleetConfig)
+    pretrain: PretrainConfig = Field(default_factory=PretrainConfig)
 
     @property
     def fleet_size(self) -> int:
@@ -686,6 +713,15 @@ class Config(_Model):
         if fed.secagg.enabled and self.clients_per_round < 3:
             raise ValueError(f"federation.secagg needs at least 3 clients a round (this run samples "
                              f"{self.clients_per_round}): the sum of two tells each of them the other's model")
+        if self.pretrain.rounds > 0:
+            if fed.initial_model is not None:
+                raise ValueError("pretrain.rounds > 0 and federation.initial_model are both set: the run would start "
+                                 "from two models (set one)")
+            if self.pretrain.fleet_seed == self.fleet.seed:
+                raise ValueError(f"pretrain.fleet_seed = {self.pretrain.fleet_seed} is fleet.seed: the simulated EVs "
+                                 "would be the fleet's own; take another seed")
+            if fed.mode != "federated":
+                raise ValueError(f"pretrain needs mode 'federated' (a '{fed.mode}' run has no global model to start)")
         if fed.mode == "centralized" and self.fleet.varies:
             raise ValueError("federation.mode 'centralized' pools the sessions of the user types; a fleet's "
                              "personal variation (fleet.*_std, capacity_kwh, charger_kw) needs 'federated' or 'local'")
@@ -850,6 +886,22 @@ def load_config(path: str | os.PathLike[str] | None = None, overrides: dict[str,
     if overrides:
         data = _deep_merge(data, overrides)
     return config_from_dict(data, str(p), _key_lines(text))
+
+
+def pretrain_config(cfg: Config) -> Config:
+    """The run that pretrains ``cfg``'s policy (``cfg.pretrain``): the same model, state and learner, a fleet of
+    ``pretrain.evs`` EVs drawn with ``pretrain.fleet_seed`` from the fleet's distributions, every EV trained every
+    round, without DP or SecAgg+, no evaluation during training."""
+    p, data = cfg.pretrain, cfg.model_dump()
+    fed = data["federation"]
+    fed.update(num_rounds=p.rounds, fraction_train=1.0, min_available_nodes=None, min_train_nodes=None,
+               initial_model=None, eval_every=0,
+               episodes_per_round=p.episodes_per_round or cfg.federation.episodes_per_round)
+    fed["dp"]["enabled"] = False
+    fed["secagg"]["enabled"] = False
+    data["fleet"].update(size=p.evs, seed=p.fleet_seed)
+    data["pretrain"] = PretrainConfig().model_dump()
+    return Config.model_validate(data)
 
 
 def flat_settings(cfg: Config) -> dict[str, Any]:

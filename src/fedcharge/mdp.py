@@ -214,6 +214,12 @@ class ChargingMDP:
             return clip(soc + relu(action) * self.efficiency - relu(-action) * self.soc_per_discharge, 0.0, 1.0)
         return clip(action * self.efficiency + soc, 0.0, 1.0)
 
+    def full_power_hours(self, soc: X, soc_departure: Any) -> X:
+        """Hours of charging at a_max still needed to bring SoC_t up to SoC_d: max(SoC_d - SoC_t, 0) /
+        (eta * a_max) (0 once there). Against the hours until departure it is the session's slack (its
+        laxity) in the EV's own terms, whatever its battery and charger."""
+        return relu(soc_departure - soc) * (1.0 / (self.efficiency * self.a_max))
+
     def energy_kwh(self, action: X) -> X:
         """Energy into the battery in one hour (kWh; < 0: discharged) of an applied action."""
         return action * self.capacity_kwh
@@ -279,13 +285,15 @@ class ObservationLayout:
     ``[0 .. n]`` prices psi_{t-n} .. psi_t normalised (p - mean) / std; then hours until
     departure / 24, hours until the anxious time / 24 (0 once inside it), SoC_t, SoC_x(t) (0 before
     t_x), SoC_d; then sin, cos of the local hour of day (``hour_of_day``); then K price-forecast
-    values (``forecast_h = K``); then a_max (``charge_rate``).
+    values (``forecast_h = K``); then a_max (``charge_rate``); then the hours of full-power charging
+    still needed to reach SoC_d / time_scale_h (``full_power_hours``).
     """
 
     history_h: int  # n: the state holds psi_{t-n} .. psi_t
     hour_of_day: bool = False
     forecast_h: int = 0
     charge_rate: bool = False  # a_max, after the forecast
+    full_power_hours: bool = False  # hours at a_max still needed to reach SoC_d, after a_max
     time_scale_h: float = 24.0  # hours are observed as h / time_scale_h
 
     #: offsets from psi_t (index n) of the features after the price window
@@ -302,7 +310,8 @@ class ObservationLayout:
         """The layout of the state ``cfg`` configures (window ``cfg.state_history_h``)."""
         o = cfg.observation
         return cls(history_h=int(cfg.state_history_h), hour_of_day=bool(o.hour_of_day),
-                   forecast_h=int(o.price_forecast_h), charge_rate=bool(o.charge_rate))
+                   forecast_h=int(o.price_forecast_h), charge_rate=bool(o.charge_rate),
+                   full_power_hours=bool(o.full_power_hours))
 
     @property
     def price_now(self) -> int:
@@ -350,9 +359,23 @@ class ObservationLayout:
         return self.forecast_end
 
     @property
+    def full_power_hours_index(self) -> int:
+        """Index of the hours at full power still needed to reach SoC_d (``full_power_hours``)."""
+        return self.forecast_end + int(self.charge_rate)
+
+    @property
     def dim(self) -> int:
         """Length of the observation vector."""
-        return self.forecast_end + int(self.charge_rate)
+        return self.forecast_end + int(self.charge_rate) + int(self.full_power_hours)
+
+    def soc_columns(self, mdp: ChargingMDP, soc: X, soc_departure: Any) -> dict[int, X]:
+        """The observed features that are functions of SoC_t, by index: SoC_t itself and, with
+        ``full_power_hours``, the hours at full power it leaves to reach SoC_d. The env writes them;
+        the post-decision critic rewrites them from SoC_{t+1}."""
+        cols = {self.soc: soc}
+        if self.full_power_hours:
+            cols[self.full_power_hours_index] = self.hours_feature(mdp.full_power_hours(soc, soc_departure))
+        return cols
 
     def hours_feature(self, hours: X) -> X:
         """An hour count as observed: hours / time_scale_h."""

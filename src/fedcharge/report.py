@@ -33,6 +33,7 @@ from fedcharge.evaluation.runs import (
     refuse_while_training,
 )
 from fedcharge.evaluation.week import simulate_week, write_week
+from fedcharge.plots.fleet import plot_fleet_shares
 from fedcharge.plots.training import plot_learning_curve, plot_training_curves
 from fedcharge.rundir import CorruptFileError, RunDir, write_text
 
@@ -139,6 +140,27 @@ def _fleet_spread_html(spread: dict) -> str:
             "battery (DIR/fleet_evaluation.csv).</p>")
 
 
+def _fleet_html(run_dir: Path, losing: list[dict]) -> str:
+    """A fleet's EVs: the figure of their shares against their batteries and their spread beside the MPC's,
+    and every EV the policy leaves worse off than uncontrolled charging or the threshold rule, by id."""
+    with tempfile.TemporaryDirectory(prefix="fcreport-") as tmp:
+        try:
+            img = _img(plot_fleet_shares(run_dir, Path(tmp) / "fleet.png"), "the fleet's shares")
+        except (FileNotFoundError, ValueError, KeyError) as exc:
+            img = f'<p class="note">fleet figure unavailable: {html.escape(str(exc))}</p>'
+    if not losing:
+        flagged = '<p class="note">On every EV the policy beats uncontrolled charging and the threshold rule.</p>'
+    else:
+        rows = "".join(
+            f"<tr><td>{r['ev']}</td><td>{html.escape(str(r['user_type']))}</td><td>{r.get('capacity_kwh', 0):.0f}</td>"
+            f"<td>{r.get('charger_kw', 0):.1f}</td><td>{r.get('a_max', 0):.3f}</td><td>{r['share']:.3f}</td>"
+            f"<td>{r['threshold_share']:.3f}</td><td>{html.escape(str(r['below']))}</td></tr>" for r in losing)
+        flagged = (f"<h3>{len(losing)} EV(s) the policy leaves worse off</h3><table><thead><tr><th>EV</th>"
+                   "<th>user type</th><th>battery, kWh</th><th>charger, kW</th><th>a_max, /h</th><th>policy</th>"
+                   f"<th>threshold rule</th><th>below</th></tr></thead><tbody>{rows}</tbody></table>")
+    return "<h3>The fleet EV by EV</h3>" + img + flagged
+
+
 def _learning_curve_html(run_dir: Path) -> str:
     """The learning curve figure (``DIR/learning_curve.csv`` of the same evaluation), embedded."""
     with tempfile.TemporaryDirectory(prefix="fcreport-") as tmp:
@@ -239,6 +261,8 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
             extra = _differences_html(ej.get("policy_minus_reference") or {})
             extra += "".join(f'<p class="note">{html.escape(n)}</p>' for n in ej.get("notes", []))
             extra += _fleet_spread_html(ej.get("fleet_spread") or {})
+            if ej.get("fleet_spread"):
+                extra += _fleet_html(run_dir, ej.get("losing_evs") or [])
         if run.learning_curve.is_file():
             extra += _learning_curve_html(run_dir)
         zero = summary.drop_duplicates("user_type")[["user_type", "zero_gap_sessions"]]

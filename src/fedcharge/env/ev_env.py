@@ -166,7 +166,8 @@ class EVChargingEnv(gym.Env):
         t = s.arrival_h + k
         obs[lay.hours_left] = lay.hours_feature(s.departure_h - t)
         obs[lay.hours_to_anxious] = lay.hours_feature(max(s.anxious_h - t, 0))
-        obs[lay.soc] = self._soc
+        for i, value in lay.soc_columns(self.mdp, self._soc, s.soc_departure).items():
+            obs[i] = value
         obs[lay.soc_anxiety] = self._anxiety_soc(k)
         obs[lay.soc_departure] = s.soc_departure
         if lay.hour_of_day:

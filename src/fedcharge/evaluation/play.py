@@ -138,6 +138,17 @@ def play_controllers(
 
 
 
+def ev_batteries(cfg: Config) -> pd.DataFrame:
+    """Each EV's battery as it is simulated: columns ev, capacity_kwh, charger_kw, a_max (fraction of capacity
+    an hour at full power)."""
+    rows = []
+    for ev in fleet(cfg):
+        b = ev_config(cfg, ev.index).battery
+        rows.append({"ev": ev.index, "capacity_kwh": float(b.capacity_kwh),
+                     "charger_kw": float(b.a_max * b.capacity_kwh), "a_max": float(b.a_max)})
+    return pd.DataFrame(rows)
+
+
 def play_fleet(cfg: Config, prices: Any, names: Sequence[str],
                policy_weights: Callable[[int], dict[str, np.ndarray]] | None = None) -> EvaluationResult:
     """Every controller of ``names`` on every EV's own sessions.
@@ -174,7 +185,7 @@ def play_fleet(cfg: Config, prices: Any, names: Sequence[str],
             frames.append(df.assign(session=df["session"] + ev.index * K, ev=ev.index))
     per_session = pd.concat(frames, ignore_index=True)
     result = EvaluationResult(summarize(per_session), per_session, seconds)
-    result.fleet = ev_shares(per_session)
+    result.fleet = ev_shares(per_session, ev_batteries(cfg))
     n = per_session["ev"].nunique()
     result.notes.append(f"fleet: {n} EVs x {K} sessions of their own (evaluation.sessions_per_client)")
     return result

@@ -188,13 +188,18 @@ class EvaluationResult:
                                        for ref, by in self.policy_differences().items()},
             "seconds": self.seconds,
             "notes": self.notes,
-        } | ({} if self.fleet is None else {"fleet_spread": fleet_spread(self.fleet)})
+        } | ({} if self.fleet is None else {
+            "fleet_spread": fleet_spread(self.fleet),
+            # every EV the policy leaves worse off than uncontrolled charging or the threshold rule, by id
+            "losing_evs": [{k: clean(v) for k, v in r.items()}
+                           for r in losing_evs(self.fleet).to_dict(orient="records")]})
 
 
 
-def ev_shares(per_session: pd.DataFrame) -> pd.DataFrame:
+def ev_shares(per_session: pd.DataFrame, batteries: pd.DataFrame | None = None) -> pd.DataFrame:
     """Each EV's share of optimal savings per controller: columns ev, user_type, controller, sessions,
-    reward, share_of_optimal_savings (NaN where the EV's optimum does not beat uncontrolled)."""
+    reward, share_of_optimal_savings (NaN where the EV's optimum does not beat uncontrolled), and with
+    ``batteries`` (one row per ev) its columns (the EV's capacity_kwh, charger_kw, a_max)."""
     means = per_session.groupby(["ev", "user_type", "controller"], sort=True)["reward"].agg(["mean", "size"])
     rows = []
     for (ev, ut), block in means.groupby(level=[0, 1]):
@@ -204,7 +209,24 @@ def ev_shares(per_session: pd.DataFrame) -> pd.DataFrame:
             rows.append({"ev": int(ev), "user_type": ut, "controller": ctrl, "sessions": int(row["size"]),
                          "reward": float(row["mean"]),
                          "share_of_optimal_savings": share_of_savings(row["mean"], unc, opt)})
-    return pd.DataFrame(rows)
+    shares = pd.DataFrame(rows)
+    return shares if batteries is None else shares.merge(batteries, on="ev", how="left")
+
+
+def losing_evs(shares: pd.DataFrame, controller: str = "policy") -> pd.DataFrame:
+    """The EVs on which ``controller`` does worse than uncontrolled charging (share < 0) or than the threshold
+    rule: one row each (ev, user_type, its battery columns where known, its share, the threshold rule's, and
+    ``below``: 'uncontrolled' or 'threshold'), worst first. Empty where it beats both on every EV."""
+    s = shares.pivot_table(index="ev", columns="controller", values="share_of_optimal_savings", aggfunc="first")
+    if controller not in s:
+        return pd.DataFrame()
+    info = shares.drop_duplicates("ev").set_index("ev").drop(
+        columns=["controller", "sessions", "reward", "share_of_optimal_savings"])
+    mine = s[controller]
+    thr = s["threshold"] if "threshold" in s else pd.Series(np.nan, index=s.index)
+    below = np.where(mine < 0, "uncontrolled", np.where(mine < thr, "threshold", ""))
+    out = info.assign(share=mine, threshold_share=thr, below=below)
+    return out[out.below != ""].sort_values("share").reset_index()
 
 
 def fleet_spread(shares: pd.DataFrame) -> dict[str, dict[str, float]]:

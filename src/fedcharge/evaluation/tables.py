@@ -9,7 +9,7 @@ from rich.table import Table
 
 from fedcharge import metrics as M
 from fedcharge.evaluation.controllers import REFERENCE_CONTROLLERS
-from fedcharge.evaluation.scoring import EvaluationResult, fleet_spread
+from fedcharge.evaluation.scoring import EvaluationResult, fleet_spread, losing_evs
 
 
 def print_table(result: EvaluationResult, console=None, title: str = "Evaluation") -> None:
@@ -63,5 +63,14 @@ def print_table(result: EvaluationResult, console=None, title: str = "Evaluation
         console.print("the fleet's spread, share of optimal savings per EV (best / median / worst): " + ", ".join(
             f"{c} {v['best']:.3f} / {v['median']:.3f} / {v['worst']:.3f}"
             for c, v in fleet_spread(result.fleet).items() if c not in ("uncontrolled", "optimal")))
+        losing = losing_evs(result.fleet)
+        if len(losing):
+            console.print(f"[bold yellow]{len(losing)} EV(s) where the policy does worse than "
+                          "uncontrolled charging or the threshold rule:[/]")
+            for r in losing.itertuples():
+                battery = (f", {r.capacity_kwh:.0f} kWh, {r.charger_kw:.1f} kW charger (a_max {r.a_max:.3f}/h)"
+                           if hasattr(r, "capacity_kwh") else "")
+                console.print(f"  EV {r.ev} ({r.user_type}{battery}): share {r.share:.3f}, threshold rule "
+                              f"{r.threshold_share:.3f}: below {r.below}")
     for n in result.notes:
         console.print(f"[dim]{n}[/]")

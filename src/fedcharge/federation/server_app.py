@@ -32,6 +32,7 @@ from fedcharge.federation.run_settings import RunSettings
 from fedcharge.federation.strategy import RecordedStrategy, accountant, evaluate_fn, fedavg, with_privacy
 from fedcharge.learner.runtime import configure
 from fedcharge.rundir import RunDir
+from fedcharge.rundir.initial_model import load_initial_model, start_model
 from fedcharge.rundir.recorder import RunRecorder
 
 
@@ -52,8 +53,9 @@ def run_server(grid: Grid, context: Context, settings: RunSettings, cfg: Config 
         if recorder.start_round > 0:
             initial = out.load_weights("global", recorder.start_round)
             log(INFO, "fedcharge: resuming after round %d", recorder.start_round)
-        else:
-            initial = agent.get_weights()
+        else:  # fresh networks, or the model the run starts from (pretrained: federation.initial_model)
+            start = start_model(cfg, out.path)
+            initial = agent.get_weights() if start is None else load_initial_model(start, agent.weight_shapes())
             recorder.save_global(0, initial, agent.dims())
         train_config = ConfigRecord({"cfg-yaml": cfg.to_yaml(), "state-dir": str(out.state.path.resolve()),
                                      "state-store": settings.state_store})

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 from fedcharge import metrics as M
 from fedcharge.agent_setup import RunResources, num_agents
-from fedcharge.config import Config
+from fedcharge.config import Config, pretrain_config
 from fedcharge.federation.run_settings import FederationError, RunSettings
 from fedcharge.launch.patches import ray_keeps_our_sigterm
 from fedcharge.launch.progress import TrainingProgress
@@ -64,7 +64,8 @@ def train(
     :class:`~fedcharge.launch.supervisor.RunInterrupted` on SIGINT / SIGTERM.
     """
     apply_quiet_env()
-    RunResources(cfg).check_sessions()  # a config or price file that cannot train: refused before anything starts
+    run = RunResources(cfg)
+    run.check_sessions()  # a config or price file that cannot train: refused before anything starts
     if cfg.sac.device != "cpu":
         # jax only to check a device other than the CPU, before any process starts (the CPU needs no check)
         from fedcharge.learner.runtime import check_device
@@ -80,6 +81,9 @@ def train(
         if resume:
             info = out.read_info()
             if not info or not out.config.is_file():
+                if out.pretrain.is_dir():
+                    raise FederationError(f"--resume: {out.path} holds only the pretraining of a run ({out.pretrain}): "
+                                          "the same command without --resume continues it")
                 raise FederationError(f"--resume: {out.path} has no run.json/config.yaml of an earlier run")
             check_resumable(out, info, cfg, warn)
             tables = ((out.metrics, M.METRIC_COLUMNS), (out.rounds, M.ROUND_COLUMNS),
@@ -105,6 +109,12 @@ def train(
             start = 0
         else:
             start = 0
+        if cfg.federation.initial_model is not None and not resume:  # a model that does not fit: refused here
+            _check_initial_model(cfg, run, out)
+        if cfg.pretrain.rounds > 0 and not resume:  # first the policy on simulated EVs (RUN_DIR/pretrain)
+            train(pretrain_config(cfg), out.pretrain, resume=RunDir(out.pretrain).info.is_file(), runtime=runtime,
+                  progress=progress, console=console, state_store=state_store, app_dir=app_dir,
+                  client_app=client_app)
         out.write_config(cfg)
         settings = RunSettings(config_path=str(out.config), out_dir=str(out.path),
                                num_rounds=cfg.federation.num_rounds, mode=cfg.federation.mode, resume=resume,
@@ -152,6 +162,17 @@ def train(
         err = info.get("error") or f"the run ended with status {status!r} (see the log above)"
         raise FederationError(err)
     return info
+
+
+def _check_initial_model(cfg: Config, run: RunResources, out: RunDir) -> None:
+    """Refuse (:class:`~fedcharge.config.ConfigError`, one line) a ``federation.initial_model`` whose networks
+    do not fit the run's, before any process starts (JAX set up as the run's server sets it up)."""
+    from fedcharge.learner.runtime import configure
+    from fedcharge.rundir.initial_model import load_initial_model
+
+    assert cfg.federation.initial_model is not None
+    configure(cfg.sac.num_threads, cfg.sac.compile_cache, out.path)
+    load_initial_model(cfg.federation.initial_model, run.new_agent(seed=0).weight_shapes())
 
 
 def _warner(console: Any) -> Any:

@@ -107,9 +107,21 @@ class PostDecisionModel:
         """
         prep = self.prepare(obs)
         reward, soc_next = self.step(prep, action)
-        i = self.soc_index
-        post = jnp.concatenate([obs[:, :i], soc_next, obs[:, i + 1 :]], axis=1)
-        return reward, post, prep.last
+        return reward, replace_columns(obs, self.post_columns(prep, soc_next)), prep.last
+
+    def post_columns(self, prep: "Prepared", soc_next: jax.Array) -> dict[int, jax.Array]:
+        """The raw columns (index -> (B, 1)) the post-decision state changes: every feature that is a
+        function of SoC (:meth:`~fedcharge.mdp.ObservationLayout.soc_columns`), at SoC_{t+1}."""
+        return self.layout.soc_columns(self.mdp, soc_next, prep.soc_departure)
+
+
+def replace_columns(x: jax.Array, columns: dict[int, jax.Array]) -> jax.Array:
+    """``x`` (B, D) with column i replaced by ``columns[i]`` (B, 1), for each i."""
+    parts, start = [], 0
+    for i in sorted(columns):
+        parts += [x[:, start:i], columns[i]]
+        start = i + 1
+    return jnp.concatenate([*parts, x[:, start:]], axis=1)
 
 
 # The model is a pytree of its numbers (the layout, ints, is its static part): an argument of the

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import optax
 
 from fedcharge.learner.networks import ActorSpec, Critics, Params, actor_mean_action, actor_sample, twin_critic
-from fedcharge.learner.post_decision import PostDecisionBatch, PostDecisionModel, Prepared
+from fedcharge.learner.post_decision import PostDecisionBatch, PostDecisionModel, Prepared, replace_columns
 
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
@@ -134,8 +134,9 @@ def q_values(critic: Critics, o_in: jax.Array, action: jax.Array, spec: UpdateSp
         return twin_critic(critic, jnp.concatenate([o_in, action], axis=-1))
     assert prepared is not None, "the post-decision critic needs the prepared step"
     reward, soc_next = stepped if stepped is not None else model.step(prepared, action)
-    # the post-decision state: SoC_t replaced by SoC_{t+1}
-    post_in = jnp.concatenate([o_in[:, :i], obs_in(soc_next, spec, hp), o_in[:, i + 1:]], axis=-1)
+    # the post-decision state: SoC_t (and what the state derives from it) at SoC_{t+1}
+    post = {j: obs_in(col, spec, hp) for j, col in model.post_columns(prepared, soc_next).items()}
+    post_in = replace_columns(o_in, post)
     return reward[None] + (1.0 - prepared.last)[None] * twin_critic(critic, post_in)
 
 

@@ -188,6 +188,8 @@ class RunDir:
     superlink_log = property(lambda self: self.path / "superlink.log", doc="log of the private SuperLink")
     flwr_log = property(lambda self: self.path / "flwr-run.log", doc="log of `flwr run`")
     lock_file = property(lambda self: self.path / "run.lock", doc="the owner of the directory (RunLock)")
+    pretrain = property(lambda self: self.path / "pretrain",
+                        doc="the run's pretraining (pretrain.rounds > 0): a run directory of its own")
     week_source = property(lambda self: self.week / "source.json", doc="which checkpoints week/ was made from")
 
     def lock(self, warn: Callable[[str], None] | None = None) -> RunLock:
@@ -199,7 +201,7 @@ class RunDir:
         return [self.config, self.info, self.metrics, self.eval_metrics, self.rounds, self.checkpoints,
                 self.state.path, self.tb, self.eval_sessions, self.evaluation_csv, self.evaluation_json,
                 self.evaluation_sessions, self.learning_curve, self.fleet_evaluation, self.week, self.training_png,
-                self.report, self.superlink_log, self.flwr_log]
+                self.report, self.superlink_log, self.flwr_log, self.pretrain]
 
     def holds_run(self) -> bool:
         """Whether the directory holds (part of) a training run: run.json, config.yaml, its tables,
