@@ -57,3 +57,52 @@ def test_a_run_starts_from_another_runs_global_model_and_a_model_that_does_not_f
     save_weights(tmp_path / "nan.npz", bad)
     with pytest.raises(ConfigError, match="not finite"):
         load_initial_model(tmp_path / "nan.npz", shapes)
+
+
+def test_a_run_that_pretrains_starts_from_its_pretraining_and_reuses_it(tmp_path):
+    """pretrain.rounds > 0: RUN_DIR/pretrain is a run of its own on pretrain.evs simulated EVs (another seed than
+    the fleet's), every EV every round, no DP; the run's round 0 is its last global model; run again into the
+    same directory (the run itself cut short), the completed pretraining is reused, not retrained."""
+    from fedcharge.config import pretrain_config
+
+    cfg = tiny_cfg(num_rounds=1, eval_every=0)
+    cfg.pretrain.rounds, cfg.pretrain.evs, cfg.pretrain.episodes_per_round = 2, 4, 2
+    pre = pretrain_config(cfg)
+    assert (pre.fleet_size, pre.fleet.seed, pre.federation.num_rounds, pre.federation.episodes_per_round) == (
+        4, cfg.pretrain.fleet_seed, 2, 2)
+    assert pre.federation.fraction_train == 1.0 and not pre.federation.dp.enabled and pre.pretrain.rounds == 0
+    out = tmp_path / "run"
+    info = train(cfg, out, progress=False)
+    assert info["status"] == "completed" and info["rounds_completed"] == 1
+    pre_info = json.loads((out / "pretrain" / "run.json").read_text())
+    assert pre_info["rounds_completed"] == 2 and pre_info["fleet_size"] == 4
+    rounds = [r.split(",")[-1] for r in (out / "pretrain" / "rounds.csv").read_text().splitlines()[1:]]
+    assert rounds == ["0 1 2 3", "0 1 2 3"]  # every simulated EV, every round
+    pretrained = RunDir(out / "pretrain").load_weights("global", round=2)
+    start = RunDir(out).load_weights("global", round=0)
+    assert all(np.array_equal(start[k], pretrained[k]) for k in pretrained)
+
+    # the run's own files gone (cut short before it started): the same command reuses the pretraining
+    before = (out / "pretrain" / "checkpoints" / "global_round_0002.npz").stat().st_mtime_ns
+    import shutil
+
+    for f in RunDir(out).run_files():
+        if f != out / "pretrain" and f.is_dir():
+            shutil.rmtree(f)
+        elif f != out / "pretrain":
+            f.unlink(missing_ok=True)
+    assert train(cfg, out, progress=False)["status"] == "completed"
+    assert (out / "pretrain" / "checkpoints" / "global_round_0002.npz").stat().st_mtime_ns == before
+
+
+@pytest.mark.parametrize("data, fragment", [
+    ({"pretrain": {"rounds": 2}, "federation": {"initial_model": "x"}}, "both set"),
+    ({"pretrain": {"rounds": 2, "fleet_seed": 0}}, "the fleet's own"),
+    ({"pretrain": {"rounds": 2}, "federation": {"mode": "local"}}, "pretrain needs mode 'federated'"),
+])
+def test_pretraining_settings_that_cannot_work_are_refused(data, fragment):
+    from helpers import paper_config_from
+
+    with pytest.raises(ConfigError) as exc:
+        paper_config_from(data)
+    assert fragment in str(exc.value), str(exc.value)
