@@ -459,7 +459,8 @@ class DPConfig(_Model):
     ``clipping_norm`` (Flower's ``fixedclipping_mod``), the server adds Gaussian noise of std
     ``noise_multiplier * clipping_norm / sampled clients`` to their mean
     (``DifferentialPrivacyClientSideFixedClipping``), and Flower's RDP accountant adds up (epsilon, delta)
-    over the rounds (client-level, add-or-remove-one neighbours, no credit for sampling)."""
+    over the rounds (client-level, add-or-remove-one neighbours; credit for the sampling only under
+    ``federation.sampling: poisson``, where the mean is over the expected cohort)."""
 
     enabled: Bool = False
     noise_multiplier: Float = Field(1.0, gt=0,
@@ -501,6 +502,11 @@ class FederationConfig(_Model):
     fraction_train: Float = Field(
         1.0, gt=0, le=1, description="share of the connected nodes Flower's FedAvg samples to train each round "
         "(at least min_train_nodes); 1: every node (the paper)")
+    sampling: Literal["fixed", "poisson"] = Field(
+        "fixed", description="how a round's nodes are drawn: fixed: Flower's FedAvg, int(nodes * fraction_train) "
+        "of the connected nodes without replacement (the DP accountant takes no credit for it); poisson: each "
+        "connected node on its own with probability fraction_train, a cohort of random size (the accountant "
+        "credits the sampling; under DP the mean is taken over the expected cohort: docs/model.md §6)")
     initial_model: Path | None = Field(
         None, description="the global model round 1 starts from: a run directory (the global model of its last "
         "completed round) or a checkpoint .npz (checkpoints/global_round_XXXX.npz); a relative path is "
@@ -710,6 +716,16 @@ class Config(_Model):
         if fed.dp.enabled and fed.dp.delta >= 1.0 / n:
             raise ValueError(f"federation.dp.delta = {fed.dp.delta:g} >= 1 / {n} EVs: with delta that large "
                              "one user's data may leak outright; take delta below 1 / fleet size")
+        if fed.sampling == "poisson":
+            if fed.min_train_nodes is not None:
+                raise ValueError("federation.min_train_nodes with sampling 'poisson': a Poisson round's size is "
+                                 "random (each EV with probability fraction_train); leave min_train_nodes out")
+            expected = self.num_nodes * fed.fraction_train
+            if fed.dp.enabled and abs(expected - round(expected)) > 1e-9:
+                raise ValueError(f"federation.fraction_train = {fed.fraction_train:g} of {self.num_nodes} nodes "
+                                 f"expects {expected:g} EVs a round: under DP with sampling 'poisson' the noise and "
+                                 "the accountant are sized for a whole expected cohort; take fraction_train = k / "
+                                 "fleet size")
         if fed.secagg.enabled and self.clients_per_round < 3:
             raise ValueError(f"federation.secagg needs at least 3 clients a round (this run samples "
                              f"{self.clients_per_round}): the sum of two tells each of them the other's model")

@@ -21,7 +21,7 @@ from fedcharge.cli.common import Commands, ConfigOpt, OverwriteOpt, console, fai
 from fedcharge.cli.config import app as config_app
 from fedcharge.cli.plot import app as plot_app
 from fedcharge.cli.prices import app as prices_app
-from fedcharge.config import ConfigError, config_from_dict
+from fedcharge.config import Config, ConfigError, config_from_dict
 from fedcharge.launch.supervisor import RunInterrupted
 from fedcharge.prices.errors import PriceDataError
 from fedcharge.rundir import RunDir
@@ -115,8 +115,9 @@ def train(
     else:  # a fleet: its size and types, not a list of N names
         who = (f"a fleet of {cfg.fleet_size} EVs ({', '.join(dict.fromkeys(fed.agents))}"
                + (", each with its own habits and battery" if cfg.fleet.varies else "") + ")")
-    extra = (f", {fed.fraction_train:.0%} sampled a round" if fed.fraction_train < 1 else "") + (
-        f", DP (noise {fed.dp.noise_multiplier:g}, clipping {fed.dp.clipping_norm:g})" if fed.dp.enabled else "") + (
+    sampled = (f", each EV with probability {fed.fraction_train:.0%} a round" if fed.sampling == "poisson"
+               else f", {fed.fraction_train:.0%} sampled a round")
+    extra = (sampled if fed.fraction_train < 1 else "") + (_dp_line(cfg) if fed.dp.enabled else "") + (
         ", SecAgg+" if fed.secagg.enabled else "")
     console.print(f"fedcharge train: {source}, mode [bold]{fed.mode}[/], {who}{extra}, "
                   f"{fed.num_rounds} rounds -> {out}")
@@ -143,6 +144,16 @@ def train(
     )
     if info.get("error") and info.get("status") == "completed":  # a planned early end (the privacy budget)
         console.print(f"[yellow]{escape(str(info['error']))}[/]")
+
+
+def _dp_line(cfg: Config) -> str:
+    """The DP settings and the epsilon the whole run will spend (the accountant of its sampling)."""
+    from fedcharge.federation.privacy import epsilon_after
+
+    dp, rounds = cfg.federation.dp, cfg.federation.num_rounds
+    credit = "Poisson-sampled" if cfg.federation.sampling == "poisson" else "no credit for the sampling"
+    return (f", DP (noise {dp.noise_multiplier:g}, clipping {dp.clipping_norm:g}; epsilon "
+            f"{epsilon_after(cfg, rounds):.2f} at delta {dp.delta:g} after {rounds} rounds, {credit})")
 
 
 def _interrupted(out: Path, exc: KeyboardInterrupt) -> NoReturn:

@@ -33,12 +33,13 @@ from flwr.server.client_proxy import ClientProxy
 from flwr.server.strategy import DifferentialPrivacyClientSideFixedClipping, FedAvg, Strategy
 from flwr.server.workflow import DefaultWorkflow, SecAggPlusWorkflow
 from flwr.serverapp import Grid
-from flwr.serverapp.exception import PrivacyBudgetExhausted
 
 from fedcharge.federation.arrays import weights_to_arrayrecord
 from fedcharge.federation.node_store import agent_of_reason
+from fedcharge.federation.privacy import check_budget, privacy_event, spent_record
 from fedcharge.federation.run_settings import all_failed
-from fedcharge.federation.strategy import privacy_event, spent_record, wait_for_nodes
+from fedcharge.federation.sampling import LegacyPoissonFedAvg
+from fedcharge.federation.strategy import wait_for_nodes
 from fedcharge.rundir.recorder import ClientFailure, ClientResult
 
 if TYPE_CHECKING:
@@ -97,12 +98,17 @@ class SecAggRecorded(Strategy):
                  dims: dict[str, Any], train_config: dict[str, Any], evaluator: RoundEvaluator,
                  accountant: Any = None) -> None:
         fed = cfg.federation
-        self.base = FedAvg(fraction_fit=fed.fraction_train, fraction_evaluate=0.0, min_fit_clients=cfg.min_train_nodes,
-                           min_available_clients=cfg.min_available_nodes, min_evaluate_clients=0,
-                           initial_parameters=ndarrays_to_parameters(list(initial.values())))
+        common: dict[str, Any] = dict(fraction_evaluate=0.0, min_fit_clients=cfg.min_train_nodes,
+                                      min_available_clients=cfg.min_available_nodes, min_evaluate_clients=0,
+                                      initial_parameters=ndarrays_to_parameters(list(initial.values())))
+        self.poisson = fed.sampling == "poisson"
+        self.base = (LegacyPoissonFedAvg(q=fed.fraction_train, seed=fed.seed, round_offset=recorder.start_round,
+                                         minimum=3, expected=cfg.clients_per_round if fed.dp.enabled else None,
+                                         **common)
+                     if self.poisson else FedAvg(fraction_fit=fed.fraction_train, **common))
         self.strategy: Strategy = self.base if not fed.dp.enabled else DifferentialPrivacyClientSideFixedClipping(
             self.base, fed.dp.noise_multiplier, fed.dp.clipping_norm, cfg.clients_per_round)
-        self.rec, self.grid, self.dims, self.evaluator = recorder, grid, dims, evaluator
+        self.cfg, self.rec, self.grid, self.dims, self.evaluator = cfg, recorder, grid, dims, evaluator
         self.keys, self.dtypes = list(initial), [a.dtype for a in initial.values()]
         self.global_weights = dict(initial)
         self.offset, self.timeout, self.accountant = recorder.start_round, fed.round_timeout_s, accountant
@@ -125,13 +131,11 @@ class SecAggRecorded(Strategy):
         r = self.offset + server_round
         self._t_round = time.perf_counter()
         self.wait(r)
-        if self.accountant is not None and self.dp.max_epsilon is not None and self.accountant.would_exceed(self.event):
-            spent = self.accountant.get_privacy_spent()
-            raise PrivacyBudgetExhausted(f"the next private release would exceed max_epsilon (current epsilon: "
-                                         f"{spent.epsilon}, delta: {spent.delta})")
+        check_budget(self.accountant, self.cfg)
         self._connected = set(self.grid.get_node_ids())
         pairs = self.strategy.configure_fit(server_round, parameters, client_manager)
-        if self.accountant is not None and len(pairs) != self.sampled:  # as Flower's accounted DP wrapper refuses
+        if self.accountant is not None and not self.poisson and len(pairs) != self.sampled:  # as Flower's accounted
+            # DP wrapper refuses
             raise ValueError(f"round {r}: Flower sampled {len(pairs)} clients, not the {self.sampled} the DP noise "
                              "and accountant are sized for (is the whole fleet connected?)")
         for _, fitins in pairs:
@@ -181,6 +185,12 @@ class SecAggRecorded(Strategy):
         if server_round == 0:
             return None
         r = self.offset + server_round
+        if self._recorded != r and not self._asked:  # a Poisson sample too small for SecAgg+: none asked
+            if self.accountant is not None:  # the round counts as a release
+                self.accountant.compose(self.event)
+            self._recorded = r
+            self.rec.finish_round(r, [], [], time.perf_counter() - self._t_round, self._connected, None,
+                                  self.global_weights, self.dims, self.privacy_spent(), skipped=True)
         if self._recorded != r:  # the workflow never reached aggregate_fit
             self._record(r, [], [], None, f"SecAgg+ halted the round: too few of the {len(self._asked)} clients "
                                           "asked took part to unmask the sum (see the nodes' logs)")

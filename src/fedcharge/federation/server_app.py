@@ -27,9 +27,10 @@ from fedcharge.agent_setup import RunResources
 from fedcharge.config import Config
 from fedcharge.federation import secagg, server_thread
 from fedcharge.federation.arrays import weights_to_arrayrecord
+from fedcharge.federation.privacy import accountant
 from fedcharge.federation.round_evaluation import RoundEvaluator
 from fedcharge.federation.run_settings import RunSettings
-from fedcharge.federation.strategy import RecordedStrategy, accountant, evaluate_fn, fedavg, with_privacy
+from fedcharge.federation.strategy import RecordedStrategy, evaluate_fn, fedavg, with_privacy
 from fedcharge.learner.runtime import configure
 from fedcharge.rundir import RunDir
 from fedcharge.rundir.initial_model import load_initial_model, start_model
@@ -60,15 +61,17 @@ def run_server(grid: Grid, context: Context, settings: RunSettings, cfg: Config 
         train_config = ConfigRecord({"cfg-yaml": cfg.to_yaml(), "state-dir": str(out.state.path.resolve()),
                                      "state-store": settings.state_store})
         evaluator = RoundEvaluator(run, recorder)
+        ledger = accountant(cfg, releases=int(recorder.privacy.get("releases", 0)))  # --resume: the rounds before
         try:
             if cfg.federation.secagg.enabled:
                 secagg.run_secagg(grid, context, cfg, remaining, secagg.SecAggRecorded(
-                    cfg, recorder, grid, initial, agent.dims(), dict(train_config), evaluator,
-                    accountant(cfg, recorder)))
+                    cfg, recorder, grid, initial, agent.dims(), dict(train_config), evaluator, ledger))
             else:
-                base = fedavg(cfg)
-                strategy = with_privacy(cfg, base, accountant(cfg, recorder))
-                RecordedStrategy(strategy, cfg, recorder, agent.dims(), base.min_available_nodes).start(
+                base = fedavg(cfg, recorder.start_round)
+                strategy = with_privacy(cfg, base, ledger)
+                poisson = cfg.federation.sampling == "poisson"  # Flower's wrapper cannot account a varying cohort
+                RecordedStrategy(strategy, cfg, recorder, agent.dims(), base.min_available_nodes,
+                                 ledger if poisson else None).start(
                     grid=grid, initial_arrays=weights_to_arrayrecord(initial), num_rounds=remaining,
                     timeout=cfg.federation.round_timeout_s, train_config=train_config,
                     evaluate_fn=evaluate_fn(evaluator))

@@ -1,11 +1,12 @@
 """The server's strategy: Flower's FedAvg over the EV agents, DP-wrapped where configured, every round recorded.
 
 Flower's :class:`flwr.serverapp.strategy.FedAvg` does the sampling and the averaging (:func:`fedavg`):
-``fraction_train`` of the connected nodes each round; equal weights (the paper) weight by the
+``fraction_train`` of the connected nodes each round (``federation.sampling: poisson``: each node with
+probability ``fraction_train``, :mod:`~fedcharge.federation.sampling`); equal weights (the paper) weight by the
 constant MetricRecord key ``weight``, ``weighting: samples`` by ``num-examples``. With
 ``federation.dp`` Flower's ``DifferentialPrivacyClientSideFixedClipping`` wraps it, with Flower's RDP
-accountant (:func:`with_privacy`, :func:`accountant`). :class:`RecordedStrategy` wraps the result: it only
-numbers the rounds globally (``--resume``), hands each round's replies and (epsilon, delta) to the
+accountant (:func:`with_privacy`, :mod:`~fedcharge.federation.privacy`). :class:`RecordedStrategy` wraps
+the result: it only numbers the rounds globally (``--resume``), hands each round's replies and (epsilon, delta) to the
 :class:`~fedcharge.rundir.recorder.RunRecorder` and stops the run with a clear error when every client
 failed. The server evaluates the global model on evaluation days every ``eval_every`` rounds
 (:func:`evaluate_fn`).
@@ -22,73 +23,56 @@ failure of its round, and an agent whose node is no longer connected fails each 
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
 from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord
-from flwr.serverapp import GaussianPrivacyEvent, Grid, NeighboringRelation, PrivacyConfig, SamplingMethod
+from flwr.serverapp import Grid
 from flwr.serverapp.strategy import DifferentialPrivacyClientSideFixedClipping, FedAvg, Strategy
 
 from fedcharge import metrics as M
-from fedcharge.agent_setup import num_agents
 from fedcharge.config import Config
 from fedcharge.federation.arrays import arrayrecord_to_weights
 from fedcharge.federation.node_store import agent_of_reason
+from fedcharge.federation.privacy import check_budget, privacy_event, spent_record
 from fedcharge.federation.round_evaluation import RoundEvaluator
 from fedcharge.federation.run_settings import FederationError, all_failed
+from fedcharge.federation.sampling import PoissonFedAvg
 from fedcharge.rundir.recorder import ClientFailure, ClientResult, RunRecorder
 
 
-def fedavg(cfg: Config) -> FedAvg:
+def fedavg(cfg: Config, round_offset: int = 0) -> FedAvg:
     """Flower's FedAvg as the config sets it: ``fraction_train`` of the connected nodes each round (at
-    least ``min_train_nodes``), a round starting once ``min_available_nodes`` are connected, equal
-    weights (``weight``) or by ``num-examples``; evaluation on the server only."""
+    least ``min_train_nodes``; ``federation.sampling: poisson``: each node with probability ``fraction_train``,
+    :class:`~fedcharge.federation.sampling.PoissonFedAvg`, drawn by the global round ``round_offset`` + Flower's),
+    a round starting once ``min_available_nodes`` are connected, equal weights (``weight``) or by
+    ``num-examples``; evaluation on the server only."""
     fed = cfg.federation
-    return FedAvg(fraction_train=fed.fraction_train, fraction_evaluate=0.0, min_train_nodes=cfg.min_train_nodes,
-                  min_available_nodes=cfg.min_available_nodes,
-                  min_evaluate_nodes=0,  # evaluation runs on the server (evaluate_fn)
-                  weighted_by_key=M.NUM_EXAMPLES if fed.weighting == "samples" else M.WEIGHT)
-
-
-def accountant(cfg: Config, recorder: RunRecorder) -> Any:
-    """Flower's RDP accountant of a DP run (``federation.dp``; None without): client-level,
-    add-or-remove-one neighbours, no credit for sampling, with the releases of an earlier part of the run
-    (``--resume``) composed in first."""
-    dp = cfg.federation.dp
-    if not dp.enabled:
-        return None
-    from flwr.serverapp import RdpAccountant  # Flower loads it (and dp-accounting) lazily: only DP runs need it
-
-    acc = RdpAccountant(PrivacyConfig(
-        target_delta=dp.delta, population_size=num_agents(cfg), max_epsilon=dp.max_epsilon,
-        neighboring_relation=NeighboringRelation.ADD_OR_REMOVE_ONE, sampling_method=SamplingMethod.NO_AMPLIFICATION))
-    if releases := int(recorder.privacy.get("releases", 0)):
-        acc.compose(privacy_event(cfg), count=releases)
-    return acc
-
-
-def privacy_event(cfg: Config) -> GaussianPrivacyEvent:
-    """One DP release for Flower's accountant: noise ``federation.dp.noise_multiplier`` on the mean of the
-    :attr:`~fedcharge.config.Config.clients_per_round` sampled of the fleet's nodes."""
-    return GaussianPrivacyEvent(noise_multiplier=cfg.federation.dp.noise_multiplier,
-                                sample_size=cfg.clients_per_round, population_size=num_agents(cfg))
-
-
-def spent_record(spent: Any) -> dict[str, float] | None:
-    """Flower's privacy spent (epsilon, delta, releases) as the recorder keeps it (None: no DP)."""
-    return None if spent is None else {"epsilon": float(spent.epsilon), "delta": float(spent.delta),
-                                       "releases": int(spent.num_releases)}
+    common: dict[str, Any] = dict(
+        fraction_evaluate=0.0, min_train_nodes=cfg.min_train_nodes, min_available_nodes=cfg.min_available_nodes,
+        min_evaluate_nodes=0,  # evaluation runs on the server (evaluate_fn)
+        weighted_by_key=M.NUM_EXAMPLES if fed.weighting == "samples" else M.WEIGHT)
+    if fed.sampling == "poisson":
+        return PoissonFedAvg(q=fed.fraction_train, seed=fed.seed, round_offset=round_offset, minimum=1,
+                             expected=cfg.clients_per_round if fed.dp.enabled else None, **common)
+    return FedAvg(fraction_train=fed.fraction_train, **common)
 
 
 def with_privacy(cfg: Config, strategy: FedAvg, accountant: Any) -> Strategy:
-    """``strategy`` wrapped in Flower's client-side fixed-clipping DP with ``accountant`` (:func:`accountant`;
-    ``federation.dp``); ``strategy`` itself where DP is off."""
+    """``strategy`` wrapped in Flower's client-side fixed-clipping DP (``federation.dp``; noise sized for
+    :attr:`~fedcharge.config.Config.clients_per_round`), with ``accountant``
+    (:func:`~fedcharge.federation.privacy.accountant`) where Flower's wrapper can keep it: a fixed cohort.
+    Under Poisson sampling the cohort varies, which Flower's accounted wrapper refuses: :class:`RecordedStrategy`
+    keeps the accountant instead.
+    ``strategy`` itself where DP is off."""
     dp = cfg.federation.dp
     if not dp.enabled:
         return strategy
-    return DifferentialPrivacyClientSideFixedClipping(strategy, dp.noise_multiplier, dp.clipping_norm,
-                                                      cfg.clients_per_round, accountant=accountant)
+    return DifferentialPrivacyClientSideFixedClipping(
+        strategy, dp.noise_multiplier, dp.clipping_norm, cfg.clients_per_round,
+        accountant=None if cfg.federation.sampling == "poisson" else accountant)
 
 
 class RecordedStrategy(Strategy):
@@ -100,9 +84,10 @@ class RecordedStrategy(Strategy):
     the global model; a round where every client failed stops the run with a clear error."""
 
     def __init__(self, strategy: Strategy, cfg: Config, recorder: RunRecorder, dims: dict[str, Any],
-                 min_available_nodes: int) -> None:
+                 min_available_nodes: int, accountant: Any = None) -> None:
         super().__init__()
         self.strategy, self.rec, self.dims, self.offset = strategy, recorder, dims, recorder.start_round
+        self.cfg, self.accountant = cfg, accountant  # accountant: kept here under Poisson sampling (with_privacy)
         self.min_available_nodes = min_available_nodes
         self.timeout = cfg.federation.round_timeout_s
         self._t_round = time.perf_counter()
@@ -118,6 +103,7 @@ class RecordedStrategy(Strategy):
         wait_for_nodes(grid, self.min_available_nodes, self.timeout, self.offset + server_round)
         self._connected = set(grid.get_node_ids())
         self._arrays = arrays
+        check_budget(self.accountant, self.cfg)
         self._sent = list(self.strategy.configure_train(server_round, arrays, config, grid))  # ids: set when sent
         return self._sent
 
@@ -141,9 +127,14 @@ class RecordedStrategy(Strategy):
         failures += [ClientFailure(n, f"no reply within federation.round_timeout_s = {self.timeout:g} s")
                      for n in dict.fromkeys(asked.values()) if n not in answered]
         released = arrays if arrays is not None and len(arrays) > 0 else None
+        if self.accountant is not None and (released is not None or not asked):  # a round that asks none counts
+            self.accountant.compose(privacy_event(self.cfg))
         record = (r, results, failures, time.perf_counter() - self._t_round, self._connected,
                   None if released is None else arrayrecord_to_weights(released),
                   arrayrecord_to_weights(self._arrays), self.dims, self.privacy_spent())
+        if not asked:  # a Poisson sample too small to train with: the global model stays
+            self.rec.submit(functools.partial(self.rec.finish_round, skipped=True), *record)
+            return None, None
         if not results:  # recorded at once: the run stops here
             self.rec.finish_round(*record)
             raise all_failed(r, len(asked) or len(replies), failures)
@@ -151,7 +142,9 @@ class RecordedStrategy(Strategy):
         return arrays, metrics
 
     def privacy_spent(self) -> dict[str, float] | None:
-        """(epsilon, delta) spent so far and the releases counted, where the strategy is DP-accounted."""
+        """(epsilon, delta) spent so far and the releases counted, where the run is DP-accounted."""
+        if self.accountant is not None:
+            return spent_record(self.accountant.get_privacy_spent())
         return spent_record(getattr(self.strategy, "privacy_spent", lambda: None)())
 
     def configure_evaluate(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid

@@ -141,8 +141,15 @@ class RunRecorder:
         dp = self.cfg.federation.dp
         if not dp.enabled:
             return None
-        return {"mechanism": "client-side fixed clipping + Gaussian noise (Flower), RDP accountant",
+        poisson = self.cfg.federation.sampling == "poisson"
+        return {"mechanism": "client-side fixed clipping + Gaussian noise (Flower)"
+                             + (", fixed-denominator mean" if poisson else ""),
+                "accountant": "RDP (Flower's RdpAccountant over dp-accounting), client-level, add-or-remove-one",
+                "sampling": "poisson" if poisson else "fixed (no credit for the sampling)",
+                "sampling_probability": self.cfg.clients_per_round / self.cfg.num_nodes,
+                "expected_clients_per_round": self.cfg.clients_per_round, "fleet_size": self.cfg.num_nodes,
                 "noise_multiplier": dp.noise_multiplier, "clipping_norm": dp.clipping_norm,
+                "rounds": self.cfg.federation.num_rounds,
                 "target_delta": dp.delta, "max_epsilon": dp.max_epsilon, "spent": self.privacy or None}
 
     def secagg_info(self) -> dict[str, Any] | None:
@@ -250,12 +257,13 @@ class RunRecorder:
     def finish_round(self, server_round: int, results: Sequence[ClientResult], failures: Sequence[ClientFailure],
                      wall_s: float, connected: set[int] | None, released: dict[str, np.ndarray] | None,
                      previous: dict[str, np.ndarray], dims: dict[str, Any],
-                     privacy: dict[str, float] | None = None) -> bool:
+                     privacy: dict[str, float] | None = None, skipped: bool = False) -> bool:
         """A round as the ServerApp ends it: :meth:`record_round`, the global model checkpointed (the one
         Flower ``released``, else the ``previous`` one stays) and the round marked done, with one flush of
-        the files' directories. Returns False (and marks nothing done) where no client replied."""
+        the files' directories. Returns False (and marks nothing done) where no client replied, unless the
+        round was ``skipped``: it asked none (a Poisson sample too small to train with, ``federation.sampling``)."""
         with sync_dirs_at_end():
-            if not results:
+            if not results and not skipped:
                 self.record_round(server_round, results, failures, wall_s, connected)
                 return False
             self.record_round(server_round, results, failures, wall_s, connected, aggregated=released is not None,
