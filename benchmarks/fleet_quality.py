@@ -87,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         "evs": int(pol.size), "sessions_per_ev": int(fleet["sessions"].max()),
     }
     p, m = pooled["policy"]["all"], pooled["mpc"]["all"]
-    summary["targets"] = {"pooled_vs_mpc": p / m, "median_vs_mpc_median": summary["median_ev"] / summary["mpc_median_ev"],
+    summary["targets"] = {"pooled_vs_mpc": p / m,
+                          "median_vs_mpc_median": summary["median_ev"] / summary["mpc_median_ev"],
                           "every_ev_at_least_0": summary["evs_below_0"] == 0}
     (d / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"\n== {d.name}: train {summary['train_s']:.0f} s + evaluate {summary['evaluate_s']:.0f} s"

@@ -7,12 +7,12 @@ import json
 
 import numpy as np
 import pytest
-from helpers import paper_config_from
 
 from fedcharge.config import ConfigError
 from fedcharge.federation.privacy import epsilon_after, new_accountant, privacy_event
 from fedcharge.federation.sampling import fixed_denominator, poisson_sample, too_few
 from fedcharge.rundir import RunDir
+from helpers import paper_config_from
 
 
 def test_poisson_sampling_asks_each_ev_with_probability_q_independently_and_reproducibly():

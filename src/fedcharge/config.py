@@ -524,7 +524,13 @@ class FederationConfig(_Model):
         3600.0, gt=0, description="seconds a round waits for replies; a node silent that long fails the round")
     eval_sessions: Int = Field(20, ge=1, description="sessions per agent in the in-training evaluation")
     seed: Int = Field(0, ge=0, description="seed of the agents' networks and sessions")
-    client_num_cpus: Float = Field(0.6, gt=0)
+    client_num_cpus: Float = Field(0.6, gt=0, description="CPUs Ray reserves for each client running (simulation)")
+    client_num_gpus: Float = Field(0.0, ge=0, description="GPUs Ray reserves for each client running (simulation; "
+                                   "0: the learner on the CPU)")
+    ray_address: str | None = Field(
+        None, min_length=1, description="the Ray cluster the simulation runs its clients on ('auto' or HOST:PORT of "
+        "its head; `ray start --head` prints it). None: the RAY_ADDRESS environment variable where it is set, "
+        "else a private Ray instance on this machine, stopped when the run ends")
     # privacy of the round metrics (docs/model.md §6)
     share_metrics: list[SharedMetric] = Field(
         default_factory=list,

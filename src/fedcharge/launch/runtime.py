@@ -67,6 +67,22 @@ def apply_quiet_env() -> None:
 
 
 # ----------------------------------------------------------------------------- runtimes
+def ray_cluster(cfg: Config) -> str | None:
+    """The Ray cluster a simulation joins: ``federation.ray_address``, else ``RAY_ADDRESS``; None: a private one."""
+    return cfg.federation.ray_address or os.environ.get("RAY_ADDRESS") or None
+
+
+def ray_init_args(address: str | None, tmp: Path) -> dict[str, Any]:
+    """Flower's Ray backend ``init_args``: join the cluster at ``address`` (its resources are the cluster's), or
+    start a private instance with this machine's CPUs and no GPU under ``tmp``."""
+    quiet = {"include_dashboard": False, "logging_level": logging.ERROR, "log_to_driver": True}
+    if address is not None:
+        return {"address": address} | quiet
+    ray_tmp = tmp / "ray"
+    ray_tmp.mkdir()
+    return {"address": "local", "_temp_dir": str(ray_tmp), "num_cpus": os.cpu_count() or 1, "num_gpus": 0} | quiet
+
+
 def run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, client_app: "ClientApp | None",
                    supervisor: ProcessSupervisor) -> None:
     """Flower's simulation runtime in this process: the ServerApp in a thread, ``n_nodes`` ClientApps in
@@ -77,19 +93,10 @@ def run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, 
     from fedcharge.federation.server_app import make_server_app  # flwr and jax, as above
     from fedcharge.launch.patches import fast_message_polling, node_affine_actors, tune_grid  # flwr, as above
 
-    ray_tmp = tmp / "ray"
-    ray_tmp.mkdir()
+    fed = cfg.federation
     backend_config: dict[str, dict[str, Any]] = {
-        "client_resources": {"num_cpus": cfg.federation.client_num_cpus, "num_gpus": 0.0},
-        "init_args": {
-            "_temp_dir": str(ray_tmp),
-            "num_cpus": os.cpu_count() or 1,
-            "num_gpus": 0,
-            "include_dashboard": False,
-            "logging_level": logging.ERROR,
-            "log_to_driver": True,
-        },
-    }
+        "client_resources": {"num_cpus": fed.client_num_cpus, "num_gpus": fed.client_num_gpus},
+        "init_args": ray_init_args(ray_cluster(cfg), tmp)}
     try:
         # Flower polls its LinkState every 5 ms, not 0.1 s; a node runs on the actor that ran it last (patches.py)
         with fast_message_polling(), node_affine_actors():
