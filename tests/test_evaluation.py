@@ -449,6 +449,9 @@ class _ConstantModel:
     def conditional_mean(self, known, known_index, future_index):
         return np.full(len(future_index), 100.0)
 
+    def rolling_conditional_mean(self, prices, index, first, steps, horizon):
+        return np.full((steps, horizon), 100.0)
+
 
 def test_mpc_persistence_blend_and_causality():
     n, T = 23, 6

@@ -88,6 +88,29 @@ def test_resume_refuses_a_run_json_whose_config_was_edited_by_hand(tmp_path):
         train(cfg, run, resume=True, progress=False)
 
 
+def test_a_run_recorded_before_a_setting_existed_stays_readable_and_resumable(tmp_path):
+    """run.json of an older fedcharge records no federation.ray_address, client_num_gpus or sampling (settings
+    added since, with defaults): its digest is of the record as written, so the run is still read (the new
+    settings at their defaults) and --resume goes on; a hand edit of the record is still caught."""
+    from fedcharge.config import settings_digest
+    from fedcharge.rundir import CorruptFileError
+
+    run, cfg = _stand_in_run(tmp_path)
+    info = json.loads((run / "run.json").read_text())
+    for key in ("ray_address", "client_num_gpus", "sampling"):
+        del info["config"]["federation"][key]
+    info["config_sha256"] = settings_digest(info["config"])
+    (run / "run.json").write_text(json.dumps(info))
+    trained = RunDir(run).trained_config()
+    assert trained is not None and trained.federation.sampling == "fixed" and trained.federation.ray_address is None
+    r = runner.invoke(app, ["train", "--resume", str(run), "--rounds", "3"])
+    assert r.exit_code == 0 and "nothing to do" in r.output, r.output
+    info["config"]["federation"]["num_rounds"] = 7
+    (run / "run.json").write_text(json.dumps(info))
+    with pytest.raises(CorruptFileError, match="does not match its config_sha256"):
+        RunDir(run).trained_config()
+
+
 # ----------------------------------------------------------------------------- evaluate / report
 def test_evaluate_scores_the_round_run_json_names_and_refuses_where_it_is_missing(tmp_path):
     run, _ = _stand_in_run(tmp_path, rounds=3, saved=(0, 1, 2))  # the final round's checkpoint is gone

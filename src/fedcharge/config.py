@@ -945,7 +945,13 @@ def flat_settings(cfg: Config) -> dict[str, Any]:
 def config_digest(cfg: Config) -> str:
     """SHA-256 of every setting of ``cfg`` (its canonical JSON): two configs with the same settings, however
     their files are written, have the same digest."""
-    text = json.dumps(cfg.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return settings_digest(cfg.model_dump(mode="json"))
+
+
+def settings_digest(settings: dict[str, Any]) -> str:
+    """SHA-256 of a config's settings as JSON data (``Config.model_dump(mode="json")``, or run.json's record of
+    them): the digest :func:`config_digest` gives the config they were dumped from."""
+    text = json.dumps(settings, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
 
 

@@ -183,10 +183,10 @@ def fit_forecast_model(prices: PriceData) -> Forecaster:
 
 
 class ModelForecaster:
-    """psi_{t+1} .. psi_{t_d - 1}: ``model.conditional_mean`` given the prices up to psi_t only.
+    """psi_{t+1} .. psi_{t_d - 1}: the model's conditional mean given the prices up to psi_t only.
 
-    The session's hours (history + session) are indexed once per session; each step
-    passes the known prefix as history and the remaining hours as the horizon. Sessions
+    A session's forecasts, one per hour, are computed together at its first step
+    (``model.rolling_conditional_mean``, each hour's from its own past only). Sessions
     without a ``start_time`` (not tied to a date) get a flat forecast: the mean of the
     known prices of the last 24 h.
     """
@@ -199,6 +199,8 @@ class ModelForecaster:
         self._tz = model.timezone
         self._key: tuple[str, int, int, int] | None = None
         self._index: pd.DatetimeIndex | None = None
+        self._table_key: tuple[Any, ...] | None = None
+        self._table = np.empty((0, 0))
 
     def _hours(self, session: Session) -> pd.DatetimeIndex:
         key = (session.start_time, session.arrival_h, session.departure_h, session.history_h)
@@ -210,6 +212,21 @@ class ModelForecaster:
             self._key = key
         return self._index
 
+    def _session_table(self, session: Session) -> np.ndarray:
+        """Every forecast of a session at once, shape (T, T - 1): row k is the conditional mean of the next
+        T - 1 hours given the prices up to psi_t, t = t_a + k (``model.rolling_conditional_mean``: one
+        filtering pass for the session instead of one per hour; each row sees only its own past)."""
+        key = (session.start_time, session.arrival_h, session.departure_h, session.history_h,
+               session.prices_usd_per_mwh.tobytes())
+        if key != self._table_key:
+            n, T = session.history_h, session.duration_h
+            start = self._hours(session)[0]
+            hours = pd.date_range(start, periods=n + T + max(T - 1, 1), freq="h")
+            self._table = np.asarray(self.model.rolling_conditional_mean(
+                session.prices_usd_per_mwh, hours, n, T, max(T - 1, 1)), dtype=np.float64)
+            self._table_key = key
+        return self._table
+
     def __call__(self, session: Session, k: int) -> np.ndarray:
         T, n = session.duration_h, session.history_h
         horizon = T - k - 1
@@ -218,9 +235,7 @@ class ModelForecaster:
             return np.empty(0)
         if not session.start_time:
             return np.full(horizon, float(np.mean(known[-24:])))
-        idx = self._hours(session)
-        mean = np.asarray(self.model.conditional_mean(known, idx[: n + k + 1], idx[n + k + 1 : n + T]),
-                          dtype=np.float64)
+        mean = self._session_table(session)[k, :horizon]
         w = self.persistence_weight
         return mean if w == 0.0 else (1.0 - w) * mean + w * persistence_forecast(known, horizon, mean)
 

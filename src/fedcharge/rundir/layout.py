@@ -58,7 +58,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fedcharge.config import Config, config_digest, config_from_dict
+from fedcharge.config import Config, config_from_dict, settings_digest
 from fedcharge.rundir.files import (
     CorruptFileError,
     atomic_write,
@@ -238,10 +238,10 @@ class RunDir:
         recorded = info.get("config")
         if not isinstance(recorded, dict):
             return None
-        trained = config_from_dict(recorded, str(self.info))
-        if info.get("config_sha256") not in (None, config_digest(trained)):
+        # the record as written (a later fedcharge may add settings with defaults: the run stays readable)
+        if info.get("config_sha256") not in (None, settings_digest(recorded)):
             raise CorruptFileError(self.info, "its config does not match its config_sha256 (edited by hand?)")
-        return trained
+        return config_from_dict(recorded, str(self.info))
 
     def write_info(self, info: dict[str, Any]) -> None:
         """Atomically (re)write run.json."""
