@@ -73,7 +73,7 @@ def test_paper_yaml_is_the_paper_setup():
     assert (p.federation.num_rounds, p.federation.episodes_per_round) == (250, 1)
 
 
-@pytest.mark.parametrize("name, max_settings", [("paper", 45), ("quality", 45), ("fleet", 45)])
+@pytest.mark.parametrize("name, max_settings", [("paper", 45), ("quality", 45), ("fleet", 45), ("fleet-private", 45)])
 def test_shipped_configs_are_overlays_with_a_comment_per_setting(name, max_settings):
     """A shipped config holds only what it changes from the default (every setting it names differs from
     the default, or belongs to a section that does), each with a comment."""
@@ -377,23 +377,31 @@ def test_quality_yaml_is_the_default_setup_scored_on_1000_sessions():
     assert q == d
 
 
-def test_fleet_yaml_is_the_default_setup_as_a_private_fleet():
-    """configs/fleet.yaml: 100 EVs with personal variation, 10 sampled a round, DP on with its budget, whose
-    80 rounds fit max_epsilon at delta (Flower's accountant); otherwise the default set-up's model."""
-    from flwr.serverapp import GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, RdpAccountant, SamplingMethod
-
+def test_fleet_yaml_is_the_default_setup_as_a_pretrained_fleet():
+    """configs/fleet.yaml: 100 EVs with personal variation, 10 sampled a round, the state that does not depend on
+    the battery's size, a pretraining on simulated EVs of another seed than the fleet's; no DP, no SecAgg+
+    (the private fleet is configs/fleet-private.yaml); otherwise the default set-up's model."""
     f, d = load_config(REPO / "configs" / "fleet.yaml"), load_config()
-    assert f.fleet_size == 100 and f.fleet.varies and f.observation.charge_rate
+    assert f.fleet_size == 100 and f.fleet.varies and f.observation.charge_rate and f.observation.full_power_hours
     assert int(f.fleet_size * f.federation.fraction_train) == 10 and f.federation.min_available_nodes == 10
-    dp = f.federation.dp
-    assert dp.enabled and dp.max_epsilon is not None and dp.delta < 1 / f.fleet_size
-    acc = RdpAccountant(PrivacyConfig(target_delta=dp.delta, population_size=100, sampling_method=SamplingMethod
-                                      .NO_AMPLIFICATION, neighboring_relation=NeighboringRelation.ADD_OR_REMOVE_ONE))
-    acc.compose(GaussianPrivacyEvent(noise_multiplier=dp.noise_multiplier, sample_size=10, population_size=100),
-                count=f.federation.num_rounds)
-    assert acc.get_privacy_spent().epsilon <= dp.max_epsilon  # the whole run fits its stated budget
+    assert f.pretrain.rounds > 0 and f.pretrain.fleet_seed != f.fleet.seed
+    assert not f.federation.dp.enabled and not f.federation.secagg.enabled
     for section in ("battery", "users", "reward", "prices"):
         assert getattr(f, section) == getattr(d, section), section
+
+
+def test_fleet_private_yaml_spends_at_most_its_stated_budget_under_the_sampling_it_does():
+    """configs/fleet-private.yaml: configs/fleet.yaml's fleet and pretraining, then client-level DP under Poisson
+    sampling and SecAgg+: its whole run spends epsilon <= max_epsilon <= 8 at delta <= 1e-5 < 1 / fleet size
+    (the accountant of its sampling, dp-accounting's RDP through Flower), which the run's budget check enforces."""
+    from fedcharge.federation.privacy import epsilon_after
+
+    f, p = load_config(REPO / "configs" / "fleet.yaml"), load_config(REPO / "configs" / "fleet-private.yaml")
+    dp = p.federation.dp
+    assert p.fleet == f.fleet and p.pretrain == f.pretrain and p.observation == f.observation
+    assert dp.enabled and p.federation.sampling == "poisson" and p.federation.secagg.enabled
+    assert dp.delta <= 1e-5 < 1 / p.fleet_size and dp.max_epsilon is not None and dp.max_epsilon <= 8
+    assert epsilon_after(p, p.federation.num_rounds) <= dp.max_epsilon
 
 
 def test_an_overlays_bad_value_and_unknown_key_are_refused_by_name_and_line(tmp_path):

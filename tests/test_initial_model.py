@@ -106,3 +106,30 @@ def test_pretraining_settings_that_cannot_work_are_refused(data, fragment):
     with pytest.raises(ConfigError) as exc:
         paper_config_from(data)
     assert fragment in str(exc.value), str(exc.value)
+
+
+def test_a_fresh_agent_starts_at_the_temperature_its_starting_model_was_trained_at(tmp_path):
+    """An EV that fine-tunes another run's model starts its SAC temperature at the mean alpha of that run's last
+    round (start_temperature), not at sac.initial_alpha = 1, whose entropy bonus would pull the pretrained actor
+    towards random actions; with alpha's step size ~0 it stays there, also across the state restored in round 2.
+    A checkpoint file carries no temperature: sac.initial_alpha."""
+    import csv
+
+    from fedcharge.rundir.initial_model import start_temperature
+
+    first, pre = tmp_path / "pretrained", tiny_cfg(num_rounds=1, eval_every=0)
+    pre.sac.lr_alpha = 0.3  # its temperature comes down within the round
+    assert train(pre, first, progress=False)["status"] == "completed"
+    with (first / "metrics.csv").open() as f:
+        trained = [float(r["alpha"]) for r in csv.DictReader(f) if r["round"] == "1" and r["status"] == "ok"]
+    start = start_temperature(first)
+    assert start == pytest.approx(float(np.mean(trained))) and start < 0.9  # it came down
+    assert start_temperature(RunDir(first).weights_path("global", 1)) is None
+
+    cfg = tiny_cfg(num_rounds=2, eval_every=0, initial_model=first, seed=7)
+    cfg.sac.lr_alpha = 1e-9
+    out = tmp_path / "fine-tuned"
+    assert train(cfg, out, progress=False)["status"] == "completed"
+    with (out / "metrics.csv").open() as f:
+        alphas = [float(r["alpha"]) for r in csv.DictReader(f) if r["status"] == "ok"]
+    assert len(alphas) == 6 and all(a == pytest.approx(start, rel=1e-4) for a in alphas)

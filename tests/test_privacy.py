@@ -170,3 +170,33 @@ def test_under_secagg_a_poisson_round_too_small_to_unmask_asks_none_and_still_co
     g0, g1 = rd.load_weights("global", round=0), rd.load_weights("global", round=1)
     assert all(np.array_equal(g0[k], g1[k]) for k in g0)
     assert info["privacy"]["spent"]["releases"] == 3
+
+
+def test_train_warns_of_dp_noise_above_the_measured_working_point_and_of_dp_on_fresh_networks(tmp_path,
+                                                                                               monkeypatch):
+    """configs/fleet-private.yaml's noise adds up to sigma C sqrt(R) / m = 0.01 sqrt(20) / 10 = 0.0045 a weight,
+    the working point measured to keep the savings: no warning. sigma 4 (0.018) and no pretraining get one line
+    each from `fedcharge train`, before it trains; the start line states the epsilon the run will spend."""
+    from typer.testing import CliRunner
+
+    import fedcharge.launch.training as training
+    from fedcharge.cli import app
+    from fedcharge.config import load_config
+    from fedcharge.federation.privacy import KEPT_NOISE_STD_PER_WEIGHT, noise_warnings, run_noise_std_per_weight
+    from helpers import REPO
+
+    private = load_config(REPO / "configs" / "fleet-private.yaml")
+    assert run_noise_std_per_weight(private) == pytest.approx(0.01 * 20 ** 0.5 / 10)
+    assert run_noise_std_per_weight(private) <= KEPT_NOISE_STD_PER_WEIGHT and noise_warnings(private) == []
+    loud = tmp_path / "loud.yaml"
+    loud.write_text((REPO / "configs" / "fleet-private.yaml").read_text().replace(
+        "noise_multiplier: 1.0", "noise_multiplier: 4.0").replace("rounds: 40 ", "rounds: 0 "))
+    warned = noise_warnings(load_config(loud))
+    assert len(warned) == 2 and "std of 0.0179 a weight" in warned[0] and "fresh networks" in warned[1]
+    monkeypatch.setattr(training, "train", lambda *a, **k: {"rounds_completed": 0, "runtime_wall_s": 0.0})
+    r = CliRunner().invoke(app, ["train", "-c", str(loud), "--out", str(tmp_path / "run")])
+    out = " ".join(r.output.split())
+    assert r.exit_code == 0, r.output
+    assert out.count("warning:") == 2 and "above 0.0045, the most measured to keep a fleet's savings" in out
+    assert "epsilon 4.22 at delta 1e-05 after 20 rounds, Poisson-sampled" not in out  # sigma 4: less
+    assert f"epsilon {epsilon_after(load_config(loud), 20):.2f} at delta 1e-05 after 20 rounds, Poisson-sampled" in out

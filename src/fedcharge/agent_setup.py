@@ -123,11 +123,13 @@ class RunResources:
             del self._ev_envs[next(iter(self._ev_envs))]
         return env
 
-    def new_agent(self, seed: int, index: int | None = None, env: EVChargingEnv | None = None) -> "SACAgent":
+    def new_agent(self, seed: int, index: int | None = None, env: EVChargingEnv | None = None,
+                  initial_alpha: float | None = None) -> "SACAgent":
         """A fresh :class:`SACAgent` sized for agent ``index``'s environment (its action box and, with
         the post-decision critic, its battery); ``None``: agent 0's (every agent has the same observation
         layout, so the global model fits every agent). ``env``: an environment of that agent already
-        built (e.g. its evaluation env), used instead of building its training env."""
+        built (e.g. its evaluation env), used instead of building its training env. ``initial_alpha``: its
+        temperature at the start (None: ``sac.initial_alpha``)."""
         from fedcharge.learner import SACAgent  # jax: keeps the CLI's start-up fast
 
         env = env if env is not None else self.agent_env(0 if index is None else index, "train")
@@ -138,7 +140,7 @@ class RunResources:
             post_decision = PostDecisionModel.for_env(env)
         obs, act = env.observation_space, env.action_space
         assert isinstance(obs, spaces.Box) and isinstance(act, spaces.Box)
-        return SACAgent(
+        agent = SACAgent(
             int(obs.shape[0]),
             float(np.asarray(act.low).reshape(-1)[0]),
             float(np.asarray(act.high).reshape(-1)[0]),
@@ -146,6 +148,9 @@ class RunResources:
             seed=seed,
             post_decision=post_decision,
         )
+        if initial_alpha is not None:
+            agent.set_alpha(initial_alpha)
+        return agent
 
 
 class ConfigTextCache:

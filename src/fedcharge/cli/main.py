@@ -126,6 +126,11 @@ def train(
                   f"{fed.num_rounds} rounds -> {out}")
     if overwrite and resume is not None:
         fail("--resume continues the run in DIR; --overwrite would remove it: give one of them")
+    if fed.dp.enabled:
+        from fedcharge.federation.privacy import noise_warnings  # flwr: only a DP run needs it
+
+        for line in noise_warnings(cfg):
+            console.print(f"[yellow]warning:[/] {escape(line)}", soft_wrap=True)
     try:
         info = run_training(cfg, out, resume=resume is not None, runtime=runtime, progress=True, console=console,
                             overwrite=overwrite)
@@ -151,7 +156,7 @@ def train(
 
 def _dp_line(cfg: Config) -> str:
     """The DP settings and the epsilon the whole run will spend (the accountant of its sampling)."""
-    from fedcharge.federation.privacy import epsilon_after
+    from fedcharge.federation.privacy import epsilon_after  # flwr and dp-accounting: only a DP run needs them
 
     dp, rounds = cfg.federation.dp, cfg.federation.num_rounds
     credit = "Poisson-sampled" if cfg.federation.sampling == "poisson" else "no credit for the sampling"

@@ -24,6 +24,7 @@ from fedcharge.agent_setup import ConfigTextCache, agent_seed, episodes_per_roun
 from fedcharge.federation.arrays import arrayrecord_to_weights, weights_to_arrayrecord
 from fedcharge.federation.node_store import NodeStore, agent_error_mod, agent_index, dp_clipping_mod
 from fedcharge.federation.secagg import legacy_fit_mod, secagg_mod
+from fedcharge.rundir.initial_model import INITIAL_ALPHA
 
 #: an error reply names the node's agent; under federation.secagg the legacy FitIns / FitRes of Flower's
 #: SecAgg+ are translated around train (secagg.py); under federation.dp the reply is clipped first
@@ -51,8 +52,10 @@ def train(msg: Message, context: Context) -> Message:
     t0 = time.perf_counter()
     agent = store.restore(index, server_round, cfg.sac)
     fresh = agent is None
-    if agent is None:
-        agent = run.new_agent(agent_seed(cfg, index), index)
+    if agent is None:  # at the temperature the model it starts from was trained at, where the server sends one
+        alpha = conf.get(INITIAL_ALPHA)
+        agent = run.new_agent(agent_seed(cfg, index), index,
+                              initial_alpha=None if alpha is None else float(cast(float, alpha)))
     t_restore = time.perf_counter() - t0
     if cfg.federation.mode != "local":  # the global actor + critics
         agent.set_weights(arrayrecord_to_weights(msg.content.array_records["arrays"]))

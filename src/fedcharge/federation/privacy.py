@@ -11,6 +11,7 @@ Client-level, add-or-remove-one neighbours: the guarantee is about one EV's whol
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 from flwr.serverapp import GaussianPrivacyEvent, NeighboringRelation, PrivacyConfig, SamplingMethod
@@ -18,6 +19,10 @@ from flwr.serverapp.exception import PrivacyBudgetExhausted
 
 from fedcharge.agent_setup import num_agents
 from fedcharge.config import Config
+
+# dp-accounting logs (through absl) each RDP order it leaves out of a Poisson account as a WARNING, several per
+# epsilon; the orders it keeps give the bound. Its errors still show.
+logging.getLogger("absl").setLevel(logging.ERROR)
 
 
 def sampling_method(cfg: Config) -> SamplingMethod:
@@ -74,3 +79,35 @@ def spent_record(spent: Any) -> dict[str, float] | None:
     """Flower's privacy spent (epsilon, delta, releases) as the recorder keeps it (None: no DP)."""
     return None if spent is None else {"epsilon": float(spent.epsilon), "delta": float(spent.delta),
                                        "releases": int(spent.num_releases)}
+
+
+#: the largest DP noise measured to keep a fleet's savings: the std per weight that the noise of all of a run's
+#: rounds adds up to, sigma C sqrt(rounds) / (EVs a round): configs/fleet-private.yaml's 1 x 0.01 x sqrt(20) / 10,
+#: from a pretrained policy (docs/results.md §6)
+KEPT_NOISE_STD_PER_WEIGHT = 0.0045
+
+
+def run_noise_std_per_weight(cfg: Config) -> float:
+    """The std per weight that the DP noise of all of ``cfg``'s rounds adds up to: sigma C sqrt(rounds) / m, m the
+    EVs a round (expected, under Poisson sampling)."""
+    dp, fed = cfg.federation.dp, cfg.federation
+    return float(dp.noise_multiplier * dp.clipping_norm * fed.num_rounds ** 0.5 / cfg.clients_per_round)
+
+
+def noise_warnings(cfg: Config) -> list[str]:
+    """What ``fedcharge train`` warns of before a DP run whose settings lie outside what was measured to keep the
+    savings (docs/results.md §6): noise above :data:`KEPT_NOISE_STD_PER_WEIGHT`, or DP training fresh networks."""
+    fed = cfg.federation
+    if not fed.dp.enabled:
+        return []
+    out = []
+    std = run_noise_std_per_weight(cfg)
+    if std > KEPT_NOISE_STD_PER_WEIGHT:
+        out.append(f"the DP noise of this run adds up to a std of {std:.3g} a weight (noise_multiplier x clipping_norm "
+                   f"x sqrt(num_rounds) / {cfg.clients_per_round} EVs a round), above {KEPT_NOISE_STD_PER_WEIGHT:g}, "
+                   "the most measured to keep a fleet's savings (docs/results.md §6): the policy may do worse than "
+                   "uncontrolled charging; more EVs a round, fewer rounds or a lower noise_multiplier lower it")
+    if cfg.pretrain.rounds == 0 and fed.initial_model is None:
+        out.append("DP training from fresh networks lost every saving in every setting measured (docs/results.md "
+                   "§6): start from a pretrained policy (pretrain.rounds, or federation.initial_model)")
+    return out

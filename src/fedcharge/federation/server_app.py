@@ -33,7 +33,7 @@ from fedcharge.federation.run_settings import RunSettings
 from fedcharge.federation.strategy import RecordedStrategy, evaluate_fn, fedavg, with_privacy
 from fedcharge.learner.runtime import configure
 from fedcharge.rundir import RunDir
-from fedcharge.rundir.initial_model import load_initial_model, start_model
+from fedcharge.rundir.initial_model import INITIAL_ALPHA, load_initial_model, start_model, start_temperature
 from fedcharge.rundir.recorder import RunRecorder
 
 
@@ -60,6 +60,9 @@ def run_server(grid: Grid, context: Context, settings: RunSettings, cfg: Config 
             recorder.save_global(0, initial, agent.dims())
         train_config = ConfigRecord({"cfg-yaml": cfg.to_yaml(), "state-dir": str(out.state.path.resolve()),
                                      "state-store": settings.state_store})
+        start_from = start_model(cfg, out.path)
+        if start_from is not None and (alpha := start_temperature(start_from)) is not None:
+            train_config[INITIAL_ALPHA] = alpha  # a fresh agent starts at the temperature its model was trained at
         evaluator = RoundEvaluator(run, recorder)
         ledger = accountant(cfg, releases=int(recorder.privacy.get("releases", 0)))  # --resume: the rounds before
         try:

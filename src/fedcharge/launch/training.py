@@ -167,8 +167,8 @@ def train(
 def _check_initial_model(cfg: Config, run: RunResources, out: RunDir) -> None:
     """Refuse (:class:`~fedcharge.config.ConfigError`, one line) a ``federation.initial_model`` whose networks
     do not fit the run's, before any process starts (JAX set up as the run's server sets it up)."""
-    from fedcharge.learner.runtime import configure
-    from fedcharge.rundir.initial_model import load_initial_model
+    from fedcharge.learner.runtime import configure  # jax: loaded only where a run starts from a model
+    from fedcharge.rundir.initial_model import load_initial_model  # likewise
 
     assert cfg.federation.initial_model is not None
     configure(cfg.sac.num_threads, cfg.sac.compile_cache, out.path)

@@ -199,6 +199,13 @@ class SACAgent:
         """Current temperature exp(log_alpha)."""
         return float(np.exp(np.asarray(self.state.log_alpha)))
 
+    def set_alpha(self, alpha: float) -> None:
+        """Set the temperature to ``alpha`` > 0 (its Adam state unchanged): e.g. a fresh agent fine-tuning a
+        pretrained policy starts at the temperature that policy was trained at, not ``initial_alpha``."""
+        if not (np.isfinite(alpha) and alpha > 0):
+            raise ValueError(f"alpha must be positive and finite, got {alpha}")
+        self.state = self.state._replace(log_alpha=jnp.array(np.log(alpha), dtype=jnp.float32))
+
     @property
     def actor(self) -> Params:
         """The actor's parameters (a pytree of jax arrays, :mod:`fedcharge.learner.networks`)."""

@@ -20,6 +20,9 @@ from fedcharge.config import Config, ConfigError
 from fedcharge.rundir.files import CorruptFileError, check_zip
 from fedcharge.rundir.layout import RunDir
 
+#: the train config's key of :func:`start_temperature` (the ServerApp sends it, a fresh agent starts with it)
+INITIAL_ALPHA = "initial-alpha"
+
 
 def start_model(cfg: Config, run_dir: str | os.PathLike[str]) -> Path | None:
     """What round 1 of ``cfg``'s run in ``run_dir`` starts from: ``federation.initial_model``, the pretraining run
@@ -72,3 +75,24 @@ def load_initial_model(path: str | os.PathLike[str], shapes: dict[str, tuple[int
     if bad:
         raise ConfigError(f"federation.initial_model {file}: weights that are not finite in {', '.join(bad[:3])}")
     return {k: weights[k] for k in shapes}
+
+
+def start_temperature(path: str | os.PathLike[str]) -> float | None:
+    """The SAC temperature an agent of a run that starts from ``path``'s model starts with: the mean over its
+    agents of alpha in the last completed round of that run (its metrics.csv), so that an EV fine-tuning a
+    pretrained policy does not start at ``sac.initial_alpha`` (1), whose entropy bonus would pull the pretrained
+    actor towards random actions before its temperature has come down. None: ``path`` is a checkpoint file,
+    or its run recorded no alpha (keep ``sac.initial_alpha``)."""
+    p = Path(path)
+    if not p.is_dir():
+        return None
+    run = RunDir(p)
+    try:
+        last = run.final_round()
+        rows = run.read_csv(run.metrics)
+    except (FileNotFoundError, ValueError, OSError):
+        return None
+    alphas = [float(r["alpha"]) for r in rows if r.get("status") == "ok" and r.get("alpha") not in (None, "")
+              and int(r["round"]) == last]
+    alphas = [a for a in alphas if np.isfinite(a) and a > 0]
+    return float(np.mean(alphas)) if alphas else None
