@@ -7,17 +7,18 @@
 # server trusted with the noiseless mean; docs/model.md §6).
 # Run: fedcharge train --config configs/fleet-private.yaml --out runs/private && fedcharge evaluate runs/private
 # Measured (docs/results.md §6, real CAISO evaluation days, every EV on 20 sessions of its own with its own
-# battery, one run on a 2-core machine): pooled share 0.735 against the MPC's 0.814 (0.90x), median EV 0.716,
-# worst EV 0.27, no EV below uncontrolled charging; epsilon 4.22 at delta 1e-5 after the 20 private rounds;
-# train 451 s + evaluate 64 s. The private rounds keep the pretrained policy's savings (0.742 before them); at
-# this noise they add nothing measurable to it.
+# battery, one run on a 2-core machine): pooled share 0.745 against the MPC's 0.814 (0.92x), median EV 0.727
+# (0.90x the MPC's), worst EV 0.34, no EV below uncontrolled charging; epsilon 4.22 at delta 1e-5 after the 20
+# private rounds; train 390 s + evaluate 83 s. The private rounds keep the pretrained policy's savings (0.742
+# before them); at this noise they add nothing measurable to them.
 
 observation:
   charge_rate: true           # appends the EV's a_max: the shared policy knows which battery it drives
   full_power_hours: true      # hours at full power still needed to SoC_d: the same laxity for every battery size
 
 sac:
-  learning_starts: 128        # an EV's first round (20 sessions, ~240 transitions) already updates
+  learning_starts: 128        # an EV updates once its buffer holds a batch (256 transitions: from its
+                              # second round), not 2,000 (its ninth)
 
 federation:
   num_rounds: 20              # private rounds after the pretraining (each spends privacy)

@@ -14,7 +14,8 @@ observation:
   full_power_hours: true      # hours at full power still needed to SoC_d: the same laxity for every battery size
 
 sac:
-  learning_starts: 128        # an EV's first round (20 sessions, ~240 transitions) already updates
+  learning_starts: 128        # an EV updates once its buffer holds a batch (256 transitions: from its
+                              # second round), not 2,000 (its ninth)
 
 federation:
   num_rounds: 20              # fleet rounds after the pretraining
