@@ -913,6 +913,8 @@ def _overlay(path: tuple[str | int, ...], value: Any) -> dict[str, Any]:
 #: settings an at-a-bound value needs beside it to pass the cross-field validators (not the bound's fault)
 AT_BOUND_FIXUPS: dict[str, dict[str, Any]] = {
     "sac.buffer_size": {"sac": {"batch_size": 1, "learning_starts": 0}},
+    "evaluation.threshold_high_quantile": {"evaluation": {"threshold_low_quantile": 0.0}},
+    "evaluation.threshold_low_quantile": {"evaluation": {"threshold_high_quantile": 1.0}},
 }
 
 
