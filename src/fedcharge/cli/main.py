@@ -119,7 +119,9 @@ def train(
                else f", {fed.fraction_train:.0%} sampled a round")
     extra = (sampled if fed.fraction_train < 1 else "") + (_dp_line(cfg) if fed.dp.enabled else "") + (
         ", SecAgg+" if fed.secagg.enabled else "")
-    cluster = fed.ray_address or os.environ.get("RAY_ADDRESS")
+    from fedcharge.launch.runtime import ray_cluster  # fedcharge only: flwr, ray and jax load where they run
+
+    cluster = ray_cluster(cfg)
     if cluster and runtime == "simulation":
         extra += f", clients on the Ray cluster at {escape(cluster)}"
     console.print(f"fedcharge train: {source}, mode [bold]{fed.mode}[/], {who}{extra}, "

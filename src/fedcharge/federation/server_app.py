@@ -51,17 +51,16 @@ def run_server(grid: Grid, context: Context, settings: RunSettings, cfg: Config 
             recorder.close("completed")
             return
         agent = run.new_agent(seed=cfg.federation.seed)
+        start = start_model(cfg, out.path)  # fresh networks, or the model the run starts from (its pretraining, ...)
         if recorder.start_round > 0:
             initial = out.load_weights("global", recorder.start_round)
             log(INFO, "fedcharge: resuming after round %d", recorder.start_round)
-        else:  # fresh networks, or the model the run starts from (pretrained: federation.initial_model)
-            start = start_model(cfg, out.path)
+        else:
             initial = agent.get_weights() if start is None else load_initial_model(start, agent.weight_shapes())
             recorder.save_global(0, initial, agent.dims())
         train_config = ConfigRecord({"cfg-yaml": cfg.to_yaml(), "state-dir": str(out.state.path.resolve()),
                                      "state-store": settings.state_store})
-        start_from = start_model(cfg, out.path)
-        if start_from is not None and (alpha := start_temperature(start_from)) is not None:
+        if start is not None and (alpha := start_temperature(start)) is not None:
             train_config[INITIAL_ALPHA] = alpha  # a fresh agent starts at the temperature its model was trained at
         evaluator = RoundEvaluator(run, recorder)
         ledger = accountant(cfg, releases=int(recorder.privacy.get("releases", 0)))  # --resume: the rounds before
