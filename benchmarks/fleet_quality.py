@@ -51,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not args.caiso.is_file():
         raise SystemExit(f"CAISO file not found: {args.caiso}")
+    if args.figure is not None and (args.figure.suffix.lower() != ".png"
+                                    or args.figure.resolve() in (args.config.resolve(), args.caiso.resolve())):
+        raise SystemExit(f"--figure {args.figure}: give a new .png path (not one of the inputs)")
     try:
         over = json.loads(args.set)
     except json.JSONDecodeError as exc:
