@@ -6,7 +6,9 @@ every process it started (process groups, then any descendant left). Three Super
 under SecAgg+: the saved global model is the mean of the three agents' models, none of which the
 server holds. Ten SuperNodes, one SIGKILLed in the middle of round 2
 (``federation.min_available_nodes: 9``): the others go on, nothing of theirs is lost, and the
-global model is the exact mean of their uploads.
+global model is the exact mean of their uploads. configs/fleet-private.yaml (pretraining, Poisson sampling, DP,
+SecAgg+), shrunk: its pretraining by ``fedcharge train --pretrain-only``, then 5 SuperNodes, one SIGKILLed in
+the middle of round 2: the round completes and releases the noised fixed-denominator mean.
 """
 
 from __future__ import annotations
@@ -197,3 +199,73 @@ def test_a_dead_supernode_costs_its_replies_not_the_run(tmp_path):
     finally:
         left = net.close()
     assert not left, f"processes left running: {left}"
+
+
+@pytest.mark.slow
+def test_the_private_fleet_config_on_the_deployment_runtime_completes_a_round_an_ev_drops_out_of(tmp_path):
+    """configs/fleet-private.yaml (a pretraining on simulated EVs, Poisson sampling, DP, SecAgg+) as an operator
+    deploys it, shrunk to what a 2-core machine runs (5 EVs, each asked with probability 1, a one-round
+    pretraining of 3 simulated EVs, tiny SAC, 2 rounds): ``fedcharge train --pretrain-only`` trains the
+    pretraining, a SuperLink and 5 SuperNodes run the fleet rounds with ``flwr run``, and EV 4's SuperNode is
+    SIGKILLed in the middle of round 2, once it has trained (its state file written) and before the round is
+    recorded. Round 2 still completes and is released: its global model is round 1's plus the EVs' clipped
+    updates summed over the expected cohort 5 plus noise of std sigma C / 5; both rounds are accounted."""
+    from fedcharge.config import load_config
+    from fedcharge.federation.privacy import epsilon_after
+    from fedcharge.learner import SACAgent
+
+    n, dead, rounds = 5, 4, 2
+    cfg = load_config(REPO / "configs" / "fleet-private.yaml", overrides={
+        "fleet": {"size": n}, "prices": {"model_days": 45},
+        "sac": {"learning_starts": 8, "batch_size": 8, "buffer_size": 2000},
+        "pretrain": {"rounds": 1, "evs": 3, "episodes_per_round": 1},
+        "federation": {"num_rounds": rounds, "episodes_per_round": 2, "fraction_train": 1.0, "eval_every": 0,
+                       "min_available_nodes": n - 1, "round_timeout_s": 150.0, "dp": {"max_epsilon": None}}})
+    assert cfg.federation.sampling == "poisson" and cfg.federation.dp.enabled and cfg.federation.secagg.enabled
+    cfg_path, out = tmp_path / "private.yaml", tmp_path / "run"
+    cfg_path.write_text(cfg.to_yaml())
+    env = dict(os.environ) | QUIET_ENV
+    pre = subprocess.run([str(BIN / "fedcharge"), "train", "--config", str(cfg_path), "--out", str(out),
+                          "--pretrain-only"], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert pre.returncode == 0, pre.stdout[-3000:] + pre.stderr[-3000:]
+    assert "its pretraining only: 1 round on 3 simulated EVs" in " ".join(pre.stdout.split()), pre.stdout
+    assert RunDir(out / "pretrain").final_round() == 1 and not RunDir(out).info.is_file()
+
+    net = Loopback(tmp_path, n=n)
+    try:
+        rc = f'config-path="{cfg_path}" out-dir="{out}" num-server-rounds={rounds}'
+        runner = net.start("flwr-run", [str(BIN / "flwr"), "run", str(REPO), "loopback", "--stream",
+                                        "--run-config", rc])
+        trained = tmp_path / f"node{dead}" / f"agent_{dead}_r0002.npz"  # written before its masked reply
+        deadline = time.monotonic() + 400
+        while not trained.is_file():
+            assert runner.poll() is None and time.monotonic() < deadline, (
+                (tmp_path / "flwr-run.log").read_text()[-3000:])
+            time.sleep(0.05)
+        os.killpg(net.nodes[dead].pid, signal.SIGKILL)  # the SuperNode and its ClientApp process
+        recorded = RunDir(out).rounds.read_text().splitlines()
+        assert len(recorded) == 2, f"round 2 was over before the kill: {recorded}"  # the header and round 1
+        assert runner.wait(600) == 0, (tmp_path / "flwr-run.log").read_text()[-3000:]
+    finally:
+        left = net.close()
+    assert not left, f"processes left running: {left}"
+    run = json.loads((out / "run.json").read_text())
+    assert run["status"] == "completed" and run["rounds_completed"] == rounds and run["secure_aggregation"], run
+    assert all(f["agent"] == dead for f in run["failures"]), run["failures"]
+    with RunDir(out).rounds.open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["aggregated"] for r in rows] == ["1", "1"] and rows[0]["agents"] == "0 1 2 3 4", rows
+    agents = [int(a) for a in rows[1]["agents"].split()]
+    assert set(range(n - 1)) <= set(agents), rows  # the live EVs: all in round 2
+    assert run["privacy"]["spent"]["releases"] == rounds
+    assert run["privacy"]["spent"]["epsilon"] == pytest.approx(epsilon_after(cfg, rounds), rel=1e-6)
+
+    rd, flat = RunDir(out), lambda w: np.concatenate([w[k].ravel() for k in sorted(w)])
+    g1, g2 = flat(rd.load_weights("global", round=1)), flat(rd.load_weights("global", round=2))
+    c, sigma = cfg.federation.dp.clipping_norm, cfg.federation.dp.noise_multiplier
+    clipped = []
+    for a in agents:
+        u = flat(SACAgent.load(tmp_path / f"node{a}" / f"agent_{a}_r0002.npz").get_weights()) - g1
+        clipped.append(u * min(1.0, c / float(np.linalg.norm(u))))
+    noise = g2 - (g1 + np.sum(clipped, axis=0) / n)
+    assert noise.std() == pytest.approx(sigma * c / n, rel=0.03) and abs(noise.mean()) < 0.01 * sigma * c

@@ -133,3 +133,28 @@ def test_a_fresh_agent_starts_at_the_temperature_its_starting_model_was_trained_
     with (out / "metrics.csv").open() as f:
         alphas = [float(r["alpha"]) for r in csv.DictReader(f) if r["status"] == "ok"]
     assert len(alphas) == 6 and all(a == pytest.approx(start, rel=1e-4) for a in alphas)
+
+
+def test_a_fleet_round_whose_pretraining_is_not_there_says_the_command_that_trains_it(tmp_path):
+    """A deployment run (flwr run) of a config that pretrains, in a run directory without its pretraining: one
+    line naming RUN_DIR/pretrain and `fedcharge train ... --pretrain-only`, not a missing initial_model; and
+    --pretrain-only refuses a config without a pretraining and --resume."""
+    from fedcharge.rundir.initial_model import start_model
+    from helpers import paper_config_from
+
+    cfg = paper_config_from({"pretrain": {"rounds": 3}})
+    with pytest.raises(ConfigError) as exc:
+        start_model(cfg, tmp_path / "run")
+    msg = str(exc.value)
+    assert str(tmp_path / "run" / "pretrain") in msg and "pretrain.rounds = 3" in msg, msg
+    assert f"--out {tmp_path / 'run'} --pretrain-only" in msg, msg
+    done = RunDir(tmp_path / "run" / "pretrain")
+    done.path.mkdir(parents=True)
+    done.info.write_text(json.dumps({"status": "completed", "rounds_completed": 3}))
+    assert start_model(cfg, tmp_path / "run") == done.path
+    assert start_model(tiny_cfg(), tmp_path / "run") is None
+    with pytest.raises(ValueError, match=r"no pretraining \(pretrain.rounds = 0\)"):
+        train(tiny_cfg(), tmp_path / "x", progress=False, pretrain_only=True)
+    with pytest.raises(ValueError, match="not --resume"):
+        train(cfg, tmp_path / "x", progress=False, pretrain_only=True, resume=True)
+    assert not (tmp_path / "x").exists()

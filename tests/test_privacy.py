@@ -146,6 +146,28 @@ def test_a_poisson_sampled_private_fleet_releases_the_fixed_denominator_mean_plu
     assert noise.std() == pytest.approx(0.5 * 0.4 / 3, rel=0.03) and abs(noise.mean()) < 0.01 * 0.5 * 0.4
 
 
+@pytest.mark.slow
+def test_under_poisson_sampling_an_ev_that_fails_its_round_counts_as_one_not_sampled(tmp_path):
+    """6 EVs, each asked with probability 1, DP sigma 0.5, C 0.4, no SecAgg+ (Flower's Message API; the SecAgg+
+    path: tests/test_deployment.py): EV 2 raises in round 2. Flower's DP wrapper would skip the round; under
+    Poisson sampling it is released: round 1's model plus the other five EVs' clipped updates summed over the
+    expected cohort 6, plus noise of std sigma C / 6, and accounted."""
+    from faults import failing_client_app
+    from fedcharge.launch.training import train
+
+    cfg, out = _fleet(2, size=6, fraction=1.0), tmp_path / "fleet"
+    info = train(cfg, out, progress=False, client_app=failing_client_app([(2, 2)]))
+    assert info["status"] == "completed" and [(f["round"], f["agent"]) for f in info["failures"]] == [(2, 2)]
+    rounds = _rows(out / "rounds.csv")
+    assert [(r["ok"], r["failed"], r["aggregated"], r["agents"]) for r in rounds] == [
+        ("6", "0", "1", "0 1 2 3 4 5"), ("5", "1", "1", "0 1 3 4 5")]
+    assert info["privacy"]["spent"]["releases"] == 2
+    rd, flat = RunDir(out), lambda w: np.concatenate([w[k].ravel() for k in sorted(w)])
+    g1, g2 = flat(rd.load_weights("global", round=1)), flat(rd.load_weights("global", round=2))
+    noise = g2 - (g1 + sum(flat(rd.load_weights(a)) - g1 for a in (0, 1, 3, 4, 5)) / 6)
+    assert noise.std() == pytest.approx(0.5 * 0.4 / 6, rel=0.03) and abs(noise.mean()) < 0.01 * 0.5 * 0.4
+
+
 def _last_round(rounds, agent: int) -> int:
     return max(int(r["round"]) for r in rounds if str(agent) in r["agents"].split())
 

@@ -89,7 +89,7 @@ METRIC_COLUMNS = ("round", "agent", "user_type", "status", *(m.column for m in C
 EVAL_COLUMNS = ("round", "policy", "agent", "user_type", *(m.column for m in EVAL_METRICS), "sessions")
 #: rounds.csv: one row per round (seconds, client counts, mean training reward; the timings: empty
 #: unless the clients share train-time / state-time; aggregated: 0 where Flower released no new global
-#: model that round (DP skips a round with a failed client); epsilon: spent so far under
+#: model that round (DP with fixed-size sampling skips a round with a failed client); epsilon: spent so far under
 #: ``federation.dp``, else empty; agents: the agents whose replies the round averaged, space-separated)
 ROUND_COLUMNS = ("round", "wall_s", "train_time_max", "train_time_mean", "state_time_mean", "ok", "failed",
                  "mean_reward", "aggregated", "epsilon", "agents")

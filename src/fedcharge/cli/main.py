@@ -73,6 +73,9 @@ def train(
     runtime: str = typer.Option("simulation", help="simulation (in-process) | superlink (flwr run, local SuperLink)"),
     overwrite: bool = typer.Option(False, "--overwrite",
                                    help="replace the run already in --out (removes all its files)"),
+    pretrain_only: bool = typer.Option(
+        False, "--pretrain-only", help="train only the run's pretraining (DIR/pretrain, simulated EVs) and stop: the "
+        "fleet rounds then run on the deployment runtime (flwr run ... out-dir=DIR)"),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="show Flower's log"),
 ) -> None:
     """Train the EV agents with federated SAC on Flower's simulation runtime (paper Algorithm 1)."""
@@ -124,25 +127,34 @@ def train(
     cluster = ray_cluster(cfg)
     if cluster and runtime == "simulation":
         extra += f", clients on the Ray cluster at {escape(cluster)}"
-    console.print(f"fedcharge train: {source}, mode [bold]{fed.mode}[/], {who}{extra}, "
-                  f"{fed.num_rounds} rounds -> {out}")
     if overwrite and resume is not None:
         fail("--resume continues the run in DIR; --overwrite would remove it: give one of them")
-    if fed.dp.enabled:
+    if pretrain_only:
+        if resume is not None or cfg.pretrain.rounds == 0:
+            fail("--pretrain-only: " + ("give a new run's --out, not --resume" if resume is not None
+                                         else f"{source} has no pretraining (pretrain.rounds = 0)"))
+        n_pre = cfg.pretrain.rounds
+        console.print(f"fedcharge train: {source}, its pretraining only: {n_pre} round{'s' * (n_pre != 1)} on "
+                      f"{cfg.pretrain.evs} simulated EVs -> {RunDir(out).pretrain}")
+    else:
+        console.print(f"fedcharge train: {source}, mode [bold]{fed.mode}[/], {who}{extra}, "
+                      f"{fed.num_rounds} rounds -> {out}")
+    if fed.dp.enabled and not pretrain_only:
         from fedcharge.federation.privacy import noise_warnings  # flwr: only a DP run needs it
 
         for line in noise_warnings(cfg):
             console.print(f"[yellow]warning:[/] {escape(line)}", soft_wrap=True)
     try:
         info = run_training(cfg, out, resume=resume is not None, runtime=runtime, progress=True, console=console,
-                            overwrite=overwrite)
+                            overwrite=overwrite, pretrain_only=pretrain_only)
     except (FederationError, ConfigError, ValueError) as exc:
         fail(str(exc))
     except KeyboardInterrupt as exc:
         _interrupted(out, exc)
+    where, asked = (RunDir(out).pretrain, cfg.pretrain.rounds) if pretrain_only else (out, cfg.federation.num_rounds)
     if info.get("nothing_to_do"):
-        console.print(f"nothing to do: the run in {escape(str(out))} has completed {info['rounds_completed']} rounds "
-                      f"and {cfg.federation.num_rounds} are asked for; its files are unchanged", soft_wrap=True)
+        console.print(f"nothing to do: the run in {escape(str(where))} has completed {info['rounds_completed']} rounds "
+                      f"and {asked} are asked for; its files are unchanged", soft_wrap=True)
         return
     fails = info.get("failures_count", 0)
     spent = (info.get("privacy") or {}).get("spent")
@@ -154,6 +166,10 @@ def train(
     )
     if info.get("error") and info.get("status") == "completed":  # a planned early end (the privacy budget)
         console.print(f"[yellow]{escape(str(info['error']))}[/]")
+    if pretrain_only:
+        console.print("the fleet rounds start from it: flwr run ... --run-config "
+                      f"'config-path=\"{escape(str(config))}\" out-dir=\"{escape(str(out))}\"' (docs/deployment.md §7)",
+                      soft_wrap=True)
 
 
 def _dp_line(cfg: Config) -> str:

@@ -150,7 +150,10 @@ class SecAggRecorded(Strategy):
         results = sorted(results, key=lambda p: int(cast(int, p[1].metrics["agent-index"])))
         if self.dp.enabled and len(results) < len(self._asked):  # Flower's DP noise is sized for all it asked
             failures = failures or [f"{len(self._asked) - len(results)} of the clients asked dropped out"]
-        params, metrics = self.strategy.aggregate_fit(server_round, results, failures) if results else (None, {})
+        # Poisson sampling: an EV that dropped out counts as one not sampled (the fixed-denominator mean and its
+        # noise do not depend on who answered); with fixed-size sampling Flower's DP wrapper skips the round
+        params, metrics = (self.strategy.aggregate_fit(server_round, results, [] if self.poisson else failures)
+                           if results else (None, {}))
         released = None if params is None else {k: a.astype(d) for k, a, d in
                                                 zip(self.keys, parameters_to_ndarrays(params), self.dtypes)}
         if released is not None and self.accountant is not None:

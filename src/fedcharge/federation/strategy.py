@@ -80,8 +80,9 @@ class RecordedStrategy(Strategy):
     global round number (``offset`` + Flower's) in the train config, the replies in agent order (a seeded
     run does not depend on the order they arrived in), each round's results, failures and (epsilon, delta)
     to the :class:`~fedcharge.rundir.recorder.RunRecorder`, and the global model Flower released (after the DP
-    noise) checkpointed. A round Flower does not aggregate (DP skips a round with a failed client) keeps
-    the global model; a round where every client failed stops the run with a clear error."""
+    noise) checkpointed. A round Flower does not aggregate (DP with fixed-size sampling skips a round with a failed
+    client; under Poisson sampling a failed EV counts as one not sampled) keeps the global model; a round where
+    every client failed stops the run with a clear error."""
 
     def __init__(self, strategy: Strategy, cfg: Config, recorder: RunRecorder, dims: dict[str, Any],
                  min_available_nodes: int, accountant: Any = None) -> None:
@@ -89,6 +90,7 @@ class RecordedStrategy(Strategy):
         self.strategy, self.rec, self.dims, self.offset = strategy, recorder, dims, recorder.start_round
         self.cfg, self.accountant = cfg, accountant  # accountant: kept here under Poisson sampling (with_privacy)
         self.min_available_nodes = min_available_nodes
+        self.poisson = cfg.federation.sampling == "poisson"
         self.timeout = cfg.federation.round_timeout_s
         self._t_round = time.perf_counter()
         self._sent: list[Message] = []
@@ -116,7 +118,10 @@ class RecordedStrategy(Strategy):
         r = self.offset + server_round
         valid = [m for m in replies if not m.has_error()]
         errors = [m for m in replies if m.has_error()]
-        arrays, metrics = self.strategy.aggregate_train(server_round, replies) if valid else (None, None)
+        # Poisson sampling: a sampled EV that failed counts as one not sampled (the fixed-denominator mean and its
+        # noise do not depend on who answered); Flower's DP wrapper would skip a round with an error reply
+        arrays, metrics = (self.strategy.aggregate_train(server_round, valid if self.poisson else replies) if valid
+                           else (None, None))
         asked = {m.metadata.message_id: m.metadata.dst_node_id for m in self._sent}
         node = lambda m: asked.get(m.metadata.reply_to_message_id, m.metadata.src_node_id)  # noqa: E731
         results = [ClientResult(node(m), dict(m.content.metric_records["metrics"]),  # type: ignore[arg-type]

@@ -50,6 +50,7 @@ def train(
     app_dir: str | os.PathLike[str] | None = None,
     client_app: "ClientApp | None" = None,
     overwrite: bool = False,
+    pretrain_only: bool = False,
 ) -> dict[str, Any]:
     """Train ``cfg`` (mode, agents, rounds from ``cfg.federation``) into ``out_dir``; returns run.json.
 
@@ -59,11 +60,16 @@ def train(
     runs the Flower app of ``app_dir``, default the installed package's own,
     :func:`~fedcharge.launch.runtime.flower_app_dir`). A directory that already holds a run is refused
     (:class:`~fedcharge.rundir.RunDirBusyError`) unless ``resume`` or ``overwrite`` (which
-    removes every file of the old run first); so is one locked by a live run. Raises
+    removes every file of the old run first); so is one locked by a live run. ``pretrain_only``: train the
+    run's pretraining (``out_dir``/pretrain) and stop, returning its run.json: the fleet rounds then run
+    elsewhere (``flwr run`` on the deployment runtime, with ``out-dir`` = ``out_dir``). Raises
     :class:`FederationError` if the run failed (e.g. every client failed in a round) and
     :class:`~fedcharge.launch.supervisor.RunInterrupted` on SIGINT / SIGTERM.
     """
     apply_quiet_env()
+    if pretrain_only and (cfg.pretrain.rounds == 0 or resume):
+        raise ValueError("--pretrain-only: " + ("the config has no pretraining (pretrain.rounds = 0)" if not resume
+                                                 else "give a new run's --out, not --resume"))
     run = RunResources(cfg)
     run.check_sessions()  # a config or price file that cannot train: refused before anything starts
     if cfg.sac.device != "cpu":
@@ -112,9 +118,11 @@ def train(
         if cfg.federation.initial_model is not None and not resume:  # a model that does not fit: refused here
             _check_initial_model(cfg, run, out)
         if cfg.pretrain.rounds > 0 and not resume:  # first the policy on simulated EVs (RUN_DIR/pretrain)
-            train(pretrain_config(cfg), out.pretrain, resume=RunDir(out.pretrain).info.is_file(), runtime=runtime,
-                  progress=progress, console=console, state_store=state_store, app_dir=app_dir,
-                  client_app=client_app)
+            pre = train(pretrain_config(cfg), out.pretrain, resume=RunDir(out.pretrain).info.is_file(),
+                        runtime=runtime, progress=progress, console=console, state_store=state_store,
+                        app_dir=app_dir, client_app=client_app)
+            if pretrain_only:
+                return pre
         out.write_config(cfg)
         settings = RunSettings(config_path=str(out.config), out_dir=str(out.path),
                                num_rounds=cfg.federation.num_rounds, mode=cfg.federation.mode, resume=resume,

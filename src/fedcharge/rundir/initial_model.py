@@ -30,7 +30,12 @@ def start_model(cfg: Config, run_dir: str | os.PathLike[str]) -> Path | None:
     if cfg.federation.initial_model is not None:
         return Path(cfg.federation.initial_model)
     if cfg.pretrain.rounds > 0:
-        return RunDir(Path(run_dir)).pretrain
+        pre = RunDir(Path(run_dir)).pretrain
+        if not RunDir(pre).info.is_file():  # a deployment run (flwr run) whose pretraining was not trained first
+            raise ConfigError(f"{pre}: this run starts from its pretraining (pretrain.rounds = {cfg.pretrain.rounds}),"
+                              " which is not there: train it first with `fedcharge train --config CONFIG --out "
+                              f"{Path(run_dir)} --pretrain-only` (simulated EVs, on this machine)")
+        return pre
     return None
 
 
