@@ -71,29 +71,14 @@ def main(argv: list[str] | None = None) -> int:
     _run(exe + ["evaluate", str(d / "run")])
     t2 = time.perf_counter()
 
-    ev = json.loads((d / "run" / "evaluation.json").read_text())
-    info = json.loads((d / "run" / "run.json").read_text())
-    fleet = pd.read_csv(d / "run" / "fleet_evaluation.csv")
-    share = fleet.pivot_table(index="ev", columns="controller", values="share_of_optimal_savings", aggfunc="first")
-    pooled = {c: {ut: _share(ev, c, ut) for ut in ("standard", "early", "overtime", "all")}
-              for c in ("policy", "mpc", "threshold")}
-    pol, mpc = share["policy"].dropna(), share["mpc"].dropna()
-    spent = (info.get("privacy") or {}).get("spent") or {}
-    summary = {
-        "name": d.name, "config": str(args.config), "set": over, "train_s": round(t1 - t0, 1),
-        "evaluate_s": round(t2 - t1, 1), "rounds": info.get("rounds_completed"),
-        "epsilon": spent.get("epsilon"), "delta": spent.get("delta"), "pooled": pooled,
-        "median_ev": float(np.median(pol)), "mpc_median_ev": float(np.median(mpc)),
-        "worst_ev": float(pol.min()), "worst_ev_id": int(pol.idxmin()),
-        "evs_below_0": int((pol < 0).sum()),
-        "evs_below_threshold": int((share["policy"] < share["threshold"]).sum()),
-        "evs": int(pol.size), "sessions_per_ev": int(fleet["sessions"].max()),
-    }
-    p, m = pooled["policy"]["all"], pooled["mpc"]["all"]
+    summary = {"name": d.name, "config": str(args.config), "set": over, "train_s": round(t1 - t0, 1),
+               "evaluate_s": round(t2 - t1, 1)} | scores(d / "run")
+    p, m = summary["pooled"]["policy"]["all"], summary["pooled"]["mpc"]["all"]
     summary["targets"] = {"pooled_vs_mpc": p / m,
                           "median_vs_mpc_median": summary["median_ev"] / summary["mpc_median_ev"],
                           "every_ev_at_least_0": summary["evs_below_0"] == 0}
     (d / "summary.json").write_text(json.dumps(summary, indent=2))
+    pooled, spent = summary["pooled"], summary["epsilon"] is not None
     print(f"\n== {d.name}: train {summary['train_s']:.0f} s + evaluate {summary['evaluate_s']:.0f} s"
           + (f", epsilon {summary['epsilon']:.2f} at delta {summary['delta']:g}" if spent else "")
           + f"; {summary['evs']} EVs x {summary['sessions_per_ev']} sessions (real CAISO evaluation days)")
@@ -111,6 +96,28 @@ def main(argv: list[str] | None = None) -> int:
 
         print(f"wrote {plot_fleet_shares(d / 'run', args.figure)}")
     return 0
+
+
+def scores(run_dir: Path, controllers: tuple[str, ...] = ("policy", "mpc", "threshold")) -> dict:
+    """A fleet run's scores after ``fedcharge evaluate``: the pooled share per controller and user type
+    (evaluation.json), the policy's (and the MPC's) median EV, its worst EV and the EVs below 0 or below the
+    threshold rule (fleet_evaluation.csv), the rounds and epsilon (run.json)."""
+    ev = json.loads((run_dir / "evaluation.json").read_text())
+    info = json.loads((run_dir / "run.json").read_text())
+    fleet = pd.read_csv(run_dir / "fleet_evaluation.csv")
+    share = fleet.pivot_table(index="ev", columns="controller", values="share_of_optimal_savings", aggfunc="first")
+    pol = share["policy"].dropna()
+    spent = (info.get("privacy") or {}).get("spent") or {}
+    out = {"rounds": info.get("rounds_completed"), "epsilon": spent.get("epsilon"), "delta": spent.get("delta"),
+           "pooled": {c: {ut: _share(ev, c, ut) for ut in ("standard", "early", "overtime", "all")}
+                      for c in controllers},
+           "median_ev": float(np.median(pol)), "worst_ev": float(pol.min()), "worst_ev_id": int(pol.idxmin()),
+           "evs_below_0": int((pol < 0).sum()), "evs": int(pol.size), "sessions_per_ev": int(fleet["sessions"].max())}
+    if "mpc" in controllers:
+        out["mpc_median_ev"] = float(np.median(share["mpc"].dropna()))
+    if "threshold" in controllers:
+        out["evs_below_threshold"] = int((share["policy"] < share["threshold"]).sum())
+    return out
 
 
 def _share(ev: dict, controller: str, user_type: str) -> float:

@@ -95,7 +95,8 @@ def _all_imports(mod: str) -> set[str]:
 
 
 @pytest.mark.parametrize("prefix", ["fedcharge.mdp", "fedcharge.config", "fedcharge.session", "fedcharge.env",
-                                    "fedcharge.learner", "fedcharge.evaluation", "fedcharge.prices", "fedcharge.users"])
+                                    "fedcharge.learner", "fedcharge.evaluation", "fedcharge.prices", "fedcharge.users",
+                                    "fedcharge.serve"])
 def test_the_algorithm_never_imports_flower(prefix):
     for mod in MODULES:
         if mod == prefix or mod.startswith(prefix + "."):
@@ -124,6 +125,9 @@ def test_layering_rules():
                            for t in fedcharge_imports(mod)), mod
         if mod.startswith("fedcharge.launch"):
             assert not any(t.startswith("fedcharge.cli") for t in fedcharge_imports(mod)), mod
+        if mod.startswith("fedcharge.serve"):  # the CSMS runs the algorithm's controllers, never Flower
+            assert not any(t == "flwr" or t.startswith(("flwr.", "fedcharge.federation", "fedcharge.launch",
+                                                        "fedcharge.cli")) for t in _all_imports(mod)), mod
 
 
 def test_no_module_imports_another_modules_private_name():

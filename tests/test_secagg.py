@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from fedcharge.config import ConfigError
 from fedcharge.rundir import RunDir
 from helpers import paper_config_from
 
@@ -180,4 +181,35 @@ def test_a_client_that_fails_mid_protocol_is_unmasked_out_of_its_round(tmp_path)
     g = rd.load_weights("global", round=2)
     own = [SACAgent.load(rd.state.file(i, 2)).get_weights() for i in (0, 1)]
     err = max(float(np.max(np.abs(g[k] - (own[0][k] + own[1][k]) / 2))) for k in g)
+    assert err <= 2 * 8.0 / 2**22 * 1.01, err
+
+
+def test_num_shares_is_a_share_of_the_round_or_an_odd_neighbourhood_that_fits_each_round():
+    """A proportion goes to Flower as a float; a count as an int while the round has more clients, else 1.0 (all);
+    an even, fractional above 1 or too small count is refused in one line."""
+    sa = _cfg().federation.secagg
+    assert sa.flower_num_shares(300) == 1.0 and isinstance(sa.flower_num_shares(300), float)
+    for shares, clients, want in [(0.1, 300, 0.1), (11, 300, 11), (11.0, 12, 11), (11, 11, 1.0), (11, 5, 1.0)]:
+        got = _cfg(secagg={"enabled": True, "num_shares": shares}).federation.secagg.flower_num_shares(clients)
+        assert got == want and type(got) is type(want), (shares, clients, got)
+    for bad in (2, 4, 3.5):
+        with pytest.raises(ConfigError, match=f"num_shares = {bad:g}: a share of the round's clients"):
+            _cfg(secagg={"enabled": True, "num_shares": bad})
+
+
+@pytest.mark.slow
+def test_a_neighbourhood_of_three_shares_unmasks_the_mean_of_a_round_of_six(tmp_path):
+    """num_shares 3 (each client's secret split among itself and one neighbour on either side), 6 clients:
+    the released model is still the plain mean of the six agents' own weights within the quantisation error."""
+    from fedcharge.launch.training import train
+    from fedcharge.learner import SACAgent
+
+    out = tmp_path / "run"
+    cfg = _cfg(1, fleet_size=6, secagg={"enabled": True, "num_shares": 3})
+    info = train(cfg, out, progress=False)
+    assert info["status"] == "completed" and info["failures_count"] == 0
+    assert info["secure_aggregation"]["num_shares"] == 3
+    g, rd = RunDir(out).load_weights("global", round=1), RunDir(out)
+    own = [SACAgent.load(rd.state.file(i, 1)).get_weights() for i in range(6)]
+    err = max(float(np.max(np.abs(g[k] - np.mean([w[k] for w in own], axis=0)))) for k in g)
     assert err <= 2 * 8.0 / 2**22 * 1.01, err

@@ -479,11 +479,29 @@ class SecAggConfig(_Model):
 
     enabled: Bool = False
     num_shares: Float = Field(
-        1.0, gt=0, le=1, description="share of the round's sampled clients each client's secret is split among")
+        1.0, gt=0, description="clients each client's secret is split among: a share of the round's clients (<= 1; "
+        "1: all, a round's cost grows with the square of its clients) or a count (an odd whole number >= 3: a "
+        "neighbourhood of that size, all where a round has no more clients; the cost grows linearly)")
     reconstruction_threshold: Float = Field(
         0.67, gt=0, le=1, description="share of those shares needed to unmask a client that dropped out")
     clipping_range: Float = Field(8.0, gt=0, description="weights must lie within +-this (a client refuses others)")
     quantization_range: Int = Field(2**22, ge=2**8, le=2**28, description="integer levels a weight is quantised to")
+
+    @model_validator(mode="after")
+    def _shares(self) -> SecAggConfig:
+        n = self.num_shares
+        if n > 1 and (n != int(n) or n < 3 or int(n) % 2 == 0):
+            raise ValueError(f"num_shares = {n:g}: a share of the round's clients (at most 1) or an odd whole number "
+                             "of clients (at least 3; SecAgg+ splits a secret among the client and its neighbours on "
+                             "either side)")
+        return self
+
+    def flower_num_shares(self, clients: int) -> int | float:
+        """``num_shares`` as Flower's SecAggPlusWorkflow reads it for a round of ``clients``: a float is a
+        proportion of them, an int a count (a count not below ``clients``: all of them, 1.0)."""
+        if self.num_shares <= 1:
+            return float(self.num_shares)
+        return int(self.num_shares) if int(self.num_shares) < clients else 1.0
 
 
 class FederationConfig(_Model):
@@ -913,14 +931,14 @@ def load_config(path: str | os.PathLike[str] | None = None, overrides: dict[str,
 def pretrain_config(cfg: Config) -> Config:
     """The run that pretrains ``cfg``'s policy (``cfg.pretrain``): the same model, state and learner, a fleet of
     ``pretrain.evs`` EVs drawn with ``pretrain.fleet_seed`` from the fleet's distributions, every EV trained every
-    round, without DP or SecAgg+, no evaluation during training."""
+    round, without DP or SecAgg+ (their settings at the defaults), no evaluation during training: a private config
+    and its non-private twin pretrain the same run."""
     p, data = cfg.pretrain, cfg.model_dump()
     fed = data["federation"]
-    fed.update(num_rounds=p.rounds, fraction_train=1.0, min_available_nodes=None, min_train_nodes=None,
-               initial_model=None, eval_every=0,
-               episodes_per_round=p.episodes_per_round or cfg.federation.episodes_per_round)
-    fed["dp"]["enabled"] = False
-    fed["secagg"]["enabled"] = False
+    fed.update(num_rounds=p.rounds, fraction_train=1.0, sampling="fixed", min_available_nodes=None,
+               min_train_nodes=None, initial_model=None, eval_every=0,
+               episodes_per_round=p.episodes_per_round or cfg.federation.episodes_per_round,
+               dp=DPConfig().model_dump(), secagg=SecAggConfig().model_dump())
     data["fleet"].update(size=p.evs, seed=p.fleet_seed)
     data["pretrain"] = PretrainConfig().model_dump()
     return Config.model_validate(data)

@@ -17,6 +17,7 @@ import typer
 from rich.markup import escape
 
 import fedcharge.cli.common as common
+import fedcharge.cli.serve as serve_cli
 from fedcharge.cli.common import Commands, ConfigOpt, OverwriteOpt, console, fail, load, output, run_config
 from fedcharge.cli.config import app as config_app
 from fedcharge.cli.plot import app as plot_app
@@ -37,6 +38,9 @@ app = typer.Typer(
 app.add_typer(prices_app, name="prices")
 app.add_typer(plot_app, name="plot")
 app.add_typer(config_app, name="config")
+app.command("serve")(serve_cli.serve)
+app.command("charge-point")(serve_cli.charge_point)
+app.command("hash-password")(serve_cli.hash_password)
 
 @app.callback()
 def _options(debug: bool = typer.Option(False, "--debug", help="show the traceback of an error")) -> None:

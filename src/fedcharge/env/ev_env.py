@@ -247,6 +247,23 @@ class EVChargingEnv(gym.Env):
         self._write_time_features()
         return self._obs.copy(), {"soc": self._soc, "session": session}
 
+    @property
+    def soc(self) -> float:
+        """The SoC the current step starts from (fraction of capacity)."""
+        return self._soc
+
+    def set_soc(self, soc: float) -> np.ndarray:
+        """Replace the SoC of the current step with a measured one (real-time control: a charger's reading of the
+        battery) and return the observation built from it; the step's hour, prices and anxiety curve stay the
+        session's. The next :meth:`step` starts from ``soc``."""
+        if self.session is None:
+            raise RuntimeError("call reset() before set_soc()")
+        if not (isinstance(soc, (int, float)) and 0.0 <= soc <= 1.0):
+            raise ValueError(f"soc must be a fraction of capacity in [0, 1], got {soc!r}")
+        self._soc = float(soc)
+        self._write_time_features()
+        return self._obs.copy()
+
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self.session is None:
             raise RuntimeError("call reset() before step()")

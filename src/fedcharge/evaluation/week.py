@@ -93,6 +93,17 @@ def choose_week_start(prices, history_h: int) -> tuple[pd.Timestamp, list[str]]:
                   f"training days in it: {', '.join(train)}"]
 
 
+def driving_soc_per_h(segment: Any) -> float:
+    """The SoC a driving segment of an itinerary uses per hour (its ``soc_used`` over its hours)."""
+    return float(segment.soc_used) / max(segment.duration_h, 1)
+
+
+def driving_soc(soc: float, per_h: float) -> tuple[float, float]:
+    """(SoC after an hour of driving that uses ``per_h``, floored at 0; the shortfall below 0)."""
+    after = soc - per_h
+    return (0.0, -after) if after < 0 else (after, 0.0)
+
+
 def simulate_itinerary(controller, itinerary, env, ev: int, capacity_kwh: float) -> tuple[list[dict], dict]:
     """Play one controller over one itinerary; (hourly rows, totals)."""
 
@@ -124,12 +135,10 @@ def simulate_itinerary(controller, itinerary, env, ev: int, capacity_kwh: float)
             tot["sessions"] += 1
             tot["plugged_hours"] += s.duration_h
         else:
-            per_h = seg.soc_used / max(seg.duration_h, 1)
+            per_h = driving_soc_per_h(seg)
             for h in range(seg.start_h, seg.end_h):
-                after = soc - per_h
-                if after < 0:
-                    tot["driving_shortfall_soc"] += -after
-                    after = 0.0
+                after, short = driving_soc(soc, per_h)
+                tot["driving_shortfall_soc"] += short
                 rows.append({
                     "controller": controller.name, "ev": ev, "user_type": itinerary.user_type,
                     "hour": h - t0, "timestamp": "", "place": "driving", "plugged": False,

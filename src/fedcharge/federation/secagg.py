@@ -19,6 +19,7 @@ legacy ``FitRes``. This module is the bridge to fedcharge's apps, nothing more:
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
@@ -121,6 +122,7 @@ class SecAggRecorded(Strategy):
         self._connected: set[int] = set()
         self._t_round = time.perf_counter()
         self._recorded = 0
+        self.on_sample: Callable[[int], None] = lambda clients: None  # run_secagg: the round's SecAgg+ neighbourhood
 
     def initialize_parameters(self, client_manager: ClientManager) -> Parameters | None:
         return self.strategy.initialize_parameters(client_manager)
@@ -141,6 +143,7 @@ class SecAggRecorded(Strategy):
         for _, fitins in pairs:
             fitins.config.update(self.train_config | {"round": r})
         self._asked = [proxy.node_id for proxy, _ in pairs]
+        self.on_sample(len(pairs))
         return pairs
 
     def aggregate_fit(self, server_round: int, results: list[tuple[ClientProxy, FitRes]],
@@ -218,9 +221,12 @@ def _reason(error: Any) -> str:
 def run_secagg(grid: Grid, context: Context, cfg: Config, rounds: int, strategy: SecAggRecorded) -> None:
     """``rounds`` rounds of Flower's DefaultWorkflow with the SecAgg+ fit workflow over ``strategy``."""
     sa = cfg.federation.secagg
-    workflow = DefaultWorkflow(fit_workflow=SecAggPlusWorkflow(
-        num_shares=sa.num_shares, reconstruction_threshold=sa.reconstruction_threshold, max_weight=1.0,
-        clipping_range=sa.clipping_range, quantization_range=sa.quantization_range,
-        timeout=cfg.federation.round_timeout_s))
+    fit = SecAggPlusWorkflow(
+        num_shares=sa.flower_num_shares(cfg.clients_per_round), reconstruction_threshold=sa.reconstruction_threshold,
+        max_weight=1.0, clipping_range=sa.clipping_range, quantization_range=sa.quantization_range,
+        timeout=cfg.federation.round_timeout_s)
+    # the workflow reads num_shares after the strategy's sample: a neighbourhood count fits each round's cohort
+    strategy.on_sample = lambda clients: setattr(fit, "num_shares", sa.flower_num_shares(clients))
+    workflow = DefaultWorkflow(fit_workflow=fit)
     workflow(grid, LegacyContext(context, config=ServerConfig(num_rounds=rounds), strategy=strategy))
 

@@ -1,0 +1,7 @@
+"""Real-time control of real chargers: ``fedcharge serve``, an OCPP 2.0.1 / 2.1 CSMS that runs the learned policy.
+
+``charge_points.py`` the charge points let in (the file, password hashes); ``ev_session.py`` one plugged-in EV
+from its charger's messages to the MDP's state; ``control.py`` its config, environment and controller;
+``site.py`` the site limit; ``store.py`` the SQLite record; ``csms.py`` the CSMS (OCPP over WebSockets, the
+hourly control); ``simulator.py`` ``fedcharge charge-point``, simulated EVs at its charge points.
+"""

@@ -1,0 +1,84 @@
+"""What a served EV is controlled with: its config (a fleet EV's own, or the run's with the charge point's
+battery), its environment and its controller, built as the evaluation builds them.
+
+``policy`` is the run's trained policy (the global model; a local-only run's own model of the EV's agent) in an
+agent with the EV's action box; ``mpc``, ``threshold`` and ``uncontrolled`` are the reference controllers of
+:mod:`fedcharge.evaluation.controllers`, planned with the EV's battery.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fedcharge.agent_setup import RunResources
+from fedcharge.config import Config, ConfigError
+from fedcharge.env.ev_env import EVChargingEnv
+from fedcharge.evaluation.controllers import PolicyController, make_reference_controller
+from fedcharge.evaluation.play import evaluation_env
+from fedcharge.evaluation.runs import fleet_policy_weights
+from fedcharge.fleet import ev_config, ev_user_type
+from fedcharge.serve.charge_points import ChargePointEntry
+from fedcharge.serve.ev_session import EVProfile
+
+#: the controllers ``fedcharge serve --controller`` offers
+SERVE_CONTROLLERS = ("policy", "mpc", "threshold", "uncontrolled")
+
+
+@dataclass
+class ServeSetup:
+    """The run a CSMS serves: its config and prices, the controller chosen, the run directory (its policy)."""
+
+    cfg: Config
+    prices: Any
+    controller: str
+    run_dir: Path
+    _weights: Any = field(default=None, repr=False)
+    _resources: RunResources | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.controller not in SERVE_CONTROLLERS:
+            raise ConfigError(f"--controller {self.controller!r}: one of {', '.join(SERVE_CONTROLLERS)}")
+        if self.controller == "policy":  # refused now (no trained run), not at the first plug-in
+            self._weights = fleet_policy_weights(self.run_dir, self.cfg)
+            self._resources = RunResources(self.cfg, self.prices)
+
+    def profile(self, entry: ChargePointEntry, position: int) -> EVProfile:
+        """The EV at ``entry``'s charge point (:func:`ev_profile`)."""
+        return ev_profile(self.cfg, entry, position)
+
+    def env_and_controller(self, ev: EVProfile) -> tuple[EVChargingEnv, Any]:
+        """A fresh environment of the EV's config and the controller chosen, for one session."""
+        env = evaluation_env(ev.cfg, self.prices)
+        if self.controller != "policy":
+            return env, make_reference_controller(self.controller, ev.cfg, self.prices)
+        assert self._resources is not None
+        agent = self._resources.new_agent(seed=0, index=ev.index, env=env)  # the EV's action box
+        agent.set_weights(self._weights(ev.index))
+        return env, PolicyController(agent)
+
+
+def ev_profile(cfg: Config, entry: ChargePointEntry, position: int) -> EVProfile:
+    """The EV at ``entry``'s charge point: the fleet EV its line names (``ev=I``; default: the line's position),
+    else an EV of the line's user type (default: the run's agents in turn) with the line's battery."""
+    d = entry.defaults
+    try:
+        if cfg.fleet.size is not None or cfg.fleet.varies:
+            index = int(d.get("ev", position))
+            if not 0 <= index < cfg.fleet_size:
+                raise ConfigError(f"ev={index}: the run's fleet has EVs 0 .. {cfg.fleet_size - 1}")
+            return EVProfile(ev_config(cfg, index), ev_user_type(cfg, index), index, dict(d))
+        agents = cfg.federation.agents
+        user_type = d.get("user_type", agents[position % len(agents)])
+        cfg.users.type_named(user_type)  # known
+        index = agents.index(user_type) if user_type in agents else 0
+        if "capacity_kwh" not in d and "charger_kw" not in d:
+            return EVProfile(cfg, user_type, index, dict(d))
+        data = cfg.model_dump()
+        cap = float(d.get("capacity_kwh", cfg.battery.capacity_kwh))
+        kw = float(d.get("charger_kw", cfg.battery.a_max * cfg.battery.capacity_kwh))
+        data["battery"].update(capacity_kwh=cap, a_max=kw / cap, a_min=-kw / cap)
+        return EVProfile(Config.model_validate(data), user_type, index, dict(d))
+    except (ValueError, KeyError) as exc:
+        raise ConfigError(f"charge point {entry.id}: {exc}") from None

@@ -1,0 +1,456 @@
+"""The CSMS of ``fedcharge serve``: OCPP 2.0.1 and 2.1 charge points over WebSockets, each plugged-in EV
+controlled every hour by the run's policy (or a reference controller), under a site limit.
+
+A charge point connects to ``ws://HOST:PORT/<id>`` offering the subprotocol ``ocpp2.1`` or ``ocpp2.0.1``
+(2.1 preferred); an id that is not in the charge-point file, a wrong password (HTTP Basic auth, OCPP security
+profiles 1 and 2) or no OCPP subprotocol is refused at the handshake. The messages handled (the ``ocpp``
+package's routing and schema validation on both versions): BootNotification, Heartbeat, StatusNotification,
+Authorize, TransactionEvent (Started / Updated / Ended) and MeterValues (the SoC, energy and power), and
+NotifyEVChargingNeeds (the departure, the energy or SoC wanted). Any other action is answered with OCPP's
+NotImplemented; a frame that is not OCPP with FormatViolation; a value the session cannot use (a SoC of 140 %,
+a departure before the plug-in, an unknown transaction) with PropertyConstraintViolation, and a log line. The
+connection stays up.
+
+Control (:meth:`CSMS.control_due`): the CSMS's hour is the newest hour a charger's timestamp names (the chargers'
+clock; ``fedcharge charge-point --speed`` paces it) or, with ``speed`` > 0, its own clock. At each new hour, and
+when a session becomes ready, every session due is stepped once for that hour: its controller's action,
+projected onto the battery's limits, scaled to the site limit (:mod:`fedcharge.serve.site`), played through the
+environment, and sent as SetChargingProfile (TxProfile, absolute, the hour): OCPP 2.0.1 a charging limit in W
+(a discharge is not expressible: 0, logged), OCPP 2.1 a ``CentralSetpoint`` period with the signed setpoint in
+W, so a V2G discharge reaches the charger. A rejected profile is flagged on its session. Every connection,
+transaction, reading, step and flag goes to the SQLite database (:mod:`fedcharge.serve.store`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import datetime
+import http
+import json
+import logging
+from typing import Any, cast
+from urllib.parse import unquote
+
+from ocpp.exceptions import OCPPError, PropertyConstraintViolationError
+from ocpp.messages import CallError
+from ocpp.routing import on
+from ocpp.v21 import ChargePoint as ChargePoint21
+from ocpp.v21 import call as call21
+from ocpp.v201 import ChargePoint as ChargePoint201
+from ocpp.v201 import call as call201
+
+from fedcharge.serve.charge_points import ChargePointEntry
+from fedcharge.serve.control import ServeSetup
+from fedcharge.serve.ev_session import VENDOR_ID, EVProfile, ServedSession, SessionInputError, hour_index, soc_fraction
+from fedcharge.serve.site import allocate_kw
+from fedcharge.serve.store import ServeStore
+
+#: the OCPP subprotocols served, the preferred first
+PROTOCOLS = ("ocpp2.1", "ocpp2.0.1")
+LOG = logging.getLogger("fedcharge.serve")
+
+
+def now_iso() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat().replace("+00:00", "Z")
+
+
+def _soc_of(meter_values: list[dict[str, Any]] | None) -> tuple[float | None, float | None, float | None, str | None]:
+    """(SoC fraction, energy Wh, power W, timestamp) of the newest sampled values of OCPP meter values."""
+    soc = energy = power = None
+    at = None
+    for mv in meter_values or []:
+        at = mv.get("timestamp", at)
+        for sv in mv.get("sampled_value", []):
+            what = sv.get("measurand", "Energy.Active.Import.Register")
+            if what == "SoC":
+                soc = soc_fraction(sv["value"])
+                exact = sv.get("custom_data") or {}  # fedcharge's simulator: the fraction its percent rounds
+                if exact.get("vendor_id") == VENDOR_ID and "soc_fraction" in exact:
+                    soc_fraction(100.0 * float(exact["soc_fraction"]))  # the same range check
+                    soc = float(exact["soc_fraction"])
+            elif what == "Energy.Active.Import.Register":
+                energy = float(sv["value"])
+            elif what == "Power.Active.Import":
+                power = float(sv["value"])
+    return soc, energy, power, at
+
+
+class CSMS:
+    """The served EVs' sessions and their control (see the module docstring)."""
+
+    def __init__(self, setup: ServeSetup, entries: dict[str, ChargePointEntry], store: ServeStore, *,
+                 site_limit_kw: float | None = None, heartbeat_s: int = 300) -> None:
+        self.setup, self.entries, self.store = setup, entries, store
+        self.site_limit_kw, self.heartbeat_s = site_limit_kw, heartbeat_s
+        self.index = setup.prices.series.index
+        self.price_array = setup.prices.prices_usd_per_mwh
+        self.profiles: dict[str, EVProfile] = {e.id: setup.profile(e, i) for i, e in enumerate(entries.values())}
+        self.sessions: dict[str, ServedSession] = {}
+        self.evse: dict[tuple[str, int], str] = {}  # (charge point, EVSE) -> its open transaction
+        self.points: dict[str, Any] = {}  # charge point id -> its connection (an ocpp ChargePoint)
+        self.clock_hour = -1
+        self._profile_ids: dict[str, int] = {}
+        self._lock = asyncio.Lock()
+        self._again = False
+        self._tasks: set[asyncio.Task[Any]] = set()
+
+    # ------------------------------------------------------------------ the WebSocket side
+    def check_request(self, connection: Any, request: Any) -> Any:
+        """websockets' ``process_request``: refuse an unknown id, a wrong password or no OCPP subprotocol."""
+        cp_id = unquote(request.path.split("?", 1)[0].rstrip("/").rsplit("/", 1)[-1])
+        entry = self.entries.get(cp_id)
+        if entry is None:
+            LOG.warning("refused %s: charge point %r is not in the charge-point file", request.path, cp_id)
+            return connection.respond(http.HTTPStatus.NOT_FOUND, f"unknown charge point {cp_id!r}\n")
+        if entry.password_hash is not None:
+            user, password = _basic_auth(request.headers.get("Authorization"))
+            if user != cp_id or not entry.check_password(password):
+                LOG.warning("refused %s: %s", cp_id, "no HTTP Basic auth" if user is None else "wrong id or password")
+                resp = connection.respond(http.HTTPStatus.UNAUTHORIZED, "wrong charge point id or password\n")
+                resp.headers["WWW-Authenticate"] = 'Basic realm="fedcharge"'
+                return resp
+        offered = [p.strip() for h in request.headers.get_all("Sec-WebSocket-Protocol") for p in h.split(",")]
+        if not any(p in offered for p in PROTOCOLS):
+            LOG.warning("refused %s: offers no OCPP subprotocol of %s (offered: %s)", cp_id, PROTOCOLS, offered)
+            return connection.respond(http.HTTPStatus.BAD_REQUEST,
+                                      f"offer the subprotocol {' or '.join(PROTOCOLS)}\n")
+        return None
+
+    @staticmethod
+    def select_subprotocol(connection: Any, offered: Any) -> str | None:
+        return next((p for p in PROTOCOLS if p in offered), None)
+
+    async def handle(self, ws: Any) -> None:
+        """One charge point's connection, until it closes."""
+        cp_id = unquote(ws.request.path.split("?", 1)[0].rstrip("/").rsplit("/", 1)[-1])
+        version = ws.subprotocol
+        cls = Served21 if version == "ocpp2.1" else Served201
+        cp = cls(cp_id, ws, self)
+        old = self.points.get(cp_id)
+        if old is not None:
+            LOG.warning("%s connected again: the older connection is closed", cp_id)
+            await old._connection.close()
+        self.points[cp_id] = cp
+        self.store.connected(cp_id, version, now_iso())
+        LOG.info("%s connected (%s)", cp_id, version)
+        try:
+            await cp.start()
+        except Exception as exc:  # the connection closed (or broke): the sessions stay for a reconnect
+            LOG.info("%s disconnected (%s)", cp_id, type(exc).__name__)
+        finally:
+            if self.points.get(cp_id) is cp:
+                del self.points[cp_id]
+            self.store.disconnected(cp_id, now_iso())
+
+    # ------------------------------------------------------------------ the chargers' messages
+    def tick(self, timestamp: str | None) -> None:
+        """A charger's timestamp: the CSMS's hour moves to the newest hour named."""
+        if timestamp is None:
+            return
+        h = hour_index(self.index, timestamp)
+        if h > self.clock_hour:
+            self.clock_hour = h
+
+    def transaction_event(self, cp_id: str, event_type: str, timestamp: str, transaction_id: str, evse_id: int,
+                          meter_value: list[dict[str, Any]] | None) -> None:
+        soc, energy, power, _ = _soc_of(meter_value)
+        h = hour_index(self.index, timestamp)
+        if event_type == "Started":
+            if transaction_id in self.sessions:
+                raise SessionInputError(f"transaction {transaction_id} has started already")
+            s = ServedSession(transaction_id, cp_id, self.profiles[cp_id], arrival_h=h)
+            if soc is not None:
+                s.measure(soc, h)
+            self.sessions[transaction_id] = s
+            self.evse[(cp_id, evse_id)] = transaction_id
+            self.store.started(transaction_id, cp_id, evse_id, timestamp, h, soc)
+            LOG.info("%s: transaction %s started at %s, SoC %s", cp_id, transaction_id, timestamp,
+                     "not sent" if soc is None else f"{100 * soc:.1f} %")
+            self.tick(timestamp)
+            return
+        open_s = self.sessions.get(transaction_id)
+        if open_s is None or open_s.cp_id != cp_id or open_s.ended:
+            raise SessionInputError(f"transaction {transaction_id} is not open at charge point {cp_id}")
+        s = open_s
+        self.store.reading(cp_id, transaction_id, timestamp, h, soc, energy, power)
+        if soc is not None:
+            s.measure(soc, h)
+        if event_type == "Ended":
+            s.ended = True
+            self.evse.pop((cp_id, evse_id), None)
+            self.store.ended(transaction_id, timestamp, soc)
+            LOG.info("%s: transaction %s ended at %s", cp_id, transaction_id, timestamp)
+        self.tick(timestamp)
+
+    def meter_values(self, cp_id: str, evse_id: int, meter_value: list[dict[str, Any]]) -> None:
+        soc, energy, power, at = _soc_of(meter_value)
+        if at is None:
+            raise SessionInputError("meter values without a timestamp")
+        h = hour_index(self.index, at)
+        tx = self.evse.get((cp_id, evse_id))
+        self.store.reading(cp_id, tx, at, h, soc, energy, power)
+        if tx is not None and soc is not None:
+            self.sessions[tx].measure(soc, h)
+        self.tick(at)
+
+    def charging_needs(self, cp_id: str, evse_id: int, needs: dict[str, Any], custom: dict[str, Any] | None) -> None:
+        tx = self.evse.get((cp_id, evse_id))
+        if tx is None:
+            raise SessionInputError(f"no transaction is open at charge point {cp_id} EVSE {evse_id}")
+        s = self.sessions[tx]
+        dep = needs.get("departure_time")
+        ours = custom if custom and custom.get("vendor_id") == VENDOR_ID else {}
+        soc_d = ours.get("soc_departure")
+        if soc_d is None:  # the charger's own terms: a target SoC (2.1) or the energy wanted
+            v2x = needs.get("v2x_charging_parameters") or {}
+            if v2x.get("target_soc") is not None:
+                soc_d = float(v2x["target_soc"]) / 100.0
+            else:
+                wh = (v2x.get("ev_target_energy_request")
+                      or (needs.get("ac_charging_parameters") or {}).get("energy_amount")
+                      or (needs.get("dc_charging_parameters") or {}).get("energy_amount"))
+                if wh is not None and s.soc is not None:
+                    soc_d = min(max(s.soc + float(wh) / 1000.0 / s.ev.capacity_kwh, 0.0), 1.0)
+        anx = ours.get("anxious_time")
+        s.needs(departure_h=None if dep is None else hour_index(self.index, dep),
+                soc_departure=None if soc_d is None else float(soc_d),
+                anxious_h=None if anx is None else hour_index(self.index, anx),
+                d2=None if ours.get("d2") is None else float(ours["d2"]))
+        LOG.info("%s: transaction %s: departure %s, SoC wanted %s", cp_id, tx, dep,
+                 "not sent" if soc_d is None else f"{100 * float(soc_d):.1f} %")
+
+    # ------------------------------------------------------------------ control
+    def kick(self) -> None:
+        """Run :meth:`control_due` soon (once more if it is running)."""
+        if self._lock.locked():
+            self._again = True
+            return
+        task = asyncio.ensure_future(self.control_due())
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def control_due(self) -> None:
+        """Step every session due at the CSMS's hour (and start the sessions that became ready)."""
+        async with self._lock:
+            while True:
+                self._again = False
+                await self._control_once()
+                if not self._again:
+                    break
+
+    async def _control_once(self) -> None:
+        for s in list(self.sessions.values()):
+            if s.env is None and not s.ended and s.ready:
+                self._start(s)
+        live = [s for s in self.sessions.values() if s.env is not None and not s.ended and not s.done]
+        due = [s for s in live if s.hour <= self.clock_hour]
+        if not due:
+            return
+        for h in sorted({s.hour for s in due}):
+            now = [s for s in due if s.hour == h]
+            held = sum(s.setpoint_kw for s in live if s not in now and s.hour == h + 1)  # stepped this hour
+            await self._step_hour(h, now, held)
+
+    def _start(self, s: ServedSession) -> None:
+        s.fill_defaults(self.index)
+        if s.departure_h is None:
+            if "no departure" not in " ".join(s.flags):
+                s.flag("no departure: neither NotifyEVChargingNeeds nor a departure= default (not controlled)")
+                self._flag(s, s.flags[-1])
+            return
+        env, controller = self.setup.env_and_controller(s.ev)
+        try:
+            s.start(env, controller, self.price_array, self.index)
+        except SessionInputError as exc:
+            s.ended = True
+            self._flag(s, f"not controlled: {exc}")
+            return
+        assert s.session is not None
+        self.store.planned(s.transaction_id, s.session.soc_arrival, s.session.departure_h, s.session.soc_departure,
+                           s.session.anxious_h, s.session.d2, s.defaults_used)
+        self._profile_ids.setdefault(s.transaction_id, len(self._profile_ids) + 1)
+        if s.defaults_used:
+            LOG.info("%s: transaction %s uses defaults: %s", s.cp_id, s.transaction_id, "; ".join(s.defaults_used))
+
+    async def _step_hour(self, h: int, sessions: list[ServedSession], held_kw: float) -> None:
+        asked = [s.request() for s in sessions]
+        projected = [float(s.env.mdp.project(a, s.state_soc)) for s, a in zip(sessions, asked)]  # type: ignore[union-attr]
+        kw = allocate_kw([a * s.ev.capacity_kwh for s, a in zip(sessions, projected)],
+                         [s.slack_h(s.env.mdp) for s in sessions], self.site_limit_kw, held_kw)  # type: ignore[union-attr]
+        sends = []
+        for s, a_asked, p in zip(sessions, asked, kw):
+            soc = s.state_soc
+            info = s.step(p / s.ev.capacity_kwh)
+            setpoint_w = 1000.0 * s.setpoint_kw
+            version = self.points[s.cp_id]._ocpp_version if s.cp_id in self.points else ""
+            sent_w = setpoint_w if version == "2.1" else max(setpoint_w, 0.0)
+            self.store.step(s.cp_id, s.transaction_id, {
+                "hour": h, "k": s.k - 1, "timestamp": self.index[h].isoformat(), "soc": soc, "soc_end": info["soc"],
+                "action_requested": a_asked, "action": info["action_applied"], "setpoint_w": setpoint_w,
+                "sent_w": sent_w, "price_usd_per_mwh": info["price_usd_per_mwh"], "energy_kwh": info["energy_kwh"],
+                "cost_usd": info["cost_usd"], "reward": info["reward"], "profile_status": None})
+            sends.append(self._send_profile(s, h, sent_w, setpoint_w))
+        await asyncio.gather(*sends)
+
+    async def _send_profile(self, s: ServedSession, h: int, sent_w: float, setpoint_w: float) -> None:
+        cp = self.points.get(s.cp_id)
+        k = s.k - 1
+        if cp is None:
+            self._flag(s, f"hour {h}: charge point offline, no profile sent")
+            self.store.profile_status(s.transaction_id, k, "offline")
+            return
+        if setpoint_w < 0 and cp._ocpp_version != "2.1":
+            LOG.info("%s: hour %d: the controller discharges %.0f W; OCPP 2.0.1 cannot express a discharge: "
+                     "limit 0 W", s.cp_id, h, -setpoint_w)
+        pid = self._profile_ids[s.transaction_id]
+        evse = next((e for (c, e), t in self.evse.items() if c == s.cp_id and t == s.transaction_id), 1)
+        period: dict[str, Any] = {"start_period": 0}
+        if cp._ocpp_version == "2.1":
+            period |= {"operation_mode": "CentralSetpoint", "setpoint": sent_w}
+        else:
+            period |= {"limit": sent_w}
+        profile = {"id": pid, "stack_level": 0, "charging_profile_purpose": "TxProfile",
+                   "charging_profile_kind": "Absolute", "transaction_id": s.transaction_id,
+                   "charging_schedule": [{"id": pid, "charging_rate_unit": "W",
+                                          "start_schedule": self.index[h].isoformat(), "duration": 3600,
+                                          "charging_schedule_period": [period]}]}
+        payload = (call21 if cp._ocpp_version == "2.1" else call201).SetChargingProfile(
+            evse_id=evse, charging_profile=profile)
+        try:
+            res = await cp.call(payload, suppress=False)
+            status = str(res.status)
+        except (OCPPError, asyncio.TimeoutError, ConnectionError, Exception) as exc:  # noqa: BLE001 - a charger's fault
+            status = f"error: {type(exc).__name__}: {exc}"
+        self.store.profile_status(s.transaction_id, k, status)
+        if status != "Accepted":
+            self._flag(s, f"hour {h}: SetChargingProfile {status}")
+
+    def _flag(self, s: ServedSession, why: str) -> None:
+        LOG.warning("%s: transaction %s: %s", s.cp_id, s.transaction_id, why)
+        self.store.flag(s.cp_id, s.transaction_id, now_iso(), why)
+
+
+def _basic_auth(header: str | None) -> tuple[str | None, str | None]:
+    if not header or not header.lower().startswith("basic "):
+        return None, None
+    try:
+        user, _, password = base64.b64decode(header[6:].strip()).decode().partition(":")
+    except (ValueError, UnicodeDecodeError):
+        return None, None
+    return user, password
+
+
+class _Handlers:
+    """The OCPP messages a charge point sends, for both versions (their payloads as the ``ocpp`` package passes
+    them: snake_case keyword arguments)."""
+
+    csms: CSMS
+    id: str
+    _call_result: Any
+
+    def __init__(self, cp_id: str, connection: Any, csms: CSMS) -> None:
+        super().__init__(cp_id, connection, response_timeout=30)  # type: ignore[call-arg]
+        self.csms = csms
+
+    async def route_message(self, raw_msg: str) -> None:
+        """The ``ocpp`` package's routing, and OCPP's CallError FormatViolation for a frame that is not OCPP."""
+        try:
+            frame = json.loads(raw_msg)
+            ok = isinstance(frame, list) and len(frame) >= 3 and frame[0] in (2, 3, 4) and isinstance(frame[1], str)
+        except ValueError:
+            frame, ok = None, False
+        if not ok:
+            uid = frame[1] if isinstance(frame, list) and len(frame) > 1 and isinstance(frame[1], str) else "-1"
+            LOG.warning("%s: a frame that is not an OCPP message: %.200s", self.id, raw_msg)
+            err = CallError(unique_id=uid, error_code="FormatViolation",
+                            error_description="not an OCPP-J message [MessageTypeId, MessageId, ...]", error_details={})
+            await self._send(err.to_json())  # type: ignore[attr-defined]
+            return
+        await super().route_message(raw_msg)  # type: ignore[misc]
+        if frame[0] == 2:
+            self.csms.kick()
+
+    def _refuse(self, exc: Exception) -> OCPPError:
+        LOG.warning("%s: refused: %s", self.id, exc)
+        return PropertyConstraintViolationError(description=str(exc))
+
+    @on("BootNotification")
+    def on_boot(self, charging_station: dict[str, Any], reason: str, **_: Any) -> Any:
+        LOG.info("%s: boot (%s, %s %s)", self.id, reason, charging_station.get("vendor_name"),
+                 charging_station.get("model"))
+        return self._call_result.BootNotification(current_time=now_iso(), interval=self.csms.heartbeat_s,
+                                                  status="Accepted")
+
+    @on("Heartbeat")
+    def on_heartbeat(self, **_: Any) -> Any:
+        return self._call_result.Heartbeat(current_time=now_iso())
+
+    @on("StatusNotification")
+    def on_status(self, timestamp: str, connector_status: str, evse_id: int, connector_id: int, **_: Any) -> Any:
+        try:
+            self.csms.tick(timestamp)
+        except SessionInputError as exc:
+            raise self._refuse(exc) from None
+        return self._call_result.StatusNotification()
+
+    @on("Authorize")
+    def on_authorize(self, id_token: dict[str, Any], **_: Any) -> Any:
+        return self._call_result.Authorize(id_token_info={"status": "Accepted"})
+
+    @on("TransactionEvent")
+    def on_transaction_event(self, event_type: str, timestamp: str, transaction_info: dict[str, Any],
+                             evse: dict[str, Any] | None = None, meter_value: list[dict[str, Any]] | None = None,
+                             **_: Any) -> Any:
+        try:
+            self.csms.transaction_event(self.id, str(event_type), timestamp, transaction_info["transaction_id"],
+                                        int((evse or {}).get("id", 1)), meter_value)
+        except SessionInputError as exc:
+            raise self._refuse(exc) from None
+        return self._call_result.TransactionEvent()
+
+    @on("MeterValues")
+    def on_meter_values(self, evse_id: int, meter_value: list[dict[str, Any]], **_: Any) -> Any:
+        try:
+            self.csms.meter_values(self.id, evse_id, meter_value)
+        except SessionInputError as exc:
+            raise self._refuse(exc) from None
+        return self._call_result.MeterValues()
+
+    @on("NotifyEVChargingNeeds")
+    def on_charging_needs(self, charging_needs: dict[str, Any], evse_id: int,
+                          custom_data: dict[str, Any] | None = None, **_: Any) -> Any:
+        try:
+            self.csms.charging_needs(self.id, evse_id, charging_needs, custom_data or charging_needs.get("custom_data"))
+        except SessionInputError as exc:
+            raise self._refuse(exc) from None
+        return self._call_result.NotifyEVChargingNeeds(status="Accepted")
+
+
+class Served201(_Handlers, ChargePoint201):
+    """An OCPP 2.0.1 charge point's connection."""
+
+
+class Served21(_Handlers, ChargePoint21):
+    """An OCPP 2.1 charge point's connection."""
+
+
+async def run_csms(csms: CSMS, host: str, port: int, stop: asyncio.Event, ssl: Any = None,
+                   ready: Any = None) -> None:
+    """Serve until ``stop`` is set, then close every connection and the database."""
+    from websockets.asyncio.server import serve  # the server only where one is started (tests build a CSMS bare)
+
+    async with serve(csms.handle, host, port, subprotocols=cast(Any, list(PROTOCOLS)),
+                     select_subprotocol=cast(Any, csms.select_subprotocol), process_request=csms.check_request, ssl=ssl,
+                     ping_interval=None) as server:
+        LOG.info("serving %d charge points on %s://%s:%d/<id>", len(csms.entries), "wss" if ssl else "ws", host, port)
+        if ready is not None:
+            ready()
+        await stop.wait()
+        server.close()
+        await server.wait_closed()
+    for task in list(csms._tasks):
+        task.cancel()
+    csms.store.close()
+    LOG.info("stopped: every connection and the database closed")
+
