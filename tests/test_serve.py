@@ -7,6 +7,8 @@ and talk to it over real WebSockets: with fedcharge's simulator, and with charge
 
 from __future__ import annotations
 
+import asyncio
+import base64
 import os
 import signal
 import sqlite3
@@ -174,3 +176,221 @@ def test_a_served_week_over_ocpp_2_1_equals_simulate_week(tiny_run, tmp_path):
     costs = week.costs[week.costs.controller == "policy"].set_index("ev")["cost_usd"]
     np.testing.assert_allclose(steps.groupby("ev")["cost_usd"].sum().sort_index(), costs.sort_index(), atol=1e-9)
     assert not _db_rows(run / "serve.sqlite", "SELECT * FROM flags")
+
+
+def _plug_in_hour(run: Path, controller: str = "threshold", price: str = "high") -> tuple[pd.DatetimeIndex, int]:
+    """The price series of ``run`` and an hour on an evaluation day at or above the threshold rule's high price
+    (``price='high'``), with a day of history before it and 13 hours after it."""
+    from fedcharge.cli.common import run_config
+    from fedcharge.evaluation.controllers import make_reference_controller
+    from fedcharge.evaluation.runs import load_run_prices
+
+    cfg = run_config(run, None)
+    prices = load_run_prices(cfg)
+    high = make_reference_controller("threshold", cfg, prices).high
+    p, index = prices.prices_usd_per_mwh, prices.series.index
+    ok = [h for h in range(48, len(p) - 14) if not prices.is_train[h] and (p[h] >= high) == (price == "high")]
+    return index, ok[0]
+
+
+async def _foreign_charge_point(url: str, cp_id: str, version: str, script, password: str | None = None):
+    """A charge point written with the ``ocpp`` package (not fedcharge's): it boots, runs ``script(cp, got)``
+    (``got``: a queue of the SetChargingProfile requests it accepted) and closes."""
+    from ocpp.routing import on
+    from websockets.asyncio.client import connect
+
+    if version == "2.1":
+        from ocpp.v21 import ChargePoint, call, call_result
+    else:
+        from ocpp.v201 import ChargePoint, call, call_result
+    got: asyncio.Queue = asyncio.Queue()
+
+    class Vendor(ChargePoint):
+        @on("SetChargingProfile")
+        def on_profile(self, evse_id, charging_profile, **_):
+            got.put_nowait(charging_profile)
+            return call_result.SetChargingProfile(status="Accepted")
+
+    headers = {} if password is None else {
+        "Authorization": "Basic " + base64.b64encode(f"{cp_id}:{password}".encode()).decode()}
+    async with connect(f"{url}/{cp_id}", subprotocols=[f"ocpp{version}"], additional_headers=headers) as ws:
+        assert ws.subprotocol == f"ocpp{version}"
+        cp = Vendor(cp_id, ws)
+        task = asyncio.ensure_future(cp.start())
+        try:
+            boot = await cp.call(call.BootNotification(charging_station={"model": "X1", "vendor_name": "Other"},
+                                                       reason="PowerUp"))
+            assert boot.status == "Accepted"
+            return await script(cp, call, got, ws)
+        finally:
+            task.cancel()
+
+
+def _soc(ts: str, percent: float) -> list[dict]:
+    return [{"timestamp": ts, "sampled_value": [{"value": percent, "measurand": "SoC",
+                                                 "unit_of_measure": {"unit": "Percent"}}]}]
+
+
+@pytest.mark.slow
+def test_an_ocpp_2_0_1_charge_point_of_another_vendor_gets_its_profile_and_every_bad_input_a_call_error(
+        tiny_run, tmp_path):
+    """`fedcharge serve` with a trained policy and an OCPP 2.0.1 charge point written with the `ocpp` package:
+    BootNotification, TransactionEvent Started with a SoC, NotifyEVChargingNeeds -> a SetChargingProfile (TxProfile,
+    W, the plug-in hour) within seconds. Then each bad input gets its CallError and the connection stays up: an
+    unknown transaction, a SoC of 140 %, a departure before the plug-in, a frame that is not OCPP, an action the
+    CSMS does not implement. An unknown id and a wrong password are refused at the handshake."""
+    from ocpp.exceptions import OCPPError
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import InvalidStatus
+
+    h = hash_password("pw-7", iterations=1000)
+    cps = tmp_path / "cps.txt"
+    cps.write_text(f"wallbox-7 {h}\n")
+    index, h0 = _plug_in_hour(tiny_run)
+    ts, dep = index[h0].isoformat(), index[h0 + 12].isoformat()
+
+    async def script(cp, call, got, ws):
+        t0 = time.monotonic()
+        await cp.call(call.TransactionEvent(event_type="Started", timestamp=ts, trigger_reason="CablePluggedIn",
+                                            seq_no=0, transaction_info={"transaction_id": "tx-1"},
+                                            evse={"id": 1, "connector_id": 1}, meter_value=_soc(ts, 40.0)))
+        await cp.call(call.NotifyEVChargingNeeds(evse_id=1, charging_needs={
+            "requested_energy_transfer": "AC_three_phase", "departure_time": dep, "ac_charging_parameters": {
+                "energy_amount": 24000, "ev_min_current": 6, "ev_max_current": 32, "ev_max_voltage": 400}}))
+        profile = await asyncio.wait_for(got.get(), 10)
+        latency = time.monotonic() - t0
+        errors = {}
+        for name, payload in [
+            ("unknown transaction", call.TransactionEvent(
+                event_type="Updated", timestamp=ts, trigger_reason="MeterValuePeriodic", seq_no=1,
+                transaction_info={"transaction_id": "nope"}, meter_value=_soc(ts, 41.0))),
+            ("SoC 140 %", call.TransactionEvent(
+                event_type="Updated", timestamp=ts, trigger_reason="MeterValuePeriodic", seq_no=2,
+                transaction_info={"transaction_id": "tx-1"}, meter_value=_soc(ts, 140.0))),
+        ]:
+            with pytest.raises(OCPPError) as exc:
+                await cp.call(payload, suppress=False)
+            errors[name] = (type(exc.value).__name__, str(exc.value))
+        await cp.call(call.TransactionEvent(event_type="Started", timestamp=ts, trigger_reason="CablePluggedIn",
+                                            seq_no=3, transaction_info={"transaction_id": "tx-2"},
+                                            evse={"id": 2, "connector_id": 1}, meter_value=_soc(ts, 50.0)))
+        with pytest.raises(OCPPError) as exc:
+            await cp.call(call.NotifyEVChargingNeeds(evse_id=2, charging_needs={
+                "requested_energy_transfer": "AC_three_phase", "departure_time": index[h0 - 3].isoformat()}),
+                suppress=False)
+        errors["departure before the plug-in"] = (type(exc.value).__name__, str(exc.value))
+        raw = {}
+        for name, frame in [("not OCPP", "this is not json"), ("unknown action", '[2, "u-9", "FlyToTheMoon", {}]')]:
+            await ws.send(frame)
+            raw[name] = await asyncio.wait_for(cp._response_queue.get(), 10)  # the CallError the CSMS answers
+        beat = await cp.call(call.Heartbeat())  # still connected
+        return profile, latency, errors, raw, beat
+
+    srv = Serve(tmp_path, tiny_run, cps, "--db", str(tmp_path / "serve.sqlite"))
+    try:
+        profile, latency, errors, raw, beat = asyncio.run(
+            _foreign_charge_point(srv.url, "wallbox-7", "2.0.1", script, password="pw-7"))
+
+        async def refused(cp_id: str, password: str | None) -> int:
+            headers = {} if password is None else {
+                "Authorization": "Basic " + base64.b64encode(f"{cp_id}:{password}".encode()).decode()}
+            with pytest.raises(InvalidStatus) as exc:
+                async with connect(f"{srv.url}/{cp_id}", subprotocols=["ocpp2.0.1"], additional_headers=headers):
+                    pass
+            return exc.value.response.status_code
+
+        codes = [asyncio.run(refused("intruder", None)), asyncio.run(refused("wallbox-7", "guess")),
+                 asyncio.run(refused("wallbox-7", None))]
+        srv.stop()
+    finally:
+        srv.kill()
+    sched = profile["charging_schedule"][0]
+    assert profile["charging_profile_purpose"] == "TxProfile" and profile["transaction_id"] == "tx-1"
+    assert sched["charging_rate_unit"] == "W" and sched["duration"] == 3600
+    assert hour_index(index, sched["start_schedule"]) == h0
+    limit = sched["charging_schedule_period"][0]["limit"]
+    assert 0.0 <= limit <= 1000 * 0.2 * 60.0 + 1e-6 and latency < 5.0, (limit, latency)
+    assert errors["unknown transaction"][0] == "PropertyConstraintViolationError"
+    assert "transaction nope is not open" in errors["unknown transaction"][1]
+    assert "SoC 140 % is outside 0 .. 100 %" in errors["SoC 140 %"][1]
+    assert "is not after the plug-in hour" in errors["departure before the plug-in"][1]
+    assert raw["not OCPP"].error_code == "FormatViolation" and raw["not OCPP"].unique_id == "-1"
+    assert raw["unknown action"].error_code in ("NotImplemented", "NotSupported")
+    assert raw["unknown action"].unique_id == "u-9"
+    assert beat.current_time
+    assert codes == [404, 401, 401]
+    log = srv.text()
+    assert "refused /intruder: charge point 'intruder' is not in the charge-point file" in log
+    assert "wallbox-7: refused: SoC 140 % is outside 0 .. 100 %" in log
+    steps = _db_rows(tmp_path / "serve.sqlite", "SELECT * FROM steps")
+    assert [(s["transaction_id"], s["hour"], s["profile_status"]) for s in steps] == [("tx-1", h0, "Accepted")]
+    tx = _db_rows(tmp_path / "serve.sqlite", "SELECT * FROM transactions WHERE transaction_id = 'tx-1'")[0]
+    assert tx["soc_arrival"] == 0.4 and tx["departure_h"] == h0 + 12
+    assert tx["soc_departure"] == pytest.approx(0.4 + 24.0 / 60.0)  # the energy wanted over the battery
+    assert "anxious time" in tx["defaults_used"] and "d2=" in tx["defaults_used"]
+
+
+@pytest.mark.slow
+def test_an_ocpp_2_1_charge_point_discharges_on_a_signed_setpoint_and_2_0_1_gets_a_limit_of_0(tiny_run, tmp_path):
+    """The threshold rule in control, an EV plugged in at a high price with SoC 90 % wanting 50 %: its OCPP 2.1
+    charge point gets a CentralSetpoint period with a negative setpoint (V2G discharge); the same EV on an OCPP
+    2.0.1 charge point gets a limit of 0 W, and the CSMS logs that 2.0.1 cannot express the discharge."""
+    cps = tmp_path / "cps.txt"
+    cps.write_text("v2x-21\nac-201\n")
+    index, h0 = _plug_in_hour(tiny_run)
+    ts, dep = index[h0].isoformat(), index[h0 + 10].isoformat()
+
+    async def script(cp, call, got, ws):
+        await cp.call(call.TransactionEvent(event_type="Started", timestamp=ts, trigger_reason="CablePluggedIn",
+                                            seq_no=0, transaction_info={"transaction_id": f"tx-{cp.id}"},
+                                            evse={"id": 1, "connector_id": 1}, meter_value=_soc(ts, 90.0)))
+        needs = {"requested_energy_transfer": "AC_three_phase", "departure_time": dep}
+        if cp._ocpp_version == "2.1":
+            needs = {"requested_energy_transfer": "AC_BPT", "departure_time": dep,
+                     "v2x_charging_parameters": {"target_soc": 50}}
+        else:
+            needs["ac_charging_parameters"] = {"energy_amount": 0, "ev_min_current": 6, "ev_max_current": 32,
+                                               "ev_max_voltage": 400}
+        await cp.call(call.NotifyEVChargingNeeds(evse_id=1, charging_needs=needs))
+        return await asyncio.wait_for(got.get(), 10)
+
+    srv = Serve(tmp_path, tiny_run, cps, "--controller", "threshold", "--db", str(tmp_path / "serve.sqlite"))
+    try:
+        p21 = asyncio.run(_foreign_charge_point(srv.url, "v2x-21", "2.1", script))
+        p201 = asyncio.run(_foreign_charge_point(srv.url, "ac-201", "2.0.1", script))
+        srv.stop()
+    finally:
+        srv.kill()
+    period21 = p21["charging_schedule"][0]["charging_schedule_period"][0]
+    assert period21["operation_mode"] == "CentralSetpoint" and period21["setpoint"] < -1000.0, period21
+    assert p201["charging_schedule"][0]["charging_schedule_period"][0]["limit"] == 0.0
+    steps = {s["cp_id"]: s for s in _db_rows(tmp_path / "serve.sqlite", "SELECT * FROM steps")}
+    assert steps["v2x-21"]["setpoint_w"] == pytest.approx(period21["setpoint"]) and steps["v2x-21"]["soc_end"] < 0.9
+    assert steps["ac-201"]["setpoint_w"] < 0 and steps["ac-201"]["sent_w"] == 0.0
+    assert "OCPP 2.0.1 cannot express a discharge: limit 0 W" in srv.text()
+
+
+@pytest.mark.slow
+def test_the_site_limit_holds_every_hour_of_a_served_week_with_more_demand_than_it(tiny_run, tmp_path):
+    """Three simulated EVs charging at full power (uncontrolled: up to 12 kW each) under a 15 kW site limit: in
+    every hour of the week the setpoints add up to at most 15 kW, and the limit binds in some hours, where an EV
+    is scaled down below what it asked for (who first: test_the_site_limit_serves_the_least_slack_first...)."""
+    cps = tmp_path / "cps.txt"
+    cps.write_text("a\nb\nc\n")
+    srv = Serve(tmp_path, tiny_run, cps, "--controller", "uncontrolled", "--site-limit-kw", "15",
+                "--db", str(tmp_path / "serve.sqlite"))
+    try:
+        sim = subprocess.run([str(BIN / "fedcharge"), "charge-point", str(tiny_run), "--charge-points", str(cps),
+                              "--url", srv.url, "--ocpp", "2.1"], capture_output=True, text=True, timeout=600)
+        assert sim.returncode == 0, sim.stdout[-3000:] + sim.stderr[-3000:]
+        srv.stop()
+    finally:
+        srv.kill()
+    steps = pd.DataFrame(_db_rows(tmp_path / "serve.sqlite", "SELECT * FROM steps"))
+    per_hour = steps.groupby("hour")["setpoint_w"].sum()
+    assert per_hour.max() <= 15000.0 + 1e-6, per_hour.max()
+    binding = per_hour[per_hour > 15000.0 - 1e-6].index
+    asked_more = steps.groupby("hour").apply(lambda g: (g["action_requested"] * 60.0).clip(lower=0).sum() > 15.0)
+    assert len(binding) >= 3 and asked_more[binding].all(), (len(binding), per_hour.describe())
+    cut = steps[steps.hour.isin(binding) & (steps.setpoint_w < steps.action_requested * 60000.0 - 1e-6)]
+    assert len(cut) >= 1  # someone was scaled down

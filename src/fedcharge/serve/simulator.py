@@ -199,8 +199,9 @@ def build_evs(cfg: Config, prices: Any, entries: list[ChargePointEntry], version
 
 
 async def run_charge_points(evs: list[SimulatedEV], url: str, password: str | None = None,
-                            speed: float = 0.0) -> pd.DataFrame:
-    """Connect every EV to the CSMS at ``url``, live the week, close; the trace (:data:`TRACE_COLUMNS`)."""
+                            speed: float = 0.0, connect_timeout_s: float = 30.0) -> pd.DataFrame:
+    """Connect every EV to the CSMS at ``url`` (retrying a refused connection for ``connect_timeout_s``), live the
+    week, close; the trace (:data:`TRACE_COLUMNS`)."""
     from websockets.asyncio.client import connect  # as the CSMS's server: only where EVs connect
 
     conns, runners = [], []
@@ -209,8 +210,17 @@ async def run_charge_points(evs: list[SimulatedEV], url: str, password: str | No
             headers = {}
             if password is not None:
                 headers["Authorization"] = "Basic " + base64.b64encode(f"{e.entry.id}:{password}".encode()).decode()
-            ws = await connect(f"{url.rstrip('/')}/{e.entry.id}", subprotocols=[f"ocpp{e.version}"],  # type: ignore[list-item]
-                               additional_headers=headers, ping_interval=None)
+            deadline = time.monotonic() + connect_timeout_s
+            while True:  # as a charger does: the CSMS may still be starting
+                try:
+                    ws = await connect(f"{url.rstrip('/')}/{e.entry.id}",
+                                       subprotocols=[f"ocpp{e.version}"],  # type: ignore[list-item]
+                                       additional_headers=headers, ping_interval=None)
+                    break
+                except OSError:
+                    if time.monotonic() > deadline:
+                        raise
+                    await asyncio.sleep(0.5)
             conns.append(ws)
             cp = (_Sim21 if e.version == "2.1" else _Sim201)(e.entry.id, ws, response_timeout=60)
             cp.ev, e.cp = e, cp
