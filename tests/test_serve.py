@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import json
 import os
 import signal
 import sqlite3
@@ -88,7 +89,9 @@ class Serve:
         from fedcharge.launch.runtime import QUIET_ENV
         from fedcharge.launch.supervisor import free_port, wait_port
 
-        self.port, self.log_path = free_port(), tmp / "serve.log"
+        self.port = int(args[args.index("--port") + 1]) if "--port" in args else free_port()
+        args = tuple(a for i, a in enumerate(args) if "--port" not in args[max(i - 1, 0):i + 1])
+        self.log_path = tmp / "serve.log"
         self.log = self.log_path.open("w")
         env = dict(os.environ) | QUIET_ENV | {"COLUMNS": "200"}
         self.proc = subprocess.Popen([str(BIN / "fedcharge"), "serve", str(run), "--charge-points", str(cps),
@@ -176,6 +179,9 @@ def test_a_served_week_over_ocpp_2_1_equals_simulate_week(tiny_run, tmp_path):
     costs = week.costs[week.costs.controller == "policy"].set_index("ev")["cost_usd"]
     np.testing.assert_allclose(steps.groupby("ev")["cost_usd"].sum().sort_index(), costs.sort_index(), atol=1e-9)
     assert not _db_rows(run / "serve.sqlite", "SELECT * FROM flags")
+    txs = _db_rows(run / "serve.sqlite", "SELECT * FROM transactions")
+    assert len(txs) == int(week.costs[week.costs.controller == "policy"]["sessions"].sum())
+    assert all(t["status"] == "ended" and json.loads(t["defaults_used"]) == [] for t in txs)  # all said over OCPP
 
 
 def _plug_in_hour(run: Path, controller: str = "threshold", price: str = "high") -> tuple[pd.DatetimeIndex, int]:
@@ -394,3 +400,65 @@ def test_the_site_limit_holds_every_hour_of_a_served_week_with_more_demand_than_
     assert len(binding) >= 3 and asked_more[binding].all(), (len(binding), per_hour.describe())
     cut = steps[steps.hour.isin(binding) & (steps.setpoint_w < steps.action_requested * 60000.0 - 1e-6)]
     assert len(cut) >= 1  # someone was scaled down
+
+
+@pytest.mark.slow
+def test_a_csms_killed_mid_week_resumes_every_open_transaction_and_the_week_is_unchanged(tiny_run, tmp_path):
+    """The MPC in control, three simulated EVs at --speed 20000 (0.18 s an hour): the CSMS is SIGKILLed mid-week
+    and started again on the same database; it resumes the open transactions, the EVs reconnect and carry on, and
+    the week's SoC trace, each hour's cost and each EV's week cost still equal `simulate-week`'s to 1e-9, with no
+    hour stepped twice."""
+    import shutil
+
+    from fedcharge.cli.common import run_config
+    from fedcharge.evaluation.runs import build_controllers, load_run_prices
+    from fedcharge.evaluation.week import simulate_week
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    cps = tmp_path / "cps.txt"
+    cps.write_text("ev-0\nev-1\nev-2\n")
+    first = Serve(tmp_path, run, cps, "--controller", "mpc")
+    second = None
+    sim = subprocess.Popen([str(BIN / "fedcharge"), "charge-point", str(run), "--charge-points", str(cps),
+                            "--url", first.url, "--speed", "20000", "--out", str(tmp_path / "sim")],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while len(_db_rows(run / "serve.sqlite", "SELECT hour FROM steps")) < 40:  # well into the week
+            assert sim.poll() is None and time.monotonic() < deadline, sim.stdout.read() if sim.stdout else ""
+            time.sleep(0.05)
+        os.killpg(first.proc.pid, signal.SIGKILL)
+        first.proc.wait(10)
+        before = len(_db_rows(run / "serve.sqlite", "SELECT hour FROM steps"))
+        tmp2 = tmp_path / "second"
+        tmp2.mkdir()
+        second = Serve(tmp2, run, cps, "--controller", "mpc", "--port", str(first.port))
+        out, _ = sim.communicate(timeout=600)
+        assert sim.returncode == 0, out[-3000:]
+        second.stop()
+    finally:
+        if sim.poll() is None:
+            sim.kill()
+        first.kill()
+        if second is not None:
+            second.kill()
+    assert "resumed" in second.text() and "open transactions" in second.text(), second.text()[-2000:]
+    assert "reconnecting" in out
+
+    cfg = run_config(run, None)
+    prices = load_run_prices(cfg)
+    week = simulate_week(cfg, prices, build_controllers(["mpc"], cfg, prices, run))
+    ref = week.trace[week.trace.controller == "mpc"].reset_index(drop=True)
+    got = pd.read_csv(tmp_path / "sim" / "charge_point_trace.csv")
+    assert list(got["timestamp"]) == list(ref["timestamp"])
+    np.testing.assert_allclose(got["soc_end"], ref["soc_end"], rtol=0, atol=1e-9)
+    steps = pd.DataFrame(_db_rows(run / "serve.sqlite", "SELECT s.*, t.cp_id AS cp FROM steps s JOIN transactions t "
+                                                         "USING (transaction_id)"))
+    assert len(steps) > before and not steps.duplicated(["cp", "hour"]).any()
+    steps["ev"] = steps["cp"].str[3:].astype(int)
+    both = ref[ref.plugged].merge(steps, on=["ev", "timestamp"], suffixes=("", "_served"), validate="one_to_one")
+    assert len(both) == int(ref.plugged.sum())
+    np.testing.assert_allclose(both["cost_usd_served"], both["cost_usd"], rtol=0, atol=1e-9)
+    costs = week.costs[week.costs.controller == "mpc"].set_index("ev")["cost_usd"]
+    np.testing.assert_allclose(steps.groupby("ev")["cost_usd"].sum().sort_index(), costs.sort_index(), atol=1e-9)

@@ -56,6 +56,7 @@ def serve(
     if (certfile is None) != (keyfile is None):
         fail("--certfile and --keyfile go together (wss://)")
     cfg = run_config(run_dir, None)
+    _logging(verbose)
     try:
         entries = read_charge_points(charge_points)
         setup = ServeSetup(cfg, load_run_prices(cfg), controller, run_dir)
@@ -70,7 +71,6 @@ def serve(
             context.load_cert_chain(certfile, keyfile)
         except (OSError, ssl.SSLError) as exc:
             fail(f"--certfile {certfile} / --keyfile {keyfile}: {exc}")
-    _logging(verbose)
     limit = f", site limit {site_limit_kw:g} kW" if site_limit_kw is not None else ""
     console.print(f"fedcharge serve: {escape(str(run_dir))}, controller [bold]{controller}[/], "
                   f"{len(entries)} charge points{limit}, database {escape(str(store.path))}", soft_wrap=True)

@@ -34,7 +34,7 @@ from urllib.parse import unquote
 
 from ocpp.exceptions import OCPPError, PropertyConstraintViolationError
 from ocpp.messages import CallError
-from ocpp.routing import on
+from ocpp.routing import after, on
 from ocpp.v21 import ChargePoint as ChargePoint21
 from ocpp.v21 import call as call21
 from ocpp.v201 import ChargePoint as ChargePoint201
@@ -42,7 +42,15 @@ from ocpp.v201 import call as call201
 
 from fedcharge.serve.charge_points import ChargePointEntry
 from fedcharge.serve.control import ServeSetup
-from fedcharge.serve.ev_session import VENDOR_ID, EVProfile, ServedSession, SessionInputError, hour_index, soc_fraction
+from fedcharge.serve.ev_session import (
+    SOC_RESOLUTION,
+    VENDOR_ID,
+    EVProfile,
+    ServedSession,
+    SessionInputError,
+    hour_index,
+    soc_fraction,
+)
 from fedcharge.serve.site import allocate_kw
 from fedcharge.serve.store import ServeStore
 
@@ -66,9 +74,9 @@ def _soc_of(meter_values: list[dict[str, Any]] | None) -> tuple[float | None, fl
             if what == "SoC":
                 soc = soc_fraction(sv["value"])
                 exact = sv.get("custom_data") or {}  # fedcharge's simulator: the fraction its percent rounds
-                if exact.get("vendor_id") == VENDOR_ID and "soc_fraction" in exact:
-                    soc_fraction(100.0 * float(exact["soc_fraction"]))  # the same range check
-                    soc = float(exact["soc_fraction"])
+                if exact.get("vendor_id") == VENDOR_ID and "charge_fraction" in exact:
+                    soc_fraction(100.0 * float(exact["charge_fraction"]))  # the same range check
+                    soc = float(exact["charge_fraction"])
             elif what == "Energy.Active.Import.Register":
                 energy = float(sv["value"])
             elif what == "Power.Active.Import":
@@ -94,6 +102,51 @@ class CSMS:
         self._lock = asyncio.Lock()
         self._again = False
         self._tasks: set[asyncio.Task[Any]] = set()
+        self.resumed = self.resume()
+
+    def resume(self) -> int:
+        """Rebuild the transactions the database holds open (a CSMS restarted mid-week): each with what its
+        charger said, its environment replayed through the hours already stepped (the SoC each started from and
+        the action applied), so that it continues where it was when its charger reconnects. Returns how many."""
+        n = 0
+        for t in self.store.open_transactions():
+            cp, tx = t["cp_id"], t["transaction_id"]
+            if cp not in self.profiles:
+                LOG.warning("transaction %s of charge point %s is open, but %s is no longer in the charge-point "
+                            "file: not resumed", tx, cp, cp)
+                continue
+            s = ServedSession(tx, cp, self.profiles[cp], arrival_h=int(t["arrival_h"]))
+            if t["soc_arrival"] is not None:
+                s.soc, s.soc_hour = float(t["soc_arrival"]), s.arrival_h
+            if t["departure_h"] is not None:  # its control had started
+                s.departure_h, s.soc_departure = int(t["departure_h"]), float(t["soc_departure"])
+                s.anxious_h, s.d2 = int(t["anxious_h"]), float(t["d2"])
+                s.defaults_used = json.loads(t["defaults_used"] or "[]")
+                env, controller = self.setup.env_and_controller(s.ev)
+                s.start(env, controller, self.price_array, self.index)
+                self._profile_ids.setdefault(tx, len(self._profile_ids) + 1)
+                for row in t["steps"]:
+                    if abs(float(row["soc"]) - s.state_soc) > SOC_RESOLUTION:  # the measured SoC it started from
+                        s.obs = env.set_soc(float(row["soc"]))
+                    s.step(float(row["action"]))
+            self.sessions[tx] = s
+            self.evse[(cp, int(t["evse_id"]))] = tx
+            n += 1
+        self.clock_hour = self.store.latest_hour()
+        if n:
+            LOG.info("resumed %d open transactions from %s (up to hour %s)", n, self.store.path,
+                     self.index[self.clock_hour] if self.clock_hour >= 0 else "-")
+        return n
+
+    async def reconnected(self, cp_id: str) -> None:
+        """A charge point that booted (again): the profile of the current hour of each of its sessions, once more
+        (it may have been lost with the connection, or with a CSMS that restarted)."""
+        for s in list(self.sessions.values()):
+            if s.cp_id == cp_id and not s.ended and s.k > 0 and s.hour - 1 == self.clock_hour:
+                version = self.points[cp_id]._ocpp_version if cp_id in self.points else ""
+                setpoint_w = 1000.0 * s.setpoint_kw
+                await self._send_profile(s, s.hour - 1, setpoint_w if version == "2.1" else max(setpoint_w, 0.0),
+                                         setpoint_w)
 
     # ------------------------------------------------------------------ the WebSocket side
     def check_request(self, connection: Any, request: Any) -> Any:
@@ -201,15 +254,16 @@ class CSMS:
         s = self.sessions[tx]
         dep = needs.get("departure_time")
         ours = custom if custom and custom.get("vendor_id") == VENDOR_ID else {}
-        soc_d = ours.get("soc_departure")
+        soc_d = ours.get("departure_fraction")
         if soc_d is None:  # the charger's own terms: a target SoC (2.1) or the energy wanted
             v2x = needs.get("v2x_charging_parameters") or {}
             if v2x.get("target_soc") is not None:
                 soc_d = float(v2x["target_soc"]) / 100.0
             else:
-                wh = (v2x.get("ev_target_energy_request")
-                      or (needs.get("ac_charging_parameters") or {}).get("energy_amount")
-                      or (needs.get("dc_charging_parameters") or {}).get("energy_amount"))
+                said = (v2x.get("ev_target_energy_request"),
+                        (needs.get("ac_charging_parameters") or {}).get("energy_amount"),
+                        (needs.get("dc_charging_parameters") or {}).get("energy_amount"))
+                wh = next((w for w in said if w is not None), None)
                 if wh is not None and s.soc is not None:
                     soc_d = min(max(s.soc + float(wh) / 1000.0 / s.ev.capacity_kwh, 0.0), 1.0)
         anx = ours.get("anxious_time")
@@ -381,6 +435,10 @@ class _Handlers:
                  charging_station.get("model"))
         return self._call_result.BootNotification(current_time=now_iso(), interval=self.csms.heartbeat_s,
                                                   status="Accepted")
+
+    @after("BootNotification")
+    def after_boot(self, **_: Any) -> Any:
+        return self.csms.reconnected(self.id)  # a coroutine: the ocpp package runs it once the answer is sent
 
     @on("Heartbeat")
     def on_heartbeat(self, **_: Any) -> Any:

@@ -28,7 +28,9 @@ from fedcharge.mdp import ChargingMDP
 from fedcharge.session import Session
 
 #: the OCPP ``customData`` vendor id under which fedcharge's charge-point simulator sends what no OCPP message
-#: carries (the user's SoC_d exactly, the anxious time, the anxiety curve's d_2)
+#: carries: the SoC beyond a percent's digits (``chargeFraction``), the user's SoC_d (``departureFraction``), the
+#: anxious time (``anxiousTime``) and the anxiety curve's d_2 (``d2``). (Keys without "soc": the ``ocpp`` package
+#: turns ``soc`` into ``SoC`` in camelCase and back into ``so_c``.)
 VENDOR_ID = "org.fedcharge"
 
 

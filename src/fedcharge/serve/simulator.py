@@ -80,9 +80,14 @@ class SimulatedEV:
     index: pd.DatetimeIndex
     version: str
     wait_s: float
+    url: str = ""
+    password: str | None = None
+    connect_timeout_s: float = 60.0
     soc: float = 0.0
     rows: list[dict[str, Any]] = field(default_factory=list)
     cp: Any = None
+    ws: Any = None
+    runner: Any = None
     _profiles: dict[int, float] = field(default_factory=dict)
     _events: dict[int, asyncio.Event] = field(default_factory=dict)
     _seq: int = 0
@@ -107,15 +112,15 @@ class SimulatedEV:
     def _meter(self, h: int) -> list[dict[str, Any]]:
         return [{"timestamp": self.ts(h), "sampled_value": [
             {"value": 100.0 * self.soc, "measurand": "SoC", "unit_of_measure": {"unit": "Percent"},
-             "custom_data": {"vendor_id": VENDOR_ID, "soc_fraction": self.soc}}]}]
+             "custom_data": {"vendor_id": VENDOR_ID, "charge_fraction": self.soc}}]}]
 
     async def _tx_event(self, h: int, kind: str, trigger: str, **extra: Any) -> None:
         self._seq += 1
         assert self._tx is not None
-        await self.cp.call(self.call.TransactionEvent(
+        await self.send(self.call.TransactionEvent(
             event_type=kind, timestamp=self.ts(h), trigger_reason=trigger, seq_no=self._seq,
             transaction_info={"transaction_id": self._tx, **extra}, evse={"id": 1, "connector_id": 1},
-            meter_value=self._meter(h)), suppress=False)
+            meter_value=self._meter(h)))
 
     async def hour(self, h: int) -> None:
         """Live hour ``h``: the messages of a plug-in, a reading or a departure, then the hour's charge or drive."""
@@ -148,8 +153,8 @@ class SimulatedEV:
     async def _plug_in(self, h: int, seg: Any) -> None:
         s = self.itinerary.sessions[seg.session_index]
         self._tx = uuid.uuid4().hex
-        await self.cp.call(self.call.StatusNotification(timestamp=self.ts(h), connector_status="Occupied",
-                                                        evse_id=1, connector_id=1))
+        await self.send(self.call.StatusNotification(timestamp=self.ts(h), connector_status="Occupied",
+                                                     evse_id=1, connector_id=1))
         await self._tx_event(h, "Started", "CablePluggedIn")
         cap_wh = 1000.0 * self.ev.capacity_kwh
         kw = 1000.0 * self.ev.cfg.battery.a_max * self.ev.capacity_kwh
@@ -162,26 +167,78 @@ class SimulatedEV:
         else:
             needs |= {"requested_energy_transfer": "AC_three_phase", "ac_charging_parameters": {
                 "energy_amount": int(round(want_wh)), "ev_min_current": 6, "ev_max_current": 32, "ev_max_voltage": 400}}
-        custom = {"vendor_id": VENDOR_ID, "soc_departure": s.soc_departure, "anxious_time": self.ts(s.anxious_h),
+        custom = {"vendor_id": VENDOR_ID, "departure_fraction": s.soc_departure, "anxious_time": self.ts(s.anxious_h),
                   "d2": s.d2}
-        await self.cp.call(self.call.NotifyEVChargingNeeds(evse_id=1, charging_needs=needs, custom_data=custom),
-                           suppress=False)
+        await self.send(self.call.NotifyEVChargingNeeds(evse_id=1, charging_needs=needs, custom_data=custom))
 
     async def _depart(self, h: int) -> None:
         await self._tx_event(h, "Ended", "EVCommunicationLost", stopped_reason="EVDisconnected")
-        await self.cp.call(self.call.StatusNotification(timestamp=self.ts(h), connector_status="Available",
-                                                        evse_id=1, connector_id=1))
+        await self.send(self.call.StatusNotification(timestamp=self.ts(h), connector_status="Available",
+                                                     evse_id=1, connector_id=1))
         self._tx = None
 
     async def _wait_profile(self, h: int) -> float:
+        """The setpoint of hour ``h`` once the CSMS sends it (reconnecting if the connection drops meanwhile); 0 W
+        after ``wait_s`` without one."""
         ev = self._events.setdefault(h, asyncio.Event())
-        try:
-            await asyncio.wait_for(ev.wait(), self.wait_s)
-        except asyncio.TimeoutError:
+        deadline = time.monotonic() + self.wait_s
+        while not ev.is_set():
+            waiter = asyncio.ensure_future(ev.wait())
+            done, _ = await asyncio.wait({waiter, self.runner}, timeout=max(deadline - time.monotonic(), 0.0),
+                                         return_when=asyncio.FIRST_COMPLETED)
+            waiter.cancel()
+            if ev.is_set():
+                break
+            if self.runner in done:  # the connection dropped: back, and the CSMS sends the hour's profile again
+                await self.connect()
+                continue
             LOG.warning("%s: hour %s: no profile from the CSMS within %g s: 0 W", self.entry.id, self.ts(h),
                         self.wait_s)
             return 0.0
         return self._profiles[h]
+
+    async def connect(self) -> None:
+        """Open the charge point's connection (retrying a refused one for ``connect_timeout_s``) and boot."""
+        from websockets.asyncio.client import connect  # as the CSMS's server: only where EVs connect
+
+        headers = {}
+        if self.password is not None:
+            token = base64.b64encode(f"{self.entry.id}:{self.password}".encode()).decode()
+            headers["Authorization"] = "Basic " + token
+        deadline = time.monotonic() + self.connect_timeout_s
+        while True:  # as a charger does: the CSMS may be starting, or restarting
+            try:
+                self.ws = await connect(f"{self.url.rstrip('/')}/{self.entry.id}",
+                                        subprotocols=[f"ocpp{self.version}"],  # type: ignore[list-item]
+                                        additional_headers=headers, ping_interval=None)
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+                await asyncio.sleep(0.5)
+        self.cp = (_Sim21 if self.version == "2.1" else _Sim201)(self.entry.id, self.ws, response_timeout=60)
+        self.cp.ev = self
+        self.runner = asyncio.ensure_future(self.cp.start())
+        station = {"model": "fedcharge-sim", "vendor_name": "fedcharge"}
+        await self.send(self.call.BootNotification(charging_station=station, reason="PowerUp"))
+
+    async def send(self, payload: Any) -> Any:
+        """``payload`` to the CSMS and its answer; a connection that drops meanwhile is opened again and the
+        payload sent once more."""
+        while True:
+            task = asyncio.ensure_future(self.cp.call(payload, suppress=False))
+            done, _ = await asyncio.wait({task, self.runner}, return_when=asyncio.FIRST_COMPLETED)
+            if task in done and (task.exception() is None or not self.runner.done()):
+                return task.result()
+            task.cancel()
+            LOG.info("%s: the connection dropped: reconnecting", self.entry.id)
+            await self.connect()
+
+    async def close(self) -> None:
+        if self.runner is not None:
+            self.runner.cancel()
+        if self.ws is not None:
+            await self.ws.close()
 
 
 def build_evs(cfg: Config, prices: Any, entries: list[ChargePointEntry], version: str,
@@ -199,34 +256,13 @@ def build_evs(cfg: Config, prices: Any, entries: list[ChargePointEntry], version
 
 
 async def run_charge_points(evs: list[SimulatedEV], url: str, password: str | None = None,
-                            speed: float = 0.0, connect_timeout_s: float = 30.0) -> pd.DataFrame:
-    """Connect every EV to the CSMS at ``url`` (retrying a refused connection for ``connect_timeout_s``), live the
-    week, close; the trace (:data:`TRACE_COLUMNS`)."""
-    from websockets.asyncio.client import connect  # as the CSMS's server: only where EVs connect
-
-    conns, runners = [], []
+                            speed: float = 0.0, connect_timeout_s: float = 60.0) -> pd.DataFrame:
+    """Connect every EV to the CSMS at ``url`` (a refused or dropped connection retried for ``connect_timeout_s``),
+    live the week, close; the trace (:data:`TRACE_COLUMNS`)."""
     try:
         for e in evs:
-            headers = {}
-            if password is not None:
-                headers["Authorization"] = "Basic " + base64.b64encode(f"{e.entry.id}:{password}".encode()).decode()
-            deadline = time.monotonic() + connect_timeout_s
-            while True:  # as a charger does: the CSMS may still be starting
-                try:
-                    ws = await connect(f"{url.rstrip('/')}/{e.entry.id}",
-                                       subprotocols=[f"ocpp{e.version}"],  # type: ignore[list-item]
-                                       additional_headers=headers, ping_interval=None)
-                    break
-                except OSError:
-                    if time.monotonic() > deadline:
-                        raise
-                    await asyncio.sleep(0.5)
-            conns.append(ws)
-            cp = (_Sim21 if e.version == "2.1" else _Sim201)(e.entry.id, ws, response_timeout=60)
-            cp.ev, e.cp = e, cp
-            runners.append(asyncio.ensure_future(cp.start()))
-            station = {"model": "fedcharge-sim", "vendor_name": "fedcharge"}
-            await cp.call(e.call.BootNotification(charging_station=station, reason="PowerUp"), suppress=False)
+            e.url, e.password, e.connect_timeout_s = url, password, connect_timeout_s
+            await e.connect()
         first = min(e.itinerary.start_h for e in evs)
         last = max(e.itinerary.end_h for e in evs)
         t0 = time.monotonic()
@@ -235,10 +271,8 @@ async def run_charge_points(evs: list[SimulatedEV], url: str, password: str | No
             if speed > 0:
                 await asyncio.sleep(max(t0 + (h - first + 1) * 3600.0 / speed - time.monotonic(), 0.0))
     finally:
-        for r in runners:
-            r.cancel()
-        for ws in conns:
-            await ws.close()
+        for e in evs:
+            await e.close()
     rows = [r for e in evs for r in e.rows]
     return pd.DataFrame(rows, columns=TRACE_COLUMNS)
 

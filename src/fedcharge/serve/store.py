@@ -88,11 +88,24 @@ class ServeStore:
     def flag(self, cp_id: str, tx: str | None, at: str, why: str) -> None:
         self._write("INSERT INTO flags VALUES (?, ?, ?, ?)", (cp_id, tx, at, why))
 
-    def rows(self, sql: str, args: tuple[Any, ...] = ()) -> list[sqlite3.Row]:
+    def open_transactions(self) -> list[dict[str, Any]]:
+        """The transactions not ended, in the order they started, each with its steps (ordered by k)."""
+        txs = self.rows("SELECT * FROM transactions WHERE status = 'open' ORDER BY rowid")
+        for t in txs:
+            t["steps"] = self.rows("SELECT * FROM steps WHERE transaction_id = ? ORDER BY k", (t["transaction_id"],))
+        return txs
+
+    def latest_hour(self) -> int:
+        """The newest hour a reading or a step names (-1: none)."""
+        got = self.rows("SELECT MAX(h) AS h FROM (SELECT MAX(hour) AS h FROM readings UNION ALL "
+                        "SELECT MAX(hour) FROM steps UNION ALL SELECT MAX(arrival_h) FROM transactions)")
+        return -1 if not got or got[0]["h"] is None else int(got[0]["h"])
+
+    def rows(self, sql: str, args: tuple[Any, ...] = ()) -> list[Any]:
         """Rows of a query, by column name."""
         cur = self.db.execute(sql, args)
         names = [d[0] for d in cur.description]
-        return [dict(zip(names, r)) for r in cur.fetchall()]  # type: ignore[misc]
+        return [dict(zip(names, r)) for r in cur.fetchall()]
 
     def close(self) -> None:
         self.db.close()
