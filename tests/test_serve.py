@@ -16,6 +16,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -265,6 +266,10 @@ def test_an_ocpp_2_0_1_charge_point_of_another_vendor_gets_its_profile_and_every
                 "energy_amount": 24000, "ev_min_current": 6, "ev_max_current": 32, "ev_max_voltage": 400}}))
         profile = await asyncio.wait_for(got.get(), 10)
         latency = time.monotonic() - t0
+        page = {}
+        for path in ("/status.json", "/"):  # the operator's view, plain HTTP on the same port
+            with await asyncio.to_thread(urllib.request.urlopen, f"http://127.0.0.1:{port}{path}", timeout=10) as r:
+                page[path] = (r.headers["Content-Type"], r.read().decode())
         errors = {}
         for name, payload in [
             ("unknown transaction", call.TransactionEvent(
@@ -290,11 +295,12 @@ def test_an_ocpp_2_0_1_charge_point_of_another_vendor_gets_its_profile_and_every
             await ws.send(frame)
             raw[name] = await asyncio.wait_for(cp._response_queue.get(), 10)  # the CallError the CSMS answers
         beat = await cp.call(call.Heartbeat())  # still connected
-        return profile, latency, errors, raw, beat
+        return profile, latency, errors, raw, beat, page
 
     srv = Serve(tmp_path, tiny_run, cps, "--db", str(tmp_path / "serve.sqlite"))
+    port = srv.port
     try:
-        profile, latency, errors, raw, beat = asyncio.run(
+        profile, latency, errors, raw, beat, page = asyncio.run(
             _foreign_charge_point(srv.url, "wallbox-7", "2.0.1", script, password="pw-7"))
 
         async def refused(cp_id: str, password: str | None) -> int:
@@ -325,6 +331,19 @@ def test_an_ocpp_2_0_1_charge_point_of_another_vendor_gets_its_profile_and_every
     assert raw["unknown action"].unique_id == "u-9"
     assert beat.current_time
     assert codes == [404, 401, 401]
+    kind, text = page["/status.json"]
+    st = json.loads(text)
+    assert kind == "application/json" and st["hour"] == index[h0].isoformat() and st["controller"] == "policy"
+    (point,) = st["charge_points"]
+    assert point["id"] == "wallbox-7" and point["connected"] and point["ocpp"] == "2.0.1"
+    sess = point["session"]
+    assert sess["transaction_id"] == "tx-1" and sess["soc"] == 0.4 and sess["departure"] == dep
+    assert sess["setpoint_kw"] == pytest.approx(limit / 1000.0) and st["site"] == {"power_kw": sess["setpoint_kw"],
+                                                                                      "limit_kw": None}
+    assert st["today"]["cost_usd"] == pytest.approx(sess["cost_usd"])
+    assert st["today"]["uncontrolled_cost_usd"] == pytest.approx(sess["uncontrolled_cost_usd"]) != 0.0
+    kind, html = page["/"]
+    assert kind.startswith("text/html") and "<td>wallbox-7</td>" in html and "40.0 %" in html
     log = srv.text()
     assert "refused /intruder: charge point 'intruder' is not in the charge-point file" in log
     assert "wallbox-7: refused: SoC 140 % is outside 0 .. 100 %" in log

@@ -48,6 +48,10 @@ class ServeSetup:
         """The EV at ``entry``'s charge point (:func:`ev_profile`)."""
         return ev_profile(self.cfg, entry, position)
 
+    def uncontrolled(self, ev: EVProfile) -> tuple[EVChargingEnv, Any]:
+        """An environment of the EV's config and the uncontrolled controller: the session's counterfactual."""
+        return evaluation_env(ev.cfg, self.prices), make_reference_controller("uncontrolled", ev.cfg, self.prices)
+
     def env_and_controller(self, ev: EVProfile) -> tuple[EVChargingEnv, Any]:
         """A fresh environment of the EV's config and the controller chosen, for one session."""
         env = evaluation_env(ev.cfg, self.prices)

@@ -29,6 +29,7 @@ import datetime
 import http
 import json
 import logging
+from html import escape
 from typing import Any, cast
 from urllib.parse import unquote
 
@@ -123,7 +124,7 @@ class CSMS:
                 s.anxious_h, s.d2 = int(t["anxious_h"]), float(t["d2"])
                 s.defaults_used = json.loads(t["defaults_used"] or "[]")
                 env, controller = self.setup.env_and_controller(s.ev)
-                s.start(env, controller, self.price_array, self.index)
+                s.start(env, controller, self.price_array, self.index, shadow=self.setup.uncontrolled(s.ev))
                 self._profile_ids.setdefault(tx, len(self._profile_ids) + 1)
                 for row in t["steps"]:
                     if abs(float(row["soc"]) - s.state_soc) > SOC_RESOLUTION:  # the measured SoC it started from
@@ -150,8 +151,17 @@ class CSMS:
 
     # ------------------------------------------------------------------ the WebSocket side
     def check_request(self, connection: Any, request: Any) -> Any:
-        """websockets' ``process_request``: refuse an unknown id, a wrong password or no OCPP subprotocol."""
-        cp_id = unquote(request.path.split("?", 1)[0].rstrip("/").rsplit("/", 1)[-1])
+        """websockets' ``process_request``: the operator's status page (``/`` and ``/status.json``, plain HTTP GET);
+        else refuse an unknown id, a wrong password or no OCPP subprotocol."""
+        path = request.path.split("?", 1)[0]
+        if path in ("/", "/status.json") and "upgrade" not in request.headers.get("Connection", "").lower():
+            body, kind = ((json.dumps(self.status(), indent=1), "application/json") if path == "/status.json"
+                          else (status_html(self.status()), "text/html; charset=utf-8"))
+            resp = connection.respond(http.HTTPStatus.OK, body)
+            del resp.headers["Content-Type"]
+            resp.headers["Content-Type"] = kind
+            return resp
+        cp_id = unquote(path.rstrip("/").rsplit("/", 1)[-1])
         entry = self.entries.get(cp_id)
         if entry is None:
             LOG.warning("refused %s: charge point %r is not in the charge-point file", request.path, cp_id)
@@ -169,6 +179,40 @@ class CSMS:
             return connection.respond(http.HTTPStatus.BAD_REQUEST,
                                       f"offer the subprotocol {' or '.join(PROTOCOLS)}\n")
         return None
+
+    def status(self) -> dict[str, Any]:
+        """What the operator's page shows: the hour, the site's power against its limit, today's cost against
+        uncontrolled charging (every session's steps of the hour's local day), each charge point and its session."""
+        h = self.clock_hour
+        live = [s for s in self.sessions.values() if s.env is not None and not s.ended]
+        day: dict[str, Any] = {}
+        if h >= 0:
+            first = h
+            while first > 0 and self.index[first - 1].date() == self.index[h].date():
+                first -= 1
+            got = self.store.rows("SELECT COALESCE(SUM(cost_usd), 0) AS c, COALESCE(SUM(uncontrolled_cost_usd), 0) "
+                                  "AS u FROM steps WHERE hour BETWEEN ? AND ?", (first, h))[0]
+            day = {"date": str(self.index[h].date()), "cost_usd": got["c"], "uncontrolled_cost_usd": got["u"]}
+        by_cp = {s.cp_id: s for s in live}
+        points = []
+        for cp_id in self.entries:
+            s = by_cp.get(cp_id)
+            conn = self.points.get(cp_id)
+            row: dict[str, Any] = {"id": cp_id, "connected": conn is not None,
+                                   "ocpp": None if conn is None else conn._ocpp_version, "session": None}
+            if s is not None and s.session is not None:
+                row["session"] = {
+                    "transaction_id": s.transaction_id, "soc": s.soc, "soc_read_at": self.index[s.soc_hour].isoformat()
+                    if s.soc_hour is not None else None, "soc_next_hour": s.state_soc,
+                    "soc_departure": s.session.soc_departure,
+                    "departure": self.index[min(s.session.departure_h, len(self.index) - 1)].isoformat(),
+                    "setpoint_kw": s.setpoint_kw, "cost_usd": s.cost_usd,
+                    "uncontrolled_cost_usd": s.uncontrolled_cost_usd, "flags": list(s.flags)}
+            points.append(row)
+        return {"hour": None if h < 0 else self.index[h].isoformat(), "controller": self.setup.controller,
+                "site": {"power_kw": sum(s.setpoint_kw for s in live if s.hour == h + 1),
+                         "limit_kw": self.site_limit_kw},
+                "today": day, "charge_points": points}
 
     @staticmethod
     def select_subprotocol(connection: Any, offered: Any) -> str | None:
@@ -315,7 +359,7 @@ class CSMS:
             return
         env, controller = self.setup.env_and_controller(s.ev)
         try:
-            s.start(env, controller, self.price_array, self.index)
+            s.start(env, controller, self.price_array, self.index, shadow=self.setup.uncontrolled(s.ev))
         except SessionInputError as exc:
             s.ended = True
             self._flag(s, f"not controlled: {exc}")
@@ -343,7 +387,8 @@ class CSMS:
                 "hour": h, "k": s.k - 1, "timestamp": self.index[h].isoformat(), "soc": soc, "soc_end": info["soc"],
                 "action_requested": a_asked, "action": info["action_applied"], "setpoint_w": setpoint_w,
                 "sent_w": sent_w, "price_usd_per_mwh": info["price_usd_per_mwh"], "energy_kwh": info["energy_kwh"],
-                "cost_usd": info["cost_usd"], "reward": info["reward"], "profile_status": None})
+                "cost_usd": info["cost_usd"], "reward": info["reward"], "profile_status": None,
+                "uncontrolled_cost_usd": info.get("uncontrolled_cost_usd")})
             sends.append(self._send_profile(s, h, sent_w, setpoint_w))
         await asyncio.gather(*sends)
 
@@ -383,6 +428,29 @@ class CSMS:
     def _flag(self, s: ServedSession, why: str) -> None:
         LOG.warning("%s: transaction %s: %s", s.cp_id, s.transaction_id, why)
         self.store.flag(s.cp_id, s.transaction_id, now_iso(), why)
+
+
+def status_html(st: dict[str, Any]) -> str:
+    """The status page: :meth:`CSMS.status` as one HTML table, refreshed every 10 s."""
+    site, day = st["site"], st["today"]
+    limit = "no limit" if site["limit_kw"] is None else f"limit {site['limit_kw']:g} kW"
+    rows = []
+    for p in st["charge_points"]:
+        s = p["session"] or {}
+        cells = [p["id"], p["ocpp"] or "offline"] + ([
+            f"{100 * s['soc']:.1f} %", f"{100 * s['soc_departure']:.0f} %", s["departure"], f"{s['setpoint_kw']:.2f}",
+            f"{s['cost_usd']:.2f}", f"{s['uncontrolled_cost_usd']:.2f}", "; ".join(s["flags"])] if s else [""] * 7)
+        rows.append("<tr>" + "".join(f"<td>{escape(str(c))}</td>" for c in cells) + "</tr>")
+    head = ["charge point", "OCPP", "SoC", "SoC wanted", "departure", "setpoint kW", "session $", "uncontrolled $",
+            "flags"]
+    today = (f"today ({day['date']}): ${day['cost_usd']:.2f} against ${day['uncontrolled_cost_usd']:.2f} "
+             "uncontrolled") if day else "no hour yet"
+    return ("<!doctype html><html><head><meta charset='utf-8'><meta http-equiv='refresh' content='10'>"
+            "<title>fedcharge serve</title></head><body><h1>fedcharge serve</h1>"
+            f"<p id='hour'>hour {escape(str(st['hour']))}, controller {escape(st['controller'])}</p>"
+            f"<p id='site'>site power {site['power_kw']:.2f} kW, {limit}</p><p id='today'>{escape(today)}</p>"
+            "<table id='charge-points'><tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr>"
+            + "".join(rows) + "</table><p><a href='/status.json'>status.json</a></p></body></html>")
 
 
 def _basic_auth(header: str | None) -> tuple[str | None, str | None]:

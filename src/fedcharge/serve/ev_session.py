@@ -107,6 +107,9 @@ class ServedSession:
     obs: np.ndarray | None = None
     k: int = 0  # hours stepped: the next step is hour arrival_h + k
     setpoint_kw: float = 0.0
+    cost_usd: float = 0.0  # the session's bill so far
+    shadow: tuple[EVChargingEnv, Any] | None = None  # uncontrolled charging of the same session, for comparison
+    uncontrolled_cost_usd: float = 0.0  # what it would have cost so far
     last: dict[str, Any] = field(default_factory=dict)  # the last step's info (the environment's)
     ended: bool = False
 
@@ -189,8 +192,11 @@ class ServedSession:
         self.flags.append(why)
 
     # ------------------------------------------------------------------ control
-    def start(self, env: EVChargingEnv, controller: Any, prices: np.ndarray, index: pd.DatetimeIndex) -> None:
-        """Build the session (the price series' hours, the history the state needs) and reset ``env`` with it."""
+    def start(self, env: EVChargingEnv, controller: Any, prices: np.ndarray, index: pd.DatetimeIndex,
+              shadow: tuple[EVChargingEnv, Any] | None = None) -> None:
+        """Build the session (the price series' hours, the history the state needs) and reset ``env`` with it;
+        ``shadow``: an environment and the uncontrolled controller that play the same session beside it (what
+        charging at full power would have cost)."""
         assert self.ready and self.soc is not None and self.departure_h is not None
         n = self.ev.cfg.prices.history_h
         if self.arrival_h < n:
@@ -207,6 +213,10 @@ class ServedSession:
         self.env, self.controller = env, controller
         self.obs, _ = env.reset(options={"session": self.session})
         controller.begin(self.session)
+        self.shadow = shadow
+        if shadow is not None:
+            self._shadow_obs, _ = shadow[0].reset(options={"session": self.session})
+            shadow[1].begin(self.session)
 
     @property
     def hour(self) -> int:
@@ -240,6 +250,14 @@ class ServedSession:
         assert self.env is not None
         self.obs, reward, _, _, info = self.env.step(np.array([action], dtype=np.float64))
         info = dict(info, reward=float(reward))
+        self.cost_usd += float(info["cost_usd"])
+        if self.shadow is not None:
+            env, ctrl = self.shadow
+            assert self.session is not None
+            a = ctrl.act(self._shadow_obs, StepContext(self.session, self.k, env.soc))
+            self._shadow_obs, _, _, _, shadow_info = env.step(np.array([a], dtype=np.float64))
+            self.uncontrolled_cost_usd += float(shadow_info["cost_usd"])
+            info["uncontrolled_cost_usd"] = float(shadow_info["cost_usd"])
         self.k += 1
         self.last = info
         self.setpoint_kw = float(info["action_applied"]) * self.ev.capacity_kwh

@@ -28,6 +28,7 @@ CREATE TABLE IF NOT EXISTS steps (
   timestamp TEXT NOT NULL, soc REAL NOT NULL, soc_end REAL NOT NULL, action_requested REAL NOT NULL,
   action REAL NOT NULL, setpoint_w REAL NOT NULL, sent_w REAL NOT NULL, price_usd_per_mwh REAL NOT NULL,
   energy_kwh REAL NOT NULL, cost_usd REAL NOT NULL, reward REAL NOT NULL, profile_status TEXT,
+  uncontrolled_cost_usd REAL,
   PRIMARY KEY (transaction_id, k));
 CREATE TABLE IF NOT EXISTS flags (
   cp_id TEXT NOT NULL, transaction_id TEXT, at TEXT NOT NULL, why TEXT NOT NULL);
@@ -78,9 +79,9 @@ class ServeStore:
 
     def step(self, cp_id: str, tx: str, row: dict[str, Any]) -> None:
         cols = ("hour", "k", "timestamp", "soc", "soc_end", "action_requested", "action", "setpoint_w", "sent_w",
-                "price_usd_per_mwh", "energy_kwh", "cost_usd", "reward", "profile_status")
+                "price_usd_per_mwh", "energy_kwh", "cost_usd", "reward", "profile_status", "uncontrolled_cost_usd")
         self._write(f"INSERT OR REPLACE INTO steps (cp_id, transaction_id, {', '.join(cols)}) VALUES "
-                    f"({', '.join('?' * (len(cols) + 2))})", (cp_id, tx, *(row[c] for c in cols)))
+                    f"({', '.join('?' * (len(cols) + 2))})", (cp_id, tx, *(row.get(c) for c in cols)))
 
     def profile_status(self, tx: str, k: int, status: str) -> None:
         self._write("UPDATE steps SET profile_status = ? WHERE transaction_id = ? AND k = ?", (status, tx, k))
