@@ -270,6 +270,12 @@ def test_an_ocpp_2_0_1_charge_point_of_another_vendor_gets_its_profile_and_every
         for path in ("/status.json", "/"):  # the operator's view, plain HTTP on the same port
             with await asyncio.to_thread(urllib.request.urlopen, f"http://127.0.0.1:{port}{path}", timeout=10) as r:
                 page[path] = (r.headers["Content-Type"], r.read().decode())
+        await cp.call(call.TransactionEvent(  # later in the hour: the charger draws 11 kW whatever its profile says
+            event_type="Updated", timestamp=index[h0].replace(minute=30).isoformat(),
+            trigger_reason="MeterValuePeriodic", seq_no=1, transaction_info={"transaction_id": "tx-1"},
+            meter_value=[{"timestamp": index[h0].replace(minute=30).isoformat(), "sampled_value": [
+                {"value": 11000.0 + limit_w(profile), "measurand": "Power.Active.Import",
+                 "unit_of_measure": {"unit": "W"}}]}]))
         errors = {}
         for name, payload in [
             ("unknown transaction", call.TransactionEvent(
@@ -353,6 +359,12 @@ def test_an_ocpp_2_0_1_charge_point_of_another_vendor_gets_its_profile_and_every
     assert tx["soc_arrival"] == 0.4 and tx["departure_h"] == h0 + 12
     assert tx["soc_departure"] == pytest.approx(0.4 + 24.0 / 60.0)  # the energy wanted over the battery
     assert "anxious time" in tx["defaults_used"] and "d2=" in tx["defaults_used"]
+    flags = _db_rows(tmp_path / "serve.sqlite", "SELECT * FROM flags")
+    assert [f["transaction_id"] for f in flags] == ["tx-1"] and "does not follow the setpoint" in flags[0]["why"]
+
+
+def limit_w(profile: dict) -> float:
+    return float(profile["charging_schedule"][0]["charging_schedule_period"][0]["limit"])
 
 
 @pytest.mark.slow

@@ -80,9 +80,16 @@ def _soc_of(meter_values: list[dict[str, Any]] | None) -> tuple[float | None, fl
                     soc = float(exact["charge_fraction"])
             elif what == "Energy.Active.Import.Register":
                 energy = float(sv["value"])
-            elif what == "Power.Active.Import":
-                power = float(sv["value"])
+            elif what == "Power.Active.Import":  # W; a discharge is Power.Active.Export
+                power = (power or 0.0) + float(sv["value"])
+            elif what == "Power.Active.Export":
+                power = (power or 0.0) - float(sv["value"])
     return soc, energy, power, at
+
+
+#: a charger's metered power is off its profile where it differs from the setpoint sent by more than this share of
+#: the charger's power
+POWER_TOLERANCE = 0.1
 
 
 class CSMS:
@@ -273,6 +280,8 @@ class CSMS:
         self.store.reading(cp_id, transaction_id, timestamp, h, soc, energy, power)
         if soc is not None:
             s.measure(soc, h)
+        if power is not None:
+            self._check_power(s, h, power)
         if event_type == "Ended":
             s.ended = True
             self.evse.pop((cp_id, evse_id), None)
@@ -289,6 +298,8 @@ class CSMS:
         self.store.reading(cp_id, tx, at, h, soc, energy, power)
         if tx is not None and soc is not None:
             self.sessions[tx].measure(soc, h)
+        if tx is not None and power is not None:
+            self._check_power(self.sessions[tx], h, power)
         self.tick(at)
 
     def charging_needs(self, cp_id: str, evse_id: int, needs: dict[str, Any], custom: dict[str, Any] | None) -> None:
@@ -424,6 +435,19 @@ class CSMS:
         self.store.profile_status(s.transaction_id, k, status)
         if status != "Accepted":
             self._flag(s, f"hour {h}: SetChargingProfile {status}")
+
+    def _check_power(self, s: ServedSession, hour: int, power_w: float) -> None:
+        """A metered power (W, > 0 charging) read during an hour already stepped: flagged where it is off the
+        setpoint sent for that hour by more than :data:`POWER_TOLERANCE` of the charger's power."""
+        if s.env is None or s.k == 0 or hour != s.hour - 1:
+            return
+        sent = 1000.0 * s.setpoint_kw
+        if self.points.get(s.cp_id) is not None and self.points[s.cp_id]._ocpp_version != "2.1":
+            sent = max(sent, 0.0)  # 2.0.1: a limit, never a discharge
+        charger_w = 1000.0 * s.ev.cfg.battery.a_max * s.ev.capacity_kwh
+        if abs(power_w - sent) > POWER_TOLERANCE * charger_w:
+            s.flag(f"hour {hour}: metered {power_w:.0f} W does not follow the setpoint of {sent:.0f} W")
+            self._flag(s, s.flags[-1])
 
     def _flag(self, s: ServedSession, why: str) -> None:
         LOG.warning("%s: transaction %s: %s", s.cp_id, s.transaction_id, why)
