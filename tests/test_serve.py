@@ -200,7 +200,8 @@ def _plug_in_hour(run: Path, controller: str = "threshold", price: str = "high")
     return index, ok[0]
 
 
-async def _foreign_charge_point(url: str, cp_id: str, version: str, script, password: str | None = None):
+async def _foreign_charge_point(url: str, cp_id: str, version: str, script, password: str | None = None,
+                                ssl_context=None):
     """A charge point written with the ``ocpp`` package (not fedcharge's): it boots, runs ``script(cp, got)``
     (``got``: a queue of the SetChargingProfile requests it accepted) and closes."""
     from ocpp.routing import on
@@ -220,7 +221,8 @@ async def _foreign_charge_point(url: str, cp_id: str, version: str, script, pass
 
     headers = {} if password is None else {
         "Authorization": "Basic " + base64.b64encode(f"{cp_id}:{password}".encode()).decode()}
-    async with connect(f"{url}/{cp_id}", subprotocols=[f"ocpp{version}"], additional_headers=headers) as ws:
+    async with connect(f"{url}/{cp_id}", subprotocols=[f"ocpp{version}"], additional_headers=headers,
+                       ssl=ssl_context) as ws:
         assert ws.subprotocol == f"ocpp{version}"
         cp = Vendor(cp_id, ws)
         task = asyncio.ensure_future(cp.start())
@@ -493,3 +495,66 @@ def test_a_csms_killed_mid_week_resumes_every_open_transaction_and_the_week_is_u
     np.testing.assert_allclose(both["cost_usd_served"], both["cost_usd"], rtol=0, atol=1e-9)
     costs = week.costs[week.costs.controller == "mpc"].set_index("ev")["cost_usd"]
     np.testing.assert_allclose(steps.groupby("ev")["cost_usd"].sum().sort_index(), costs.sort_index(), atol=1e-9)
+
+
+def _self_signed(tmp: Path) -> tuple[Path, Path]:
+    """A key and a self-signed certificate for 127.0.0.1 (cryptography, a dependency of Flower)."""
+    import datetime
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "127.0.0.1")])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    import ipaddress
+
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=1))
+            .add_extension(x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+                           critical=False)
+            .sign(key, hashes.SHA256()))
+    kf, cf = tmp / "csms.key", tmp / "csms.crt"
+    kf.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                     serialization.NoEncryption()))
+    cf.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    return kf, cf
+
+
+@pytest.mark.slow
+def test_over_tls_a_charge_point_connects_with_wss_and_its_password(tiny_run, tmp_path):
+    """--certfile / --keyfile: a 2.1 charge point trusting the CSMS's certificate connects over wss:// with its
+    password (OCPP security profile 2) and boots; a plain ws:// connection to the same port does not open."""
+    import ssl
+
+    key, cert = _self_signed(tmp_path)
+    cps = tmp_path / "cps.txt"
+    cps.write_text(f"tls-1 {hash_password('pw', iterations=1000)}\n")
+    srv = Serve(tmp_path, tiny_run, cps, "--controller", "uncontrolled", "--certfile", str(cert), "--keyfile",
+                str(key), "--db", str(tmp_path / "serve.sqlite"))
+    context = ssl.create_default_context(cafile=str(cert))
+
+    async def script(cp, call, got, ws):
+        return (await cp.call(call.Heartbeat())).current_time
+
+    async def plain() -> str:
+        from websockets.asyncio.client import connect
+
+        try:
+            async with connect(f"{srv.url}/tls-1", subprotocols=["ocpp2.1"], open_timeout=5):
+                return "opened"
+        except Exception as exc:  # noqa: BLE001 - which failure it is does not matter, only that it is one
+            return type(exc).__name__
+
+    try:
+        beat = asyncio.run(_foreign_charge_point(srv.url.replace("ws://", "wss://"), "tls-1", "2.1", script,
+                                                 password="pw", ssl_context=context))
+        failed = asyncio.run(plain())
+        srv.stop()
+    finally:
+        srv.kill()
+    assert beat and failed != "opened"
+    assert "serving 1 charge points on wss://127.0.0.1" in srv.text()
