@@ -609,3 +609,21 @@ def test_one_compute_thread_per_process_as_num_threads_says():
     for n, want in (("1", 1), ("none", cpus)):
         out = subprocess.run([sys.executable, "-c", code, n], capture_output=True, text=True, check=True).stdout
         assert out.split() == [str(want), str(cpus)], (n, out)
+
+
+def test_act_rows_is_each_agents_own_deterministic_action_bit_for_bit():
+    """Three agents with the same actor weights and different action boxes (a fleet's EVs under one global model):
+    act_rows gives, in one call, exactly what each agent's own act(obs, deterministic=True) gives its row, also
+    at the boxes' edges."""
+    cfg = paper_sac()
+    agents = [SACAgent(7, lo, hi, cfg, seed=3) for lo, hi in ((-0.2, 0.2), (-0.1, 0.25), (-0.07, 0.07))]
+    for a in agents[1:]:
+        a.set_weights(agents[0].get_weights())
+    obs = np.random.default_rng(0).normal(scale=3.0, size=(3, 7)).astype(np.float32)
+    obs[2] *= 50.0  # far out: the squashed mean sits at the box's edge
+    got = agents[0].act_rows(obs, agents)
+    want = np.array([a.act(o, deterministic=True)[0] for a, o in zip(agents, obs)], dtype=np.float32)
+    assert got.dtype == np.float32 and np.array_equal(got, want), (got, want)
+    assert -0.07 <= got[2] <= 0.07 and got[0] != got[1]
+    with pytest.raises(ValueError, match=r"obs must have shape \(3, 7\)"):
+        agents[0].act_rows(obs[:2], agents)

@@ -30,6 +30,7 @@ import json
 import math
 import os
 import zipfile
+from collections.abc import Sequence
 from typing import Any, BinaryIO
 
 import jax
@@ -56,6 +57,7 @@ from fedcharge.learner.update import (
     TrainState,
     UpdateSpec,
     act_mean,
+    act_mean_rows,
     act_sample,
     init_opt_states,
     obs_in,
@@ -272,6 +274,21 @@ class SACAgent:
         # tanh can round to exactly +-1 in float32; the affine map can then overshoot by an ulp
         out = np.clip(np.asarray(a), self.action_low, self.action_high).astype(np.float32)
         return out[0] if single else out
+
+    def act_rows(self, obs: np.ndarray, agents: Sequence[SACAgent]) -> np.ndarray:
+        """Deterministic actions for many agents at once: row i is ``agents[i].act(obs[i], deterministic=True)``
+        bit for bit, every agent holding this agent's actor weights (a global model) with its own action box, in
+        one compiled call. obs (B, D) -> (B,) float32."""
+        o = np.asarray(obs, dtype=np.float32)
+        if o.ndim != 2 or o.shape != (len(agents), self.obs_dim):
+            raise ValueError(f"obs must have shape ({len(agents)}, {self.obs_dim}), got {tuple(o.shape)}")
+        specs = ActorSpec(*(np.array([np.float32(getattr(a.hyper.actor, f)) for a in agents],  # type: ignore[arg-type]
+                                     dtype=np.float32) for f in ActorSpec._fields))  # (B,) arrays: one box a row
+        hp = self.hyper
+        a = np.asarray(act_mean_rows(self.state.actor, o, specs, self.spec.obs_transform, hp.obs_clip))
+        lows = np.array([a_.action_low for a_ in agents], dtype=np.float32)
+        highs = np.array([a_.action_high for a_ in agents], dtype=np.float32)
+        return np.clip(a, lows, highs).astype(np.float32)  # as act: tanh's +-1 may overshoot the box by an ulp
 
     # ------------------------------------------------------------------ learning
     def update(self, num_updates: int) -> dict[str, float]:

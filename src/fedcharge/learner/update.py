@@ -247,3 +247,15 @@ def act_mean(actor: Params, obs: jax.Array, spec: ActorSpec, obs_transform: str,
     """The deterministic action (the squashed mean) for each raw observation, (B, D) -> (B, 1)."""
     return actor_mean_action(actor, transform_obs(obs, obs_transform, obs_clip), spec)
 
+
+@partial(jax.jit, static_argnames=("obs_transform",))
+def act_mean_rows(actor: Params, obs: jax.Array, specs: ActorSpec, obs_transform: str, obs_clip: float) -> jax.Array:
+    """:func:`act_mean` of each row on its own, in one compiled call: (B, D) -> (B,), ``specs`` the rows' action
+    boxes (an ActorSpec of (B,) arrays). Row i is bit for bit what :func:`act_mean` gives it alone, which a batch's
+    matrix products are not (XLA's kernels round by batch size)."""
+    def one(row: tuple[jax.Array, ActorSpec]) -> jax.Array:
+        o, spec = row
+        return act_mean(actor, o[None, :], spec, obs_transform, obs_clip)[0, 0]
+
+    return jax.lax.map(one, (obs, specs))
+

@@ -44,6 +44,12 @@ class ServeSetup:
             self._weights = fleet_policy_weights(self.run_dir, self.cfg)
             self._resources = RunResources(self.cfg, self.prices)
 
+    @property
+    def one_policy(self) -> bool:
+        """Whether every EV's policy holds the same weights (a global model; not a local-only run's own models),
+        so that an hour's actions are one call (:meth:`SACAgent.act_rows`)."""
+        return self.controller == "policy" and self.cfg.federation.mode != "local"
+
     def profile(self, entry: ChargePointEntry, position: int) -> EVProfile:
         """The EV at ``entry``'s charge point (:func:`ev_profile`)."""
         return ev_profile(self.cfg, entry, position)

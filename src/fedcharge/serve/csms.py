@@ -33,6 +33,7 @@ from html import escape
 from typing import Any, cast
 from urllib.parse import unquote
 
+import numpy as np
 from ocpp.exceptions import OCPPError, PropertyConstraintViolationError
 from ocpp.messages import CallError
 from ocpp.routing import after, on
@@ -382,8 +383,17 @@ class CSMS:
         if s.defaults_used:
             LOG.info("%s: transaction %s uses defaults: %s", s.cp_id, s.transaction_id, "; ".join(s.defaults_used))
 
+    def _requests(self, sessions: list[ServedSession]) -> list[float]:
+        """The controllers' actions for the sessions' current states: with one policy for all, one call for the
+        hour (each row what the EV's own call gives, bit for bit), else each session's controller."""
+        if self.setup.one_policy and len(sessions) > 1:
+            agents = [s.controller.policy_for(s.ev.user_type) for s in sessions]
+            obs = np.stack([cast(np.ndarray, s.obs) for s in sessions])
+            return [float(np.float64(a)) for a in agents[0].act_rows(obs, agents)]
+        return [s.request() for s in sessions]
+
     async def _step_hour(self, h: int, sessions: list[ServedSession], held_kw: float) -> None:
-        asked = [s.request() for s in sessions]
+        asked = self._requests(sessions)
         projected = [float(s.env.mdp.project(a, s.state_soc)) for s, a in zip(sessions, asked)]  # type: ignore[union-attr]
         kw = allocate_kw([a * s.ev.capacity_kwh for s, a in zip(sessions, projected)],
                          [s.slack_h(s.env.mdp) for s in sessions], self.site_limit_kw, held_kw)  # type: ignore[union-attr]
