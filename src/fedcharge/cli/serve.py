@@ -98,12 +98,15 @@ def charge_point(
                                            help="HTTP Basic auth password of every charge point"),
     speed: float = typer.Option(0.0, "--speed", min=0.0, help="simulated hours run N times faster than real time "
                                 "(0: as fast as the CSMS answers)"),
+    hours: Optional[int] = typer.Option(None, "--hours", min=1, help="the week's first N hours only"),
     out: Optional[Path] = typer.Option(None, "--out", help="write the EVs' trace (charge_point_trace.csv) here"),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="log every OCPP frame"),
 ) -> None:
     """Simulated EVs at the charge points of a CSMS: a week of trips (simulate-week's), plug-ins and readings over
     OCPP, each hour's profile applied to the battery."""
     # as for serve: the evaluation stack, ocpp and websockets only here
+    import numpy as np
+
     from fedcharge.evaluation.runs import load_run_prices
     from fedcharge.serve.charge_points import ChargePointsError, read_charge_points
     from fedcharge.serve.simulator import build_evs, run_charge_points, write_trace
@@ -119,14 +122,17 @@ def charge_point(
     _logging(verbose)
     console.print(f"fedcharge charge-point: {len(sims)} EVs (OCPP {ocpp}) -> {escape(url)}")
     try:
-        trace = asyncio.run(run_charge_points(sims, url, password, speed))
+        trace = asyncio.run(run_charge_points(sims, url, password, speed, hours=hours))
     except OSError as exc:
         fail(f"cannot reach the CSMS at {url}: {exc.strerror or exc}")
     except Exception as exc:  # noqa: BLE001 - the handshake refused, the CSMS gone: one line
         fail(f"{url}: {type(exc).__name__}: {exc}")
     plugged = trace[trace.plugged]
+    lat = np.array([x for e in sims for x in e.latencies_s]) * 1000.0
     console.print(f"done: {trace['hour'].max() + 1 if len(trace) else 0} hours, {len(plugged)} hours plugged in, "
-                  f"{plugged['setpoint_w'].abs().sum() / 1000.0:.1f} kWh of setpoints")
+                  f"{plugged['setpoint_w'].abs().sum() / 1000.0:.1f} kWh of setpoints"
+                  + (f"; a message to its hour's profile: p50 {np.percentile(lat, 50):.1f} ms, p99 "
+                     f"{np.percentile(lat, 99):.1f} ms ({lat.size} hours)" if lat.size else ""))
     if out is not None:
         console.print(f"wrote {write_trace(trace, out)}")
 

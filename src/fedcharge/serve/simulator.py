@@ -92,6 +92,8 @@ class SimulatedEV:
     _events: dict[int, asyncio.Event] = field(default_factory=dict)
     _seq: int = 0
     _tx: str | None = None
+    _asked: dict[int, float] = field(default_factory=dict)  # hour -> when its message went
+    _received: dict[int, float] = field(default_factory=dict)  # hour -> when its profile came
 
     def __post_init__(self) -> None:
         self.soc = float(self.itinerary.initial_soc)
@@ -104,7 +106,14 @@ class SimulatedEV:
 
     def profile(self, hour: int, watts: float) -> None:
         self._profiles[hour] = watts
+        self._received.setdefault(hour, time.perf_counter())
         self._events.setdefault(hour, asyncio.Event()).set()
+
+    @property
+    def latencies_s(self) -> list[float]:
+        """Seconds from each hour's message (the plug-in's charging needs, or the reading) to that hour's profile
+        (0 where the profile came first: the CSMS stepped the hour on another EV's reading)."""
+        return [max(self._received[h] - t, 0.0) for h, t in self._asked.items() if h in self._received]
 
     def ts(self, h: int) -> str:
         return self.index[h].isoformat()
@@ -133,6 +142,7 @@ class SimulatedEV:
             if k == 0:
                 await self._plug_in(h, seg)
             else:
+                self._asked[h] = time.perf_counter()
                 await self._tx_event(h, "Updated", "MeterValuePeriodic")
             watts = await self._wait_profile(h)
             before = self.soc
@@ -167,6 +177,7 @@ class SimulatedEV:
         else:
             needs |= {"requested_energy_transfer": "AC_three_phase", "ac_charging_parameters": {
                 "energy_amount": int(round(want_wh)), "ev_min_current": 6, "ev_max_current": 32, "ev_max_voltage": 400}}
+        self._asked[h] = time.perf_counter()
         custom = {"vendor_id": VENDOR_ID, "departure_fraction": s.soc_departure, "anxious_time": self.ts(s.anxious_h),
                   "d2": s.d2}
         await self.send(self.call.NotifyEVChargingNeeds(evse_id=1, charging_needs=needs, custom_data=custom))
@@ -256,15 +267,18 @@ def build_evs(cfg: Config, prices: Any, entries: list[ChargePointEntry], version
 
 
 async def run_charge_points(evs: list[SimulatedEV], url: str, password: str | None = None,
-                            speed: float = 0.0, connect_timeout_s: float = 60.0) -> pd.DataFrame:
+                            speed: float = 0.0, connect_timeout_s: float = 60.0,
+                            hours: int | None = None) -> pd.DataFrame:
     """Connect every EV to the CSMS at ``url`` (a refused or dropped connection retried for ``connect_timeout_s``),
-    live the week, close; the trace (:data:`TRACE_COLUMNS`)."""
+    live the week (``hours``: its first hours only), close; the trace (:data:`TRACE_COLUMNS`)."""
     try:
         for e in evs:
             e.url, e.password, e.connect_timeout_s = url, password, connect_timeout_s
             await e.connect()
         first = min(e.itinerary.start_h for e in evs)
         last = max(e.itinerary.end_h for e in evs)
+        if hours is not None:
+            last = min(last, first + hours - 1)
         t0 = time.monotonic()
         for h in range(first, last + 1):
             await asyncio.gather(*(e.hour(h) for e in evs))
