@@ -280,12 +280,16 @@ class SACAgent:
         bit for bit, every agent holding this agent's actor weights (a global model) with its own action box, in
         one compiled call. obs (B, D) -> (B,) float32."""
         o = np.asarray(obs, dtype=np.float32)
-        if o.ndim != 2 or o.shape != (len(agents), self.obs_dim):
-            raise ValueError(f"obs must have shape ({len(agents)}, {self.obs_dim}), got {tuple(o.shape)}")
-        specs = ActorSpec(*(np.array([np.float32(getattr(a.hyper.actor, f)) for a in agents],  # type: ignore[arg-type]
-                                     dtype=np.float32) for f in ActorSpec._fields))  # (B,) arrays: one box a row
+        n = len(agents)
+        if o.ndim != 2 or o.shape != (n, self.obs_dim):
+            raise ValueError(f"obs must have shape ({n}, {self.obs_dim}), got {tuple(o.shape)}")
+        size = 1 << max(n - 1, 0).bit_length()  # padded to a power of two: one compilation per size, not per count
+        pad = [agents[0]] * (size - n)
+        specs = ActorSpec(*(np.array([np.float32(getattr(a.hyper.actor, f)) for a in [*agents, *pad]],
+                                     dtype=np.float32) for f in ActorSpec._fields))  # type: ignore[arg-type]
+        rows = np.concatenate([o, np.zeros((size - n, self.obs_dim), np.float32)]) if size > n else o
         hp = self.hyper
-        a = np.asarray(act_mean_rows(self.state.actor, o, specs, self.spec.obs_transform, hp.obs_clip))
+        a = np.asarray(act_mean_rows(self.state.actor, rows, specs, self.spec.obs_transform, hp.obs_clip))[:n]
         lows = np.array([a_.action_low for a_ in agents], dtype=np.float32)
         highs = np.array([a_.action_high for a_ in agents], dtype=np.float32)
         return np.clip(a, lows, highs).astype(np.float32)  # as act: tanh's +-1 may overshoot the box by an ulp

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from fedcharge.agent_setup import RunResources
 from fedcharge.config import Config, ConfigError
 from fedcharge.env.ev_env import EVChargingEnv
@@ -36,6 +38,7 @@ class ServeSetup:
     run_dir: Path
     _weights: Any = field(default=None, repr=False)
     _resources: RunResources | None = field(default=None, repr=False)
+    _agents: dict[tuple[int, float, float], Any] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         if self.controller not in SERVE_CONTROLLERS:
@@ -63,10 +66,31 @@ class ServeSetup:
         env = evaluation_env(ev.cfg, self.prices)
         if self.controller != "policy":
             return env, make_reference_controller(self.controller, ev.cfg, self.prices)
-        assert self._resources is not None
-        agent = self._resources.new_agent(seed=0, index=ev.index, env=env)  # the EV's action box
-        agent.set_weights(self._weights(ev.index))
-        return env, PolicyController(agent)
+        return env, PolicyController(self._agent(ev, env))
+
+    def warm_up(self, ev: EVProfile, sessions: int) -> None:
+        """Compile the hour's policy call (:meth:`SACAgent.act_rows`) for up to ``sessions`` at once now, at the
+        CSMS's start, rather than at the first hours that need each size."""
+        if not self.one_policy:
+            return
+        env, ctrl = self.env_and_controller(ev)
+        agent = ctrl.policy_for(ev.user_type)
+        size = 1
+        while True:
+            agent.act_rows(np.zeros((size, agent.obs_dim), np.float32), [agent] * size)
+            if size >= sessions:
+                break
+            size *= 2
+
+    def _agent(self, ev: EVProfile, env: EVChargingEnv) -> Any:
+        """The policy's agent for the EV (its action box), built once per EV: acting leaves it unchanged."""
+        key = (ev.index, float(ev.cfg.battery.a_min), float(ev.cfg.battery.a_max))
+        if key not in self._agents:
+            assert self._resources is not None
+            agent = self._resources.new_agent(seed=0, index=ev.index, env=env)  # the EV's action box
+            agent.set_weights(self._weights(ev.index))
+            self._agents[key] = agent
+        return self._agents[key]
 
 
 def ev_profile(cfg: Config, entry: ChargePointEntry, position: int) -> EVProfile:

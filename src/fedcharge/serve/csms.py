@@ -29,6 +29,7 @@ import datetime
 import http
 import json
 import logging
+import time
 from html import escape
 from typing import Any, cast
 from urllib.parse import unquote
@@ -111,6 +112,11 @@ class CSMS:
         self._lock = asyncio.Lock()
         self._again = False
         self._tasks: set[asyncio.Task[Any]] = set()
+        self._hours: dict[str, int] = {}
+        self._read_at: dict[tuple[str, int], float] = {}  # (transaction, hour) -> when its reading came
+        self.latencies_ms: list[float] = []  # a reading to its hour's profile, each step that had one
+        if self.profiles:
+            setup.warm_up(next(iter(self.profiles.values())), len(self.profiles))
         self.resumed = self.resume()
 
     def resume(self) -> int:
@@ -249,18 +255,27 @@ class CSMS:
             self.store.disconnected(cp_id, now_iso())
 
     # ------------------------------------------------------------------ the chargers' messages
+    def hour_of(self, timestamp: str) -> int:
+        """:func:`hour_index` of a charger's timestamp, remembered (every charger names the same hours)."""
+        h = self._hours.get(timestamp)
+        if h is None:
+            h = self._hours[timestamp] = hour_index(self.index, timestamp)
+            if len(self._hours) > 100_000:
+                self._hours.clear()
+        return h
+
     def tick(self, timestamp: str | None) -> None:
         """A charger's timestamp: the CSMS's hour moves to the newest hour named."""
         if timestamp is None:
             return
-        h = hour_index(self.index, timestamp)
+        h = self.hour_of(timestamp)
         if h > self.clock_hour:
             self.clock_hour = h
 
     def transaction_event(self, cp_id: str, event_type: str, timestamp: str, transaction_id: str, evse_id: int,
                           meter_value: list[dict[str, Any]] | None) -> None:
         soc, energy, power, _ = _soc_of(meter_value)
-        h = hour_index(self.index, timestamp)
+        h = self.hour_of(timestamp)
         if event_type == "Started":
             if transaction_id in self.sessions:
                 raise SessionInputError(f"transaction {transaction_id} has started already")
@@ -279,6 +294,7 @@ class CSMS:
             raise SessionInputError(f"transaction {transaction_id} is not open at charge point {cp_id}")
         s = open_s
         self.store.reading(cp_id, transaction_id, timestamp, h, soc, energy, power)
+        self._read_at.setdefault((transaction_id, h), time.perf_counter())
         if soc is not None:
             s.measure(soc, h)
         if power is not None:
@@ -294,9 +310,11 @@ class CSMS:
         soc, energy, power, at = _soc_of(meter_value)
         if at is None:
             raise SessionInputError("meter values without a timestamp")
-        h = hour_index(self.index, at)
+        h = self.hour_of(at)
         tx = self.evse.get((cp_id, evse_id))
         self.store.reading(cp_id, tx, at, h, soc, energy, power)
+        if tx is not None:
+            self._read_at.setdefault((tx, h), time.perf_counter())
         if tx is not None and soc is not None:
             self.sessions[tx].measure(soc, h)
         if tx is not None and power is not None:
@@ -308,6 +326,7 @@ class CSMS:
         if tx is None:
             raise SessionInputError(f"no transaction is open at charge point {cp_id} EVSE {evse_id}")
         s = self.sessions[tx]
+        self._read_at.setdefault((tx, s.arrival_h), time.perf_counter())
         dep = needs.get("departure_time")
         ours = custom if custom and custom.get("vendor_id") == VENDOR_ID else {}
         soc_d = ours.get("departure_fraction")
@@ -323,9 +342,9 @@ class CSMS:
                 if wh is not None and s.soc is not None:
                     soc_d = min(max(s.soc + float(wh) / 1000.0 / s.ev.capacity_kwh, 0.0), 1.0)
         anx = ours.get("anxious_time")
-        s.needs(departure_h=None if dep is None else hour_index(self.index, dep),
+        s.needs(departure_h=None if dep is None else self.hour_of(dep),
                 soc_departure=None if soc_d is None else float(soc_d),
-                anxious_h=None if anx is None else hour_index(self.index, anx),
+                anxious_h=None if anx is None else self.hour_of(anx),
                 d2=None if ours.get("d2") is None else float(ours["d2"]))
         LOG.info("%s: transaction %s: departure %s, SoC wanted %s", cp_id, tx, dep,
                  "not sent" if soc_d is None else f"{100 * float(soc_d):.1f} %")
@@ -437,6 +456,9 @@ class CSMS:
                                           "charging_schedule_period": [period]}]}
         payload = (call21 if cp._ocpp_version == "2.1" else call201).SetChargingProfile(
             evse_id=evse, charging_profile=profile)
+        read = self._read_at.pop((s.transaction_id, h), None)
+        if read is not None:
+            self.latencies_ms.append(1000.0 * (time.perf_counter() - read))
         try:
             res = await cp.call(payload, suppress=False)
             status = str(res.status)
@@ -611,6 +633,10 @@ async def run_csms(csms: CSMS, host: str, port: int, stop: asyncio.Event, ssl: A
         await server.wait_closed()
     for task in list(csms._tasks):
         task.cancel()
+    if csms.latencies_ms:
+        lat = np.array(csms.latencies_ms)
+        LOG.info("control latency, a reading to its hour's profile: p50 %.1f ms, p99 %.1f ms over %d steps",
+                 np.percentile(lat, 50), np.percentile(lat, 99), lat.size)
     csms.store.close()
     LOG.info("stopped: every connection and the database closed")
 
