@@ -357,7 +357,13 @@ class CSMS:
             return
         task = asyncio.ensure_future(self.control_due())
         self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+        task.add_done_callback(self._control_done)
+
+    def _control_done(self, task: asyncio.Task[Any]) -> None:
+        """A control step's end: an error in it is logged with its traceback (the CSMS goes on serving)."""
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            LOG.error("the control step failed: %s", task.exception(), exc_info=task.exception())
 
     async def control_due(self) -> None:
         """Step every session due at the CSMS's hour (and start the sessions that became ready)."""
@@ -379,7 +385,7 @@ class CSMS:
         for h in sorted({s.hour for s in due}):
             now = [s for s in due if s.hour == h]
             held = sum(s.setpoint_kw for s in live if s not in now and s.hour == h + 1)  # stepped this hour
-            await self._step_hour(h, now, held)
+            self._step_hour(h, now, held)
 
     def _start(self, s: ServedSession) -> None:
         s.fill_defaults(self.index)
@@ -411,7 +417,7 @@ class CSMS:
             return [float(np.float64(a)) for a in agents[0].act_rows(obs, agents)]
         return [s.request() for s in sessions]
 
-    async def _step_hour(self, h: int, sessions: list[ServedSession], held_kw: float) -> None:
+    def _step_hour(self, h: int, sessions: list[ServedSession], held_kw: float) -> None:
         asked = self._requests(sessions)
         projected = [float(s.env.mdp.project(a, s.state_soc)) for s, a in zip(sessions, asked)]  # type: ignore[union-attr]
         kw = allocate_kw([a * s.ev.capacity_kwh for s, a in zip(sessions, projected)],
@@ -430,7 +436,15 @@ class CSMS:
                 "cost_usd": info["cost_usd"], "reward": info["reward"], "profile_status": None,
                 "uncontrolled_cost_usd": info.get("uncontrolled_cost_usd")})
             sends.append(self._send_profile(s, h, sent_w, setpoint_w))
-        await asyncio.gather(*sends)
+        for send in sends:  # each charger answers in its own time: a slow or vanished one holds up no other
+            task = asyncio.ensure_future(send)
+            self._tasks.add(task)
+            task.add_done_callback(self._send_done)
+
+    def _send_done(self, task: asyncio.Task[Any]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            LOG.error("sending a profile failed: %s", task.exception(), exc_info=task.exception())
 
     async def _send_profile(self, s: ServedSession, h: int, sent_w: float, setpoint_w: float) -> None:
         cp = self.points.get(s.cp_id)
