@@ -105,11 +105,9 @@ def charge_point(
     """Simulated EVs at the charge points of a CSMS: a week of trips (simulate-week's), plug-ins and readings over
     OCPP, each hour's profile applied to the battery."""
     # as for serve: the evaluation stack, ocpp and websockets only here
-    import numpy as np
-
     from fedcharge.evaluation.runs import load_run_prices
     from fedcharge.serve.charge_points import ChargePointsError, read_charge_points
-    from fedcharge.serve.simulator import build_evs, run_charge_points, write_trace
+    from fedcharge.serve.simulator import build_evs, latency_summary, run_charge_points, write_trace
 
     if ocpp not in ("2.1", "2.0.1"):
         fail(f"--ocpp {ocpp!r}: 2.1 or 2.0.1")
@@ -128,11 +126,9 @@ def charge_point(
     except Exception as exc:  # noqa: BLE001 - the handshake refused, the CSMS gone: one line
         fail(f"{url}: {type(exc).__name__}: {exc}")
     plugged = trace[trace.plugged]
-    lat = np.array([x for e in sims for x in e.latencies_s]) * 1000.0
+    lat = latency_summary(sims)
     console.print(f"done: {trace['hour'].max() + 1 if len(trace) else 0} hours, {len(plugged)} hours plugged in, "
-                  f"{plugged['setpoint_w'].abs().sum() / 1000.0:.1f} kWh of setpoints"
-                  + (f"; a message to its hour's profile: p50 {np.percentile(lat, 50):.1f} ms, p99 "
-                     f"{np.percentile(lat, 99):.1f} ms ({lat.size} hours)" if lat.size else ""))
+                  f"{plugged['setpoint_w'].abs().sum() / 1000.0:.1f} kWh of setpoints" + (f"; {lat}" if lat else ""))
     if out is not None:
         console.print(f"wrote {write_trace(trace, out)}")
 

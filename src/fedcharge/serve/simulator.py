@@ -291,6 +291,15 @@ async def run_charge_points(evs: list[SimulatedEV], url: str, password: str | No
     return pd.DataFrame(rows, columns=TRACE_COLUMNS)
 
 
+def latency_summary(evs: list[SimulatedEV]) -> str | None:
+    """p50 / p99 of the EVs' :attr:`SimulatedEV.latencies_s` (None: none measured)."""
+    lat = np.array([x for e in evs for x in e.latencies_s]) * 1000.0
+    if not lat.size:
+        return None
+    return (f"a message to its hour's profile: p50 {np.percentile(lat, 50):.1f} ms, p99 {np.percentile(lat, 99):.1f} "
+            f"ms ({lat.size} hours)")
+
+
 def write_trace(trace: pd.DataFrame, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     path = out / "charge_point_trace.csv"
