@@ -28,16 +28,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-
-
-def _rss_kib(pid: int) -> int:
-    try:
-        for line in (Path("/proc") / str(pid) / "status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except OSError:
-        pass
-    return 0
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fleet_scale import _rss_kib  # noqa: E402  (a process's resident memory from /proc)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -158,10 +158,7 @@ class CSMS:
         (it may have been lost with the connection, or with a CSMS that restarted)."""
         for s in list(self.sessions.values()):
             if s.cp_id == cp_id and not s.ended and s.k > 0 and s.hour - 1 == self.clock_hour:
-                version = self.points[cp_id]._ocpp_version if cp_id in self.points else ""
-                setpoint_w = 1000.0 * s.setpoint_kw
-                await self._send_profile(s, s.hour - 1, setpoint_w if version == "2.1" else max(setpoint_w, 0.0),
-                                         setpoint_w)
+                await self._send_profile(s, s.hour - 1, self._sent_w(s), 1000.0 * s.setpoint_kw)
 
     # ------------------------------------------------------------------ the WebSocket side
     def check_request(self, connection: Any, request: Any) -> Any:
@@ -355,15 +352,27 @@ class CSMS:
         if self._lock.locked():
             self._again = True
             return
-        task = asyncio.ensure_future(self.control_due())
-        self._tasks.add(task)
-        task.add_done_callback(self._control_done)
+        self._spawn(self.control_due(), "the control step")
 
-    def _control_done(self, task: asyncio.Task[Any]) -> None:
-        """A control step's end: an error in it is logged with its traceback (the CSMS goes on serving)."""
-        self._tasks.discard(task)
-        if not task.cancelled() and task.exception() is not None:
-            LOG.error("the control step failed: %s", task.exception(), exc_info=task.exception())
+    def _spawn(self, work: Any, what: str) -> None:
+        """Run the coroutine ``work`` as a task of its own, kept until it ends; an error in it is logged with its
+        traceback, naming ``what`` (the CSMS goes on serving)."""
+        task = asyncio.ensure_future(work)
+        self._tasks.add(task)
+
+        def done(t: asyncio.Task[Any]) -> None:
+            self._tasks.discard(t)
+            if not t.cancelled() and t.exception() is not None:
+                LOG.error("%s failed: %s", what, t.exception(), exc_info=t.exception())
+
+        task.add_done_callback(done)
+
+    def _sent_w(self, s: ServedSession) -> float:
+        """The setpoint (W) a session's charger is sent: signed in OCPP 2.1; in 2.0.1 (or offline) a limit, never
+        a discharge."""
+        cp = self.points.get(s.cp_id)
+        w = 1000.0 * s.setpoint_kw
+        return w if cp is not None and cp._ocpp_version == "2.1" else max(w, 0.0)
 
     async def control_due(self) -> None:
         """Step every session due at the CSMS's hour (and start the sessions that became ready)."""
@@ -426,9 +435,7 @@ class CSMS:
         for s, a_asked, p in zip(sessions, asked, kw):
             soc = s.state_soc
             info = s.step(p / s.ev.capacity_kwh)
-            setpoint_w = 1000.0 * s.setpoint_kw
-            version = self.points[s.cp_id]._ocpp_version if s.cp_id in self.points else ""
-            sent_w = setpoint_w if version == "2.1" else max(setpoint_w, 0.0)
+            setpoint_w, sent_w = 1000.0 * s.setpoint_kw, self._sent_w(s)
             self.store.step(s.cp_id, s.transaction_id, {
                 "hour": h, "k": s.k - 1, "timestamp": self.index[h].isoformat(), "soc": soc, "soc_end": info["soc"],
                 "action_requested": a_asked, "action": info["action_applied"], "setpoint_w": setpoint_w,
@@ -437,14 +444,7 @@ class CSMS:
                 "uncontrolled_cost_usd": info.get("uncontrolled_cost_usd")})
             sends.append(self._send_profile(s, h, sent_w, setpoint_w))
         for send in sends:  # each charger answers in its own time: a slow or vanished one holds up no other
-            task = asyncio.ensure_future(send)
-            self._tasks.add(task)
-            task.add_done_callback(self._send_done)
-
-    def _send_done(self, task: asyncio.Task[Any]) -> None:
-        self._tasks.discard(task)
-        if not task.cancelled() and task.exception() is not None:
-            LOG.error("sending a profile failed: %s", task.exception(), exc_info=task.exception())
+            self._spawn(send, "sending a profile")
 
     async def _send_profile(self, s: ServedSession, h: int, sent_w: float, setpoint_w: float) -> None:
         cp = self.points.get(s.cp_id)
@@ -487,9 +487,7 @@ class CSMS:
         setpoint sent for that hour by more than :data:`POWER_TOLERANCE` of the charger's power."""
         if s.env is None or s.k == 0 or hour != s.hour - 1:
             return
-        sent = 1000.0 * s.setpoint_kw
-        if self.points.get(s.cp_id) is not None and self.points[s.cp_id]._ocpp_version != "2.1":
-            sent = max(sent, 0.0)  # 2.0.1: a limit, never a discharge
+        sent = self._sent_w(s)
         charger_w = 1000.0 * s.ev.cfg.battery.a_max * s.ev.capacity_kwh
         if abs(power_w - sent) > POWER_TOLERANCE * charger_w:
             s.flag(f"hour {hour}: metered {power_w:.0f} W does not follow the setpoint of {sent:.0f} W")
