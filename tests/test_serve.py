@@ -82,6 +82,49 @@ def test_a_chargers_values_the_session_cannot_use_are_one_line():
             soc_fraction(bad)
 
 
+def _series_csv(path: Path, index: pd.DatetimeIndex, prices) -> Path:
+    pd.DataFrame({"time": [t.isoformat() for t in index], "price_usd_per_mwh": prices}).to_csv(path, index=False)
+    return path
+
+
+def test_a_price_file_is_read_again_when_it_changes_and_hours_after_it_take_the_last_price(tmp_path, caplog):
+    """--prices FILE: an hour is a position from the file's first hour, also after its last (a departure beyond
+    what the operator has published); those hours take the last known price until a refreshed file says them. A
+    refreshed file that moved its first hour, or that cannot be read, is refused and the prices held are kept."""
+    from fedcharge.config import PricesConfig
+    from fedcharge.prices import load_prices
+    from fedcharge.serve.price_feed import PriceFeed
+
+    caplog.set_level("INFO", logger="fedcharge.serve")
+    index = pd.date_range("2026-03-07", periods=48, freq="h", tz="America/Los_Angeles")  # DST starts 03-08
+    f = _series_csv(tmp_path / "live.csv", index, np.arange(48.0) + 10.0)
+
+    def load(path):
+        return load_prices(PricesConfig(source="caiso", path=path))
+
+    feed = PriceFeed(load(f), f, load)
+    assert feed.known_h == 48 and feed.hour("2026-03-07T08:30:00Z") == 0  # 00:30 PST
+    assert feed.hour("2026-03-08T11:00:00Z") == 27  # 04:00 PDT: 27 real hours after the first (one clock hour gone)
+    assert feed.time(27).isoformat() == "2026-03-08T04:00:00-07:00"
+    assert feed.hour(feed.time(60)) == 60 and feed.time(60) > index[-1]  # after the file's last hour
+    assert feed.window(45, 51).tolist() == [55.0, 56.0, 57.0, 57.0, 57.0, 57.0]  # the last known price after it
+    with pytest.raises(SessionInputError, match="before the prices' first hour"):
+        feed.hour("2026-03-07T07:59:00Z")
+    assert not feed.refresh()  # unchanged
+    time.sleep(0.01)
+    more = pd.date_range(index[0], periods=50, freq="h")
+    _series_csv(f, more, np.r_[np.arange(46.0) + 10.0, [99.0, 98.0, 97.0, 96.0]])  # two revised, two added
+    assert feed.refresh() and feed.known_h == 50 and feed.window(45, 51).tolist() == [55, 99, 98, 97, 96, 96]
+    assert "read again: 50 hours" in caplog.text and "(+2 hours, 2 revised)" in caplog.text
+    time.sleep(0.01)
+    _series_csv(f, more[1:], np.zeros(49))  # the first hour moved
+    assert not feed.refresh() and feed.known_h == 50 and feed.window(46, 47).tolist() == [99.0]
+    assert "a refreshed file keeps its first hour" in caplog.text
+    time.sleep(0.01)
+    f.write_text("time,price_usd_per_mwh\n2026-03-07T00:00:00-08:00,not a number\n")
+    assert not feed.refresh() and feed.known_h == 50 and "not read again" in caplog.text
+
+
 # ----------------------------------------------------------------------------- end to end, over WebSockets
 class Serve:
     """``fedcharge serve RUN --charge-points FILE --port P ...`` in its own process (log: ``tmp/serve.log``)."""
@@ -302,10 +345,11 @@ def test_an_ocpp_2_0_1_charge_point_of_another_vendor_gets_its_profile_and_every
         for name, frame in [("not OCPP", "this is not json"), ("unknown action", '[2, "u-9", "FlyToTheMoon", {}]')]:
             await ws.send(frame)
             raw[name] = await asyncio.wait_for(cp._response_queue.get(), 10)  # the CallError the CSMS answers
+        await asyncio.sleep(1.5)  # tx-2's grace (--grace-s 1) passes without a departure it can use
         beat = await cp.call(call.Heartbeat())  # still connected
         return profile, latency, errors, raw, beat, page
 
-    srv = Serve(tmp_path, tiny_run, cps, "--db", str(tmp_path / "serve.sqlite"))
+    srv = Serve(tmp_path, tiny_run, cps, "--db", str(tmp_path / "serve.sqlite"), "--grace-s", "1")
     port = srv.port
     try:
         profile, latency, errors, raw, beat, page = asyncio.run(
@@ -362,7 +406,122 @@ def test_an_ocpp_2_0_1_charge_point_of_another_vendor_gets_its_profile_and_every
     assert tx["soc_departure"] == pytest.approx(0.4 + 24.0 / 60.0)  # the energy wanted over the battery
     assert "anxious time" in tx["defaults_used"] and "d2=" in tx["defaults_used"]
     flags = _db_rows(tmp_path / "serve.sqlite", "SELECT * FROM flags")
-    assert [f["transaction_id"] for f in flags] == ["tx-1"] and "does not follow the setpoint" in flags[0]["why"]
+    assert [f["transaction_id"] for f in flags] == ["tx-1", "tx-2"], flags
+    assert "does not follow the setpoint" in flags[0]["why"]
+    assert "not controlled: no departure: neither NotifyEVChargingNeeds nor a departure= default" in flags[1]["why"]
+
+
+def test_the_profile_the_csms_sends_is_valid_ocpp_on_both_versions():
+    """SetChargingProfile is built by the CSMS and sent without the ocpp package's schema check (it costs more
+    than the rest of a control step): the schema of each version accepts it, a discharge and a charge."""
+    from ocpp.charge_point import remove_nones, serialize_as_dict, snake_to_camel_case
+    from ocpp.messages import Call, _validate_payload
+
+    from fedcharge.serve.csms import set_charging_profile
+
+    for version, watts in [("2.1", -7200.5), ("2.1", 11000.0), ("2.0.1", 0.0), ("2.0.1", 3333.25)]:
+        payload = set_charging_profile(version, 2, 17, "tx-9", "2017-01-02T08:00:00-08:00", watts)
+        call = Call(unique_id="1", action="SetChargingProfile",
+                    payload=remove_nones(snake_to_camel_case(serialize_as_dict(payload))))
+        _validate_payload(call, version)  # raises on a payload OCPP's schema refuses
+        period = call.payload["chargingProfile"]["chargingSchedule"][0]["chargingSchedulePeriod"][0]
+        assert period == ({"startPeriod": 0, "operationMode": "CentralSetpoint", "setpoint": watts} if version == "2.1"
+                          else {"startPeriod": 0, "limit": watts})
+        assert call.payload["evseId"] == 2 and call.payload["chargingProfile"]["transactionId"] == "tx-9"
+    bad = Call(unique_id="1", action="SetChargingProfile", payload={"evseId": 2, "chargingProfile": {"id": 1}})
+    with pytest.raises(Exception, match="required"):
+        _validate_payload(bad, "2.1")
+
+
+
+@pytest.mark.slow
+def test_serve_prices_with_the_operators_file_and_takes_each_refresh(tiny_run, tmp_path):
+    """`fedcharge serve --prices FILE`: the file ends at the plug-in hour, so the next hour is priced at its last
+    price (and the log says so); the operator then adds hours with a price of 777 $/MWh for the hour after, and the
+    CSMS, having read the file again, charges that hour at 777."""
+    from fedcharge.cli.common import run_config
+    from fedcharge.evaluation.runs import load_run_prices
+
+    prices = load_run_prices(run_config(tiny_run, None))
+    index, h0 = _plug_in_hour(tiny_run)
+    p = prices.prices_usd_per_mwh
+    live = _series_csv(tmp_path / "live.csv", index[: h0 + 1], p[: h0 + 1])
+    cps = tmp_path / "cps.txt"
+    cps.write_text("cp-p\n")
+
+    async def script(cp, call, got, ws):
+        await cp.call(call.TransactionEvent(event_type="Started", timestamp=index[h0].isoformat(),
+                                            trigger_reason="CablePluggedIn", seq_no=0,
+                                            transaction_info={"transaction_id": "tx-p"},
+                                            evse={"id": 1, "connector_id": 1},
+                                            meter_value=_soc(index[h0].isoformat(), 30)))
+        await cp.call(call.NotifyEVChargingNeeds(evse_id=1, charging_needs={
+            "requested_energy_transfer": "AC_BPT", "departure_time": index[h0 + 6].isoformat(),
+            "v2x_charging_parameters": {"target_soc": 80}}))
+        hours = [await asyncio.wait_for(got.get(), 10)]
+        for k in (1, 2):
+            if k == 2:  # the operator publishes more hours
+                q = p[: h0 + 4].copy()
+                q[h0 + 2] = 777.0
+                _series_csv(live, index[: h0 + 4], q)
+                await asyncio.sleep(3.0)  # the CSMS looks every 2 s
+            ts = index[h0 + k].isoformat()
+            await cp.call(call.TransactionEvent(event_type="Updated", timestamp=ts, trigger_reason="MeterValuePeriodic",
+                                                seq_no=k, transaction_info={"transaction_id": "tx-p"},
+                                                meter_value=_soc(ts, 40)))
+            hours.append(await asyncio.wait_for(got.get(), 10))
+        return hours
+
+    srv = Serve(tmp_path, tiny_run, cps, "--db", str(tmp_path / "serve.sqlite"), "--prices", str(live))
+    try:
+        got = asyncio.run(_foreign_charge_point(srv.url, "cp-p", "2.1", script))
+        srv.stop()
+    finally:
+        srv.kill()
+    assert [hour_index(index, g["charging_schedule"][0]["start_schedule"]) for g in got] == [h0, h0 + 1, h0 + 2]
+    steps = _db_rows(tmp_path / "serve.sqlite", "SELECT * FROM steps ORDER BY k")
+    assert [r["price_usd_per_mwh"] for r in steps] == [p[h0], p[h0], 777.0]
+    log = srv.text()
+    assert "has no price yet" in log and "read again: " in log and "(+3 hours, 0 revised)" in log
+
+@pytest.mark.slow
+def test_a_charger_that_says_only_its_plug_in_runs_on_the_files_defaults_and_the_csms_clock(tiny_run, tmp_path):
+    """An OCPP 2.0.1 charger that sends TransactionEvent Started with no SoC, no charging needs and no reading
+    after: its line's soc= and departure= are used once the grace (0.3 s) passes, and with `--speed 3600` the
+    CSMS's own clock (an hour a second) steps it each hour: profiles for the plug-in hour and the two after."""
+    index, h0 = _plug_in_hour(tiny_run)
+    ts = index[h0].isoformat()
+    leave = (index[h0] + pd.Timedelta(hours=10)).strftime("%H:%M")
+    cps = tmp_path / "cps.txt"
+    cps.write_text(f"dumb-1 soc=0.3 departure={leave}\n")
+
+    async def script(cp, call, got, ws):
+        t0 = time.monotonic()
+        await cp.call(call.TransactionEvent(event_type="Started", timestamp=ts, trigger_reason="CablePluggedIn",
+                                            seq_no=0, transaction_info={"transaction_id": "tx-d"},
+                                            evse={"id": 1, "connector_id": 1}))
+        hours = []
+        for _ in range(3):
+            p = await asyncio.wait_for(got.get(), 10)
+            hours.append((hour_index(index, p["charging_schedule"][0]["start_schedule"]), time.monotonic() - t0))
+        return hours
+
+    srv = Serve(tmp_path, tiny_run, cps, "--db", str(tmp_path / "serve.sqlite"), "--speed", "3600",
+                "--grace-s", "0.3")
+    try:
+        hours = asyncio.run(_foreign_charge_point(srv.url, "dumb-1", "2.0.1", script))
+        srv.stop()
+    finally:
+        srv.kill()
+    assert [h for h, _ in hours] == [h0, h0 + 1, h0 + 2], hours
+    assert 0.25 <= hours[0][1] and 0.8 <= hours[2][1] - hours[1][1] <= 5.0, hours  # the grace; an hour a second
+    tx = _db_rows(tmp_path / "serve.sqlite", "SELECT * FROM transactions")[0]
+    assert tx["soc_arrival"] == 0.3 and tx["departure_h"] == h0 + 10
+    assert "soc=0.3 (the charge-point file)" in tx["defaults_used"]
+    assert f"departure={leave} (the charge-point file)" in tx["defaults_used"]
+    steps = _db_rows(tmp_path / "serve.sqlite", "SELECT * FROM steps ORDER BY k")
+    assert [r["hour"] for r in steps][:3] == [h0, h0 + 1, h0 + 2] and steps[0]["soc"] == 0.3
+    assert "uses defaults: soc=0.3" in srv.text()
 
 
 def limit_w(profile: dict) -> float:

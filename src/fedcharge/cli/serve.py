@@ -18,6 +18,7 @@ from rich.markup import escape
 from fedcharge.cli.common import console, fail, run_config
 from fedcharge.config import ConfigError
 from fedcharge.prices.errors import PriceDataError
+from fedcharge.serve import GRACE_S
 
 ChargePointsOpt = typer.Option(..., "--charge-points", help="the charge points allowed to connect: one id a line, "
                                "optionally its password hash and key=value defaults (docs/deployment.md)")
@@ -39,6 +40,14 @@ def serve(
     site_limit_kw: Optional[float] = typer.Option(None, "--site-limit-kw", min=0.0,
                                                   help="the site's limit: the setpoints never add up to more, kW"),
     db: Optional[Path] = typer.Option(None, "--db", help="SQLite database (default: RUN_DIR/serve.sqlite)"),
+    prices: Optional[Path] = typer.Option(None, "--prices", help="hourly prices the operator keeps current (a "
+                                          "time,price_usd_per_mwh CSV or a CAISO file), re-read when it changes "
+                                          "(default: the run's prices)"),
+    speed: float = typer.Option(0.0, "--speed", min=0.0, help="the CSMS's own clock, N times real time from the "
+                                "first charger timestamp, for chargers that send no hourly reading (0: the "
+                                "chargers' timestamps alone; 1: real time)"),
+    grace_s: float = typer.Option(GRACE_S, "--grace-s", min=0.0, help="seconds an hour's step waits for a "
+                                  "charger's reading, and a plug-in for its SoC and departure, before defaults"),
     certfile: Optional[Path] = typer.Option(None, "--certfile", help="TLS certificate (wss://)"),
     keyfile: Optional[Path] = typer.Option(None, "--keyfile", help="TLS private key (wss://)"),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="log every OCPP frame"),
@@ -60,8 +69,9 @@ def serve(
     try:
         entries = read_charge_points(charge_points)
         setup = ServeSetup(cfg, load_run_prices(cfg), controller, run_dir)
+        feed = setup.price_feed(prices)
         store = ServeStore(db or run_dir / "serve.sqlite")
-        csms = CSMS(setup, entries, store, site_limit_kw=site_limit_kw)
+        csms = CSMS(setup, entries, store, site_limit_kw=site_limit_kw, grace_s=grace_s, speed=speed, feed=feed)
     except (ChargePointsError, ConfigError, PriceDataError, FileNotFoundError, ValueError) as exc:
         fail(str(exc))
     context = None

@@ -264,6 +264,23 @@ class EVChargingEnv(gym.Env):
         self._write_time_features()
         return self._obs.copy()
 
+    def reprice(self, session: Session) -> np.ndarray:
+        """Go on with the current session on ``session``, the same session with its prices revised (real-time
+        control: a price feed that adds hours and revises them): the current step's price window and forecast
+        are built again from them; the SoC and the step reached stay. Returns the observation."""
+        if self.session is None:
+            raise RuntimeError("call reset() before reprice()")
+        same = ("arrival_h", "departure_h", "anxious_h", "history_h", "soc_departure")
+        if any(getattr(session, a) != getattr(self.session, a) for a in same):
+            raise ValueError(f"reprice() takes the same session with other prices ({', '.join(same)} unchanged)")
+        self.session = session
+        if self.layout.forecast_h:
+            self._forecast = self._session_forecast(self.session)
+        if self._k < self.session.duration_h:
+            self._obs[: self.history_h + 1] = self._price_window(self._k)
+        self._write_time_features()
+        return self._obs.copy()
+
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self.session is None:
             raise RuntimeError("call reset() before step()")

@@ -5,3 +5,8 @@ from its charger's messages to the MDP's state; ``control.py`` its config, envir
 ``site.py`` the site limit; ``store.py`` the SQLite record; ``csms.py`` the CSMS (OCPP over WebSockets, the
 hourly control); ``simulator.py`` ``fedcharge charge-point``, simulated EVs at its charge points.
 """
+
+#: wall seconds a session's step waits, once its hour has begun, for its charger's reading of the hour (a charger
+#: that sends none is stepped then); also how long a plug-in waits for its charger to say its SoC and departure
+#: before the charge-point file's defaults are used
+GRACE_S = 5.0

@@ -21,8 +21,10 @@ from fedcharge.evaluation.controllers import PolicyController, make_reference_co
 from fedcharge.evaluation.play import evaluation_env
 from fedcharge.evaluation.runs import fleet_policy_weights
 from fedcharge.fleet import ev_config, ev_user_type
+from fedcharge.prices import load_prices
 from fedcharge.serve.charge_points import ChargePointEntry
 from fedcharge.serve.ev_session import EVProfile
+from fedcharge.serve.price_feed import PriceFeed
 
 #: the controllers ``fedcharge serve --controller`` offers
 SERVE_CONTROLLERS = ("policy", "mpc", "threshold", "uncontrolled")
@@ -52,6 +54,22 @@ class ServeSetup:
         """Whether every EV's policy holds the same weights (a global model; not a local-only run's own models),
         so that an hour's actions are one call (:meth:`SACAgent.act_rows`)."""
         return self.controller == "policy" and self.cfg.federation.mode != "local"
+
+    def price_feed(self, path: Path | None) -> PriceFeed:
+        """The prices the CSMS controls with: the run's, or the operator's file at ``path`` (any price file the
+        run's ``prices.source: caiso`` reads: a series CSV ``time,price_usd_per_mwh``, an OASIS LMP CSV, a CAISO
+        workbook), read as the run reads its own and re-read when it changes."""
+        if path is None:
+            return PriceFeed(self.prices)
+        if self.cfg.prices.day_ahead is not None:
+            raise ConfigError(f"--prices {path}: the run's state takes day-ahead inputs (prices.day_ahead), which "
+                              "have no live file: serve it on its own prices")
+        live = self.cfg.prices.model_copy(update={"source": "caiso", "day_ahead": None})
+
+        def load(p: Path) -> Any:
+            return load_prices(live.model_copy(update={"path": p}))
+
+        return PriceFeed(load(path), path, load)
 
     def profile(self, entry: ChargePointEntry, position: int) -> EVProfile:
         """The EV at ``entry``'s charge point (:func:`ev_profile`)."""

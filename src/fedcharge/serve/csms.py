@@ -12,8 +12,11 @@ a departure before the plug-in, an unknown transaction) with PropertyConstraintV
 connection stays up.
 
 Control (:meth:`CSMS.control_due`): the CSMS's hour is the newest hour a charger's timestamp names (the chargers'
-clock; ``fedcharge charge-point --speed`` paces it) or, with ``speed`` > 0, its own clock. At each new hour, and
-when a session becomes ready, every session due is stepped once for that hour: its controller's action,
+clock; ``fedcharge charge-point --speed`` paces it) or, with ``speed`` > 0, its own clock, which also moves the
+hour for chargers that send no reading. A session is stepped for its hour on its charger's reading of that hour
+(the SoC read is the state), or :data:`GRACE_S` after the hour began where none comes; all the sessions whose
+readings came meanwhile are stepped at once (one policy call). Under a site limit an hour's step waits for every
+session's reading (or the grace), so that the limit is shared by urgency. A step is the controller's action,
 projected onto the battery's limits, scaled to the site limit (:mod:`fedcharge.serve.site`), played through the
 environment, and sent as SetChargingProfile (TxProfile, absolute, the hour): OCPP 2.0.1 a charging limit in W
 (a discharge is not expressible: 0, logged), OCPP 2.1 a ``CentralSetpoint`` period with the signed setpoint in
@@ -35,6 +38,7 @@ from typing import Any, cast
 from urllib.parse import unquote
 
 import numpy as np
+import pandas as pd
 from ocpp.exceptions import OCPPError, PropertyConstraintViolationError
 from ocpp.messages import CallError
 from ocpp.routing import after, on
@@ -43,6 +47,7 @@ from ocpp.v21 import call as call21
 from ocpp.v201 import ChargePoint as ChargePoint201
 from ocpp.v201 import call as call201
 
+from fedcharge.serve import GRACE_S
 from fedcharge.serve.charge_points import ChargePointEntry
 from fedcharge.serve.control import ServeSetup
 from fedcharge.serve.ev_session import (
@@ -51,9 +56,9 @@ from fedcharge.serve.ev_session import (
     EVProfile,
     ServedSession,
     SessionInputError,
-    hour_index,
     soc_fraction,
 )
+from fedcharge.serve.price_feed import PriceFeed
 from fedcharge.serve.site import allocate_kw
 from fedcharge.serve.store import ServeStore
 
@@ -98,11 +103,11 @@ class CSMS:
     """The served EVs' sessions and their control (see the module docstring)."""
 
     def __init__(self, setup: ServeSetup, entries: dict[str, ChargePointEntry], store: ServeStore, *,
-                 site_limit_kw: float | None = None, heartbeat_s: int = 300) -> None:
+                 site_limit_kw: float | None = None, heartbeat_s: int = 300, grace_s: float = GRACE_S,
+                 speed: float = 0.0, feed: PriceFeed | None = None) -> None:
         self.setup, self.entries, self.store = setup, entries, store
-        self.site_limit_kw, self.heartbeat_s = site_limit_kw, heartbeat_s
-        self.index = setup.prices.series.index
-        self.price_array = setup.prices.prices_usd_per_mwh
+        self.site_limit_kw, self.heartbeat_s, self.grace_s, self.speed = site_limit_kw, heartbeat_s, grace_s, speed
+        self.feed = feed if feed is not None else PriceFeed(setup.prices)
         self.profiles: dict[str, EVProfile] = {e.id: setup.profile(e, i) for i, e in enumerate(entries.values())}
         self.sessions: dict[str, ServedSession] = {}
         self.evse: dict[tuple[str, int], str] = {}  # (charge point, EVSE) -> its open transaction
@@ -113,7 +118,9 @@ class CSMS:
         self._again = False
         self._tasks: set[asyncio.Task[Any]] = set()
         self._hours: dict[str, int] = {}
-        self._read_at: dict[tuple[str, int], float] = {}  # (transaction, hour) -> when its reading came
+        self._unpriced: set[int] = set()  # hours stepped before the prices said them (logged once)
+        self._began: dict[int, float] = {}  # hour -> when (time.monotonic) the CSMS's clock reached it
+        self._origin: tuple[pd.Timestamp, float] | None = None  # the CSMS's own clock: (a time, when it was read)
         self.latencies_ms: list[float] = []  # a reading to its hour's profile, each step that had one
         if self.profiles:
             setup.warm_up(next(iter(self.profiles.values())), len(self.profiles))
@@ -130,7 +137,7 @@ class CSMS:
                 LOG.warning("transaction %s of charge point %s is open, but %s is no longer in the charge-point "
                             "file: not resumed", tx, cp, cp)
                 continue
-            s = ServedSession(tx, cp, self.profiles[cp], arrival_h=int(t["arrival_h"]))
+            s = ServedSession(tx, cp, self.profiles[cp], arrival_h=int(t["arrival_h"]), evse_id=int(t["evse_id"]))
             if t["soc_arrival"] is not None:
                 s.soc, s.soc_hour = float(t["soc_arrival"]), s.arrival_h
             if t["departure_h"] is not None:  # its control had started
@@ -138,7 +145,7 @@ class CSMS:
                 s.anxious_h, s.d2 = int(t["anxious_h"]), float(t["d2"])
                 s.defaults_used = json.loads(t["defaults_used"] or "[]")
                 env, controller = self.setup.env_and_controller(s.ev)
-                s.start(env, controller, self.price_array, self.index, shadow=self.setup.uncontrolled(s.ev))
+                s.start(env, controller, self.feed, shadow=self.setup.uncontrolled(s.ev))
                 self._profile_ids.setdefault(tx, len(self._profile_ids) + 1)
                 for row in t["steps"]:
                     if abs(float(row["soc"]) - s.state_soc) > SOC_RESOLUTION:  # the measured SoC it started from
@@ -148,9 +155,10 @@ class CSMS:
             self.evse[(cp, int(t["evse_id"]))] = tx
             n += 1
         self.clock_hour = self.store.latest_hour()
+        self._began[self.clock_hour] = time.monotonic()  # the hour's readings may come again, with the chargers
         if n:
             LOG.info("resumed %d open transactions from %s (up to hour %s)", n, self.store.path,
-                     self.index[self.clock_hour] if self.clock_hour >= 0 else "-")
+                     self.feed.time(self.clock_hour) if self.clock_hour >= 0 else "-")
         return n
 
     async def reconnected(self, cp_id: str) -> None:
@@ -199,11 +207,11 @@ class CSMS:
         day: dict[str, Any] = {}
         if h >= 0:
             first = h
-            while first > 0 and self.index[first - 1].date() == self.index[h].date():
+            while first > 0 and self.feed.time(first - 1).date() == self.feed.time(h).date():
                 first -= 1
             got = self.store.rows("SELECT COALESCE(SUM(cost_usd), 0) AS c, COALESCE(SUM(uncontrolled_cost_usd), 0) "
                                   "AS u FROM steps WHERE hour BETWEEN ? AND ?", (first, h))[0]
-            day = {"date": str(self.index[h].date()), "cost_usd": got["c"], "uncontrolled_cost_usd": got["u"]}
+            day = {"date": str(self.feed.time(h).date()), "cost_usd": got["c"], "uncontrolled_cost_usd": got["u"]}
         by_cp = {s.cp_id: s for s in live}
         points = []
         for cp_id in self.entries:
@@ -213,14 +221,15 @@ class CSMS:
                                    "ocpp": None if conn is None else conn._ocpp_version, "session": None}
             if s is not None and s.session is not None:
                 row["session"] = {
-                    "transaction_id": s.transaction_id, "soc": s.soc, "soc_read_at": self.index[s.soc_hour].isoformat()
-                    if s.soc_hour is not None else None, "soc_next_hour": s.state_soc,
+                    "transaction_id": s.transaction_id, "soc": s.soc,
+                    "soc_read_at": None if s.soc_hour is None else self.feed.time(s.soc_hour).isoformat(),
+                    "soc_next_hour": s.state_soc,
                     "soc_departure": s.session.soc_departure,
-                    "departure": self.index[min(s.session.departure_h, len(self.index) - 1)].isoformat(),
+                    "departure": self.feed.time(s.session.departure_h).isoformat(),
                     "setpoint_kw": s.setpoint_kw, "cost_usd": s.cost_usd,
                     "uncontrolled_cost_usd": s.uncontrolled_cost_usd, "flags": list(s.flags)}
             points.append(row)
-        return {"hour": None if h < 0 else self.index[h].isoformat(), "controller": self.setup.controller,
+        return {"hour": None if h < 0 else self.feed.time(h).isoformat(), "controller": self.setup.controller,
                 "site": {"power_kw": sum(s.setpoint_kw for s in live if s.hour == h + 1),
                          "limit_kw": self.site_limit_kw},
                 "today": day, "charge_points": points}
@@ -253,21 +262,69 @@ class CSMS:
 
     # ------------------------------------------------------------------ the chargers' messages
     def hour_of(self, timestamp: str) -> int:
-        """:func:`hour_index` of a charger's timestamp, remembered (every charger names the same hours)."""
+        """The hour (:meth:`PriceFeed.hour`) of a charger's timestamp, remembered (every charger names the same
+        hours)."""
         h = self._hours.get(timestamp)
         if h is None:
-            h = self._hours[timestamp] = hour_index(self.index, timestamp)
+            h = self._hours[timestamp] = self.feed.hour(timestamp)
             if len(self._hours) > 100_000:
                 self._hours.clear()
         return h
 
     def tick(self, timestamp: str | None) -> None:
-        """A charger's timestamp: the CSMS's hour moves to the newest hour named."""
+        """A charger's timestamp: the CSMS's hour moves to the newest hour named (the first one named also sets
+        the CSMS's own clock going, with ``speed`` > 0)."""
         if timestamp is None:
             return
         h = self.hour_of(timestamp)
-        if h > self.clock_hour:
-            self.clock_hour = h
+        if self._origin is None and self.speed > 0:
+            self._origin = (pd.Timestamp(timestamp), time.monotonic())
+        self.advance(h)
+
+    def advance(self, h: int) -> None:
+        """The CSMS's hour moves to ``h`` (if later); the sessions that send no reading of it are stepped
+        :attr:`grace_s` later."""
+        if h <= self.clock_hour:
+            return
+        self.clock_hour = h
+        self._began[h] = time.monotonic()
+        for old in [k for k in self._began if k < h - 1]:
+            del self._began[old]
+        self._kick_later()
+
+    def _kick_later(self) -> None:
+        """:meth:`kick` once :attr:`grace_s` has passed."""
+        try:
+            asyncio.get_running_loop().call_later(self.grace_s, self.kick)
+        except RuntimeError:  # no event loop (a CSMS driven by hand, as in tests): control_due is called by them
+            pass
+
+    def _expired(self, h: int, now: float) -> bool:
+        """Whether hour ``h``'s grace is over: a later hour began, or ``h`` began :attr:`grace_s` ago."""
+        return h < self.clock_hour or now - self._began.get(h, now) >= self.grace_s
+
+    async def own_clock(self) -> None:
+        """With ``speed`` > 0: the CSMS's clock, ``speed`` times real time from the first timestamp a charger
+        sends, moves the hour for chargers that send no reading each hour."""
+        while True:
+            if self._origin is None:
+                await asyncio.sleep(0.05)
+                continue
+            t, at = self._origin
+            now = t + pd.Timedelta(seconds=self.speed * (time.monotonic() - at))
+            nxt = now.floor("h") + pd.Timedelta(hours=1)
+            await asyncio.sleep((nxt - now).total_seconds() / self.speed + 1e-3)
+            self.advance(self.feed.hour(nxt + pd.Timedelta(seconds=1)))
+            self.kick()
+
+    async def watch_prices(self, every_s: float = 2.0) -> None:
+        """With ``--prices FILE``: the file re-read whenever it changes, every open session repriced."""
+        while True:
+            await asyncio.sleep(every_s)
+            if self.feed.refresh():
+                for s in self.sessions.values():
+                    if s.env is not None and not s.ended:
+                        s.reprice(self.feed)
 
     def transaction_event(self, cp_id: str, event_type: str, timestamp: str, transaction_id: str, evse_id: int,
                           meter_value: list[dict[str, Any]] | None) -> None:
@@ -276,7 +333,8 @@ class CSMS:
         if event_type == "Started":
             if transaction_id in self.sessions:
                 raise SessionInputError(f"transaction {transaction_id} has started already")
-            s = ServedSession(transaction_id, cp_id, self.profiles[cp_id], arrival_h=h)
+            s = ServedSession(transaction_id, cp_id, self.profiles[cp_id], arrival_h=h, evse_id=evse_id)
+            s.heard(h)
             if soc is not None:
                 s.measure(soc, h)
             self.sessions[transaction_id] = s
@@ -285,13 +343,15 @@ class CSMS:
             LOG.info("%s: transaction %s started at %s, SoC %s", cp_id, transaction_id, timestamp,
                      "not sent" if soc is None else f"{100 * soc:.1f} %")
             self.tick(timestamp)
+            if not s.ready:  # the charger may say the rest (NotifyEVChargingNeeds); else defaults after the grace
+                self._kick_later()
             return
         open_s = self.sessions.get(transaction_id)
         if open_s is None or open_s.cp_id != cp_id or open_s.ended:
             raise SessionInputError(f"transaction {transaction_id} is not open at charge point {cp_id}")
         s = open_s
         self.store.reading(cp_id, transaction_id, timestamp, h, soc, energy, power)
-        self._read_at.setdefault((transaction_id, h), time.perf_counter())
+        s.heard(h)
         if soc is not None:
             s.measure(soc, h)
         if power is not None:
@@ -311,7 +371,7 @@ class CSMS:
         tx = self.evse.get((cp_id, evse_id))
         self.store.reading(cp_id, tx, at, h, soc, energy, power)
         if tx is not None:
-            self._read_at.setdefault((tx, h), time.perf_counter())
+            self.sessions[tx].heard(h)
         if tx is not None and soc is not None:
             self.sessions[tx].measure(soc, h)
         if tx is not None and power is not None:
@@ -323,7 +383,7 @@ class CSMS:
         if tx is None:
             raise SessionInputError(f"no transaction is open at charge point {cp_id} EVSE {evse_id}")
         s = self.sessions[tx]
-        self._read_at.setdefault((tx, s.arrival_h), time.perf_counter())
+        s.heard(s.arrival_h)
         dep = needs.get("departure_time")
         ours = custom if custom and custom.get("vendor_id") == VENDOR_ID else {}
         soc_d = ours.get("departure_fraction")
@@ -384,28 +444,40 @@ class CSMS:
                     break
 
     async def _control_once(self) -> None:
+        """One control step: each session whose charger's message of its hour has come (or whose hour's grace is
+        over) is stepped, all of an hour at once. Under a site limit an hour waits until every session's message
+        has come (or the grace is over), so that the limit is shared among all of them by urgency."""
+        now = time.monotonic()
         for s in list(self.sessions.values()):
-            if s.env is None and not s.ended and s.ready:
-                self._start(s)
+            if s.env is None and not s.ended and (s.ready or now - s.opened_at >= self.grace_s):
+                self._start(s)  # what the charger did not say, from the defaults
         live = [s for s in self.sessions.values() if s.env is not None and not s.ended and not s.done]
-        due = [s for s in live if s.hour <= self.clock_hour]
+        due = [s for s in live if s.hour <= self.clock_hour and (s.heard_h >= s.hour or self._expired(s.hour, now))]
+        if self.site_limit_kw is not None:
+            waiting = {s.hour for s in live if s.hour <= self.clock_hour and s not in due}
+            due = [s for s in due if s.hour not in waiting]
         if not due:
             return
-        for h in sorted({s.hour for s in due}):
-            now = [s for s in due if s.hour == h]
-            held = sum(s.setpoint_kw for s in live if s not in now and s.hour == h + 1)  # stepped this hour
-            self._step_hour(h, now, held)
+        sends = []
+        with self.store.batch():  # one commit for the step, before any profile leaves
+            for h in sorted({s.hour for s in due}):
+                now_h = [s for s in due if s.hour == h]
+                held = sum(s.setpoint_kw for s in live if s not in now_h and s.hour == h + 1)  # stepped this hour
+                sends += self._step_hour(h, now_h, held)
+        for send in sends:  # each charger answers in its own time: a slow or vanished one holds up no other
+            self._spawn(send, "sending a profile")
 
     def _start(self, s: ServedSession) -> None:
-        s.fill_defaults(self.index)
-        if s.departure_h is None:
-            if "no departure" not in " ".join(s.flags):
-                s.flag("no departure: neither NotifyEVChargingNeeds nor a departure= default (not controlled)")
-                self._flag(s, s.flags[-1])
+        s.fill_defaults(self.feed)
+        if s.departure_h is None or s.soc is None:
+            s.ended = True
+            self._flag(s, "not controlled: " + ("no departure: neither NotifyEVChargingNeeds nor a departure= "
+                                                "default" if s.departure_h is None else
+                                                "no SoC: neither a SoC reading nor a soc= default"))
             return
         env, controller = self.setup.env_and_controller(s.ev)
         try:
-            s.start(env, controller, self.price_array, self.index, shadow=self.setup.uncontrolled(s.ev))
+            s.start(env, controller, self.feed, shadow=self.setup.uncontrolled(s.ev))
         except SessionInputError as exc:
             s.ended = True
             self._flag(s, f"not controlled: {exc}")
@@ -426,7 +498,13 @@ class CSMS:
             return [float(np.float64(a)) for a in agents[0].act_rows(obs, agents)]
         return [s.request() for s in sessions]
 
-    def _step_hour(self, h: int, sessions: list[ServedSession], held_kw: float) -> None:
+    def _step_hour(self, h: int, sessions: list[ServedSession], held_kw: float) -> list[Any]:
+        """Step ``sessions`` (all at hour ``h``), the site's ``held_kw`` already given this hour; their profiles'
+        sends, to be run."""
+        if h >= self.feed.known_h and h not in self._unpriced:
+            self._unpriced.add(h)
+            LOG.warning("hour %s has no price yet (the prices end at %s): priced at the last known price",
+                        self.feed.time(h), self.feed.index[-1])
         asked = self._requests(sessions)
         projected = [float(s.env.mdp.project(a, s.state_soc)) for s, a in zip(sessions, asked)]  # type: ignore[union-attr]
         kw = allocate_kw([a * s.ev.capacity_kwh for s, a in zip(sessions, projected)],
@@ -437,16 +515,18 @@ class CSMS:
             info = s.step(p / s.ev.capacity_kwh)
             setpoint_w, sent_w = 1000.0 * s.setpoint_kw, self._sent_w(s)
             self.store.step(s.cp_id, s.transaction_id, {
-                "hour": h, "k": s.k - 1, "timestamp": self.index[h].isoformat(), "soc": soc, "soc_end": info["soc"],
+                "hour": h, "k": s.k - 1, "timestamp": self.feed.time(h).isoformat(), "soc": soc, "soc_end": info["soc"],
                 "action_requested": a_asked, "action": info["action_applied"], "setpoint_w": setpoint_w,
                 "sent_w": sent_w, "price_usd_per_mwh": info["price_usd_per_mwh"], "energy_kwh": info["energy_kwh"],
                 "cost_usd": info["cost_usd"], "reward": info["reward"], "profile_status": None,
                 "uncontrolled_cost_usd": info.get("uncontrolled_cost_usd")})
-            sends.append(self._send_profile(s, h, sent_w, setpoint_w))
-        for send in sends:  # each charger answers in its own time: a slow or vanished one holds up no other
-            self._spawn(send, "sending a profile")
+            sends.append(self._send_profile(s, h, sent_w, setpoint_w, stepped=True))
+        return sends
 
-    async def _send_profile(self, s: ServedSession, h: int, sent_w: float, setpoint_w: float) -> None:
+    async def _send_profile(self, s: ServedSession, h: int, sent_w: float, setpoint_w: float,
+                            stepped: bool = False) -> None:
+        """SetChargingProfile of hour ``h`` to the session's charger (``stepped``: just stepped, not sent again);
+        its answer recorded, a refusal flagged."""
         cp = self.points.get(s.cp_id)
         k = s.k - 1
         if cp is None:
@@ -456,25 +536,12 @@ class CSMS:
         if setpoint_w < 0 and cp._ocpp_version != "2.1":
             LOG.info("%s: hour %d: the controller discharges %.0f W; OCPP 2.0.1 cannot express a discharge: "
                      "limit 0 W", s.cp_id, h, -setpoint_w)
-        pid = self._profile_ids[s.transaction_id]
-        evse = next((e for (c, e), t in self.evse.items() if c == s.cp_id and t == s.transaction_id), 1)
-        period: dict[str, Any] = {"start_period": 0}
-        if cp._ocpp_version == "2.1":
-            period |= {"operation_mode": "CentralSetpoint", "setpoint": sent_w}
-        else:
-            period |= {"limit": sent_w}
-        profile = {"id": pid, "stack_level": 0, "charging_profile_purpose": "TxProfile",
-                   "charging_profile_kind": "Absolute", "transaction_id": s.transaction_id,
-                   "charging_schedule": [{"id": pid, "charging_rate_unit": "W",
-                                          "start_schedule": self.index[h].isoformat(), "duration": 3600,
-                                          "charging_schedule_period": [period]}]}
-        payload = (call21 if cp._ocpp_version == "2.1" else call201).SetChargingProfile(
-            evse_id=evse, charging_profile=profile)
-        read = self._read_at.pop((s.transaction_id, h), None)
-        if read is not None:
-            self.latencies_ms.append(1000.0 * (time.perf_counter() - read))
-        try:
-            res = await cp.call(payload, suppress=False)
+        payload = set_charging_profile(cp._ocpp_version, s.evse_id, self._profile_ids[s.transaction_id],
+                                       s.transaction_id, self.feed.time(h).isoformat(), sent_w)
+        if stepped and s.heard_h == h:  # the step followed a reading of its hour
+            self.latencies_ms.append(1000.0 * (time.perf_counter() - s.heard_at))
+        try:  # the profile is built here and checked against OCPP's schema in the tests: not validated each time
+            res = await cp.call(payload, suppress=False, skip_schema_validation=True)
             status = str(res.status)
         except (OCPPError, asyncio.TimeoutError, ConnectionError, Exception) as exc:  # noqa: BLE001 - a charger's fault
             status = f"error: {type(exc).__name__}: {exc}"
@@ -496,6 +563,22 @@ class CSMS:
     def _flag(self, s: ServedSession, why: str) -> None:
         LOG.warning("%s: transaction %s: %s", s.cp_id, s.transaction_id, why)
         self.store.flag(s.cp_id, s.transaction_id, now_iso(), why)
+
+
+def set_charging_profile(version: str, evse_id: int, profile_id: int, transaction_id: str, start: str,
+                         watts: float) -> Any:
+    """The SetChargingProfile of one hour from ``start`` (ISO 8601): a TxProfile, absolute, in W; OCPP 2.1 a
+    ``CentralSetpoint`` period with the signed setpoint ``watts``, 2.0.1 a charging limit of ``watts`` (>= 0)."""
+    period: dict[str, Any] = {"start_period": 0}
+    if version == "2.1":
+        period |= {"operation_mode": "CentralSetpoint", "setpoint": watts}
+    else:
+        period |= {"limit": watts}
+    profile = {"id": profile_id, "stack_level": 0, "charging_profile_purpose": "TxProfile",
+               "charging_profile_kind": "Absolute", "transaction_id": transaction_id,
+               "charging_schedule": [{"id": profile_id, "charging_rate_unit": "W", "start_schedule": start,
+                                      "duration": 3600, "charging_schedule_period": [period]}]}
+    return (call21 if version == "2.1" else call201).SetChargingProfile(evse_id=evse_id, charging_profile=profile)
 
 
 def status_html(st: dict[str, Any]) -> str:
@@ -634,6 +717,10 @@ async def run_csms(csms: CSMS, host: str, port: int, stop: asyncio.Event, ssl: A
     """Serve until ``stop`` is set, then close every connection and the database."""
     from websockets.asyncio.server import serve  # the server only where one is started (tests build a CSMS bare)
 
+    if csms.speed > 0:
+        csms._spawn(csms.own_clock(), "the CSMS's clock")
+    if csms.feed.path is not None:
+        csms._spawn(csms.watch_prices(), "watching --prices")
     async with serve(csms.handle, host, port, subprotocols=cast(Any, list(PROTOCOLS)),
                      select_subprotocol=cast(Any, csms.select_subprotocol), process_request=csms.check_request, ssl=ssl,
                      ping_interval=None) as server:

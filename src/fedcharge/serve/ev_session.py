@@ -13,10 +13,12 @@ than the readings' rounding (:meth:`ServedSession.measure`).
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import math
+import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -26,6 +28,9 @@ from fedcharge.env.ev_env import EVChargingEnv
 from fedcharge.evaluation.controllers import StepContext
 from fedcharge.mdp import ChargingMDP
 from fedcharge.session import Session
+
+if TYPE_CHECKING:
+    from fedcharge.serve.price_feed import PriceFeed
 
 #: the OCPP ``customData`` vendor id under which fedcharge's charge-point simulator sends what no OCPP message
 #: carries: the SoC beyond a percent's digits (``chargeFraction``), the user's SoC_d (``departureFraction``), the
@@ -43,15 +48,20 @@ class SessionInputError(ValueError):
     """A charger's value the session cannot use (a SoC of 140 %, a departure before the plug-in ...): one line."""
 
 
-def hour_index(index: pd.DatetimeIndex, timestamp: str | datetime.datetime) -> int:
-    """The position in the price series ``index`` of the hour ``timestamp`` (an OCPP ISO 8601 time) falls in."""
+def parse_time(timestamp: str | datetime.datetime | pd.Timestamp) -> pd.Timestamp:
+    """An OCPP time (ISO 8601, with its zone); :class:`SessionInputError` for one that is not, or has no zone."""
     try:
         t = pd.Timestamp(timestamp)
     except (TypeError, ValueError):
         raise SessionInputError(f"timestamp {timestamp!r} is not an ISO 8601 time") from None
     if t.tzinfo is None:
         raise SessionInputError(f"timestamp {timestamp!r} has no time zone (OCPP times are UTC: ...Z)")
-    t = t.tz_convert(index.tz).floor("h")
+    return t
+
+
+def hour_index(index: pd.DatetimeIndex, timestamp: str | datetime.datetime) -> int:
+    """The position in the price series ``index`` of the hour ``timestamp`` (an OCPP ISO 8601 time) falls in."""
+    t = parse_time(timestamp).tz_convert(index.tz).floor("h")
     i = int(index.get_indexer([t])[0])
     if i < 0:
         raise SessionInputError(f"timestamp {timestamp} is outside the price series ({index[0]} .. {index[-1]})")
@@ -93,6 +103,7 @@ class ServedSession:
     cp_id: str
     ev: EVProfile
     arrival_h: int
+    evse_id: int = 1  # the EVSE of the charge point it is plugged in at
     soc: float | None = None  # the latest measured SoC (fraction)
     soc_hour: int | None = None  # the hour it was measured in
     departure_h: int | None = None
@@ -112,6 +123,14 @@ class ServedSession:
     uncontrolled_cost_usd: float = 0.0  # what it would have cost so far
     last: dict[str, Any] = field(default_factory=dict)  # the last step's info (the environment's)
     ended: bool = False
+    heard_h: int = -1  # the newest hour a message of the session's charger named
+    heard_at: float = 0.0  # when (time.perf_counter) the first message naming that hour came
+    opened_at: float = field(default_factory=time.monotonic)  # when the transaction started, or was resumed
+
+    def heard(self, hour: int) -> None:
+        """A message of the session's charger that names ``hour`` (a reading, the plug-in, its charging needs)."""
+        if hour > self.heard_h:
+            self.heard_h, self.heard_at = hour, time.perf_counter()
 
     # ------------------------------------------------------------------ inputs
     def measure(self, soc: float, hour: int) -> None:
@@ -152,7 +171,7 @@ class ServedSession:
         if d2 is not None:
             self.d2 = d2
 
-    def fill_defaults(self, index: pd.DatetimeIndex) -> None:
+    def fill_defaults(self, feed: PriceFeed) -> None:
         """The values the charger did not send: the charge point's line in the charge-point file, else the EV's
         user type (SoC_d: the middle of its range; the anxious time: the middle of its anxious durations before
         departure; d_2: the fleet's mean). Each default used is named in :attr:`defaults_used`."""
@@ -163,10 +182,10 @@ class ServedSession:
             self.defaults_used.append(f"soc={line['soc']} (the charge-point file)")
         if self.departure_h is None and "departure" in line:
             hh, mm = (int(x) for x in line["departure"].split(":"))
-            t = index[self.arrival_h].replace(hour=hh, minute=mm)
-            while hour_index_or_end(index, t) <= self.arrival_h:
+            t = feed.time(self.arrival_h).replace(hour=hh, minute=mm)
+            while feed.hour(t) <= self.arrival_h:
                 t += pd.Timedelta(days=1)
-            self.departure_h = hour_index_or_end(index, t)
+            self.departure_h = feed.hour(t)
             self.defaults_used.append(f"departure={line['departure']} (the charge-point file)")
         if self.soc_departure is None:
             if "soc_departure" in line:
@@ -185,31 +204,30 @@ class ServedSession:
 
     @property
     def ready(self) -> bool:
-        """Whether the session can be controlled: its SoC and its departure are known."""
+        """Whether the charger said all the session needs to be controlled: its SoC and its departure."""
         return self.soc is not None and self.departure_h is not None
 
     def flag(self, why: str) -> None:
         self.flags.append(why)
 
     # ------------------------------------------------------------------ control
-    def start(self, env: EVChargingEnv, controller: Any, prices: np.ndarray, index: pd.DatetimeIndex,
+    def start(self, env: EVChargingEnv, controller: Any, feed: PriceFeed,
               shadow: tuple[EVChargingEnv, Any] | None = None) -> None:
-        """Build the session (the price series' hours, the history the state needs) and reset ``env`` with it;
+        """Build the session (the feed's hours, the history the state needs) and reset ``env`` with it;
         ``shadow``: an environment and the uncontrolled controller that play the same session beside it (what
         charging at full power would have cost)."""
         assert self.ready and self.soc is not None and self.departure_h is not None
         n = self.ev.cfg.prices.history_h
         if self.arrival_h < n:
-            raise SessionInputError(f"plug-in at {index[self.arrival_h]}: the state needs {n} h of prices before it")
-        if self.departure_h > len(prices):
-            raise SessionInputError(f"departure after the price series' last hour ({index[-1]})")
+            raise SessionInputError(f"plug-in at {feed.time(self.arrival_h)}: the state needs {n} h of prices "
+                                    "before it")
         assert self.soc_departure is not None and self.anxious_h is not None and self.d2 is not None
         self.session = Session(
             arrival_h=self.arrival_h, departure_h=self.departure_h,
             anxious_h=min(max(self.anxious_h, self.arrival_h), self.departure_h),
             soc_arrival=self.soc, soc_departure=self.soc_departure, d2=self.d2,
-            prices_usd_per_mwh=prices[self.arrival_h - n: self.departure_h].copy(), user_type=self.ev.user_type,
-            place="", start_time=index[self.arrival_h].isoformat())
+            prices_usd_per_mwh=feed.window(self.arrival_h - n, self.departure_h), user_type=self.ev.user_type,
+            place="", start_time=feed.time(self.arrival_h).isoformat())
         self.env, self.controller = env, controller
         self.obs, _ = env.reset(options={"session": self.session})
         controller.begin(self.session)
@@ -217,6 +235,17 @@ class ServedSession:
         if shadow is not None:
             self._shadow_obs, _ = shadow[0].reset(options={"session": self.session})
             shadow[1].begin(self.session)
+
+    def reprice(self, feed: PriceFeed) -> None:
+        """The feed's prices changed: the session's hours take them (those played included: the state's window of
+        past prices is what is known now), and its environments' forecasts follow."""
+        assert self.session is not None and self.env is not None
+        n = self.ev.cfg.prices.history_h
+        self.session = dataclasses.replace(
+            self.session, prices_usd_per_mwh=feed.window(self.arrival_h - n, self.session.departure_h))
+        self.obs = self.env.reprice(self.session)
+        if self.shadow is not None:
+            self._shadow_obs = self.shadow[0].reprice(self.session)
 
     @property
     def hour(self) -> int:
@@ -262,12 +291,3 @@ class ServedSession:
         self.last = info
         self.setpoint_kw = float(info["action_applied"]) * self.ev.capacity_kwh
         return info
-
-
-def hour_index_or_end(index: pd.DatetimeIndex, t: pd.Timestamp) -> int:
-    """Like :func:`hour_index` for a tz-aware time, but len(index) for a time after the series."""
-    t = t.tz_convert(index.tz).floor("h")
-    if t > index[-1]:
-        return len(index)
-    i = int(index.get_indexer([t])[0])
-    return i if i >= 0 else int(index.searchsorted(t))

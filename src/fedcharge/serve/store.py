@@ -7,9 +7,11 @@ Each write is committed at once (WAL journal), so a CSMS that is killed loses no
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sqlite3
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +53,17 @@ class ServeStore:
 
     def _write(self, sql: str, args: tuple[Any, ...]) -> None:
         self.db.execute(sql, args)
+
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """The writes inside as one transaction, committed at the end (a control step's rows: one commit)."""
+        self.db.execute("BEGIN")
+        try:
+            yield
+        except BaseException:
+            self.db.execute("ROLLBACK")
+            raise
+        self.db.execute("COMMIT")
 
     def connected(self, cp_id: str, ocpp: str, at: str) -> None:
         self._write("INSERT INTO connections (cp_id, ocpp, connected_at) VALUES (?, ?, ?)", (cp_id, ocpp, at))
