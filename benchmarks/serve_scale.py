@@ -9,9 +9,10 @@ process (the policy in control, one call per control step for all the hour's ses
 ``fedcharge charge-point RUN --hours H`` in another (N simulated EVs over OCPP 2.1, each EV's week as
 ``simulate-week`` simulates it, the EVs keeping one clock: an hour starts once every EV has its profile).
 Printed: the seconds the H hours took, the hours plugged in, p50 / p99 of the time from an EV's message of an
-hour (its plug-in's charging needs, or its reading) to that hour's profile, as the CSMS logs it (the message's
-arrival to the profile leaving) and as the EVs see it (the simulator's own queueing included; 0 where the
-profile came first), and the CSMS process's peak resident memory (sampled from /proc every 0.2 s).
+hour to that hour's profile as the CSMS logs it (the message handled to the profile's frame written), for the
+hourly readings and for the plug-ins (the charging needs to the session's first profile: its environment and
+forecast are built first) apart, and as the EVs see it (the simulator's own queueing included), and the CSMS
+process's peak resident memory (sampled from /proc every 0.2 s).
 """
 
 from __future__ import annotations
@@ -93,10 +94,14 @@ def main(argv: list[str] | None = None) -> int:
     served = " ".join((args.out / "serve.log").read_text().split())
     c = re.search(r"control latency, a reading to its hour's profile: p50 ([\d.]+) ms, p99 ([\d.]+) ms over (\d+)",
                   served)
-    if m and c:
+    g = re.search(r"control latency, a plug-in's charging needs to its first profile: p50 ([\d.]+) ms, p99 ([\d.]+) "
+                  r"ms over (\d+)", served)
+    if m and c and g:
         print(f"hours plugged in {m.group(1)}; CSMS: a reading to its hour's profile p50 {c.group(1)} ms, p99 "
-              f"{c.group(2)} ms ({c.group(3)} steps); seen by the EVs (the simulator's own queueing included): p50 "
-              f"{m.group(2)} ms, p99 {m.group(3)} ms; CSMS peak memory {peak[0] / 1024:.0f} MiB")
+              f"{c.group(2)} ms ({c.group(3)} steps); a plug-in's charging needs to its first profile p50 "
+              f"{g.group(1)} ms, p99 {g.group(2)} ms ({g.group(3)} plug-ins); seen by the EVs (the simulator's own "
+              f"queueing included): p50 {m.group(2)} ms, p99 {m.group(3)} ms; CSMS peak memory "
+              f"{peak[0] / 1024:.0f} MiB")
     else:
         print(text[-2000:], served[-2000:])
     return 0

@@ -408,7 +408,43 @@ def test_an_ocpp_2_0_1_charge_point_of_another_vendor_gets_its_profile_and_every
     flags = _db_rows(tmp_path / "serve.sqlite", "SELECT * FROM flags")
     assert [f["transaction_id"] for f in flags] == ["tx-1", "tx-2"], flags
     assert "does not follow the setpoint" in flags[0]["why"]
-    assert "not controlled: no departure: neither NotifyEVChargingNeeds nor a departure= default" in flags[1]["why"]
+    assert "not controlled yet: no departure: neither NotifyEVChargingNeeds nor a departure= default" in flags[1]["why"]
+
+
+def test_a_profile_send_starts_at_once_and_goes_on_as_a_task_that_can_be_cancelled():
+    """The CSMS starts each profile's send eagerly: the frame leaves before the loop runs the chargers' messages
+    already waiting; the rest (waiting for the charger's answer) goes on as a task, whose answer, error or
+    cancellation is the coroutine's own."""
+    from fedcharge.serve.csms import _started
+
+    async def main():
+        sent, answers, lock = [], asyncio.Queue(), asyncio.Lock()
+
+        async def send(i):
+            async with lock:  # as the ocpp package's call: one call at a time, then wait for the answer
+                sent.append(i)
+                return await asyncio.wait_for(answers.get(), 5)
+
+        first = asyncio.ensure_future(_started(send(1)))
+        second = asyncio.ensure_future(_started(send(2)))  # waits for the lock
+        at_once = list(sent)
+        answers.put_nowait("Accepted")
+        got = await first
+        await asyncio.sleep(0)
+        second.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await second
+
+        async def fails():
+            await asyncio.sleep(0)
+            raise ConnectionError("gone")
+
+        with pytest.raises(ConnectionError, match="gone"):
+            await asyncio.ensure_future(_started(fails()))
+        return at_once, got, sent, lock.locked()
+
+    at_once, got, sent, locked = asyncio.run(main())
+    assert at_once == [1] and got == "Accepted" and sent == [1, 2] and not locked
 
 
 def test_the_profile_the_csms_sends_is_valid_ocpp_on_both_versions():

@@ -8,11 +8,11 @@ import getpass
 import logging
 import signal
 import ssl
+import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.logging import RichHandler
 from rich.markup import escape
 
 from fedcharge.cli.common import console, fail, run_config
@@ -25,8 +25,10 @@ ChargePointsOpt = typer.Option(..., "--charge-points", help="the charge points a
 
 
 def _logging(verbose: bool) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(message)s",
-                        handlers=[RichHandler(console=console, show_path=False, markup=False)], force=True)
+    """A server's log: one plain line per event on stderr (a rich-rendered line costs ~1 ms, more than the control
+    step of a session)."""
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr, force=True,
+                        format="%(asctime)s %(levelname)s %(message)s")
     logging.getLogger("ocpp").setLevel(logging.DEBUG if verbose else logging.WARNING)
     logging.getLogger("websockets").setLevel(logging.WARNING)
 

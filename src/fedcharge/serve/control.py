@@ -76,8 +76,10 @@ class ServeSetup:
         return ev_profile(self.cfg, entry, position)
 
     def uncontrolled(self, ev: EVProfile) -> tuple[EVChargingEnv, Any]:
-        """An environment of the EV's config and the uncontrolled controller: the session's counterfactual."""
-        return evaluation_env(ev.cfg, self.prices), make_reference_controller("uncontrolled", ev.cfg, self.prices)
+        """An environment of the EV's config and the uncontrolled controller: the session's counterfactual (its
+        state has no price forecast, which the controller does not read and which costs most of a reset)."""
+        cfg = ev.cfg.model_copy(update={"observation": ev.cfg.observation.model_copy(update={"price_forecast_h": 0})})
+        return evaluation_env(cfg, self.prices), make_reference_controller("uncontrolled", ev.cfg, self.prices)
 
     def env_and_controller(self, ev: EVProfile) -> tuple[EVChargingEnv, Any]:
         """A fresh environment of the EV's config and the controller chosen, for one session."""

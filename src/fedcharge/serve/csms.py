@@ -38,6 +38,7 @@ from typing import Any, cast
 from urllib.parse import unquote
 
 import numpy as np
+import ocpp.messages
 import pandas as pd
 from ocpp.exceptions import OCPPError, PropertyConstraintViolationError
 from ocpp.messages import CallError
@@ -61,6 +62,13 @@ from fedcharge.serve.ev_session import (
 from fedcharge.serve.price_feed import PriceFeed
 from fedcharge.serve.site import allocate_kw
 from fedcharge.serve.store import ServeStore
+
+#: seconds the first message of a control step's batch waits at most for the messages that come with it
+BATCH_S = 0.005
+
+#: seconds a control step spends at most on starting sessions (a plug-in's environment and forecast: ~3 ms each);
+#: the sessions left start in the next step, so that a burst of plug-ins does not hold up the hour's readings
+START_BUDGET_S = 0.01
 
 #: the OCPP subprotocols served, the preferred first
 PROTOCOLS = ("ocpp2.1", "ocpp2.0.1")
@@ -110,18 +118,19 @@ class CSMS:
         self.feed = feed if feed is not None else PriceFeed(setup.prices)
         self.profiles: dict[str, EVProfile] = {e.id: setup.profile(e, i) for i, e in enumerate(entries.values())}
         self.sessions: dict[str, ServedSession] = {}
+        self.open: dict[str, ServedSession] = {}  # the sessions not ended (what a control step looks at)
         self.evse: dict[tuple[str, int], str] = {}  # (charge point, EVSE) -> its open transaction
         self.points: dict[str, Any] = {}  # charge point id -> its connection (an ocpp ChargePoint)
         self.clock_hour = -1
         self._profile_ids: dict[str, int] = {}
-        self._lock = asyncio.Lock()
-        self._again = False
+        self._scheduled_at: float | None = None  # when the control step to come was asked for (None: none is)
         self._tasks: set[asyncio.Task[Any]] = set()
         self._hours: dict[str, int] = {}
         self._unpriced: set[int] = set()  # hours stepped before the prices said them (logged once)
         self._began: dict[int, float] = {}  # hour -> when (time.monotonic) the CSMS's clock reached it
         self._origin: tuple[pd.Timestamp, float] | None = None  # the CSMS's own clock: (a time, when it was read)
         self.latencies_ms: list[float] = []  # a reading to its hour's profile, each step that had one
+        self.plug_in_latencies_ms: list[float] = []  # a plug-in's last message to its first profile
         if self.profiles:
             setup.warm_up(next(iter(self.profiles.values())), len(self.profiles))
         self.resumed = self.resume()
@@ -151,7 +160,7 @@ class CSMS:
                     if abs(float(row["soc"]) - s.state_soc) > SOC_RESOLUTION:  # the measured SoC it started from
                         s.obs = env.set_soc(float(row["soc"]))
                     s.step(float(row["action"]))
-            self.sessions[tx] = s
+            self.sessions[tx] = self.open[tx] = s
             self.evse[(cp, int(t["evse_id"]))] = tx
             n += 1
         self.clock_hour = self.store.latest_hour()
@@ -164,8 +173,8 @@ class CSMS:
     async def reconnected(self, cp_id: str) -> None:
         """A charge point that booted (again): the profile of the current hour of each of its sessions, once more
         (it may have been lost with the connection, or with a CSMS that restarted)."""
-        for s in list(self.sessions.values()):
-            if s.cp_id == cp_id and not s.ended and s.k > 0 and s.hour - 1 == self.clock_hour:
+        for s in list(self.open.values()):
+            if s.cp_id == cp_id and s.k > 0 and s.hour - 1 == self.clock_hour:
                 await self._send_profile(s, s.hour - 1, self._sent_w(s), 1000.0 * s.setpoint_kw)
 
     # ------------------------------------------------------------------ the WebSocket side
@@ -322,8 +331,8 @@ class CSMS:
         while True:
             await asyncio.sleep(every_s)
             if self.feed.refresh():
-                for s in self.sessions.values():
-                    if s.env is not None and not s.ended:
+                for s in self.open.values():
+                    if s.env is not None:
                         s.reprice(self.feed)
 
     def transaction_event(self, cp_id: str, event_type: str, timestamp: str, transaction_id: str, evse_id: int,
@@ -337,7 +346,7 @@ class CSMS:
             s.heard(h)
             if soc is not None:
                 s.measure(soc, h)
-            self.sessions[transaction_id] = s
+            self.sessions[transaction_id] = self.open[transaction_id] = s
             self.evse[(cp_id, evse_id)] = transaction_id
             self.store.started(transaction_id, cp_id, evse_id, timestamp, h, soc)
             LOG.info("%s: transaction %s started at %s, SoC %s", cp_id, transaction_id, timestamp,
@@ -358,6 +367,7 @@ class CSMS:
             self._check_power(s, h, power)
         if event_type == "Ended":
             s.ended = True
+            self.open.pop(transaction_id, None)
             self.evse.pop((cp_id, evse_id), None)
             self.store.ended(transaction_id, timestamp, soc)
             LOG.info("%s: transaction %s ended at %s", cp_id, transaction_id, timestamp)
@@ -383,7 +393,7 @@ class CSMS:
         if tx is None:
             raise SessionInputError(f"no transaction is open at charge point {cp_id} EVSE {evse_id}")
         s = self.sessions[tx]
-        s.heard(s.arrival_h)
+        s.heard(s.arrival_h, latest=s.k == 0)
         dep = needs.get("departure_time")
         ours = custom if custom and custom.get("vendor_id") == VENDOR_ID else {}
         soc_d = ours.get("departure_fraction")
@@ -408,16 +418,27 @@ class CSMS:
 
     # ------------------------------------------------------------------ control
     def kick(self) -> None:
-        """Run :meth:`control_due` soon (once more if it is running)."""
-        if self._lock.locked():
-            self._again = True
-            return
-        self._spawn(self.control_due(), "the control step")
+        """A message came: :meth:`control_due` runs once the messages that came with it are handled (one control
+        step for all of them), or now where the first of them has waited :data:`BATCH_S`."""
+        now = time.monotonic()
+        if self._scheduled_at is None:
+            self._scheduled_at = now
+            try:
+                asyncio.get_running_loop().call_soon(self._scheduled_step)
+            except RuntimeError:  # no event loop (a CSMS driven by hand): control_due is called by its driver
+                self._scheduled_at = None
+        elif now - self._scheduled_at >= BATCH_S:
+            self.control_due()
 
-    def _spawn(self, work: Any, what: str) -> None:
+    def _scheduled_step(self) -> None:
+        if self._scheduled_at is not None:
+            self.control_due()
+
+    def _spawn(self, work: Any, what: str, eager: bool = False) -> None:
         """Run the coroutine ``work`` as a task of its own, kept until it ends; an error in it is logged with its
-        traceback, naming ``what`` (the CSMS goes on serving)."""
-        task = asyncio.ensure_future(work)
+        traceback, naming ``what`` (the CSMS goes on serving). ``eager``: run it now up to where it first waits
+        (a profile's frame leaves at once, not after the other chargers' messages already waiting)."""
+        task = asyncio.ensure_future(_started(work) if eager else work)
         self._tasks.add(task)
 
         def done(t: asyncio.Task[Any]) -> None:
@@ -434,27 +455,23 @@ class CSMS:
         w = 1000.0 * s.setpoint_kw
         return w if cp is not None and cp._ocpp_version == "2.1" else max(w, 0.0)
 
-    async def control_due(self) -> None:
-        """Step every session due at the CSMS's hour (and start the sessions that became ready)."""
-        async with self._lock:
-            while True:
-                self._again = False
-                await self._control_once()
-                if not self._again:
-                    break
-
-    async def _control_once(self) -> None:
+    def control_due(self) -> None:
         """One control step: each session whose charger's message of its hour has come (or whose hour's grace is
         over) is stepped, all of an hour at once. Under a site limit an hour waits until every session's message
         has come (or the grace is over), so that the limit is shared among all of them by urgency."""
+        self._scheduled_at = None
         now = time.monotonic()
-        for s in list(self.sessions.values()):
+        for s in list(self.open.values()):
             if s.env is None and not s.ended and (s.ready or now - s.opened_at >= self.grace_s):
+                if time.monotonic() - now > START_BUDGET_S:  # the rest in the next step: readings go first
+                    self.kick()
+                    break
                 self._start(s)  # what the charger did not say, from the defaults
-        live = [s for s in self.sessions.values() if s.env is not None and not s.ended and not s.done]
+        live = [s for s in self.open.values() if s.env is not None and not s.ended and not s.done]
         due = [s for s in live if s.hour <= self.clock_hour and (s.heard_h >= s.hour or self._expired(s.hour, now))]
         if self.site_limit_kw is not None:
-            waiting = {s.hour for s in live if s.hour <= self.clock_hour and s not in due}
+            stepping = {id(s) for s in due}
+            waiting = {s.hour for s in live if s.hour <= self.clock_hour and id(s) not in stepping}
             due = [s for s in due if s.hour not in waiting]
         if not due:
             return
@@ -462,24 +479,27 @@ class CSMS:
         with self.store.batch():  # one commit for the step, before any profile leaves
             for h in sorted({s.hour for s in due}):
                 now_h = [s for s in due if s.hour == h]
-                held = sum(s.setpoint_kw for s in live if s not in now_h and s.hour == h + 1)  # stepped this hour
+                held = sum(s.setpoint_kw for s in live if s.hour == h + 1)  # the sessions stepped this hour
                 sends += self._step_hour(h, now_h, held)
         for send in sends:  # each charger answers in its own time: a slow or vanished one holds up no other
-            self._spawn(send, "sending a profile")
+            self._spawn(send, "sending a profile", eager=True)
 
     def _start(self, s: ServedSession) -> None:
-        s.fill_defaults(self.feed)
-        if s.departure_h is None or s.soc is None:
-            s.ended = True
-            self._flag(s, "not controlled: " + ("no departure: neither NotifyEVChargingNeeds nor a departure= "
-                                                "default" if s.departure_h is None else
-                                                "no SoC: neither a SoC reading nor a soc= default"))
+        if not s.can_start:  # it waits for its charger to say it (flagged once)
+            why = ("not controlled yet: " + ("no departure: neither NotifyEVChargingNeeds nor a departure= default"
+                                             if s.departure_h is None and "departure" not in s.ev.defaults else
+                                             "no SoC: neither a SoC reading nor a soc= default"))
+            if why not in s.flags:
+                s.flag(why)
+                self._flag(s, why)
             return
+        s.fill_defaults(self.feed)
         env, controller = self.setup.env_and_controller(s.ev)
         try:
             s.start(env, controller, self.feed, shadow=self.setup.uncontrolled(s.ev))
         except SessionInputError as exc:
             s.ended = True
+            self.open.pop(s.transaction_id, None)
             self._flag(s, f"not controlled: {exc}")
             return
         assert s.session is not None
@@ -539,7 +559,8 @@ class CSMS:
         payload = set_charging_profile(cp._ocpp_version, s.evse_id, self._profile_ids[s.transaction_id],
                                        s.transaction_id, self.feed.time(h).isoformat(), sent_w)
         if stepped and s.heard_h == h:  # the step followed a reading of its hour
-            self.latencies_ms.append(1000.0 * (time.perf_counter() - s.heard_at))
+            (self.plug_in_latencies_ms if k == 0 else self.latencies_ms).append(
+                1000.0 * (time.perf_counter() - s.heard_at))
         try:  # the profile is built here and checked against OCPP's schema in the tests: not validated each time
             res = await cp.call(payload, suppress=False, skip_schema_validation=True)
             status = str(res.status)
@@ -563,6 +584,44 @@ class CSMS:
     def _flag(self, s: ServedSession, why: str) -> None:
         LOG.warning("%s: transaction %s: %s", s.cp_id, s.transaction_id, why)
         self.store.flag(s.cp_id, s.transaction_id, now_iso(), why)
+
+
+def _started(coro: Any) -> Any:
+    """``coro`` run now up to where it first waits, and on from there as a task's coroutine (what Python 3.12's
+    eager tasks do): a coroutine that sends a frame before it waits sends it now."""
+    try:
+        first = coro.send(None)
+    except StopIteration as done:
+        value = done.value
+
+        async def result() -> Any:
+            return value
+        return result()
+
+    async def rest() -> Any:
+        waiting = first
+        while True:
+            try:
+                if waiting is None:  # a bare yield (asyncio.sleep(0)): one turn of the loop
+                    await asyncio.sleep(0)
+                else:  # the future it waits on (its result or error is read by coro itself), taken as a task takes it
+                    waiting._asyncio_future_blocking = False
+                    await waiting
+            except asyncio.CancelledError:
+                if not (waiting is not None and waiting.cancelled()):
+                    try:
+                        waiting = coro.throw(asyncio.CancelledError())
+                    except StopIteration as end:
+                        return end.value
+                    continue
+            except BaseException:  # noqa: BLE001 - the future's error: coro reads it when resumed
+                pass
+            try:
+                waiting = coro.send(None)
+            except StopIteration as end:
+                return end.value
+
+    return rest()
 
 
 def set_charging_profile(version: str, evse_id: int, profile_id: int, transaction_id: str, start: str,
@@ -717,6 +776,8 @@ async def run_csms(csms: CSMS, host: str, port: int, stop: asyncio.Event, ssl: A
     """Serve until ``stop`` is set, then close every connection and the database."""
     from websockets.asyncio.server import serve  # the server only where one is started (tests build a CSMS bare)
 
+    ocpp.messages.ASYNC_VALIDATION = False  # each message's schema check here: a thread hop costs more than it saves
+
     if csms.speed > 0:
         csms._spawn(csms.own_clock(), "the CSMS's clock")
     if csms.feed.path is not None:
@@ -732,10 +793,11 @@ async def run_csms(csms: CSMS, host: str, port: int, stop: asyncio.Event, ssl: A
         await server.wait_closed()
     for task in list(csms._tasks):
         task.cancel()
-    if csms.latencies_ms:
-        lat = np.array(csms.latencies_ms)
-        LOG.info("control latency, a reading to its hour's profile: p50 %.1f ms, p99 %.1f ms over %d steps",
-                 np.percentile(lat, 50), np.percentile(lat, 99), lat.size)
+    for what, got in (("a reading to its hour's profile", csms.latencies_ms),
+                      ("a plug-in's charging needs to its first profile", csms.plug_in_latencies_ms)):
+        if got:
+            LOG.info("control latency, %s: p50 %.1f ms, p99 %.1f ms over %d steps", what, np.percentile(got, 50),
+                     np.percentile(got, 99), len(got))
     csms.store.close()
     LOG.info("stopped: every connection and the database closed")
 

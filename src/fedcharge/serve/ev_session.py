@@ -127,9 +127,10 @@ class ServedSession:
     heard_at: float = 0.0  # when (time.perf_counter) the first message naming that hour came
     opened_at: float = field(default_factory=time.monotonic)  # when the transaction started, or was resumed
 
-    def heard(self, hour: int) -> None:
-        """A message of the session's charger that names ``hour`` (a reading, the plug-in, its charging needs)."""
-        if hour > self.heard_h:
+    def heard(self, hour: int, latest: bool = False) -> None:
+        """A message of the session's charger that names ``hour`` (a reading, the plug-in, its charging needs);
+        ``latest``: the hour's step waits for this one (the plug-in's charging needs), so it counts from now."""
+        if hour > self.heard_h or (latest and hour == self.heard_h):
             self.heard_h, self.heard_at = hour, time.perf_counter()
 
     # ------------------------------------------------------------------ inputs
@@ -206,6 +207,12 @@ class ServedSession:
     def ready(self) -> bool:
         """Whether the charger said all the session needs to be controlled: its SoC and its departure."""
         return self.soc is not None and self.departure_h is not None
+
+    @property
+    def can_start(self) -> bool:
+        """Whether the SoC and the departure are known, said by the charger or given by its line's defaults."""
+        line = self.ev.defaults
+        return (self.soc is not None or "soc" in line) and (self.departure_h is not None or "departure" in line)
 
     def flag(self, why: str) -> None:
         self.flags.append(why)

@@ -39,6 +39,7 @@ class PriceFeed:
         self.index: pd.DatetimeIndex = data.series.index
         self.prices_usd_per_mwh: np.ndarray = np.asarray(data.prices_usd_per_mwh, dtype=np.float64)
         self._start_utc = self.index[0].tz_convert("UTC")
+        self._times: dict[int, pd.Timestamp] = {}
 
     def _file_stamp(self) -> tuple[int, int] | None:
         if self.path is None:
@@ -64,7 +65,10 @@ class PriceFeed:
 
     def time(self, h: int) -> pd.Timestamp:
         """The start of hour ``h`` in the market's zone."""
-        return (self._start_utc + h * HOUR).tz_convert(self.index.tz)
+        t = self._times.get(h)
+        if t is None:
+            t = self._times[h] = (self._start_utc + h * HOUR).tz_convert(self.index.tz)
+        return t
 
     def window(self, start_h: int, end_h: int) -> np.ndarray:
         """The prices of hours ``start_h`` .. ``end_h - 1`` (a copy); hours after the last known one at its price."""

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import ocpp.messages
 import pandas as pd
 from ocpp.routing import on
 from ocpp.v21 import ChargePoint as ChargePoint21
@@ -271,6 +272,7 @@ async def run_charge_points(evs: list[SimulatedEV], url: str, password: str | No
                             hours: int | None = None) -> pd.DataFrame:
     """Connect every EV to the CSMS at ``url`` (a refused or dropped connection retried for ``connect_timeout_s``),
     live the week (``hours``: its first hours only), close; the trace (:data:`TRACE_COLUMNS`)."""
+    ocpp.messages.ASYNC_VALIDATION = False  # as in the CSMS: each message's schema check in the event loop
     try:
         for e in evs:
             e.url, e.password, e.connect_timeout_s = url, password, connect_timeout_s
