@@ -37,6 +37,8 @@ hours on the spring DST day and 25 on the fall-back day.
 
 from __future__ import annotations
 
+import functools
+
 import json
 from importlib import resources
 from pathlib import Path
@@ -488,7 +490,7 @@ class PriceModel(BaseModel):
         codes = _day_codes(idx, self.timezone)
         lam = np.asarray(self.factor_loading)
         phi = self.factor_ar
-        s2 = self._ar_marginal_var()
+        s2 = self._ar_marginal_var_cached
         # residuals of the history; spike hours carry the previous residual (a causal fill)
         r = x - prof[:n_hist]
         spike = r > self.spike_threshold
@@ -594,6 +596,11 @@ class PriceModel(BaseModel):
         jump = np.where(on, np.exp(self.spike_log_mu + self.spike_log_sigma * lz), 0.0)
         dev = dev + jump - self.spike_share()[hz] * self.spike_mean
         return np.clip(mean + dev, self.floor, self.cap)
+
+    @functools.cached_property
+    def _ar_marginal_var_cached(self) -> float:
+        """:meth:`_ar_marginal_var`, computed once per (frozen) model: every forecast of every session needs it."""
+        return self._ar_marginal_var()
 
     def _ar_marginal_var(self) -> float:
         """Marginal variance of the hourly AR residual (mean innovation variance x impulse energy)."""
