@@ -38,7 +38,6 @@ hours on the spring DST day and 25 on the fall-back day.
 from __future__ import annotations
 
 import functools
-
 import json
 from importlib import resources
 from pathlib import Path

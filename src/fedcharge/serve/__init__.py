@@ -2,8 +2,9 @@
 
 ``charge_points.py`` the charge points let in (the file, password hashes); ``ev_session.py`` one plugged-in EV
 from its charger's messages to the MDP's state; ``control.py`` its config, environment and controller;
-``site.py`` the site limit; ``store.py`` the SQLite record; ``csms.py`` the CSMS (OCPP over WebSockets, the
-hourly control); ``simulator.py`` ``fedcharge charge-point``, simulated EVs at its charge points.
+``site.py`` the site limit; ``price_feed.py`` the prices (the run's, or ``--prices FILE``); ``store.py`` the
+SQLite record; ``csms.py`` the CSMS (OCPP over WebSockets, the control on each reading); ``simulator.py``
+``fedcharge charge-point``, simulated EVs at its charge points.
 """
 
 #: wall seconds a session's step waits, once its hour has begun, for its charger's reading of the hour (a charger
