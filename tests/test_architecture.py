@@ -95,6 +95,7 @@ def _all_imports(mod: str) -> set[str]:
 
 
 @pytest.mark.parametrize("prefix", ["fedcharge.mdp", "fedcharge.config", "fedcharge.session", "fedcharge.env",
+                                    "fedcharge.planning",
                                     "fedcharge.learner", "fedcharge.evaluation", "fedcharge.prices", "fedcharge.users",
                                     "fedcharge.serve"])
 def test_the_algorithm_never_imports_flower(prefix):
@@ -113,9 +114,12 @@ def test_layering_rules():
     for mod in MODULES:
         if mod.startswith("fedcharge.evaluation"):
             assert not any(t.startswith("fedcharge.federation") for t in fedcharge_imports(mod)), mod
+        if mod.startswith("fedcharge.planning"):  # below the env and the learner: a client's training plans too
+            assert fedcharge_imports(mod) <= {"fedcharge.config", "fedcharge.mdp", "fedcharge.session"} | {
+                t for t in fedcharge_imports(mod) if t.startswith(("fedcharge.prices", "fedcharge.planning"))}, mod
         if mod == "fedcharge.users" or mod.startswith("fedcharge.prices"):
-            assert not any(t.startswith(("fedcharge.env", "fedcharge.learner", "fedcharge.evaluation"))
-                           for t in fedcharge_imports(mod)), mod
+            assert not any(t.startswith(("fedcharge.env", "fedcharge.learner", "fedcharge.evaluation",
+                                         "fedcharge.planning")) for t in fedcharge_imports(mod)), mod
         if mod.startswith(("fedcharge.rundir", "fedcharge.agent_setup", "fedcharge.fleet")):
             assert not any(t == "flwr" or t.startswith(("flwr.", "fedcharge.federation", "fedcharge.launch",
                                                         "fedcharge.evaluation", "fedcharge.cli"))

@@ -24,7 +24,6 @@ from fedcharge.evaluation import (
     share_of_savings,
     summarize,
 )
-from fedcharge.evaluation.controllers import ModelForecaster
 from fedcharge.evaluation.play import evaluation_env
 from fedcharge.evaluation.sessions import (
     SESSIONS_FILE,
@@ -32,6 +31,7 @@ from fedcharge.evaluation.sessions import (
     draw_evaluation_sessions,
     evaluation_sessions,
 )
+from fedcharge.planning.forecast import ModelForecaster
 from fedcharge.prices.data import PriceData
 from fedcharge.session import Session
 from helpers import CallableController, paper_config
@@ -432,7 +432,7 @@ def test_sessions_cover_the_runs_agent_types_only(cfg, prices):
 
 
 def test_persistence_forecast_by_hand():
-    from fedcharge.evaluation.controllers import persistence_forecast
+    from fedcharge.planning.forecast import persistence_forecast
 
     known = np.arange(30, dtype=np.float64)  # psi_t = 29, so psi_{t+j-24} = 5 + j
     fb = np.full(30, -1.0)

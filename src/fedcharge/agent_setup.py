@@ -138,6 +138,11 @@ class RunResources:
             from fedcharge.learner.post_decision import PostDecisionModel  # jax, as above
 
             post_decision = PostDecisionModel.for_env(env)
+        soc_value = None
+        if self.cfg.hybrid.enabled:
+            from fedcharge.learner.soc_value import SoCValue  # jax, as above
+
+            soc_value = SoCValue(self.cfg.hybrid, seed=seed)
         obs, act = env.observation_space, env.action_space
         assert isinstance(obs, spaces.Box) and isinstance(act, spaces.Box)
         agent = SACAgent(
@@ -147,6 +152,7 @@ class RunResources:
             self.cfg.sac,
             seed=seed,
             post_decision=post_decision,
+            soc_value=soc_value,
         )
         if initial_alpha is not None:
             agent.set_alpha(initial_alpha)

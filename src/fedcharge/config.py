@@ -444,6 +444,38 @@ class SACConfig(_Model):
         return self
 
 
+class HybridConfig(_Model):
+    """The ``hybrid`` controller: the MPC with a learned value of the SoC after the step (docs/model.md §9).
+
+    Each round, besides SAC's episodes, every agent replays ``sessions_per_round`` of its own training sessions
+    with the hybrid (the MPC's LP plus the federation's current correction) to sample what a unit of SoC after each
+    step was worth, and fits the correction network to its samples; the network is averaged with the actor and
+    critics. ``fedcharge evaluate --controllers hybrid``, ``simulate-week`` and ``serve`` then run it.
+    """
+
+    enabled: bool = Field(False, description="train the hybrid's SoC-value correction beside the policy")
+    sessions_per_round: Int = Field(
+        15, ge=1, description="training sessions per agent per round replayed for samples (each ~0.4 s of LPs)")
+    soc_step: Float = Field(0.05, gt=0, le=0.5,
+                            description="the SoC move (fraction of capacity, each side) whose value is sampled")
+    hidden: list[Width] = Field(default_factory=lambda: [64, 64], min_length=1,
+                                description="the correction network's hidden layer widths")
+    learning_rate: Float = Field(1e-3, gt=0, lt=1, description="AdamW step size of the correction network")
+    weight_decay: Float = Field(1e-4, ge=0, lt=1, description="AdamW weight decay")
+    batch_size: Int = Field(256, ge=1, description="samples per gradient step")
+    buffer_size: Int = Field(50_000, ge=1, description="samples an agent keeps (the oldest go first)")
+    updates_per_round: Int = Field(100, ge=0, description="gradient steps per agent per round")
+    huber_delta: Float = Field(5.0, gt=0,
+                               description="the Huber loss's quadratic-to-linear point (reward per unit of SoC)")
+
+    @model_validator(mode="after")
+    def _buffer_fits(self) -> "HybridConfig":
+        if self.buffer_size < self.batch_size:
+            raise ValueError(f"hybrid.buffer_size={self.buffer_size} < hybrid.batch_size={self.batch_size}: the "
+                             "buffer never holds one batch, so the correction would never be fitted")
+        return self
+
+
 # --------------------------------------------------------------------------- federation
 #: a round metric a client sends only where ``federation.share_metrics`` names it (each tells a trip
 #: attribute); the schema of the names is :mod:`fedcharge.metrics` (its ``OPT_IN_METRICS``)
@@ -687,6 +719,7 @@ class Config(_Model):
     prices: PricesConfig = Field(default_factory=PricesConfig)
     observation: ObservationConfig = Field(default_factory=ObservationConfig)
     sac: SACConfig = Field(default_factory=SACConfig)
+    hybrid: HybridConfig = Field(default_factory=HybridConfig)
     federation: FederationConfig = Field(default_factory=FederationConfig)
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
     fleet: FleetConfig = Field(default_factory=FleetConfig)

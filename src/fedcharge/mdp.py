@@ -5,7 +5,7 @@ Every form of the model takes its arithmetic from here (docs/model.md §2, §4):
 * :class:`~fedcharge.env.EVChargingEnv` steps one EV with python floats,
 * numpy arrays step many EVs at once (the same formulas; ``tests/test_mdp.py`` checks them against the
   float form),
-* the session LP (:mod:`fedcharge.evaluation.lp`) takes its objective coefficients and replays
+* the session LP (:mod:`fedcharge.planning.lp`) takes its objective coefficients and replays
   its plans with it, the controllers their battery limits,
 * the post-decision critic (:mod:`fedcharge.learner.post_decision`) computes the step's reward
   with jax arrays, inside the compiled update.

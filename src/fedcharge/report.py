@@ -108,8 +108,8 @@ def _headline(summary: pd.DataFrame) -> str:
             "days:<br>" + "<br>".join(parts) + "</p>")
 
 
-def _differences_html(diffs: dict) -> str:
-    """The policy's share minus each planner's, per user type, with the paired 95 % interval."""
+def _differences_html(diffs: dict, name: str = "policy") -> str:
+    """A learned controller's (``name``) share minus each planner's, per user type, with the paired 95 % interval."""
     lines = []
     for ref, by in diffs.items():
         cells = []
@@ -119,12 +119,13 @@ def _differences_html(diffs: dict) -> str:
             ci = "" if lo is None or hi is None else f" [{lo:+.3f}, {hi:+.3f}]"
             cells.append(f"{html.escape(ut)} {d:+.3f}{ci}")
         if cells:
-            lines.append(f"<b>policy − {html.escape(ref)}</b>: " + ", ".join(cells))
+            lines.append(f"<b>{html.escape(name)} − {html.escape(ref)}</b>: " + ", ".join(cells))
     if not lines:
         return ""
-    return ('<p class="headline">The learned policy against the planner (share of optimal savings; in '
-            "brackets the paired 95 % interval over the sessions: above zero, the policy is better beyond "
-            "what the draw of sessions explains):<br>" + "<br>".join(lines) + "</p>")
+    what = "The learned policy" if name == "policy" else "The hybrid (the MPC with a learned value of SoC)"
+    return (f'<p class="headline">{what} against the planner (share of optimal savings; in '
+            f"brackets the paired 95 % interval over the sessions: above zero, the {html.escape(name)} is better "
+            "beyond what the draw of sessions explains):<br>" + "<br>".join(lines) + "</p>")
 
 
 def _fleet_spread_html(spread: dict) -> str:
@@ -258,7 +259,7 @@ def build_report(run_dir: Path, cfg: Config, out: Path | None = None, compute: b
         extra = ""
         if run.evaluation_json.is_file():
             ej = json.loads(run.evaluation_json.read_text())
-            extra = _differences_html(ej.get("policy_minus_reference") or {})
+            extra = "".join(_differences_html(ej.get(f"{c}_minus_reference") or {}, c) for c in ("policy", "hybrid"))
             extra += "".join(f'<p class="note">{html.escape(n)}</p>' for n in ej.get("notes", []))
             extra += _fleet_spread_html(ej.get("fleet_spread") or {})
             if ej.get("fleet_spread"):

@@ -209,8 +209,9 @@ def _interrupted(out: Path, exc: KeyboardInterrupt) -> NoReturn:
 ControllersOpt = typer.Option(
     None,
     "--controllers",
-    help="comma-separated: uncontrolled,threshold,mpc,smpc,optimal,policy "
-    "(default: the four reference controllers, plus policy when DIR holds checkpoints)",
+    help="comma-separated: uncontrolled,threshold,mpc,smpc,optimal,policy,hybrid "
+    "(default: the four reference controllers, plus policy when DIR holds checkpoints, and hybrid when they hold "
+    "its network)",
 )
 
 
@@ -266,7 +267,7 @@ def simulate_week_cmd(
     main = controller or ("policy" if has_trained_policy(run_dir) else "mpc")
     names = list(dict.fromkeys([main, "uncontrolled", "optimal"]))
     try:
-        if "policy" in names:
+        if "policy" in names or "hybrid" in names:
             refuse_while_training(run_dir)
         source = RunDir(run_dir).policy_source()  # the checkpoints this week is simulated with
         prices = load_run_prices(cfg)

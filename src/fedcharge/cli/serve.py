@@ -38,7 +38,7 @@ def serve(
     charge_points: Path = ChargePointsOpt,
     host: str = typer.Option("127.0.0.1", "--host", help="address to listen on (default: loopback only)"),
     port: int = typer.Option(9000, "--port", min=1, max=65535, help="port of ws://HOST:PORT/<charge point id>"),
-    controller: str = typer.Option("policy", "--controller", help="policy | mpc | threshold | uncontrolled"),
+    controller: str = typer.Option("policy", "--controller", help="policy | hybrid | mpc | threshold | uncontrolled"),
     site_limit_kw: Optional[float] = typer.Option(None, "--site-limit-kw", min=0.0,
                                                   help="the site's limit: the setpoints never add up to more, kW"),
     db: Optional[Path] = typer.Option(None, "--db", help="SQLite database (default: RUN_DIR/serve.sqlite)"),

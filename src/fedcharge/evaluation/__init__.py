@@ -4,7 +4,6 @@ from fedcharge.evaluation.controllers import (
     OPTIONAL_CONTROLLERS,
     REFERENCE_CONTROLLERS,
     Controller,
-    ModelForecaster,
     MPCController,
     OptimalController,
     PolicyController,
@@ -12,15 +11,14 @@ from fedcharge.evaluation.controllers import (
     StochasticMPCController,
     ThresholdController,
     UncontrolledController,
-    fit_forecast_model,
     make_reference_controller,
 )
-from fedcharge.evaluation.lp import LPSolution, SessionLP, solve_session
 from fedcharge.evaluation.play import play_controllers, play_session
 from fedcharge.evaluation.runs import evaluate_run
 from fedcharge.evaluation.scoring import EvaluationResult, share_of_savings, summarize
 from fedcharge.evaluation.sessions import evaluation_sessions
 from fedcharge.evaluation.tables import print_table
+from fedcharge.planning import LPSolution, ModelForecaster, SessionLP, fit_forecast_model, solve_session
 
 __all__ = [
     "REFERENCE_CONTROLLERS",

@@ -27,7 +27,7 @@ Controllers:
   to a_max) to meet the floor. Hence a target that is reachable at arrival
   (SoC_a + eta * a_max * T >= SoC_d) is always met.
 * :class:`MPCController` — ``mpc``: each hour, solve the session LP
-  (:mod:`fedcharge.evaluation.lp`) over the remaining hours from the current SoC, with
+  (:mod:`fedcharge.planning.lp`) over the remaining hours from the current SoC, with
   psi_t known and the prices of hours t+1 .. t_d-1 forecast, and apply the first action.
   The forecast is the conditional mean of the price model
   (:meth:`fedcharge.prices.model.PriceModel.conditional_mean`) given the prices up to
@@ -40,12 +40,15 @@ Controllers:
   MPC. Each hour, ``evaluation.smpc_scenarios`` price paths of hours t+1 .. t_d-1 drawn from
   the same training-hours price model given the prices up to psi_t
   (:meth:`~fedcharge.prices.model.PriceModel.sample_paths`), one LP over all of them with a
-  shared first action (:meth:`~fedcharge.evaluation.lp.SessionLP.solve_scenarios`); that
+  shared first action (:meth:`~fedcharge.planning.lp.SessionLP.solve_scenarios`); that
   action is applied. It plans for the spread of the prices, not only their mean.
 * :class:`OptimalController` — ``optimal``: the perfect-foresight LP plan of the session
   (an upper bound: no controller can score more on any session).
 * :class:`PolicyController` — ``policy``: a trained SAC actor's deterministic (mean)
   action; one policy for all sessions, or one per user type (local-only runs).
+* :class:`HybridController` — ``hybrid`` (a run trained with ``hybrid.enabled``): the MPC whose LP also values
+  the SoC left after the step by the run's learned correction (:mod:`fedcharge.planning.hybrid`); the same
+  forecast as the MPC.
 """
 
 from __future__ import annotations
@@ -55,12 +58,12 @@ from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
-import pandas as pd
 
 from fedcharge.config import Config
-from fedcharge.evaluation.lp import LPSolution, SessionLP
 from fedcharge.mdp import ChargingMDP
-from fedcharge.prices.data import Forecaster, PriceData
+from fedcharge.planning.forecast import ModelForecaster
+from fedcharge.planning.hybrid import HybridPlanner, SoCValueFn
+from fedcharge.planning.lp import LPSolution, SessionLP
 from fedcharge.session import Session
 
 REFERENCE_CONTROLLERS = ("uncontrolled", "threshold", "mpc", "optimal")
@@ -174,83 +177,6 @@ class ThresholdController(_Base):
             a = 0.0
         a = max(a, (self.floor_after_step(ctx) - ctx.soc) / self.eta)
         return float(min(max(a, self.a_min), self.a_max))
-
-
-# --------------------------------------------------------------------------- forecasts
-def fit_forecast_model(prices: PriceData) -> Forecaster:
-    """The price model fitted on the training hours of ``prices`` only (:meth:`PriceData.training_model`)."""
-    return prices.training_model()
-
-
-class ModelForecaster:
-    """psi_{t+1} .. psi_{t_d - 1}: the model's conditional mean given the prices up to psi_t only.
-
-    A session's forecasts, one per hour, are computed together at its first step
-    (``model.rolling_conditional_mean``, each hour's from its own past only). Sessions
-    without a ``start_time`` (not tied to a date) get a flat forecast: the mean of the
-    known prices of the last 24 h.
-    """
-
-    def __init__(self, model: Any, persistence_weight: float = 0.0) -> None:
-        if not 0.0 <= persistence_weight <= 1.0:
-            raise ValueError(f"persistence_weight must be in [0, 1], got {persistence_weight}")
-        self.model = model
-        self.persistence_weight = float(persistence_weight)
-        self._tz = model.timezone
-        self._key: tuple[str, int, int, int] | None = None
-        self._index: pd.DatetimeIndex | None = None
-        self._table_key: tuple[Any, ...] | None = None
-        self._table = np.empty((0, 0))
-
-    def _hours(self, session: Session) -> pd.DatetimeIndex:
-        key = (session.start_time, session.arrival_h, session.departure_h, session.history_h)
-        if key != self._key:
-            t_a = pd.Timestamp(session.start_time)
-            t_a = t_a.tz_localize(self._tz) if t_a.tzinfo is None else t_a.tz_convert(self._tz)
-            self._index = pd.date_range(t_a - pd.Timedelta(hours=session.history_h),
-                                        periods=session.prices_usd_per_mwh.size, freq="h")
-            self._key = key
-        return self._index
-
-    def _session_table(self, session: Session) -> np.ndarray:
-        """Every forecast of a session at once, shape (T, T - 1): row k is the conditional mean of the next
-        T - 1 hours given the prices up to psi_t, t = t_a + k (``model.rolling_conditional_mean``: one
-        filtering pass for the session instead of one per hour; each row sees only its own past)."""
-        key = (session.start_time, session.arrival_h, session.departure_h, session.history_h,
-               session.prices_usd_per_mwh.tobytes())
-        if key != self._table_key:
-            n, T = session.history_h, session.duration_h
-            start = self._hours(session)[0]
-            hours = pd.date_range(start, periods=n + T + max(T - 1, 1), freq="h")
-            self._table = np.asarray(self.model.rolling_conditional_mean(
-                session.prices_usd_per_mwh, hours, n, T, max(T - 1, 1)), dtype=np.float64)
-            self._table_key = key
-        return self._table
-
-    def __call__(self, session: Session, k: int) -> np.ndarray:
-        T, n = session.duration_h, session.history_h
-        horizon = T - k - 1
-        known = session.prices_usd_per_mwh[: n + k + 1]
-        if horizon <= 0:
-            return np.empty(0)
-        if not session.start_time:
-            return np.full(horizon, float(np.mean(known[-24:])))
-        mean = self._session_table(session)[k, :horizon]
-        w = self.persistence_weight
-        return mean if w == 0.0 else (1.0 - w) * mean + w * persistence_forecast(known, horizon, mean)
-
-
-def persistence_forecast(known: np.ndarray, horizon: int, fallback: np.ndarray) -> np.ndarray:
-    """psi_{t+j}, j = 1 .. horizon, forecast by the latest known price of the same hour of day:
-    psi_{t+j-24} for j <= 24, psi_{t+j-48} beyond; ``fallback[j-1]`` where that hour is not in
-    ``known`` (the prices up to psi_t, its last entry)."""
-    t = known.size - 1
-    j = np.arange(1, horizon + 1)
-    i = t + j - np.where(j <= 24, 24, 48)
-    ok = (i >= 0) & (i <= t)
-    out = np.asarray(fallback, dtype=np.float64).copy()
-    out[ok] = known[i[ok]]
-    return out
 
 
 class MPCController(_Base):
@@ -369,7 +295,13 @@ class PolicyController:
         self._single = None if isinstance(policy, Mapping) else policy
         self._current: Any = self._single
 
+    @property
+    def per_type(self) -> bool:
+        """Whether each user type has its own policy (local-only runs)."""
+        return self._policies is not None
+
     def policy_for(self, user_type: str) -> Any:
+        """The policy that plays ``user_type``'s sessions."""
         if self._policies is None:
             return self._single
         if user_type not in self._policies:
@@ -382,6 +314,47 @@ class PolicyController:
     def act(self, obs: np.ndarray, ctx: StepContext) -> float:
         a = np.asarray(self._current.act(obs, deterministic=True), dtype=np.float64)
         return float(a.reshape(-1)[0])
+
+
+class HybridController(_Base):
+    """``hybrid``: the MPC with a run's learned value of the SoC after the step (:mod:`fedcharge.planning.hybrid`).
+
+    Args:
+        config: the run's config; ``forecaster``: the MPC's (:class:`ModelForecaster`).
+        soc_value: the trained correction network (a trained agent's ``soc_value``), or a mapping user type ->
+            one (local-only runs: each type's own); kept as ``values``.
+        price_mean_usd_per_mwh, price_std_usd_per_mwh: the features' price scaling (the run's envs').
+    """
+
+    name = "hybrid"
+
+    def __init__(self, config: Config, forecaster: Callable[[Session, int], np.ndarray],
+                 soc_value: SoCValueFn | Mapping[str, SoCValueFn], price_mean_usd_per_mwh: float,
+                 price_std_usd_per_mwh: float) -> None:
+        super().__init__(config)
+        self.values = soc_value
+        self._values = soc_value if isinstance(soc_value, Mapping) else None
+        first = next(iter(soc_value.values())) if isinstance(soc_value, Mapping) else soc_value
+        self.planner = HybridPlanner(config, forecaster, price_mean_usd_per_mwh, price_std_usd_per_mwh, first)
+
+    @property
+    def solves(self) -> int:
+        """LPs solved so far (two a step where a later step follows)."""
+        return self.planner.solves
+
+    @property
+    def solve_time_s(self) -> float:
+        """Wall time in HiGHS so far."""
+        return self.planner.solve_time_s
+
+    def begin(self, session: Session) -> None:
+        if self._values is not None:
+            if session.user_type not in self._values:
+                raise KeyError(f"no hybrid for user type {session.user_type!r}; have {sorted(self._values)}")
+            self.planner.soc_value = self._values[session.user_type]
+
+    def act(self, obs: np.ndarray, ctx: StepContext) -> float:
+        return self.planner.act(ctx.session, ctx.k, ctx.soc)
 
 
 def make_reference_controller(name: str, config: Config, prices=None, forecast_model: Any = None):

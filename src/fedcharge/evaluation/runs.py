@@ -15,10 +15,15 @@ from typing import Any
 import pandas as pd
 
 from fedcharge.config import Config
-from fedcharge.evaluation.controllers import REFERENCE_CONTROLLERS, PolicyController, make_reference_controller
+from fedcharge.evaluation.controllers import (
+    REFERENCE_CONTROLLERS,
+    HybridController,
+    PolicyController,
+    make_reference_controller,
+)
 from fedcharge.evaluation.play import evaluation_env, play_controllers, play_fleet, run_controller
 from fedcharge.evaluation.scoring import EvaluationResult, summarize
-from fedcharge.evaluation.sessions import evaluation_sessions
+from fedcharge.evaluation.sessions import evaluation_sessions, run_user_types
 from fedcharge.rundir import RunDir, RunDirBusyError, atomic_write, file_digest, write_json
 from fedcharge.session import Session
 
@@ -63,6 +68,32 @@ def load_run_policy(run_dir: Path, cfg: Config, name: str = "policy", round: int
     return PolicyController(per_type, name=name)
 
 
+def has_trained_hybrid(run_dir: Path) -> bool:
+    """Whether ``run_dir``'s networks include the hybrid's correction (trained with ``hybrid.enabled``)."""
+    run = RunDir(run_dir)
+    if not (run.has_policy() and run.policy_dims.is_file()):
+        return False
+    try:
+        dims = json.loads(run.policy_dims.read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(dims, dict) and bool(dims.get("soc_value"))
+
+
+def load_run_hybrid(run_dir: Path | None, cfg: Config, prices: Any, round: int | None = None) -> HybridController:
+    """The ``hybrid`` controller of a trained run: the MPC (the forecast of ``make_reference_controller("mpc")``)
+    with the correction network of the run's policy (:func:`load_run_policy`: the global model, or each type's
+    own)."""
+    if run_dir is None or not has_trained_hybrid(run_dir):
+        raise FileNotFoundError(f"controller 'hybrid' needs a run trained with hybrid.enabled: true (checkpoints/ in "
+                                f"{run_dir} with the hybrid's network)")
+    policy = load_run_policy(run_dir, cfg, round=round)
+    values = ({t: policy.policy_for(t).soc_value for t in run_user_types(cfg)} if policy.per_type
+              else policy.policy_for("").soc_value)
+    mpc = make_reference_controller("mpc", cfg, prices)
+    return HybridController(cfg, mpc.forecaster, values, prices.train_mean_usd_per_mwh, prices.train_std_usd_per_mwh)
+
+
 def refuse_while_training(run_dir: Path) -> None:
     """Refuse (:class:`~fedcharge.rundir.RunDirBusyError`) to evaluate a run directory that a live
     ``fedcharge train`` holds: its checkpoints and records are not final yet."""
@@ -78,7 +109,7 @@ def build_controllers(names: Sequence[str], cfg: Config, prices: Any, run_dir: P
                       round: int | None = None) -> list[Any]:
     """The controllers named ``names`` (``policy``: the run's trained policy, see :func:`load_run_policy`;
     ``round``: the global model of that round)."""
-    out = []
+    out: list[Any] = []
     for n in names:
         if n == "policy":
             if run_dir is None or not has_trained_policy(run_dir):
@@ -87,16 +118,21 @@ def build_controllers(names: Sequence[str], cfg: Config, prices: Any, run_dir: P
                     f"train with `fedcharge train --out DIR` or pick from {', '.join(REFERENCE_CONTROLLERS)}"
                 )
             out.append(load_run_policy(run_dir, cfg, round=round))
+        elif n == "hybrid":
+            out.append(load_run_hybrid(run_dir, cfg, prices, round=round))
         else:
             out.append(make_reference_controller(n, cfg, prices))
     return out
 
 
 def default_controllers(run_dir: Path | None) -> list[str]:
-    """The reference controllers, plus ``policy`` where ``run_dir`` holds checkpoints."""
+    """The reference controllers, plus ``policy`` where ``run_dir`` holds checkpoints (and ``hybrid`` where they
+    include the hybrid's network)."""
     names = list(REFERENCE_CONTROLLERS)
     if run_dir is not None and has_trained_policy(run_dir):
         names.append("policy")
+        if has_trained_hybrid(run_dir):
+            names.append("hybrid")
     return names
 
 
@@ -126,6 +162,9 @@ def evaluate_run(
     names = list(controllers) if controllers else default_controllers(run_dir)
     source = RunDir(run_dir).policy_source(round)  # before loading: what this evaluation is of
     if cfg.fleet.varies:  # no two EVs alike: each on its own sessions and battery
+        if "hybrid" in names:
+            raise ValueError("controller 'hybrid' is not evaluated EV by EV in a fleet whose EVs differ "
+                             "(fleet.* variation); evaluate policy and mpc there")
         weights = fleet_policy_weights(run_dir, cfg, round) if "policy" in names else None
         result = play_fleet(cfg, prices, names, weights)
         if write:

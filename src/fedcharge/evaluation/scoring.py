@@ -28,6 +28,9 @@ import pandas as pd
 
 from fedcharge import metrics as M
 
+#: the learned controllers, each scored against the planners (:meth:`EvaluationResult.policy_differences`)
+LEARNED = ("policy", "hybrid")
+
 ZERO_GAP = 1e-9
 METRICS = (
     *(m.key for m in M.REWARDS),
@@ -147,14 +150,15 @@ class EvaluationResult:
         lo, hi = np.quantile(d, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
         return diff, float(lo), float(hi)
 
-    def policy_differences(self) -> dict[str, dict[str, tuple[float, float, float]]]:
-        """share(policy) - share(reference), with its paired 95 % interval, per user type (``all``
-        pooled), for each planner reference evaluated beside a ``policy``: ``{"mpc": {ut: (d, lo, hi)}}``."""
+    def policy_differences(self, controller: str = "policy") -> dict[str, dict[str, tuple[float, float, float]]]:
+        """share(controller) - share(reference), with its paired 95 % interval, per user type (``all``
+        pooled), for each planner reference evaluated beside ``controller`` (a learned one: ``policy`` or
+        ``hybrid``): ``{"mpc": {ut: (d, lo, hi)}}``."""
         names = set(self.summary["controller"])
-        if "policy" not in names:
+        if controller not in names:
             return {}
         types = list(dict.fromkeys(self.summary["user_type"]))
-        return {ref: {ut: self.share_difference_interval("policy", ref, ut) for ut in types}
+        return {ref: {ut: self.share_difference_interval(controller, ref, ut) for ut in types}
                 for ref in ("mpc", "mpc_prices_only") if ref in names}
 
     def mean_share_over_types(self, controller: str) -> float:
@@ -184,8 +188,8 @@ class EvaluationResult:
                 for c in controllers
             },
             # policy - planner, paired bootstrap over the same sessions: (difference, low, high)
-            "policy_minus_reference": {ref: {u: [clean(v) for v in d] for u, d in by.items()}
-                                       for ref, by in self.policy_differences().items()},
+            **{f"{c}_minus_reference": {ref: {u: [clean(v) for v in d] for u, d in by.items()}
+                                        for ref, by in self.policy_differences(c).items()} for c in LEARNED},
             "seconds": self.seconds,
             "notes": self.notes,
         } | ({} if self.fleet is None else {

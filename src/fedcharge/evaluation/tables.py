@@ -9,7 +9,7 @@ from rich.table import Table
 
 from fedcharge import metrics as M
 from fedcharge.evaluation.controllers import REFERENCE_CONTROLLERS
-from fedcharge.evaluation.scoring import EvaluationResult, fleet_spread, losing_evs
+from fedcharge.evaluation.scoring import LEARNED, EvaluationResult, fleet_spread, losing_evs
 
 
 def print_table(result: EvaluationResult, console=None, title: str = "Evaluation") -> None:
@@ -56,9 +56,10 @@ def print_table(result: EvaluationResult, console=None, title: str = "Evaluation
     zero = result.summary.drop_duplicates("user_type")[["user_type", "zero_gap_sessions"]]
     z = {r.user_type: int(r.zero_gap_sessions) for r in zero.itertuples()}
     console.print(f"sessions where optimal == uncontrolled (share undefined for them alone): {z}")
-    for ref, by in result.policy_differences().items():
-        console.print(f"policy - {ref}, share of optimal savings (paired 95 % interval over the sessions): "
-                      + ", ".join(f"{ut} {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for ut, (d, lo, hi) in by.items()))
+    for name in LEARNED:
+        for ref, by in result.policy_differences(name).items():
+            console.print(f"{name} - {ref}, share of optimal savings (paired 95 % interval over the sessions): "
+                          + ", ".join(f"{ut} {d:+.3f} [{lo:+.3f}, {hi:+.3f}]" for ut, (d, lo, hi) in by.items()))
     if result.fleet is not None:
         console.print("the fleet's spread, share of optimal savings per EV (best / median / worst): " + ", ".join(
             f"{c} {v['best']:.3f} / {v['median']:.3f} / {v['worst']:.3f}"

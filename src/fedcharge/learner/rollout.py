@@ -21,6 +21,7 @@ import numpy as np
 
 from fedcharge import metrics as M
 from fedcharge.learner.sac import SACAgent
+from fedcharge.learner.soc_value import train_soc_value_round
 from fedcharge.mdp import REWARD_PARTS
 
 
@@ -108,7 +109,9 @@ def train_round(agent: SACAgent, env: gym.Env, episodes: int, rng: np.random.Gen
     update means ``critic_loss``, ``actor_loss``, ``alpha``, ``entropy``; ``updates`` (gradient steps done
     this round) and ``num_examples`` (transitions collected this round: FedAvg's sample weight). Before
     learning starts (``updates == 0``) the losses and entropy are reported as 0.0 and ``alpha`` as the current
-    temperature, so every round reports the same keys.
+    temperature, so every round reports the same keys. With the hybrid's correction network
+    (``agent.soc_value``, ``hybrid.enabled``) its round follows
+    (:func:`~fedcharge.learner.soc_value.train_soc_value_round`: ``soc_value_loss``, ``soc_value_samples``).
     """
     stats = run_episodes(agent, env, episodes, rng, deterministic=False, store=True)
     steps = int(sum(s.steps for s in stats))
@@ -125,4 +128,6 @@ def train_round(agent: SACAgent, env: gym.Env, episodes: int, rng: np.random.Gen
         "updates": float(n_updates if losses else 0),
         "num_examples": float(steps),
     }
+    if agent.soc_value is not None:  # the hybrid controller's correction, on the EV's own sessions too
+        out |= train_soc_value_round(agent.soc_value, env, rng)
     return out

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fedcharge.config import SACConfig
+from fedcharge.config import HybridConfig, SACConfig
 from fedcharge.learner.buffer import ReplayBuffer
 from fedcharge.learner.networks import (
     ActorSpec,
@@ -52,6 +52,7 @@ from fedcharge.learner.networks import (
 )
 from fedcharge.learner.post_decision import PostDecisionModel, Prepared
 from fedcharge.learner.runtime import check_device
+from fedcharge.learner.soc_value import SoCValue
 from fedcharge.learner.update import (
     Hyper,
     TrainState,
@@ -167,8 +168,11 @@ class SACAgent:
     """
 
     def __init__(self, obs_dim: int, action_low: float, action_high: float, cfg: SACConfig, seed: int = 0,
-                 post_decision: PostDecisionModel | None = None, *, initialise: bool = True) -> None:
-        """``initialise=False``: no initial networks (the caller loads a state next, :meth:`load`)."""
+                 post_decision: PostDecisionModel | None = None, *, initialise: bool = True,
+                 soc_value: SoCValue | None = None) -> None:
+        """``initialise=False``: no initial networks (the caller loads a state next, :meth:`load`).
+        ``soc_value``: the hybrid controller's correction network (``hybrid.enabled``), federated with the actor
+        and critics (:mod:`fedcharge.learner.soc_value`)."""
         if cfg.critic == "post_decision" and post_decision is None:
             raise ValueError("sac.critic 'post_decision' needs the env's PostDecisionModel "
                              "(PostDecisionModel.for_env(env))")
@@ -194,6 +198,7 @@ class SACAgent:
             self.act_key = jnp.array(_raw_key(agent_seeds(self.seed)[2]))
         self.buffer = ReplayBuffer(self.obs_dim, int(cfg.buffer_size))
         self.num_updates = 0
+        self.soc_value = soc_value
 
     # ------------------------------------------------------------------ views
     @property
@@ -221,6 +226,8 @@ class SACAgent:
             "cfg": self.cfg.model_dump(mode="json"),
             "seed": self.seed,
             "post_decision": self.post_decision.as_dict() if self.post_decision is not None else None,
+            "soc_value": ({"hybrid": self.soc_value.cfg.model_dump(mode="json"), "seed": self.soc_value.seed}
+                          if self.soc_value is not None else None),
         }
 
     def dims(self) -> dict[str, Any]:
@@ -228,11 +235,12 @@ class SACAgent:
 
         ``obs_dim``, ``action_low`` / ``action_high`` (fractions of capacity per hour), the SAC
         config (``sac``: hidden sizes, critic kind, observation transform, ...) and the
-        post-decision model (``None`` for the plain critic). :meth:`from_dims` inverts it.
+        post-decision model (``None`` for the plain critic), the hybrid's correction network (``soc_value``:
+        its settings and seed; ``None`` without one). :meth:`from_dims` inverts it.
         """
         init = self._init_args()
         return {"obs_dim": init["obs_dim"], "action_low": init["action_low"], "action_high": init["action_high"],
-                "sac": init["cfg"], "post_decision": init["post_decision"]}
+                "sac": init["cfg"], "post_decision": init["post_decision"], "soc_value": init["soc_value"]}
 
     @classmethod
     def from_dims(cls, dims: dict[str, Any], seed: int = 0) -> "SACAgent":
@@ -240,7 +248,8 @@ class SACAgent:
         pd = dims.get("post_decision")
         return cls(int(dims["obs_dim"]), float(dims["action_low"]), float(dims["action_high"]),
                    SACConfig.model_validate(dims["sac"]), seed=seed,
-                   post_decision=PostDecisionModel.from_dict(pd) if pd else None)
+                   post_decision=PostDecisionModel.from_dict(pd) if pd else None,
+                   soc_value=_soc_value(dims.get("soc_value")))
 
     def q_values(self, obs: np.ndarray, action: np.ndarray, target: bool = False) -> np.ndarray:
         """Q_k(s, a) of both critics (or their targets), obs (B, D) raw, action (B, 1) -> (2, B, 1).
@@ -324,6 +333,8 @@ class SACAgent:
         shapes = flat_shapes(self.state.actor, "actor.")
         for k in range(1, _NUM_CRITICS + 1):
             shapes.update(flat_shapes(self.state.critic, f"critic{k}."))
+        if self.soc_value is not None:
+            shapes.update(self.soc_value.weight_shapes())
         return shapes
 
     def get_weights(self) -> dict[str, np.ndarray]:
@@ -331,12 +342,15 @@ class SACAgent:
 
         Keys ``actor.<param>`` (``actor.trunk.0.weight`` (128, D) ... ``actor.mu.bias``,
         ``actor.log_std.bias``) and ``critic1.<param>``, ``critic2.<param>`` (``critic1.net.0.weight``
-        (128, D+1) ... ``critic1.net.6.bias`` (1,)), in that order.
-        Targets, alpha, optimiser states and the buffer are not included (docs/model.md §6).
+        (128, D+1) ... ``critic1.net.6.bias`` (1,)), in that order; then, with the hybrid's correction network,
+        ``soc_value.net.<2i>.weight`` / ``.bias``.
+        Targets, alpha, optimiser states and the buffers are not included (docs/model.md §6).
         """
         out = {f"actor.{n}": a for n, a in actor_to_flat(self.state.actor).items()}
         for k in range(_NUM_CRITICS):
             out.update({f"critic{k + 1}.{n}": a for n, a in critic_member_to_flat(self.state.critic, k).items()})
+        if self.soc_value is not None:
+            out.update(self.soc_value.get_weights())
         return out
 
     def set_weights(self, weights: dict[str, np.ndarray]) -> None:
@@ -361,6 +375,8 @@ class SACAgent:
             actor = actor_from_flat(strip("actor."), self.state.actor)
             critic = critic_from_flat([strip(f"critic{k + 1}.") for k in range(_NUM_CRITICS)], self.state.critic)
         self.state = self.state._replace(actor=actor, critic=critic)
+        if self.soc_value is not None:
+            self.soc_value.set_weights(arrays)
 
     # ------------------------------------------------------------------ full state
     def state_dict(self) -> dict[str, Any]:
@@ -377,6 +393,7 @@ class SACAgent:
             "state": [np.array(leaf) for leaf in jax.tree.leaves(self.state)],
             "act_key": np.array(self.act_key),
             "buffer": self.buffer.state_dict(),
+            "soc_value": self.soc_value.state_dict() if self.soc_value is not None else None,
         }
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
@@ -398,6 +415,10 @@ class SACAgent:
             self.act_key = jnp.array(np.asarray(d["act_key"], dtype=np.uint32))
         self.buffer.load_state_dict(d["buffer"])
         self.num_updates = int(d.get("num_updates", 0))
+        if (d.get("soc_value") is None) != (self.soc_value is None):
+            raise ValueError("state and agent differ in having the hybrid's SoC-value network (hybrid.enabled)")
+        if self.soc_value is not None:
+            self.soc_value.load_state_dict(d["soc_value"])
 
     def save(self, path: str | os.PathLike[str] | BinaryIO) -> None:
         """Write :meth:`state_dict` as a NumPy ``.npz`` to a path or a binary file object."""
@@ -406,9 +427,14 @@ class SACAgent:
         header = {"format": d["format"], "init": d["init"], "num_updates": d["num_updates"],
                   "buffer": {k: d["buffer"][k] for k in ("obs_dim", "capacity", "pos")},
                   "state_layout": [[dt, list(shape)] for dt, shape in layout]}
-        arrays = {"header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8), "act_key": d["act_key"]}
+        arrays: dict[str, Any] = {"act_key": d["act_key"]}
         arrays |= {f"state_{dt}": a for dt, a in flats.items()}
         arrays |= {f"buffer_{k}": d["buffer"][k] for k in ("obs", "action", "reward", "next_obs", "terminated")}
+        if (sv := d["soc_value"]) is not None:
+            header["soc_value"] = {"leaves": len(sv["leaves"]), "pos": sv["pos"], "rng": sv["rng"]}
+            arrays |= {f"soc_value_leaf_{i}": a for i, a in enumerate(sv["leaves"])} | {
+                "soc_value_X": sv["X"], "soc_value_y": sv["y"]}
+        arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
         if hasattr(path, "write"):
             np.savez(path, **arrays)
         else:
@@ -435,6 +461,7 @@ class SACAgent:
         agent = cls(
             init["obs_dim"], init["action_low"], init["action_high"], config if config is not None else saved,
             init["seed"], post_decision=PostDecisionModel.from_dict(pd) if pd else None, initialise=False,
+            soc_value=_soc_value(init.get("soc_value")),
         )
         agent.load_state_dict(d)
         return agent
@@ -504,5 +531,16 @@ def _state_from_npz(z: Any) -> dict[str, Any]:
             raise ValueError(f"agent state's {dt} leaves: {a.dtype.name}{a.shape}, its header lists other ones")
     buffer = dict(header["buffer"]) | {k: z[f"buffer_{k}"] for k in
                                        ("obs", "action", "reward", "next_obs", "terminated")}
+    soc_value = None
+    if (sv := header.get("soc_value")) is not None:
+        soc_value = {"leaves": [z[f"soc_value_leaf_{i}"] for i in range(int(sv["leaves"]))], "X": z["soc_value_X"],
+                     "y": z["soc_value_y"], "pos": sv["pos"], "rng": sv["rng"]}
     return {"format": header["format"], "init": header["init"], "num_updates": header["num_updates"],
-            "state": unpack_leaves(flats, layout), "act_key": z["act_key"], "buffer": buffer}
+            "state": unpack_leaves(flats, layout), "act_key": z["act_key"], "buffer": buffer, "soc_value": soc_value}
+
+
+def _soc_value(dims: dict[str, Any] | None) -> SoCValue | None:
+    """The hybrid's correction network described by ``dims["soc_value"]`` (its settings and seed), or None."""
+    if not dims:
+        return None
+    return SoCValue(HybridConfig.model_validate(dims["hybrid"]), seed=int(dims["seed"]))

@@ -2,8 +2,9 @@
 battery), its environment and its controller, built as the evaluation builds them.
 
 ``policy`` is the run's trained policy (the global model; a local-only run's own model of the EV's agent) in an
-agent with the EV's action box; ``mpc``, ``threshold`` and ``uncontrolled`` are the reference controllers of
-:mod:`fedcharge.evaluation.controllers`, planned with the EV's battery.
+agent with the EV's action box; ``hybrid`` the MPC planned with the EV's battery and the run's learned value of
+the SoC after the step (a run trained with ``hybrid.enabled``); ``mpc``, ``threshold`` and ``uncontrolled`` are
+the reference controllers of :mod:`fedcharge.evaluation.controllers`, planned with the EV's battery.
 """
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ import numpy as np
 from fedcharge.agent_setup import RunResources
 from fedcharge.config import Config, ConfigError
 from fedcharge.env.ev_env import EVChargingEnv
-from fedcharge.evaluation.controllers import PolicyController, make_reference_controller
+from fedcharge.evaluation.controllers import HybridController, PolicyController, make_reference_controller
 from fedcharge.evaluation.play import evaluation_env
-from fedcharge.evaluation.runs import fleet_policy_weights
+from fedcharge.evaluation.runs import fleet_policy_weights, load_run_hybrid
 from fedcharge.fleet import ev_config, ev_user_type
 from fedcharge.prices import load_prices
 from fedcharge.serve.charge_points import ChargePointEntry
@@ -27,7 +28,7 @@ from fedcharge.serve.ev_session import EVProfile
 from fedcharge.serve.price_feed import PriceFeed
 
 #: the controllers ``fedcharge serve --controller`` offers
-SERVE_CONTROLLERS = ("policy", "mpc", "threshold", "uncontrolled")
+SERVE_CONTROLLERS = ("policy", "hybrid", "mpc", "threshold", "uncontrolled")
 
 
 @dataclass
@@ -41,6 +42,7 @@ class ServeSetup:
     _weights: Any = field(default=None, repr=False)
     _resources: RunResources | None = field(default=None, repr=False)
     _agents: dict[tuple[int, float, float], Any] = field(default_factory=dict, repr=False)
+    _hybrid: HybridController | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.controller not in SERVE_CONTROLLERS:
@@ -48,6 +50,10 @@ class ServeSetup:
         if self.controller == "policy":  # refused now (no trained run), not at the first plug-in
             self._weights = fleet_policy_weights(self.run_dir, self.cfg)
             self._resources = RunResources(self.cfg, self.prices)
+        if self.controller == "hybrid":  # likewise: the run's correction network, loaded once
+            if self.cfg.fleet.varies:
+                raise ConfigError("--controller hybrid: not for a fleet whose EVs differ (fleet.* variation)")
+            self._hybrid = load_run_hybrid(self.run_dir, self.cfg, self.prices)
 
     @property
     def one_policy(self) -> bool:
@@ -84,6 +90,10 @@ class ServeSetup:
     def env_and_controller(self, ev: EVProfile) -> tuple[EVChargingEnv, Any]:
         """A fresh environment of the EV's config and the controller chosen, for one session."""
         env = evaluation_env(ev.cfg, self.prices)
+        if self._hybrid is not None:  # the EV's own battery in the LP, the run's correction and forecast
+            run = self._hybrid
+            return env, HybridController(ev.cfg, run.planner.forecaster, run.values, run.planner.price_mean_usd_per_mwh,
+                                         run.planner.price_std_usd_per_mwh)
         if self.controller != "policy":
             return env, make_reference_controller(self.controller, ev.cfg, self.prices)
         return env, PolicyController(self._agent(ev, env))

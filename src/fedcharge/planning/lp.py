@@ -232,11 +232,17 @@ class SessionLP:
         k0: int = 0,
         soc: float | None = None,
         prices_usd_per_mwh: np.ndarray | None = None,
+        next_soc_value: float = 0.0,
     ) -> LPSolution:
         """Optimal plan of steps ``k0 .. T-1`` from SoC ``soc`` (default: the session's arrival SoC).
 
         ``prices_usd_per_mwh``: the m = T - k0 prices of those steps (default: the
         session's real prices, i.e. perfect foresight).
+
+        ``next_soc_value`` w (reward per unit of SoC): the objective gains ``w * s_1``, a value of the SoC
+        left after step ``k0`` on top of what the rest of the plan makes of it (the hybrid controller's
+        learned correction, :mod:`fedcharge.planning.hybrid`); linear, so the LP stays exact. The
+        solution's ``objective`` is the plan's reward without that term.
         """
         T = session.duration_h
         if not (0 <= k0 < T):
@@ -252,10 +258,16 @@ class SessionLP:
         if prices.shape != (m,):
             raise ValueError(f"need {m} prices for steps {k0}..{T - 1}, got shape {prices.shape}")
         c, lo, hi, rows, cols, vals, rlo, rhi, const, integer = self._build(session, k0, soc, prices)
+        w = float(next_soc_value)
+        if not np.isfinite(w):
+            raise ValueError(f"next_soc_value must be finite, got {w}")
+        s1 = 2 * m if self.split else m  # the column of s_1, the SoC after step k0 (see _build)
+        c[s1] -= w  # HiGHS minimises minus the reward
         t0 = time.perf_counter()
         x, min_value = self._solve(c, lo, hi, rows, cols, vals, rlo, rhi, integer)
         dt = time.perf_counter() - t0
-        return self.evaluate_plan(session, k0, soc, prices, self._actions(x, m), dt, const - min_value)
+        return self.evaluate_plan(session, k0, soc, prices, self._actions(x, m), dt,
+                                  const - min_value - w * float(x[s1]))
 
     def solve_scenarios(self, session: Session, k0: int, soc: float, price_paths: np.ndarray) -> tuple[float, float]:
         """Two-stage stochastic version of :meth:`solve` for scenario MPC.
