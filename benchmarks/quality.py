@@ -180,8 +180,23 @@ def _second_draw(cfg, run_dir: Path, controllers, seed: int, console, print_tabl
     types = [t.name for t in cfg.users.types]
     return {"seed": seed,
             "shares": {c: {ut: res.share(c, ut) for ut in types} for c in controllers},
-            "policy_minus_reference": {ref: {ut: list(v) for ut, v in by.items()}
-                                       for ref, by in res.policy_differences().items()}}
+            **{f"{c}_minus_reference": {ref: {ut: list(v) for ut, v in by.items()}
+                                        for ref, by in res.policy_differences(c).items()}
+               for c in ("policy", "hybrid")}}
+
+
+def _hybrid_verdict(differences: dict, types: list[str], console, mode: str, draw: str) -> None:
+    """The hybrid's target against the MPC with the same information (the run's ``mpc``): hybrid - MPC >= 0 on
+    every user type and the pooled paired 95 % interval above 0."""
+    by = differences.get("mpc")
+    if not by:
+        return
+    every = all(by[ut][0] >= 0 for ut in types)
+    pooled = by["all"]
+    met = every and pooled[1] > 0
+    console.print(f"{mode} ({draw}): hybrid - MPC " + ", ".join(f"{ut} {by[ut][0]:+.3f}" for ut in types)
+                  + f"; pooled {pooled[0]:+.4f} [{pooled[1]:+.4f}, {pooled[2]:+.4f}]: target (>= 0 on every type, "
+                  f"the pooled interval above 0) {'met' if met else 'NOT met'}")
 
 
 def _run_config(config, out_dir, args, overrides, modes, controllers, console, evaluate_run, print_table, load_config):
@@ -216,8 +231,14 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
                 f"{ut} {shares[ut]:.3f} / {res.share('mpc', ut):.3f} = {shares[ut] / res.share('mpc', ut):.2f}"
                 for ut in types))
         differences = res.policy_differences()  # print_table has printed them
+        hybrid = res.policy_differences("hybrid")
+        if hybrid:
+            _hybrid_verdict(hybrid, types, console, mode, f"evaluation.seed {cfg.evaluation.seed}")
         if args.eval_seed is not None:
             results_second = _second_draw(cfg, run_dir, controllers, args.eval_seed, console, print_table, mode)
+            if results_second.get("hybrid_minus_reference"):
+                _hybrid_verdict(results_second["hybrid_minus_reference"], types, console, mode,
+                                f"evaluation.seed {args.eval_seed}")
         intervals = {ut: res.share_interval("policy", ut) for ut in types}
         results[mode] = {
             "run_dir": str(run_dir),
@@ -227,6 +248,8 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
             "share_policy": shares,
             "share_policy_interval95": intervals,  # bootstrap over the evaluation sessions
             "policy_minus_reference": differences,  # (difference, low, high): paired bootstrap
+            "hybrid_minus_reference": hybrid,
+            "share_hybrid": {ut: res.share("hybrid", ut) for ut in types} if "hybrid" in controllers else None,
             "second_draw": results_second if args.eval_seed is not None else None,
             "share_policy_mean_over_types": res.mean_share_over_types("policy"),
             "share_policy_pooled": res.share("policy", "all"),

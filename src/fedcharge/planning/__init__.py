@@ -5,7 +5,7 @@ client's training can plan as the evaluation's MPC does.
 """
 
 from fedcharge.planning.forecast import ModelForecaster, fit_forecast_model, persistence_forecast
-from fedcharge.planning.lp import LPSolution, SessionLP, solve_session
+from fedcharge.planning.lp import FirstStep, LPSolution, SessionLP, solve_session
 
-__all__ = ["LPSolution", "ModelForecaster", "SessionLP", "fit_forecast_model", "persistence_forecast",
+__all__ = ["FirstStep", "LPSolution", "ModelForecaster", "SessionLP", "fit_forecast_model", "persistence_forecast",
            "solve_session"]

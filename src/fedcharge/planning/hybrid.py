@@ -27,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from fedcharge.config import Config
-from fedcharge.planning.lp import LPSolution, SessionLP
+from fedcharge.planning.lp import FirstStep, SessionLP
 from fedcharge.session import Session
 
 #: the features of the post-decision state w is a function of, in order (:func:`post_features`)
@@ -93,27 +93,27 @@ class HybridPlanner:
         """(T - k,) $/MWh: psi_t (known) and the forecast of the hours after it, as the plan of step k sees them."""
         return np.concatenate([[session.session_prices_usd_per_mwh[k]], self.forecaster(session, k)])
 
-    def _solve(self, session: Session, k: int, soc: float, prices: np.ndarray, w: float = 0.0) -> LPSolution:
-        sol = self.lp.solve(session, k0=k, soc=soc, prices_usd_per_mwh=prices, next_soc_value=w)
+    def _solve(self, session: Session, k: int, soc: float, prices: np.ndarray, w: float = 0.0) -> FirstStep:
+        first = self.lp.solve_first(session, k, soc, prices, next_soc_value=w)
         self.solves += 1
-        self.solve_time_s += sol.solve_time_s
-        return sol
+        self.solve_time_s += first.solve_time_s
+        return first
 
-    def plan(self, session: Session, k: int, soc: float) -> LPSolution:
-        """The plan of step ``k`` from SoC ``soc``: the MPC's, then, where there is a later step and a network,
-        re-solved with w at the MPC's SoC after the step (w is taken as constant over the step's SoCs)."""
+    def plan(self, session: Session, k: int, soc: float) -> FirstStep:
+        """The first step of the plan of step ``k`` from SoC ``soc``: the MPC's, then, where there is a later step
+        and a network, re-solved with w at the MPC's SoC after the step (w is taken as constant over the step's
+        SoCs)."""
         prices = self.prices(session, k)
-        sol = self._solve(session, k, soc, prices)
+        first = self._solve(session, k, soc, prices)
         if self.soc_value is None or k >= session.duration_h - 1:
-            return sol
-        x = post_features(session, k, float(sol.soc[1]), prices, self.price_mean_usd_per_mwh,
-                          self.price_std_usd_per_mwh)
+            return first
+        x = post_features(session, k, first.soc_next, prices, self.price_mean_usd_per_mwh, self.price_std_usd_per_mwh)
         w = float(np.asarray(self.soc_value(x[None, :])).reshape(-1)[0])
         return self._solve(session, k, soc, prices, w)
 
     def act(self, session: Session, k: int, soc: float) -> float:
-        """a_t, fraction of capacity: the first action of :meth:`plan`."""
-        return float(self.plan(session, k, soc).actions[0])
+        """a_t, fraction of capacity: the first action of :meth:`plan`, as the environment applies it."""
+        return self.plan(session, k, soc).action
 
     def rollout(self, session: Session, k: int, soc: float) -> float:
         """The reward the hybrid earns on steps ``k .. T-1`` from SoC ``soc`` on the session's real prices (each
@@ -141,8 +141,8 @@ class HybridPlanner:
         soc = float(session.soc_arrival)
         for k in range(T - 1):
             prices = self.prices(session, k)
-            sol = self.plan(session, k, soc)
-            s_next = float(sol.soc[1])
+            first = self.plan(session, k, soc)
+            s_next = first.soc_next
             lo, hi = max(s_next - soc_step, 0.0), min(s_next + soc_step, 1.0)
             gain = self.rollout(session, k + 1, hi) - self.rollout(session, k + 1, lo)
             later = prices[1:]  # the plan of step k's view of the hours after it
@@ -150,7 +150,7 @@ class HybridPlanner:
                        - self._solve(session, k + 1, lo, later).objective)
             X[k] = post_features(session, k, s_next, prices, self.price_mean_usd_per_mwh, self.price_std_usd_per_mwh)
             y[k] = (gain - planned) / (hi - lo)
-            step = mdp.step(float(sol.actions[0]), soc, float(session.session_prices_usd_per_mwh[k]), float(socx[k]),
+            step = mdp.step(first.action, soc, float(session.session_prices_usd_per_mwh[k]), float(socx[k]),
                             float(session.soc_departure), inside=bool(inside[k]), last=False)
             soc = float(step.soc_next)
         return X, y

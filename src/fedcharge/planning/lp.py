@@ -40,6 +40,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -101,6 +102,15 @@ class LPSolution:
     objective: float
     reward: RewardParts
     solve_time_s: float
+
+
+class FirstStep(NamedTuple):
+    """The first step of a plan (:meth:`SessionLP.solve_first`)."""
+
+    action: float  #: a_{k0} as the environment applies it, fraction of capacity
+    soc_next: float  #: SoC after it
+    objective: float  #: the plan's reward over steps k0 .. T-1 (as :attr:`LPSolution.objective`)
+    solve_time_s: float  #: wall time of the HiGHS call
 
 
 def anxiety_targets(session: Session, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -257,17 +267,36 @@ class SessionLP:
         m = T - k0
         if prices.shape != (m,):
             raise ValueError(f"need {m} prices for steps {k0}..{T - 1}, got shape {prices.shape}")
+        x, objective, dt = self._solve_plan(session, k0, soc, prices, next_soc_value)
+        return self.evaluate_plan(session, k0, soc, prices, self._actions(x, m), dt, objective)
+
+    def solve_first(self, session: Session, k0: int, soc: float, prices_usd_per_mwh: np.ndarray,
+                    next_soc_value: float = 0.0) -> FirstStep:
+        """:meth:`solve`'s first step only, without replaying the whole plan: the action as the environment
+        applies it, the SoC after it and the plan's objective (the same numbers as ``solve``'s ``actions[0]``,
+        ``soc[1]`` and ``objective``). For controllers that replan every hour."""
+        soc = float(soc)
+        prices = np.asarray(prices_usd_per_mwh, dtype=np.float64)
+        m = session.duration_h - k0
+        if not (0 <= k0 < session.duration_h) or prices.shape != (m,) or not (0.0 <= soc <= 1.0):
+            raise ValueError(f"solve_first: step {k0} of a {session.duration_h}-step session, SoC {soc}, "
+                             f"{prices.shape} prices (need ({m},))")
+        x, objective, dt = self._solve_plan(session, k0, soc, prices, next_soc_value)
+        a = float(self.mdp.project(float(self._actions(x, m)[0]), soc))
+        return FirstStep(a, float(self.mdp.next_soc(soc, a)), objective, dt)
+
+    def _solve_plan(self, session: Session, k0: int, soc: float, prices: np.ndarray,
+                    next_soc_value: float) -> tuple[np.ndarray, float, float]:
+        """The LP's solution vector, the plan's reward (without the ``next_soc_value`` term) and HiGHS's time."""
         c, lo, hi, rows, cols, vals, rlo, rhi, const, integer = self._build(session, k0, soc, prices)
         w = float(next_soc_value)
         if not np.isfinite(w):
             raise ValueError(f"next_soc_value must be finite, got {w}")
-        s1 = 2 * m if self.split else m  # the column of s_1, the SoC after step k0 (see _build)
+        s1 = 2 * (session.duration_h - k0) if self.split else session.duration_h - k0  # s_1's column (_build)
         c[s1] -= w  # HiGHS minimises minus the reward
         t0 = time.perf_counter()
         x, min_value = self._solve(c, lo, hi, rows, cols, vals, rlo, rhi, integer)
-        dt = time.perf_counter() - t0
-        return self.evaluate_plan(session, k0, soc, prices, self._actions(x, m), dt,
-                                  const - min_value - w * float(x[s1]))
+        return x, const - min_value - w * float(x[s1]), time.perf_counter() - t0
 
     def solve_scenarios(self, session: Session, k0: int, soc: float, price_paths: np.ndarray) -> tuple[float, float]:
         """Two-stage stochastic version of :meth:`solve` for scenario MPC.
