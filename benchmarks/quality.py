@@ -12,6 +12,8 @@ evaluate both on the fixed evaluation sessions, print the share of optimal savin
     python benchmarks/quality.py --main-job         # the README's main job, timed, its policy against MPC
     python benchmarks/quality.py --skip-train --out DIR --config configs/quality.yaml --eval-seed 777
                                                 # + every controller on a second, untouched draw of sessions
+    python benchmarks/quality.py --config configs/hybrid.yaml --modes federated --controllers uncontrolled,mpc,optimal
+                                                # the hybrid controller against the MPC (~22 min, 2 cores)
 
 Targets: share >= 0.80 for every user type (goal 0.90), and federated >= local-only on
 the user-type average; the quality set-up's federated training within 4 minutes on 2 cores.
@@ -206,6 +208,8 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
         over = json.loads(json.dumps(overrides))
         over.setdefault("federation", {})["mode"] = mode
         cfg = load_config(config, over)
+        if cfg.hybrid.enabled and "hybrid" not in controllers:  # the run learns it: score it too
+            controllers = [*controllers, "hybrid"]
         run_dir = out_dir / mode
         t_train = None
         if not args.skip_train:

@@ -73,7 +73,8 @@ def test_paper_yaml_is_the_paper_setup():
     assert (p.federation.num_rounds, p.federation.episodes_per_round) == (250, 1)
 
 
-@pytest.mark.parametrize("name, max_settings", [("paper", 45), ("quality", 45), ("fleet", 45), ("fleet-private", 45)])
+@pytest.mark.parametrize("name, max_settings", [("paper", 45), ("quality", 45), ("fleet", 45), ("fleet-private", 45),
+                                                ("hybrid", 45)])
 def test_shipped_configs_are_overlays_with_a_comment_per_setting(name, max_settings):
     """A shipped config holds only what it changes from the default (every setting it names differs from
     the default, or belongs to a section that does), each with a comment."""
@@ -209,6 +210,8 @@ def test_relative_price_path_resolved_against_yaml(tmp_path):
     "data, fragment",
     [
         ({"sac": {"buffer_size": 64}}, "sac.buffer_size=64 < sac.batch_size=256: the buffer never holds one batch"),
+        ({"hybrid": {"buffer_size": 100}}, "hybrid.buffer_size=100 < hybrid.batch_size=256: the buffer never holds"),
+        ({"hybrid": {"soc_step": 0.7}}, "hybrid.soc_step = 0.7: Input should be less than or equal to 0.5"),
         ({"sac": {"buffer_size": 200, "batch_size": 8, "learning_starts": 500}}, "sac.learning_starts=500"),
         ({"sac": {"actor_hidden": [128, 0]}}, "sac.actor_hidden.1 = 0: Input should be greater than or equal to 1"),
         ({"sac": {"critic_hidden": [-4]}}, "sac.critic_hidden.0 = -4"),
@@ -375,6 +378,13 @@ def test_quality_yaml_is_the_default_setup_scored_on_1000_sessions():
     assert q["evaluation"]["sessions_per_type"] == 1000
     q["evaluation"]["sessions_per_type"] = d["evaluation"]["sessions_per_type"]
     assert q == d
+
+
+def test_hybrid_yaml_is_the_quality_setup_with_the_hybrid():
+    """configs/hybrid.yaml: configs/quality.yaml with the hybrid's correction learned beside the policy."""
+    h, q = load_config(REPO / "configs" / "hybrid.yaml"), load_config(REPO / "configs" / "quality.yaml")
+    assert h.hybrid.enabled and not q.hybrid.enabled
+    assert h.model_copy(update={"hybrid": q.hybrid}) == q
 
 
 def test_fleet_yaml_is_the_default_setup_as_a_pretrained_fleet():

@@ -202,3 +202,45 @@ def test_hybrid_needs_a_run_trained_with_it(tiny_run, tmp_path):
     assert res.exit_code == 2
     assert "controller 'hybrid' needs a run trained with hybrid.enabled: true" in res.output
     assert "Traceback" not in res.output
+
+
+def test_serve_runs_the_hybrid_as_simulate_week_does(hybrid_run, tmp_path):
+    """`fedcharge serve --controller hybrid`: three simulated OCPP 2.1 EVs live the week; each EV's week cost
+    equals simulate-week's with the hybrid to 1e-9. A run trained without the hybrid is refused in one line."""
+    import subprocess
+
+    import pandas as pd
+    from test_serve import BIN, Serve
+
+    from fedcharge.cli.common import run_config
+    from fedcharge.evaluation.runs import build_controllers, load_run_prices
+    from fedcharge.evaluation.week import simulate_week
+
+    run = tmp_path / "run"
+    shutil.copytree(hybrid_run, run)
+    cps = tmp_path / "cps.txt"
+    cps.write_text("ev-0\nev-1\nev-2\n")
+    srv = Serve(tmp_path, run, cps, "--controller", "hybrid")
+    try:
+        sim = subprocess.run([str(BIN / "fedcharge"), "charge-point", str(run), "--charge-points", str(cps),
+                              "--url", srv.url, "--ocpp", "2.1", "--out", str(tmp_path / "sim")],
+                             capture_output=True, text=True, timeout=600)
+        assert sim.returncode == 0, sim.stdout[-3000:] + sim.stderr[-3000:]
+        srv.stop()
+    finally:
+        srv.kill()
+    cfg = run_config(run, None)
+    prices = load_run_prices(cfg)
+    week = simulate_week(cfg, prices, build_controllers(["hybrid"], cfg, prices, run))
+    ref = week.trace[week.trace.controller == "hybrid"].reset_index(drop=True)
+    got = pd.read_csv(tmp_path / "sim" / "charge_point_trace.csv")
+    assert len(got) == len(ref)
+    np.testing.assert_allclose(got["soc_end"], ref["soc_end"], rtol=0, atol=1e-9)
+    plain = tmp_path / "plain"
+    shutil.copytree(hybrid_run, plain)
+    dims = json.loads((plain / "checkpoints" / "policy.json").read_text())
+    (plain / "checkpoints" / "policy.json").write_text(json.dumps(dims | {"soc_value": None}))
+    res = subprocess.run([str(BIN / "fedcharge"), "serve", str(plain), "--charge-points", str(cps), "--controller",
+                          "hybrid"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "needs a run trained with hybrid.enabled" in res.stdout + res.stderr
+    assert "Traceback" not in res.stdout + res.stderr
