@@ -210,11 +210,11 @@ def test_serve_runs_the_hybrid_as_simulate_week_does(hybrid_run, tmp_path):
     import subprocess
 
     import pandas as pd
-    from test_serve import BIN, Serve
 
     from fedcharge.cli.common import run_config
     from fedcharge.evaluation.runs import build_controllers, load_run_prices
     from fedcharge.evaluation.week import simulate_week
+    from test_serve import BIN, Serve
 
     run = tmp_path / "run"
     shutil.copytree(hybrid_run, run)
