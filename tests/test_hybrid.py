@@ -244,3 +244,18 @@ def test_serve_runs_the_hybrid_as_simulate_week_does(hybrid_run, tmp_path):
                           "hybrid"], capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "needs a run trained with hybrid.enabled" in res.stdout + res.stderr
     assert "Traceback" not in res.stdout + res.stderr
+
+
+def test_a_hybrid_per_user_type_plays_each_type_with_its_own_network(cfg, session):
+    """A local-only run's hybrid: one network per user type, chosen at each session's start."""
+    prices = load_prices(cfg.prices)
+    mpc = make_reference_controller("mpc", cfg, prices)
+    value = SoCValue(HybridConfig(), seed=4)
+    value.add(np.zeros((300, len(FEATURES)), np.float32), np.full(300, 25.0, np.float32))
+    value.fit(200)
+    own = HybridController(cfg, mpc.forecaster, {"standard": value}, *SCALE)
+    single = HybridController(cfg, mpc.forecaster, value, *SCALE)
+    own.begin(session)
+    assert own.act(None, StepContext(session, 2, 0.4)) == single.act(None, StepContext(session, 2, 0.4))
+    with pytest.raises(KeyError, match="no hybrid for user type 'early'"):
+        own.begin(Session(**{**session.to_dict(), "user_type": "early"}))

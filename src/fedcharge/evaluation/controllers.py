@@ -333,7 +333,6 @@ class HybridController(_Base):
                  price_std_usd_per_mwh: float) -> None:
         super().__init__(config)
         self.values = soc_value
-        self._values = soc_value if isinstance(soc_value, Mapping) else None
         first = next(iter(soc_value.values())) if isinstance(soc_value, Mapping) else soc_value
         self.planner = HybridPlanner(config, forecaster, price_mean_usd_per_mwh, price_std_usd_per_mwh, first)
 
@@ -348,10 +347,10 @@ class HybridController(_Base):
         return self.planner.solve_time_s
 
     def begin(self, session: Session) -> None:
-        if self._values is not None:
-            if session.user_type not in self._values:
-                raise KeyError(f"no hybrid for user type {session.user_type!r}; have {sorted(self._values)}")
-            self.planner.soc_value = self._values[session.user_type]
+        if isinstance(self.values, Mapping):
+            if session.user_type not in self.values:
+                raise KeyError(f"no hybrid for user type {session.user_type!r}; have {sorted(self.values)}")
+            self.planner.soc_value = self.values[session.user_type]
 
     def act(self, obs: np.ndarray, ctx: StepContext) -> float:
         return self.planner.act(ctx.session, ctx.k, ctx.soc)
