@@ -87,6 +87,21 @@ def test_with_a_perfect_forecast_every_sample_is_zero(cfg, session):
     assert np.abs(y_wrong).max() > 0.1
 
 
+def test_the_side_by_side_replay_is_the_two_replays_and_stops_where_they_meet(cfg, session):
+    planner = HybridPlanner(cfg, raised, *SCALE, soc_value=lambda X: 3.0 - 8.0 * X[:, 3])
+    met = 0
+    for k, soc in [(1, 0.3), (3, 0.5), (5, 0.2), (7, 0.9)]:
+        lo, hi = soc - 0.05, soc + 0.05
+        planner.solves = 0
+        gain = planner.rollout_gain(session, k, lo, hi)
+        side_by_side = planner.solves
+        planner.solves = 0
+        assert gain == pytest.approx(planner.rollout(session, k, hi) - planner.rollout(session, k, lo), abs=1e-9)
+        met += side_by_side < planner.solves  # the two paths met before the session's end
+    assert met >= 2
+    assert planner.rollout_gain(session, 4, 0.5, 0.5) == 0.0
+
+
 def test_post_features_by_hand(session):
     prices = np.array([50.0, 40.0, 70.0, 55.0, 25.0, 40.0, 40.0, 40.0])  # psi_t at k = 2, then the forecast
     x = post_features(session, 2, 0.55, prices, *SCALE)

@@ -9,7 +9,7 @@ post-decision state's features (:func:`post_features`). The LP stays exact; with
 
 Learning w (:meth:`HybridPlanner.soc_value_samples`): on an EV's own training session, at each step k of the
 hybrid's own path, the SoC after the step is moved by -eps and +eps, and the hybrid replays the rest of the session
-from each on the session's real prices, earning G- and G+ (:meth:`HybridPlanner.rollout`). Beside them, the LP's
+from each on the session's real prices, earning G- and G+ (:meth:`HybridPlanner.rollout_gain`). Beside them, the LP's
 own values of the same two SoCs on the forecast made at k, V- and V+. The sample is
 
     y = ((G+ - G-) - (V+ - V-)) / (s+ - s-)
@@ -37,6 +37,8 @@ FEATURES = ("hours_left", "hour_sin", "hour_cos", "soc", "soc_departure", "soc_a
 SoCValueFn = Callable[[np.ndarray], np.ndarray]
 #: the SoC move of a sample, fraction of capacity (each side)
 SOC_STEP = 0.05
+#: two replays whose SoCs differ by no more than this at the same step are taken to go on identically
+MERGED_SOC = 1e-9
 
 
 def post_features(session: Session, k: int, soc_next: float, prices_usd_per_mwh: np.ndarray,
@@ -88,6 +90,8 @@ class HybridPlanner:
         self.soc_value = soc_value
         self.solves = 0
         self.solve_time_s = 0.0
+        self._targets_of: Session | None = None
+        self._targets_at: tuple[np.ndarray, np.ndarray] = (np.zeros(0, dtype=bool), np.zeros(0))
 
     def prices(self, session: Session, k: int) -> np.ndarray:
         """(T - k,) $/MWh: psi_t (known) and the forecast of the hours after it, as the plan of step k sees them."""
@@ -115,18 +119,40 @@ class HybridPlanner:
         """a_t, fraction of capacity: the first action of :meth:`plan`, as the environment applies it."""
         return self.plan(session, k, soc).action
 
+    def _targets(self, session: Session) -> tuple[np.ndarray, np.ndarray]:
+        """The session's anxiety targets at every step (inside, SoC_x), computed once per session."""
+        if self._targets_of is not session:
+            self._targets_of, self._targets_at = session, session.anxiety_targets(np.arange(session.duration_h))
+        return self._targets_at
+
+    def _step(self, session: Session, j: int, soc: float, action: float | None = None) -> tuple[float, float]:
+        """(reward, SoC_{t+1}) of step ``j`` from ``soc`` on the session's real prices, by the MDP's own arithmetic
+        (:meth:`ChargingMDP.step`); ``action`` None: the hybrid's own."""
+        inside, socx = self._targets(session)
+        a = self.act(session, j, soc) if action is None else action
+        step = self.lp.mdp.step(a, soc, float(session.session_prices_usd_per_mwh[j]), float(socx[j]),
+                                float(session.soc_departure), inside=bool(inside[j]), last=j == session.duration_h - 1)
+        return float(sum(step.reward)), float(step.soc_next)
+
     def rollout(self, session: Session, k: int, soc: float) -> float:
-        """The reward the hybrid earns on steps ``k .. T-1`` from SoC ``soc`` on the session's real prices (each
-        step by the MDP's own arithmetic, :meth:`ChargingMDP.step`)."""
-        mdp, T = self.lp.mdp, session.duration_h
-        inside, socx = session.anxiety_targets(np.arange(T))
+        """The reward the hybrid earns on steps ``k .. T-1`` from SoC ``soc`` on the session's real prices."""
         total = 0.0
-        for j in range(k, T):
-            step = mdp.step(self.act(session, j, soc), soc, float(session.session_prices_usd_per_mwh[j]),
-                            float(socx[j]), float(session.soc_departure), inside=bool(inside[j]), last=j == T - 1)
-            total += float(sum(step.reward))
-            soc = float(step.soc_next)
+        for j in range(k, session.duration_h):
+            reward, soc = self._step(session, j, soc)
+            total += reward
         return total
+
+    def rollout_gain(self, session: Session, k: int, soc_low: float, soc_high: float) -> float:
+        """``rollout(k, soc_high) - rollout(k, soc_low)``, the two replays played side by side: once they reach the
+        same SoC (to :data:`MERGED_SOC`) at the same step, the hybrid plays the rest identically from both (it is
+        deterministic), so the replay stops there."""
+        gain = 0.0
+        for j in range(k, session.duration_h):
+            if abs(soc_high - soc_low) <= MERGED_SOC:
+                break
+            (r_high, soc_high), (r_low, soc_low) = self._step(session, j, soc_high), self._step(session, j, soc_low)
+            gain += r_high - r_low
+        return gain
 
     def soc_value_samples(self, session: Session, soc_step: float = SOC_STEP) -> tuple[np.ndarray, np.ndarray]:
         """Samples of the correction along the hybrid's own path through ``session`` (module docstring):
@@ -134,8 +160,7 @@ class HybridPlanner:
         with a later one (n = T - 1)."""
         if not 0 < soc_step <= 0.5:
             raise ValueError(f"soc_step must be in (0, 0.5], got {soc_step}")
-        mdp, T = self.lp.mdp, session.duration_h
-        inside, socx = session.anxiety_targets(np.arange(T))
+        T = session.duration_h
         X = np.zeros((max(T - 1, 0), len(FEATURES)), dtype=np.float32)
         y = np.zeros(max(T - 1, 0), dtype=np.float32)
         soc = float(session.soc_arrival)
@@ -144,13 +169,11 @@ class HybridPlanner:
             first = self.plan(session, k, soc)
             s_next = first.soc_next
             lo, hi = max(s_next - soc_step, 0.0), min(s_next + soc_step, 1.0)
-            gain = self.rollout(session, k + 1, hi) - self.rollout(session, k + 1, lo)
+            gain = self.rollout_gain(session, k + 1, lo, hi)
             later = prices[1:]  # the plan of step k's view of the hours after it
             planned = (self._solve(session, k + 1, hi, later).objective
                        - self._solve(session, k + 1, lo, later).objective)
             X[k] = post_features(session, k, s_next, prices, self.price_mean_usd_per_mwh, self.price_std_usd_per_mwh)
             y[k] = (gain - planned) / (hi - lo)
-            step = mdp.step(first.action, soc, float(session.session_prices_usd_per_mwh[k]), float(socx[k]),
-                            float(session.soc_departure), inside=bool(inside[k]), last=False)
-            soc = float(step.soc_next)
+            _, soc = self._step(session, k, soc, first.action)
         return X, y
