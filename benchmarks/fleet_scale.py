@@ -63,6 +63,7 @@ def _child(n: int, args: argparse.Namespace, out: Path) -> None:
                        "min_available_nodes": n},
         "sac": {"learning_starts": args.learning_starts, "batch_size": args.batch},
         "evaluation": {"sessions_per_type": args.sessions},
+        "hybrid": {"enabled": False},  # the policy's federation is what scales here
     })
     t0 = time.perf_counter()
     train(cfg, out, progress=False, overwrite=True)

@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"CAISO file not found: {args.caiso}")
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     base = {"prices": {"source": "caiso", "path": str(args.caiso)}, "federation": {"eval_every": 0},
-            "evaluation": {"sessions_per_type": args.sessions}}
+            "evaluation": {"sessions_per_type": args.sessions}, "hybrid": {"enabled": False}}  # the policy's speed
     if args.rounds is not None:
         base["federation"]["num_rounds"] = args.rounds
     cfg0 = load_config(args.config, base)

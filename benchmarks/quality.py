@@ -12,15 +12,17 @@ evaluate both on the fixed evaluation sessions, print the share of optimal savin
     python benchmarks/quality.py --main-job         # the README's main job, timed, its policy against MPC
     python benchmarks/quality.py --skip-train --out DIR --config configs/quality.yaml --eval-seed 777
                                                 # + every controller on a second, untouched draw of sessions
-    python benchmarks/quality.py --config configs/hybrid.yaml --modes federated --controllers uncontrolled,mpc,optimal
-                                                # the hybrid controller against the MPC (~22 min, 2 cores)
+    python benchmarks/quality.py --config configs/quality.yaml --modes federated --controllers uncontrolled,mpc,optimal
+                                                # the hybrid controller (the default learns it) against the MPC
 
 Targets: share >= 0.80 for every user type (goal 0.90), and federated >= local-only on
-the user-type average; the quality set-up's federated training within 4 minutes on 2 cores.
+the user-type average; the quality set-up's federated training within 4 minutes on 2 cores for the
+policy alone (``--set hybrid.enabled=false``; the default also learns the hybrid controller, which is
+scored against the MPC: hybrid - MPC >= 0 on every type and the pooled paired interval above 0).
 ``--main-job`` runs the README's first command after the install (``fedcharge train``, ``evaluate``,
 ``report`` on the embedded default, through the CLI as a user runs it) and prints its wall time
 (target: 6 minutes on 2 cores) and its policy's share against the MPC's on every user type
-(target: >= 0.9 x). Training uses ``fedcharge.launch.training.train`` (what
+(target: >= 0.9 x), and the hybrid's beside them. Training uses ``fedcharge.launch.training.train`` (what
 ``fedcharge train`` runs); evaluation uses ``fedcharge.evaluation.evaluate_run``. Both runs
 get the same evaluation sessions (same config seed; each run directory saves its copy).
 Results: OUT/quality.json and the rich tables on stdout.
@@ -73,8 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override, e.g. sac.updates_per_step=4 (repeatable)")
     ap.add_argument("--controllers", default="uncontrolled,threshold,mpc,smpc,optimal,policy",
-                    help="controllers to evaluate (mpc: ~20 s per 200 sessions per type; smpc, the scenario "
-                    "MPC: ~45 s)")
+                    help="controllers to evaluate besides what the run learns (policy, and hybrid where it learns "
+                    "it; mpc: ~20 s per 200 sessions per type; smpc, the scenario MPC: ~45 s)")
     ap.add_argument("--main-job", action="store_true",
                     help="run the README's main job instead (embedded default, no CAISO file needed)")
     ap.add_argument("--skip-train", action="store_true", help="evaluate the runs already in --out")
@@ -208,8 +210,8 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
         over = json.loads(json.dumps(overrides))
         over.setdefault("federation", {})["mode"] = mode
         cfg = load_config(config, over)
-        if cfg.hybrid.enabled and "hybrid" not in controllers:  # the run learns it: score it too
-            controllers = [*controllers, "hybrid"]
+        learned = ["policy", "hybrid"] if cfg.hybrid.enabled else ["policy"]  # what the run learns is scored
+        controllers = [*controllers, *(c for c in learned if c not in controllers)]
         run_dir = out_dir / mode
         t_train = None
         if not args.skip_train:
@@ -228,8 +230,9 @@ def _run_config(config, out_dir, args, overrides, modes, controllers, console, e
         types = [t.name for t in cfg.users.types]
         shares = {ut: res.share("policy", ut) for ut in types}
         if t_train is not None:
-            console.print(f"{mode}: training {t_train:.0f} s end to end ({cfg.federation.num_rounds} rounds; "
-                          f"target for the quality set-up: <= {TRAIN_TARGET_S:.0f} s on 2 cores)")
+            also = "with the hybrid's correction; " if cfg.hybrid.enabled else ""
+            console.print(f"{mode}: training {t_train:.0f} s end to end ({cfg.federation.num_rounds} rounds; {also}"
+                          f"target for the quality set-up's policy alone: <= {TRAIN_TARGET_S:.0f} s on 2 cores)")
         if "mpc" in controllers:
             console.print(f"{mode}: policy / MPC share: " + ", ".join(
                 f"{ut} {shares[ut]:.3f} / {res.share('mpc', ut):.3f} = {shares[ut] / res.share('mpc', ut):.2f}"
@@ -341,8 +344,11 @@ def _main_job(out: Path, console) -> int:
     ok = all(r >= MPC_RATIO_TARGET for r in ratios.values())
     console.print(f"policy >= {MPC_RATIO_TARGET} x MPC on every user type: "
                   + ("[green]yes[/]" if ok else "[red]no[/]"))
-    (out / "main_job.json").write_text(json.dumps({"wall_s": total, "steps_s": walls, "policy_over_mpc": ratios},
-                                                  indent=2))
+    hybrid = (ev.get("hybrid_minus_reference") or {}).get("mpc") or {}  # user type -> [diff, low, high]
+    for ut, (d, lo, hi) in hybrid.items():
+        console.print(f"  {ut:<9} hybrid {share[('hybrid', ut)]:.3f}  hybrid - MPC {d:+.3f} [{lo:+.3f}, {hi:+.3f}]")
+    (out / "main_job.json").write_text(json.dumps({"wall_s": total, "steps_s": walls, "policy_over_mpc": ratios,
+                                                   "hybrid_minus_mpc": hybrid}, indent=2))
     return 0
 
 

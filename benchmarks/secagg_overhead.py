@@ -46,6 +46,7 @@ def _child(n: int, shares: float | None, args: argparse.Namespace, out: Path) ->
         "fleet": {"size": n},
         "federation": {"num_rounds": args.rounds, "episodes_per_round": args.episodes, "eval_every": 0,
                        "secagg": {"enabled": shares is not None, "num_shares": shares or 1.0}},
+        "hybrid": {"enabled": False},  # the policy's federation is what SecAgg+ is timed on
     })
     secagg = shares is not None
     t0 = time.perf_counter()

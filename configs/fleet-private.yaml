@@ -36,6 +36,9 @@ federation:
   secagg:                     # Flower's SecAgg+: each EV masks its weights, the server unmasks only the sum
     enabled: true
 
+hybrid:
+  enabled: false              # the EVs differ (battery, charger, habits): the hybrid is not played EV by EV
+
 pretrain:
   rounds: 40                  # rounds on 10 simulated EVs, each every round, no DP (RUN_DIR/pretrain)
 

@@ -23,6 +23,9 @@ federation:
   fraction_train: 0.1         # Flower's FedAvg samples 10 % of the connected EVs (10 of 100) a round
   min_available_nodes: 10     # a round starts once 10 EVs are connected
 
+hybrid:
+  enabled: false              # the EVs differ (battery, charger, habits): the hybrid is not played EV by EV
+
 pretrain:
   rounds: 40                  # rounds on 10 simulated EVs, each every round, no DP (RUN_DIR/pretrain, reused)
 

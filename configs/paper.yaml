@@ -33,3 +33,7 @@ sac:
 federation:
   num_rounds: 250             # Flower rounds ...
   episodes_per_round: 1       # ... of one session per agent; the default: 80 rounds of 40 sessions
+
+hybrid:
+  enabled: false              # the paper's controller is the SAC policy alone; the default also learns the
+                              # hybrid, the MPC with a federated value of SoC (docs/model.md §9)

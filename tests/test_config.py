@@ -73,8 +73,7 @@ def test_paper_yaml_is_the_paper_setup():
     assert (p.federation.num_rounds, p.federation.episodes_per_round) == (250, 1)
 
 
-@pytest.mark.parametrize("name, max_settings", [("paper", 45), ("quality", 45), ("fleet", 45), ("fleet-private", 45),
-                                                ("hybrid", 45)])
+@pytest.mark.parametrize("name, max_settings", [("paper", 45), ("quality", 45), ("fleet", 45), ("fleet-private", 45)])
 def test_shipped_configs_are_overlays_with_a_comment_per_setting(name, max_settings):
     """A shipped config holds only what it changes from the default (every setting it names differs from
     the default, or belongs to a section that does), each with a comment."""
@@ -380,11 +379,15 @@ def test_quality_yaml_is_the_default_setup_scored_on_1000_sessions():
     assert q == d
 
 
-def test_hybrid_yaml_is_the_quality_setup_with_the_hybrid():
-    """configs/hybrid.yaml: configs/quality.yaml with the hybrid's correction learned beside the policy."""
-    h, q = load_config(REPO / "configs" / "hybrid.yaml"), load_config(REPO / "configs" / "quality.yaml")
-    assert h.hybrid.enabled and not q.hybrid.enabled
-    assert h.model_copy(update={"hybrid": q.hybrid}) == q
+def test_the_default_learns_the_hybrid_and_the_paper_and_the_fleets_do_not():
+    """The default set-up (and so the main job and configs/quality.yaml) learns the hybrid beside the policy; the
+    paper's set-up is the policy alone, and a fleet whose EVs differ cannot play it, so its configs turn it off."""
+    assert load_config().hybrid.enabled and load_config(REPO / "configs" / "quality.yaml").hybrid.enabled
+    for name in ("paper.yaml", "fleet.yaml", "fleet-private.yaml"):
+        assert not load_config(REPO / "configs" / name).hybrid.enabled, name
+    with pytest.raises(ConfigError, match="hybrid.enabled with a fleet whose EVs differ"):
+        load_config(None, overrides={"fleet": {"size": 6, "capacity_kwh": [40.0, 90.0]}})
+    assert load_config(None, overrides={"fleet": {"size": 6}}).hybrid.enabled  # EVs alike: each plays it
 
 
 def test_fleet_yaml_is_the_default_setup_as_a_pretrained_fleet():

@@ -113,7 +113,9 @@ def _fleet_cfg(rounds: int, **dp) -> Config:
         "fleet": VARIED, "observation": {"charge_rate": True},
         "prices": {"model_days": 45},
         "sac": {"learning_starts": 8, "batch_size": 8, "buffer_size": 2000},
-        "federation": {"num_rounds": rounds, "eval_every": 0, "fraction_train": 0.25,
+        # two sessions a round: an EV sampled for the first time holds a batch (8 transitions) and takes gradient
+        # steps in its round, also where one session of its is shorter than 8 hours (~30 % are)
+        "federation": {"num_rounds": rounds, "eval_every": 0, "fraction_train": 0.25, "episodes_per_round": 2,
                        "dp": {"enabled": bool(dp), **dp}},
     })
     return cfg

@@ -217,6 +217,11 @@ def test_hybrid_needs_a_run_trained_with_it(tiny_run, tmp_path):
     assert res.exit_code == 2
     assert "controller 'hybrid' needs a run trained with hybrid.enabled: true" in res.output
     assert "Traceback" not in res.output
+    # a corrupt checkpoints/policy.json is named as such, not taken for a run without the hybrid
+    (run / "checkpoints" / "policy.json").write_text('{"obs_dim": 3, ')
+    res = CliRunner().invoke(app, ["evaluate", str(run), "--controllers", "mpc,hybrid"])
+    assert res.exit_code != 0 and "policy.json" in res.output and "not valid JSON" in res.output, res.output
+    assert "needs a run trained with" not in res.output and "Traceback" not in res.output
 
 
 def test_serve_runs_the_hybrid_as_simulate_week_does(hybrid_run, tmp_path):

@@ -453,9 +453,10 @@ class HybridConfig(_Model):
     critics. ``fedcharge evaluate --controllers hybrid``, ``simulate-week`` and ``serve`` then run it.
     """
 
-    enabled: bool = Field(False, description="train the hybrid's SoC-value correction beside the policy")
+    enabled: bool = Field(True, description="train the hybrid's SoC-value correction beside the policy (default on; "
+                          "off: the policy alone, 1.2-2.3x faster to train)")
     sessions_per_round: Int = Field(
-        15, ge=1, description="training sessions per agent per round replayed for samples (each ~0.4 s of LPs)")
+        15, ge=1, description="training sessions per agent per round replayed for samples (each ~0.1 s of LPs)")
     soc_step: Float = Field(0.05, gt=0, le=0.5,
                             description="the SoC move (fraction of capacity, each side) whose value is sampled")
     hidden: list[Width] = Field(default_factory=lambda: [64, 64], min_length=1,
@@ -795,6 +796,9 @@ class Config(_Model):
                                  "would be the fleet's own; take another seed")
             if fed.mode != "federated":
                 raise ValueError(f"pretrain needs mode 'federated' (a '{fed.mode}' run has no global model to start)")
+        if self.hybrid.enabled and self.fleet.varies:
+            raise ValueError("hybrid.enabled with a fleet whose EVs differ (fleet.*_std, capacity_kwh, charger_kw): "
+                             "the hybrid is not played EV by EV there; set hybrid.enabled: false")
         if fed.mode == "centralized" and self.fleet.varies:
             raise ValueError("federation.mode 'centralized' pools the sessions of the user types; a fleet's "
                              "personal variation (fleet.*_std, capacity_kwh, charger_kw) needs 'federated' or 'local'")

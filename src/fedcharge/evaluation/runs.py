@@ -69,14 +69,12 @@ def load_run_policy(run_dir: Path, cfg: Config, name: str = "policy", round: int
 
 
 def has_trained_hybrid(run_dir: Path) -> bool:
-    """Whether ``run_dir``'s networks include the hybrid's correction (trained with ``hybrid.enabled``)."""
+    """Whether ``run_dir``'s networks include the hybrid's correction (trained with ``hybrid.enabled``); an
+    unreadable checkpoints/policy.json is a :class:`~fedcharge.rundir.CorruptFileError`."""
     run = RunDir(run_dir)
     if not (run.has_policy() and run.policy_dims.is_file()):
         return False
-    try:
-        dims = json.loads(run.policy_dims.read_text(encoding="utf-8"))
-    except (OSError, ValueError, UnicodeDecodeError):
-        return False
+    dims = run.policy_dimensions()  # a corrupt file: its CorruptFileError, not "not trained with it"
     return isinstance(dims, dict) and bool(dims.get("soc_value"))
 
 

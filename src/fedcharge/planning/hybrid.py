@@ -103,11 +103,11 @@ class HybridPlanner:
         self.solve_time_s += first.solve_time_s
         return first
 
-    def plan(self, session: Session, k: int, soc: float) -> FirstStep:
+    def plan(self, session: Session, k: int, soc: float, prices: np.ndarray | None = None) -> FirstStep:
         """The first step of the plan of step ``k`` from SoC ``soc``: the MPC's, then, where there is a later step
         and a network, re-solved with w at the MPC's SoC after the step (w is taken as constant over the step's
-        SoCs)."""
-        prices = self.prices(session, k)
+        SoCs). ``prices``: :meth:`prices` of step k, where the caller has them."""
+        prices = self.prices(session, k) if prices is None else prices
         first = self._solve(session, k, soc, prices)
         if self.soc_value is None or k >= session.duration_h - 1:
             return first
@@ -166,7 +166,7 @@ class HybridPlanner:
         soc = float(session.soc_arrival)
         for k in range(T - 1):
             prices = self.prices(session, k)
-            first = self.plan(session, k, soc)
+            first = self.plan(session, k, soc, prices)
             s_next = first.soc_next
             lo, hi = max(s_next - soc_step, 0.0), min(s_next + soc_step, 1.0)
             gain = self.rollout_gain(session, k + 1, lo, hi)

@@ -434,6 +434,19 @@ class RunDir:
         return sorted(int(p.stem.rsplit("_", 1)[1]) for p in self.checkpoints.glob("global_round_[0-9]*.npz")
                       if p.stem.rsplit("_", 1)[1].isdigit())
 
+    def policy_dimensions(self) -> Any:
+        """checkpoints/policy.json, the networks' dimensions (:meth:`SACAgent.dims`), as read; a missing file is a
+        FileNotFoundError, an unreadable one a :class:`CorruptFileError`."""
+        if not self.policy_dims.is_file():
+            raise FileNotFoundError(f"no {self.policy_dims} (the networks' dimensions): train the run again "
+                                    "with this version of fedcharge")
+        try:
+            return json.loads(self.policy_dims.read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise CorruptFileError(self.policy_dims, f"not valid JSON ({exc})") from None
+        except OSError as exc:
+            raise CorruptFileError(self.policy_dims, f"unreadable ({exc.strerror or exc})") from None
+
     def load_policy(self, which: str | int = "global", round: int | None = None) -> "SACAgent":
         """A :class:`~fedcharge.learner.SACAgent` with a checkpoint's weights (actor + critics).
 
@@ -444,14 +457,8 @@ class RunDir:
         from fedcharge.learner.runtime import configure
         from fedcharge.learner.sac import SACAgent
 
-        if not self.policy_dims.is_file():
-            raise FileNotFoundError(f"no {self.policy_dims} (the networks' dimensions): train the run again "
-                                    "with this version of fedcharge")
+        dims = self.policy_dimensions()
         weights = self.load_weights(which, round)
-        try:
-            dims = json.loads(self.policy_dims.read_text(encoding="utf-8"))
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise CorruptFileError(self.policy_dims, f"not valid JSON ({exc})") from None
         sac = dims.get("sac") if isinstance(dims, dict) else None
         if isinstance(sac, dict):  # the process's XLA threads and compilation cache, as training's
             configure(sac.get("num_threads", 1), str(sac.get("compile_cache", "user")), self.path)
