@@ -67,6 +67,7 @@ TINY: dict[str, Any] = {
             "actor_hidden": [32, 32], "critic_hidden": [32, 32]},
     "federation": {"num_rounds": 2, "eval_every": 0, "eval_sessions": 2, "agents": ["standard", "early"]},
     "evaluation": {"sessions_per_type": 3, "smpc_scenarios": 2},
+    "hybrid": {"enabled": False},  # the policy alone: a tiny run stays seconds (the hybrid's inputs: test_hybrid)
 }
 
 
@@ -1024,6 +1025,8 @@ def combo_cases() -> list[Case]:
          r"duplicate"),
         ("centralized mode with fleet variation",
          {"federation": {"mode": "centralized"}, "fleet": {"size": 2, "arrival_shift_std_h": 1.0}}, r"centralized"),
+        ("the hybrid with fleet variation",
+         {"hybrid": {"enabled": True}, "fleet": {"size": 2, "arrival_shift_std_h": 1.0}}, r"hybrid\.enabled"),
         ("observation.price_history_h 5 > prices.history_h 3",
          {"prices": {"history_h": 3}, "observation": {"price_history_h": 5}},
          all_of(r"price_history_h", r"prices\.history_h")),

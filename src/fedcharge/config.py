@@ -796,9 +796,6 @@ class Config(_Model):
                                  "would be the fleet's own; take another seed")
             if fed.mode != "federated":
                 raise ValueError(f"pretrain needs mode 'federated' (a '{fed.mode}' run has no global model to start)")
-        if self.hybrid.enabled and self.fleet.varies:
-            raise ValueError("hybrid.enabled with a fleet whose EVs differ (fleet.*_std, capacity_kwh, charger_kw): "
-                             "the hybrid is not played EV by EV there; set hybrid.enabled: false")
         if fed.mode == "centralized" and self.fleet.varies:
             raise ValueError("federation.mode 'centralized' pools the sessions of the user types; a fleet's "
                              "personal variation (fleet.*_std, capacity_kwh, charger_kw) needs 'federated' or 'local'")
@@ -807,6 +804,9 @@ class Config(_Model):
             if self.fleet.charger_kw[1] / lo_cap > 1.0:
                 raise ValueError(f"fleet.charger_kw up to {self.fleet.charger_kw[1]} kW on a {lo_cap} kWh battery "
                                  "charges more than the whole battery in an hour (a_max > 1)")
+        if self.hybrid.enabled and self.fleet.varies:
+            raise ValueError("hybrid.enabled with a fleet whose EVs differ (fleet.*_std, capacity_kwh, charger_kw): "
+                             "the hybrid is not played EV by EV there; set hybrid.enabled: false")
         return self
 
     @model_validator(mode="after")
