@@ -17,8 +17,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("check", [patches.check_flower_internals, patches.check_ray_internals,
-                                   patches.check_actor_pool_internals],
-                         ids=["flower-polling", "ray-sigterm", "flower-actor-pool"])
+                                   patches.check_actor_pool_internals, patches.check_backend_internals],
+                         ids=["flower-polling", "ray-sigterm", "flower-actor-pool", "flower-ray-backend"])
 def test_each_patch_matches_the_pinned_version(check):
     check()
 
@@ -136,3 +136,65 @@ def test_the_actor_pool_check_fails_loudly_and_leaves_flower_alone(monkeypatch, 
     with caplog.at_level("WARNING"), patches.node_affine_actors() as on:
         assert not on and BasicActorPool.submit is submit
     assert "Flower's actor pool left as it is" in caplog.text
+
+
+@pytest.mark.slow
+def test_ray_shuts_down_only_after_the_calls_under_way_have_ended():
+    """Flower's RayBackend.terminate shuts Ray down while a worker thread still waits in ray.get for a busy
+    actor (a Ray call after the shutdown ends the process with exit code 1). Inside the patch, terminate
+    ends the busy actor, the call returns with an error, and only then does Ray shut down; a call that
+    comes after is refused without touching Ray."""
+    import shutil
+    import tempfile
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    import ray
+    from flwr.common.constant import PARTITION_ID_KEY
+    from flwr.server.superlink.fleet.vce.backend.raybackend import RayBackend
+
+    @ray.remote
+    class Busy:  # a ClientApp actor in the middle of a long round
+        def run(self, *_job):
+            time.sleep(120)
+
+        def terminate(self):  # what Flower's terminate asks of each idle actor
+            pass
+
+    ray_tmp = tempfile.mkdtemp(prefix="fcray-")  # short: Ray's socket paths must stay < 108 chars
+    ray.init(num_cpus=1, include_dashboard=False, _temp_dir=ray_tmp, logging_level="ERROR")
+    try:
+        backend = RayBackend.__new__(RayBackend)
+        backend.pool, backend.app_fn = _pool_of([Busy.remote()]), lambda: None
+        context = SimpleNamespace(node_config={PARTITION_ID_KEY: 0})
+        ended: dict[str, object] = {}
+
+        def call():
+            try:
+                backend.process_message("message", context)
+            except Exception as exc:  # what Flower's worker reports as the message's error
+                ended.update(error=type(exc).__name__, ray_up=ray.is_initialized(), at=time.monotonic())
+
+        with patches.ray_outlives_its_callers() as on:
+            assert on
+            worker = threading.Thread(target=call)
+            worker.start()
+            deadline = time.monotonic() + 30
+            while not backend.pool._future_to_actor and time.monotonic() < deadline:  # the call is under way
+                time.sleep(0.05)
+            assert backend.pool._future_to_actor
+            t0 = time.monotonic()
+            backend.terminate()
+            shut = time.monotonic()
+            worker.join(timeout=5)
+            assert not ray.is_initialized()
+            assert ended["error"] == "ActorDiedError" and ended["ray_up"] is True and ended["at"] <= shut
+            assert shut - t0 < patches.CALLERS_WAIT_S
+            with pytest.raises(RuntimeError, match="shutting down"):
+                backend.process_message("late message", context)
+        assert RayBackend.terminate is getattr(RayBackend.terminate, "__wrapped__", RayBackend.terminate)
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+        shutil.rmtree(ray_tmp, ignore_errors=True)

@@ -447,6 +447,60 @@ def test_a_profile_send_starts_at_once_and_goes_on_as_a_task_that_can_be_cancell
     assert at_once == [1] and got == "Accepted" and sent == [1, 2] and not locked
 
 
+def test_a_charge_point_retries_a_csms_going_down_and_not_a_refused_password():
+    """On 127.0.0.1: a CSMS going down accepts the charger's TCP connection and closes it before the handshake's
+    answer (twice), then one serves it: the charger retries until it is in. A CSMS that answers 401 (a wrong
+    password) is not retried: the refusal is raised at once."""
+    from websockets.asyncio.server import serve
+    from websockets.exceptions import InvalidStatus
+
+    from fedcharge.serve.simulator import open_connection
+
+    async def main():
+        closed = []
+
+        async def going_down(reader, writer):  # reads the handshake, answers nothing, closes
+            await reader.readuntil(b"\r\n\r\n")
+            closed.append(time.monotonic())
+            writer.close()
+
+        async def handler(ws):
+            await ws.send("hello " + ws.request.path)
+
+        def refuse(connection, request):
+            return connection.respond(401, "wrong password\n")
+
+        down = await asyncio.start_server(going_down, "127.0.0.1", 0)
+        port = down.sockets[0].getsockname()[1]
+
+        async def restart():  # after two closed handshakes the CSMS is back on the same port
+            while len(closed) < 2:
+                await asyncio.sleep(0.01)
+            down.close()
+            await down.wait_closed()
+            return await serve(handler, "127.0.0.1", port, subprotocols=["ocpp2.1"])
+
+        back = asyncio.ensure_future(restart())
+        t0 = time.monotonic()
+        ws = await open_connection(f"ws://127.0.0.1:{port}/ev-0", "ocpp2.1", {}, timeout_s=20)
+        got, waited = await ws.recv(), time.monotonic() - t0
+        await ws.close()
+        server = await back
+        server.close()
+        async with serve(handler, "127.0.0.1", 0, subprotocols=["ocpp2.1"], process_request=refuse) as refusing:
+            port2 = refusing.sockets[0].getsockname()[1]
+            t1 = time.monotonic()
+            with pytest.raises(InvalidStatus, match="401"):
+                await open_connection(f"ws://127.0.0.1:{port2}/ev-0", "ocpp2.1", {}, timeout_s=20)
+            refused_after = time.monotonic() - t1
+        return len(closed), got, waited, refused_after
+
+    n_closed, got, waited, refused_after = asyncio.run(main())
+    assert n_closed == 2 and got == "hello /ev-0"
+    assert 0.9 < waited < 10  # two retries, 0.5 s apart
+    assert refused_after < 2
+
+
 def test_the_profile_the_csms_sends_is_valid_ocpp_on_both_versions():
     """SetChargingProfile is built by the CSMS and sent without the ocpp package's schema check (it costs more
     than the rest of a control step): the schema of each version accepts it, a discharge and a charge."""

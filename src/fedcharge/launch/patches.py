@@ -36,6 +36,15 @@ silently at run time). At run time a failed check only logs a warning and leaves
    state. While inside :func:`node_affine_actors`, ``submit`` takes the actor that ran the node last
    where that one is idle, else Flower's choice; what runs, and where the reply goes, are Flower's.
    Check: :func:`check_actor_pool_internals`.
+4. **Flower 1.42, simulation runtime: Ray shut down under running calls** (:func:`ray_outlives_its_callers`).
+   When the runtime stops (an interrupt, a failure), ``RayBackend.terminate`` ends the idle actors and
+   calls ``ray.shutdown()`` at once, while Flower's worker threads may still wait in ``ray.get`` for a
+   busy actor's reply. A Ray call after the shutdown makes Ray's core worker end the whole process with
+   exit code 1 ("The core worker has already been shutdown"), before fedcharge can mark the run
+   interrupted and exit 130 / 143. While inside, ``terminate`` first refuses new calls, ends the busy
+   actors (``ray.kill``: their callers' ``ray.get`` raises at once) and waits up to
+   :data:`CALLERS_WAIT_S` for the calls to return; then Flower's own ``terminate`` runs. A normal end
+   has no call under way and is unchanged. Check: :func:`check_backend_internals`.
 """
 
 from __future__ import annotations
@@ -261,3 +270,84 @@ def node_affine_actors() -> Iterator[bool]:
         yield True
     finally:
         BasicActorPool.submit = orig  # type: ignore[method-assign]
+
+
+# ----------------------------------------------------------------------------- 4. Ray shut down after its callers
+_PROCESS_PARAMS = ["self", "message", "context"]
+CALLERS_WAIT_S = 10.0
+"""Seconds :func:`ray_outlives_its_callers` waits for the ClientApp calls under way to end before Ray shuts down."""
+
+
+def check_backend_internals() -> None:
+    """Raise :class:`InternalsChanged` unless Flower's ``RayBackend.process_message(self, message, context)``
+    runs a message on an actor of ``self.pool`` (whose busy actors are the values of ``_future_to_actor``)
+    and ``RayBackend.terminate(self)`` shuts Ray down."""
+    # flwr: only the simulation runtime needs it (keeps the CLI's start-up fast)
+    from flwr.server.superlink.fleet.vce.backend.raybackend import RayBackend
+    from flwr.simulation.ray_transport.ray_actor import BasicActorPool
+
+    problems = []
+    process = getattr(RayBackend.process_message, "__wrapped__", RayBackend.process_message)
+    params = list(inspect.signature(process).parameters)
+    if params != _PROCESS_PARAMS:
+        problems.append(f"RayBackend.process_message takes {params}, not {_PROCESS_PARAMS}")
+    if "self.pool.submit" not in inspect.getsource(process):
+        problems.append("RayBackend.process_message no longer submits to self.pool")
+    terminate = getattr(RayBackend.terminate, "__wrapped__", RayBackend.terminate)
+    if list(inspect.signature(terminate).parameters) != ["self"] or "shutdown" not in terminate.__code__.co_names:
+        problems.append("RayBackend.terminate(self) no longer shuts Ray down")
+    submit = getattr(BasicActorPool.submit, "__wrapped__", BasicActorPool.submit)
+    if "self._future_to_actor[future] = actor" not in inspect.getsource(submit):
+        problems.append("BasicActorPool.submit no longer keeps its busy actors in _future_to_actor")
+    _raise_if_flower_changed(problems)
+
+
+@contextlib.contextmanager
+def ray_outlives_its_callers(wait_s: float = CALLERS_WAIT_S) -> Iterator[bool]:
+    """While inside, Flower's Ray backend ends the ClientApp calls under way before it shuts Ray down
+    (see the module's patch 4; yields whether it does: ``False`` with a warning where Flower's
+    internals differ)."""
+    # flwr and ray: only the simulation runtime needs them (keeps the CLI's start-up fast)
+    import ray
+    from flwr.server.superlink.fleet.vce.backend.raybackend import RayBackend
+
+    if not _patchable(check_backend_internals, "Flower's Ray backend left as it is"):
+        yield False
+        return
+    orig_process, orig_terminate = RayBackend.process_message, RayBackend.terminate
+    calls = threading.Condition()
+    state = {"busy": 0, "closing": False}
+
+    def process_message(self: Any, message: Any, context: Any) -> Any:
+        with calls:
+            if state["closing"]:  # Flower's worker reports it as the message's error, as any failed call
+                raise RuntimeError("the simulation runtime is shutting down")
+            state["busy"] += 1
+        try:
+            return orig_process(self, message, context)
+        finally:
+            with calls:
+                state["busy"] -= 1
+                calls.notify_all()
+
+    def terminate(self: Any) -> None:
+        with calls:
+            state["closing"] = True
+            busy = state["busy"] > 0
+        if busy and self.pool is not None:  # their ray.get returns (RayActorError) once the actor is gone
+            for actor in list(self.pool._future_to_actor.values()):
+                with contextlib.suppress(Exception):
+                    ray.kill(actor, no_restart=True)
+        with calls:
+            if not calls.wait_for(lambda: state["busy"] == 0, timeout=wait_s):
+                logging.getLogger(__name__).warning("%d ClientApp call(s) still under way after %.0f s; Ray "
+                                                    "shuts down under them", state["busy"], wait_s)
+        orig_terminate(self)
+
+    process_message.__wrapped__ = orig_process  # type: ignore[attr-defined]  # the check looks through them
+    terminate.__wrapped__ = orig_terminate  # type: ignore[attr-defined]
+    RayBackend.process_message, RayBackend.terminate = process_message, terminate  # type: ignore[method-assign]
+    try:
+        yield True
+    finally:
+        RayBackend.process_message, RayBackend.terminate = orig_process, orig_terminate  # type: ignore[method-assign]

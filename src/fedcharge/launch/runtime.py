@@ -91,15 +91,21 @@ def run_simulation(settings: RunSettings, n_nodes: int, cfg: Config, tmp: Path, 
 
     from fedcharge.federation import client_app as default_client  # flwr and jax, as above
     from fedcharge.federation.server_app import make_server_app  # flwr and jax, as above
-    from fedcharge.launch.patches import fast_message_polling, node_affine_actors, tune_grid  # flwr, as above
+    from fedcharge.launch.patches import (  # flwr, as above
+        fast_message_polling,
+        node_affine_actors,
+        ray_outlives_its_callers,
+        tune_grid,
+    )
 
     fed = cfg.federation
     backend_config: dict[str, dict[str, Any]] = {
         "client_resources": {"num_cpus": fed.client_num_cpus, "num_gpus": fed.client_num_gpus},
         "init_args": ray_init_args(ray_cluster(cfg), tmp)}
     try:
-        # Flower polls its LinkState every 5 ms, not 0.1 s; a node runs on the actor that ran it last (patches.py)
-        with fast_message_polling(), node_affine_actors():
+        # Flower polls its LinkState every 5 ms, not 0.1 s; a node runs on the actor that ran it last; Ray shuts
+        # down only after the ClientApp calls under way have ended (patches.py)
+        with fast_message_polling(), node_affine_actors(), ray_outlives_its_callers():
             flower_run_simulation(
                 # the config object (parsed once, in the CLI); the in-memory grid polls every 5 ms (patches.py)
                 server_app=make_server_app(settings, cfg, on_grid=tune_grid),

@@ -210,24 +210,13 @@ class SimulatedEV:
         return self._profiles[h]
 
     async def connect(self) -> None:
-        """Open the charge point's connection (retrying a refused one for ``connect_timeout_s``) and boot."""
-        from websockets.asyncio.client import connect  # as the CSMS's server: only where EVs connect
-
+        """Open the charge point's connection (:func:`open_connection`, for ``connect_timeout_s``) and boot."""
         headers = {}
         if self.password is not None:
             token = base64.b64encode(f"{self.entry.id}:{self.password}".encode()).decode()
             headers["Authorization"] = "Basic " + token
-        deadline = time.monotonic() + self.connect_timeout_s
-        while True:  # as a charger does: the CSMS may be starting, or restarting
-            try:
-                self.ws = await connect(f"{self.url.rstrip('/')}/{self.entry.id}",
-                                        subprotocols=[f"ocpp{self.version}"],  # type: ignore[list-item]
-                                        additional_headers=headers, ping_interval=None)
-                break
-            except OSError:
-                if time.monotonic() > deadline:
-                    raise
-                await asyncio.sleep(0.5)
+        self.ws = await open_connection(f"{self.url.rstrip('/')}/{self.entry.id}", f"ocpp{self.version}", headers,
+                                        self.connect_timeout_s)
         self.cp = (_Sim21 if self.version == "2.1" else _Sim201)(self.entry.id, self.ws, response_timeout=60)
         self.cp.ev = self
         self.runner = asyncio.ensure_future(self.cp.start())
@@ -251,6 +240,24 @@ class SimulatedEV:
             self.runner.cancel()
         if self.ws is not None:
             await self.ws.close()
+
+
+async def open_connection(url: str, subprotocol: str, headers: dict[str, str], timeout_s: float) -> Any:
+    """A WebSocket connection to ``url``, retried every 0.5 s for ``timeout_s`` seconds as a charger does while
+    the CSMS is starting or going down: refused, or closed before its handshake's answer. A handshake the CSMS
+    answers with a refusal (a wrong password: HTTP 401) is raised at once."""
+    from websockets.asyncio.client import connect  # as the CSMS's server: only where EVs connect
+    from websockets.exceptions import InvalidMessage  # likewise
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return await connect(url, subprotocols=[subprotocol],  # type: ignore[list-item]
+                                 additional_headers=headers, ping_interval=None)
+        except (OSError, InvalidMessage):
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.5)
 
 
 def build_evs(cfg: Config, prices: Any, entries: list[ChargePointEntry], version: str,
