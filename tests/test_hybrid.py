@@ -279,3 +279,46 @@ def test_a_hybrid_per_user_type_plays_each_type_with_its_own_network(cfg, sessio
     assert own.act(None, StepContext(session, 2, 0.4)) == single.act(None, StepContext(session, 2, 0.4))
     with pytest.raises(KeyError, match="no hybrid for user type 'early'"):
         own.begin(Session(**{**session.to_dict(), "user_type": "early"}))
+
+
+def test_a_concave_curve_of_soc_the_lp_takes_exactly(cfg, session):
+    """A SoCValueCurve is exact in the LP: a kink at SoC 0.5 (worth much below it, little above) stops the first
+    step there; a single segment of slope w is the linear term w; the objective is the plan's reward without it;
+    a curve that is not concave is refused."""
+    from fedcharge.planning.lp import SoCValueCurve
+
+    lp = SessionLP(cfg)
+    kink = SoCValueCurve(np.array([0.0, 0.5, 1.0]), np.array([1e4, -1e4]))
+    sol = lp.solve(session, k0=2, soc=0.4, next_soc_value=kink)
+    assert sol.soc[1] == pytest.approx(0.5, abs=1e-9)
+    assert sol.objective == pytest.approx(sum(sol.reward), abs=1e-7)
+    for w in (37.0, -12.0):
+        one = lp.solve(session, k0=2, soc=0.4, next_soc_value=SoCValueCurve(np.array([0.0, 1.0]), np.array([w])))
+        np.testing.assert_allclose(one.actions, lp.solve(session, k0=2, soc=0.4, next_soc_value=w).actions,
+                                   atol=1e-9)
+    with pytest.raises(ValueError, match="non-increasing"):
+        lp.solve(session, k0=2, soc=0.4, next_soc_value=SoCValueCurve(np.array([0.0, 0.5, 1.0]),
+                                                                      np.array([-1.0, 1.0])))
+
+
+def test_the_segmented_hybrid_plays_a_constant_w_as_the_one_slope_hybrid_and_its_curve_is_concave(session):
+    """With w the same at every SoC the hybrid over N segments (one LP a step) plays what the one-slope hybrid
+    (w at the MPC's SoC, two LPs) plays; with a w that rises in SoC its curve's slopes are pooled to be
+    non-increasing, and span the SoCs the step can reach."""
+    from fedcharge.planning.hybrid import _non_increasing
+
+    one = Config()
+    seg = Config.model_validate(one.model_dump() | {"hybrid": one.hybrid.model_dump() | {"soc_segments": 4}})
+    flat = lambda X: np.full(len(X), 23.0)  # noqa: E731
+    a = HybridPlanner(one, raised, *SCALE, soc_value=flat)
+    b = HybridPlanner(seg, raised, *SCALE, soc_value=flat)
+    soc = session.soc_arrival
+    for k in range(session.duration_h):
+        before = b.solves
+        assert b.act(session, k, soc) == pytest.approx(a.act(session, k, soc), abs=1e-9)
+        assert b.solves - before == 1
+        soc = min(max(soc + 0.9 * a.act(session, k, soc), 0.0), 1.0)
+    rising = HybridPlanner(seg, raised, *SCALE, soc_value=lambda X: 100.0 * X[:, FEATURES.index("soc")])
+    curve = rising.value_curve(session, 0, 0.3, rising.prices(session, 0))
+    assert curve.breaks[0] == 0.0 and curve.breaks[-1] == 1.0 and np.all(np.diff(curve.slopes) <= 0)
+    np.testing.assert_allclose(_non_increasing(np.array([3.0, 1.0, 2.0, 0.0])), [3.0, 1.5, 1.5, 0.0])

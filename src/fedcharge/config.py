@@ -461,6 +461,9 @@ class HybridConfig(_Model):
                             description="the SoC move (fraction of capacity, each side) whose value is sampled")
     hidden: list[Width] = Field(default_factory=lambda: [64, 64], min_length=1,
                                 description="the correction network's hidden layer widths")
+    soc_segments: Int = Field(0, ge=0, le=16, description="0: w read at the MPC's SoC after the step, one slope "
+                              "(two LPs a step); N: w over the SoCs the step can reach, N concave segments (one LP "
+                              "a step; 4: shares level with 0 on the real CAISO days, half the LPs)")
     learning_rate: Float = Field(1e-3, gt=0, lt=1, description="AdamW step size of the correction network")
     weight_decay: Float = Field(1e-4, ge=0, lt=1, description="AdamW weight decay")
     batch_size: Int = Field(256, ge=1, description="samples per gradient step")

@@ -27,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from fedcharge.config import Config
-from fedcharge.planning.lp import FirstStep, SessionLP
+from fedcharge.planning.lp import FirstStep, SessionLP, SoCValueCurve
 from fedcharge.session import Session
 
 #: the features of the post-decision state w is a function of, in order (:func:`post_features`)
@@ -69,6 +69,17 @@ def post_features(session: Session, k: int, soc_next: float, prices_usd_per_mwh:
                      future.max(), future[0]], dtype=np.float32)
 
 
+def _non_increasing(y: np.ndarray) -> np.ndarray:
+    """The non-increasing sequence closest to ``y`` in least squares (pool-adjacent-violators)."""
+    blocks: list[list[float]] = []  # [mean, count]
+    for v in y:
+        blocks.append([float(v), 1.0])
+        while len(blocks) > 1 and blocks[-2][0] < blocks[-1][0]:
+            (m2, n2), (m1, n1) = blocks.pop(), blocks.pop()
+            blocks.append([(m1 * n1 + m2 * n2) / (n1 + n2), n1 + n2])
+    return np.concatenate([np.full(int(n), m) for m, n in blocks])
+
+
 class HybridPlanner:
     """The MPC with a learned value of the SoC after the step (see the module docstring).
 
@@ -88,6 +99,7 @@ class HybridPlanner:
         self.price_mean_usd_per_mwh = float(price_mean_usd_per_mwh)
         self.price_std_usd_per_mwh = float(price_std_usd_per_mwh)
         self.soc_value = soc_value
+        self.segments = int(config.hybrid.soc_segments)
         self.solves = 0
         self.solve_time_s = 0.0
         self._targets_of: Session | None = None
@@ -97,7 +109,8 @@ class HybridPlanner:
         """(T - k,) $/MWh: psi_t (known) and the forecast of the hours after it, as the plan of step k sees them."""
         return np.concatenate([[session.session_prices_usd_per_mwh[k]], self.forecaster(session, k)])
 
-    def _solve(self, session: Session, k: int, soc: float, prices: np.ndarray, w: float = 0.0) -> FirstStep:
+    def _solve(self, session: Session, k: int, soc: float, prices: np.ndarray,
+               w: float | SoCValueCurve = 0.0) -> FirstStep:
         first = self.lp.solve_first(session, k, soc, prices, next_soc_value=w)
         self.solves += 1
         self.solve_time_s += first.solve_time_s
@@ -106,14 +119,35 @@ class HybridPlanner:
     def plan(self, session: Session, k: int, soc: float, prices: np.ndarray | None = None) -> FirstStep:
         """The first step of the plan of step ``k`` from SoC ``soc``: the MPC's, then, where there is a later step
         and a network, re-solved with w at the MPC's SoC after the step (w is taken as constant over the step's
-        SoCs). ``prices``: :meth:`prices` of step k, where the caller has them."""
+        SoCs); with ``hybrid.soc_segments`` N > 0 instead one solve with w as a concave piecewise-linear value
+        over the step's reachable SoCs (:meth:`value_curve`). ``prices``: :meth:`prices` of step k, where the
+        caller has them."""
         prices = self.prices(session, k) if prices is None else prices
+        if self.segments and self.soc_value is not None and k < session.duration_h - 1:
+            return self._solve(session, k, soc, prices, self.value_curve(session, k, soc, prices))
         first = self._solve(session, k, soc, prices)
         if self.soc_value is None or k >= session.duration_h - 1:
             return first
         x = post_features(session, k, first.soc_next, prices, self.price_mean_usd_per_mwh, self.price_std_usd_per_mwh)
         w = float(np.asarray(self.soc_value(x[None, :])).reshape(-1)[0])
         return self._solve(session, k, soc, prices, w)
+
+    def value_curve(self, session: Session, k: int, soc: float, prices: np.ndarray) -> SoCValueCurve:
+        """w over the SoCs step ``k`` can reach from ``soc``: N equal segments between the lowest and the highest,
+        each at w of its midpoint, made non-increasing (the closest such slopes, pool-adjacent-violators), so the
+        LP takes it exactly; below and above, the end segments' slopes."""
+        mdp, soc_value = self.lp.mdp, self.soc_value
+        assert soc_value is not None, "a value curve needs the correction network"
+        low = float(mdp.next_soc(soc, float(mdp.project(mdp.a_min, soc))))
+        high = float(mdp.next_soc(soc, float(mdp.project(mdp.a_max, soc))))
+        inner = np.linspace(low, high, self.segments + 1)
+        mid = (inner[:-1] + inner[1:]) / 2
+        X = np.stack([post_features(session, k, float(m), prices, self.price_mean_usd_per_mwh,
+                                    self.price_std_usd_per_mwh) for m in mid])
+        slopes = _non_increasing(np.asarray(soc_value(X), dtype=np.float64).reshape(-1))
+        breaks = np.unique(np.concatenate([[0.0], inner, [1.0]]))
+        at = np.clip(np.searchsorted(inner, (breaks[:-1] + breaks[1:]) / 2) - 1, 0, self.segments - 1)
+        return SoCValueCurve(breaks, slopes[at])
 
     def act(self, session: Session, k: int, soc: float) -> float:
         """a_t, fraction of capacity: the first action of :meth:`plan`, as the environment applies it."""

@@ -104,6 +104,15 @@ class LPSolution:
     solve_time_s: float
 
 
+class SoCValueCurve(NamedTuple):
+    """A concave piecewise-linear value of the SoC after the plan's first step, added to the LP's objective:
+    ``slopes[i]`` (reward per unit of SoC, non-increasing) on ``breaks[i] .. breaks[i + 1]`` (SoC, from 0 to 1).
+    The LP takes it exactly: one column per segment and one row (``s_1`` = the segments' sum)."""
+
+    breaks: np.ndarray  #: (n + 1,) SoC, increasing, 0 .. 1
+    slopes: np.ndarray  #: (n,) reward per unit of SoC, non-increasing
+
+
 class FirstStep(NamedTuple):
     """The first step of a plan (:meth:`SessionLP.solve_first`)."""
 
@@ -242,7 +251,7 @@ class SessionLP:
         k0: int = 0,
         soc: float | None = None,
         prices_usd_per_mwh: np.ndarray | None = None,
-        next_soc_value: float = 0.0,
+        next_soc_value: float | SoCValueCurve = 0.0,
     ) -> LPSolution:
         """Optimal plan of steps ``k0 .. T-1`` from SoC ``soc`` (default: the session's arrival SoC).
 
@@ -251,7 +260,8 @@ class SessionLP:
 
         ``next_soc_value`` w (reward per unit of SoC): the objective gains ``w * s_1``, a value of the SoC
         left after step ``k0`` on top of what the rest of the plan makes of it (the hybrid controller's
-        learned correction, :mod:`fedcharge.planning.hybrid`); linear, so the LP stays exact. The
+        learned correction, :mod:`fedcharge.planning.hybrid`); linear, so the LP stays exact. A
+        :class:`SoCValueCurve` instead: that concave piecewise-linear value of ``s_1``, exact as well. The
         solution's ``objective`` is the plan's reward without that term.
         """
         T = session.duration_h
@@ -271,7 +281,7 @@ class SessionLP:
         return self.evaluate_plan(session, k0, soc, prices, self._actions(x, m), dt, objective)
 
     def solve_first(self, session: Session, k0: int, soc: float, prices_usd_per_mwh: np.ndarray,
-                    next_soc_value: float = 0.0) -> FirstStep:
+                    next_soc_value: float | SoCValueCurve = 0.0) -> FirstStep:
         """:meth:`solve`'s first step only, without replaying the whole plan: the action as the environment
         applies it, the SoC after it and the plan's objective (the same numbers as ``solve``'s ``actions[0]``,
         ``soc[1]`` and ``objective``). For controllers that replan every hour."""
@@ -286,13 +296,30 @@ class SessionLP:
         return FirstStep(a, float(self.mdp.next_soc(soc, a)), objective, dt)
 
     def _solve_plan(self, session: Session, k0: int, soc: float, prices: np.ndarray,
-                    next_soc_value: float) -> tuple[np.ndarray, float, float]:
+                    next_soc_value: float | SoCValueCurve) -> tuple[np.ndarray, float, float]:
         """The LP's solution vector, the plan's reward (without the ``next_soc_value`` term) and HiGHS's time."""
         c, lo, hi, rows, cols, vals, rlo, rhi, const, integer = self._build(session, k0, soc, prices)
+        s1 = 2 * (session.duration_h - k0) if self.split else session.duration_h - k0  # s_1's column (_build)
+        if isinstance(next_soc_value, SoCValueCurve):  # a column per segment, s_1 - their sum = 0
+            breaks, slopes = (np.asarray(v, dtype=np.float64) for v in next_soc_value)
+            if (breaks.shape != (slopes.size + 1,) or not np.isfinite(slopes).all() or np.any(np.diff(slopes) > 0)
+                    or breaks[0] != 0.0 or breaks[-1] != 1.0 or np.any(np.diff(breaks) <= 0)):
+                raise ValueError("next_soc_value: a curve needs breaks 0 .. 1, increasing, and one finite, "
+                                 "non-increasing slope per segment")
+            n, q = c.size, slopes.size
+            c = np.concatenate([c, -slopes])  # HiGHS minimises minus the reward
+            lo, hi = np.concatenate([lo, np.zeros(q)]), np.concatenate([hi, np.diff(breaks)])
+            r = int(rlo.size)
+            rows = np.concatenate([rows, np.full(q + 1, r)])
+            cols = np.concatenate([cols, [s1], n + np.arange(q)])
+            vals = np.concatenate([vals, [1.0], -np.ones(q)])
+            rlo, rhi = np.append(rlo, 0.0), np.append(rhi, 0.0)
+            t0 = time.perf_counter()
+            x, min_value = self._solve(c, lo, hi, rows, cols, vals, rlo, rhi, integer)
+            return x[:n], const - min_value - float(slopes @ x[n:]), time.perf_counter() - t0
         w = float(next_soc_value)
         if not np.isfinite(w):
             raise ValueError(f"next_soc_value must be finite, got {w}")
-        s1 = 2 * (session.duration_h - k0) if self.split else session.duration_h - k0  # s_1's column (_build)
         c[s1] -= w  # HiGHS minimises minus the reward
         t0 = time.perf_counter()
         x, min_value = self._solve(c, lo, hi, rows, cols, vals, rlo, rhi, integer)
