@@ -305,8 +305,6 @@ def test_the_segmented_hybrid_plays_a_constant_w_as_the_one_slope_hybrid_and_its
     """With w the same at every SoC the hybrid over N segments (one LP a step) plays what the one-slope hybrid
     (w at the MPC's SoC, two LPs) plays; with a w that rises in SoC its curve's slopes are pooled to be
     non-increasing, and span the SoCs the step can reach."""
-    from fedcharge.planning.hybrid import _non_increasing
-
     one = Config()
     seg = Config.model_validate(one.model_dump() | {"hybrid": one.hybrid.model_dump() | {"soc_segments": 4}})
     flat = lambda X: np.full(len(X), 23.0)  # noqa: E731
@@ -321,4 +319,6 @@ def test_the_segmented_hybrid_plays_a_constant_w_as_the_one_slope_hybrid_and_its
     rising = HybridPlanner(seg, raised, *SCALE, soc_value=lambda X: 100.0 * X[:, FEATURES.index("soc")])
     curve = rising.value_curve(session, 0, 0.3, rising.prices(session, 0))
     assert curve.breaks[0] == 0.0 and curve.breaks[-1] == 1.0 and np.all(np.diff(curve.slopes) <= 0)
-    np.testing.assert_allclose(_non_increasing(np.array([3.0, 1.0, 2.0, 0.0])), [3.0, 1.5, 1.5, 0.0])
+    zigzag = HybridPlanner(seg, raised, *SCALE, soc_value=lambda X: np.array([3.0, 1.0, 2.0, 0.0]))  # by segment
+    np.testing.assert_allclose(zigzag.value_curve(session, 0, 0.3, zigzag.prices(session, 0)).slopes,
+                               [3.0, 1.5, 1.5, 0.0])

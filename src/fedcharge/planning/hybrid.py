@@ -69,17 +69,6 @@ def post_features(session: Session, k: int, soc_next: float, prices_usd_per_mwh:
                      future.max(), future[0]], dtype=np.float32)
 
 
-def _non_increasing(y: np.ndarray) -> np.ndarray:
-    """The non-increasing sequence closest to ``y`` in least squares (pool-adjacent-violators)."""
-    blocks: list[list[float]] = []  # [mean, count]
-    for v in y:
-        blocks.append([float(v), 1.0])
-        while len(blocks) > 1 and blocks[-2][0] < blocks[-1][0]:
-            (m2, n2), (m1, n1) = blocks.pop(), blocks.pop()
-            blocks.append([(m1 * n1 + m2 * n2) / (n1 + n2), n1 + n2])
-    return np.concatenate([np.full(int(n), m) for m, n in blocks])
-
-
 class HybridPlanner:
     """The MPC with a learned value of the SoC after the step (see the module docstring).
 
@@ -123,11 +112,11 @@ class HybridPlanner:
         over the step's reachable SoCs (:meth:`value_curve`). ``prices``: :meth:`prices` of step k, where the
         caller has them."""
         prices = self.prices(session, k) if prices is None else prices
-        if self.segments and self.soc_value is not None and k < session.duration_h - 1:
+        if self.soc_value is None or k >= session.duration_h - 1:
+            return self._solve(session, k, soc, prices)
+        if self.segments:
             return self._solve(session, k, soc, prices, self.value_curve(session, k, soc, prices))
         first = self._solve(session, k, soc, prices)
-        if self.soc_value is None or k >= session.duration_h - 1:
-            return first
         x = post_features(session, k, first.soc_next, prices, self.price_mean_usd_per_mwh, self.price_std_usd_per_mwh)
         w = float(np.asarray(self.soc_value(x[None, :])).reshape(-1)[0])
         return self._solve(session, k, soc, prices, w)
@@ -135,7 +124,10 @@ class HybridPlanner:
     def value_curve(self, session: Session, k: int, soc: float, prices: np.ndarray) -> SoCValueCurve:
         """w over the SoCs step ``k`` can reach from ``soc``: N equal segments between the lowest and the highest,
         each at w of its midpoint, made non-increasing (the closest such slopes, pool-adjacent-violators), so the
-        LP takes it exactly; below and above, the end segments' slopes."""
+        LP takes it exactly; the end segments reach down to SoC 0 and up to 1."""
+        # scipy.optimize: ~0.4 s to import, only where a run plays the segments
+        from scipy.optimize import isotonic_regression
+
         mdp, soc_value = self.lp.mdp, self.soc_value
         assert soc_value is not None, "a value curve needs the correction network"
         low = float(mdp.next_soc(soc, float(mdp.project(mdp.a_min, soc))))
@@ -144,10 +136,10 @@ class HybridPlanner:
         mid = (inner[:-1] + inner[1:]) / 2
         X = np.stack([post_features(session, k, float(m), prices, self.price_mean_usd_per_mwh,
                                     self.price_std_usd_per_mwh) for m in mid])
-        slopes = _non_increasing(np.asarray(soc_value(X), dtype=np.float64).reshape(-1))
-        breaks = np.unique(np.concatenate([[0.0], inner, [1.0]]))
-        at = np.clip(np.searchsorted(inner, (breaks[:-1] + breaks[1:]) / 2) - 1, 0, self.segments - 1)
-        return SoCValueCurve(breaks, slopes[at])
+        slopes = isotonic_regression(np.asarray(soc_value(X), dtype=np.float64).reshape(-1), increasing=False).x
+        if high <= low:  # the step reaches one SoC only: one segment
+            return SoCValueCurve(np.array([0.0, 1.0]), slopes[:1])
+        return SoCValueCurve(np.concatenate([[0.0], inner[1:-1], [1.0]]), slopes)
 
     def act(self, session: Session, k: int, soc: float) -> float:
         """a_t, fraction of capacity: the first action of :meth:`plan`, as the environment applies it."""

@@ -299,6 +299,7 @@ class SessionLP:
                     next_soc_value: float | SoCValueCurve) -> tuple[np.ndarray, float, float]:
         """The LP's solution vector, the plan's reward (without the ``next_soc_value`` term) and HiGHS's time."""
         c, lo, hi, rows, cols, vals, rlo, rhi, const, integer = self._build(session, k0, soc, prices)
+        n = c.size
         s1 = 2 * (session.duration_h - k0) if self.split else session.duration_h - k0  # s_1's column (_build)
         if isinstance(next_soc_value, SoCValueCurve):  # a column per segment, s_1 - their sum = 0
             breaks, slopes = (np.asarray(v, dtype=np.float64) for v in next_soc_value)
@@ -306,24 +307,23 @@ class SessionLP:
                     or breaks[0] != 0.0 or breaks[-1] != 1.0 or np.any(np.diff(breaks) <= 0)):
                 raise ValueError("next_soc_value: a curve needs breaks 0 .. 1, increasing, and one finite, "
                                  "non-increasing slope per segment")
-            n, q = c.size, slopes.size
-            c = np.concatenate([c, -slopes])  # HiGHS minimises minus the reward
+            q = slopes.size
+            added = np.concatenate([np.zeros(n), slopes])
+            c = np.concatenate([c, np.zeros(q)])
             lo, hi = np.concatenate([lo, np.zeros(q)]), np.concatenate([hi, np.diff(breaks)])
-            r = int(rlo.size)
-            rows = np.concatenate([rows, np.full(q + 1, r)])
+            rows = np.concatenate([rows, np.full(q + 1, rlo.size)])
             cols = np.concatenate([cols, [s1], n + np.arange(q)])
             vals = np.concatenate([vals, [1.0], -np.ones(q)])
             rlo, rhi = np.append(rlo, 0.0), np.append(rhi, 0.0)
-            t0 = time.perf_counter()
-            x, min_value = self._solve(c, lo, hi, rows, cols, vals, rlo, rhi, integer)
-            return x[:n], const - min_value - float(slopes @ x[n:]), time.perf_counter() - t0
-        w = float(next_soc_value)
-        if not np.isfinite(w):
-            raise ValueError(f"next_soc_value must be finite, got {w}")
-        c[s1] -= w  # HiGHS minimises minus the reward
+        else:
+            w = float(next_soc_value)
+            if not np.isfinite(w):
+                raise ValueError(f"next_soc_value must be finite, got {w}")
+            added = np.zeros(n)
+            added[s1] = w
         t0 = time.perf_counter()
-        x, min_value = self._solve(c, lo, hi, rows, cols, vals, rlo, rhi, integer)
-        return x, const - min_value - w * float(x[s1]), time.perf_counter() - t0
+        x, min_value = self._solve(c - added, lo, hi, rows, cols, vals, rlo, rhi, integer)  # HiGHS minimises -reward
+        return x[:n], const - min_value - float(added @ x), time.perf_counter() - t0
 
     def solve_scenarios(self, session: Session, k0: int, soc: float, price_paths: np.ndarray) -> tuple[float, float]:
         """Two-stage stochastic version of :meth:`solve` for scenario MPC.
